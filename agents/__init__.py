@@ -1,0 +1,1 @@
+"""Agents: control laws (consensus secondary, dispatch, triggers, sync, black start) and the agent process."""

@@ -1,0 +1,1 @@
+"""Bridge: message schemas, Zenoh sessions, link emulator, recorder, replay, launcher and CLI."""

@@ -1,0 +1,1 @@
+"""DSO: black-start plan, switching sequence and grid (re)connection orchestration."""

@@ -1,0 +1,169 @@
+"""Grid-forming VSC with droop, power low-pass filters and cascaded V/I PI control (spec 02a 6).
+
+One block holds every GFr of a case; each equation below runs over all converters at once.
+Space vectors are complex (x = x_d + j x_q); quantities without superscript are in the
+converter's own frame, which turns at the droop frequency; ``_c`` marks the common frame.
+The coupling inductor R_c + jL_c is a branch of the network block (common frame, as VFlexP),
+so the block sees its current i_o^c and returns its filter-capacitor voltage v_o^c.
+
+States per converter (spec 02a 6.8, Table 3.7 groups), in this order:
+    theta (frame angle delta), Pf, Qf, PIvd, PIvq, PIid, PIiq, ild, ilq, vod, voq, w*, E*.
+w* and E* are the secondary set points omega*_i, E*_i: held by the plant (zero derivative), moved
+by agents through the set-point interface, integrated by the consensus laws in closed-loop analysis.
+
+Complexity levels (App. B.2): "full"; "static_cc" (B.12: i_l = i_l*, no PIi, Lf states);
+"ideal" (B.12 + B.13: v_o = v_o*, no PIv, Cf states either); ``lpf=False`` drops Pf, Qf (P_f = p).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from plant.system import GFr
+
+ROWS = ("theta", "Pf", "Qf", "PIvd", "PIvq", "PIid", "PIiq", "ild", "ilq", "vod", "voq", "w*", "E*")
+R = {name: k for k, name in enumerate(ROWS)}
+LEVELS = ("full", "static_cc", "ideal")
+
+
+def _c(full: np.ndarray, name: str) -> np.ndarray:
+    """Complex space vector stored as the rows ``name`` (d) and the next one (q)."""
+    k = R[name]
+    return full[k] + 1j * full[k + 1]
+
+
+class GFrBlock:
+    """Vectorised GFr model; ``present`` masks the (state row, converter) pairs that are states."""
+
+    def __init__(self, p: GFr, omega_b: float, frame_reference: bool):
+        if p.level not in LEVELS:
+            raise ValueError(f"GFr level {p.level!r} is not one of {LEVELS}")
+        if not p.lpf and (p.level == "ideal" or np.any(p.m_d != 0)):
+            raise ValueError("a GFr without power filters needs its voltage loop (level full or static_cc) "
+                             "and no derivative droop: otherwise the droop equations form an algebraic loop")
+        self.p, self.omega_b, self.n = p, omega_b, p.n
+        absent = set()
+        if p.level != "full":
+            absent |= {"PIid", "PIiq", "ild", "ilq"}
+        if p.level == "ideal":
+            absent |= {"PIvd", "PIvq", "vod", "voq"}
+        if not p.lpf:
+            absent |= {"Pf", "Qf"}
+        self.present = np.array([[name not in absent] * self.n for name in ROWS])
+        # With the common frame tied to the first converter (frame "device"), its angle is not a state.
+        if frame_reference:
+            self.present[R["theta"], 0] = False
+        self.in_service = np.ones(self.n, bool)
+        self.template = np.zeros((len(ROWS), self.n))
+
+    # ----------------------------------------------------------------- layout
+    def state_names(self) -> list[str]:
+        return [f"{self.p.names[i]}/{ROWS[k]}" for k, i in zip(*np.nonzero(self.present))]
+
+    @property
+    def n_states(self) -> int:
+        return int(self.present.sum())
+
+    def unpack(self, xb: np.ndarray) -> np.ndarray:
+        full = self.template.copy()
+        full[self.present] = xb
+        return full
+
+    def pack(self, full: np.ndarray) -> np.ndarray:
+        return full[self.present]
+
+    # ----------------------------------------------------------------- equations
+    def _frame_angle(self, full):
+        return full[R["theta"]] - self.p.m_d * full[R["Pf"]]  # (4.3): theta_i = delta_i - m_D P_f
+
+    def _vi_drop(self, omega, i_o):
+        return (self.p.r_vi + 1j * omega * self.p.l_vi) * i_o  # spec 02a 7, variant 3 (D'Arco)
+
+    def _v_o_ideal(self, full, i_o):
+        """(B.13): v_o = v_o* = E* - n_Q Q_f - Z_VI i_o, omega taken from the droop."""
+        omega = full[R["w*"]] - self.p.m_p * full[R["Pf"]]
+        return (full[R["E*"]] - self.p.n_q * full[R["Qf"]]) - self._vi_drop(omega, i_o)
+
+    def terminal_voltage(self, full: np.ndarray, i_o_c: np.ndarray) -> np.ndarray:
+        """Capacitor voltage in the common frame, v_o^c = v_o e^{j theta} [pu]."""
+        rot = np.exp(1j * self._frame_angle(full))
+        if self.p.level == "ideal":
+            return self._v_o_ideal(full, i_o_c / rot) * rot
+        return _c(full, "vod") * rot
+
+    def algebraic(self, full: np.ndarray, i_o_c: np.ndarray) -> dict:
+        """Own-frame quantities shared by the derivatives and the measurements."""
+        p = self.p
+        theta = self._frame_angle(full)
+        i_o = i_o_c * np.exp(-1j * theta)
+        v_o = self._v_o_ideal(full, i_o) if p.level == "ideal" else _c(full, "vod")
+        s = v_o * np.conj(i_o)  # (2.32)-(2.34) at the point of control
+        pf = full[R["Pf"]] if p.lpf else s.real
+        qf = full[R["Qf"]] if p.lpf else s.imag
+        omega = full[R["w*"]] - p.m_p * pf  # (2.64a)
+        e = full[R["E*"]] - p.n_q * qf  # (2.64b), d-axis set point
+        return dict(theta=theta, i_o=i_o, v_o=v_o, p=s.real, q=s.imag, pf=pf, qf=qf, omega=omega, e=e)
+
+    def derivatives(self, full: np.ndarray, i_o_c: np.ndarray, omega_com: float) -> np.ndarray:
+        """d(full)/dt for every row (absent rows are discarded by ``pack``)."""
+        p, wb = self.p, self.omega_b
+        a = self.algebraic(full, i_o_c)
+        d = np.zeros_like(full)
+        d[R["theta"]] = wb * (a["omega"] - omega_com)  # spec 02a 6.7
+        if p.lpf:
+            d[R["Pf"]] = (a["p"] - a["pf"]) / p.tau_f
+            d[R["Qf"]] = (a["q"] - a["qf"]) / p.tau_f
+        # Speed of the own frame: droop frequency minus the derivative-droop term of (4.3).
+        w_fr = a["omega"] - p.m_d * d[R["Pf"]] / wb
+        if p.level != "ideal":
+            xc = np.stack([_c(full, "PIvd"), _c(full, "PIid"), _c(full, "ild"), _c(full, "vod")])
+            dxc = self.inner_derivatives(xc, a["e"], a["i_o"], a["omega"], w_fr)
+            for k, name in enumerate(("PIvd", "PIid", "ild", "vod")):
+                d[R[name]], d[R[name] + 1] = dxc[k].real, dxc[k].imag
+        return self._gated(d)
+
+    def inner_derivatives(self, xc, e, i_o, omega, omega_fr):
+        """Inner loops and LC filter in the own frame (Fig. 2.11, (2.30)-(2.31)).
+
+        ``xc`` stacks the complex states (phi, gamma, i_l, v_o); inputs: the droop voltage set point
+        e = E* - n_Q Q_f, the output current i_o, the droop frequency omega (controller decoupling,
+        [AMBIG] A5) and the frame speed omega_fr (plant cross-coupling). Linear in (xc, e, i_o) and
+        affine in (omega, omega_fr): the EMT solver takes its companion matrices from this function.
+        Rows of absent states (reduced levels) come back as zero."""
+        p, wb = self.p, self.omega_b
+        phi, gam, i_l, v_o = xc
+        v_ref = e - (p.r_vi + 1j * omega * p.l_vi) * i_o
+        dphi = v_ref - v_o
+        i_l_ref = p.k_pv * dphi + p.k_iv * phi + p.f_i * i_o + 1j * omega * p.c_f * v_o
+        if p.level == "full":
+            dgam = i_l_ref - i_l
+            v_i = p.k_pc * dgam + p.k_ic * gam + 1j * omega * p.l_f * i_l + p.voltage_ff * v_o  # (A4)
+            di_l = wb / p.l_f * (v_i - v_o - p.r_f * i_l - 1j * omega_fr * p.l_f * i_l)  # (2.30)
+        else:
+            i_l, dgam, di_l = i_l_ref, 0 * i_l, 0 * i_l  # (B.12)
+        dv_o = wb / p.c_f * (i_l - i_o - v_o / p.r_cf - 1j * omega_fr * p.c_f * v_o)  # (2.31)
+        return np.stack([dphi, dgam, di_l, dv_o])
+
+    def _gated(self, d):
+        d[:, ~self.in_service] = 0.0  # a tripped converter is blocked: its states freeze
+        return d
+
+    # ----------------------------------------------------------------- initialisation (spec 02a 12)
+    def initial_full(self, v_o_c: np.ndarray, i_o_c: np.ndarray) -> np.ndarray:
+        """Exact equilibrium at omega = 1 pu from the PF capacitor voltage and coupling current."""
+        p = self.p
+        full = self.template.copy()
+        # Own d-axis on v_o + Z_VI i_o, so that v_o* has no q-component (spec 02a 12, step 3).
+        theta = np.angle(v_o_c + (p.r_vi + 1j * p.l_vi) * i_o_c)
+        v_o, i_o = v_o_c * np.exp(-1j * theta), i_o_c * np.exp(-1j * theta)
+        s = v_o * np.conj(i_o)
+        i_l = i_o + v_o / p.r_cf + 1j * p.c_f * v_o  # step 4
+        phi = (i_l - p.f_i * i_o - 1j * p.c_f * v_o) / p.k_iv  # step 8
+        gam = (p.r_f * i_l + (~p.voltage_ff) * v_o) / p.k_ic  # step 9
+        full[R["Pf"]], full[R["Qf"]] = s.real, s.imag
+        full[R["theta"]] = theta + p.m_d * s.real
+        full[R["w*"]] = 1.0 + p.m_p * s.real  # step 7
+        full[R["E*"]] = (v_o + (p.r_vi + 1j * p.l_vi) * i_o).real + p.n_q * s.imag
+        for name, val in (("PIvd", phi), ("PIid", gam), ("ild", i_l), ("vod", v_o)):
+            full[R[name]], full[R[name] + 1] = val.real, val.imag
+        return full

@@ -1,0 +1,153 @@
+"""The AC network as one vectorised block of R-L branches and bus nodes, in the common frame.
+
+Every current path is an R-L branch (spec 02a 4.1, (2.30)): lines, loads (to ground), each GFr's
+coupling inductor L_c (VFlexP integrates it in the common frame, spec 02a 6.6), the main grid's
+impedance, a synchronous machine's stator. A branch is dynamic (its current is a state,
+(L/omega_b) di/dt = v_from - v_to - R i - j omega_com L i) or static (B.9, i = v / (R + j omega L)).
+
+Nodes are the AC buses followed by the *terminal nodes* of voltage-type devices (a GFr's filter
+capacitor, a grid source, a machine EMF), whose voltage the device states fix. A bus with a shunt
+capacitance has a voltage state ((2.31), the VFlexP tiny-shunt option); every other bus voltage is
+algebraic. The algebraic voltages solve one linear system per right-hand-side evaluation
+(``BusAlgebra``): KCL itself at a bus touched by a static element (index 1), the time derivative of
+KCL at a bus joined only by dynamic branches (index 2, exact KCL by index reduction, spec
+notes/plant-performance "proj"). Linear methods preserve the KCL invariant of index-2 buses.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+GROUND = -1
+
+
+@dataclass
+class Branches:
+    """All R-L branches; ``to == GROUND`` for shunt branches (loads)."""
+
+    name: list[str]
+    frm: np.ndarray  # node index
+    to: np.ndarray  # node index or GROUND
+    r: np.ndarray  # pu
+    l: np.ndarray  # pu (reactance at base frequency)
+    dynamic: np.ndarray  # bool
+    closed: np.ndarray  # bool
+    kind: list[str] = field(default_factory=list)  # "line", "load", "coupling", "grid", "stator"
+
+    @property
+    def n(self) -> int:
+        return len(self.name)
+
+    def add(self, name, frm, to, r, l, dynamic, closed, kind) -> np.ndarray:
+        """Append branches; returns their indices."""
+        k = np.arange(self.n, self.n + len(name))
+        self.name += list(name)
+        self.kind += [kind] * len(name)
+        self.frm = np.concatenate([self.frm, np.asarray(frm, int)])
+        self.to = np.concatenate([self.to, np.asarray(to, int)])
+        self.r = np.concatenate([self.r, np.asarray(r, float)])
+        self.l = np.concatenate([self.l, np.asarray(l, float)])
+        self.dynamic = np.concatenate([self.dynamic, np.asarray(dynamic, bool)])
+        self.closed = np.concatenate([self.closed, np.asarray(closed, bool)])
+        return k
+
+    @classmethod
+    def empty(cls) -> "Branches":
+        z = np.zeros(0)
+        return cls([], z.astype(int), z.astype(int), z, z, z.astype(bool), z.astype(bool), [])
+
+
+def incidence(frm: np.ndarray, to: np.ndarray, n_nodes: int) -> sp.csr_matrix:
+    """Node-branch incidence: +1 at the from node, -1 at the to node (ground rows dropped)."""
+    nb = frm.shape[0]
+    rows = np.concatenate([frm, to])
+    cols = np.concatenate([np.arange(nb), np.arange(nb)])
+    vals = np.concatenate([np.ones(nb), -np.ones(nb)])
+    keep = rows >= 0
+    return sp.csr_matrix((vals[keep], (rows[keep], cols[keep])), shape=(n_nodes, nb))
+
+
+class BusAlgebra:
+    """Solves the algebraic bus voltages for given states (complex, common frame, pu).
+
+    Unknowns: voltages of buses without a capacitance state. With ``Ad`` the incidence of closed
+    dynamic branches, ``As`` of closed static ones, and ``a = omega_b / L`` per dynamic branch:
+
+    * index-1 bus (touches a static branch or a shunt G): KCL,
+      ``(As Ys As^T + G) v = inj - Ad i_d``;
+    * index-2 bus: d/dt of KCL, ``Ad diag(a) Ad^T v = d inj/dt + Ad (a R + j omega_b omega_com) i_d``.
+
+    Current-type device injections (``inj``) must sit at index-1 or capacitor buses (their time
+    derivative would make the index-2 rows nonlinear); the constructor checks it.
+    """
+
+    def __init__(self, br: Branches, n_nodes: int, n_bus: int, bus_g: np.ndarray, bus_c: np.ndarray,
+                 omega_b: float, injection_buses: np.ndarray):
+        self.n_nodes, self.n_bus = n_nodes, n_bus
+        on = br.closed
+        self.dyn = np.flatnonzero(on & br.dynamic)
+        self.sta = np.flatnonzero(on & ~br.dynamic)
+        self.Ad = incidence(br.frm[self.dyn], br.to[self.dyn], n_nodes)
+        self.As = incidence(br.frm[self.sta], br.to[self.sta], n_nodes)
+        self.a = omega_b / br.l[self.dyn]
+        self.r_dyn = br.r[self.dyn]
+        # Static branches use the base-frequency reactance (VFlexP level "static", spec A 1.5).
+        self.ys = 1.0 / (br.r[self.sta] + 1j * br.l[self.sta])
+        self.omega_b = omega_b
+        is_bus = np.arange(n_nodes) < n_bus
+        g = np.zeros(n_nodes)
+        g[:n_bus] = bus_g
+        c = np.zeros(n_nodes)
+        c[:n_bus] = bus_c
+        touched_static = (abs(self.As).sum(axis=1).A1 > 0) | (g != 0)
+        touched_dyn = abs(self.Ad).sum(axis=1).A1 > 0
+        self.alg = np.flatnonzero(is_bus & (c == 0) & (touched_static | touched_dyn))
+        self.isolated = np.flatnonzero(is_bus & (c == 0) & ~touched_static & ~touched_dyn)
+        idx1 = touched_static[self.alg]
+        bad = np.intersect1d(injection_buses, self.alg[~idx1])
+        if bad.size:
+            raise ValueError(f"bus index {bad.tolist()} carries a current-type injection but has neither a "
+                             "shunt capacitance nor a static element; give it a (tiny) shunt capacitor")
+        self.known = np.setdiff1d(np.arange(n_nodes), np.concatenate([self.alg, self.isolated]))
+        rows1, rows2 = self.alg[idx1], self.alg[~idx1]
+        self.rows1, self.rows2 = rows1, rows2
+        Ys = (self.As @ sp.diags(self.ys) @ self.As.T + sp.diags(g.astype(complex))).tocsr()
+        K = (self.Ad @ sp.diags(self.a.astype(complex)) @ self.Ad.T).tocsr()
+        M = sp.vstack([Ys[rows1], K[rows2]]).tocsc()
+        self.M_known = M[:, self.known].tocsr()
+        self.lu = None
+        if self.alg.size:
+            try:
+                self.lu = spla.splu(M[:, self.alg].tocsc())
+            except RuntimeError as exc:
+                raise ValueError("the algebraic bus equations are singular: a part of the network has "
+                                 "no voltage reference") from exc
+        self.Ad1 = self.Ad[rows1]
+        self.Ad2_r = self.Ad[rows2] @ sp.diags(self.a * self.r_dyn)
+        self.Ad2_w = self.Ad[rows2] * (1j * omega_b)
+
+    def solve(self, v_nodes: np.ndarray, i_dyn: np.ndarray, inj: np.ndarray, dinj: np.ndarray,
+              omega_com: float) -> np.ndarray:
+        """Fill the algebraic entries of ``v_nodes`` (known entries already set) and return it.
+
+        ``i_dyn``: currents of the closed dynamic branches; ``inj``/``dinj``: net current-type
+        injections into every node [pu] and their time derivatives [pu/s]."""
+        if self.lu is None:
+            return v_nodes
+        rhs1 = inj[self.rows1] - self.Ad1 @ i_dyn
+        rhs2 = self.Ad2_r @ i_dyn + omega_com * (self.Ad2_w @ i_dyn) + dinj[self.rows2]
+        rhs = np.concatenate([rhs1, rhs2]) - self.M_known @ v_nodes[self.known]
+        v_nodes[self.alg] = self.lu.solve(rhs)
+        v_nodes[self.isolated] = 0.0
+        return v_nodes
+
+    def static_currents(self, v_nodes: np.ndarray) -> np.ndarray:
+        return self.ys * (self.As.T @ v_nodes)
+
+    def dynamic_derivative(self, v_nodes: np.ndarray, i_dyn: np.ndarray, omega_com: float) -> np.ndarray:
+        """d i/dt of the closed dynamic branches [pu/s], (2.30) in the common frame."""
+        return self.a * (self.Ad.T @ v_nodes - self.r_dyn * i_dyn) - 1j * self.omega_b * omega_com * i_dyn

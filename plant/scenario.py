@@ -1,0 +1,539 @@
+"""Scenario files: TOML + CSV -> :class:`plant.system.System` in per unit, events and run settings.
+
+Format documented in README.md, section "Scenario files". SI -> pu conversions follow the thesis
+per-unit system (2.23)-(2.29) and Section 3.2 through :class:`plant.units.Bases` (spec 02a 3.2).
+Every bad input raises :class:`ScenarioError` naming the file, the line and what is wrong.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import re
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from plant.system import AcNetwork, Buck, DcNetwork, GFl, GFr, Loads, MainGrid, SyncGen, System
+from plant.units import Bases
+
+SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
+PASSTHROUGH = ("secondary", "links", "agents", "plant")  # sections other modules validate
+EVENT_KINDS = ("load_scale", "load_set", "breaker", "setpoint", "trip")
+SOLVERS = ("auto", "emt", "reduced", "implicit")
+
+
+class ScenarioError(ValueError):
+    """A scenario file (or one of its CSV tables) is malformed; the message says where and why."""
+
+
+@dataclass(frozen=True)
+class Event:
+    t: float  # s
+    kind: str  # "load_scale" | "load_set" | "breaker" | "setpoint" | "trip"
+    target: str  # element name: load "L61", converter "DG4", line "10-11", main grid "grid"
+    params: dict  # load_scale {factor}, load_set {p, q} (pu), breaker {closed}, setpoint {omega_star, e_star}, trip {}
+    line: int  # line of the event in the scenario file, for error messages
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    duration: float = 2.0
+    step: float = 1e-4
+    solver: str = "auto"  # "auto" | "emt" | "reduced" | "implicit"
+    record_every: int = 1  # keep every n-th step in the trajectory
+
+
+@dataclass
+class Scenario:
+    path: Path
+    name: str
+    description: str
+    system: System
+    events: list[Event]
+    run: RunSettings
+    raw: dict  # the whole parsed TOML, for sections later issues add ([secondary], [links], ...)
+
+
+def resolve_scenario(name_or_path: str | Path) -> Path:
+    """An existing path as given, else a bare name ("ieee69") looked up in :data:`SCENARIO_DIR`."""
+    p = Path(name_or_path)
+    if p.is_file():
+        return p.resolve()
+    for cand in (SCENARIO_DIR / p, SCENARIO_DIR / f"{p}.toml"):
+        if cand.is_file():
+            return cand
+    known = ", ".join(sorted(q.stem for q in SCENARIO_DIR.glob("*.toml")))
+    raise ScenarioError(f"{name_or_path}: no such scenario file or shipped scenario (shipped: {known})")
+
+
+# ----------------------------------------------------------------------------------------------
+# Source positions: tomllib gives none, so scan the text for table headers and keys.
+
+_HEADER = re.compile(r"^\s*(\[\[?)\s*([A-Za-z_][\w.\-]*)\s*\]\]?")
+_KEY = re.compile(r"^\s*([A-Za-z0-9_\-]+)\s*=")
+
+
+class _Src:
+    def __init__(self, path: Path, text: str):
+        self.path = path
+        self.tables: list[tuple[str, int, dict[str, int]]] = [("", 1, {})]  # (name, line, keys)
+        for no, line in enumerate(text.splitlines(), 1):
+            if m := _HEADER.match(line):
+                self.tables.append((m.group(2), no, {}))
+            elif m := _KEY.match(line):
+                self.tables[-1][2].setdefault(m.group(1), no)
+
+    def line(self, section: str, key: str | None = None, index: int = 0) -> int:
+        hits = [t for t in self.tables if t[0] == section]
+        if index >= len(hits):
+            return 1
+        _, no, keys = hits[index]
+        return keys.get(key, no) if key else no
+
+    def err(self, msg: str, section: str, key: str | None = None, index: int = 0) -> ScenarioError:
+        where = f"[{section}] " if section else ""
+        return ScenarioError(f"{self.path}:{self.line(section, key, index)}: {where}{msg}")
+
+
+# ----------------------------------------------------------------------------------------------
+# Section schemas. Per key: (type, default (REQ = required), SI -> pu conversion or None).
+# Set points (p_set, v_set, ...) are always pu; only physical parameters follow `units`.
+
+REQ = object()
+_M_D = lambda b, v: v * b.s_va  # rad/W -> rad per pu power, spec 04 (4.3)  # noqa: E731
+_OMEGA = lambda b, v: v * b.v_v / b.omega_b  # PLL gain (rad/s)/V -> pu  # noqa: E731
+
+_GFR = {
+    "bus": ("int", REQ, None), "names": ("str", None, None), "units": ("str", "pu", None),
+    "m_p": ("float", REQ, Bases.m_p), "n_q": ("float", REQ, Bases.n_q), "tau_f": ("float", REQ, None),
+    "k_pv": ("float", REQ, Bases.k_v_to_a), "k_iv": ("float", REQ, Bases.k_v_to_a),
+    "k_pc": ("float", REQ, Bases.k_a_to_v), "k_ic": ("float", REQ, Bases.k_a_to_v),
+    "f_i": ("float", REQ, None), "r_f": ("float", REQ, Bases.r), "l_f": ("float", REQ, Bases.l),
+    "c_f": ("float", REQ, Bases.c), "r_cf": ("float", REQ, Bases.r), "r_c": ("float", REQ, Bases.r),
+    "l_c": ("float", REQ, Bases.l), "r_vi": ("float", 0.0, Bases.r), "l_vi": ("float", 0.0, Bases.l),
+    "m_d": ("float", 0.0, _M_D), "voltage_ff": ("bool", True, None), "pcc_closed": ("bool", True, None),
+    "pf": ("str", "share", None), "p_set": ("float", 0.0, None), "q_set": ("float", 0.0, None),
+    "v_set": ("float", 1.0, None), "theta_set": ("float", 0.0, None),
+    "omega_star": ("float", 1.0, None), "e_star": ("float", 1.0, None),
+    "level": ("scalar_str", "full", None), "lpf": ("scalar_bool", True, None),
+    "lc_dynamic": ("scalar_bool", True, None),
+}
+_GFL = {
+    "bus": ("int", REQ, None), "names": ("str", None, None), "units": ("str", "pu", None),
+    "r_f": ("float", REQ, Bases.r), "l_f": ("float", REQ, Bases.l),
+    "k_pc": ("float", REQ, Bases.k_a_to_v), "k_ic": ("float", REQ, Bases.k_a_to_v),
+    "k_p_pll": ("float", REQ, _OMEGA), "k_i_pll": ("float", REQ, _OMEGA),
+    "p_ref": ("float", 0.0, None), "q_ref": ("float", 0.0, None), "voltage_ff": ("bool", True, None),
+    "dc_bus": ("int", -1, None), "loss_a": ("float", 0.0, None), "loss_b": ("float", 0.0, None),
+    "loss_c": ("float", 0.0, None), "k_p_dc": ("float", 0.0, None), "k_i_dc": ("float", 0.0, None),
+    "v_dc_ref": ("float", 1.0, None), "closed": ("bool", True, None),
+}
+_SG = {
+    "bus": ("int", REQ, None), "names": ("str", None, None), "units": ("str", "pu", None),
+    "h": ("float", REQ, None), "d": ("float", REQ, None), "r_s": ("float", REQ, Bases.r),
+    "l_s": ("float", REQ, Bases.l), "pf": ("str", "slack", None), "p_set": ("float", 0.0, None),
+    "v_set": ("float", 1.0, None), "theta_set": ("float", 0.0, None),
+}
+_GRID = {
+    "bus": ("int", REQ, None), "names": ("str", None, None), "units": ("str", "pu", None),
+    "v": ("float", 1.0, None), "theta": ("float", 0.0, None), "f_pu": ("float", 1.0, None),
+    "r": ("float", REQ, Bases.r), "x": ("float", REQ, Bases.r), "closed": ("bool", True, None),
+}
+_BUCK = {
+    "dc_bus": ("int", REQ, None), "names": ("str", None, None), "r": ("float", REQ, None),
+    "l": ("float", REQ, None), "k_p": ("float", REQ, None), "k_i": ("float", REQ, None),
+    "p_ref": ("float", 0.0, None),
+}
+_SCALARS = {
+    "case": {"name": ("str", None), "description": ("str", ""), "frame": ("str", "fixed")},
+    "bases": {"s_va": ("float", REQ), "v_v": ("float", REQ), "f_hz": ("float", 50.0)},
+    "network": {"branches": ("table", None), "buses": ("table", None), "shunts": ("table", None),
+                "units": ("str", "ohm"), "tiny_shunt_c": ("float", 0.0), "dynamic": ("bool", True)},
+    "loads": {"table": ("table", REQ), "units": ("str", "kw"), "sizing": ("str", "nominal"),
+              "connection": ("str", "series"), "dynamic": ("bool", True),
+              "constant_power": ("bool", False)},
+    "dc": {"buses": ("table", REQ), "lines": ("table", None), "loads": ("table", None)},
+    "run": {"duration": ("float", 2.0), "step": ("float", 1e-4), "solver": ("str", "auto"),
+            "record_every": ("int", 1)},
+}
+_DEVICES = {"gfr": _GFR, "gfl": _GFL, "sg": _SG, "grid": _GRID, "buck": _BUCK}
+_PREFIX = {"gfr": "DG", "gfl": "INV", "sg": "SG", "grid": "grid", "buck": "BUCK"}
+_CHOICES = {("case", "frame"): ("fixed", "device"), ("network", "units"): ("ohm", "pu"),
+            ("loads", "units"): ("kw", "pu"), ("loads", "sizing"): ("nominal", "powerflow"),
+            ("loads", "connection"): ("series", "parallel"), ("run", "solver"): SOLVERS,
+            ("sg", "pf"): ("slack", "pv"), ("units",): ("si", "pu"),
+            ("pf",): ("share", "slack", "pq", "pv", "droop"),
+            ("level",): ("full", "static_cc", "ideal")}
+_TYPES = {"float": (int, float), "int": (int,), "bool": (bool,), "str": (str,), "table": (str, list)}
+
+
+def _check_type(src: _Src, sec: str, key: str, val, typ: str):
+    ok = isinstance(val, _TYPES[typ]) and not (typ in ("float", "int") and isinstance(val, bool))
+    if not ok:
+        raise src.err(f"key '{key}' must be {typ}, got {type(val).__name__} {val!r}", sec, key)
+    choices = _CHOICES.get((sec, key)) or _CHOICES.get((key,))
+    if choices and typ == "str" and val not in choices:
+        raise src.err(f"key '{key}' = {val!r} is not one of {', '.join(choices)}", sec, key)
+    return float(val) if typ == "float" else val
+
+
+def _scalars(src: _Src, raw: dict, sec: str) -> dict:
+    """Validate a section of scalar keys; returns key -> value with defaults filled in."""
+    schema, got = _SCALARS[sec], raw.get(sec, {})
+    for key in got:
+        if key not in schema:
+            raise src.err(f"unknown key '{key}' (known: {', '.join(schema)})", sec, key)
+    out = {}
+    for key, (typ, default) in schema.items():
+        if key not in got:
+            if default is REQ:
+                raise src.err(f"missing required key '{key}'", sec)
+            out[key] = default
+        else:
+            out[key] = _check_type(src, sec, key, got[key], typ)
+    return out
+
+
+def _device(src: _Src, raw: dict, sec: str, bases: Bases, bus_of) -> dict | None:
+    """A device section: every key a scalar (all devices) or a list (one per device); SI -> pu."""
+    if sec not in raw:
+        return None
+    schema, got = _DEVICES[sec], raw[sec]
+    for key in got:
+        if key not in schema:
+            raise src.err(f"unknown key '{key}' (known: {', '.join(schema)})", sec, key)
+    idkey = "dc_bus" if sec == "buck" else "bus"
+    if idkey not in got:
+        raise src.err(f"missing required key '{idkey}'", sec)
+    n = len(got[idkey]) if isinstance(got[idkey], list) else 1
+    units = _check_type(src, sec, "units", got.get("units", "pu"), "str")
+    out = {}
+    for key, (typ, default, conv) in schema.items():
+        if key == "units":
+            continue
+        if key not in got:
+            if default is REQ:
+                raise src.err(f"missing required key '{key}'", sec)
+            if key == "names":
+                default = "grid" if sec == "grid" and n == 1 else [f"{_PREFIX[sec]}{i + 1}" for i in range(n)]
+            val = default
+        else:
+            val = got[key]
+        if typ.startswith("scalar_"):
+            out[key] = _check_type(src, sec, key, val, typ[7:])
+            continue
+        vals = val if isinstance(val, list) else [val] * n
+        if len(vals) != n:
+            raise src.err(f"key '{key}' has {len(vals)} entries, expected {n} (one per device)", sec, key)
+        vals = [_check_type(src, sec, key, v, typ) for v in vals]
+        if units == "si" and conv is not None:
+            vals = [conv(bases, v) for v in vals]
+        if typ == "float" and key in _POSITIVE and min(vals) <= 0:
+            raise src.err(f"key '{key}' must be > 0", sec, key)
+        if typ == "float" and key in _NONNEG and min(vals) < 0:
+            raise src.err(f"key '{key}' must be >= 0", sec, key)
+        out[key] = np.asarray(vals, {"float": float, "bool": bool, "int": np.int64}[typ]) if typ != "str" else vals
+    if len(set(out["names"])) != n:
+        raise src.err("names must be unique", sec, "names")
+    out[idkey] = np.asarray([bus_of(int(b), sec, idkey) for b in out[idkey]], np.int64)
+    return out
+
+
+_POSITIVE = {"tau_f", "l_f", "c_f", "r_cf", "l_c", "h", "l_s", "l"}
+_NONNEG = {"m_p", "n_q", "m_d", "k_pv", "k_iv", "k_pc", "k_ic", "r_f", "r_c", "r_vi", "l_vi", "d",
+           "r_s", "r", "x", "k_p", "k_i", "k_p_pll", "k_i_pll", "k_p_dc", "k_i_dc"}
+
+
+# ----------------------------------------------------------------------------------------------
+# Tables: a CSV path (relative to the TOML file) or an inline array of tables, one per row.
+
+_BOOL = {"true": True, "false": False, "1": True, "0": False, "yes": True, "no": False}
+
+
+def _table(src: _Src, sec: str, key: str, value, required: list[str], optional: dict) -> dict:
+    """Rows -> column lists. ``optional`` maps column -> default. Numbers are floats unless the
+    default is an int/bool/str, in which case that type is parsed."""
+    if isinstance(value, str):
+        path = (src.path.parent / value).resolve()
+        try:
+            with open(path, newline="") as f:
+                rows = [(f"{path}:{i}", r) for i, r in enumerate(csv.DictReader(_nocomment(f)), 2)]
+        except OSError as e:
+            raise src.err(f"key '{key}': cannot read CSV {path}: {e.strerror}", sec, key) from None
+    else:
+        if not all(isinstance(r, dict) for r in value):
+            raise src.err(f"key '{key}' must be a CSV path or an array of inline tables", sec, key)
+        rows = [(f"{src.path}:{src.line(sec, key)}: [{sec}] {key} row {i}", r) for i, r in enumerate(value, 1)]
+    cols = {c: [] for c in [*required, *optional]}
+    for where, row in rows:
+        for c in required + list(optional):
+            v = row.get(c)
+            if v is None or v == "":
+                if c in required:
+                    raise ScenarioError(f"{where}: missing column '{c}' (needs {', '.join(required)})")
+                v = optional[c]
+            proto = optional.get(c, 0.0)
+            try:
+                if isinstance(proto, bool):
+                    v = v if isinstance(v, bool) else _BOOL[str(v).strip().lower()]
+                elif isinstance(proto, int) or c in ("bus", "from", "to"):
+                    v = int(v) if isinstance(v, int) and not isinstance(v, bool) else int(str(v).strip())
+                elif isinstance(proto, str):
+                    v = str(v).strip()
+                else:
+                    v = float(v)
+            except (KeyError, ValueError, TypeError):
+                raise ScenarioError(f"{where}: column '{c}' has bad value {v!r}") from None
+            cols[c].append(v)
+        unknown = set(row) - set(cols) - {None}
+        if unknown:
+            raise ScenarioError(f"{where}: unknown column(s) {', '.join(sorted(map(str, unknown)))}")
+    cols["_where"] = [w for w, _ in rows]
+    return cols
+
+
+def _nocomment(f):
+    return (line for line in f if line.strip() and not line.lstrip().startswith("#"))
+
+
+# ----------------------------------------------------------------------------------------------
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Parse and validate a scenario file into a per-unit :class:`System` (README "Scenario files")."""
+    path = resolve_scenario(path)
+    text = path.read_text()
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ScenarioError(f"{path}: invalid TOML: {e}") from None
+    src = _Src(path, text)
+    known = set(_SCALARS) | set(_DEVICES) | {"events"} | set(PASSTHROUGH)
+    for sec, val in raw.items():
+        if sec not in known:
+            if not isinstance(val, dict):
+                raise src.err(f"unknown top-level key '{sec}' (keys belong in a section)", "", sec)
+            raise src.err(f"unknown section [{sec}] (known: {', '.join(sorted(known))})", sec)
+        if sec != "events" and not isinstance(val, dict):
+            raise src.err(f"'{sec}' must be a table [{sec}]", "", sec)
+    for sec in ("bases", "network"):
+        if sec not in raw:
+            raise src.err(f"missing required section [{sec}]", "")
+
+    case = _scalars(src, raw, "case")
+    b = _scalars(src, raw, "bases")
+    for key in b:
+        if b[key] <= 0:
+            raise src.err(f"key '{key}' must be > 0", "bases", key)
+    bases = Bases(b["s_va"], b["v_v"], b["f_hz"])
+
+    net, names = _network(src, raw, bases)
+    ids = {int(v): i for i, v in enumerate(net.bus_ids)}
+
+    def bus_of(bid, sec, key):
+        if bid not in ids:
+            raise src.err(f"key '{key}': bus {bid} is not in the network", sec, key)
+        return ids[bid]
+
+    loads = _loads(src, raw, bases, net)
+    names.update({n: "load" for n in loads.names})
+    dc = _dc(src, raw) if "dc" in raw else None
+    dc_ids = {} if dc is None else {int(v): i for i, v in enumerate(dc.bus_ids)}
+
+    def dc_of(bid, sec, key):
+        if bid == -1 and sec == "gfl":
+            return -1
+        if bid not in dc_ids:
+            raise src.err(f"key '{key}': DC bus {bid} is not in the DC network", sec, key)
+        return dc_ids[bid]
+
+    dev = {s: _device(src, raw, s, bases, dc_of if s == "buck" else bus_of) for s in _DEVICES}
+    if dev["gfl"] is not None:
+        dev["gfl"]["dc_bus"] = np.asarray([dc_of(int(v), "gfl", "dc_bus") for v in dev["gfl"]["dc_bus"]], np.int64)
+    for key in ("gfr", "gfl", "sg", "grid"):
+        if dev[key] is not None:
+            bad = [n for n in dev[key]["names"] if n in names]
+            if bad:
+                raise src.err(f"name {bad[0]!r} is already used by another element", key, "names")
+            names.update({n: key for n in dev[key]["names"]})
+    if dev["buck"] is not None:
+        names.update({n: "buck" for n in dev["buck"]["names"]})
+    system = System(
+        name=case["name"] or path.stem, bases=bases, net=net, loads=loads,
+        gfr=_mk(GFr, dev["gfr"]), gfl=_mk(GFl, dev["gfl"]), sg=_mk(SyncGen, dev["sg"]),
+        grid=_mk(MainGrid, dev["grid"]), dc=dc, buck=_mk(Buck, dev["buck"]), frame=case["frame"],
+    )
+    if case["frame"] == "device" and system.gfr is None and system.sg is None:
+        raise src.err("frame = 'device' needs a GFr or an SG", "case", "frame")
+
+    r = _scalars(src, raw, "run")
+    for key in ("duration", "step", "record_every"):
+        if r[key] <= 0:
+            raise src.err(f"key '{key}' must be > 0", "run", key)
+    run = RunSettings(**r)
+    events = _events(src, raw, names)
+    return Scenario(path, system.name, case["description"], system, events, run, raw)
+
+
+def _mk(cls, d: dict | None):
+    return None if d is None else cls(**d)
+
+
+def _network(src: _Src, raw: dict, bases: Bases) -> tuple[AcNetwork, dict]:
+    """[network]: branches (r, x at f_b, total charging b; spec A 1.3), extra buses, shunts."""
+    s = _scalars(src, raw, "network")
+    u = s["units"]
+    sfx = "ohm" if u == "ohm" else "pu"
+    opt = {f"b_{'s' if u == 'ohm' else 'pu'}": 0.0, "dynamic": s["dynamic"], "closed": True}
+    br = _table(src, "network", "branches", s["branches"] or [], ["from", "to", f"r_{sfx}", f"x_{sfx}"], opt)
+    extra = _table(src, "network", "buses", s["buses"] or [], ["bus"], {}) if s["buses"] else {"bus": []}
+    sh = _table(src, "network", "shunts", s["shunts"] or [], ["bus"], {"g_pu": 0.0, "b_pu": 0.0, "c_pu": 0.0})
+    bus_ids = np.asarray(sorted(set(br["from"]) | set(br["to"]) | set(extra["bus"]) | set(sh["bus"])), np.int64)
+    if bus_ids.size == 0:
+        raise src.err("the network has no buses (give 'branches' or 'buses')", "network")
+    idx = {int(v): i for i, v in enumerate(bus_ids)}
+    r = np.asarray(br[f"r_{sfx}"], float)
+    x = np.asarray(br[f"x_{sfx}"], float)
+    bb = np.asarray(br["b_s" if u == "ohm" else "b_pu"], float)
+    if u == "ohm":
+        r, x, bb = r / bases.z_ohm, x / bases.z_ohm, bb * bases.z_ohm
+    names: dict[str, str] = {}
+    for k, w in enumerate(br["_where"]):
+        if r[k] < 0 or x[k] < 0 or bb[k] < 0:
+            raise ScenarioError(f"{w}: negative impedance or charging")
+        if r[k] == 0 and x[k] == 0:
+            raise ScenarioError(f"{w}: zero series impedance (r = x = 0)")
+        if br["from"][k] == br["to"][k]:
+            raise ScenarioError(f"{w}: branch from bus {br['from'][k]} to itself")
+        name = f"{br['from'][k]}-{br['to'][k]}"
+        if name in names:
+            raise ScenarioError(f"{w}: duplicate branch {name}")
+        names[name] = "line"
+    nb = bus_ids.size
+    g, bsh, c = np.zeros(nb), np.zeros(nb), np.full(nb, s["tiny_shunt_c"])
+    for k, bus in enumerate(sh["bus"]):
+        g[idx[bus]] += sh["g_pu"][k]
+        bsh[idx[bus]] += sh["b_pu"][k]
+        c[idx[bus]] += sh["c_pu"][k]
+    if s["tiny_shunt_c"] < 0:
+        raise src.err("key 'tiny_shunt_c' must be >= 0", "network", "tiny_shunt_c")
+    net = AcNetwork(
+        bus_ids=bus_ids, br_from=np.asarray([idx[v] for v in br["from"]], np.int64),
+        br_to=np.asarray([idx[v] for v in br["to"]], np.int64), br_r=r, br_x=x, br_b=bb,
+        br_closed=np.asarray(br["closed"], bool), br_dynamic=np.asarray(br["dynamic"], bool),
+        bus_g=g, bus_b=bsh, bus_c_extra=c, br_names=list(names),
+    )
+    return net, names
+
+
+_DEFAULT_LOADS = {k: d for k, (_, d) in _SCALARS["loads"].items()}
+
+
+def _loads(src: _Src, raw: dict, bases: Bases, net: AcNetwork) -> Loads:
+    """[loads]: constant-impedance series/parallel R-L sized at v_sizing (spec 02a 4.4, spec 06 4.6)."""
+    s = _scalars(src, raw, "loads") if "loads" in raw else {**_DEFAULT_LOADS, "table": []}
+    pk, qk = ("p_kw", "q_kvar") if s["units"] == "kw" else ("p_pu", "q_pu")
+    t = _table(src, "loads", "table", s["table"], ["bus", pk, qk],
+               {"connection": s["connection"], "dynamic": s["dynamic"], "closed": True,
+                "constant_power": s["constant_power"]})
+    scale = 1e3 / bases.s_va if s["units"] == "kw" else 1.0
+    seen = set()
+    for w, bus, conn in zip(t["_where"], t["bus"], t["connection"]):
+        if bus not in {int(v) for v in net.bus_ids}:
+            raise ScenarioError(f"{w}: bus {bus} is not in the network")
+        if bus in seen:
+            raise ScenarioError(f"{w}: second load at bus {bus} (one load per bus, named L<bus>)")
+        if conn not in ("series", "parallel"):
+            raise ScenarioError(f"{w}: connection {conn!r} is not series or parallel")
+        seen.add(bus)
+    n = len(t["bus"])
+    return Loads(
+        bus=np.asarray([net.bus_index(b) for b in t["bus"]], np.int64),
+        p=np.asarray(t[pk], float) * scale, q=np.asarray(t[qk], float) * scale,
+        v_sizing=np.full(n, 1.0 if s["sizing"] == "nominal" else math.nan),
+        parallel=np.asarray([c == "parallel" for c in t["connection"]], bool),
+        dynamic=np.asarray(t["dynamic"], bool), closed=np.asarray(t["closed"], bool),
+        constant_power=np.asarray(t["constant_power"], bool), names=[f"L{b}" for b in t["bus"]],
+    )
+
+
+def _dc(src: _Src, raw: dict) -> DcNetwork:
+    """[dc]: DC buses, lines and loads, all in pu on the DC bases (spec A 6.4)."""
+    s = _scalars(src, raw, "dc")
+    bt = _table(src, "dc", "buses", s["buses"], ["bus"], {"c": 0.0, "g": 0.0})
+    lt = _table(src, "dc", "lines", s["lines"] or [], ["from", "to", "r"], {"l": 0.0})
+    ld = _table(src, "dc", "loads", s["loads"] or [], ["bus", "p"], {"kind": "p"})
+    ids = {b: i for i, b in enumerate(bt["bus"])}
+    for tab, cols in ((lt, ("from", "to")), (ld, ("bus",))):
+        for k, w in enumerate(tab["_where"]):
+            for c in cols:
+                if tab[c][k] not in ids:
+                    raise ScenarioError(f"{w}: DC bus {tab[c][k]} is not in [dc] buses")
+    for k, w in enumerate(lt["_where"]):
+        if lt["r"][k] <= 0 or lt["l"][k] < 0:
+            raise ScenarioError(f"{w}: DC line needs r > 0 and l >= 0")
+    for k, w in enumerate(ld["_where"]):
+        if ld["kind"][k] not in ("r", "p", "i"):
+            raise ScenarioError(f"{w}: DC load kind {ld['kind'][k]!r} is not r, p or i")
+    return DcNetwork(
+        bus_ids=np.asarray(bt["bus"], np.int64), bus_c=np.asarray(bt["c"], float),
+        bus_g=np.asarray(bt["g"], float),
+        line_from=np.asarray([ids[v] for v in lt["from"]], np.int64),
+        line_to=np.asarray([ids[v] for v in lt["to"]], np.int64),
+        line_r=np.asarray(lt["r"], float), line_l=np.asarray(lt["l"], float),
+        load_bus=np.asarray([ids[v] for v in ld["bus"]], np.int64),
+        load_p=np.asarray(ld["p"], float), load_kind=list(ld["kind"]),
+    )
+
+
+_EVENT_KEYS = {  # kind -> (params: key -> (type, required), element kinds it may target)
+    "load_scale": ({"factor": ("float", True)}, ("load",)),
+    "load_set": ({"p": ("float", True), "q": ("float", True)}, ("load",)),
+    "breaker": ({"closed": ("bool", True)}, ("line", "load", "gfr", "gfl", "grid")),
+    "setpoint": ({"omega_star": ("float", False), "e_star": ("float", False)}, ("gfr",)),
+    "trip": ({}, ("gfr", "gfl", "sg", "buck")),
+}
+
+
+def _events(src: _Src, raw: dict, names: dict) -> list[Event]:
+    """[[events]]: t [s], kind, target and the kind's parameters, sorted by time (stable)."""
+    evs = raw.get("events", [])
+    if not isinstance(evs, list):
+        raise src.err("events must be an array of tables [[events]]", "events")
+    out = []
+    for i, e in enumerate(evs):
+        line = src.line("events", None, i)
+        err = lambda msg, key=None: src.err(msg, "events", key, i)  # noqa: E731
+        for key in ("t", "kind", "target"):
+            if key not in e:
+                raise err(f"missing required key '{key}'")
+        t = e["t"]
+        if not isinstance(t, (int, float)) or isinstance(t, bool) or t < 0:
+            raise err(f"key 't' must be a time >= 0 in s, got {t!r}", "t")
+        kind, target = e["kind"], e["target"]
+        if kind not in _EVENT_KEYS:
+            raise err(f"unknown event kind {kind!r} (known: {', '.join(EVENT_KINDS)})", "kind")
+        spec, allowed = _EVENT_KEYS[kind]
+        if names.get(target) not in allowed:
+            what = f"is a {names[target]}" if target in names else "is not an element of the scenario"
+            raise err(f"target {target!r} {what}; a {kind} event needs a {' or '.join(allowed)}", "target")
+        params = {}
+        for key, val in e.items():
+            if key in ("t", "kind", "target"):
+                continue
+            if key not in spec:
+                raise err(f"unknown key '{key}' for a {kind} event (known: {', '.join(spec) or 'none'})", key)
+            typ = spec[key][0]
+            if not isinstance(val, _TYPES[typ]) or (typ == "float" and isinstance(val, bool)):
+                raise err(f"key '{key}' must be {typ}, got {val!r}", key)
+            params[key] = float(val) if typ == "float" else val
+        missing = [k for k, (_, req) in spec.items() if req and k not in params]
+        if missing or (kind == "setpoint" and not params):
+            raise err(f"missing required key '{(missing or ['omega_star or e_star'])[0]}' for a {kind} event")
+        if kind == "load_scale" and params["factor"] < 0:
+            raise err("key 'factor' must be >= 0", "factor")
+        out.append(Event(float(t), kind, target, params, line))
+    return sorted(out, key=lambda ev: ev.t)

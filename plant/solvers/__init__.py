@@ -1,0 +1,1 @@
+"""Time integrators and algebraic solvers for the plant DAE."""

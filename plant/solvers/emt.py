@@ -1,0 +1,420 @@
+"""EMT-style nodal solver in the common d-q frame: the plant's real-time integrator.
+
+Chosen by measurement (shared/notes/plant-performance.md sections 3-5): a monolithic implicit
+step spends 85 % of its time in a 4k-nnz sparse LU solve; this form solves a complex nodal system
+over the buses only (a tree: no fill-in), compiled with numba.
+
+* Every R-L branch becomes its trapezoidal (TR) companion i_{n+1} = G v_{n+1} + H_n, with
+  G = (h a / 2) / (1 + h a z / 2), a = omega_b / L, z = R + jL (omega_com = 1 pu), static branches
+  G = 1 / z. Bus capacitors likewise.
+* Each GFr's inner loops and LC filter are linear in its own frame and complex-linear (rotation
+  invariant): x_c' = A x_c + B_e e + B_o i_o (+ small remainders of order omega - 1). Their TR
+  companion, joined with the coupling inductor's, is a Norton equivalent at the PCC bus with a
+  constant admittance, so the nodal matrix is constant and factored once per topology. A, B come
+  from ``GFrBlock.inner_derivatives`` (the model's own equations) evaluated on unit inputs.
+* The droop, power filters and frame angle (nonlinear) use a second-order predictor before the
+  network solve and a trapezoidal corrector after it.
+* After every discontinuity (a switching or impedance event, and at start) two backward-Euler
+  half steps (critical damping adjustment) restart the TR history consistently; they use the same
+  matrix as TR.
+
+Units: pu, seconds. Supports GFr level "full" with power filters, dynamic L_c, the fixed common
+frame, lines/loads dynamic or static, bus capacitors and main-grid sources; any other model goes to
+the implicit solver (plant/solvers/implicit.py).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from numba import njit
+
+from plant.devices.gfr import R as ROW
+from plant.model import Model, _pairs
+
+INNER = ("PIvd", "PIid", "ild", "vod")  # complex inner states, in the order of inner_derivatives
+
+
+def supports(model: Model) -> str | None:
+    """None if the EMT solver can integrate ``model``, else the reason it cannot."""
+    s = model.system
+    if s.frame != "fixed":
+        return "the EMT solver needs the fixed common frame (omega_com = 1 pu)"
+    for block in ("gfl", "sg", "dc", "buck"):
+        if getattr(s, block) is not None:
+            return f"the EMT solver has no {block} model"
+    if s.gfr is None:
+        return "the EMT solver needs at least one grid-forming converter"
+    g = s.gfr
+    if g.level != "full" or not g.lpf or not g.lc_dynamic:
+        return "the EMT solver needs full-order GFr converters (inner loops, power filters, dynamic L_c)"
+    return None
+
+
+# ---------------------------------------------------------------------------- compiled kernel
+@njit(cache=True)
+def _lu_solve(Lp, Li, Lx, Up, Ui, Ux, perm_r, perm_c, b, work, out):
+    """Solve A x = b from SuperLU factors Pr A Pc = L U (CSC, L with its unit diagonal first)."""
+    n = b.shape[0]
+    for i in range(n):
+        work[perm_r[i]] = b[i]
+    for j in range(n):
+        yj = work[j]
+        for k in range(Lp[j] + 1, Lp[j + 1]):
+            work[Li[k]] -= Lx[k] * yj
+    for j in range(n - 1, -1, -1):
+        d = Up[j + 1] - 1
+        work[j] /= Ux[d]
+        zj = work[j]
+        for k in range(Up[j], d):
+            work[Ui[k]] -= Ux[k] * zj
+    for i in range(n):
+        out[i] = work[perm_c[i]]
+
+
+@njit(cache=True)
+def _run(n_steps, n_be, h, wb, t0, rec_every,
+         br_f, br_t, br_role, br_G, br_c1, br_c2, i_br, v_node, n_bus,
+         cap_bus, cap_k, cap_G, i_cap, known_node, known_v, known_w,
+         Lp, Li, Lx, Up, Ui, Ux, perm_r, perm_c,
+         cv_bus, cv_br, Pm, Qm, PBe, PBo, Yn, Kc, Dw, Dwo, Dfr, Dfro,
+         m_p, n_q, m_d, tau, xc, sc, hist, active,
+         rec_t, rec_ibr, rec_vn, rec_xc, rec_sc):
+    """Advance ``n_steps`` steps of size h (the first ``n_be`` are backward-Euler half steps).
+
+    sc[i] = (delta, P_f, Q_f, omega*, E*, p, q); hist[i] = (dP_f/dt, dQ_f/dt, omega - 1) at the
+    last two points plus a validity flag for the second-order predictor."""
+    nbr = br_f.shape[0]
+    ncv = cv_bus.shape[0]
+    inj = np.zeros(n_bus, np.complex128)
+    work = np.zeros(n_bus, np.complex128)
+    vb = np.zeros(n_bus, np.complex128)
+    H = np.zeros(nbr, np.complex128)
+    Jc = np.zeros(cap_bus.shape[0], np.complex128)
+    Xh = np.zeros((ncv, 4), np.complex128)
+    rot = np.ones(ncv, np.complex128)
+    r = np.zeros(4, np.complex128)
+    nrec = 0
+    t = t0
+    done = 0.0  # completed time in units of h
+    for step in range(n_steps):
+        be = step < n_be
+        hs = 0.5 * h if be else h
+        t += hs
+        for k in range(known_node.shape[0]):
+            v_node[known_node[k]] = known_v[k] * np.exp(1j * known_w[k] * t)
+        inj[:] = 0.0
+        # ---- companion sources of branches (role 0: bus/ground ends, 1: from a known node)
+        for k in range(nbr):
+            f, tt = br_f[k], br_t[k]
+            if br_c1[k] == 0.0:  # static or open branch: no history
+                H[k] = 0.0
+            elif be:
+                H[k] = br_c1[k] * i_br[k]
+            else:
+                vf = v_node[f]
+                vt = v_node[tt] if tt >= 0 else 0.0
+                H[k] = br_c2[k] * i_br[k] + br_G[k] * (vf - vt)
+            if br_role[k] == 2:
+                continue  # coupling inductors enter through their converter's Norton equivalent
+            if br_role[k] == 0:
+                inj[f] -= H[k]
+            else:
+                inj[tt] += br_G[k] * v_node[f]
+            if tt >= 0:
+                inj[tt] += H[k]
+        for c in range(cap_bus.shape[0]):
+            b = cap_bus[c]
+            if be:
+                Jc[c] = cap_k[c] * v_node[b]
+            else:
+                Jc[c] = (2.0 * cap_k[c] - cap_G[c]) * v_node[b] + i_cap[c]
+            inj[b] += Jc[c]
+        # ---- converters: predictor, inner-loop history, Norton source at the PCC
+        for i in range(ncv):
+            if not active[i]:
+                continue
+            if be or hist[i, 6] < 0.5:
+                pf_p = sc[i, 1] + hs * hist[i, 0]
+                qf_p = sc[i, 2] + hs * hist[i, 1]
+                dl_p = sc[i, 0] + hs * wb * hist[i, 2]
+            else:
+                pf_p = sc[i, 1] + 0.5 * hs * (3.0 * hist[i, 0] - hist[i, 3])
+                qf_p = sc[i, 2] + 0.5 * hs * (3.0 * hist[i, 1] - hist[i, 4])
+                dl_p = sc[i, 0] + 0.5 * hs * wb * (3.0 * hist[i, 2] - hist[i, 5])
+            th_n = sc[i, 0] - m_d[i] * sc[i, 1]
+            rot[i] = np.exp(1j * (dl_p - m_d[i] * pf_p))
+            e_n = sc[i, 4] - n_q[i] * sc[i, 2]
+            e_p = sc[i, 4] - n_q[i] * qf_p
+            k = cv_br[i]
+            io_n = i_br[k] * np.exp(-1j * th_n)
+            dw = hist[i, 2]  # omega_n - 1
+            dfr = dw - m_d[i] * hist[i, 0] / wb  # frame speed - 1
+            for a in range(4):
+                s = (dw * Dwo[i, a] + dfr * Dfro[i, a]) * io_n
+                for b2 in range(4):
+                    s += (dw * Dw[i, a, b2] + dfr * Dfr[i, a, b2]) * xc[i, b2]
+                r[a] = s
+            for a in range(4):
+                acc = 0.0j
+                for b2 in range(4):
+                    if be:
+                        acc += Pm[i, a, b2] * (xc[i, b2] + 0.5 * hs * r[b2])
+                    else:
+                        acc += Qm[i, a, b2] * xc[i, b2] + Pm[i, a, b2] * hs * r[b2]
+                if be:
+                    acc += PBe[i, a] * e_p
+                else:
+                    acc += PBe[i, a] * (e_n + e_p) + PBo[i, a] * io_n
+                Xh[i, a] = acc
+            if Yn[i] != 0.0:
+                inj[cv_bus[i]] += Yn[i] * Xh[i, 3] * rot[i] + Kc[i] * H[k]
+        # ---- network solve
+        _lu_solve(Lp, Li, Lx, Up, Ui, Ux, perm_r, perm_c, inj, work, vb)
+        v_node[:n_bus] = vb
+        for k in range(nbr):
+            if br_role[k] != 2:
+                vt = v_node[br_t[k]] if br_t[k] >= 0 else 0.0
+                i_br[k] = br_G[k] * (v_node[br_f[k]] - vt) + H[k]
+        for c in range(cap_bus.shape[0]):
+            i_cap[c] = cap_G[c] * v_node[cap_bus[c]] - Jc[c]
+        # ---- converters: inner update, powers, corrector
+        for i in range(ncv):
+            k = cv_br[i]
+            if not active[i]:
+                continue
+            io_c = Yn[i] * (Xh[i, 3] * rot[i] - v_node[cv_bus[i]]) + Kc[i] * H[k] if Yn[i] != 0.0 else 0.0j
+            i_br[k] = io_c
+            io = io_c / rot[i]
+            for a in range(4):
+                xc[i, a] = Xh[i, a] + PBo[i, a] * io
+            v_node[br_f[k]] = xc[i, 3] * rot[i]
+            s = xc[i, 3] * np.conj(io)
+            c = 0.5 * hs / tau[i]
+            w_old = sc[i, 3] - m_p[i] * sc[i, 1]
+            if be:
+                pf_new = (sc[i, 1] + 2.0 * c * s.real) / (1.0 + 2.0 * c)
+                qf_new = (sc[i, 2] + 2.0 * c * s.imag) / (1.0 + 2.0 * c)
+                w_new = sc[i, 3] - m_p[i] * pf_new
+                sc[i, 0] += hs * wb * (w_new - 1.0)
+            else:
+                pf_new = (sc[i, 1] * (1.0 - c) + c * (sc[i, 5] + s.real)) / (1.0 + c)
+                qf_new = (sc[i, 2] * (1.0 - c) + c * (sc[i, 6] + s.imag)) / (1.0 + c)
+                w_new = sc[i, 3] - m_p[i] * pf_new
+                sc[i, 0] += 0.5 * hs * wb * (w_old + w_new - 2.0)
+            hist[i, 3], hist[i, 4], hist[i, 5] = hist[i, 0], hist[i, 1], hist[i, 2]
+            hist[i, 0] = (s.real - pf_new) / tau[i]
+            hist[i, 1] = (s.imag - qf_new) / tau[i]
+            hist[i, 2] = w_new - 1.0
+            hist[i, 6] = 0.0 if be else 1.0
+            sc[i, 1], sc[i, 2], sc[i, 5], sc[i, 6] = pf_new, qf_new, s.real, s.imag
+        done += hs / h
+        if nrec < rec_t.shape[0] and done >= (nrec + 1) * rec_every - 1e-9:
+            rec_t[nrec] = t
+            rec_ibr[nrec] = i_br
+            rec_vn[nrec] = v_node
+            rec_xc[nrec] = xc
+            rec_sc[nrec] = sc
+            nrec += 1
+    return t, nrec
+
+
+# ---------------------------------------------------------------------------- Python side
+def _inner_matrices(model: Model):
+    """A, B_e, B_o at omega = omega_fr = 1 and their omega / omega_fr slopes, exact, from the GFr
+    block's own inner-loop equations (they are linear in the states and inputs, affine in omega)."""
+    g = model.gfr
+    n = g.n
+    one = np.ones(n)
+
+    def f(xc, e, io, w, wf):
+        return g.inner_derivatives(xc, e, io, w * one, wf * one)  # (4, n)
+
+    zero_x, zero = np.zeros((4, n), complex), np.zeros(n, complex)
+    A, Dw, Dfr = (np.zeros((n, 4, 4), complex) for _ in range(3))
+    for b in range(4):
+        xc = zero_x.copy()
+        xc[b] = 1.0
+        base = f(xc, zero, zero, 1.0, 1.0)
+        if not np.allclose(f(1j * xc, zero, zero, 1.0, 1.0), 1j * base, rtol=0, atol=1e-9 * np.abs(base).max()):
+            raise ValueError("the GFr inner loops are not complex-linear: use the implicit solver")
+        A[:, :, b] = base.T
+        Dw[:, :, b] = (f(xc, zero, zero, 2.0, 1.0) - base).T
+        Dfr[:, :, b] = (f(xc, zero, zero, 1.0, 2.0) - base).T
+    Be = f(zero_x, one + 0j, zero, 1.0, 1.0).T
+    Bo = f(zero_x, zero, one + 0j, 1.0, 1.0).T
+    Dwo = (f(zero_x, zero, one + 0j, 2.0, 1.0) - Bo.T).T
+    Dfro = (f(zero_x, zero, one + 0j, 1.0, 2.0) - Bo.T).T
+    return A, Be, Bo, Dw, Dwo, Dfr, Dfro
+
+
+class EmtSolver:
+    """Fixed-step EMT integration of a ``Model`` (see the module docstring); keeps its internal
+    state between calls so that a co-simulation can step it, read measurements and change set
+    points without restarting it."""
+
+    name = "emt"
+
+    def __init__(self, model: Model, h: float):
+        why = supports(model)
+        if why:
+            raise ValueError(why)
+        self.model, self.h = model, float(h)
+        self.A, self.Be, self.Bo, self.Dw, self.Dwo, self.Dfr, self.Dfro = _inner_matrices(model)
+        self.t = 0.0
+        self._build()
+
+    # ------------------------------------------------------------------ matrices
+    def _build(self):
+        m, h, wb = self.model, self.h, self.model.omega_b
+        br, nb = m.br, m.n_bus
+        n = m.gfr.n
+        alpha = np.where(br.dynamic & br.closed, 0.5 * h * wb / np.where(br.l > 0, br.l, 1.0), 0.0)
+        z = br.r + 1j * br.l
+        dyn = br.dynamic & br.closed
+        G = np.where(dyn, alpha / (1 + alpha * z), np.where(br.closed, 1.0 / np.where(z != 0, z, 1.0), 0.0))
+        self.br_c1 = np.where(dyn, 1.0 / (1 + alpha * z), 0.0).astype(complex)
+        self.br_c2 = np.where(dyn, (1 - alpha * z) / (1 + alpha * z), 0.0).astype(complex)
+        self.br_G = G.astype(complex)
+        role = np.zeros(br.n, np.int64)
+        role[(br.frm >= nb)] = 1
+        role[m.gfr_br] = 2
+        self.br_role = role
+        # converter companions (own frame), TR with step h
+        I4 = np.eye(4)
+        P = np.linalg.inv(I4[None] - 0.5 * h * self.A)
+        self.Pm = P
+        self.Qm = P @ (I4[None] + 0.5 * h * self.A)
+        self.PBe = 0.5 * h * np.einsum("nab,nb->na", P, self.Be)
+        self.PBo = 0.5 * h * np.einsum("nab,nb->na", P, self.Bo)
+        zeq = self.PBo[:, 3]
+        Gc = self.br_G[m.gfr_br]
+        closed = br.closed[m.gfr_br] & m.gfr.in_service
+        self.Yn = np.where(closed, Gc / (1 - Gc * zeq), 0.0).astype(complex)
+        self.Kc = np.where(closed, 1.0 / (1 - Gc * zeq), 0.0).astype(complex)
+        # bus capacitors
+        caps = np.flatnonzero(m.bus_c > 0)
+        cp = m.bus_c[caps] / wb
+        self.cap_bus, self.cap_k = caps.astype(np.int64), (2 * cp / h).astype(complex)
+        self.cap_G = (2 * cp / h + 1j * m.bus_c[caps]).astype(complex)
+        # nodal matrix over the buses
+        rows, cols, vals = [], [], []
+
+        def stamp(i, j, y):
+            rows.append(i), cols.append(j), vals.append(y)
+
+        for k in range(br.n):
+            if role[k] == 2 or self.br_G[k] == 0:
+                continue
+            f, t, y = br.frm[k], br.to[k], self.br_G[k]
+            if role[k] == 1:
+                stamp(t, t, y)
+                continue
+            stamp(f, f, y)
+            if t >= 0:
+                stamp(t, t, y), stamp(f, t, -y), stamp(t, f, -y)
+        for i in range(n):
+            stamp(m.system.gfr.bus[i], m.system.gfr.bus[i], self.Yn[i])
+        for b, y in zip(caps, self.cap_G):
+            stamp(b, b, y)
+        for b in np.flatnonzero(m.bus_g != 0):
+            stamp(b, b, m.bus_g[b])
+        Y = sp.csc_matrix((np.array(vals, complex), (rows, cols)), shape=(nb, nb))
+        lu = spla.splu(Y, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                       options=dict(SymmetricMode=True))
+        L, U = lu.L.tocsc(), lu.U.tocsc()
+        L.sort_indices(), U.sort_indices()
+        self._lu = (L.indptr.astype(np.int64), L.indices.astype(np.int64), L.data.astype(complex),
+                    U.indptr.astype(np.int64), U.indices.astype(np.int64), U.data.astype(complex),
+                    lu.perm_r.astype(np.int64), lu.perm_c.astype(np.int64))
+        self.nnz = L.nnz + U.nnz
+        known = m.grid_node if m.grid is not None else np.zeros(0, int)
+        self.known_node = np.asarray(known, np.int64)
+        if m.grid is not None:
+            self.known_v = (m.grid.v * np.exp(1j * m.grid.theta)).astype(complex)
+            self.known_w = (wb * (m.grid.f_pu - 1.0)).astype(float)
+        else:
+            self.known_v, self.known_w = np.zeros(0, complex), np.zeros(0)
+        self.n_be = 2
+
+    # ------------------------------------------------------------------ state exchange
+    def load_state(self, t: float, x: np.ndarray):
+        """Take the model state x at time t (restarts the TR history with two BE half steps)."""
+        m = self.model
+        v, i_br, full, _ = m.network_solution(t, x)
+        g = m.gfr
+        a = g.algebraic(full, i_br[m.gfr_br])
+        self.t = float(t)
+        self.i_br = i_br.astype(complex)
+        self.v_node = v.astype(complex)
+        self.i_cap = np.zeros(self.cap_bus.size, complex)
+        self.xc = np.stack([full[ROW[n]] + 1j * full[ROW[n] + 1] for n in INNER], axis=1).astype(complex)
+        self.sc = np.stack([full[ROW["theta"]], full[ROW["Pf"]], full[ROW["Qf"]], full[ROW["w*"]],
+                            full[ROW["E*"]], a["p"], a["q"]], axis=1).astype(float)
+        self.hist = np.zeros((g.n, 7))
+        self.hist[:, 0] = (a["p"] - a["pf"]) / g.p.tau_f
+        self.hist[:, 1] = (a["q"] - a["qf"]) / g.p.tau_f
+        self.hist[:, 2] = a["omega"] - 1.0
+        self.n_be = 2
+
+    def state(self) -> np.ndarray:
+        """The current state in the model's layout."""
+        return self._to_x(self.i_br, self.xc, self.sc, self.v_node)
+
+    def _to_x(self, i_br, xc, sc, v_node):
+        m = self.model
+        L = m.layout
+        x = np.zeros(m.n)
+        d, q = _pairs(L.branch_slice)
+        x[d], x[q] = i_br[L.branch_states].real, i_br[L.branch_states].imag
+        cd, cq = _pairs(L.buscap_slice)
+        x[cd], x[cq] = v_node[L.buscap_nodes].real, v_node[L.buscap_nodes].imag
+        full = m.gfr.template.copy()
+        for k, name in enumerate(INNER):
+            full[ROW[name]], full[ROW[name] + 1] = xc[:, k].real, xc[:, k].imag
+        for k, name in enumerate(("theta", "Pf", "Qf", "w*", "E*")):
+            full[ROW[name]] = sc[:, k]
+        x[L.gfr_slice] = m.gfr.pack(full)
+        return x
+
+    def set_setpoints(self, omega_star=None, e_star=None):
+        """Change omega*_i, E*_i [pu] between steps (NaN keeps a value); no refactorisation."""
+        for col, val in ((3, omega_star), (4, e_star)):
+            if val is not None:
+                val = np.broadcast_to(np.asarray(val, float), (self.sc.shape[0],))
+                self.sc[:, col] = np.where(np.isnan(val), self.sc[:, col], val)
+
+    def apply_event(self, kind: str, target: str, params: dict):
+        if kind == "setpoint":
+            _, k = self.model.element(target)
+            w, e = np.full(self.sc.shape[0], np.nan), np.full(self.sc.shape[0], np.nan)
+            w[k], e[k] = params.get("omega_star", np.nan), params.get("e_star", np.nan)
+            self.set_setpoints(w, e)
+            return
+        x, structural = self.model.apply_event(kind, target, params, self.state())
+        self._build()
+        self.load_state(self.t, x)
+
+    # ------------------------------------------------------------------ stepping
+    def advance(self, n_steps: int, record_every: int = 0):
+        """Advance n_steps of h; returns the records (times, internal arrays) if asked."""
+        m = self.model
+        nrec = n_steps // record_every if record_every else 0
+        nbr, nn, ncv = m.br.n, self.v_node.size, self.sc.shape[0]
+        rec = (np.zeros(nrec), np.zeros((nrec, nbr), complex), np.zeros((nrec, nn), complex),
+               np.zeros((nrec, ncv, 4), complex), np.zeros((nrec, ncv, 7)))
+        n_half = self.n_be if n_steps > 0 else 0  # two BE half steps replace the first TR step
+        g = m.system.gfr
+        t, got = _run(n_steps + n_half // 2, n_half, self.h, m.omega_b, self.t, max(record_every, 1),
+                      m.br.frm.astype(np.int64), m.br.to.astype(np.int64), self.br_role, self.br_G,
+                      self.br_c1, self.br_c2, self.i_br, self.v_node, m.n_bus,
+                      self.cap_bus, self.cap_k, self.cap_G, self.i_cap, self.known_node, self.known_v,
+                      self.known_w, *self._lu,
+                      g.bus.astype(np.int64), m.gfr_br.astype(np.int64), self.Pm, self.Qm, self.PBe, self.PBo,
+                      self.Yn, self.Kc, self.Dw, self.Dwo, self.Dfr, self.Dfro,
+                      g.m_p, g.n_q, g.m_d, g.tau_f, self.xc, self.sc, self.hist, m.gfr.in_service,
+                      *rec)
+        self.t = t
+        self.n_be = 0
+        return rec

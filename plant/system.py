@@ -1,0 +1,270 @@
+"""The electrical system as data: one table per element type, every value in per unit.
+
+This is what a scenario file becomes (plant/scenario.py), what the power flow solves
+(plant/powerflow.py) and what the dynamic model is assembled from (plant/model.py). Each table holds
+NumPy arrays, one entry per element, so a block of any size costs the same code (spec A section 1.2).
+
+Conventions (spec 02a section 0): power-invariant d-q, pu on the case bases, reactances at the
+base frequency (X_pu = L_pu), bus indices are 0-based positions in ``AcNetwork.bus_ids``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from plant.units import Bases
+
+F = np.ndarray  # float64 array, one entry per element
+I = np.ndarray  # int64 array
+B = np.ndarray  # bool array
+
+
+def _n(a) -> int:
+    return int(np.asarray(a).shape[0])
+
+
+@dataclass
+class AcNetwork:
+    """Buses and branches (Pi lines without or with lumped charging) of one or more AC areas."""
+
+    bus_ids: I  # external bus numbers as in the case data (e.g. 1..69)
+    br_from: I  # bus index of the "from" end
+    br_to: I  # bus index of the "to" end
+    br_r: F  # series resistance [pu]
+    br_x: F  # series reactance at base frequency [pu] (= L in pu)
+    br_b: F  # total line charging [pu], lumped half at each end (spec A 1.3)
+    br_closed: B  # line switch state
+    br_dynamic: B  # series RL as a state (True) or algebraic (B.9)
+    bus_g: F  # shunt conductance [pu]
+    bus_b: F  # shunt susceptance [pu]
+    bus_c_extra: F  # extra shunt capacitance [pu]; VFlexP's "tiny shunt" option (spec A 1.4)
+    br_names: list[str] = field(default_factory=list)
+
+    @property
+    def n_bus(self) -> int:
+        return _n(self.bus_ids)
+
+    @property
+    def n_branch(self) -> int:
+        return _n(self.br_from)
+
+    def bus_index(self, bus_id: int) -> int:
+        hits = np.flatnonzero(self.bus_ids == bus_id)
+        if hits.size != 1:
+            raise KeyError(f"bus {bus_id} is not in the network")
+        return int(hits[0])
+
+    def bus_capacitance(self) -> F:
+        """C_bus = B_s + sum(b/2) + extra (spec A 1.3), pu; zero means an algebraic bus."""
+        c = self.bus_b + self.bus_c_extra
+        half = 0.5 * self.br_b * self.br_closed
+        c = c + np.bincount(self.br_from, half, self.n_bus) + np.bincount(self.br_to, half, self.n_bus)
+        return c
+
+
+@dataclass
+class Loads:
+    """Constant-impedance loads (spec 02a 4.4): series or parallel R-L from bus to ground.
+
+    ``p``, ``q`` are the powers the load draws at ``v_sizing`` [pu]; the impedance is sized from them.
+    ``v_sizing`` NaN means "at the power-flow voltage" (VFlexP's re-sizing, spec A 2.2); 1.0 means
+    nominal (the reconstruction that reproduces Table C.1, spec 06 4.6). The power flow treats a
+    load whose ``constant_power`` flag is set as constant P/Q (the --slack-only cross-check).
+    """
+
+    bus: I
+    p: F
+    q: F
+    v_sizing: F
+    parallel: B  # parallel R||L (Case 1 of App. A) instead of series R-L
+    dynamic: B
+    closed: B
+    constant_power: B
+    names: list[str] = field(default_factory=list)
+
+    @property
+    def n(self) -> int:
+        return _n(self.bus)
+
+
+@dataclass
+class GFr:
+    """Grid-forming VSC block (spec 02a section 6): LCL filter, V/I PI loops, droop, LPF.
+
+    Power-flow role per converter (``pf``): "share" (secondary steady state: omega = 1 pu,
+    m_P P and n_Q Q equal among sharing converters, the first sharing converter's |v_o| = ``v_set``
+    at angle ``theta_set``), "slack" (|v_o| = v_set, angle = ``theta_set``), "pq" (P = p_set,
+    Q = q_set at the capacitor node), "pv" (P = p_set, |v_o| = v_set), "droop" (given omega_star,
+    e_star: P = (omega* - omega)/m_P, |v_o| = E* - n_Q Q, common omega unknown, reactances at omega).
+    """
+
+    names: list[str]
+    bus: I  # PCC bus index
+    m_p: F
+    n_q: F
+    tau_f: F  # power low-pass filter time constant [s]
+    k_pv: F
+    k_iv: F  # [1/s]
+    k_pc: F
+    k_ic: F  # [1/s]
+    f_i: F  # current feed-forward gain
+    r_f: F
+    l_f: F
+    c_f: F
+    r_cf: F
+    r_c: F
+    l_c: F
+    r_vi: F  # virtual impedance (quasi-stationary, spec 02a 7 variant 3); 0 disables
+    l_vi: F
+    m_d: F  # derivative droop [pu angle per pu power], spec 04 (4.3); 0 disables
+    voltage_ff: B  # v_o feed-forward in the current controller ([AMBIG] A4)
+    pcc_closed: B
+    pf: list[str]
+    p_set: F
+    q_set: F
+    v_set: F
+    theta_set: F  # rad
+    # Droop set points omega*_i, E*_i [pu] for the "droop" power-flow role (quasi-static droop
+    # prediction); the initialiser overwrites them with the values consistent with the PF (spec 02a 12).
+    omega_star: F
+    e_star: F
+    # Flexible complexity (App. B.2): "full", "static_cc" (B.12), "ideal" (B.12 + B.13)
+    level: str = "full"
+    lpf: bool = True
+    lc_dynamic: bool = True
+
+    @property
+    def n(self) -> int:
+        return _n(self.bus)
+
+
+@dataclass
+class GFl:
+    """Grid-following VSC / interlinking converter (spec 02a section 9): PLL, (A.8)-(A.9) power
+    controller, PI current control, L filter; optional DC side with losses (A.6) and DC-voltage PI
+    (A.10)."""
+
+    names: list[str]
+    bus: I
+    r_f: F
+    l_f: F
+    k_pc: F
+    k_ic: F
+    k_p_pll: F
+    k_i_pll: F
+    p_ref: F  # injection into the AC grid [pu]
+    q_ref: F
+    voltage_ff: B
+    dc_bus: I  # DC bus index, -1 for none (ideal DC side)
+    loss_a: F  # (A.6) alpha, beta, gamma
+    loss_b: F
+    loss_c: F
+    k_p_dc: F  # (A.10); both 0 means constant P_ref
+    k_i_dc: F
+    v_dc_ref: F
+    closed: B
+
+    @property
+    def n(self) -> int:
+        return _n(self.bus)
+
+
+@dataclass
+class SyncGen:
+    """Second-order synchronous generator (spec A 6.6): constant flux behind R_s + jL_s."""
+
+    names: list[str]
+    bus: I
+    h: F  # inertia constant [s], used as 2H d(omega)/dt
+    d: F  # damping [pu]
+    r_s: F
+    l_s: F
+    pf: list[str]  # "slack" or "pv"
+    p_set: F
+    v_set: F
+    theta_set: F
+
+    @property
+    def n(self) -> int:
+        return _n(self.bus)
+
+
+@dataclass
+class MainGrid:
+    """Stiff source v_g behind R_g + jX_g, joined to its bus by the main-grid PCC switch."""
+
+    names: list[str]
+    bus: I
+    v: F
+    theta: F  # rad, angle of the source in the common frame at t = 0
+    f_pu: F  # source frequency [pu]
+    r: F
+    x: F
+    closed: B
+
+    @property
+    def n(self) -> int:
+        return _n(self.bus)
+
+
+@dataclass
+class DcNetwork:
+    """DC buses, lines and loads (spec A 6.4), pu on the DC bases."""
+
+    bus_ids: I
+    bus_c: F  # capacitance [pu]; 0 means a static bus
+    bus_g: F
+    line_from: I
+    line_to: I
+    line_r: F
+    line_l: F  # 0 means a static (resistive) line
+    load_bus: I
+    load_p: F  # power drawn [pu]
+    load_kind: list[str]  # "r", "p", "i"
+
+    @property
+    def n_bus(self) -> int:
+        return _n(self.bus_ids)
+
+    def bus_index(self, bus_id: int) -> int:
+        hits = np.flatnonzero(self.bus_ids == bus_id)
+        if hits.size != 1:
+            raise KeyError(f"DC bus {bus_id} is not in the network")
+        return int(hits[0])
+
+
+@dataclass
+class Buck:
+    """Current-controlled buck DC-DC converter feeding a DC bus (spec A 6.5)."""
+
+    names: list[str]
+    dc_bus: I
+    r: F
+    l: F  # in the L/omega_b convention (0.00016 * omega_b for Table A.7, spec A-8)
+    k_p: F
+    k_i: F
+    p_ref: F
+
+    @property
+    def n(self) -> int:
+        return _n(self.dc_bus)
+
+
+@dataclass
+class System:
+    """A whole case: bases, AC network, loads, sources and the optional DC side."""
+
+    name: str
+    bases: Bases
+    net: AcNetwork
+    loads: Loads
+    gfr: GFr | None = None
+    gfl: GFl | None = None
+    sg: SyncGen | None = None
+    grid: MainGrid | None = None
+    dc: DcNetwork | None = None
+    buck: Buck | None = None
+    # Common reference frame ("fixed": omega_com = 1 pu; "device": the first GFr or SG).
+    frame: str = "fixed"

@@ -17,21 +17,23 @@ from dataclasses import dataclass
 import numpy as np
 
 from plant import powerflow
-from plant.devices.gfr import R as GFR_ROW, GFrBlock
+from plant.devices.gfr import GFrBlock
+from plant.devices.grid import GridBlock
 from plant.network import GROUND, Branches, BusAlgebra, incidence
 from plant.system import System
 
 
 @dataclass
 class Layout:
-    """Names and offsets of the state vector."""
+    """Names and offsets of the state vector: dynamic-branch currents, bus-capacitor voltages,
+    then each device block's states."""
 
     names: list[str]
     branch_states: np.ndarray  # branch index of each dynamic-branch state pair
     branch_slice: slice
     buscap_nodes: np.ndarray
     buscap_slice: slice
-    gfr_slice: slice
+    block_slices: list[slice]
 
     @property
     def n(self) -> int:
@@ -42,10 +44,21 @@ def _pairs(sl: slice) -> tuple[slice, slice]:
     return slice(sl.start, sl.stop, 2), slice(sl.start + 1, sl.stop, 2)
 
 
+def make_blocks(system: System, omega_b: float) -> list:
+    """One block per device type present in the case, in case order (GFr, machines, grids, GFl, DC)."""
+    blocks = []
+    if system.gfr is not None:
+        blocks.append(GFrBlock(system.gfr, omega_b, frame_reference=system.frame == "device"))
+    if system.grid is not None:
+        blocks.append(GridBlock(system.grid, omega_b))
+    return blocks
+
+
 class Model:
     """The microgrid DAE of a ``System`` with its algebraic part solved inside ``rhs``."""
 
     def __init__(self, system: System, pf: "powerflow.PowerFlowResult | None" = None):
+        self.given = system
         self.system = system = copy.deepcopy(system)
         self.bases = system.bases
         self.omega_b = system.bases.omega_b
@@ -60,43 +73,37 @@ class Model:
         # Loads: impedance sized by the power flow (spec 02a 4.4); parallel loads are R (static) || L.
         r_l, x_l = np.asarray(self.pf.load_r), np.asarray(self.pf.load_x)
         lnames = loads.names or [f"L{net.bus_ids[b]}" for b in loads.bus]
-        ser = ~loads.parallel
         self.load_br = np.full(loads.n, -1)
-        self.load_br[ser] = br.add([lnames[k] for k in np.flatnonzero(ser)], loads.bus[ser],
-                                   np.full(ser.sum(), GROUND), r_l[ser], x_l[ser], loads.dynamic[ser],
-                                   loads.closed[ser], "load")
-        par = loads.parallel
-        self.load_br_l = np.full(loads.n, -1)
         self.load_br_r = np.full(loads.n, -1)
-        pn = [lnames[k] for k in np.flatnonzero(par)]
-        self.load_br_l[par] = br.add(pn, loads.bus[par], np.full(par.sum(), GROUND), np.zeros(par.sum()),
-                                     x_l[par], loads.dynamic[par], loads.closed[par], "load")
-        self.load_br_r[par] = br.add([n + "/R" for n in pn], loads.bus[par], np.full(par.sum(), GROUND),
-                                     r_l[par], np.zeros(par.sum()), np.zeros(par.sum(), bool), loads.closed[par],
-                                     "load")
+        for par in (False, True):
+            sel = np.flatnonzero(loads.parallel == par)
+            if not sel.size:
+                continue
+            gnd = np.full(sel.size, GROUND)
+            if par:
+                self.load_br[sel] = br.add([lnames[k] for k in sel], loads.bus[sel], gnd, np.zeros(sel.size),
+                                           x_l[sel], loads.dynamic[sel], loads.closed[sel], "load")
+                self.load_br_r[sel] = br.add([lnames[k] + "/R" for k in sel], loads.bus[sel], gnd, r_l[sel],
+                                             np.zeros(sel.size), np.zeros(sel.size, bool), loads.closed[sel], "load")
+            else:
+                self.load_br[sel] = br.add([lnames[k] for k in sel], loads.bus[sel], gnd, r_l[sel], x_l[sel],
+                                           loads.dynamic[sel], loads.closed[sel], "load")
+        self.blocks = make_blocks(system, self.omega_b)
         node = nb
-        self.gfr = None
-        if system.gfr is not None:
-            g = system.gfr
-            if g.level == "ideal" and not g.lc_dynamic and np.any((g.r_vi != 0) | (g.l_vi != 0)):
-                raise ValueError("an ideal-source GFr with a virtual impedance needs a dynamic L_c")
-            self.gfr = GFrBlock(g, self.omega_b, frame_reference=system.frame == "device")
-            self.gfr_node = np.arange(node, node + g.n)
-            node += g.n
-            self.gfr_br = br.add(list(g.names), self.gfr_node, g.bus, g.r_c, g.l_c,
-                                 np.full(g.n, g.lc_dynamic), g.pcc_closed, "coupling")
-        self.grid = system.grid
-        if self.grid is not None:
-            self.grid_node = np.arange(node, node + self.grid.n)
-            node += self.grid.n
-            self.grid_br = br.add(list(self.grid.names), self.grid_node, self.grid.bus, self.grid.r, self.grid.x,
-                                  np.ones(self.grid.n, bool), self.grid.closed, "grid")
-        if system.frame == "device" and self.gfr is None:
-            raise ValueError("frame 'device' needs a grid-forming converter as the frame reference")
+        for b in self.blocks:
+            node = b.attach(br, node, nb)
+        self.gfr = next((b for b in self.blocks if b.kind == "gfr"), None)
+        self.grid = next((b for b in self.blocks if b.kind == "grid"), None)
+        self.frame_ref = None
+        if system.frame == "device":
+            self.frame_ref = next((b for b in self.blocks if b.kind in ("gfr", "sg")), None)
+            if self.frame_ref is None:
+                raise ValueError("frame 'device' needs a grid-forming converter or a machine as the reference")
         self.br, self.n_nodes, self.n_bus = br, node, nb
         self._z0 = (br.r.copy(), br.l.copy())  # impedances as given, for load events
         self.bus_c = net.bus_capacitance()
         self.bus_g = net.bus_g.copy()
+        self.injection_buses = np.concatenate([np.zeros(0, int)] + [b.injection_buses for b in self.blocks])
         self.layout = self._layout()
         self._rebuild()
 
@@ -106,27 +113,25 @@ class Model:
         names: list[str] = []
         dyn = np.flatnonzero(br.dynamic)
         for k in dyn:
-            pre = br.name[k]
             sfx = ("iod", "ioq") if br.kind[k] == "coupling" else ("id", "iq")
-            names += [f"{pre}/{sfx[0]}", f"{pre}/{sfx[1]}"]
+            names += [f"{br.name[k]}/{sfx[0]}", f"{br.name[k]}/{sfx[1]}"]
         bsl = slice(0, len(names))
         caps = np.flatnonzero(self.bus_c > 0)
         for b in caps:
             names += [f"bus{self.system.net.bus_ids[b]}/vd", f"bus{self.system.net.bus_ids[b]}/vq"]
         csl = slice(bsl.stop, len(names))
-        gsl = slice(len(names), len(names))
-        if self.gfr is not None:
-            names += self.gfr.state_names()
-            gsl = slice(csl.stop, len(names))
-        return Layout(names, dyn, bsl, caps, csl, gsl)
+        slices = []
+        for b in self.blocks:
+            start = len(names)
+            names += b.state_names()
+            slices.append(slice(start, len(names)))
+        return Layout(names, dyn, bsl, caps, csl, slices)
 
     def _rebuild(self):
         """Refactor the algebraic network after a topology or impedance change."""
         self.alg = BusAlgebra(self.br, self.n_nodes, self.n_bus, self.bus_g, self.bus_c, self.omega_b,
-                              injection_buses=np.zeros(0, int))
-        # position of each closed dynamic branch inside the layout's dynamic-branch list
+                              injection_buses=self.injection_buses)
         self._dyn_pos = np.searchsorted(self.layout.branch_states, self.alg.dyn)
-        self._on_dyn = self.br.closed[self.layout.branch_states]
         closed = np.flatnonzero(self.br.closed)
         self._A_closed = incidence(self.br.frm[closed], self.br.to[closed], self.n_nodes)
         self._closed = closed
@@ -135,70 +140,108 @@ class Model:
     def n(self) -> int:
         return self.layout.n
 
+    def fresh(self) -> "Model":
+        """A new model of the system as given (events mutate a model), reusing the power flow."""
+        return Model(self.given, self.pf)
+
+    @property
+    def gfr_br(self) -> np.ndarray:
+        return self.gfr.branches
+
+    @property
+    def gfr_node(self) -> np.ndarray:
+        return self.gfr.terminal_nodes
+
+    @property
+    def grid_node(self) -> np.ndarray:
+        return self.grid.terminal_nodes
+
     def state_names(self) -> list[str]:
         return list(self.layout.names)
 
+    def block_states(self, x: np.ndarray, block) -> np.ndarray:
+        return x[self.layout.block_slices[self.blocks.index(block)]]
+
     # ------------------------------------------------------------------ evaluation
-    def _unpack(self, x: np.ndarray):
+    def network_solution(self, t: float, x: np.ndarray, ctx: dict | None = None):
+        """Node voltages and branch currents (complex, common frame, pu) for the state x, and the
+        common-frame speed omega_com [pu]."""
         L = self.layout
+        ctx = {} if ctx is None else ctx
         d, q = _pairs(L.branch_slice)
         i_br = np.zeros(self.br.n, complex)
         i_br[L.branch_states] = x[d] + 1j * x[q]
-        full = self.gfr.unpack(x[L.gfr_slice]) if self.gfr is not None else None
-        return i_br, full
-
-    def omega_com(self, full, i_br) -> float:
-        if self.system.frame != "device":
-            return 1.0
-        a = self.gfr.algebraic(full, i_br[self.gfr_br])
-        return float(a["omega"][0])
-
-    def network_solution(self, t: float, x: np.ndarray):
-        """All node voltages and branch currents (complex, common frame) for the state x."""
-        L = self.layout
-        i_br, full = self._unpack(x)
         v = np.zeros(self.n_nodes, complex)
         cd, cq = _pairs(L.buscap_slice)
         v[L.buscap_nodes] = x[cd] + 1j * x[cq]
-        if self.gfr is not None:
-            v[self.gfr_node] = self.gfr.terminal_voltage(full, i_br[self.gfr_br])
-        if self.grid is not None:
-            v[self.grid_node] = self.grid.v * np.exp(1j * (self.grid.theta + self.omega_b * (self.grid.f_pu - 1) * t))
-        w_com = self.omega_com(full, i_br)
-        zeros = np.zeros(self.n_nodes, complex)
-        self.alg.solve(v, i_br[self.alg.dyn], zeros, zeros, w_com)
+        inj = np.zeros(self.n_nodes, complex)
+        for b, sl in zip(self.blocks, L.block_slices):
+            if b.terminal_nodes.size:
+                v[b.terminal_nodes] = b.terminal_voltage(x[sl], i_br, t, ctx)
+            if b.injection_buses.size:
+                np.add.at(inj, b.injection_buses, b.injection(x[sl], t, ctx))
+        w_com = 1.0
+        if self.frame_ref is not None:
+            w_com = float(self.frame_ref.frequency(self.block_states(x, self.frame_ref), i_br)[0])
+        # Current-type injections sit on capacitor or index-1 buses, so their derivative is not needed.
+        self.alg.solve(v, i_br[self.alg.dyn], inj, np.zeros(self.n_nodes, complex), w_com)
         i_br[self.alg.sta] = self.alg.static_currents(v)
-        return v, i_br, full, w_com
+        ctx["inj"] = inj
+        return v, i_br, w_com
 
     def rhs(self, t: float, x: np.ndarray) -> np.ndarray:
-        """dx/dt [pu/s, rad/s for angles]."""
+        """dx/dt [pu/s; rad/s for angles]."""
         L = self.layout
         x = np.ascontiguousarray(x)
-        v, i_br, full, w_com = self.network_solution(t, x)
+        ctx: dict = {}
+        v, i_br, w_com = self.network_solution(t, x, ctx)
         dx = np.zeros_like(x)
         di = np.zeros(L.branch_states.size, complex)
         di[self._dyn_pos] = self.alg.dynamic_derivative(v, i_br[self.alg.dyn], w_com)
         d, q = _pairs(L.branch_slice)
         dx[d], dx[q] = di.real, di.imag
         if L.buscap_nodes.size:
-            # (2.31): (C/omega_b) dv/dt = i_in - v G - j omega C v, i_in = -(A i) over closed branches
-            out = self._A_closed @ i_br[self._closed]
+            # (2.31): (C/omega_b) dv/dt = i_in - G v - j omega_com C v, i_in = inj - (A i) over closed branches
             b = L.buscap_nodes
-            dv = self.omega_b / self.bus_c[b] * (-out[b] - self.bus_g[b] * v[b] - 1j * w_com * self.bus_c[b] * v[b])
+            i_in = ctx["inj"][b] - (self._A_closed @ i_br[self._closed])[b]
+            dv = self.omega_b / self.bus_c[b] * (i_in - self.bus_g[b] * v[b] - 1j * w_com * self.bus_c[b] * v[b])
             cd, cq = _pairs(L.buscap_slice)
             dx[cd], dx[cq] = dv.real, dv.imag
-        if self.gfr is not None:
-            dx[L.gfr_slice] = self.gfr.pack(self.gfr.derivatives(full, i_br[self.gfr_br], w_com))
+        for b, sl in zip(self.blocks, L.block_slices):
+            b.publish(x[sl], v, i_br, t, ctx)
+        for b, sl in zip(self.blocks, L.block_slices):
+            dx[sl] = b.derivatives(x[sl], v, i_br, w_com, t, ctx)
         return dx
 
     # ------------------------------------------------------------------ initialisation (spec 02a 12)
-    def initial_state(self) -> np.ndarray:
-        """States from the power flow: every derivative is zero to round-off."""
+    def initial_state(self, polish: bool = True) -> np.ndarray:
+        """States from the power flow (spec 02a 12); every derivative is zero to round-off.
+
+        The power flow is exact only to its round-off floor (~1e-11 pu with the 1e5-pu admittances of
+        the shortest lines), which the fastest branch modes (omega_b / L ~ 1e5 1/s) amplify; with
+        ``polish`` two least-squares Newton steps on the model's own equations remove that."""
+        x = self._initial_from_pf()
+        for _ in range(2 if polish else 0):
+            f = self.rhs(0.0, x)
+            if np.max(np.abs(f)) < 1e-12:
+                break
+            J = np.empty((x.size, x.size))
+            for k in range(x.size):
+                dx = 1e-6 * max(1.0, abs(x[k]))
+                xp = x.copy()
+                xp[k] += dx
+                J[:, k] = (self.rhs(0.0, xp) - f) / dx
+            x_new = x - np.linalg.lstsq(J, f, rcond=1e-12)[0]
+            if np.max(np.abs(self.rhs(0.0, x_new))) >= np.max(np.abs(f)):
+                break
+            x = x_new
+        return x
+
+    def _initial_from_pf(self) -> np.ndarray:
         pf, L = self.pf, self.layout
         rot = 1.0
-        if self.system.frame == "device":
-            g = self.system.gfr
-            rot = np.exp(-1j * np.angle(pf.gfr_v_o[0] + (g.r_vi[0] + 1j * g.l_vi[0]) * pf.gfr_i_o[0]))
+        if self.frame_ref is not None:
+            rot = self.frame_ref.reference_rotation(pf)
         v_bus = pf.v_bus * rot
         i_br = np.zeros(self.br.n, complex)
         net = self.system.net
@@ -206,17 +249,16 @@ class Model:
         i_br[self.line_br] = (v_bus[net.br_from] - v_bus[net.br_to]) / zl * net.br_closed
         loads = self.system.loads
         vl = v_bus[loads.bus] * loads.closed
-        ser = self.load_br >= 0
-        i_br[self.load_br[ser]] = vl[ser] / (self.br.r[self.load_br[ser]] + 1j * self.br.l[self.load_br[ser]])
-        par = self.load_br_l >= 0
-        i_br[self.load_br_l[par]] = vl[par] / (1j * self.br.l[self.load_br_l[par]])
+        br = self.br
+        ser = ~loads.parallel
+        k = self.load_br[ser]
+        i_br[k] = vl[ser] / (br.r[k] + 1j * br.l[k])
+        k = self.load_br[loads.parallel]
+        i_br[k] = vl[loads.parallel] / (1j * br.l[k])
         x = np.zeros(self.n)
-        if self.gfr is not None:
-            i_o = pf.gfr_i_o * rot * self.system.gfr.pcc_closed
-            i_br[self.gfr_br] = i_o
-            x[L.gfr_slice] = self.gfr.pack(self.gfr.initial_full(pf.gfr_v_o * rot, i_o))
-        if self.grid is not None:
-            i_br[self.grid_br] = np.asarray(pf.grid_i) * rot * self.grid.closed
+        ctx: dict = {}
+        for b, sl in zip(self.blocks, L.block_slices):
+            x[sl] = b.initial(pf, rot, i_br, ctx)
         d, q = _pairs(L.branch_slice)
         x[d], x[q] = i_br[L.branch_states].real, i_br[L.branch_states].imag
         cd, cq = _pairs(L.buscap_slice)
@@ -225,35 +267,31 @@ class Model:
 
     # ------------------------------------------------------------------ set points and measurements
     def set_setpoints(self, x: np.ndarray, omega_star=None, e_star=None) -> np.ndarray:
-        """Write the secondary set points omega*_i, E*_i [pu] (one per GFr, NaN keeps a value)."""
+        """Write the secondary set points omega*_i, E*_i [pu] of the GFr (NaN keeps a value)."""
         x = x.copy()
-        full = self.gfr.unpack(x[self.layout.gfr_slice])
-        for row, val in (("w*", omega_star), ("E*", e_star)):
-            if val is not None:
-                val = np.broadcast_to(np.asarray(val, float), (self.gfr.n,))
-                keep = np.isnan(val)
-                full[GFR_ROW[row]] = np.where(keep, full[GFR_ROW[row]], val)
-        x[self.layout.gfr_slice] = self.gfr.pack(full)
+        sl = self.layout.block_slices[self.blocks.index(self.gfr)]
+        x[sl] = self.gfr.set_setpoints(x[sl], omega_star, e_star)
         return x
 
     def measurements(self, t: float, x: np.ndarray) -> dict[str, np.ndarray]:
         """Per GFr, in case order: frequency omega [pu], |v_o| [pu], filtered P, Q [pu],
         instantaneous p, q [pu], |v_pcc| [pu], PCC voltage angle [rad] against a 1 pu reference
-        turning with the common frame, and the set points omega*, E*."""
-        v, i_br, full, _ = self.network_solution(t, x)
-        a = self.gfr.algebraic(full, i_br[self.gfr_br])
-        v_pcc = v[self.system.gfr.bus]
-        return dict(freq=a["omega"], v=np.abs(a["v_o"]), P=a["pf"], Q=a["qf"], p=a["p"], q=a["q"],
-                    v_pcc=np.abs(v_pcc), theta_pcc=np.angle(v_pcc), w_star=full[GFR_ROW["w*"]].copy(),
-                    e_star=full[GFR_ROW["E*"]].copy())
+        turning with the common frame, and the set points omega*, E* [pu]. Other blocks' outputs
+        come prefixed with their kind (e.g. "grid.p")."""
+        ctx: dict = {}
+        v, i_br, _ = self.network_solution(t, x, ctx)
+        out: dict[str, np.ndarray] = {}
+        for b, sl in zip(self.blocks, self.layout.block_slices):
+            m = b.measure(x[sl], v, i_br, ctx)
+            out.update(m if b is self.gfr else {f"{b.kind}.{k}": val for k, val in m.items()})
+        return out
 
     # ------------------------------------------------------------------ events
     def element(self, target: str) -> tuple[str, int]:
         """(kind, index) of a named element: a load, a line, a GFr or the main grid."""
-        if self.gfr is not None and target in self.system.gfr.names:
-            return "gfr", self.system.gfr.names.index(target)
-        if self.grid is not None and target in self.grid.names:
-            return "grid", self.grid.names.index(target)
+        for b in self.blocks:
+            if target in b.names:
+                return b.kind, b.names.index(target)
         names = self.br.name
         if target in names:
             k = names.index(target)
@@ -297,7 +335,8 @@ class Model:
                     self.br.closed[ks] = True
         elif kind in ("breaker", "trip"):
             closed = bool(params.get("closed", False)) if kind == "breaker" else False
-            b = {"gfr": lambda: self.gfr_br[k], "grid": lambda: self.grid_br[k]}.get(what, lambda: k)()
+            blk = next((bl for bl in self.blocks if bl.kind == what), None)
+            b = blk.branches[k] if blk is not None else k
             if self.br.closed[b] and not closed:
                 opened = [b]
             self.br.closed[b] = closed

@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from plant.devices.base import Block
+from plant.network import Branches
 from plant.system import GFr
 
 ROWS = ("theta", "Pf", "Qf", "PIvd", "PIvq", "PIid", "PIiq", "ild", "ilq", "vod", "voq", "w*", "E*")
@@ -32,8 +34,10 @@ def _c(full: np.ndarray, name: str) -> np.ndarray:
     return full[k] + 1j * full[k + 1]
 
 
-class GFrBlock:
+class GFrBlock(Block):
     """Vectorised GFr model; ``present`` masks the (state row, converter) pairs that are states."""
+
+    kind = "gfr"
 
     def __init__(self, p: GFr, omega_b: float, frame_reference: bool):
         if p.level not in LEVELS:
@@ -41,7 +45,7 @@ class GFrBlock:
         if not p.lpf and (p.level == "ideal" or np.any(p.m_d != 0)):
             raise ValueError("a GFr without power filters needs its voltage loop (level full or static_cc) "
                              "and no derivative droop: otherwise the droop equations form an algebraic loop")
-        self.p, self.omega_b, self.n = p, omega_b, p.n
+        self.p, self.omega_b, self.n, self.names = p, omega_b, p.n, list(p.names)
         absent = set()
         if p.level != "full":
             absent |= {"PIid", "PIiq", "ild", "ilq"}
@@ -70,7 +74,8 @@ class GFrBlock:
         return full
 
     def pack(self, full: np.ndarray) -> np.ndarray:
-        return full[self.present]
+        """Rows x converters -> state vector; a leading batch axis is kept."""
+        return full[..., self.present]
 
     # ----------------------------------------------------------------- equations
     def _frame_angle(self, full):
@@ -84,7 +89,7 @@ class GFrBlock:
         omega = full[R["w*"]] - self.p.m_p * full[R["Pf"]]
         return (full[R["E*"]] - self.p.n_q * full[R["Qf"]]) - self._vi_drop(omega, i_o)
 
-    def terminal_voltage(self, full: np.ndarray, i_o_c: np.ndarray) -> np.ndarray:
+    def terminal_voltage_full(self, full: np.ndarray, i_o_c: np.ndarray) -> np.ndarray:
         """Capacitor voltage in the common frame, v_o^c = v_o e^{j theta} [pu]."""
         rot = np.exp(1j * self._frame_angle(full))
         if self.p.level == "ideal":
@@ -104,7 +109,7 @@ class GFrBlock:
         e = full[R["E*"]] - p.n_q * qf  # (2.64b), d-axis set point
         return dict(theta=theta, i_o=i_o, v_o=v_o, p=s.real, q=s.imag, pf=pf, qf=qf, omega=omega, e=e)
 
-    def derivatives(self, full: np.ndarray, i_o_c: np.ndarray, omega_com: float) -> np.ndarray:
+    def derivatives_full(self, full: np.ndarray, i_o_c: np.ndarray, omega_com: float) -> np.ndarray:
         """d(full)/dt for every row (absent rows are discarded by ``pack``)."""
         p, wb = self.p, self.omega_b
         a = self.algebraic(full, i_o_c)
@@ -147,6 +152,52 @@ class GFrBlock:
     def _gated(self, d):
         d[:, ~self.in_service] = 0.0  # a tripped converter is blocked: its states freeze
         return d
+
+    # ----------------------------------------------------------------- Block protocol
+    def attach(self, br: Branches, next_node: int, n_bus: int) -> int:
+        p = self.p
+        if p.level == "ideal" and not p.lc_dynamic and np.any((p.r_vi != 0) | (p.l_vi != 0)):
+            raise ValueError("an ideal-source GFr with a virtual impedance needs a dynamic L_c")
+        self.terminal_nodes = np.arange(next_node, next_node + self.n)
+        self.branches = br.add(self.names, self.terminal_nodes, p.bus, p.r_c, p.l_c,
+                               np.full(self.n, p.lc_dynamic), p.pcc_closed, "coupling")
+        return next_node + self.n
+
+    def terminal_voltage(self, xb, i_br, t, ctx):
+        return self.terminal_voltage_full(self.unpack(xb), i_br[self.branches])
+
+    def frequency(self, xb, i_br):
+        return self.algebraic(self.unpack(xb), i_br[self.branches])["omega"]
+
+    def derivatives(self, xb, v, i_br, omega_com, t, ctx):
+        return self.pack(self.derivatives_full(self.unpack(xb), i_br[self.branches], omega_com))
+
+    def initial(self, pf, rot, i_br, ctx):
+        i_o = pf.gfr_i_o * rot * self.p.pcc_closed
+        i_br[self.branches] = i_o
+        return self.pack(self.initial_full(pf.gfr_v_o * rot, i_o))
+
+    def reference_rotation(self, pf) -> complex:
+        """Rotation that puts the first converter's own d-axis on the common d-axis (frame "device")."""
+        p = self.p
+        return np.exp(-1j * np.angle(pf.gfr_v_o[0] + (p.r_vi[0] + 1j * p.l_vi[0]) * pf.gfr_i_o[0]))
+
+    def measure(self, xb, v, i_br, ctx):
+        full = self.unpack(xb)
+        a = self.algebraic(full, i_br[self.branches])
+        v_pcc = v[self.p.bus]
+        return dict(freq=a["omega"], v=np.abs(a["v_o"]), P=a["pf"], Q=a["qf"], p=a["p"], q=a["q"],
+                    v_pcc=np.abs(v_pcc), theta_pcc=np.angle(v_pcc), w_star=full[R["w*"]].copy(),
+                    e_star=full[R["E*"]].copy())
+
+    def set_setpoints(self, xb, omega_star=None, e_star=None):
+        """Write omega*_i, E*_i [pu] (NaN keeps a value)."""
+        full = self.unpack(xb)
+        for row, val in (("w*", omega_star), ("E*", e_star)):
+            if val is not None:
+                val = np.broadcast_to(np.asarray(val, float), (self.n,))
+                full[R[row]] = np.where(np.isnan(val), full[R[row]], val)
+        return self.pack(full)
 
     # ----------------------------------------------------------------- initialisation (spec 02a 12)
     def initial_full(self, v_o_c: np.ndarray, i_o_c: np.ndarray) -> np.ndarray:

@@ -332,8 +332,8 @@ class EmtSolver:
         known = m.grid_node if m.grid is not None else np.zeros(0, int)
         self.known_node = np.asarray(known, np.int64)
         if m.grid is not None:
-            self.known_v = (m.grid.v * np.exp(1j * m.grid.theta)).astype(complex)
-            self.known_w = (wb * (m.grid.f_pu - 1.0)).astype(float)
+            self.known_v = (m.grid.p.v * np.exp(1j * m.grid.p.theta)).astype(complex)
+            self.known_w = (wb * (m.grid.p.f_pu - 1.0)).astype(float)
         else:
             self.known_v, self.known_w = np.zeros(0, complex), np.zeros(0)
         self.n_be = 2
@@ -342,8 +342,9 @@ class EmtSolver:
     def load_state(self, t: float, x: np.ndarray):
         """Take the model state x at time t (restarts the TR history with two BE half steps)."""
         m = self.model
-        v, i_br, full, _ = m.network_solution(t, x)
+        v, i_br, _ = m.network_solution(t, x)
         g = m.gfr
+        full = g.unpack(m.block_states(x, g))
         a = g.algebraic(full, i_br[m.gfr_br])
         self.t = float(t)
         self.i_br = i_br.astype(complex)
@@ -360,22 +361,23 @@ class EmtSolver:
 
     def state(self) -> np.ndarray:
         """The current state in the model's layout."""
-        return self._to_x(self.i_br, self.xc, self.sc, self.v_node)
+        return self._to_x(self.i_br[None], self.xc[None], self.sc[None], self.v_node[None])[0]
 
     def _to_x(self, i_br, xc, sc, v_node):
+        """Batches of internal arrays (records first) -> states in the model layout."""
         m = self.model
         L = m.layout
-        x = np.zeros(m.n)
+        x = np.zeros((i_br.shape[0], m.n))
         d, q = _pairs(L.branch_slice)
-        x[d], x[q] = i_br[L.branch_states].real, i_br[L.branch_states].imag
+        x[:, d], x[:, q] = i_br[:, L.branch_states].real, i_br[:, L.branch_states].imag
         cd, cq = _pairs(L.buscap_slice)
-        x[cd], x[cq] = v_node[L.buscap_nodes].real, v_node[L.buscap_nodes].imag
-        full = m.gfr.template.copy()
+        x[:, cd], x[:, cq] = v_node[:, L.buscap_nodes].real, v_node[:, L.buscap_nodes].imag
+        full = np.zeros((i_br.shape[0],) + m.gfr.template.shape)
         for k, name in enumerate(INNER):
-            full[ROW[name]], full[ROW[name] + 1] = xc[:, k].real, xc[:, k].imag
+            full[:, ROW[name]], full[:, ROW[name] + 1] = xc[..., k].real, xc[..., k].imag
         for k, name in enumerate(("theta", "Pf", "Qf", "w*", "E*")):
-            full[ROW[name]] = sc[:, k]
-        x[L.gfr_slice] = m.gfr.pack(full)
+            full[:, ROW[name]] = sc[..., k]
+        x[:, L.block_slices[m.blocks.index(m.gfr)]] = m.gfr.pack(full)
         return x
 
     def set_setpoints(self, omega_star=None, e_star=None):
@@ -398,7 +400,8 @@ class EmtSolver:
 
     # ------------------------------------------------------------------ stepping
     def advance(self, n_steps: int, record_every: int = 0):
-        """Advance n_steps of h; returns the records (times, internal arrays) if asked."""
+        """Advance n_steps of h; returns (times [s], states in the model layout) every
+        ``record_every`` steps."""
         m = self.model
         nrec = n_steps // record_every if record_every else 0
         nbr, nn, ncv = m.br.n, self.v_node.size, self.sc.shape[0]
@@ -417,4 +420,13 @@ class EmtSolver:
                       *rec)
         self.t = t
         self.n_be = 0
-        return rec
+        t_rec, i_br, v_node, xc, sc = rec
+        return t_rec[:got], self._to_x(i_br[:got], xc[:got], sc[:got], v_node[:got])
+
+    def measure(self) -> dict:
+        """Measurements at the current step, from the solver's own arrays (no network solve)."""
+        g = self.model.system.gfr
+        v_pcc = self.v_node[g.bus]
+        return dict(freq=self.sc[:, 3] - g.m_p * self.sc[:, 1], v=np.abs(self.xc[:, 3]), P=self.sc[:, 1].copy(),
+                    Q=self.sc[:, 2].copy(), p=self.sc[:, 5].copy(), q=self.sc[:, 6].copy(), v_pcc=np.abs(v_pcc),
+                    theta_pcc=np.angle(v_pcc), w_star=self.sc[:, 3].copy(), e_star=self.sc[:, 4].copy())

@@ -1,0 +1,45 @@
+"""The main grid: a stiff source v_g e^{j omega_b (f_g - 1) t} behind R_g + jX_g (spec 02a 1, 04 1.1).
+
+Its branch is switched by the main-grid PCC breaker. No states; the source phasor turns in the
+common frame when the grid frequency differs from 1 pu.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from plant.devices.base import Block
+from plant.network import Branches
+from plant.system import MainGrid
+
+
+class GridBlock(Block):
+    kind = "grid"
+
+    def __init__(self, p: MainGrid, omega_b: float):
+        self.p, self.omega_b, self.names, self.n = p, omega_b, list(p.names), p.n
+
+    def attach(self, br: Branches, next_node: int, n_bus: int) -> int:
+        self.terminal_nodes = np.arange(next_node, next_node + self.n)
+        self.branches = br.add(self.names, self.terminal_nodes, self.p.bus, self.p.r, self.p.x,
+                               np.ones(self.n, bool), self.p.closed, "grid")
+        return next_node + self.n
+
+    def source(self, t: float) -> np.ndarray:
+        return self.p.v * np.exp(1j * (self.p.theta + self.omega_b * (self.p.f_pu - 1.0) * t))
+
+    def terminal_voltage(self, xb, i_br, t, ctx):
+        return self.source(t)
+
+    def frequency(self, xb, i_br):
+        return self.p.f_pu.astype(float)
+
+    def initial(self, pf, rot, i_br, ctx):
+        v_b = pf.v_bus[self.p.bus]
+        i_br[self.branches] = (self.source(0.0) - v_b) / (self.p.r + 1j * self.p.x) * self.p.closed * rot
+        return np.zeros(0)
+
+    def measure(self, xb, v, i_br, ctx):
+        i = i_br[self.branches]
+        s = v[self.p.bus] * np.conj(i)
+        return dict(p=s.real, q=s.imag, v_pcc=np.abs(v[self.p.bus]), theta_pcc=np.angle(v[self.p.bus]))

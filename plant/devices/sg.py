@@ -1,0 +1,92 @@
+"""Second-order synchronous generator: constant flux psi_f behind R_s + jL_s (spec A 6.6), pu, s.
+
+Voltage type. Each machine owns an EMF node with e^c = j omega psi_f e^{j delta} (common frame)
+and a stator branch (kind "stator", R_s + jL_s, from the EMF node to its bus) that the network
+block integrates in the common frame. That is an exact change of variables of the rotor-frame
+stator equation (L_s/omega_b) di/dt = e - v - R_s i - j omega L_s i: with i^c = i e^{j delta} and
+d delta/dt = omega_b (omega - omega_com), the j omega L_s i term becomes j omega_com L_s i^c.
+
+States per machine: theta (rotor angle delta; absent for the frame reference), omega, with
+    2H d(omega)/dt = T_m - T_e - D (omega - 1),  T_e = Re(e conj(i)) / omega  (= psi_f i_q)  (A 6.6)
+    d(delta)/dt = omega_b (omega - omega_com).
+psi_f and T_m are operating-point constants set by ``initial`` from the power flow.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from plant.devices.base import Block
+from plant.network import Branches
+from plant.system import SyncGen
+
+
+class SgBlock(Block):
+    kind = "sg"
+
+    def __init__(self, p: SyncGen, omega_b: float, frame_reference: bool):
+        self.p, self.omega_b, self.n, self.names = p, omega_b, p.n, list(p.names)
+        self.has_theta = np.ones(self.n, bool)
+        self.has_theta[0] = not frame_reference  # the first machine's rotor defines the common frame
+        self.psi_f = np.full(self.n, np.nan)  # set by ``initial``
+        self.t_m = np.full(self.n, np.nan)
+
+    # ----------------------------------------------------------------- layout
+    def state_names(self) -> list[str]:
+        th = [f"{self.names[i]}/theta" for i in np.flatnonzero(self.has_theta)]
+        return th + [f"{nm}/omega" for nm in self.names]
+
+    def _split(self, xb):
+        """(delta, omega) of every machine from the block states."""
+        nt = int(self.has_theta.sum())
+        delta = np.zeros(self.n)
+        delta[self.has_theta] = xb[:nt]
+        return delta, xb[nt:]
+
+    def attach(self, br: Branches, next_node: int, n_bus: int) -> int:
+        self.terminal_nodes = np.arange(next_node, next_node + self.n)
+        self.branches = br.add(self.names, self.terminal_nodes, self.p.bus, self.p.r_s, self.p.l_s,
+                               np.ones(self.n, bool), np.ones(self.n, bool), "stator")
+        return next_node + self.n
+
+    # ----------------------------------------------------------------- equations
+    def _emf(self, delta, omega):
+        return 1j * omega * self.psi_f * np.exp(1j * delta)  # e^c = j omega psi_f e^{j delta}
+
+    def terminal_voltage(self, xb, i_br, t, ctx):
+        return self._emf(*self._split(xb))
+
+    def frequency(self, xb, i_br):
+        return self._split(xb)[1]
+
+    def derivatives(self, xb, v, i_br, omega_com, t, ctx):
+        p = self.p
+        delta, omega = self._split(xb)
+        t_e = (self._emf(delta, omega) * np.conj(i_br[self.branches])).real / omega
+        d_omega = (self.t_m - t_e - p.d * (omega - 1.0)) / (2.0 * p.h)
+        d_delta = self.omega_b * (omega - omega_com)
+        return np.concatenate([d_delta[self.has_theta], d_omega])
+
+    # ----------------------------------------------------------------- initialisation and output
+    def _e0(self, pf, rot=1.0):
+        """EMF at the power-flow point, e0 = v + (R_s + jL_s) i, i = conj(S / v) (omega = 1 pu)."""
+        p = self.p
+        v = pf.v_bus[p.bus] * rot
+        i = np.conj((pf.sg_p + 1j * pf.sg_q) / v)
+        return v + (p.r_s + 1j * p.l_s) * i, i
+
+    def reference_rotation(self, pf) -> complex:
+        """Rotation by -delta_0 of the first machine, so that its EMF lies on the common q-axis."""
+        return np.exp(-1j * (np.angle(self._e0(pf)[0][0]) - np.pi / 2))
+
+    def initial(self, pf, rot, i_br, ctx):
+        e0, i = self._e0(pf, rot)
+        i_br[self.branches] = i
+        self.psi_f = np.abs(e0)
+        self.t_m = (e0 * np.conj(i)).real  # T_m = T_e at omega = 1
+        delta = np.angle(e0) - np.pi / 2
+        return np.concatenate([delta[self.has_theta], np.ones(self.n)])
+
+    def measure(self, xb, v, i_br, ctx):
+        s = v[self.p.bus] * np.conj(i_br[self.branches])
+        return dict(freq=self._split(xb)[1].copy(), p=s.real, q=s.imag, v=np.abs(v[self.p.bus]))

@@ -46,11 +46,21 @@ def _pairs(sl: slice) -> tuple[slice, slice]:
 
 def make_blocks(system: System, omega_b: float) -> list:
     """One block per device type present in the case, in case order (GFr, machines, grids, GFl, DC)."""
+    from plant.devices.dc import DcBlock
+    from plant.devices.gfl import GflBlock
+    from plant.devices.sg import SgBlock
+
     blocks = []
     if system.gfr is not None:
         blocks.append(GFrBlock(system.gfr, omega_b, frame_reference=system.frame == "device"))
+    if system.sg is not None:
+        blocks.append(SgBlock(system.sg, omega_b, frame_reference=system.frame == "device" and system.gfr is None))
     if system.grid is not None:
         blocks.append(GridBlock(system.grid, omega_b))
+    if system.gfl is not None:
+        blocks.append(GflBlock(system.gfl, omega_b))
+    if system.dc is not None:
+        blocks.append(DcBlock(system.dc, system.buck, omega_b))
     return blocks
 
 
@@ -99,6 +109,9 @@ class Model:
             self.frame_ref = next((b for b in self.blocks if b.kind in ("gfr", "sg")), None)
             if self.frame_ref is None:
                 raise ValueError("frame 'device' needs a grid-forming converter or a machine as the reference")
+            if self.grid is not None:
+                raise ValueError("a main grid needs the fixed common frame (frame = 'fixed'): its phasor would "
+                                 "turn with the integral of the reference device's frequency")
         self.br, self.n_nodes, self.n_bus = br, node, nb
         self._z0 = (br.r.copy(), br.l.copy())  # impedances as given, for load events
         self.bus_c = net.bus_capacitance()

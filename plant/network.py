@@ -43,8 +43,10 @@ class Branches:
         return len(self.name)
 
     def add(self, name, frm, to, r, l, dynamic, closed, kind) -> np.ndarray:
-        """Append branches; returns their indices."""
+        """Append branches; returns their indices. A branch without inductance is static (a resistor
+        has no state)."""
         k = np.arange(self.n, self.n + len(name))
+        dynamic = np.asarray(dynamic, bool) & (np.asarray(l, float) > 0)
         self.name += list(name)
         self.kind += [kind] * len(name)
         self.frm = np.concatenate([self.frm, np.asarray(frm, int)])

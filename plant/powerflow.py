@@ -548,23 +548,26 @@ class _Problem:
 def solve(system: System, *, tol: float = 1e-11, max_iter: int = 30) -> PowerFlowResult:
     """Joint AC/DC Newton-Raphson (one Newton over all unknowns, sparse LU per step).
 
-    Stops when max |F| < ``tol`` (pu power, voltage or frequency); returns ``converged=False`` after
-    ``max_iter`` steps or a singular Jacobian. Raises :class:`PowerFlowError` if the problem is not
+    Stops when max |F| < ``tol`` (pu power, voltage or frequency), or when the Newton step has
+    reached round-off (|dx| <= 1e-13 (1 + |x|)) with max |F| < 1e-8: very short lines or stiff
+    sources (admittances ~1e6 pu) put the round-off floor of F above ``tol``. Returns
+    ``converged=False`` after ``max_iter`` steps or a singular Jacobian. Raises :class:`PowerFlowError` if the problem is not
     square (an energised island without a voltage reference, two voltage sources on one node, ...).
     """
     prob = _Problem(system)
     x = prob.x0()
     F, J = prob.residual(x)
-    it = 0
-    while np.max(np.abs(F), initial=0.0) >= tol and it < max_iter:
+    it, at_roundoff = 0, False
+    while np.max(np.abs(F), initial=0.0) >= tol and it < max_iter and not at_roundoff:
         dx = spla.spsolve(J, -F)
         if not np.all(np.isfinite(dx)):
             break
         x = x + dx
         it += 1
         F, J = prob.residual(x)
+        at_roundoff = np.max(np.abs(dx)) <= 1e-13 * (1.0 + np.max(np.abs(x)))
     mis = float(np.max(np.abs(F), initial=0.0))
-    return prob.result(x, it, bool(mis < tol), mis)
+    return prob.result(x, it, bool(mis < tol or (at_roundoff and mis < 1e-8)), mis)
 
 
 def slack_only(system: System) -> System:

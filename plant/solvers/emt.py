@@ -264,6 +264,8 @@ class EmtSolver:
         self.A, self.Be, self.Bo, self.Dw, self.Dwo, self.Dfr, self.Dfro = _inner_matrices(model)
         self.t = 0.0
         self._build()
+        self.load_state(0.0, model.initial_state(polish=False))
+        self.advance(0)  # compile (or load from cache) before anything is timed
 
     # ------------------------------------------------------------------ matrices
     def _build(self):

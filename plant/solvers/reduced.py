@@ -82,6 +82,8 @@ class ReducedSolver:
             raise ValueError(why)
         self.model, self.h, self.t = model, float(h), 0.0
         self._build()
+        self.load_state(0.0, model.initial_state(polish=False))
+        self.advance(0)  # compile (or load from cache) before anything is timed
 
     def _build(self):
         """Y_red = Y_KK - Y_KU Y_UU^-1 Y_UK over the known terminal nodes K (Kron reduction)."""

@@ -1,0 +1,408 @@
+"""Plant performance bench: speed and accuracy of the plant solvers against a fixed baseline.
+
+``run(quick=False, repeats=3) -> dict`` measures every case of ``CASES`` in one process;
+``format_table(result) -> str`` prints it. Command line::
+
+    python -c "import json, plant.bench as b; r = b.run(); print(b.format_table(r))"
+
+Contract (what every number means)
+----------------------------------
+Cases (all from the shipped scenarios, exact-KCL ``plant.model.Model``):
+
+* ``ieee69-full``: the 69-bus microgrid as shipped (337 states), EMT solver, h = 100 us.
+* ``ieee69-algebraic``: lines and loads static (``with_levels(lines="static", loads="static")``),
+  full converters, EMT solver, h = 100 us.
+* ``ieee69-reduced``: ``plant.levels.reduced(system)`` (algebraic network, ideal-source
+  converters with power filters), reduced solver (numba RK4), h = 1 ms.
+* ``ch3-case1``: the chapter-3 two-converter microgrid (frame forced to "fixed"), EMT, h = 100 us.
+
+Scenario: the case's own scenario file, its events and duration (capped at 2 s): for ieee69 2 s
+with the +20 % load step at bus 61 at t = 0.5 s; for ch3_case1 1 s with the +20 % step of L2 at
+0.3 s.
+
+* ``rtf``: simulated seconds / wall seconds of the solver's ``advance`` calls plus its
+  ``apply_event`` call(s), recording the state on the 1 ms output grid as ``simulate`` does;
+  model construction, solver set-up and measurement evaluation are outside the timer. Best of
+  ``repeats`` runs, after one untimed warm-up run (numba compile/cache load excluded; the
+  warm-up run also provides the trajectory for the errors). ``wall_per_sim_s`` = 1 / rtf.
+* ``freq_error_pu`` / ``p_error_pu``: max over converters and over the 1 ms output grid of
+  |omega - omega_ref| and |p - p_ref|, omega and p (instantaneous power at the capacitor node)
+  from ``Model.measurements``. ``freq_excursion_pu`` = max |omega_ref - 1|; ``freq_error_rel`` =
+  freq_error_pu / freq_excursion_pu.
+* Reference (``reference`` field): ``scipy.integrate.solve_ivp(method="Radau", rtol=1e-9,
+  atol=1e-11)`` on ``Model.rhs`` of the same model, one integration per event-free segment,
+  evaluated on the 1 ms grid with ``t_eval`` (dense output). With ``quick=True``: the case's own
+  solver at h/10 (cheap, same JSON shape).
+* Baseline (``baseline_rtf``): ``solve_ivp(model.rhs, method="BDF", rtol=1e-6, atol=1e-8)`` on the
+  exact-KCL ODE ``Model.rhs`` (bus voltages solved inside by index reduction), scipy's default
+  dense finite-difference Jacobian (no ``jac``, no ``jac_sparsity``), ``t_eval`` = the 1 ms grid.
+  Driven once for the whole run: one integration from 0 to the event time, the event applied with
+  ``Model.apply_event``, a second integration to the end (events in between: more segments);
+  both segments timed, the event application and the measurement evaluation between them not.
+  atol = 1e-8: the states are pu quantities and angles of order 1e-2 .. 1, so rtol dominates; the
+  floor only keeps near-zero components (q-axis quantities, integrator states) from forcing tiny
+  steps, and it is 100x below the 1e-6 relative level. Best of ``repeats``.
+  ``baseline_freq_error_pu`` / ``baseline_p_error_pu``: that one-shot run against the reference.
+* ``baseline_chunked_rtf``: the same solve_ivp restarted every 10 ms (a new ``solve_ivp`` call
+  per exchange interval, as a co-simulation with set-point exchanges drives it: every restart
+  rebuilds the FD Jacobian). Timed on a representative window, 0.1 s before the first event to
+  0.2 s after it (0.05 s / 0.05 s with ``quick``), started from the reference state at the window
+  start, event applied at its chunk boundary; ``baseline_chunked_rtf`` = window length / wall of
+  the window's ``solve_ivp`` calls (the wall per simulated second is taken as representative of
+  the whole run; the window holds the event and its transient, the costliest part, so this is,
+  if anything, a low estimate of the whole-run chunked rtf). Best of ``repeats``
+  (``baseline_chunked_window_s`` gives the window).
+* Reduced case only: ``model_freq_error_pu`` / ``model_p_error_pu``: the reduced solver's output
+  against the reference of the FULL-order case (``ieee69-full``), i.e. its model error;
+  ``model_freq_error_rel`` = model_freq_error_pu / the full-order excursion.
+
+Timing hygiene: the process is pinned to CPU 1 (``os.sched_setaffinity``) for the whole run when
+that CPU exists, and the previous affinity restored afterwards. BLAS/OpenMP thread counts come from
+the caller's environment (set ``OMP_NUM_THREADS=OPENBLAS_NUM_THREADS=1``); ``machine`` records them
+and the load average at start: on this 2-vCPU VM a busy sibling slows kernels 1.5-2x.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import platform
+import sys
+import time
+
+import numpy as np
+from scipy.integrate import solve_ivp
+
+from plant.levels import reduced, with_levels
+from plant.model import Model
+from plant.scenario import load_scenario
+from plant.simulate import make_solver
+
+DT_OUT = 1e-3  # output grid [s]
+CHUNK = 10e-3  # co-simulation exchange interval of the chunked baseline [s]
+BASE_OPTS = dict(method="BDF", rtol=1e-6, atol=1e-8)
+REF_OPTS = dict(method="Radau", rtol=1e-9, atol=1e-11)
+KEYS = ("name", "states", "step_s", "rtf", "wall_per_sim_s", "freq_error_pu", "p_error_pu", "freq_excursion_pu",
+        "baseline_rtf", "baseline_chunked_rtf", "baseline_freq_error_pu", "baseline_p_error_pu", "reference")
+REDUCED_KEYS = ("model_freq_error_pu", "model_p_error_pu", "model_freq_error_rel")
+
+
+@dataclasses.dataclass
+class Case:
+    name: str
+    system: object
+    solver: str
+    h: float
+    duration: float
+    events: list  # plant.scenario.Event, on the output grid
+    full_ref: str | None = None  # case whose reference measures the model error
+
+
+def cases(quick: bool = False) -> list[Case]:
+    """The bench cases; ``quick`` shortens the runs to 0.3 s and moves the events to ~0.1 s."""
+    s69, s3 = load_scenario("ieee69"), load_scenario("ch3_case1")
+    sys3 = dataclasses.replace(s3.system, frame="fixed") if s3.system.frame != "fixed" else s3.system
+
+    def timing(sc):
+        dur = min(sc.run.duration, 2.0)
+        evs = sorted((e for e in sc.events if 0 <= e.t <= dur), key=lambda e: e.t)
+        if quick:
+            scale, dur = 0.3 / dur, 0.3
+            evs = [dataclasses.replace(e, t=max(round(e.t * scale, 2), 0.05)) for e in evs]
+        evs = [dataclasses.replace(e, t=round(e.t / DT_OUT) * DT_OUT) for e in evs]
+        return dur, evs
+
+    d69, e69 = timing(s69)
+    d3, e3 = timing(s3)
+    return [
+        Case("ieee69-full", s69.system, "emt", 1e-4, d69, e69),
+        Case("ieee69-algebraic", with_levels(s69.system, lines="static", loads="static"), "emt", 1e-4, d69, e69),
+        Case("ieee69-reduced", reduced(s69.system), "reduced", 1e-3, d69, e69, full_ref="ieee69-full"),
+        Case("ch3-case1", sys3, "auto", 1e-4, d3, e3),
+    ]
+
+
+# ---------------------------------------------------------------------------- helpers
+def _grid(case: Case):
+    n_out = int(round(case.duration / DT_OUT))
+    grid = np.arange(n_out + 1) * DT_OUT
+    bounds = [0] + [int(round(e.t / DT_OUT)) for e in case.events] + [n_out]
+    return grid, bounds
+
+
+def _outputs(model: Model, ts, xs) -> tuple[np.ndarray, np.ndarray]:
+    ms = [model.measurements(t, x) for t, x in zip(ts, xs)]
+    return np.array([m["freq"] for m in ms]), np.array([m["p"] for m in ms])
+
+
+def _solver_run(case: Case, model: Model, x0: np.ndarray, h: float, measure: bool):
+    """One solver run over the case; returns (wall of advance + apply_event, freq, p, x on the grid)."""
+    grid, bounds = _grid(case)
+    m = model.fresh()
+    sol = make_solver(m, case.solver, h)
+    sol.load_state(0.0, x0)
+    spo = int(round(DT_OUT / h))
+    wall = 0.0
+    xs, fs, ps = [x0[None]], [], []
+    if measure:
+        f, p = _outputs(m, [0.0], [x0])
+        fs.append(f), ps.append(p)
+    for k, ev in enumerate(list(case.events) + [None]):
+        n = bounds[k + 1] - bounds[k]
+        if n > 0:
+            tic = time.perf_counter()
+            t_rec, x_rec = sol.advance(n * spo, spo)
+            wall += time.perf_counter() - tic
+            assert len(t_rec) == n and abs(t_rec[-1] - grid[bounds[k + 1]]) < 1e-9
+            if measure:
+                xs.append(x_rec)
+                f, p = _outputs(m, t_rec, x_rec)  # before the event changes the network
+                fs.append(f), ps.append(p)
+        if ev is not None:
+            tic = time.perf_counter()
+            sol.apply_event(ev.kind, ev.target, ev.params)
+            wall += time.perf_counter() - tic
+    if not measure:
+        return wall, None, None, None
+    return wall, np.concatenate(fs), np.concatenate(ps), np.concatenate(xs)
+
+
+def _ivp_run(case: Case, model: Model, x0: np.ndarray, opts: dict):
+    """solve_ivp driven once per event-free segment, evaluated on the grid; events by
+    Model.apply_event between segments. Returns (wall of the solve_ivp calls, freq, p, x, stats)."""
+    grid, bounds = _grid(case)
+    m = model.fresh()
+    wall, x = 0.0, x0.copy()
+    fs, ps, xs = [], [], []
+    stats = dict(nfev=0, njev=0, nlu=0)
+    for k, ev in enumerate(list(case.events) + [None]):
+        a, b = bounds[k], bounds[k + 1]
+        if b > a:
+            t_eval = grid[a:b + 1] if k == 0 else grid[a + 1:b + 1]
+            tic = time.perf_counter()
+            sol = solve_ivp(m.rhs, (grid[a], grid[b]), x, t_eval=t_eval, **opts)
+            wall += time.perf_counter() - tic
+            if not sol.success:
+                raise RuntimeError(f"{case.name}: solve_ivp {opts['method']} failed: {sol.message}")
+            for key in stats:
+                stats[key] += int(getattr(sol, key))
+            f, p = _outputs(m, sol.t, sol.y.T)
+            fs.append(f), ps.append(p), xs.append(sol.y.T)
+            x = sol.y[:, -1].copy()
+        elif k == 0:
+            f, p = _outputs(m, [0.0], [x0])
+            fs.append(f), ps.append(p), xs.append(x0[None])
+        if ev is not None:
+            x, _ = m.apply_event(ev.kind, ev.target, ev.params, x)
+    return wall, np.concatenate(fs), np.concatenate(ps), np.concatenate(xs), stats
+
+
+def _chunked(case: Case, model: Model, x_ref: np.ndarray, pre: float, post: float):
+    """solve_ivp BDF restarted every CHUNK s over a window around the first event.
+    Returns (window (t0, t1), wall, freq and p at the chunk ends, their grid indices)."""
+    grid, _ = _grid(case)
+    t_ev = case.events[0].t if case.events else 0.0
+    t0 = max(0.0, round((t_ev - pre) / CHUNK) * CHUNK)
+    t1 = min(case.duration, t_ev + post) if case.events else min(case.duration, t0 + pre + post)
+    m = model.fresh()
+    for ev in case.events:  # events before the window: applied untimed
+        if ev.t <= t0 - 1e-12:
+            m.apply_event(ev.kind, ev.target, ev.params, x_ref[0])
+    x = x_ref[int(round(t0 / DT_OUT))].copy()
+    marks = sorted(set(np.round(np.arange(t0, t1 + 1e-12, CHUNK), 9)) | {round(t1, 9)}
+                   | {round(e.t, 9) for e in case.events if t0 < e.t < t1})
+    pending = [e for e in case.events if t0 - 1e-12 < e.t < t1]
+    wall, fs, ps, idx = 0.0, [], [], []
+    for a, b in zip(marks[:-1], marks[1:]):
+        while pending and pending[0].t <= a + 1e-12:
+            ev = pending.pop(0)
+            x, _ = m.apply_event(ev.kind, ev.target, ev.params, x)
+        tic = time.perf_counter()
+        sol = solve_ivp(m.rhs, (a, b), x, **BASE_OPTS)
+        wall += time.perf_counter() - tic
+        if not sol.success:
+            raise RuntimeError(f"{case.name}: chunked BDF failed at t = {a}: {sol.message}")
+        x = sol.y[:, -1].copy()
+        f, p = _outputs(m, [b], [x])
+        fs.append(f[0]), ps.append(p[0]), idx.append(int(round(b / DT_OUT)))
+    return (t0, t1), wall, np.array(fs), np.array(ps), np.array(idx)
+
+
+def _err(a, b) -> float:
+    return float(np.max(np.abs(a - b)))
+
+
+def _machine() -> dict:
+    import numba
+    import scipy
+
+    cpu = platform.processor() or ""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            cpu = next((ln.split(":", 1)[1].strip() for ln in fh if ln.startswith("model name")), cpu)
+    except OSError:
+        pass
+    try:
+        load = os.getloadavg()
+    except OSError:
+        load = None
+    return dict(cpu=cpu, n_cpus=os.cpu_count(), platform=platform.platform(), python=sys.version.split()[0],
+                numpy=np.__version__, scipy=scipy.__version__, numba=numba.__version__,
+                threads={k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS",
+                                                        "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")},
+                loadavg_at_start=load)
+
+
+# ---------------------------------------------------------------------------- the bench
+def run(quick: bool = False, repeats: int = 3, names: list[str] | None = None) -> dict:
+    """Measure every case (or only ``names``); see the module docstring for the contract."""
+    repeats = 1 if quick else max(1, int(repeats))
+    tic_all = time.perf_counter()
+    machine = _machine()
+    old_aff = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+    pinned = None
+    if old_aff is not None and 1 in old_aff:
+        os.sched_setaffinity(0, {1})
+        pinned = 1
+    machine["pinned_cpu"] = pinned
+    refs: dict = {}
+    out = []
+    try:
+        for case in cases(quick):
+            if names is not None and case.name not in names and not any(
+                    c.full_ref == case.name for c in cases(quick) if c.name in names):
+                continue
+            res = _run_case(case, quick, repeats, refs)
+            if names is None or case.name in names:
+                out.append(res)
+    finally:
+        if old_aff is not None:
+            os.sched_setaffinity(0, old_aff)
+    return dict(machine=machine, quick=quick, repeats=repeats, bench_wall_s=time.perf_counter() - tic_all,
+                cases=out)
+
+
+def _run_case(case: Case, quick: bool, repeats: int, refs: dict) -> dict:
+    tic_case = time.perf_counter()
+    model = Model(case.system)
+    x0 = model.initial_state()
+    # --- solver: warm-up (compile + trajectory for the errors), then best of `repeats`
+    _, f_s, p_s, _ = _solver_run(case, model, x0, case.h, measure=True)
+    sim_name = make_solver(model.fresh(), case.solver, case.h).name
+    walls = [_solver_run(case, model, x0, case.h, measure=False)[0] for _ in range(repeats)]
+    wall = min(walls)
+    # --- reference
+    tic = time.perf_counter()
+    if quick:
+        h_ref = case.h / 10
+        _, f_r, p_r, x_r = _solver_run(case, model, x0, h_ref, measure=True)
+        ref_name, ref_stats = f"{sim_name} h={h_ref:g} s", {}
+    else:
+        _, f_r, p_r, x_r, ref_stats = _ivp_run(case, model, x0, REF_OPTS)
+        ref_name = "solve_ivp Radau rtol=1e-9 atol=1e-11 on Model.rhs"
+    ref_wall = time.perf_counter() - tic
+    refs[case.name] = (f_r, p_r)
+    excursion = float(np.max(np.abs(f_r - 1.0)))
+    # --- baseline, driven once
+    b_walls, b_out = [], None
+    for _ in range(repeats):
+        w, f_b, p_b, _, b_stats = _ivp_run(case, model, x0, BASE_OPTS)
+        b_walls.append(w)
+        b_out = b_out or (f_b, p_b, b_stats)
+    f_b, p_b, b_stats = b_out
+    # --- baseline restarted every 10 ms, on a window
+    pre, post = (0.05, 0.05) if quick else (0.1, 0.2)
+    c_walls = []
+    for _ in range(repeats):
+        win, w, f_c, p_c, idx = _chunked(case, model, x_r, pre, post)
+        c_walls.append(w)
+    c_wall = min(c_walls)
+    rtf = case.duration / wall
+    res = dict(
+        name=case.name, states=model.n, solver=sim_name, step_s=case.h, duration_s=case.duration,
+        events=[dict(t=e.t, kind=e.kind, target=e.target, params=e.params) for e in case.events],
+        rtf=rtf, wall_per_sim_s=1.0 / rtf, wall_s=wall, wall_s_all=walls,
+        freq_error_pu=_err(f_s, f_r), p_error_pu=_err(p_s, p_r), freq_excursion_pu=excursion,
+        freq_error_rel=_err(f_s, f_r) / excursion,
+        baseline_rtf=case.duration / min(b_walls), baseline_wall_s=min(b_walls), baseline_stats=b_stats,
+        baseline_freq_error_pu=_err(f_b, f_r), baseline_p_error_pu=_err(p_b, p_r),
+        baseline_chunked_rtf=(win[1] - win[0]) / c_wall, baseline_chunked_window_s=list(win),
+        baseline_chunked_wall_s=c_wall,
+        baseline_chunked_freq_error_pu=_err(f_c, f_r[idx]), baseline_chunked_p_error_pu=_err(p_c, p_r[idx]),
+        reference=ref_name, reference_wall_s=ref_wall, reference_stats=ref_stats,
+    )
+    res["speedup_vs_baseline"] = res["rtf"] / res["baseline_rtf"]
+    res["speedup_vs_chunked"] = res["rtf"] / res["baseline_chunked_rtf"]
+    if case.full_ref is not None:
+        f_full, p_full = refs[case.full_ref]
+        res["model_reference"] = case.full_ref
+        res["model_freq_error_pu"] = _err(f_s, f_full)
+        res["model_p_error_pu"] = _err(p_s, p_full)
+        res["model_freq_error_rel"] = res["model_freq_error_pu"] / float(np.max(np.abs(f_full - 1.0)))
+    res["case_wall_s"] = time.perf_counter() - tic_case
+    return res
+
+
+# ---------------------------------------------------------------------------- report
+TARGETS = {  # issue targets (shared/notes/plant-performance.md section 5)
+    "ieee69-full": dict(rtf=50, freq_error_pu=1e-7, freq_error_rel=5e-3, p_error_pu=1e-4,
+                        speedup_vs_baseline=5, speedup_vs_chunked=100),
+    "ieee69-reduced": dict(rtf=400),
+}
+
+
+def check_targets(result: dict) -> list[tuple[str, str, float, float, bool]]:
+    """(case, key, value, target, met) for every issue target of a case present in ``result``."""
+    rows = []
+    for c in result["cases"]:
+        for key, tgt in TARGETS.get(c["name"], {}).items():
+            val = c[key]
+            met = val >= tgt if key in ("rtf", "speedup_vs_baseline", "speedup_vs_chunked") else val <= tgt
+            rows.append((c["name"], key, val, tgt, met))
+    return rows
+
+
+def format_table(result: dict) -> str:
+    m = result["machine"]
+    lines = [f"plant bench ({'quick' if result.get('quick') else 'full'}, best of {result.get('repeats')}): "
+             f"{m['cpu']}, {m['n_cpus']} cpu, pinned to {m['pinned_cpu']}; python {m['python']}, numpy "
+             f"{m['numpy']}, scipy {m['scipy']}, numba {m['numba']}; threads {m['threads']}; "
+             f"load at start {m['loadavg_at_start']}; bench wall {result.get('bench_wall_s', float('nan')):.1f} s"]
+    hdr = (f"{'case':<17} {'states':>6} {'solver':>7} {'h':>7} {'rtf':>8} {'ms/sim s':>9} {'err w':>9} "
+           f"{'err w/exc':>9} {'err p':>9} {'excursion':>9} {'BDF rtf':>8} {'x BDF':>7} {'BDF10ms':>8} "
+           f"{'x 10ms':>7} {'BDF err w':>9} {'BDF err p':>9}")
+    lines += [hdr, "-" * len(hdr)]
+    for c in result["cases"]:
+        lines.append(
+            f"{c['name']:<17} {c['states']:>6} {c['solver']:>7} {c['step_s'] * 1e6:>5.0f}us {c['rtf']:>8.1f} "
+            f"{c['wall_per_sim_s'] * 1e3:>9.2f} {c['freq_error_pu']:>9.2e} {c['freq_error_rel']:>9.2e} "
+            f"{c['p_error_pu']:>9.2e} {c['freq_excursion_pu']:>9.2e} {c['baseline_rtf']:>8.2f} "
+            f"{c['speedup_vs_baseline']:>7.1f} {c['baseline_chunked_rtf']:>8.3f} {c['speedup_vs_chunked']:>7.0f} "
+            f"{c['baseline_freq_error_pu']:>9.2e} {c['baseline_p_error_pu']:>9.2e}")
+    lines.append("")
+    for c in result["cases"]:
+        w = c["baseline_chunked_window_s"]
+        extra = (f"; model error vs {c['model_reference']} reference: w {c['model_freq_error_pu']:.2e} pu "
+                 f"({100 * c['model_freq_error_rel']:.1f} % of excursion), p {c['model_p_error_pu']:.2e} pu"
+                 if "model_freq_error_pu" in c else "")
+        lines.append(f"{c['name']}: {c['duration_s']:g} s, reference {c['reference']} ({c['reference_wall_s']:.1f} s); "
+                     f"chunked BDF timed on {w[0]:.2f}-{w[1]:.2f} s{extra}")
+    rows = check_targets(result)
+    if rows:
+        lines.append("")
+        lines.append("issue targets: " + "; ".join(
+            f"{n} {k} {v:.3g} ({'>=' if k in ('rtf', 'speedup_vs_baseline', 'speedup_vs_chunked') else '<='} "
+            f"{t:g}) {'met' if ok else 'MISSED'}" for n, k, v, t, ok in rows))
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":  # python -m plant.bench [--quick] [json path]
+    import json
+
+    args = sys.argv[1:]
+    r = run(quick="--quick" in args)
+    print(format_table(r))
+    paths = [a for a in args if not a.startswith("--")]
+    if paths:
+        with open(paths[0], "w") as fh:
+            json.dump(r, fh, indent=1)

@@ -1,0 +1,103 @@
+"""DC network and buck DC-DC converters (spec A 6.4-6.5), pu on the DC bases, seconds.
+
+    DC bus k (A 6.4):   (C_k/omega_b) dv_k/dt = i_buck - (A i_line)_k - G_k v_k - P_k/v_k - I_k
+                                               - sum P_DC/v_k (interlinking GFls)
+    DC line:            static i = (v_f - v_t)/R, or (L/omega_b) di/dt = v_f - v_t - R i (L > 0)
+    DC loads:           "r" constant conductance sized at 1 pu (G = P), "p" constant power P/v,
+                        "i" constant current
+    buck (A 6.5):       (L/omega_b) di/dt = u - v - R i,  u = v + K_P (i* - i) + K_I zeta,
+                        d zeta/dt = i* - i,  i* = P_ref / v
+
+Every DC bus is a capacitor state (static DC buses are not supported). States: dc<id>/v per bus,
+dc<from>-<to>/i per dynamic line, <buck>/i and <buck>/PIi (zeta) per buck converter. Exchange
+with the GFl block through ``ctx``: ``publish`` writes ctx["v_dc"] from the states and
+``derivatives`` reads ctx["gfl_dc"] = (DC bus index, P_DC) of the interlinking converters.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from plant.devices.base import Block
+from plant.network import incidence
+from plant.system import Buck, DcNetwork
+
+
+class DcBlock(Block):
+    kind = "dc"
+
+    def __init__(self, dc: DcNetwork, buck: Buck | None, omega_b: float):
+        if np.any(dc.bus_c <= 0):
+            bad = dc.bus_ids[dc.bus_c <= 0].tolist()
+            raise ValueError(f"DC bus(es) {bad} have zero capacitance; static DC buses are not supported, "
+                             "give every DC bus a capacitance c > 0")
+        if buck is not None and np.any(buck.k_i <= 0):
+            raise ValueError("buck k_i must be > 0: its integrator holds R i at the operating point")
+        self.dc, self.buck, self.omega_b = dc, buck, omega_b
+        self.names = list(buck.names) if buck is not None else []
+        nd = dc.n_bus
+        self.A = incidence(dc.line_from, dc.line_to, nd)
+        self.dyn = dc.line_l > 0
+        kind = np.asarray(dc.load_kind)
+        self.g = dc.bus_g + np.bincount(dc.load_bus[kind == "r"], dc.load_p[kind == "r"], nd)
+        self.p_load = np.bincount(dc.load_bus[kind == "p"], dc.load_p[kind == "p"], nd)
+        self.i_load = np.bincount(dc.load_bus[kind == "i"], dc.load_p[kind == "i"], nd)
+        self.nb = buck.n if buck is not None else 0
+        ids = dc.bus_ids
+        self._names = ([f"dc{b}/v" for b in ids]
+                       + [f"dc{ids[f]}-{ids[t]}/i" for f, t in zip(dc.line_from[self.dyn], dc.line_to[self.dyn])]
+                       + [f"{b}/i" for b in self.names] + [f"{b}/PIi" for b in self.names])
+
+    def state_names(self) -> list[str]:
+        return list(self._names)
+
+    def _split(self, xb):
+        nd, nl = self.dc.n_bus, int(self.dyn.sum())
+        v = xb[:nd]
+        i_dyn = xb[nd:nd + nl]
+        i_b, zeta = xb[nd + nl:nd + nl + self.nb], xb[nd + nl + self.nb:]
+        return v, i_dyn, i_b, zeta
+
+    def _line_currents(self, v, i_dyn):
+        dc = self.dc
+        i = (v[dc.line_from] - v[dc.line_to]) / dc.line_r
+        i[self.dyn] = i_dyn
+        return i
+
+    def publish(self, xb, v, i_br, t, ctx):
+        ctx["v_dc"] = self._split(xb)[0].copy()
+
+    def derivatives(self, xb, v, i_br, omega_com, t, ctx):
+        dc, wb, nd = self.dc, self.omega_b, self.dc.n_bus
+        vd, i_dyn, i_b, zeta = self._split(xb)
+        bus, p_dc = ctx.get("gfl_dc", (np.zeros(0, int), np.zeros(0)))
+        p_draw = self.p_load + np.bincount(bus, p_dc, nd)
+        inj = -(self.A @ self._line_currents(vd, i_dyn)) - self.g * vd - p_draw / vd - self.i_load
+        parts = [None, None, np.zeros(0), np.zeros(0)]
+        if self.nb:
+            bk = self.buck
+            vb = vd[bk.dc_bus]
+            err = bk.p_ref / vb - i_b  # i* - i
+            parts[2] = wb / bk.l * (bk.k_p * err + bk.k_i * zeta - bk.r * i_b)  # (u - v - R i)
+            parts[3] = err
+            inj += np.bincount(bk.dc_bus, i_b, nd)
+        parts[0] = wb / dc.bus_c * inj
+        f, t_ = dc.line_from[self.dyn], dc.line_to[self.dyn]
+        parts[1] = wb / dc.line_l[self.dyn] * (vd[f] - vd[t_] - dc.line_r[self.dyn] * i_dyn)
+        return np.concatenate(parts)
+
+    def initial(self, pf, rot, i_br, ctx):
+        """PF DC voltages and line currents; buck i = P_ref / v, zeta = R i / K_I (spec A 6.5)."""
+        parts = [pf.v_dc, pf.dc_i[self.dyn], np.zeros(0), np.zeros(0)]
+        if self.nb:
+            bk = self.buck
+            i_b = bk.p_ref / pf.v_dc[bk.dc_bus]
+            parts[2], parts[3] = i_b, bk.r * i_b / bk.k_i
+        return np.concatenate(parts)
+
+    def measure(self, xb, v, i_br, ctx):
+        vd, i_dyn, i_b, _ = self._split(xb)
+        out = dict(v=vd.copy(), i_line=self._line_currents(vd, i_dyn))
+        if self.nb:
+            out.update(buck_i=i_b.copy(), buck_p=vd[self.buck.dc_bus] * i_b)
+        return out

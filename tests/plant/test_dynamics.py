@@ -1,0 +1,126 @@
+"""Dynamic behaviour of the 69-bus plant: droop sharing, integrator accuracy, switching, set points."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from plant import powerflow
+from plant.model import Model
+from plant.scenario import Event
+from plant.simulate import make_solver, simulate
+
+STEP = Event(t=0.05, kind="load_scale", target="L61", params={"factor": 1.2}, line=0)
+
+
+def test_droop_load_step_matches_the_quasi_static_prediction(ieee69, ieee69_model):
+    """+20 % at bus 61 with droop only: one common frequency, shares in inverse proportion to m_P."""
+    m = ieee69_model
+    tr = simulate(m, 10.0, 2e-4, "emt", [dataclasses.replace(STEP, t=0.5)], record_every=1000)
+    w, P = tr.outputs["freq"][-1], tr.outputs["P"][-1]
+    assert np.ptp(w) < 1e-9
+    # Quasi-static droop prediction: the droop power flow with the initial set points and the new load.
+    s = dataclasses.replace(ieee69.system)
+    s.loads = dataclasses.replace(s.loads, p=s.loads.p.copy(), q=s.loads.q.copy())
+    k = list(s.net.bus_ids[s.loads.bus]).index(61)
+    s.loads.p[k] *= 1.2
+    s.loads.q[k] *= 1.2
+    x0 = m.initial_state()
+    meas = m.measurements(0.0, x0)
+    s.gfr = dataclasses.replace(s.gfr, pf=["droop"] * s.gfr.n, omega_star=meas["w_star"], e_star=meas["e_star"])
+    pred = powerflow.solve(s)
+    assert pred.converged
+    dev = 1.0 - pred.omega
+    assert dev > 5e-6  # the excursion is small with the thesis's m_P: judge errors relative to it
+    assert abs(w.mean() - pred.omega) < 0.01 * dev
+    mp = s.gfr.m_p
+    assert np.ptp(mp * P) / mp.mean() < 1e-4  # m_P P equal: P shared in inverse proportion to m_P
+    np.testing.assert_allclose(P, pred.gfr_p, atol=1e-4)
+
+
+def _step_run(model, h, t_end=0.3, solver="emt", events=(STEP,)):
+    return simulate(model, t_end, h, solver, events, record_every=int(round(1e-3 / h)))
+
+
+def test_emt_accuracy_over_the_load_step(ieee69_model):
+    """100 us against a 5 us run of the same solver (the trapezoidal reference of the issue)."""
+    ref = _step_run(ieee69_model, 5e-6)
+    run = _step_run(ieee69_model, 1e-4)
+    exc = np.max(np.abs(ref.outputs["freq"] - 1.0))
+    err_w = np.max(np.abs(run.outputs["freq"] - ref.outputs["freq"]))
+    err_p = np.max(np.abs(run.outputs["p"] - ref.outputs["p"]))
+    assert exc > 3e-5
+    assert err_w <= 1e-7 and err_w <= 0.005 * exc
+    assert err_p <= 1e-4
+
+
+def test_emt_agrees_with_the_implicit_solver_on_the_model_equations(ieee69_model):
+    """The EMT kernel discretises the same equations as Model.rhs: compare with the generic BDF2."""
+    emt = _step_run(ieee69_model, 2e-5, t_end=0.12)
+    imp = _step_run(ieee69_model, 2e-5, t_end=0.12, solver="implicit")
+    exc = np.max(np.abs(emt.outputs["freq"] - 1.0))
+    assert np.max(np.abs(emt.outputs["freq"] - imp.outputs["freq"])) < 0.005 * exc
+    assert np.max(np.abs(emt.outputs["p"] - imp.outputs["p"])) < 1e-4
+
+
+@pytest.mark.parametrize("target", ["60-61", "DG4"])
+def test_breaker_open_and_close_keeps_a_consistent_state(ieee69_model, target):
+    """Open at 50 ms, reclose at 150 ms: finite, KCL held, and second-order convergence afterwards."""
+    events = [Event(0.05, "breaker", target, {"closed": False}, 0), Event(0.15, "breaker", target, {"closed": True}, 0)]
+    runs = {h: _step_run(ieee69_model, h, t_end=0.25, events=events) for h in (1e-4, 5e-5, 1.25e-5)}
+    for tr in runs.values():
+        assert np.all(np.isfinite(tr.x))
+    ref = runs[1.25e-5].outputs["freq"]
+    e1 = np.max(np.abs(runs[1e-4].outputs["freq"] - ref))
+    e2 = np.max(np.abs(runs[5e-5].outputs["freq"] - ref))
+    assert e1 / e2 > 3.0  # halving h quarters the error: the order survives both events
+    # the frequency excursion stays within the physics (an islanding/reclosing transient, not a spike)
+    assert np.max(np.abs(ref - 1.0)) < 5e-3
+    m = ieee69_model.fresh()
+    sol = make_solver(m, "emt", 1e-4)
+    sol.load_state(0.0, m.initial_state())
+    sol.advance(100)
+    sol.apply_event("breaker", target, {"closed": False})
+    x = sol.state()
+    _, k = m.element(target)
+    b = m.gfr.branches[k] if target.startswith("DG") else k
+    pos = np.flatnonzero(m.layout.branch_states == b)[0]
+    assert x[2 * pos] == 0.0 and x[2 * pos + 1] == 0.0
+
+
+def test_chunked_stepping_equals_one_shot(ieee69_model):
+    """A co-simulation steps the solver in chunks: same result as one call."""
+    a = make_solver(ieee69_model, "emt", 1e-4)
+    b = make_solver(ieee69_model, "emt", 1e-4)
+    x0 = ieee69_model.initial_state()
+    a.load_state(0.0, x0), b.load_state(0.0, x0)
+    a.set_setpoints(omega_star=1.001)
+    b.set_setpoints(omega_star=1.001)
+    a.advance(300)
+    for _ in range(3):
+        b.advance(100)
+    np.testing.assert_array_equal(a.state(), b.state())
+
+
+def test_setpoint_step_moves_the_frequency(ieee69_model):
+    """Raising every omega* by 1e-4 pu raises the common frequency by 1e-4 pu (same load)."""
+    m = ieee69_model
+    sol = make_solver(m, "emt", 2e-4)
+    x0 = m.initial_state()
+    sol.load_state(0.0, x0)
+    w0 = m.measurements(0.0, x0)["w_star"]
+    sol.set_setpoints(omega_star=w0 + 1e-4)
+    sol.advance(10000)
+    np.testing.assert_allclose(sol.measure()["freq"], 1.0 + 1e-4, atol=1e-8)
+
+
+def test_reduced_kernel_integrates_the_reduced_model(ieee69):
+    """The compiled Kron/RK4 kernel against the generic implicit solver on the same reduced model."""
+    from plant.levels import reduced
+
+    m = Model(reduced(ieee69.system))
+    fast = simulate(m, 0.3, 1e-3, "reduced", [STEP], record_every=1)
+    slow = simulate(m, 0.3, 1e-4, "implicit", [STEP], record_every=10)
+    exc = np.max(np.abs(slow.outputs["freq"] - 1.0))
+    assert np.max(np.abs(fast.outputs["freq"] - slow.outputs["freq"])) < 0.01 * exc
+    assert np.max(np.abs(fast.outputs["P"] - slow.outputs["P"])) < 1e-4

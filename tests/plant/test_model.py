@@ -1,0 +1,53 @@
+"""Model assembly, state count, initialisation from the power flow, flat runs."""
+
+import numpy as np
+import pytest
+
+from plant.levels import reduced, with_levels
+from plant.model import Model
+from plant.scenario import SCENARIO_DIR, load_scenario
+from plant.simulate import simulate
+
+
+def test_ieee69_has_the_thesis_state_count(ieee69_model):
+    names = ieee69_model.state_names()
+    assert len(names) == 337  # 7 x 15 + 68 x 2 + 48 x 2 (Table 3.7)
+    per_dg = [n for n in names if n.startswith("DG3/")]
+    assert len(per_dg) == 15  # 13 converter states + the L_c current pair
+    assert sum(n.endswith("/id") or n.endswith("/iq") for n in names) == 2 * (68 + 48)
+
+
+def test_steady_state_matches_the_power_flow(ieee69_model):
+    m = ieee69_model
+    x0 = m.initial_state()
+    meas = m.measurements(0.0, x0)
+    np.testing.assert_allclose(meas["P"], m.pf.gfr_p, atol=1e-12)
+    np.testing.assert_allclose(meas["Q"], m.pf.gfr_q, atol=1e-12)
+    np.testing.assert_allclose(meas["v"], np.abs(m.pf.gfr_v_o), atol=1e-12)
+    np.testing.assert_allclose(meas["freq"], 1.0, atol=1e-14)
+    np.testing.assert_allclose(meas["p"], meas["P"], atol=1e-10)  # filters at rest
+
+
+@pytest.mark.parametrize("levels", [dict(), dict(lines="static", loads="static"), "reduced",
+                                    dict(gfr="static_cc"), dict(gfr="full", lpf=False)])
+def test_initial_derivatives_vanish(ieee69, levels):
+    system = reduced(ieee69.system) if levels == "reduced" else with_levels(ieee69.system, **levels)
+    m = Model(system)
+    f = m.rhs(0.0, m.initial_state())
+    # Round-off floor: omega_b / L of the shortest line (~1.4e7 1/s) times eps on the bus voltages.
+    assert np.max(np.abs(f)) < 1e-8
+
+
+@pytest.mark.parametrize("path", sorted(SCENARIO_DIR.glob("*.toml")), ids=lambda p: p.stem)
+def test_every_shipped_scenario_starts_at_rest(path):
+    sc = load_scenario(path)
+    m = Model(sc.system)
+    assert np.max(np.abs(m.rhs(0.0, m.initial_state()))) < 1e-8
+
+
+def test_ten_second_run_stays_flat(ieee69_model):
+    m = ieee69_model
+    x0 = m.initial_state()
+    tr = simulate(m, 10.0, 2e-4, "emt", record_every=500)
+    assert np.max(np.abs(tr.x - x0)) < 1e-9
+    assert np.max(np.abs(tr.outputs["freq"] - 1.0)) < 1e-12

@@ -537,3 +537,10 @@ def _events(src: _Src, raw: dict, names: dict) -> list[Event]:
             raise err("key 'factor' must be >= 0", "factor")
         out.append(Event(float(t), kind, target, params, line))
     return sorted(out, key=lambda ev: ev.t)
+
+
+def scenario_error(scenario: Scenario, msg: str, section: str, key: str | None = None,
+                   index: int = 0) -> ScenarioError:
+    """A ScenarioError at the file line of ``[section] key`` (for sections parsed elsewhere, such as
+    [secondary], [links] and [plant] in bridge/config.py)."""
+    return _Src(scenario.path, scenario.path.read_text()).err(msg, section, key, index)

@@ -1,0 +1,187 @@
+"""Every message of a run, defined once: wire format (JSON), validation, and MCAP JSON Schema.
+
+Units: times in seconds of simulated time (``t``) unless named ``wall``; electrical quantities in
+pu on the case bases; angles in rad. ``seq`` is the control-period index k (t = k T_s).
+``decode(kind, payload)`` raises ``BadMessage`` naming the type and the field at fault; a process
+counts and logs those and never passes them on.
+"""
+
+from __future__ import annotations
+
+import msgspec
+from msgspec import Struct
+
+
+class BadMessage(ValueError):
+    pass
+
+
+class Meas(Struct, frozen=True):
+    """Plant -> agent i (key plant/meas/<dg>): converter i's measurements at t."""
+
+    dg: str
+    seq: int
+    t: float
+    freq: float  # omega_i, droop frequency [pu]
+    v: float  # |v_o,i| [pu]
+    p: float  # filtered P_i [pu]
+    q: float  # filtered Q_i [pu]
+    v_pcc: float  # |v_pcc| [pu]
+    theta_pcc: float  # PCC voltage angle against the 1 pu reference [rad]
+    w_star: float  # set points in force [pu]
+    e_star: float
+    m_p: float  # droop gains, so agents need no plant data [pu]
+    n_q: float
+
+
+class SetPoint(Struct, frozen=True):
+    """Agent i -> plant (key plant/cmd/<dg>): secondary set points for the period after ``seq``."""
+
+    dg: str
+    seq: int
+    t: float
+    omega_star: float  # [pu]
+    e_star: float  # [pu]
+
+
+class Consensus(Struct, frozen=True):
+    """Agent j's message to its out-neighbours (Figure 2.17/2.18, spec 02b 8.1)."""
+
+    src: str
+    seq: int
+    t: float  # send time
+    omega: float  # omega_j [pu]
+    mp_p: float  # m_Pj P_j [pu]
+    nq_q: float  # n_Qj Q_j [pu]
+    v: float  # |v_oj| [pu]
+
+
+class AgentOut(Struct, frozen=True):
+    """Agent -> bridge (key agent/<dg>/out), once per period: its message if it sent one."""
+
+    src: str
+    seq: int
+    t: float
+    msg: Consensus | None = None
+
+
+class Delivery(Struct, frozen=True):
+    """Bridge -> agent dst (key link/<src>/<dst>): a message after the link's delay."""
+
+    src: str
+    dst: str
+    seq: int  # the period at whose start it is delivered (lockstep) or 0 (realtime)
+    t_sent: float
+    t_delivered: float
+    msg: Consensus
+
+
+class Tick(Struct, frozen=True):
+    """Bridge -> agent dst (key bridge/tick/<dst>), lockstep only: all deliveries due by period
+    ``seq`` have been sent (``n`` of them)."""
+
+    dst: str
+    seq: int
+    n: int
+
+
+class Clock(Struct, frozen=True):
+    """Plant clock and health (key plant/clock), once per period."""
+
+    seq: int
+    t: float
+    wall: float  # wall-clock time [s since the epoch]
+    rtf: float  # real-time factor over the last second of wall time
+    deadline_misses: int
+    rejected: int  # set points refused so far
+
+
+class Profile(Struct, frozen=True):
+    """Feeder voltage profile (key plant/profile), every profile period."""
+
+    t: float
+    bus: list[int]
+    v: list[float]  # |V| per bus [pu]
+
+
+class LinkState(Struct, frozen=True):
+    src: str
+    dst: str
+    delay_s: float
+    jitter_s: float
+    loss: float
+    cut: bool
+    sent: int
+    delivered: int
+    dropped: int
+
+
+class LinkStats(Struct, frozen=True):
+    """Bridge -> all (key bridge/stats), about once a second of wall time and at the end."""
+
+    t: float
+    links: list[LinkState]
+
+
+class LinkCommand(Struct, frozen=True):
+    """Request to the bridge's queryable admin/links: op "set", "cut", "restore" or "show".
+    ``edges`` are [src, dst] pairs (both directions listed for an undirected cut)."""
+
+    op: str
+    edges: list[list[str]] = []
+    delay_s: float | None = None
+    jitter_s: float | None = None
+    loss: float | None = None
+
+
+class BreakerCommand(Struct, frozen=True):
+    """Request to the plant's queryable plant/breaker: open or close a switch."""
+
+    target: str  # "DG4" (PCC switch), "10-11" (line), "grid" (main-grid PCC)
+    closed: bool
+
+
+class Reply(Struct, frozen=True):
+    ok: bool
+    text: str
+    t: float = 0.0
+    links: list[LinkState] = []
+
+
+class Event(Struct, frozen=True):
+    """Event log line (key events): what happened, from which process."""
+
+    t: float
+    source: str
+    text: str
+    level: str = "info"
+
+
+class Control(Struct, frozen=True):
+    """Launcher -> all (key control): "stop" ends every process cleanly."""
+
+    op: str
+
+
+TYPES: dict[str, type] = {c.__name__: c for c in (Meas, SetPoint, Consensus, AgentOut, Delivery, Tick, Clock, Profile,
+                                                  LinkState, LinkStats, LinkCommand, BreakerCommand, Reply, Event,
+                                                  Control)}
+_ENC = msgspec.json.Encoder()
+_DEC = {name: msgspec.json.Decoder(t) for name, t in TYPES.items()}
+
+
+def encode(msg: Struct) -> bytes:
+    return _ENC.encode(msg)
+
+
+def decode(kind: type | str, payload: bytes):
+    name = kind if isinstance(kind, str) else kind.__name__
+    try:
+        return _DEC[name].decode(payload)
+    except (msgspec.ValidationError, msgspec.DecodeError) as exc:
+        raise BadMessage(f"bad {name} message: {exc}") from None
+
+
+def json_schema(kind: type) -> dict:
+    """JSON Schema of a message type, for the MCAP channel."""
+    return msgspec.json.schema(kind)

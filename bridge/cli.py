@@ -87,6 +87,104 @@ def _bench(args) -> int:
     return 0
 
 
+def _run(args) -> int:
+    from bridge.launcher import launch
+
+    res = launch(args.scenario, args.mode, args.scale, args.seed, args.out, args.duration, progress=not args.json)
+    if args.json:
+        print(json.dumps(res, indent=1))
+    else:
+        print(f"{res['scenario']} ({res['mode']}, seed {res['seed']}): {res['sim_s']:.2f} s simulated in "
+              f"{res['wall_s']:.1f} s wall, {res['deadline_misses']} deadline misses")
+        print(f"  frequency error {res['freq_error_pu']:.3e} pu, m_P P sharing error {res['p_sharing_error_pu']:.3e} pu,"
+              f" n_Q Q sharing error {res['q_sharing_error_pu']:.3e} pu, |v| spread {res['v_spread_pu']:.4f} pu")
+        for ln in res["links"]:
+            print(f"  link {ln['src']}->{ln['dst']}: sent {ln['sent']}, delivered {ln['delivered']}, "
+                  f"dropped {ln['dropped']}")
+        for f in res["files"]:
+            print(f"  wrote {f}")
+    return 130 if res.get("interrupted") else 0
+
+
+def _role_common(p):
+    p.add_argument("--run", required=True, help="run name (key prefix gs/<run>/)")
+    p.add_argument("--endpoint", default="tcp/127.0.0.1:17447", help="Zenoh router endpoint")
+
+
+def _plant(args) -> int:
+    from bridge.config import run_config
+    from plant.process import run_plant
+
+    cfg = run_config(_load(args.scenario))
+    duration = args.duration if args.duration is not None else cfg.scenario.run.duration
+    return run_plant(cfg, args.run, args.endpoint, args.mode or cfg.plant.mode, args.scale or cfg.plant.scale,
+                     duration)
+
+
+def _agent(args) -> int:
+    from agents.process import run_agent
+    from bridge.config import run_config
+
+    cfg = run_config(_load(args.scenario))
+    return run_agent(cfg, args.dg, args.run, args.endpoint, args.mode or cfg.plant.mode) or 0
+
+
+def _bridge(args) -> int:
+    from bridge.bridge_process import run_bridge
+    from bridge.config import run_config
+
+    cfg = run_config(_load(args.scenario))
+    return run_bridge(cfg, args.run, args.endpoint, args.mode or cfg.plant.mode, args.scale or cfg.plant.scale,
+                      args.seed) or 0
+
+
+def _record(args) -> int:
+    from bridge.recorder import run_recorder
+
+    return run_recorder(args.run, args.endpoint, args.out) or 0
+
+
+def _router(args) -> int:
+    from bridge.session import run_router
+
+    run_router(args.endpoint)
+    return 0
+
+
+def _links(args) -> int:
+    from bridge.bridge_process import links_command, parse_duration, parse_edges
+    from bridge.launcher import current_run_file
+
+    cur = json.loads(current_run_file().read_text()) if current_run_file().exists() else {}
+    run, endpoint = args.run or cur.get("run"), args.endpoint or cur.get("endpoint")
+    if not run or not endpoint:
+        raise ValueError("no run in progress: pass --run and --endpoint")
+    edges = parse_edges(args.edges, cur.get("agents", [])) if args.op != "show" else []
+    rep = links_command(endpoint, run, args.op, edges, parse_duration(args.delay) if args.delay else None,
+                        parse_duration(args.jitter) if args.jitter else None, args.loss)
+    if args.json:
+        print(json.dumps(dict(ok=rep.ok, text=rep.text, links=[dict(src=ln.src, dst=ln.dst, delay_s=ln.delay_s,
+                                                                       jitter_s=ln.jitter_s, loss=ln.loss, cut=ln.cut,
+                                                                       sent=ln.sent, delivered=ln.delivered,
+                                                                       dropped=ln.dropped) for ln in rep.links]),
+                         indent=1))
+    else:
+        print(rep.text)
+        for ln in rep.links:
+            state = "CUT" if ln.cut else f"{ln.delay_s * 1e3:.1f} ms +{ln.jitter_s * 1e3:.1f} ms, loss {ln.loss:.0%}"
+            print(f"  {ln.src}->{ln.dst}: {state}; sent {ln.sent}, delivered {ln.delivered}, dropped {ln.dropped}")
+    return 0 if rep.ok else 1
+
+
+def _replay(args) -> int:
+    from bridge.replay import replay
+
+    path = replay(args.mcap, args.rrd, spawn=args.spawn, web=args.web)
+    if path is not None:
+        print(f"wrote {path}")
+    return 0
+
+
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="gridswarm", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="verb", required=True)
@@ -113,6 +211,60 @@ def parser() -> argparse.ArgumentParser:
     bn.add_argument("--repeats", type=int, default=3)
     bn.add_argument("--json", action="store_true")
     bn.set_defaults(func=_bench)
+
+    rn = sub.add_parser("run", help="launch the swarm (plant, agents, bridge, recorder) and summarise it")
+    rn.add_argument("scenario", nargs="?", help="default: scenarios/default.toml")
+    rn.add_argument("--mode", choices=("lockstep", "realtime"))
+    rn.add_argument("--scale", type=float, help="realtime: simulated seconds per wall second (1 = real time)")
+    rn.add_argument("--seed", type=int, default=0, help="seed of the link emulator (loss, jitter)")
+    rn.add_argument("--out", type=Path, help="run folder (default runs/<run>)")
+    rn.add_argument("--duration", type=float, help="simulated time [s] (default: the scenario's)")
+    rn.add_argument("--json", action="store_true")
+    rn.set_defaults(func=_run)
+
+    for verb, func, text in (("plant", _plant, "the plant process"), ("agent", _agent, "one agent process"),
+                             ("bridge", _bridge, "the communication network process")):
+        q = sub.add_parser(verb, help=text)
+        q.add_argument("scenario")
+        _role_common(q)
+        q.add_argument("--mode", choices=("lockstep", "realtime"))
+        if verb != "agent":
+            q.add_argument("--scale", type=float)
+        if verb == "agent":
+            q.add_argument("--dg", required=True, help="converter name, e.g. DG3")
+        if verb == "bridge":
+            q.add_argument("--seed", type=int, default=0)
+        if verb == "plant":
+            q.add_argument("--duration", type=float)
+        q.set_defaults(func=func)
+
+    rc = sub.add_parser("record", help="record every message of a run to MCAP")
+    _role_common(rc)
+    rc.add_argument("--out", type=Path, required=True)
+    rc.set_defaults(func=_record)
+
+    ro = sub.add_parser("router", help="a Zenoh router (no zenohd binary needed)")
+    ro.add_argument("--endpoint", default="tcp/127.0.0.1:17447")
+    ro.set_defaults(func=_router)
+
+    ln = sub.add_parser("links", help="show or change link impairments of the run in progress")
+    ln.add_argument("op", choices=("set", "cut", "restore", "show"))
+    ln.add_argument("edges", nargs="?", default="", help="'3->4' (one direction), '2-3' (both), comma-separated")
+    ln.add_argument("--delay", help="e.g. 50ms")
+    ln.add_argument("--jitter", help="e.g. 5ms")
+    ln.add_argument("--loss", type=float, help="loss probability 0..1")
+    ln.add_argument("--run")
+    ln.add_argument("--endpoint")
+    ln.add_argument("--json", action="store_true")
+    ln.set_defaults(func=_links)
+
+    rp = sub.add_parser("replay", help="turn a run's MCAP into a Rerun recording")
+    rp.add_argument("mcap", type=Path)
+    rp.add_argument("--rrd", type=Path)
+    view = rp.add_mutually_exclusive_group()
+    view.add_argument("--spawn", action="store_true", help="open the native viewer (needs a display)")
+    view.add_argument("--web", action="store_true", help="serve the web viewer on 127.0.0.1")
+    rp.set_defaults(func=_replay)
     return p
 
 

@@ -80,7 +80,8 @@ from plant.simulate import make_solver
 
 DT_OUT = 1e-3  # output grid [s]
 CHUNK = 10e-3  # co-simulation exchange interval of the chunked baseline [s]
-BASE_OPTS = dict(method="BDF", rtol=1e-6, atol=1e-8)
+BASE_OPTS = dict(method="BDF", rtol=1e-6, atol=1e-6)
+BASE_ATOL_SPEC = 1e-8  # the atol first proposed; measured on a short window only (see the docstring)
 REF_OPTS = dict(method="Radau", rtol=1e-9, atol=1e-11)
 KEYS = ("name", "states", "step_s", "rtf", "wall_per_sim_s", "freq_error_pu", "p_error_pu", "freq_excursion_pu",
         "baseline_rtf", "baseline_chunked_rtf", "baseline_freq_error_pu", "baseline_p_error_pu", "reference")
@@ -96,6 +97,7 @@ class Case:
     duration: float
     events: list  # plant.scenario.Event, on the output grid
     full_ref: str | None = None  # case whose reference measures the model error
+    ref: str = "radau"  # "radau", or "emt5us" where Radau on the whole run is too slow (> 60 s)
 
 
 def cases(quick: bool = False) -> list[Case]:
@@ -115,8 +117,9 @@ def cases(quick: bool = False) -> list[Case]:
     d69, e69 = timing(s69)
     d3, e3 = timing(s3)
     return [
-        Case("ieee69-full", s69.system, "emt", 1e-4, d69, e69),
-        Case("ieee69-algebraic", with_levels(s69.system, lines="static", loads="static"), "emt", 1e-4, d69, e69),
+        Case("ieee69-full", s69.system, "emt", 1e-4, d69, e69, ref="emt5us"),
+        Case("ieee69-algebraic", with_levels(s69.system, lines="static", loads="static"), "emt", 1e-4, d69, e69,
+             ref="emt5us"),
         Case("ieee69-reduced", reduced(s69.system), "reduced", 1e-3, d69, e69, full_ref="ieee69-full"),
         Case("ch3-case1", sys3, "auto", 1e-4, d3, e3),
     ]
@@ -167,7 +170,25 @@ def _solver_run(case: Case, model: Model, x0: np.ndarray, h: float, measure: boo
     return wall, np.concatenate(fs), np.concatenate(ps), np.concatenate(xs)
 
 
-def _ivp_run(case: Case, model: Model, x0: np.ndarray, opts: dict):
+def central_jacobian(model: Model):
+    """jac(t, x) for solve_ivp: central differences of Model.rhs with increments 1e-6 max(1, |x_k|)
+    (scipy's own FD Jacobian scales its increments with atol, far below the rhs round-off for
+    the near-zero states, see the module docstring)."""
+
+    def jac(t, x):
+        J = np.empty((x.size, x.size))
+        for k in range(x.size):
+            d = 1e-6 * max(1.0, abs(x[k]))
+            xp, xm = x.copy(), x.copy()
+            xp[k] += d
+            xm[k] -= d
+            J[:, k] = (model.rhs(t, xp) - model.rhs(t, xm)) / (2 * d)
+        return J
+
+    return jac
+
+
+def _ivp_run(case: Case, model: Model, x0: np.ndarray, opts: dict, jac: bool = False):
     """solve_ivp driven once per event-free segment, evaluated on the grid; events by
     Model.apply_event between segments. Returns (wall of the solve_ivp calls, freq, p, x, stats)."""
     grid, bounds = _grid(case)
@@ -180,7 +201,8 @@ def _ivp_run(case: Case, model: Model, x0: np.ndarray, opts: dict):
         if b > a:
             t_eval = grid[a:b + 1] if k == 0 else grid[a + 1:b + 1]
             tic = time.perf_counter()
-            sol = solve_ivp(m.rhs, (grid[a], grid[b]), x, t_eval=t_eval, **opts)
+            extra = dict(jac=central_jacobian(m)) if jac else {}
+            sol = solve_ivp(m.rhs, (grid[a], grid[b]), x, t_eval=t_eval, **opts, **extra)
             wall += time.perf_counter() - tic
             if not sol.success:
                 raise RuntimeError(f"{case.name}: solve_ivp {opts['method']} failed: {sol.message}")
@@ -226,6 +248,26 @@ def _chunked(case: Case, model: Model, x_ref: np.ndarray, pre: float, post: floa
         f, p = _outputs(m, [b], [x])
         fs.append(f[0]), ps.append(p[0]), idx.append(int(round(b / DT_OUT)))
     return (t0, t1), wall, np.array(fs), np.array(ps), np.array(idx)
+
+
+def _radau_check(case: Case, model: Model, x_r, f_r, p_r, before: float = 0.005, after: float = 0.015) -> dict:
+    """Radau (the reference settings, central-difference jac) on a short window around the first
+    event, started from the EMT reference state, against the EMT reference on the same grid."""
+    grid, _ = _grid(case)
+    ev = case.events[0]
+    k0, ke = int(round((ev.t - before) / DT_OUT)), int(round(ev.t / DT_OUT))
+    k1 = int(round((ev.t + after) / DT_OUT))
+    m = model.fresh()
+    tic = time.perf_counter()
+    s1 = solve_ivp(m.rhs, (grid[k0], grid[ke]), x_r[k0], t_eval=grid[k0:ke + 1], jac=central_jacobian(m), **REF_OPTS)
+    f1, p1 = _outputs(m, s1.t, s1.y.T)
+    x, _ = m.apply_event(ev.kind, ev.target, ev.params, s1.y[:, -1])
+    s2 = solve_ivp(m.rhs, (grid[ke], grid[k1]), x, t_eval=grid[ke + 1:k1 + 1], jac=central_jacobian(m), **REF_OPTS)
+    f2, p2 = _outputs(m, s2.t, s2.y.T)
+    f, p = np.concatenate([f1, f2]), np.concatenate([p1, p2])
+    return dict(window_s=[float(grid[k0]), float(grid[k1])], method="Radau rtol=1e-9 atol=1e-11 from the EMT 5 us state",
+                freq_diff_pu=_err(f, f_r[k0:k1 + 1]), p_diff_pu=_err(p, p_r[k0:k1 + 1]),
+                wall_s=time.perf_counter() - tic, nfev=int(s1.nfev + s2.nfev), njev=int(s1.njev + s2.njev))
 
 
 def _err(a, b) -> float:
@@ -297,10 +339,16 @@ def _run_case(case: Case, quick: bool, repeats: int, refs: dict) -> dict:
         h_ref = case.h / 10
         _, f_r, p_r, x_r = _solver_run(case, model, x0, h_ref, measure=True)
         ref_name, ref_stats = f"{sim_name} h={h_ref:g} s", {}
+    elif case.ref == "emt5us":
+        _, f_r, p_r, x_r = _solver_run(case, model, x0, 5e-6, measure=True)
+        ref_name, ref_stats = f"{sim_name} h=5e-06 s (Radau on the whole run > 60 s; see reference_check)", {}
     else:
-        _, f_r, p_r, x_r, ref_stats = _ivp_run(case, model, x0, REF_OPTS)
-        ref_name = "solve_ivp Radau rtol=1e-9 atol=1e-11 on Model.rhs"
+        _, f_r, p_r, x_r, ref_stats = _ivp_run(case, model, x0, REF_OPTS, jac=True)
+        ref_name = "solve_ivp Radau rtol=1e-9 atol=1e-11 on Model.rhs (central-difference jac)"
     ref_wall = time.perf_counter() - tic
+    check = None
+    if case.ref == "emt5us" and not quick and case.events:
+        check = _radau_check(case, model, x_r, f_r, p_r)
     refs[case.name] = (f_r, p_r)
     excursion = float(np.max(np.abs(f_r - 1.0)))
     # --- baseline, driven once
@@ -310,6 +358,12 @@ def _run_case(case: Case, quick: bool, repeats: int, refs: dict) -> dict:
         b_walls.append(w)
         b_out = b_out or (f_b, p_b, b_stats)
     f_b, p_b, b_stats = b_out
+    # --- the baseline with the atol first proposed (1e-8), on a short steady-state window only
+    t_spec = 0.01 if quick else 0.05
+    tic = time.perf_counter()
+    sol = solve_ivp(model.fresh().rhs, (0.0, t_spec), x0, **dict(BASE_OPTS, atol=BASE_ATOL_SPEC))
+    spec_wall = time.perf_counter() - tic
+    spec_stats = dict(nfev=int(sol.nfev), njev=int(sol.njev), nlu=int(sol.nlu), steps=len(sol.t) - 1)
     # --- baseline restarted every 10 ms, on a window
     pre, post = (0.05, 0.05) if quick else (0.1, 0.2)
     c_walls = []
@@ -329,7 +383,9 @@ def _run_case(case: Case, quick: bool, repeats: int, refs: dict) -> dict:
         baseline_chunked_rtf=(win[1] - win[0]) / c_wall, baseline_chunked_window_s=list(win),
         baseline_chunked_wall_s=c_wall,
         baseline_chunked_freq_error_pu=_err(f_c, f_r[idx]), baseline_chunked_p_error_pu=_err(p_c, p_r[idx]),
-        reference=ref_name, reference_wall_s=ref_wall, reference_stats=ref_stats,
+        baseline_atol1e8_rtf=t_spec / spec_wall, baseline_atol1e8_window_s=[0.0, t_spec],
+        baseline_atol1e8_stats=spec_stats,
+        reference=ref_name, reference_check=check, reference_wall_s=ref_wall, reference_stats=ref_stats,
     )
     res["speedup_vs_baseline"] = res["rtf"] / res["baseline_rtf"]
     res["speedup_vs_chunked"] = res["rtf"] / res["baseline_chunked_rtf"]

@@ -349,10 +349,12 @@ class Model:
         elif kind in ("breaker", "trip"):
             closed = bool(params.get("closed", False)) if kind == "breaker" else False
             blk = next((bl for bl in self.blocks if bl.kind == what), None)
-            b = blk.branches[k] if blk is not None else k
-            if self.br.closed[b] and not closed:
-                opened = [b]
-            self.br.closed[b] = closed
+            if blk is not None:
+                bs = [blk.branches[k]]
+            else:  # a line, or a load with all its branches (R and L of a parallel load)
+                bs = [i for i, n in enumerate(self.br.name) if n in (target, target + "/R")]
+            opened = [b for b in bs if self.br.closed[b] and not closed]
+            self.br.closed[bs] = closed
             if what == "gfr":
                 self.system.gfr.pcc_closed[k] = closed
                 if kind == "trip":

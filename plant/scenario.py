@@ -302,16 +302,51 @@ def _nocomment(f):
 # ----------------------------------------------------------------------------------------------
 
 
+_TABLE_KEYS = {"network": ("branches", "buses", "shunts"), "loads": ("table",), "dc": ("buses", "lines", "loads")}
+
+
+def _read_toml(path: Path, text: str) -> dict:
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ScenarioError(f"{path}: invalid TOML: {e}") from None
+
+
+def _extend(src: _Src, path: Path, raw: dict, depth: int = 0) -> dict:
+    """``extends = "base.toml"``: start from the base scenario (path relative to this file) and
+    override it table by table, key by key; arrays such as [[events]] replace the base's. CSV paths
+    of the base stay relative to the base file."""
+    base_path = (path.parent / raw["extends"]).resolve()
+    if not isinstance(raw["extends"], str) or not base_path.is_file():
+        raise src.err(f"extends: no scenario file {raw['extends']!r} next to this one", "", "extends")
+    if depth > 8:
+        raise src.err("extends: the chain of base scenarios is too long (a cycle?)", "", "extends")
+    base = _read_toml(base_path, base_path.read_text())
+    for sec, keys in _TABLE_KEYS.items():
+        for key in keys:
+            val = base.get(sec, {}).get(key)
+            if isinstance(val, str):
+                base[sec][key] = str((base_path.parent / val).resolve())
+    if "extends" in base:
+        base = _extend(src, base_path, base, depth + 1)
+    merged = {k: (dict(v) if isinstance(v, dict) else v) for k, v in base.items()}
+    merged.get("case", {}).pop("name", None)  # an extending file is its own case (default: its file name)
+    for sec, val in raw.items():
+        if sec == "extends":
+            continue
+        merged[sec] = {**merged[sec], **val} if isinstance(val, dict) and isinstance(merged.get(sec), dict) else val
+    return merged
+
+
 def load_scenario(path: str | Path) -> Scenario:
     """Parse and validate a scenario file into a per-unit :class:`System` (README "Scenario files")."""
     path = resolve_scenario(path)
     text = path.read_text()
-    try:
-        raw = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise ScenarioError(f"{path}: invalid TOML: {e}") from None
+    raw = _read_toml(path, text)
     src = _Src(path, text)
-    known = set(_SCALARS) | set(_DEVICES) | {"events"} | set(PASSTHROUGH)
+    if "extends" in raw:
+        raw = _extend(src, path, raw)
+    known = set(_SCALARS) | set(_DEVICES) | {"events"} | set(PASSTHROUGH)  # "extends" is resolved above
     for sec, val in raw.items():
         if sec not in known:
             if not isinstance(val, dict):

@@ -128,15 +128,16 @@ class SecondaryAgent:
 
     def step(self, meas: Meas, deliveries: list[Delivery]) -> tuple[SetPoint, Consensus | None]:
         self.receive(deliveries)
-        self.active = self.active or meas.t >= self.params.t_on - _T_EPS
-        if self.w_star is None or not self.active:
+        if not self.active:
             self.w_star, self.e_star = meas.w_star, meas.e_star
+            self.active = meas.t >= self.params.t_on - _T_EPS
+            if not self.active:
+                return SetPoint(self.name, meas.seq, meas.t, self.w_star, self.e_star), None
+        dw, de = consensus_rates(LocalMeas.from_meas(meas), self.neighbour_values(), self.a, self.g, self.params)
+        self.w_star += self.period_s * dw
+        self.e_star += self.period_s * de
         msg = None
-        if self.active:
-            dw, de = consensus_rates(LocalMeas.from_meas(meas), self.neighbour_values(), self.a, self.g, self.params)
-            self.w_star += self.period_s * dw
-            self.e_star += self.period_s * de
-            if self.trigger is None or self.trigger.fire(meas.t, meas.v, meas.freq, meas.p, meas.q):
-                msg = Consensus(self.name, meas.seq, meas.t, meas.freq, meas.m_p * meas.p, meas.n_q * meas.q, meas.v)
-                self.sent += 1
+        if self.trigger is None or self.trigger.fire(meas.t, meas.v, meas.freq, meas.p, meas.q):
+            msg = Consensus(self.name, meas.seq, meas.t, meas.freq, meas.m_p * meas.p, meas.n_q * meas.q, meas.v)
+            self.sent += 1
         return SetPoint(self.name, meas.seq, meas.t, self.w_star, self.e_star), msg

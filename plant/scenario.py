@@ -114,6 +114,7 @@ _GFR = {
     "f_i": ("float", REQ, None), "r_f": ("float", REQ, Bases.r), "l_f": ("float", REQ, Bases.l),
     "c_f": ("float", REQ, Bases.c), "r_cf": ("float", REQ, Bases.r), "r_c": ("float", REQ, Bases.r),
     "l_c": ("float", REQ, Bases.l), "r_vi": ("float", 0.0, Bases.r), "l_vi": ("float", 0.0, Bases.l),
+    "vi_wc": ("float", 0.0, None),
     "m_d": ("float", 0.0, _M_D), "voltage_ff": ("bool", True, None), "pcc_closed": ("bool", True, None),
     "pf": ("str", "share", None), "p_set": ("float", 0.0, None), "q_set": ("float", 0.0, None),
     "v_set": ("float", 1.0, None), "theta_set": ("float", 0.0, None),
@@ -243,7 +244,7 @@ def _device(src: _Src, raw: dict, sec: str, bases: Bases, bus_of) -> dict | None
 
 
 _POSITIVE = {"tau_f", "l_f", "c_f", "r_cf", "l_c", "h", "l_s", "l"}
-_NONNEG = {"m_p", "n_q", "m_d", "k_pv", "k_iv", "k_pc", "k_ic", "r_f", "r_c", "r_vi", "l_vi", "d",
+_NONNEG = {"vi_wc", "m_p", "n_q", "m_d", "k_pv", "k_iv", "k_pc", "k_ic", "r_f", "r_c", "r_vi", "l_vi", "d",
            "r_s", "r", "x", "k_p", "k_i", "k_p_pll", "k_i_pll", "k_p_dc", "k_i_dc"}
 
 

@@ -134,6 +134,10 @@ class GFr:
     level: str = "full"
     lpf: bool = True
     lc_dynamic: bool = True
+    # Washout cut-off [rad/s] of a transient virtual impedance, v_VI = (R_VI + j omega L_VI) HPF(i_o)
+    # (spec 02a 7, variant 4 (Paquette & Divan); with L_VI = 0 the transient virtual resistor of
+    # Qoria, variant 5). None or 0: the quasi-stationary variant 3 (D'Arco).
+    vi_wc: F | None = None
 
     @property
     def n(self) -> int:

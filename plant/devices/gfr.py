@@ -7,7 +7,8 @@ The coupling inductor R_c + jL_c is a branch of the network block (common frame,
 so the block sees its current i_o^c and returns its filter-capacitor voltage v_o^c.
 
 States per converter (spec 02a 6.8, Table 3.7 groups), in this order:
-    theta (frame angle delta), Pf, Qf, PIvd, PIvq, PIid, PIiq, ild, ilq, vod, voq, w*, E*.
+    theta (frame angle delta), Pf, Qf, PIvd, PIvq, PIid, PIiq, ild, ilq, vod, voq, [VIzd, VIzq], w*, E*.
+VIz is the washout state of a transient virtual impedance (only when ``vi_wc`` > 0).
 w* and E* are the secondary set points omega*_i, E*_i: held by the plant (zero derivative), moved
 by agents through the set-point interface, integrated by the consensus laws in closed-loop analysis.
 
@@ -23,7 +24,8 @@ from plant.devices.base import Block
 from plant.network import Branches
 from plant.system import GFr
 
-ROWS = ("theta", "Pf", "Qf", "PIvd", "PIvq", "PIid", "PIiq", "ild", "ilq", "vod", "voq", "w*", "E*")
+ROWS = ("theta", "Pf", "Qf", "PIvd", "PIvq", "PIid", "PIiq", "ild", "ilq", "vod", "voq", "VIzd", "VIzq", "w*", "E*")
+INNER = ("PIvd", "PIid", "ild", "vod", "VIzd")  # complex inner states, in inner_derivatives' order
 R = {name: k for k, name in enumerate(ROWS)}
 LEVELS = ("full", "static_cc", "ideal")
 
@@ -53,6 +55,9 @@ class GFrBlock(Block):
             absent |= {"PIvd", "PIvq", "vod", "voq"}
         if not p.lpf:
             absent |= {"Pf", "Qf"}
+        self.wc = np.zeros(self.n) if p.vi_wc is None else np.asarray(p.vi_wc, float)
+        if not np.any(self.wc > 0):
+            absent |= {"VIzd", "VIzq"}
         self.present = np.array([[name not in absent] * self.n for name in ROWS])
         # With the common frame tied to the first converter (frame "device"), its angle is not a state.
         if frame_reference:
@@ -81,13 +86,16 @@ class GFrBlock(Block):
     def _frame_angle(self, full):
         return full[R["theta"]] - self.p.m_d * full[R["Pf"]]  # (4.3): theta_i = delta_i - m_D P_f
 
-    def _vi_drop(self, omega, i_o):
-        return (self.p.r_vi + 1j * omega * self.p.l_vi) * i_o  # spec 02a 7, variant 3 (D'Arco)
+    def _vi_drop(self, omega, i_o, z):
+        """Virtual-impedance drop (spec 02a 7): (R_VI + j omega L_VI) times i_o (variant 3) or
+        times its washout HPF(i_o) = i_o - z (variants 4 and 5) where ``vi_wc`` > 0."""
+        hpf = np.where(self.wc > 0, i_o - z, i_o)
+        return (self.p.r_vi + 1j * omega * self.p.l_vi) * hpf
 
     def _v_o_ideal(self, full, i_o):
         """(B.13): v_o = v_o* = E* - n_Q Q_f - Z_VI i_o, omega taken from the droop."""
         omega = full[R["w*"]] - self.p.m_p * full[R["Pf"]]
-        return (full[R["E*"]] - self.p.n_q * full[R["Qf"]]) - self._vi_drop(omega, i_o)
+        return (full[R["E*"]] - self.p.n_q * full[R["Qf"]]) - self._vi_drop(omega, i_o, _c(full, "VIzd"))
 
     def terminal_voltage_full(self, full: np.ndarray, i_o_c: np.ndarray) -> np.ndarray:
         """Capacitor voltage in the common frame, v_o^c = v_o e^{j theta} [pu]."""
@@ -120,24 +128,26 @@ class GFrBlock(Block):
             d[R["Qf"]] = (a["q"] - a["qf"]) / p.tau_f
         # Speed of the own frame: droop frequency minus the derivative-droop term of (4.3).
         w_fr = a["omega"] - p.m_d * d[R["Pf"]] / wb
-        if p.level != "ideal":
-            xc = np.stack([_c(full, "PIvd"), _c(full, "PIid"), _c(full, "ild"), _c(full, "vod")])
-            dxc = self.inner_derivatives(xc, a["e"], a["i_o"], a["omega"], w_fr)
-            for k, name in enumerate(("PIvd", "PIid", "ild", "vod")):
-                d[R[name]], d[R[name] + 1] = dxc[k].real, dxc[k].imag
+        xc = np.stack([_c(full, name) for name in INNER])
+        dxc = self.inner_derivatives(xc, a["e"], a["i_o"], a["omega"], w_fr)
+        for k, name in enumerate(INNER):
+            d[R[name]], d[R[name] + 1] = dxc[k].real, dxc[k].imag
         return self._gated(d)
 
     def inner_derivatives(self, xc, e, i_o, omega, omega_fr):
         """Inner loops and LC filter in the own frame (Fig. 2.11, (2.30)-(2.31)).
 
-        ``xc`` stacks the complex states (phi, gamma, i_l, v_o); inputs: the droop voltage set point
+        ``xc`` stacks the complex states (phi, gamma, i_l, v_o, z); inputs: the droop voltage set point
         e = E* - n_Q Q_f, the output current i_o, the droop frequency omega (controller decoupling,
         [AMBIG] A5) and the frame speed omega_fr (plant cross-coupling). Linear in (xc, e, i_o) and
         affine in (omega, omega_fr): the EMT solver takes its companion matrices from this function.
         Rows of absent states (reduced levels) come back as zero."""
         p, wb = self.p, self.omega_b
-        phi, gam, i_l, v_o = xc
-        v_ref = e - (p.r_vi + 1j * omega * p.l_vi) * i_o
+        phi, gam, i_l, v_o, z = xc
+        dz = self.wc * (i_o - z)  # washout low-pass state: HPF(i_o) = i_o - z
+        if p.level == "ideal":
+            return np.stack([0 * phi, 0 * gam, 0 * i_l, 0 * v_o, dz])
+        v_ref = e - self._vi_drop(omega, i_o, z)
         dphi = v_ref - v_o
         i_l_ref = p.k_pv * dphi + p.k_iv * phi + p.f_i * i_o + 1j * omega * p.c_f * v_o
         if p.level == "full":
@@ -147,7 +157,7 @@ class GFrBlock(Block):
         else:
             i_l, dgam, di_l = i_l_ref, 0 * i_l, 0 * i_l  # (B.12)
         dv_o = wb / p.c_f * (i_l - i_o - v_o / p.r_cf - 1j * omega_fr * p.c_f * v_o)  # (2.31)
-        return np.stack([dphi, dgam, di_l, dv_o])
+        return np.stack([dphi, dgam, di_l, dv_o, dz])
 
     def _gated(self, d):
         d[:, ~self.in_service] = 0.0  # a tripped converter is blocked: its states freeze
@@ -158,6 +168,8 @@ class GFrBlock(Block):
         p = self.p
         if p.level == "ideal" and not p.lc_dynamic and np.any((p.r_vi != 0) | (p.l_vi != 0)):
             raise ValueError("an ideal-source GFr with a virtual impedance needs a dynamic L_c")
+        if p.level == "ideal" and np.any(self.wc > 0):
+            raise ValueError("a transient virtual impedance needs the GFr voltage loop (level full or static_cc)")
         self.terminal_nodes = np.arange(next_node, next_node + self.n)
         self.branches = br.add(self.names, self.terminal_nodes, p.bus, p.r_c, p.l_c,
                                np.full(self.n, p.lc_dynamic), p.pcc_closed, "coupling")
@@ -180,7 +192,8 @@ class GFrBlock(Block):
     def reference_rotation(self, pf) -> complex:
         """Rotation that puts the first converter's own d-axis on the common d-axis (frame "device")."""
         p = self.p
-        return np.exp(-1j * np.angle(pf.gfr_v_o[0] + (p.r_vi[0] + 1j * p.l_vi[0]) * pf.gfr_i_o[0]))
+        z_vi = 0.0 if self.wc[0] > 0 else p.r_vi[0] + 1j * p.l_vi[0]
+        return np.exp(-1j * np.angle(pf.gfr_v_o[0] + z_vi * pf.gfr_i_o[0]))
 
     def measure(self, xb, v, i_br, ctx):
         full = self.unpack(xb)
@@ -204,8 +217,10 @@ class GFrBlock(Block):
         """Exact equilibrium at omega = 1 pu from the PF capacitor voltage and coupling current."""
         p = self.p
         full = self.template.copy()
-        # Own d-axis on v_o + Z_VI i_o, so that v_o* has no q-component (spec 02a 12, step 3).
-        theta = np.angle(v_o_c + (p.r_vi + 1j * p.l_vi) * i_o_c)
+        # Own d-axis on v_o + Z_VI i_o, so that v_o* has no q-component (spec 02a 12, step 3); a
+        # washout virtual impedance has no drop in steady state.
+        z_vi = np.where(self.wc > 0, 0.0, p.r_vi + 1j * p.l_vi)
+        theta = np.angle(v_o_c + z_vi * i_o_c)
         v_o, i_o = v_o_c * np.exp(-1j * theta), i_o_c * np.exp(-1j * theta)
         s = v_o * np.conj(i_o)
         i_l = i_o + v_o / p.r_cf + 1j * p.c_f * v_o  # step 4
@@ -214,7 +229,7 @@ class GFrBlock(Block):
         full[R["Pf"]], full[R["Qf"]] = s.real, s.imag
         full[R["theta"]] = theta + p.m_d * s.real
         full[R["w*"]] = 1.0 + p.m_p * s.real  # step 7
-        full[R["E*"]] = (v_o + (p.r_vi + 1j * p.l_vi) * i_o).real + p.n_q * s.imag
-        for name, val in (("PIvd", phi), ("PIid", gam), ("ild", i_l), ("vod", v_o)):
+        full[R["E*"]] = (v_o + z_vi * i_o).real + p.n_q * s.imag
+        for name, val in (("PIvd", phi), ("PIid", gam), ("ild", i_l), ("vod", v_o), ("VIzd", i_o)):
             full[R[name]], full[R[name] + 1] = val.real, val.imag
         return full

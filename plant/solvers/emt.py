@@ -30,10 +30,10 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from numba import njit
 
-from plant.devices.gfr import R as ROW
+from plant.devices.gfr import INNER, R as ROW
 from plant.model import Model, _pairs
 
-INNER = ("PIvd", "PIid", "ild", "vod")  # complex inner states, in the order of inner_derivatives
+NI = len(INNER)  # complex inner states per converter (v_o is the fourth)
 
 
 def supports(model: Model) -> str | None:
@@ -92,9 +92,10 @@ def _run(n_steps, n_be, h, wb, t0, rec_every,
     vb = np.zeros(n_bus, np.complex128)
     H = np.zeros(nbr, np.complex128)
     Jc = np.zeros(cap_bus.shape[0], np.complex128)
-    Xh = np.zeros((ncv, 4), np.complex128)
+    ni = xc.shape[1]
+    Xh = np.zeros((ncv, ni), np.complex128)
     rot = np.ones(ncv, np.complex128)
-    r = np.zeros(4, np.complex128)
+    r = np.zeros(ni, np.complex128)
     nrec = 0
     t = t0
     done = 0.0  # completed time in units of h
@@ -151,14 +152,14 @@ def _run(n_steps, n_be, h, wb, t0, rec_every,
             io_n = i_br[k] * np.exp(-1j * th_n)
             dw = hist[i, 2]  # omega_n - 1
             dfr = dw - m_d[i] * hist[i, 0] / wb  # frame speed - 1
-            for a in range(4):
+            for a in range(ni):
                 s = (dw * Dwo[i, a] + dfr * Dfro[i, a]) * io_n
-                for b2 in range(4):
+                for b2 in range(ni):
                     s += (dw * Dw[i, a, b2] + dfr * Dfr[i, a, b2]) * xc[i, b2]
                 r[a] = s
-            for a in range(4):
+            for a in range(ni):
                 acc = 0.0j
-                for b2 in range(4):
+                for b2 in range(ni):
                     if be:
                         acc += Pm[i, a, b2] * (xc[i, b2] + 0.5 * hs * r[b2])
                     else:
@@ -187,7 +188,7 @@ def _run(n_steps, n_be, h, wb, t0, rec_every,
             io_c = Yn[i] * (Xh[i, 3] * rot[i] - v_node[cv_bus[i]]) + Kc[i] * H[k] if Yn[i] != 0.0 else 0.0j
             i_br[k] = io_c
             io = io_c / rot[i]
-            for a in range(4):
+            for a in range(ni):
                 xc[i, a] = Xh[i, a] + PBo[i, a] * io
             v_node[br_f[k]] = xc[i, 3] * rot[i]
             s = xc[i, 3] * np.conj(io)
@@ -231,9 +232,9 @@ def _inner_matrices(model: Model):
     def f(xc, e, io, w, wf):
         return g.inner_derivatives(xc, e, io, w * one, wf * one)  # (4, n)
 
-    zero_x, zero = np.zeros((4, n), complex), np.zeros(n, complex)
-    A, Dw, Dfr = (np.zeros((n, 4, 4), complex) for _ in range(3))
-    for b in range(4):
+    zero_x, zero = np.zeros((NI, n), complex), np.zeros(n, complex)
+    A, Dw, Dfr = (np.zeros((n, NI, NI), complex) for _ in range(3))
+    for b in range(NI):
         xc = zero_x.copy()
         xc[b] = 1.0
         base = f(xc, zero, zero, 1.0, 1.0)
@@ -284,7 +285,7 @@ class EmtSolver:
         role[m.gfr_br] = 2
         self.br_role = role
         # converter companions (own frame), TR with step h
-        I4 = np.eye(4)
+        I4 = np.eye(NI)
         P = np.linalg.inv(I4[None] - 0.5 * h * self.A)
         self.Pm = P
         self.Qm = P @ (I4[None] + 0.5 * h * self.A)
@@ -408,7 +409,7 @@ class EmtSolver:
         nrec = n_steps // record_every if record_every else 0
         nbr, nn, ncv = m.br.n, self.v_node.size, self.sc.shape[0]
         rec = (np.zeros(nrec), np.zeros((nrec, nbr), complex), np.zeros((nrec, nn), complex),
-               np.zeros((nrec, ncv, 4), complex), np.zeros((nrec, ncv, 7)))
+               np.zeros((nrec, ncv, NI), complex), np.zeros((nrec, ncv, 7)))
         n_half = self.n_be if n_steps > 0 else 0  # two BE half steps replace the first TR step
         g = m.system.gfr
         t, got = _run(n_steps + n_half // 2, n_half, self.h, m.omega_b, self.t, max(record_every, 1),

@@ -124,3 +124,23 @@ def test_reduced_kernel_integrates_the_reduced_model(ieee69):
     exc = np.max(np.abs(slow.outputs["freq"] - 1.0))
     assert np.max(np.abs(fast.outputs["freq"] - slow.outputs["freq"])) < 0.01 * exc
     assert np.max(np.abs(fast.outputs["P"] - slow.outputs["P"])) < 1e-4
+
+
+@pytest.mark.parametrize("washout", [None, 20.0])
+def test_emt_with_virtual_impedance_and_derivative_droop(washout):
+    """Chapter 4's converters (virtual inductance, derivative droop m_D): EMT against BDF2 on the
+    model equations, with the quasi-stationary (variant 3) and the washout (variant 4) virtual impedance."""
+    from plant.scenario import load_scenario, resolve_scenario
+
+    sc = load_scenario(resolve_scenario("ch4_four_dg"))
+    s = sc.system
+    if washout:
+        s = dataclasses.replace(s, gfr=dataclasses.replace(s.gfr, vi_wc=np.full(s.gfr.n, washout)))
+    m = Model(s)
+    assert np.max(np.abs(m.rhs(0.0, m.initial_state()))) < 1e-8
+    ev = [dataclasses.replace(sc.events[0], t=0.02)]
+    a = simulate(m, 0.08, 2e-5, "emt", ev, record_every=50)
+    b = simulate(m, 0.08, 2e-5, "implicit", ev, record_every=50)
+    exc = np.max(np.abs(a.outputs["freq"] - 1.0))
+    assert exc > 1e-4
+    assert np.max(np.abs(a.outputs["freq"] - b.outputs["freq"])) < 0.002 * exc

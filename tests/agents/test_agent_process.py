@@ -1,0 +1,129 @@
+"""Integration: a real router and one ``python -m agents.process`` over real Zenoh on loopback.
+
+The test session plays plant and bridge for DG2 of ch3_case1 (chain DG1 -> DG2) and checks the
+answers against ``SecondaryAgent`` run in-process on the same inputs.
+"""
+
+import queue
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from agents.secondary import SecondaryAgent
+from bridge.config import run_config
+from bridge.keys import Keys
+from bridge.messages import AgentOut, Consensus, Control, Delivery, Event, Meas, SetPoint, Tick, decode, encode
+from bridge.session import open_session
+from plant.scenario import load_scenario, resolve_scenario
+
+ROOT = Path(__file__).resolve().parents[2]
+SCENARIO = "ch3_case1"
+T_S = None  # set from the scenario
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_port(port: int, timeout=10.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
+            return
+        except OSError:
+            time.sleep(0.05)
+    raise TimeoutError(f"router on port {port} did not come up")
+
+
+@pytest.fixture
+def router():
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    proc = subprocess.Popen([sys.executable, "-c", f"from bridge.session import run_router; run_router({ep!r})"],
+                            cwd=ROOT)
+    try:
+        wait_port(port)
+        yield ep
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+
+
+def test_agent_process_lockstep(router):
+    cfg = run_config(load_scenario(resolve_scenario(SCENARIO)))
+    ts = cfg.plant.period_s
+    keys, run = Keys("t1"), "t1"
+    ref = SecondaryAgent.from_config(cfg, "DG2")  # the in-process expectation
+    got: queue.Queue = queue.Queue()
+    alive: queue.Queue = queue.Queue()
+    block = dict(congestion_control=zenoh.CongestionControl.BLOCK)
+
+    def meas(k, freq=0.9985, p=0.7, q=0.55):
+        return Meas("DG2", k, k * ts, freq, 0.98, p, q, 0.97, -0.02, 1.02, 1.01, 0.03, 0.03)
+
+    def delivery(k, omega=0.999):
+        msg = Consensus("DG1", k - 1, (k - 1) * ts, omega, 0.03 * 0.8, 0.03 * 0.45, 1.0)
+        return Delivery("DG1", "DG2", k, (k - 1) * ts, k * ts, msg)
+
+    with open_session(router) as s:
+        s.declare_subscriber(keys.agent_out("DG2"), lambda x: got.put(decode(AgentOut, x.payload.to_bytes())))
+        s.declare_subscriber(keys.cmd("DG2"), lambda x: got.put(decode(SetPoint, x.payload.to_bytes())))
+        s.declare_subscriber(keys.events, lambda x: got.put(decode(Event, x.payload.to_bytes())))
+        s.liveliness().declare_subscriber(keys.alive("agent", "DG2"), lambda x: alive.put(x.kind), history=True)
+        dg1 = s.liveliness().declare_token(keys.alive("agent", "DG1"))
+        agent = subprocess.Popen([sys.executable, "-m", "agents.process", "--scenario", SCENARIO, "--dg", "DG2",
+                                  "--run", run, "--endpoint", router, "--mode", "lockstep"], cwd=ROOT)
+        try:
+            assert alive.get(timeout=20) == zenoh.SampleKind.PUT
+            time.sleep(0.3)  # let the agent's subscriptions reach the router
+
+            def send(*items):
+                for key, m in items:
+                    s.put(key, m if isinstance(m, bytes) else encode(m), **block)
+
+            def answer(m, deliveries):
+                out, sp = got.get(timeout=5), got.get(timeout=5)
+                exp_sp, exp_msg = ref.step(m, deliveries)
+                assert isinstance(out, AgentOut) and out.seq == m.seq and out.msg == exp_msg
+                assert isinstance(sp, SetPoint) and sp == exp_sp  # bit-identical through JSON
+
+            M, T, L = keys.meas("DG2"), keys.tick("DG2"), keys.link("DG1", "DG2")
+            send((M, meas(0)), (T, Tick("DG2", 0, 0)))  # no delivery yet: holds
+            answer(meas(0), [])
+            send((T, Tick("DG2", 1, 1)), (M, meas(1)))  # tick and meas first: must wait for the delivery
+            time.sleep(0.3)
+            assert got.empty()
+            send((L, delivery(1)))
+            answer(meas(1), [delivery(1)])
+            send((L, delivery(2, 0.9995)), (M, meas(2, freq=0.9990)), (T, Tick("DG2", 2, 1)))
+            answer(meas(2, freq=0.9990), [delivery(2, 0.9995)])
+            # malformed payloads are counted, logged as an Event and ignored
+            send((M, b"{not json"), (M, b'{"dg": "DG2", "seq": "x"}'))
+            for _ in range(2):
+                ev = got.get(timeout=5)
+                assert isinstance(ev, Event) and ev.level == "warn" and "Meas" in ev.text
+            send((T, Tick("DG2", 3, 0)), (M, meas(3)))
+            answer(meas(3), [])
+            # DG1's liveliness token goes: it leaves DG2's sums (set points held)
+            dg1.undeclare()
+            time.sleep(0.5)
+            ref.drop_neighbour("DG1")
+            send((M, meas(4)), (T, Tick("DG2", 4, 0)))
+            answer(meas(4), [])
+            assert got.empty()
+            send((keys.control, Control("stop")))
+            assert agent.wait(timeout=10) == 0
+            ev = got.get(timeout=5)
+            assert isinstance(ev, Event) and "stopped" in ev.text and "'malformed': 2" in ev.text
+        finally:
+            if agent.poll() is None:
+                agent.kill()
+                agent.wait()

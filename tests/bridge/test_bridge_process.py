@@ -1,0 +1,256 @@
+"""The bridge as a real process over real Zenoh (a router on loopback); the test's own session
+plays the plant and the agents by hand, following the README protocol."""
+
+import socket
+import statistics
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+import zenoh
+
+from bridge import messages as M
+from bridge.bridge_process import links_command, parse_duration, parse_edges
+from bridge.keys import Keys
+from bridge.session import open_session
+from plant.scenario import SCENARIO_DIR
+
+# 3 converters; DG2 -> DG1 has a 20 ms link, every other link 10 ms (= T_s).
+GRAPH = """
+[secondary]
+graph = [["DG1", "DG2"], ["DG2", "DG3"], ["DG2", "DG1"], ["DG3", "DG1"]]
+
+[links]
+delay_s = 0.01
+
+[[links.edge]]
+src = "DG2"
+dst = "DG1"
+delay_s = 0.02
+"""
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_port(port: int, proc: subprocess.Popen, timeout=10.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        assert proc.poll() is None, "router died"
+        try:
+            socket.create_connection(("127.0.0.1", port), 0.2).close()
+            return
+        except OSError:
+            time.sleep(0.05)
+    raise TimeoutError(f"nothing listens on {port}")
+
+
+@pytest.fixture(scope="module")
+def endpoint():
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    router = subprocess.Popen([sys.executable, "-c", f"from bridge.session import run_router; run_router({ep!r})"])
+    try:
+        wait_port(port, router)
+        yield ep
+    finally:
+        router.terminate()
+        router.wait(10)
+
+
+@pytest.fixture(scope="module")
+def scenario(tmp_path_factory):
+    text = (SCENARIO_DIR / "ch3_case1.toml").read_text()
+    text = text.replace('names = ["DG1", "DG2"]', 'names = ["DG1", "DG2", "DG3"]').replace("bus = [1, 2]", "bus = [1, 2, 2]")
+    path = tmp_path_factory.mktemp("sc") / "three.toml"
+    path.write_text(text + GRAPH)
+    return path
+
+
+@pytest.fixture
+def session(endpoint):
+    with open_session(endpoint) as s:
+        yield s
+
+
+class Collector:
+    """Every sample under a key expression, in arrival order (one subscriber, one thread)."""
+
+    def __init__(self, session, key):
+        self.items, self.cv = [], threading.Condition()
+        self.sub = session.declare_subscriber(key, self._on)
+
+    def _on(self, s):
+        with self.cv:
+            self.items.append((str(s.key_expr), s.payload.to_bytes(), time.monotonic()))
+            self.cv.notify_all()
+
+    def wait(self, pred, n=1, timeout=5.0, start=0):
+        """The first n items from index ``start`` for which pred(key, payload) holds."""
+        with self.cv:
+            ok = self.cv.wait_for(lambda: len(self.match(pred, start)) >= n, timeout)
+            assert ok, f"timeout; got {self.keys()}"
+            return self.match(pred, start)[:n]
+
+    def match(self, pred, start=0):
+        return [(k, p) for k, p, _ in self.items[start:] if pred(k, p)]
+
+    def keys(self):
+        return [k.split("/", 2)[2] for k, _, _ in self.items]
+
+
+def start_bridge(scenario, endpoint, run, session, mode="lockstep"):
+    proc = subprocess.Popen([sys.executable, "-m", "bridge.bridge_process", "--scenario", str(scenario), "--run", run,
+                             "--endpoint", endpoint, "--mode", mode, "--scale", "1", "--seed", "3"])
+    key = Keys(run).alive("bridge", "bridge")
+    end = time.monotonic() + 15
+    while not any(r.ok for r in session.liveliness().get(key, timeout=0.5)):
+        assert proc.poll() is None and time.monotonic() < end, "bridge did not come up"
+        time.sleep(0.05)
+    return proc
+
+
+def stop_proc(proc):
+    if proc.poll() is None:
+        proc.terminate()
+    assert proc.wait(10) == 0
+
+
+def consensus(src, k):
+    return M.Consensus(src, k, k * 0.01, 1.0, 0.1 * k, 0.0, 1.0)
+
+
+def test_lockstep_protocol(scenario, endpoint, session):
+    run = "lock"
+    keys = Keys(run)
+    col = Collector(session, keys.everything)
+    agents = ["DG1", "DG2", "DG3"]
+    tokens = {dg: session.liveliness().declare_token(keys.alive("agent", dg)) for dg in agents}
+    proc = start_bridge(scenario, endpoint, run, session)
+    try:
+        col.wait(lambda k, p: k == keys.events and b"joined" in p, n=3)
+        pub = lambda key, msg: session.put(key, M.encode(msg), congestion_control=zenoh.CongestionControl.BLOCK)
+
+        def period(k, senders, live=agents):
+            """Clock(k); the agents' Ticks and deliveries; AgentOut(k) of every live agent, the last one
+            after a pause in which no plant Tick may come; returns ({dst: n}, deliveries, plant Tick)."""
+            start = len(col.items)
+            pub(keys.clock, M.Clock(k, k * 0.01, time.time(), 1.0, 0, 0))
+            got = col.wait(lambda key, p: "/bridge/tick/DG" in key, n=len(live), start=start)
+            dels = [M.decode(M.Delivery, p) for _, p in col.match(lambda key, p: "/link/" in key, start)]
+            for dg in live:
+                if dg == live[-1]:
+                    time.sleep(0.1)
+                    assert not col.match(lambda key, p: key == keys.tick("plant"), start), "plant Tick too early"
+                pub(keys.agent_out(dg), M.AgentOut(dg, k, k * 0.01, consensus(dg, k) if dg in senders else None))
+            (plant,) = col.wait(lambda key, p: key == keys.tick("plant"), start=start)
+            ticks = [M.decode(M.Tick, p) for _, p in got]
+            assert {t.seq for t in ticks} == {k}
+            return {t.dst: t.n for t in ticks}, dels, M.decode(M.Tick, plant[1])
+
+        n, dels, plant = period(0, agents)
+        assert n == {"DG1": 0, "DG2": 0, "DG3": 0} and dels == [] and plant == M.Tick("plant", 0, 0)
+        n, dels, plant = period(1, [])
+        assert n == {"DG1": 1, "DG2": 1, "DG3": 1} and plant.n == 3  # the 10 ms links, one period later
+        assert sorted((d.src, d.dst, d.seq, d.t_sent, d.t_delivered) for d in dels) == [
+            ("DG1", "DG2", 1, 0.0, 0.01), ("DG2", "DG3", 1, 0.0, 0.01), ("DG3", "DG1", 1, 0.0, 0.01)]
+        assert all(d.msg == consensus(d.src, 0) for d in dels)
+        # a malformed payload and a message on another agent's key: counted, logged, ignored
+        session.put(keys.agent_out("DG1"), b"not json")
+        session.put(keys.agent_out("DG2"), M.encode(M.AgentOut("DG1", 2, 0.02)))
+        bad = col.wait(lambda k, p: k == keys.events and b"ignored bad message" in p, n=2)
+        assert b"#2" in bad[1][1] and b"agent/DG2/out" in bad[1][1]
+        n, dels, plant = period(2, [])
+        assert n == {"DG1": 1, "DG2": 0, "DG3": 0} and [(d.src, d.dst, d.seq) for d in dels] == [("DG2", "DG1", 2)]
+        # DG3 dies mid-period: the plant Tick comes without its AgentOut
+        pub(keys.clock, M.Clock(3, 0.03, time.time(), 1.0, 0, 0))
+        col.wait(lambda k, p: k == keys.tick("DG3") and M.decode(M.Tick, p).seq == 3)
+        pub(keys.agent_out("DG1"), M.AgentOut("DG1", 3, 0.03))
+        pub(keys.agent_out("DG2"), M.AgentOut("DG2", 3, 0.03))
+        time.sleep(0.1)
+        assert not col.match(lambda k, p: k == keys.tick("plant") and M.decode(M.Tick, p).seq == 3)
+        tokens.pop("DG3").undeclare()
+        col.wait(lambda k, p: k == keys.tick("plant") and M.decode(M.Tick, p).seq == 3)
+        n, _, _ = period(4, [], live=["DG1", "DG2"])
+        assert set(n) == {"DG1", "DG2"}
+        # stop by Control: exit 0 after a last LinkStats
+        pub(keys.control, M.Control("stop"))
+        assert proc.wait(5) == 0
+        stats = M.decode(M.LinkStats, col.wait(lambda k, p: k == keys.link_stats)[-1][1])
+        st = {(s.src, s.dst): s for s in stats.links}
+        assert (st["DG1", "DG2"].sent, st["DG1", "DG2"].delivered, st["DG2", "DG1"].delivered) == (1, 1, 1)
+    finally:
+        for t in tokens.values():
+            t.undeclare()
+        stop_proc(proc)
+
+
+def test_links_command(scenario, endpoint, session):
+    run = "admin"
+    proc = start_bridge(scenario, endpoint, run, session)
+    try:
+        agents = ["DG1", "DG2", "DG3"]
+        r = links_command(endpoint, run, "set", parse_edges("1->2", agents), delay_s=parse_duration("50ms"), loss=0.2)
+        assert r.ok, r.text
+        st = {(s.src, s.dst): s for s in r.links}
+        assert (st["DG1", "DG2"].delay_s, st["DG1", "DG2"].loss, st["DG2", "DG3"].delay_s) == (0.05, 0.2, 0.01)
+        r = links_command(endpoint, run, "cut", parse_edges("2-3", agents))  # DG3->DG2 is no link: skipped
+        assert r.ok and "skipped" in r.text and "DG3->DG2" in r.text
+        r = links_command(endpoint, run, "show", [])
+        assert r.ok and [(s.src, s.dst) for s in r.links if s.cut] == [("DG2", "DG3")]
+        r = links_command(endpoint, run, "restore", [["DG2", "DG3"]])
+        assert r.ok and not any(s.cut for s in r.links)
+        for op, edges, kw, word in [("bogus", [], {}, "op"), ("set", [], {"loss": 2.0}, "loss"),
+                                    ("set", [], {}, "delay_s"), ("cut", [["DG3", "DG2"]], {}, "edges")]:
+            r = links_command(endpoint, run, op, edges, **kw)
+            assert not r.ok and word in r.text, r.text
+        r = links_command(endpoint, "nobody", "show", [], timeout=0.5)
+        assert not r.ok and "no bridge" in r.text
+    finally:
+        stop_proc(proc)
+
+
+def test_parsers():
+    agents = ["DG1", "DG2", "DG3", "DG4"]
+    assert parse_edges("3->4", agents) == [["DG3", "DG4"]]
+    assert parse_edges("DG2-3, 1->2", agents) == [["DG2", "DG3"], ["DG3", "DG2"], ["DG1", "DG2"]]
+    for bad in ("3", "3->9", "x-1", "2->2"):
+        with pytest.raises(ValueError):
+            parse_edges(bad, agents)
+    assert [parse_duration(t) for t in ("50ms", "0.05", "10 ms", "2s", "100us")] == pytest.approx(
+        [0.05, 0.05, 0.01, 2.0, 1e-4])
+    for bad in ("-1ms", "ten ms", "5 min", ""):
+        with pytest.raises(ValueError, match="duration"):
+            parse_duration(bad)
+
+
+def test_realtime_latency(scenario, endpoint, session):
+    run = "rt"
+    keys = Keys(run)
+    arrived = {}
+    sub = session.declare_subscriber(keys.link("DG1", "DG2"),
+                                     lambda s: arrived.setdefault(M.decode(M.Delivery, s.payload.to_bytes()).msg.seq,
+                                                                  time.monotonic()))
+    proc = start_bridge(scenario, endpoint, run, session, mode="realtime")
+    try:
+        pub = session.declare_publisher(keys.agent_out("DG1"), congestion_control=zenoh.CongestionControl.BLOCK,
+                                        express=True)
+        sent = {}
+        for k in range(200):
+            sent[k] = time.monotonic()
+            pub.put(M.encode(M.AgentOut("DG1", k, k * 0.01, consensus("DG1", k))))
+            time.sleep(0.005)
+        time.sleep(0.1)
+        lat = sorted((arrived[k] - sent[k]) * 1e3 for k in arrived)
+        med = statistics.median(lat)
+        print(f"realtime one-way latency over a 10 ms link [ms]: n={len(lat)} min={lat[0]:.3f} median={med:.3f} "
+              f"p90={lat[int(0.9 * len(lat))]:.3f} max={lat[-1]:.3f}")
+        assert len(lat) == 200 and abs(med - 10.0) < 1.0 and lat[0] >= 10.0
+    finally:
+        sub.undeclare()
+        stop_proc(proc)

@@ -34,6 +34,7 @@ import argparse
 import os
 import signal
 import socket
+import struct
 import subprocess
 import sys
 from collections import defaultdict
@@ -144,7 +145,7 @@ def _read(mcap_path: Path) -> _Run:
             for md in reader.iter_metadata():
                 run.add_metadata(md.metadata)
         return run
-    except (McapError, ZstdError, ValueError):  # no summary or a damaged file: read linearly
+    except (McapError, ZstdError, ValueError, struct.error):  # no summary or a damaged file: read linearly
         run = _Run()
     topics: dict[int, str] = {}
     with open(mcap_path, "rb") as f:
@@ -156,7 +157,7 @@ def _read(mcap_path: Path) -> _Run:
                     run.add(topics[rec.channel_id], rec.data, rec.publish_time, rec.log_time)
                 elif isinstance(rec, Metadata):
                     run.add_metadata(rec.metadata)
-        except (McapError, ZstdError, ValueError):  # the incomplete record where the file was cut
+        except (McapError, ZstdError, ValueError, struct.error):  # the incomplete record where the file was cut
             pass
     return run
 

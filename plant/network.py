@@ -128,6 +128,7 @@ class BusAlgebra:
             except RuntimeError as exc:
                 raise ValueError("the algebraic bus equations are singular: a part of the network has "
                                  "no voltage reference") from exc
+        self.AdT, self.AsT = self.Ad.T.tocsr(), self.As.T.tocsr()
         self.Ad1 = self.Ad[rows1]
         self.Ad2_r = self.Ad[rows2] @ sp.diags(self.a * self.r_dyn)
         self.Ad2_w = self.Ad[rows2] * (1j * omega_b)
@@ -148,8 +149,8 @@ class BusAlgebra:
         return v_nodes
 
     def static_currents(self, v_nodes: np.ndarray) -> np.ndarray:
-        return self.ys * (self.As.T @ v_nodes)
+        return self.ys * (self.AsT @ v_nodes)
 
     def dynamic_derivative(self, v_nodes: np.ndarray, i_dyn: np.ndarray, omega_com: float) -> np.ndarray:
         """d i/dt of the closed dynamic branches [pu/s], (2.30) in the common frame."""
-        return self.a * (self.Ad.T @ v_nodes - self.r_dyn * i_dyn) - 1j * self.omega_b * omega_com * i_dyn
+        return self.a * (self.AdT @ v_nodes - self.r_dyn * i_dyn) - 1j * self.omega_b * omega_com * i_dyn

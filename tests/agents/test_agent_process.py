@@ -74,9 +74,14 @@ def test_agent_process_lockstep(router):
         return Delivery("DG1", "DG2", k, (k - 1) * ts, k * ts, msg)
 
     with open_session(router) as s:
-        s.declare_subscriber(keys.agent_out("DG2"), lambda x: got.put(decode(AgentOut, x.payload.to_bytes())))
-        s.declare_subscriber(keys.cmd("DG2"), lambda x: got.put(decode(SetPoint, x.payload.to_bytes())))
-        s.declare_subscriber(keys.events, lambda x: got.put(decode(Event, x.payload.to_bytes())))
+        watched = (keys.agent_out("DG2"), keys.cmd("DG2"), keys.events)
+
+        def on_sample(x):  # one subscriber (one callback thread), so arrival order is kept
+            key = str(x.key_expr)
+            if key in watched:
+                got.put(decode(keys.message_type(key), x.payload.to_bytes()))
+
+        s.declare_subscriber(keys.everything, on_sample)
         s.liveliness().declare_subscriber(keys.alive("agent", "DG2"), lambda x: alive.put(x.kind), history=True)
         dg1 = s.liveliness().declare_token(keys.alive("agent", "DG1"))
         agent = subprocess.Popen([sys.executable, "-m", "agents.process", "--scenario", SCENARIO, "--dg", "DG2",
@@ -120,9 +125,40 @@ def test_agent_process_lockstep(router):
             answer(meas(4), [])
             assert got.empty()
             send((keys.control, Control("stop")))
-            assert agent.wait(timeout=10) == 0
+            assert agent.wait(timeout=5) == 0
             ev = got.get(timeout=5)
             assert isinstance(ev, Event) and "stopped" in ev.text and "'malformed': 2" in ev.text
+        finally:
+            if agent.poll() is None:
+                agent.kill()
+                agent.wait()
+
+
+def test_agent_process_realtime(router):
+    """Realtime: every Meas is answered at once with the deliveries received so far."""
+    cfg = run_config(load_scenario(resolve_scenario(SCENARIO)))
+    keys, run = Keys("t2"), "t2"
+    ref = SecondaryAgent.from_config(cfg, "DG2")
+    got: queue.Queue = queue.Queue()
+    alive: queue.Queue = queue.Queue()
+    m = [Meas("DG2", k, k * 0.01, 0.998, 0.99, 0.6, 0.5, 0.98, 0.0, 1.02, 1.01, 0.03, 0.03) for k in range(3)]
+    d = Delivery("DG1", "DG2", 0, 0.0, 0.01, Consensus("DG1", 0, 0.0, 0.9995, 0.02, 0.015, 1.0))
+    with open_session(router) as s:
+        s.declare_subscriber(keys.cmd("DG2"), lambda x: got.put(decode(SetPoint, x.payload.to_bytes())))
+        s.liveliness().declare_subscriber(keys.alive("agent", "DG2"), lambda x: alive.put(x.kind), history=True)
+        agent = subprocess.Popen([sys.executable, "-m", "agents.process", "--scenario", SCENARIO, "--dg", "DG2",
+                                  "--run", run, "--endpoint", router, "--mode", "realtime"], cwd=ROOT)
+        try:
+            assert alive.get(timeout=20) == zenoh.SampleKind.PUT
+            time.sleep(0.3)
+            for k, dels in ((0, []), (1, [d]), (2, [])):
+                for x in dels:
+                    s.put(keys.link("DG1", "DG2"), encode(x))
+                time.sleep(0.1)
+                s.put(keys.meas("DG2"), encode(m[k]))
+                assert got.get(timeout=5) == ref.step(m[k], dels)[0]
+            s.put(keys.control, encode(Control("stop")))
+            assert agent.wait(timeout=5) == 0
         finally:
             if agent.poll() is None:
                 agent.kill()

@@ -88,7 +88,7 @@ def _write_mcap(path):
                             queued.append((src, dst, msg))
                 put(keys.cmd(dg), M.SetPoint(dg, k, t, 1 + 1e-4 * k, 1 + 1e-5 * k), wall + 6)
             if k % 50 == 0:
-                put(keys.profile, M.Profile(t, list(range(1, 14)), list(1 - 0.002 * np.arange(13))), wall + 7)
+                put(keys.profile, M.Profile(t, list(range(1, 14)), (1 - 0.002 * np.arange(13)).tolist()), wall + 7)
             if k % 100 == 99 or k == CUT_AT:
                 put(keys.link_stats, M.LinkStats(t, [M.LinkState(s, d, 0.01, 0, 0, k >= CUT_AT and "DG3" in (s, d),
                                                                  sent[s, d], delivered[s, d], dropped[s, d])
@@ -106,11 +106,6 @@ def _mcap_series(path, topic, field):
     return np.array([r[0] for r in rows], np.int64) / 1e9, np.array([r[1] for r in rows])
 
 
-def _mcap_count(path, topic):
-    with open(path, "rb") as f:
-        return sum(1 for _ in make_reader(f).iter_messages(topics=[topic]))
-
-
 @pytest.fixture(scope="module")
 def replayed(tmp_path_factory):
     d = tmp_path_factory.mktemp("replay")
@@ -118,7 +113,9 @@ def replayed(tmp_path_factory):
     _write_mcap(mcap)
     t0 = time.perf_counter()
     rrd = replay(mcap)
-    return mcap, rrd, time.perf_counter() - t0
+    seconds = time.perf_counter() - t0
+    print(f"\nreplay of {PERIODS} periods ({mcap.stat().st_size} B of MCAP) took {seconds:.2f} s")
+    return mcap, rrd, seconds
 
 
 @pytest.mark.parametrize("entity, topic, field", [("dg/DG1/frequency", "plant/meas/DG1", "freq"),
@@ -128,7 +125,6 @@ def replayed(tmp_path_factory):
 def test_scalars_match_mcap(replayed, entity, topic, field):
     mcap, rrd, seconds = replayed
     assert rrd == mcap.with_suffix(".rrd") and rrd.exists()
-    print(f"replay of {_mcap_count(mcap, f'gs/{RUN}/plant/clock')} periods took {seconds:.2f} s")
     t, v = read_rrd_scalars(rrd, entity)
     t_ref, v_ref = _mcap_series(mcap, f"gs/{RUN}/{topic}", field)
     assert len(t) == PERIODS
@@ -139,9 +135,10 @@ def test_scalars_match_mcap(replayed, entity, topic, field):
 def test_link_counters(replayed):
     mcap, rrd, _ = replayed
     for src, dst in LINKS:
-        n = _mcap_count(mcap, f"gs/{RUN}/link/{src}/{dst}")
+        _, t_ref = _mcap_series(mcap, f"gs/{RUN}/link/{src}/{dst}", "t_delivered")
         t, count = read_rrd_scalars(rrd, f"links/{src}->{dst}/delivered")
-        assert n > 0 and count[-1] == n and np.all(np.diff(count) == 1) and np.all(np.diff(t) > 0)
+        np.testing.assert_allclose(t, t_ref, rtol=0, atol=1e-9)  # sim time, not the wall publish_time
+        np.testing.assert_array_equal(count, np.arange(1, len(t_ref) + 1))
     _, dropped = read_rrd_scalars(rrd, "links/DG3->DG2/dropped")
     assert dropped[0] == 0 and dropped[-1] > 0
     _, sent = read_rrd_scalars(rrd, "messages/sent_per_agent/DG1")
@@ -161,6 +158,9 @@ def test_recording_contents(replayed):
     graph = [c.to_record_batch() for c in RrdReader(rrd).stream().filter(content="/comm/graph")]
     edges = [e for b in graph for e in b.column("GraphEdges:edges").to_pylist() if e is not None]
     assert [len(e) for e in edges] == [4, 2]  # all links live, then DG2<->DG3 cut
+    (alive,) = [c.to_record_batch() for c in RrdReader(rrd).stream().filter(content="/events/alive")]
+    t_alive = alive.column("sim_time").cast("int64").to_numpy() / 1e9
+    np.testing.assert_allclose(t_alive, [0, 0, 0, CUT_AT * TS], atol=TS)  # wall time mapped to sim time
     verify = subprocess.run([_viewer_binary(), "rrd", "verify", str(rrd)], capture_output=True, text=True)
     assert verify.returncode == 0, verify.stderr
 

@@ -97,6 +97,7 @@ class SecondaryAgent:
         self.w_star: float | None = None
         self.e_star: float | None = None
         self.active = False
+        self.tripped = False  # own converter out of service: told the neighbours once, then silent
         self.sent = 0  # broadcasts
         self.received = 0  # deliveries accepted into the buffer
         self.ignored = 0  # deliveries not for us, from a non-neighbour, or older than the held one
@@ -118,9 +119,11 @@ class SecondaryAgent:
 
     def neighbour_values(self) -> dict[str, Consensus]:
         """The held values that enter the sums (live in-neighbours with a message)."""
-        return {j: m for j, m in self.held.items() if j not in self.dropped}
+        return {j: m for j, m in self.held.items() if j not in self.dropped and m.active}
 
     def drop_neighbour(self, name: str) -> None:
+        """Liveliness lost: j leaves the sums; its held value is kept (used again on restore until a
+        newer message arrives, e.g. the first message of a restarted agent)."""
         self.dropped.add(name)
 
     def restore_neighbour(self, name: str) -> None:
@@ -128,6 +131,13 @@ class SecondaryAgent:
 
     def step(self, meas: Meas, deliveries: list[Delivery]) -> tuple[SetPoint, Consensus | None]:
         self.receive(deliveries)
+        if not meas.in_service:  # a tripped converter: hold, and tell the out-neighbours to drop us
+            msg = None
+            if not self.tripped and self.active:
+                msg = Consensus(self.name, meas.seq, meas.t, meas.freq, 0.0, 0.0, meas.v, active=False)
+                self.sent += 1
+            self.tripped = True
+            return SetPoint(self.name, meas.seq, meas.t, meas.w_star, meas.e_star), msg
         if not self.active:
             self.w_star, self.e_star = meas.w_star, meas.e_star
             self.active = meas.t >= self.params.t_on - _T_EPS

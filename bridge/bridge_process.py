@@ -238,6 +238,8 @@ def run_bridge(cfg: RunConfig, run: str, endpoint: str = DEFAULT_ENDPOINT, mode:
         token = session.liveliness().declare_token(bridge.keys.alive("bridge", "bridge"))
         log.info("bridge of run %r ready (%s, %d links)", run, mode, len(bridge.emu.edges))
         bridge.loop(stop)
+        log.info("bridge stopping: %d bad messages, %s", bridge.bad,
+                 ", ".join(f"{s.src}->{s.dst} {s.sent}/{s.delivered}/{s.dropped}" for s in bridge.emu.state()))
         token.undeclare()
         for e in entities:
             e.undeclare()

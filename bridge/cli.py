@@ -177,12 +177,11 @@ def _links(args) -> int:
 
 
 def _replay(args) -> int:
-    from bridge.replay import replay
+    from bridge.replay import main
 
-    path = replay(args.mcap, args.rrd, spawn=args.spawn, web=args.web)
-    if path is not None:
-        print(f"wrote {path}")
-    return 0
+    argv = [str(args.mcap)] + (["--rrd", str(args.rrd)] if args.rrd else []) + (["--spawn"] if args.spawn else []) \
+        + (["--web"] if args.web else [])
+    return main(argv)
 
 
 def parser() -> argparse.ArgumentParser:

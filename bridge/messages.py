@@ -32,6 +32,7 @@ class Meas(Struct, frozen=True):
     e_star: float
     m_p: float  # droop gains, so agents need no plant data [pu]
     n_q: float
+    in_service: bool = True  # False once the converter has tripped
 
 
 class SetPoint(Struct, frozen=True):
@@ -54,6 +55,7 @@ class Consensus(Struct, frozen=True):
     mp_p: float  # m_Pj P_j [pu]
     nq_q: float  # n_Qj Q_j [pu]
     v: float  # |v_oj| [pu]
+    active: bool = True  # False: the sender's converter is out of service; receivers drop it
 
 
 class AgentOut(Struct, frozen=True):

@@ -12,8 +12,8 @@ MCAP layout:
   [ns] from the message's ``t`` when it has one, else the wall time. Metadata record ``run``:
   ``{"run", "clock": "publish_time = sim time", "log_time": "wall time"}``.
 
-zstd chunks of at most 256 KiB, also closed after 1 s of wall time, written unbuffered: after a
-SIGKILL every complete chunk is readable with :func:`read_messages`. SIGTERM, SIGINT, ``stop`` or
+zstd chunks of at most 256 KiB, also closed after 1 s of wall time, each handed to the OS at once:
+after a SIGKILL every complete chunk is readable with :func:`read_messages`. SIGTERM, SIGINT, ``stop`` or
 ``Control("stop")`` (after a 1 s grace for the last messages) finish the file (summary, footer).
 Zenoh callbacks only enqueue; one writer thread does the decoding and writing (GIL, notes pitfall 4).
 """
@@ -55,7 +55,7 @@ class _Writer:
     """Owns the MCAP writer; called from the writer thread only."""
 
     def __init__(self, f, keys: Keys):
-        self.keys = keys
+        self.keys, self.f = keys, f
         self.w = Writer(f, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
         self.w.start(profile="", library="gridswarm recorder")
         self.w.add_metadata("run", {"run": keys.run, "clock": "publish_time = sim time", "log_time": "wall time"})
@@ -80,6 +80,7 @@ class _Writer:
         ch = self.channel(topic, typ)
         seq = self.seq[ch] = self.seq.get(ch, -1) + 1
         self.w.add_message(ch, log_time=log_ns, publish_time=pub_ns, data=data, sequence=seq)
+        self.f.flush()  # a chunk the writer just closed goes to the OS now (no syscall otherwise)
         self.count += 1
 
     def sample(self, key: str, payload: bytes, wall_ns: int) -> None:
@@ -144,7 +145,7 @@ def run_recorder(run: str, endpoint: str, path: Path, stop: threading.Event | No
         kind = "put" if s.kind == zenoh.SampleKind.PUT else "delete"
         inbox.put(("alive", str(s.key_expr), kind, time.time_ns()))
 
-    with open(path, "wb", buffering=0) as f:
+    with open(path, "wb") as f:
         w = _Writer(f, keys)
         writer = threading.Thread(target=_drain, args=(inbox, w), name="mcap-writer")
         writer.start()

@@ -31,6 +31,7 @@ A truncated MCAP (recorder killed) replays up to its last complete chunk.
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import signal
 import socket
@@ -46,6 +47,7 @@ import numpy as np
 
 from bridge import messages as M
 
+logger = logging.getLogger("gridswarm.replay")
 APP_ID = "gridswarm"
 _MEAS = {"frequency": "freq", "voltage": "v", "P": "p", "Q": "q",
          "applied/omega_star": "w_star", "applied/E_star": "e_star"}
@@ -339,6 +341,8 @@ def replay(mcap_path: str | Path, rrd_path: str | Path | None = None, spawn: boo
     if spawn and sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
         raise RuntimeError("--spawn needs a display (DISPLAY or WAYLAND_DISPLAY); use --web instead")
     run = _read(mcap_path)
+    if run.bad:
+        logger.warning("%s: skipped %d messages that do not decode to their key's type", mcap_path, run.bad)
     rec = rr.RecordingStream(APP_ID, recording_id=run.run or mcap_path.stem)
     rec.save(rrd_path)
     rec.send_blueprint(_blueprint(run))
@@ -389,6 +393,7 @@ def main(argv: list[str] | None = None) -> int:
     view.add_argument("--web", action="store_true", help="serve the web viewer on 127.0.0.1 until Ctrl-C")
     p.add_argument("--web-port", type=int, default=0, help="HTTP port of the web viewer (default: a free one)")
     a = p.parse_args(argv)
+    signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM stops --web like Ctrl-C
     try:
         out = replay(a.mcap, a.rrd, spawn=a.spawn, web=a.web, web_port=a.web_port)
     except (OSError, RuntimeError) as exc:

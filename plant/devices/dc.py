@@ -73,31 +73,25 @@ class DcBlock(Block):
         bus, p_dc = ctx.get("gfl_dc", (np.zeros(0, int), np.zeros(0)))
         p_draw = self.p_load + np.bincount(bus, p_dc, nd)
         inj = -(self.A @ self._line_currents(vd, i_dyn)) - self.g * vd - p_draw / vd - self.i_load
-        parts = [None, None, np.zeros(0), np.zeros(0)]
+        f, to, r = dc.line_from[self.dyn], dc.line_to[self.dyn], dc.line_r[self.dyn]
+        di_line = wb / dc.line_l[self.dyn] * (vd[f] - vd[to] - r * i_dyn)
+        di_b = err = np.zeros(0)
         if self.nb:
             bk = self.buck
-            vb = vd[bk.dc_bus]
-            err = bk.p_ref / vb - i_b  # i* - i
-            parts[2] = wb / bk.l * (bk.k_p * err + bk.k_i * zeta - bk.r * i_b)  # (u - v - R i)
-            parts[3] = err
+            err = bk.p_ref / vd[bk.dc_bus] - i_b  # i* - i
+            di_b = wb / bk.l * (bk.k_p * err + bk.k_i * zeta - bk.r * i_b)  # u - v - R i
             inj += np.bincount(bk.dc_bus, i_b, nd)
-        parts[0] = wb / dc.bus_c * inj
-        f, t_ = dc.line_from[self.dyn], dc.line_to[self.dyn]
-        parts[1] = wb / dc.line_l[self.dyn] * (vd[f] - vd[t_] - dc.line_r[self.dyn] * i_dyn)
-        return np.concatenate(parts)
+        return np.concatenate([wb / dc.bus_c * inj, di_line, di_b, err])
 
     def initial(self, pf, rot, i_br, ctx):
         """PF DC voltages and line currents; buck i = P_ref / v, zeta = R i / K_I (spec A 6.5)."""
-        parts = [pf.v_dc, pf.dc_i[self.dyn], np.zeros(0), np.zeros(0)]
-        if self.nb:
-            bk = self.buck
-            i_b = bk.p_ref / pf.v_dc[bk.dc_bus]
-            parts[2], parts[3] = i_b, bk.r * i_b / bk.k_i
-        return np.concatenate(parts)
+        i_b = self.buck.p_ref / pf.v_dc[self.buck.dc_bus] if self.nb else np.zeros(0)
+        zeta = self.buck.r * i_b / self.buck.k_i if self.nb else np.zeros(0)
+        return np.concatenate([pf.v_dc, pf.dc_i[self.dyn], i_b, zeta])
 
     def measure(self, xb, v, i_br, ctx):
         vd, i_dyn, i_b, _ = self._split(xb)
-        out = dict(v=vd.copy(), i_line=self._line_currents(vd, i_dyn))
+        out = {"v": vd.copy(), "i_line": self._line_currents(vd, i_dyn)}
         if self.nb:
             out.update(buck_i=i_b.copy(), buck_p=vd[self.buck.dc_bus] * i_b)
         return out

@@ -79,7 +79,7 @@ class GflBlock(Block):
         i_ref = (p_ref - 1j * p.q_ref) * v_o / np.abs(v_o) ** 2  # (A.8)-(A.9)
         s = v_o * np.conj(i) * p.closed
         p_dc = (s.real + converter_loss(s.real, p.loss_a, p.loss_b, p.loss_c)) * p.closed  # (A.6)
-        return dict(v_o=v_o, omega=omega, i=i, i_ref=i_ref, s=s, p_dc=p_dc)
+        return {"v_o": v_o, "omega": omega, "i": i, "i_ref": i_ref, "s": s, "p_dc": p_dc}
 
     def derivatives_full(self, full, v, omega_com, v_dc):
         p, wb = self.p, self.omega_b
@@ -127,4 +127,4 @@ class GflBlock(Block):
 
     def measure(self, xb, v, i_br, ctx):
         a = self.algebraic(self.unpack(xb), v, None)
-        return dict(freq=a["omega"], p=a["s"].real, q=a["s"].imag, v=np.abs(a["v_o"]), p_dc=a["p_dc"])
+        return {"freq": a["omega"], "p": a["s"].real, "q": a["s"].imag, "v": np.abs(a["v_o"]), "p_dc": a["p_dc"]}

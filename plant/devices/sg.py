@@ -89,4 +89,4 @@ class SgBlock(Block):
 
     def measure(self, xb, v, i_br, ctx):
         s = v[self.p.bus] * np.conj(i_br[self.branches])
-        return dict(freq=self._split(xb)[1].copy(), p=s.real, q=s.imag, v=np.abs(v[self.p.bus]))
+        return {"freq": self._split(xb)[1].copy(), "p": s.real, "q": s.imag, "v": np.abs(v[self.p.bus])}

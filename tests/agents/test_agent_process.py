@@ -23,7 +23,6 @@ from plant.scenario import load_scenario, resolve_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
 SCENARIO = "ch3_case1"
-T_S = None  # set from the scenario
 
 
 def free_port() -> int:

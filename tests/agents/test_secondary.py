@@ -11,7 +11,6 @@ Lockstep like the swarm: every agent steps on Meas(k) with the deliveries due at
 points change; a message sent at k is delivered at k + delay (in periods).
 """
 
-import math
 
 import numpy as np
 import pytest
@@ -136,7 +135,7 @@ def test_step_is_euler_of_rates_and_buffers():
 def test_frequency_restoration_and_p_sharing(delay):
     """(2.68)-(2.71): leader omega = omega_ref, hence all omega = omega_ref; m_P P equal along the chain."""
     agents, hist = simulate(params(t_on=0.5), 6000, delay=delay, load=lambda t: (1.0 if t < 20 else 1.3, 0.6))
-    t, omega, p, v, q, _, _ = hist[-1]
+    _, omega, p, _, _, _, _ = hist[-1]
     assert abs(omega - 1.0) < 1e-6 and spread(M_P * p) < 1e-6 and p.sum() == pytest.approx(1.3)
     assert abs(hist[1990][1] - 1.0) < 1e-4 and abs(hist[2010][1] - 1.0) > 1e-3  # restored before the step, hit by it
     assert abs(hist[40][1] - hist[0][1]) == 0.0  # frozen before t_on

@@ -116,9 +116,14 @@ def start_bridge(scenario, endpoint, run, session, mode="lockstep"):
 
 
 def stop_proc(proc):
+    """SIGTERM, then the exit status must be 0 within 10 s (killed otherwise)."""
     if proc.poll() is None:
         proc.terminate()
-    assert proc.wait(10) == 0
+    try:
+        assert proc.wait(10) == 0
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        raise
 
 
 def consensus(src, k):

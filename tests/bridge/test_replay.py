@@ -115,7 +115,7 @@ def replayed(tmp_path_factory):
     rrd = replay(mcap)
     seconds = time.perf_counter() - t0
     print(f"\nreplay of {PERIODS} periods ({mcap.stat().st_size} B of MCAP) took {seconds:.2f} s")
-    return mcap, rrd, seconds
+    return mcap, rrd
 
 
 @pytest.mark.parametrize("entity, topic, field", [("dg/DG1/frequency", "plant/meas/DG1", "freq"),
@@ -123,7 +123,7 @@ def replayed(tmp_path_factory):
                                                   ("dg/DG3/omega_star", "plant/cmd/DG3", "omega_star"),
                                                   ("plant/rtf", "plant/clock", "rtf")])
 def test_scalars_match_mcap(replayed, entity, topic, field):
-    mcap, rrd, seconds = replayed
+    mcap, rrd = replayed
     assert rrd == mcap.with_suffix(".rrd") and rrd.exists()
     t, v = read_rrd_scalars(rrd, entity)
     t_ref, v_ref = _mcap_series(mcap, f"gs/{RUN}/{topic}", field)
@@ -133,7 +133,7 @@ def test_scalars_match_mcap(replayed, entity, topic, field):
 
 
 def test_link_counters(replayed):
-    mcap, rrd, _ = replayed
+    mcap, rrd = replayed
     for src, dst in LINKS:
         _, t_ref = _mcap_series(mcap, f"gs/{RUN}/link/{src}/{dst}", "t_delivered")
         t, count = read_rrd_scalars(rrd, f"links/{src}->{dst}/delivered")
@@ -147,7 +147,7 @@ def test_link_counters(replayed):
 
 def test_recording_contents(replayed):
     """Recording id = run, a blueprint, every entity kind present, and `rerun rrd verify` passes."""
-    _, rrd, _ = replayed
+    _, rrd = replayed
     reader = RrdReader(rrd)
     (recording,) = reader.recordings()
     assert recording.recording_id == RUN and recording.application_id == "gridswarm"
@@ -161,12 +161,12 @@ def test_recording_contents(replayed):
     (alive,) = [c.to_record_batch() for c in RrdReader(rrd).stream().filter(content="/events/alive")]
     t_alive = alive.column("sim_time").cast("int64").to_numpy() / 1e9
     np.testing.assert_allclose(t_alive, [0, 0, 0, CUT_AT * TS], atol=TS)  # wall time mapped to sim time
-    verify = subprocess.run([_viewer_binary(), "rrd", "verify", str(rrd)], capture_output=True, text=True)
+    verify = subprocess.run([_viewer_binary(), "rrd", "verify", str(rrd)], capture_output=True, text=True, check=False)
     assert verify.returncode == 0, verify.stderr
 
 
 def test_truncated_mcap_replays(replayed, tmp_path):
-    mcap, _, _ = replayed
+    mcap, _ = replayed
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(mcap.read_bytes()[: mcap.stat().st_size // 2])
     rrd = tmp_path / "cut.rrd"
@@ -174,11 +174,12 @@ def test_truncated_mcap_replays(replayed, tmp_path):
     t, v = read_rrd_scalars(rrd, "dg/DG1/frequency")
     t_ref, v_ref = _mcap_series(mcap, f"gs/{RUN}/plant/meas/DG1", "freq")
     assert 0 < len(t) < PERIODS
+    np.testing.assert_array_equal(t, t_ref[: len(t)])
     np.testing.assert_array_equal(v, v_ref[: len(t)])
 
 
 def test_web_viewer_loopback_only(replayed):
-    _, rrd, _ = replayed
+    _, rrd = replayed
     proc, url = serve_web(rrd)
     try:
         for _ in range(100):
@@ -199,7 +200,7 @@ def test_web_viewer_loopback_only(replayed):
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the display check is for Linux")
 def test_spawn_needs_display(replayed, monkeypatch):
-    mcap, _, _ = replayed
+    mcap, _ = replayed
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     with pytest.raises(RuntimeError, match="display"):

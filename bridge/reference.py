@@ -1,0 +1,54 @@
+"""The in-process reference run: plant, agents and links in one process, no middleware.
+
+It calls the very objects the processes use (``PlantCore``, ``SecondaryAgent``, ``LinkEmulator``)
+in the lockstep order of README.md: period k = measurements, deliveries due by t_k, every agent's
+step, its message onto the links, the set points checked and applied, integration to t_{k+1}.
+Lockstep over Zenoh must reproduce it to round-off (JSON floats round-trip exactly), which is the
+test that the middleware path is faithful.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from agents.secondary import SecondaryAgent
+from bridge import messages as M
+from bridge.config import RunConfig
+from bridge.links import LinkEmulator
+from plant.process import PlantCore
+
+
+@dataclass
+class ReferenceRun:
+    meas: list[list[M.Meas]] = field(default_factory=list)  # per period, per converter
+    setpoints: list[dict[str, M.SetPoint]] = field(default_factory=list)
+    deliveries: list[list[M.Delivery]] = field(default_factory=list)
+    links: list[M.LinkState] = field(default_factory=list)
+    sent: dict[str, int] = field(default_factory=dict)
+
+
+def run_reference(cfg: RunConfig, duration: float, seed: int = 0) -> ReferenceRun:
+    core = PlantCore(cfg)
+    agents = {dg: SecondaryAgent.from_config(cfg, dg) for dg in cfg.agents}
+    emu = LinkEmulator(cfg.links, cfg.secondary.edges, seed)
+    out = ReferenceRun()
+    for _ in range(int(round(duration / cfg.plant.period_s))):
+        meas = core.measurements()
+        due = [M.Delivery(d.src, d.dst, core.k, d.t_sent, core.t, d.msg) for d in emu.due(core.t)]
+        sps = {}
+        for m in meas:
+            sp, msg = agents[m.dg].step(m, [d for d in due if d.dst == m.dg])
+            if msg is not None:
+                emu.send(m.dg, m.t, msg)
+            if core.check(m.dg, sp, lockstep=True) is None:
+                sps[m.dg] = sp
+            else:
+                core.rejected += 1
+        out.meas.append(meas)
+        out.setpoints.append(sps)
+        out.deliveries.append(due)
+        core.apply_setpoints(sps)
+        core.advance()
+    out.links = emu.state()
+    out.sent = {dg: a.sent for dg, a in agents.items()}
+    return out

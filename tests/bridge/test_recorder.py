@@ -1,0 +1,139 @@
+"""The recorder as a real process over real Zenoh: a finished MCAP after SIGTERM, a readable one
+after SIGKILL."""
+
+import json
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import pytest
+import zenoh
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+
+from bridge import messages as M
+from bridge.keys import Keys
+from bridge.recorder import read_messages
+from bridge.session import open_session
+
+BLOCK = zenoh.CongestionControl.BLOCK
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def endpoint():
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    router = subprocess.Popen([sys.executable, "-c", f"from bridge.session import run_router; run_router({ep!r})"])
+    try:
+        end = time.monotonic() + 10
+        while True:
+            try:
+                socket.create_connection(("127.0.0.1", port), 0.2).close()
+                break
+            except OSError:
+                assert router.poll() is None and time.monotonic() < end, "router did not come up"
+                time.sleep(0.05)
+        yield ep
+    finally:
+        router.terminate()
+        router.wait(10)
+
+
+@pytest.fixture
+def session(endpoint):
+    with open_session(endpoint) as s:
+        yield s
+
+
+def start_recorder(endpoint, run, out, session):
+    proc = subprocess.Popen([sys.executable, "-m", "bridge.recorder", "--run", run, "--endpoint", endpoint,
+                             "--out", str(out)])
+    key = Keys(run).alive("recorder", "recorder")
+    end = time.monotonic() + 15
+    while not any(r.ok for r in session.liveliness().get(key, timeout=0.5)):
+        assert proc.poll() is None and time.monotonic() < end, "recorder did not come up"
+        time.sleep(0.05)
+    return proc
+
+
+def meas(dg, k):
+    return M.Meas(dg, k, k * 0.01, 1.0, 1.0, 0.5, 0.2, 1.0, 0.0, 1.0, 1.0, 0.03, 0.03)
+
+
+def test_sigterm_gives_finished_file(endpoint, session, tmp_path):
+    run, out = "rec", tmp_path / "run.mcap"
+    keys = Keys(run)
+    proc = start_recorder(endpoint, run, out, session)
+    try:
+        tok = session.liveliness().declare_token(keys.alive("agent", "DG1"))
+        for k in range(100):
+            for dg in ("DG1", "DG2"):
+                session.put(keys.meas(dg), M.encode(meas(dg, k)), congestion_control=BLOCK)
+            session.put(keys.clock, M.encode(M.Clock(k, k * 0.01, time.time(), 1.0, 0, 0)), congestion_control=BLOCK)
+        for k in range(20):
+            session.put(keys.events, M.encode(M.Event(0.5, "test", f"event {k}")), congestion_control=BLOCK)
+            session.put(f"{keys.root}/custom/thing", json.dumps({"a": k}), congestion_control=BLOCK)
+        session.put(keys.clock, b"garbage", congestion_control=BLOCK)
+        tok.undeclare()
+        time.sleep(0.5)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(10) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    with open(out, "rb") as f:
+        r = make_reader(f)
+        summary = r.get_summary()
+        topics = {c.topic: c for c in summary.channels.values()}
+        counts = {c.topic: summary.statistics.channel_message_counts[i] for i, c in summary.channels.items()}
+        metadata = {m.name: m.metadata for m in r.iter_metadata()}
+    short = {t.removeprefix(keys.root + "/"): n for t, n in counts.items()}
+    assert short.pop("alive") >= 2  # DG1 put and delete (and the recorder's own token)
+    assert short == {"plant/meas/DG1": 100, "plant/meas/DG2": 100, "plant/clock": 100, "events": 20,
+                     "custom/thing": 20, "bad": 1}
+    meas_schema = summary.schemas[topics[keys.meas("DG1")].schema_id]
+    assert meas_schema.name == "Meas" and meas_schema.encoding == "jsonschema"
+    assert "v_pcc" in json.dumps(json.loads(meas_schema.data))
+    assert topics[f"{keys.root}/custom/thing"].schema_id == 0 and topics["alive"].message_encoding == "json"
+    assert metadata["run"]["run"] == run and metadata["run"]["clock"] == "publish_time = sim time"
+
+    msgs = list(read_messages(out))
+    assert len(msgs) == summary.statistics.message_count
+    clock = [(pub, d) for topic, _, pub, d in msgs if topic == keys.clock]
+    assert [pub for pub, _ in clock] == [round(d["t"] * 1e9) for _, d in clock] and clock[-1][1]["seq"] == 99
+    alive = [d for topic, _, _, d in msgs if topic == "alive" and d["key"] == keys.alive("agent", "DG1")]
+    assert [d["kind"] for d in alive] == ["put", "delete"]
+    (bad,) = [d for topic, _, _, d in msgs if topic == "bad"]
+    assert bad["key"] == keys.clock and bad["payload"] == "garbage"
+
+
+def test_sigkill_leaves_readable_chunks(endpoint, session, tmp_path):
+    run, out = "kill", tmp_path / "killed.mcap"
+    keys = Keys(run)
+    proc = start_recorder(endpoint, run, out, session)
+    try:
+        pub = session.declare_publisher(keys.meas("DG1"), congestion_control=BLOCK)
+        for k in range(3000):
+            pub.put(M.encode(meas("DG1", k)))
+        time.sleep(2.5)  # the writer closes a chunk at least once a second
+        for k in range(3000, 4000):
+            pub.put(M.encode(meas("DG1", k)))
+        proc.kill()
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    with open(out, "rb") as f, pytest.raises(McapError):  # no footer: the seeking reader gives up
+        make_reader(f).get_summary()
+    msgs = list(read_messages(out))
+    got = [M.decode(M.Meas, json.dumps(d).encode()) for topic, _, _, d in msgs if topic == keys.meas("DG1")]
+    assert 3000 <= len(got) <= 4000
+    assert [m.seq for m in got] == list(range(len(got)))

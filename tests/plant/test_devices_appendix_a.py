@@ -1,0 +1,181 @@
+"""Appendix A device blocks (SG, GFl, DC network, buck) on the shipped cases (spec A 5.2-5.4, 6.2-6.6).
+
+Eigenvalues come from a central-difference linearisation of Model.rhs (a test helper) and are
+compared in Hz with the reconstructed references of spec A 5.2.1 / 5.3 (checks B1, B2, B3).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from plant import powerflow
+from plant.devices.gfl import GflBlock
+from plant.model import Model
+from plant.scenario import load_scenario
+from plant.system import GFl
+
+CASES = ("appA_case1", "appA_case2", "appA_case3")
+N_STATES = {"appA_case1": 9, "appA_case2": 11, "appA_case3": 20}
+
+
+def _system(case):
+    s = load_scenario(case).system
+    # Workaround until plant/model.py makes zero-inductance load branches static: case 3's series
+    # R load (Q = 0) has L = 0 and cannot be a dynamic branch. No-op for cases 1 and 2.
+    s.loads.dynamic &= s.loads.parallel | (s.loads.q != 0)
+    return s
+
+
+def _model(s):
+    pf = powerflow.solve(s)
+    if not pf.converged:
+        # Case 1's 1e-7 pu line (admittance 1e7) puts the PF round-off floor (~8e-11) above the
+        # default tolerance 1e-11; the solution is exact to that floor.
+        pf = powerflow.solve(s, tol=1e-9)
+    return Model(s, pf=pf)
+
+
+def _jacobian(f, x0):
+    cols = []
+    for k in range(x0.size):
+        h = 1e-6 * max(1.0, abs(x0[k]))
+        e = np.zeros(x0.size)
+        e[k] = h
+        cols.append((f(x0 + e) - f(x0 - e)) / (2 * h))
+    return np.array(cols).T
+
+
+def _block_rows(m, kinds):
+    return np.concatenate([np.r_[sl] for b, sl in zip(m.blocks, m.layout.block_slices) if b.kind in kinds])
+
+
+@pytest.fixture(scope="module", params=CASES)
+def built(request):
+    m = _model(_system(request.param))
+    return request.param, m, m.initial_state()
+
+
+def test_states_and_zero_initial_transient(built):
+    case, m, x0 = built
+    assert m.n == N_STATES[case], m.state_names()
+    f = m.rhs(0.0, x0)
+    assert np.all(np.isfinite(f))
+    # Device states from the closed-form initialisation alone (no Newton polish): zero to round-off.
+    rows = _block_rows(m, ("sg", "gfl", "dc"))
+    assert np.max(np.abs(m.rhs(0.0, m.initial_state(polish=False))[rows])) < 1e-10
+    # Whole state: x0 is an equilibrium to 1e-9 (one Newton correction) ...
+    J = _jacobian(lambda x: m.rhs(0.0, x), x0)
+    assert np.max(np.abs(np.linalg.solve(J, f))) < 1e-9
+    # ... and |dx/dt| < 1e-8 except on the 1e-6 pu tiny-shunt bus capacitors, where dv/dt is
+    # omega_b / C = 3e8 times the KCL residual: one ulp of a 0.5 pu current is already 2e-8 pu/s, and
+    # with case 1's 1e-7 pu line one ulp of a bus voltage is 1e-9 pu of line current (~0.3 pu/s).
+    # There the KCL residual (C / omega_b) dv/dt is checked instead. Case 1's other rows: the Newton
+    # polish of Model.initial_state leaves ~1e-8 there (< 1e-12 without the polish).
+    caps = np.r_[m.layout.buscap_slice]
+    assert np.max(np.abs(np.delete(f, caps))) < (1e-7 if case == "appA_case1" else 1e-8)
+    assert np.max(np.abs(f[caps] * m.bus_c[m.layout.buscap_nodes].repeat(2))) / m.omega_b < 1e-8
+
+
+def test_state_names_case3():
+    m = _model(_system("appA_case3"))
+    assert m.state_names() == [
+        "1-2/id", "1-2/iq", "SG1/id", "SG1/iq", "bus1/vd", "bus1/vq", "bus2/vd", "bus2/vq", "SG1/omega",
+        "INV1/theta", "INV1/PLL", "INV1/PIid", "INV1/PIiq", "INV1/id", "INV1/iq", "INV1/PIdc",
+        "dc3/v", "dc4/v", "BUCK1/i", "BUCK1/PIi",
+    ]
+
+
+def _eig_hz(m):
+    x0 = m.initial_state()
+    return np.linalg.eigvals(_jacobian(lambda x: m.rhs(0.0, x), x0)) / (2 * np.pi)
+
+
+@pytest.mark.parametrize("case, ref", [
+    ("appA_case1", [-0.03415, -0.04951 + 50j, -2020.27 + 50j]),
+    ("appA_case2", [-0.03043, -0.06319 + 50j, -113.0 + 50j]),
+])
+def test_eigenvalues(case, ref):
+    lam = _eig_hz(_model(_system(case)))
+    assert np.all(lam.real < 0)
+    for r in ref:
+        near = lam[np.argmin(np.abs(lam - r))]
+        assert abs(near.real - r.real) < 0.02 * abs(r.real), (r, near)
+        assert abs(near.imag - r.imag) < 0.02 * max(abs(r.imag), 1.0), (r, near)
+        assert np.any(np.abs(lam - np.conj(r)) < 0.02 * abs(r))  # conjugate partner
+
+
+def _gfl(sign):
+    one = lambda v: np.array([v], float)
+    no = np.array([False])
+    p = GFl(["INV1"], np.array([0]), r_f=one(1e-4), l_f=one(0.15), k_pc=one(1.0), k_ic=one(10.0),
+            k_p_pll=one(sign * 1.0), k_i_pll=one(sign * 20.0), p_ref=one(0.5), q_ref=one(0.1),
+            voltage_ff=~no, dc_bus=np.array([-1]), loss_a=one(0), loss_b=one(0), loss_c=one(0),
+            k_p_dc=one(0), k_i_dc=one(0), v_dc_ref=one(1), closed=~no)
+    return GflBlock(p, 100 * np.pi)
+
+
+@pytest.mark.parametrize("sign", [1, -1])
+def test_gfl_on_stiff_bus(sign):
+    """Spec 02a section 11: Table A.7 GFl on 1 at 0.3 rad, P = 0.5, Q = 0.1, feed-forward on.
+    PLL error +v_oq: about -293, -21.5, -10.0 (x2), -2085 (x2) 1/s; -v_oq: one eigenvalue +333."""
+    b = _gfl(sign)
+    v = np.array([np.exp(0.3j)])
+    x0 = b.initial(SimpleNamespace(v_bus=v, gfl_p=np.array([0.5]), gfl_q=np.array([0.1]), omega=1.0), 1.0, None, {})
+    f = lambda x: b.derivatives(x, v, None, 1.0, 0.0, {})
+    assert np.max(np.abs(f(x0))) < 1e-11
+    lam = np.sort(np.linalg.eigvals(_jacobian(f, x0)).real)
+    if sign > 0:
+        np.testing.assert_allclose(lam, [-2084.6, -2084.6, -292.7, -21.47, -10.05, -10.05], rtol=2e-3)
+    else:
+        assert lam[-1] == pytest.approx(333.0, rel=1e-2)
+
+
+@pytest.mark.parametrize("variant", ["fixed_frame", "dc_line_l", "dc_loads_p_i"])
+def test_variants_start_flat(variant):
+    """The SG angle state (frame 'fixed'), a dynamic DC line and constant-P / constant-I DC loads."""
+    s = _system("appA_case3")
+    if variant == "fixed_frame":
+        s.frame = "fixed"
+    elif variant == "dc_line_l":
+        s.dc.line_l[:] = 0.02
+    else:
+        s.dc.load_kind = ["p", "i"]
+    m = _model(s)
+    x0 = m.initial_state(polish=False)
+    names = m.state_names()
+    assert ("SG1/theta" in names) == (variant == "fixed_frame")
+    assert ("dc3-4/i" in names) == (variant == "dc_line_l")
+    assert np.max(np.abs(m.rhs(0.0, x0)[_block_rows(m, ("sg", "gfl", "dc"))])) < 1e-10
+
+
+def test_dc_bus_without_capacitance_is_rejected():
+    s = _system("appA_case3")
+    s.dc = dataclasses.replace(s.dc, bus_c=np.array([0.8, 0.0]))
+    with pytest.raises(ValueError, match="zero capacitance"):
+        _model(s)
+
+
+def test_case3_load_pulse_returns_to_steady_state():
+    """+10 % at bus 2 for 1.2 s (the scenario's 25-26.2 s pulse, moved to 1-2.2 s), Radau on Model.rhs."""
+    m = _model(_system("appA_case3"))
+    x0 = m.initial_state()
+    J0 = _jacobian(lambda x: m.rhs(0.0, x), x0)
+    assert np.max(np.linalg.eigvals(J0).real) < 0
+    iw = m.state_names().index("SG1/omega")
+    x, dev, w_min = x0, [], []
+    for t0, t1, factor in ((0.0, 1.0, None), (1.0, 2.2, 1.1), (2.2, 25.0, 1.0)):
+        if factor is not None:
+            x, _ = m.apply_event("load_scale", "L2", {"factor": factor}, x)
+        r = solve_ivp(m.rhs, (t0, t1), x, method="Radau", rtol=1e-5, atol=1e-6, jac=J0)
+        assert r.success and np.all(np.isfinite(r.y))
+        x = r.y[:, -1]
+        dev.append(np.max(np.abs(r.y - x0[:, None])))
+        w_min.append(np.min(r.y[iw]))
+    assert dev[0] < 1e-9  # flat before the event
+    assert w_min[1] < 1 - 5e-3  # the pulse slows the machine (about -7.5e-3 pu)
+    assert np.max(np.abs(x - x0)) < 2e-3 * dev[1]  # back at the operating point

@@ -307,7 +307,7 @@ def parse_duration(text: str) -> float:
 
 def main(argv=None) -> int:
     from bridge.config import run_config
-    from plant.scenario import load_scenario, resolve_scenario
+    from plant.scenario import ScenarioError, load_scenario, resolve_scenario
 
     ap = argparse.ArgumentParser(prog="python -m bridge.bridge_process", description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", required=True, help="scenario file or shipped name")
@@ -318,7 +318,11 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="seed of loss and jitter")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s bridge %(levelname)s %(message)s", stream=sys.stderr)
-    cfg = run_config(load_scenario(resolve_scenario(args.scenario)))
+    try:
+        cfg = run_config(load_scenario(resolve_scenario(args.scenario)))
+    except ScenarioError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     run_bridge(cfg, args.run, args.endpoint, args.mode or cfg.plant.mode, args.scale or cfg.plant.scale, args.seed)
     return 0
 

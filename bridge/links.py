@@ -23,8 +23,9 @@ at the first period start t_m >= t_sent + delay (a zero-delay link still costs o
 from __future__ import annotations
 
 import heapq
+from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import Any, Iterable, NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 

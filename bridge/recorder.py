@@ -9,7 +9,8 @@ MCAP layout:
 * channel ``bad``: payloads that do not decode to their key's type, as JSON
   ``{"key", "error", "payload"}`` (payload as UTF-8 text, undecodable bytes replaced);
 * times: ``log_time`` = wall time of receipt [ns since the epoch]; ``publish_time`` = sim time
-  [ns] from the message's ``t`` when it has one, else the wall time. Metadata record ``run``:
+  [ns] from the message's ``t`` (a Delivery's ``t_delivered``) when it has one, else the wall
+  time (Tick, Control, liveliness). Metadata record ``run``:
   ``{"run", "clock": "publish_time = sim time", "log_time": "wall time"}``.
 
 zstd chunks of at most 256 KiB, also closed after 1 s of wall time, each handed to the OS at once:
@@ -28,8 +29,8 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 import msgspec
 import zenoh
@@ -90,7 +91,7 @@ class _Writer:
         except (M.BadMessage, msgspec.DecodeError) as exc:
             bad = {"key": key, "error": str(exc), "payload": payload.decode("utf-8", "replace")}
             return self.add("bad", None, json.dumps(bad).encode(), wall_ns, wall_ns)
-        t = obj.get("t") if isinstance(obj, dict) else getattr(obj, "t", None)
+        t = obj.get("t") if isinstance(obj, dict) else getattr(obj, "t", getattr(obj, "t_delivered", None))
         pub_ns = round(t * 1e9) if isinstance(t, (int, float)) and not isinstance(t, bool) else wall_ns
         self.add(key, typ, payload, wall_ns, pub_ns)
 

@@ -17,8 +17,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from plant import powerflow
+from plant.devices.dc import DcBlock
+from plant.devices.gfl import GflBlock
 from plant.devices.gfr import GFrBlock
 from plant.devices.grid import GridBlock
+from plant.devices.sg import SgBlock
 from plant.network import GROUND, Branches, BusAlgebra, incidence
 from plant.system import System
 
@@ -46,10 +49,6 @@ def _pairs(sl: slice) -> tuple[slice, slice]:
 
 def make_blocks(system: System, omega_b: float) -> list:
     """One block per device type present in the case, in case order (GFr, machines, grids, GFl, DC)."""
-    from plant.devices.dc import DcBlock
-    from plant.devices.gfl import GflBlock
-    from plant.devices.sg import SgBlock
-
     blocks = []
     if system.gfr is not None:
         blocks.append(GFrBlock(system.gfr, omega_b, frame_reference=system.frame == "device"))
@@ -234,6 +233,7 @@ class Model:
         the shortest lines), which the fastest branch modes (omega_b / L ~ 1e5 1/s) amplify; with
         ``polish`` two least-squares Newton steps on the model's own equations remove that."""
         x = self._initial_from_pf()
+        scale = None
         for _ in range(2 if polish else 0):
             f = self.rhs(0.0, x)
             if np.max(np.abs(f)) < 1e-12:
@@ -241,11 +241,15 @@ class Model:
             J = np.empty((x.size, x.size))
             for k in range(x.size):
                 dx = 1e-6 * max(1.0, abs(x[k]))
-                xp = x.copy()
+                xp, xm = x.copy(), x.copy()
                 xp[k] += dx
-                J[:, k] = (self.rhs(0.0, xp) - f) / dx
+                xm[k] -= dx
+                J[:, k] = (self.rhs(0.0, xp) - self.rhs(0.0, xm)) / (2 * dx)
+            # Judge the residual per state as f / (1 + |J_kk|): a state error, not a rate, so that the
+            # very fast tiny-shunt and short-line modes do not dominate the comparison.
+            scale = 1.0 + np.abs(np.diag(J)) if scale is None else scale
             x_new = x - np.linalg.lstsq(J, f, rcond=1e-12)[0]
-            if np.max(np.abs(self.rhs(0.0, x_new))) >= np.max(np.abs(f)):
+            if np.max(np.abs(self.rhs(0.0, x_new)) / scale) >= np.max(np.abs(f) / scale):
                 break
             x = x_new
         return x
@@ -349,6 +353,9 @@ class Model:
         elif kind in ("breaker", "trip"):
             closed = bool(params.get("closed", False)) if kind == "breaker" else False
             blk = next((bl for bl in self.blocks if bl.kind == what), None)
+            if what == "gfl":  # no branch of its own: it stops injecting and its states freeze
+                self.system.gfl.closed[k] = closed
+                return x, False
             if blk is not None:
                 bs = [blk.branches[k]]
             else:  # a line, or a load with all its branches (R and L of a parallel load)

@@ -186,9 +186,9 @@ def test_lockstep_protocol(scenario, endpoint, session):
         # stop by Control: exit 0 after a last LinkStats
         pub(keys.control, M.Control("stop"))
         assert proc.wait(5) == 0
-        stats = M.decode(M.LinkStats, col.wait(lambda k, p: k == keys.link_stats)[-1][1])
-        st = {(s.src, s.dst): s for s in stats.links}
-        assert (st["DG1", "DG2"].sent, st["DG1", "DG2"].delivered, st["DG2", "DG1"].delivered) == (1, 1, 1)
+        counters = lambda p: {(s.src, s.dst): (s.sent, s.delivered) for s in M.decode(M.LinkStats, p).links}
+        col.wait(lambda k, p: k == keys.link_stats and counters(p) == {
+            ("DG1", "DG2"): (1, 1), ("DG2", "DG3"): (1, 1), ("DG2", "DG1"): (1, 1), ("DG3", "DG1"): (1, 1)})
     finally:
         for t in tokens.values():
             t.undeclare()

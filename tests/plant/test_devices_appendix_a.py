@@ -13,7 +13,6 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from plant import powerflow
 from plant.devices.gfl import GflBlock
 from plant.model import Model
 from plant.scenario import load_scenario
@@ -24,20 +23,7 @@ N_STATES = {"appA_case1": 9, "appA_case2": 11, "appA_case3": 20}
 
 
 def _system(case):
-    s = load_scenario(case).system
-    # Workaround until plant/model.py makes zero-inductance load branches static: case 3's series
-    # R load (Q = 0) has L = 0 and cannot be a dynamic branch. No-op for cases 1 and 2.
-    s.loads.dynamic &= s.loads.parallel | (s.loads.q != 0)
-    return s
-
-
-def _model(s):
-    pf = powerflow.solve(s)
-    if not pf.converged:
-        # Case 1's 1e-7 pu line (admittance 1e7) puts the PF round-off floor (~8e-11) above the
-        # default tolerance 1e-11; the solution is exact to that floor.
-        pf = powerflow.solve(s, tol=1e-9)
-    return Model(s, pf=pf)
+    return load_scenario(case).system
 
 
 def _jacobian(f, x0):
@@ -56,7 +42,7 @@ def _block_rows(m, kinds):
 
 @pytest.fixture(scope="module", params=CASES)
 def built(request):
-    m = _model(_system(request.param))
+    m = Model(_system(request.param))
     return request.param, m, m.initial_state()
 
 
@@ -82,7 +68,7 @@ def test_states_and_zero_initial_transient(built):
 
 
 def test_state_names_case3():
-    m = _model(_system("appA_case3"))
+    m = Model(_system("appA_case3"))
     assert m.state_names() == [
         "1-2/id", "1-2/iq", "SG1/id", "SG1/iq", "bus1/vd", "bus1/vq", "bus2/vd", "bus2/vq", "SG1/omega",
         "INV1/theta", "INV1/PLL", "INV1/PIid", "INV1/PIiq", "INV1/id", "INV1/iq", "INV1/PIdc",
@@ -100,7 +86,7 @@ def _eig_hz(m):
     ("appA_case2", [-0.03043, -0.06319 + 50j, -113.0 + 50j]),
 ])
 def test_eigenvalues(case, ref):
-    lam = _eig_hz(_model(_system(case)))
+    lam = _eig_hz(Model(_system(case)))
     assert np.all(lam.real < 0)
     for r in ref:
         near = lam[np.argmin(np.abs(lam - r))]
@@ -145,7 +131,7 @@ def test_variants_start_flat(variant):
         s.dc.line_l[:] = 0.02
     else:
         s.dc.load_kind = ["p", "i"]
-    m = _model(s)
+    m = Model(s)
     x0 = m.initial_state(polish=False)
     names = m.state_names()
     assert ("SG1/theta" in names) == (variant == "fixed_frame")
@@ -157,12 +143,12 @@ def test_dc_bus_without_capacitance_is_rejected():
     s = _system("appA_case3")
     s.dc = dataclasses.replace(s.dc, bus_c=np.array([0.8, 0.0]))
     with pytest.raises(ValueError, match="zero capacitance"):
-        _model(s)
+        Model(s)
 
 
 def test_case3_load_pulse_returns_to_steady_state():
     """+10 % at bus 2 for 1.2 s (the scenario's 25-26.2 s pulse, moved to 1-2.2 s), Radau on Model.rhs."""
-    m = _model(_system("appA_case3"))
+    m = Model(_system("appA_case3"))
     x0 = m.initial_state()
     J0 = _jacobian(lambda x: m.rhs(0.0, x), x0)
     assert np.max(np.linalg.eigvals(J0).real) < 0

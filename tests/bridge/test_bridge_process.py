@@ -66,7 +66,8 @@ def endpoint():
 @pytest.fixture(scope="module")
 def scenario(tmp_path_factory):
     text = (SCENARIO_DIR / "ch3_case1.toml").read_text()
-    text = text.replace('names = ["DG1", "DG2"]', 'names = ["DG1", "DG2", "DG3"]').replace("bus = [1, 2]", "bus = [1, 2, 2]")
+    text = text.replace('names = ["DG1", "DG2"]', 'names = ["DG1", "DG2", "DG3"]')
+    text = text.replace("bus = [1, 2]", "bus = [1, 2, 2]")
     path = tmp_path_factory.mktemp("sc") / "three.toml"
     path.write_text(text + GRAPH)
     return path

@@ -60,18 +60,21 @@ def run_agent(cfg: RunConfig, dg: str, run: str, endpoint: str, mode: str,
             log.warning("%s: %s", dg, text)
             ev_pub.put(encode(Event(last[1], f"agent/{dg}", text, "warn")))
 
+        held = []  # subscribers and the liveliness token live as long as the session (dropped = undeclared)
+
         def listen(key, kind):
-            s.declare_subscriber(key, lambda smp: inbox.put((kind, str(smp.key_expr), smp.payload.to_bytes())))
+            held.append(s.declare_subscriber(key, lambda smp: inbox.put((kind, str(smp.key_expr),
+                                                                          smp.payload.to_bytes()))))
 
         listen(keys.meas(dg), "Meas")
         listen(keys.tick(dg), "Tick")
         listen(keys.control, "Control")
         for src in agent.a:
             listen(keys.link(src, dg), "Delivery")
-        s.liveliness().declare_subscriber(
+        held.append(s.liveliness().declare_subscriber(
             keys.all_alive, lambda smp: inbox.put(("alive", str(smp.key_expr), smp.kind == zenoh.SampleKind.PUT)),
-            history=True)
-        s.liveliness().declare_token(keys.alive("agent", dg))
+            history=True))
+        held.append(s.liveliness().declare_token(keys.alive("agent", dg)))
 
         def step(m, deliveries):
             sp, msg = agent.step(m, deliveries)

@@ -108,7 +108,7 @@ def launch(scenario: str | None = None, mode: str | None = None, scale: float | 
 
     watch = Watch()
     t0 = time.monotonic()
-    interrupted = False
+    interrupted, cpu = False, {}
     try:
         start("router", _cli("router", "--endpoint", endpoint))
         _wait_port(endpoint, procs)
@@ -118,19 +118,25 @@ def launch(scenario: str | None = None, mode: str | None = None, scale: float | 
                     name = "/".join(str(s.key_expr).split("/")[-2:])
                     (watch.alive.add if s.kind == zenoh.SampleKind.PUT else watch.alive.discard)(name)
 
-            def on_clock(s):
-                c = M.decode(M.Clock, s.payload.to_bytes())
+            def tolerant(kind, handle):
+                """Malformed traffic is for the processes to count; the launcher only skips it."""
+                def cb(s):
+                    try:
+                        handle(M.decode(kind, s.payload.to_bytes()))
+                    except M.BadMessage:
+                        pass
+                return cb
+
+            def on_clock(c):
                 watch.t, watch.rtf, watch.misses, watch.rejected = c.t, c.rtf, c.deadline_misses, c.rejected
 
-            def on_meas(s):
-                m = M.decode(M.Meas, s.payload.to_bytes())
+            def on_meas(m):
                 watch.meas[m.dg] = m
 
-            def on_stats(s):
-                watch.links = M.decode(M.LinkStats, s.payload.to_bytes()).links
+            def on_stats(st):
+                watch.links = st.links
 
-            def on_event(s):
-                e = M.decode(M.Event, s.payload.to_bytes())
+            def on_event(e):
                 if e.source == "plant" and e.text.startswith("plant done"):
                     watch.done.set()
 
@@ -138,10 +144,10 @@ def launch(scenario: str | None = None, mode: str | None = None, scale: float | 
                 watch.n_msgs += 1
 
             subs = [z.liveliness().declare_subscriber(keys.all_alive, on_alive, history=True),
-                    z.declare_subscriber(keys.clock, on_clock),
-                    z.declare_subscriber(f"{keys.root}/plant/meas/*", on_meas),
-                    z.declare_subscriber(keys.link_stats, on_stats),
-                    z.declare_subscriber(keys.events, on_event),
+                    z.declare_subscriber(keys.clock, tolerant(M.Clock, on_clock)),
+                    z.declare_subscriber(f"{keys.root}/plant/meas/*", tolerant(M.Meas, on_meas)),
+                    z.declare_subscriber(keys.link_stats, tolerant(M.LinkStats, on_stats)),
+                    z.declare_subscriber(keys.events, tolerant(M.Event, on_event)),
                     z.declare_subscriber(keys.everything, on_any)]
             start("recorder", _cli("record", *common, "--out", out / "run.mcap"))
             _wait_alive(watch, {"recorder/recorder"}, procs)
@@ -150,6 +156,7 @@ def launch(scenario: str | None = None, mode: str | None = None, scale: float | 
                 start(dg, _cli("agent", path, "--dg", dg, *common, "--mode", mode))
             _wait_alive(watch, {"bridge/bridge"} | {f"agent/{dg}" for dg in cfg.agents}, procs)
             start("plant", _cli("plant", path, *common, "--mode", mode, "--scale", scale, "--duration", duration))
+            cpu0, wall_run = _cpu_seconds(procs), time.monotonic()
             bar = _progress(duration) if progress else None
             last = (time.monotonic(), 0)
             while not watch.done.is_set():
@@ -167,6 +174,8 @@ def launch(scenario: str | None = None, mode: str | None = None, scale: float | 
             if bar is not None:
                 bar.n = duration
                 bar.close()
+            wall_run = time.monotonic() - wall_run
+            cpu = {n: (c - cpu0.get(n, 0.0)) / wall_run for n, c in _cpu_seconds(procs).items()}
             time.sleep(1.2)  # the bridge publishes its final link counters
             z.put(keys.control, M.encode(M.Control(op="stop")))
             time.sleep(0.5)
@@ -182,10 +191,27 @@ def launch(scenario: str | None = None, mode: str | None = None, scale: float | 
     finally:
         _stop_all(procs)
     files = [str(out / "run.mcap"), str(out / "summary.json")]
-    result = summary(cfg, watch, mode, seed, time.monotonic() - t0, files)
+    wall = time.monotonic() - t0
+    result = summary(cfg, watch, mode, seed, wall, files)
     result["interrupted"] = interrupted
+    # CPU share of each process while the plant ran: CPU seconds / wall seconds (1.0 = one core).
+    result["cpu_share"] = {name: round(share, 4) for name, share in cpu.items()}
     (out / "summary.json").write_text(json.dumps(result, indent=1))
     return result
+
+
+def _cpu_seconds(procs) -> dict[str, float]:
+    """User + system CPU seconds of each child (and its children) so far."""
+    import psutil
+
+    out = {}
+    for name, p in procs:
+        try:
+            proc = psutil.Process(p.pid)
+            out[name] = sum(sum(q.cpu_times()[:2]) for q in [proc] + proc.children(recursive=True))
+        except psutil.NoSuchProcess:
+            pass
+    return out
 
 
 def _progress(duration: float):

@@ -31,23 +31,36 @@ with the +20 % load step at bus 61 at t = 0.5 s; for ch3_case1 1 s with the +20 
   freq_error_pu / freq_excursion_pu.
 * Reference (``reference`` field): ``scipy.integrate.solve_ivp(method="Radau", rtol=1e-9,
   atol=1e-11)`` on ``Model.rhs`` of the same model, one integration per event-free segment,
-  evaluated on the 1 ms grid with ``t_eval`` (dense output). With ``quick=True``: the case's own
-  solver at h/10 (cheap, same JSON shape).
-* Baseline (``baseline_rtf``): ``solve_ivp(model.rhs, method="BDF", rtol=1e-6, atol=1e-8)`` on the
+  evaluated on the 1 ms grid with ``t_eval`` (dense output), given a central-difference Jacobian
+  (``central_jacobian``: scipy's own FD Jacobian scales its increments with atol, ~1e-19 on the
+  near-zero states, below the rhs round-off, and Newton then thrashes). For ``ieee69-full`` and
+  ``ieee69-algebraic`` Radau over the whole run takes well over 60 s here, so their reference is
+  the EMT solver at h = 5 us; ``reference_check`` then holds a Radau run (same settings) on a
+  window around the event, started from the EMT 5 us state, and its max difference to the EMT
+  reference (1e-11 pu in omega). With ``quick=True``: the case's own solver at h/10.
+* Baseline (``baseline_rtf``): ``solve_ivp(model.rhs, method="BDF", rtol=1e-6, atol=1e-6)`` on the
   exact-KCL ODE ``Model.rhs`` (bus voltages solved inside by index reduction), scipy's default
   dense finite-difference Jacobian (no ``jac``, no ``jac_sparsity``), ``t_eval`` = the 1 ms grid.
   Driven once for the whole run: one integration from 0 to the event time, the event applied with
   ``Model.apply_event``, a second integration to the end (events in between: more segments);
   both segments timed, the event application and the measurement evaluation between them not.
-  atol = 1e-8: the states are pu quantities and angles of order 1e-2 .. 1, so rtol dominates; the
-  floor only keeps near-zero components (q-axis quantities, integrator states) from forcing tiny
-  steps, and it is 100x below the 1e-6 relative level. Best of ``repeats``.
-  ``baseline_freq_error_pu`` / ``baseline_p_error_pu``: that one-shot run against the reference.
+  Best of ``repeats``. ``baseline_freq_error_pu`` / ``baseline_p_error_pu``: that one-shot run
+  against the reference.
+  Why atol = 1e-6 and not the 1e-8 first proposed: scipy's FD Jacobian uses increments
+  ~sqrt(eps) * max(atol, |y|); with atol = 1e-8 those are ~1e-16 on the ~15 near-zero states of
+  the 69-bus model, under the rhs round-off (~1e-11), so the Jacobian is garbage, Newton fails,
+  and BDF recomputes it every step or two (113 Jacobians and 1.8e-5 s steps in 0.05 s of
+  *steady state*; with an accurate Jacobian the same atol = 1e-8 run takes 5 steps). That is a
+  defect of the FD Jacobian, not of the method, and would make the baseline a straw man; at
+  atol = 1e-6 the errors stay ~1e-9 pu in omega (see baseline_freq_error_pu). The atol = 1e-8
+  figure is still measured, on 0 .. 0.05 s of steady state (0.01 s with ``quick``):
+  ``baseline_atol1e8_rtf`` (and its solver stats).
 * ``baseline_chunked_rtf``: the same solve_ivp restarted every 10 ms (a new ``solve_ivp`` call
   per exchange interval, as a co-simulation with set-point exchanges drives it: every restart
   rebuilds the FD Jacobian). Timed on a representative window, 0.1 s before the first event to
   0.2 s after it (0.05 s / 0.05 s with ``quick``), started from the reference state at the window
-  start, event applied at its chunk boundary; ``baseline_chunked_rtf`` = window length / wall of
+  start (same BDF settings, atol = 1e-6), event applied at its chunk boundary;
+  ``baseline_chunked_rtf`` = window length / wall of
   the window's ``solve_ivp`` calls (the wall per simulated second is taken as representative of
   the whole run; the window holds the event and its transient, the costliest part, so this is,
   if anything, a low estimate of the whole-run chunked rtf). Best of ``repeats``
@@ -441,8 +454,14 @@ def format_table(result: dict) -> str:
         extra = (f"; model error vs {c['model_reference']} reference: w {c['model_freq_error_pu']:.2e} pu "
                  f"({100 * c['model_freq_error_rel']:.1f} % of excursion), p {c['model_p_error_pu']:.2e} pu"
                  if "model_freq_error_pu" in c else "")
+        chk = c.get("reference_check")
+        if chk:
+            extra += (f"; Radau check on {chk['window_s'][0]:.3f}-{chk['window_s'][1]:.3f} s: differs from the reference "
+                      f"by {chk['freq_diff_pu']:.1e} pu in w, {chk['p_diff_pu']:.1e} pu in p")
         lines.append(f"{c['name']}: {c['duration_s']:g} s, reference {c['reference']} ({c['reference_wall_s']:.1f} s); "
-                     f"chunked BDF timed on {w[0]:.2f}-{w[1]:.2f} s{extra}")
+                     f"chunked BDF timed on {w[0]:.2f}-{w[1]:.2f} s; BDF atol=1e-8 rtf "
+                     f"{c['baseline_atol1e8_rtf']:.3g} (steady 0-{c['baseline_atol1e8_window_s'][1]:g} s, "
+                     f"{c['baseline_atol1e8_stats']['njev']} Jacobians){extra}")
     rows = check_targets(result)
     if rows:
         lines.append("")

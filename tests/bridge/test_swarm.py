@@ -1,0 +1,201 @@
+"""The swarm end to end: real processes over real Zenoh on loopback (no mocked middleware)."""
+
+import json
+import os
+import signal
+import subprocess
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from bridge import messages as M
+from bridge.config import run_config
+from bridge.keys import Keys
+from bridge.launcher import current_run_file, launch
+from bridge.recorder import read_messages
+from bridge.reference import run_reference
+from bridge.session import open_session
+from plant.scenario import SCENARIO_DIR, load_scenario
+
+DETERMINISTIC = ("/plant/meas/", "/plant/cmd/", "/agent/", "/link/", "/bridge/tick/", "/plant/profile")
+
+
+def scenario(tmp_path, name="s", extra=""):
+    path = tmp_path / f"{name}.toml"
+    path.write_text(f'''extends = "{SCENARIO_DIR / 'default.toml'}"
+[links]
+delay_s = 0.02
+jitter_s = 0.005
+loss = 0.2
+[run]
+duration = 0.6
+step = 1e-4
+solver = "emt"
+[[events]]
+t = 0.25
+kind = "breaker"
+target = "L1"
+closed = true
+{extra}''')
+    return path
+
+
+def messages(path):
+    """Deterministic channels of a run, by key relative to gs/<run>/."""
+    out = {}
+    for topic, _, _, d in read_messages(path):
+        if any(k in topic for k in DETERMINISTIC):
+            out.setdefault("/" + topic.split("/", 2)[2], []).append(d)
+    return out
+
+
+def _when_running(t_sim: float, action):
+    """Once the plant's clock passes t_sim [s], call action(session, keys, run info)."""
+    while not current_run_file().exists():
+        time.sleep(0.05)
+    cur = json.loads(current_run_file().read_text())
+    keys = Keys(cur["run"])
+    seen = threading.Event()
+
+    def on_clock(s):
+        try:
+            if M.decode(M.Clock, s.payload.to_bytes()).t >= t_sim:
+                seen.set()
+        except M.BadMessage:
+            pass
+
+    for _ in range(200):  # the router may not be up yet
+        try:
+            z = open_session(cur["endpoint"])
+            break
+        except zenoh.ZError:
+            time.sleep(0.1)
+    with z:
+        sub = z.declare_subscriber(keys.clock, on_clock)
+        if seen.wait(120):
+            action(z, keys, cur)
+        sub.undeclare()
+
+
+def _inject_garbage(z, keys, cur):
+    """Malformed payloads on keys the processes listen to."""
+    for key in (keys.cmd("DG1"), keys.agent_out("DG2"), keys.meas("DG3"), keys.clock):
+        z.put(key, b'{"not": "a valid message"')
+
+
+@pytest.fixture(scope="module")
+def lockstep_runs(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("swarm")
+    path = scenario(tmp)
+    current_run_file().unlink(missing_ok=True)
+    th = threading.Thread(target=_when_running, args=(0.2, _inject_garbage), daemon=True)
+    th.start()
+    a = launch(str(path), seed=7, out=tmp / "a", progress=False)
+    th.join(10)
+    b = launch(str(path), seed=7, out=tmp / "b", progress=False)
+    return path, a, b, tmp
+
+
+def test_lockstep_over_zenoh_equals_the_in_process_reference(lockstep_runs):
+    path, a, _, tmp = lockstep_runs
+    cfg = run_config(load_scenario(path))
+    ref = run_reference(cfg, 0.6, seed=7)
+    got = {(d["dg"], d["seq"]): d for topic, rows in messages(tmp / "a" / "run.mcap").items()
+           if "/plant/meas/" in topic for d in rows}
+    sp = {(d["dg"], d["seq"]): d for topic, rows in messages(tmp / "a" / "run.mcap").items()
+          if "/plant/cmd/" in topic for d in rows}
+    n = 0
+    for period, sps in zip(ref.meas, ref.setpoints):
+        for m in period:
+            d = got[(m.dg, m.seq)]
+            assert (d["freq"], d["p"], d["q"], d["v"], d["w_star"], d["e_star"]) == \
+                (m.freq, m.p, m.q, m.v, m.w_star, m.e_star)
+            s = sps[m.dg]
+            assert (sp[(m.dg, m.seq)]["omega_star"], sp[(m.dg, m.seq)]["e_star"]) == (s.omega_star, s.e_star)
+            n += 1
+    assert n == 7 * 60
+    # the malformed payloads were counted and ignored, not applied
+    assert a["refused_setpoints"] >= 1
+    ref_links = {(ln.src, ln.dst): ln for ln in ref.links}
+    for ln in a["links"]:
+        r = ref_links[(ln["src"], ln["dst"])]
+        assert (ln["sent"], ln["dropped"]) == (r.sent, r.dropped)
+        assert 0.1 < ln["dropped"] / ln["sent"] < 0.35
+
+
+def test_same_seed_gives_the_same_mcap_contents(lockstep_runs):
+    _, _, _, tmp = lockstep_runs
+    ma, mb = messages(tmp / "a" / "run.mcap"), messages(tmp / "b" / "run.mcap")
+    assert set(ma) == set(mb)
+    for topic in ma:
+        key = "seq" if ma[topic] and "seq" in ma[topic][0] else "t"
+        rows_a = sorted(ma[topic], key=lambda d: (d.get(key, 0), json.dumps(d, sort_keys=True)))
+        rows_b = sorted(mb[topic], key=lambda d: (d.get(key, 0), json.dumps(d, sort_keys=True)))
+        assert rows_a == rows_b, topic
+
+
+def test_replay_matches_the_mcap(lockstep_runs):
+    from bridge.replay import read_rrd_scalars, replay
+
+    _, _, _, tmp = lockstep_runs
+    rrd = replay(tmp / "a" / "run.mcap", tmp / "a" / "run.rrd")
+    rows = sorted((d["t"], d["freq"]) for topic, ds in messages(tmp / "a" / "run.mcap").items()
+                  if topic.endswith("/plant/meas/DG3") for d in ds)
+    t, v = read_rrd_scalars(rrd, "dg/DG3/frequency")
+    np.testing.assert_allclose(t, [r[0] for r in rows], rtol=0, atol=1e-9)  # Rerun keeps ns durations
+    assert np.array_equal(np.asarray(v), [r[1] for r in rows])
+
+
+def _kill_and_open_a_breaker(dg: str, box: dict):
+    def action(z, keys, cur):
+        pid = int(subprocess.check_output(["pgrep", "-f", "--", f"--dg {dg} --run {cur['run']}"]).split()[0])
+        os.kill(pid, signal.SIGKILL)
+        box["killed"] = True
+        reply = list(z.get(keys.breaker, payload=M.encode(M.BreakerCommand("60-61", closed=False)), timeout=10))
+        box["breaker"] = M.decode(M.Reply, reply[0].ok.payload.to_bytes())
+    return action
+
+
+def test_kill_9_of_an_agent_mid_run(tmp_path):
+    """Ring graph: killing DG4 leaves it connected. The plant holds DG4's last set point, the others
+    keep answering, the breaker query is acknowledged, and the MCAP is readable to the end."""
+    path = scenario(tmp_path, extra='[secondary]\ngraph = "ring"\n')
+    current_run_file().unlink(missing_ok=True)
+    box: dict = {}
+    th = threading.Thread(target=_when_running, args=(0.3, _kill_and_open_a_breaker("DG4", box)), daemon=True)
+    th.start()
+    res = launch(str(path), seed=1, out=tmp_path / "run", progress=False, duration=1.0)
+    th.join(30)
+    assert box.get("killed")
+    assert box["breaker"].ok and "60-61 opened" in box["breaker"].text
+    assert res["sim_s"] == pytest.approx(1.0)
+    rows = messages(tmp_path / "run" / "run.mcap")
+    dg4 = sorted((d["seq"], d["w_star"]) for topic, ds in rows.items() if topic.endswith("/plant/meas/DG4") for d in ds)
+    late = [w for seq, w in dg4 if seq > 50]
+    assert len(late) > 40 and np.ptp(late) == 0.0  # held
+    cmd5 = [d["seq"] for topic, ds in rows.items() if topic.endswith("/plant/cmd/DG5") for d in ds]
+    assert max(cmd5) == 99  # the others kept answering to the end
+    events = [d["text"] for _, _, _, d in read_messages(tmp_path / "run" / "run.mcap") if "text" in d]
+    assert any("DG4" in e and "left" in e for e in events)
+
+
+def test_realtime_run_agrees_with_lockstep(tmp_path):
+    """Realtime at scale 1: report RTF, deadline misses and CPU shares; same trajectory as lockstep
+    within the one-period computation lag of a real-time controller."""
+    path = scenario(tmp_path, extra="")
+    res = launch(str(path), mode="realtime", scale=1.0, seed=7, out=tmp_path / "rt", progress=False, duration=2.0)
+    ref = run_reference(run_config(load_scenario(path)), 2.0, seed=7)
+    print(json.dumps({k: res[k] for k in ("wall_s", "deadline_misses", "cpu_share")}, indent=1))
+    rt = {}
+    for topic, ds in messages(tmp_path / "rt" / "run.mcap").items():
+        if "/plant/meas/" in topic:
+            for d in ds:
+                rt[(d["dg"], d["seq"])] = d
+    ls = np.array([[m.freq for m in ms] for ms in ref.meas])
+    got = np.array([[rt[(m.dg, m.seq)]["freq"] for m in ms] for ms in ref.meas])
+    exc = np.max(np.abs(ls - 1.0))
+    assert np.max(np.abs(got - ls)) < 0.5 * exc
+    assert res["deadline_misses"] <= 0.1 * len(ref.meas)

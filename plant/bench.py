@@ -51,10 +51,13 @@ with the +20 % load step at bus 61 at t = 0.5 s; for ch3_case1 1 s with the +20 
   the 69-bus model, under the rhs round-off (~1e-11), so the Jacobian is garbage, Newton fails,
   and BDF recomputes it every step or two (113 Jacobians and 1.8e-5 s steps in 0.05 s of
   *steady state*; with an accurate Jacobian the same atol = 1e-8 run takes 5 steps). That is a
-  defect of the FD Jacobian, not of the method, and would make the baseline a straw man; at
-  atol = 1e-6 the errors stay ~1e-9 pu in omega (see baseline_freq_error_pu). The atol = 1e-8
-  figure is still measured, on 0 .. 0.05 s of steady state (0.01 s with ``quick``):
-  ``baseline_atol1e8_rtf`` (and its solver stats).
+  defect of the FD Jacobian, not of the method. atol = 1e-6 cures the steady state (3
+  Jacobians in 0.05 s) but NOT the 69-bus full-order transient: after the load step BDF still
+  re-evaluates the FD Jacobian ~1700 times in 2 s (``baseline_stats``), so ``baseline_rtf`` of
+  ieee69-full is ~0.01, a straw man; the ratios against it mean little (the prototype's BDF on
+  its own exact-KCL rhs reached RTF 11.7). The atol = 1e-8 figure is measured on 0 .. 0.05 s of
+  steady state (0.01 s with ``quick``): ``baseline_atol1e8_rtf`` (and its solver stats).
+  A one-shot baseline slower than 30 s is timed once, not best of ``repeats``.
 * ``baseline_chunked_rtf``: the same solve_ivp restarted every 10 ms (a new ``solve_ivp`` call
   per exchange interval, as a co-simulation with set-point exchanges drives it: every restart
   rebuilds the FD Jacobian). Timed on a representative window, 0.1 s before the first event to
@@ -370,6 +373,8 @@ def _run_case(case: Case, quick: bool, repeats: int, refs: dict) -> dict:
         w, f_b, p_b, _, b_stats = _ivp_run(case, model, x0, BASE_OPTS)
         b_walls.append(w)
         b_out = b_out or (f_b, p_b, b_stats)
+        if w > 30.0:
+            break
     f_b, p_b, b_stats = b_out
     # --- the baseline with the atol first proposed (1e-8), on a short steady-state window only
     t_spec = 0.01 if quick else 0.05

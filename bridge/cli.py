@@ -52,7 +52,8 @@ def _simulate(args) -> int:
     solver = args.solver or sc.run.solver
     model = Model(sc.system)
     x0 = model.initial_state()
-    f0 = float(np.max(np.abs(model.rhs(0.0, x0))))
+    # deviation from the power flow's steady state (a rigid rotation if it runs below 1 pu)
+    f0 = float(np.max(np.abs(model.rhs(0.0, x0) - model.rest_derivative(x0))))
     events = [e for e in sc.events if e.t <= duration]
     traj = simulate(model, duration, step, solver, events, record_every=sc.run.record_every, x0=x0)
     files = []

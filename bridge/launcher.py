@@ -160,9 +160,13 @@ def launch(scenario: str | None = None, mode: str | None = None, scale: float | 
             bar = _progress(duration) if progress else None
             last = (time.monotonic(), 0)
             while not watch.done.is_set():
-                dead = [n for n, p in procs if p.poll() is not None and n in ("plant", "router")]
-                if dead:
-                    raise RuntimeError(f"{dead[0]} process ended early; see {logs / (dead[0] + '.log')}")
+                ended = {n: p.returncode for n, p in procs if p.poll() is not None and n in ("plant", "router")}
+                if ended.get("plant") == 0:  # finished; its last messages may still be on their way
+                    watch.done.wait(1.0)
+                    break
+                if ended:
+                    name = next(iter(ended))
+                    raise RuntimeError(f"{name} process ended early (code {ended[name]}); see {logs / (name + '.log')}")
                 time.sleep(0.2)
                 if bar is not None:
                     now = time.monotonic()

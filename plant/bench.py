@@ -170,8 +170,9 @@ def _solver_run(case: Case, model: Model, x0: np.ndarray, h: float, measure: boo
         n = bounds[k + 1] - bounds[k]
         if n > 0:
             tic = time.perf_counter()
-            t_rec, x_rec = sol.advance(n * spo, spo)
+            rec = sol.advance(n * spo, spo)
             wall += time.perf_counter() - tic
+            t_rec, x_rec = rec.t, rec.x
             assert len(t_rec) == n and abs(t_rec[-1] - grid[bounds[k + 1]]) < 1e-9
             if measure:
                 xs.append(x_rec)

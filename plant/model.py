@@ -15,6 +15,7 @@ import copy
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 
 from plant import powerflow
 from plant.devices.dc import DcBlock
@@ -227,16 +228,18 @@ class Model:
 
     # ------------------------------------------------------------------ initialisation (spec 02a 12)
     def initial_state(self, polish: bool = True) -> np.ndarray:
-        """States from the power flow (spec 02a 12); every derivative is zero to round-off.
+        """States from the power flow (spec 02a 12): the steady state, in which dx/dt equals
+        ``rest_derivative`` (zero at a 1 pu power flow, a rigid rotation otherwise) to round-off.
 
         The power flow is exact only to its round-off floor (~1e-11 pu with the 1e5-pu admittances of
         the shortest lines), which the fastest branch modes (omega_b / L ~ 1e5 1/s) amplify; with
         ``polish`` two least-squares Newton steps on the model's own equations remove that."""
         x = self._initial_from_pf()
+        R, c = self._rest_operator()
         scale = None
         for _ in range(2 if polish else 0):
-            f = self.rhs(0.0, x)
-            if np.max(np.abs(f)) < 1e-12:
+            g = self.rhs(0.0, x) - (R @ x + c)
+            if np.max(np.abs(g)) < 1e-12:
                 break
             J = np.empty((x.size, x.size))
             for k in range(x.size):
@@ -245,14 +248,39 @@ class Model:
                 xp[k] += dx
                 xm[k] -= dx
                 J[:, k] = (self.rhs(0.0, xp) - self.rhs(0.0, xm)) / (2 * dx)
-            # Judge the residual per state as f / (1 + |J_kk|): a state error, not a rate, so that the
+            J -= R.toarray()
+            # Judge the residual per state as g / (1 + |J_kk|): a state error, not a rate, so that the
             # very fast tiny-shunt and short-line modes do not dominate the comparison.
             scale = 1.0 + np.abs(np.diag(J)) if scale is None else scale
-            x_new = x - np.linalg.lstsq(J, f, rcond=1e-12)[0]
-            if np.max(np.abs(self.rhs(0.0, x_new)) / scale) >= np.max(np.abs(f) / scale):
+            x_new = x - np.linalg.lstsq(J, g, rcond=1e-12)[0]
+            if np.max(np.abs(self.rhs(0.0, x_new) - (R @ x_new + c)) / scale) >= np.max(np.abs(g) / scale):
                 break
             x = x_new
         return x
+
+    def _rest_operator(self):
+        """(R, c) with rest(x) = R x + c. At a power-flow frequency omega != 1 pu in the fixed frame
+        the steady state is a rigid rotation: network phasors (branch currents, bus voltages) turn at
+        omega_b (omega - 1) rad/s and every frame angle grows at that rate; all else is at rest."""
+        n, L = self.n, self.layout
+        rate = self.omega_b * (self.pf.omega - 1.0) if self.frame_ref is None else 0.0
+        rows, cols, vals = [], [], []
+        c = np.zeros(n)
+        if rate != 0.0:
+            for sl in (L.branch_slice, L.buscap_slice):
+                d = np.arange(sl.start, sl.stop, 2)
+                rows += [d, d + 1]
+                cols += [d + 1, d]
+                vals += [np.full(d.size, -rate), np.full(d.size, rate)]
+            c[[k for k, name in enumerate(L.names) if name.endswith("/theta")]] = rate
+        cat = (lambda a: np.concatenate(a)) if rows else (lambda a: np.zeros(0))
+        R = sp.csr_matrix((cat(vals), (cat(rows).astype(int), cat(cols).astype(int))), shape=(n, n))
+        return R, c
+
+    def rest_derivative(self, x: np.ndarray) -> np.ndarray:
+        """dx/dt of the steady state the power flow describes (zero at 1 pu): see _rest_operator."""
+        R, c = self._rest_operator()
+        return R @ x + c
 
     def _initial_from_pf(self) -> np.ndarray:
         pf, L = self.pf, self.layout
@@ -260,18 +288,19 @@ class Model:
         if self.frame_ref is not None:
             rot = self.frame_ref.reference_rotation(pf)
         v_bus = pf.v_bus * rot
+        w = pf.omega  # reactances at the power-flow frequency (a droop island runs below 1 pu)
         i_br = np.zeros(self.br.n, complex)
         net = self.system.net
-        zl = net.br_r + 1j * net.br_x
+        zl = net.br_r + 1j * net.br_x * w
         i_br[self.line_br] = (v_bus[net.br_from] - v_bus[net.br_to]) / zl * net.br_closed
         loads = self.system.loads
         vl = v_bus[loads.bus] * loads.closed
         br = self.br
         ser = ~loads.parallel
         k = self.load_br[ser]
-        i_br[k] = vl[ser] / (br.r[k] + 1j * br.l[k])
+        i_br[k] = vl[ser] / (br.r[k] + 1j * w * br.l[k])
         k = self.load_br[loads.parallel]
-        i_br[k] = vl[loads.parallel] / (1j * br.l[k])
+        i_br[k] = vl[loads.parallel] / (1j * w * br.l[k])
         x = np.zeros(self.n)
         ctx: dict = {}
         for b, sl in zip(self.blocks, L.block_slices):

@@ -102,10 +102,10 @@ def simulate(model: Model, duration: float, h: float = 1e-4, solver: str = "auto
         stop = n_total if ev is None else int(round(ev.t / h))
         if stop > step:
             tic = time.perf_counter()
-            t_rec, x_rec = sol.advance(stop - step, record_every)
+            rec = sol.advance(stop - step, record_every)
             wall += time.perf_counter() - tic
-            ts.append(t_rec), xs.append(x_rec)
-            samples += [model.measurements(tk, xk) for tk, xk in zip(t_rec, x_rec)]
+            ts.append(rec.t), xs.append(rec.x)
+            samples += [model.measurements(tk, xk) for tk, xk in zip(rec.t, rec.x)]
             step = stop
         if ev is not None:
             tic = time.perf_counter()

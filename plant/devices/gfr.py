@@ -187,7 +187,7 @@ class GFrBlock(Block):
     def initial(self, pf, rot, i_br, ctx):
         i_o = pf.gfr_i_o * rot * self.p.pcc_closed
         i_br[self.branches] = i_o
-        return self.pack(self.initial_full(pf.gfr_v_o * rot, i_o))
+        return self.pack(self.initial_full(pf.gfr_v_o * rot, i_o, pf.omega))
 
     def reference_rotation(self, pf) -> complex:
         """Rotation that puts the first converter's own d-axis on the common d-axis (frame "device")."""
@@ -213,22 +213,23 @@ class GFrBlock(Block):
         return self.pack(full)
 
     # ----------------------------------------------------------------- initialisation (spec 02a 12)
-    def initial_full(self, v_o_c: np.ndarray, i_o_c: np.ndarray) -> np.ndarray:
-        """Exact equilibrium at omega = 1 pu from the PF capacitor voltage and coupling current."""
+    def initial_full(self, v_o_c: np.ndarray, i_o_c: np.ndarray, omega: float = 1.0) -> np.ndarray:
+        """Steady state at the power-flow frequency ``omega`` [pu] from the PF capacitor voltage and
+        coupling current (spec 02a 12, which takes omega = 1)."""
         p = self.p
         full = self.template.copy()
         # Own d-axis on v_o + Z_VI i_o, so that v_o* has no q-component (spec 02a 12, step 3); a
         # washout virtual impedance has no drop in steady state.
-        z_vi = np.where(self.wc > 0, 0.0, p.r_vi + 1j * p.l_vi)
+        z_vi = np.where(self.wc > 0, 0.0, p.r_vi + 1j * omega * p.l_vi)
         theta = np.angle(v_o_c + z_vi * i_o_c)
         v_o, i_o = v_o_c * np.exp(-1j * theta), i_o_c * np.exp(-1j * theta)
         s = v_o * np.conj(i_o)
-        i_l = i_o + v_o / p.r_cf + 1j * p.c_f * v_o  # step 4
-        phi = (i_l - p.f_i * i_o - 1j * p.c_f * v_o) / p.k_iv  # step 8
+        i_l = i_o + v_o / p.r_cf + 1j * omega * p.c_f * v_o  # step 4
+        phi = (i_l - p.f_i * i_o - 1j * omega * p.c_f * v_o) / p.k_iv  # step 8
         gam = (p.r_f * i_l + (~p.voltage_ff) * v_o) / p.k_ic  # step 9
         full[R["Pf"]], full[R["Qf"]] = s.real, s.imag
         full[R["theta"]] = theta + p.m_d * s.real
-        full[R["w*"]] = 1.0 + p.m_p * s.real  # step 7
+        full[R["w*"]] = omega + p.m_p * s.real  # step 7
         full[R["E*"]] = (v_o + z_vi * i_o).real + p.n_q * s.imag
         for name, val in (("PIvd", phi), ("PIid", gam), ("ild", i_l), ("vod", v_o), ("VIzd", i_o)):
             full[R[name]], full[R[name] + 1] = val.real, val.imag

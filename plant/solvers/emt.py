@@ -32,8 +32,8 @@ from numba import njit
 
 from plant.devices.gfr import INNER, R as ROW
 from plant.model import Model, _pairs
+from plant.solvers import Records
 
-NI = len(INNER)  # complex inner states per converter (v_o is the fourth)
 
 
 def supports(model: Model) -> str | None:
@@ -53,9 +53,10 @@ def supports(model: Model) -> str | None:
 
 
 # ---------------------------------------------------------------------------- compiled kernel
-@njit(cache=True)
-def _lu_solve(Lp, Li, Lx, Up, Ui, Ux, perm_r, perm_c, b, work, out):
-    """Solve A x = b from SuperLU factors Pr A Pc = L U (CSC, L with its unit diagonal first)."""
+@njit(cache=True, fastmath=True)
+def _lu_solve(Lp, Li, Lx, Up, Ui, Ux, Uinv, perm_r, perm_c, b, work, out):
+    """Solve A x = b from SuperLU factors Pr A Pc = L U (CSC, L with its unit diagonal first;
+    ``Uinv`` the reciprocals of U's diagonal)."""
     n = b.shape[0]
     for i in range(n):
         work[perm_r[i]] = b[i]
@@ -65,7 +66,7 @@ def _lu_solve(Lp, Li, Lx, Up, Ui, Ux, perm_r, perm_c, b, work, out):
             work[Li[k]] -= Lx[k] * yj
     for j in range(n - 1, -1, -1):
         d = Up[j + 1] - 1
-        work[j] /= Ux[d]
+        work[j] *= Uinv[j]
         zj = work[j]
         for k in range(Up[j], d):
             work[Ui[k]] -= Ux[k] * zj
@@ -73,18 +74,19 @@ def _lu_solve(Lp, Li, Lx, Up, Ui, Ux, perm_r, perm_c, b, work, out):
         out[i] = work[perm_c[i]]
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=True)
 def _run(n_steps, n_be, h, wb, t0, rec_every,
          br_f, br_t, br_role, br_G, br_c1, br_c2, i_br, v_node, n_bus,
          cap_bus, cap_k, cap_G, i_cap, known_node, known_v, known_w,
-         Lp, Li, Lx, Up, Ui, Ux, perm_r, perm_c,
-         cv_bus, cv_br, Pm, Qm, PBe, PBo, Yn, Kc, Dw, Dwo, Dfr, Dfro,
-         m_p, n_q, m_d, tau, xc, sc, hist, active,
+         Lp, Li, Lx, Up, Ui, Ux, Uinv, perm_r, perm_c,
+         cv_bus, cv_br, Pm, Qm, PBe, PBo, Yn, Kc, PDw, PDwo, PDfr, PDfro,
+         m_p, n_q, m_d, tau, xc, sc, hist, rot, active,
          rec_t, rec_ibr, rec_vn, rec_xc, rec_sc):
     """Advance ``n_steps`` steps of size h (the first ``n_be`` are backward-Euler half steps).
 
     sc[i] = (delta, P_f, Q_f, omega*, E*, p, q); hist[i] = (dP_f/dt, dQ_f/dt, omega - 1) at the
-    last two points plus a validity flag for the second-order predictor."""
+    last two points plus a validity flag for the second-order predictor; rot[i] = e^{j theta} used
+    for the last step's rotations (its own-frame i_o comes back with it)."""
     nbr = br_f.shape[0]
     ncv = cv_bus.shape[0]
     inj = np.zeros(n_bus, np.complex128)
@@ -94,8 +96,6 @@ def _run(n_steps, n_be, h, wb, t0, rec_every,
     Jc = np.zeros(cap_bus.shape[0], np.complex128)
     ni = xc.shape[1]
     Xh = np.zeros((ncv, ni), np.complex128)
-    rot = np.ones(ncv, np.complex128)
-    r = np.zeros(ni, np.complex128)
     nrec = 0
     t = t0
     done = 0.0  # completed time in units of h
@@ -144,35 +144,32 @@ def _run(n_steps, n_be, h, wb, t0, rec_every,
                 pf_p = sc[i, 1] + 0.5 * hs * (3.0 * hist[i, 0] - hist[i, 3])
                 qf_p = sc[i, 2] + 0.5 * hs * (3.0 * hist[i, 1] - hist[i, 4])
                 dl_p = sc[i, 0] + 0.5 * hs * wb * (3.0 * hist[i, 2] - hist[i, 5])
-            th_n = sc[i, 0] - m_d[i] * sc[i, 1]
+            # own-frame output current at t_n with the rotation it was computed with last step
+            k = cv_br[i]
+            io_n = i_br[k] * np.conj(rot[i])
             rot[i] = np.exp(1j * (dl_p - m_d[i] * pf_p))
             e_n = sc[i, 4] - n_q[i] * sc[i, 2]
             e_p = sc[i, 4] - n_q[i] * qf_p
-            k = cv_br[i]
-            io_n = i_br[k] * np.exp(-1j * th_n)
+            # remainders of order (omega - 1), explicit: (c_w P D_w + c_fr P D_fr) applied to (x_n, i_o,n)
             dw = hist[i, 2]  # omega_n - 1
             dfr = dw - m_d[i] * hist[i, 0] / wb  # frame speed - 1
+            cw = (0.5 * hs if be else hs) * dw
+            cf = (0.5 * hs if be else hs) * dfr
             for a in range(ni):
-                s = (dw * Dwo[i, a] + dfr * Dfro[i, a]) * io_n
-                for b2 in range(ni):
-                    s += (dw * Dw[i, a, b2] + dfr * Dfr[i, a, b2]) * xc[i, b2]
-                r[a] = s
-            for a in range(ni):
-                acc = 0.0j
-                for b2 in range(ni):
-                    if be:
-                        acc += Pm[i, a, b2] * (xc[i, b2] + 0.5 * hs * r[b2])
-                    else:
-                        acc += Qm[i, a, b2] * xc[i, b2] + Pm[i, a, b2] * hs * r[b2]
+                acc = (cw * PDwo[i, a] + cf * PDfro[i, a]) * io_n
                 if be:
+                    for b2 in range(ni):
+                        acc += (Pm[i, a, b2] + cw * PDw[i, a, b2] + cf * PDfr[i, a, b2]) * xc[i, b2]
                     acc += PBe[i, a] * e_p
                 else:
+                    for b2 in range(ni):
+                        acc += (Qm[i, a, b2] + cw * PDw[i, a, b2] + cf * PDfr[i, a, b2]) * xc[i, b2]
                     acc += PBe[i, a] * (e_n + e_p) + PBo[i, a] * io_n
                 Xh[i, a] = acc
             if Yn[i] != 0.0:
                 inj[cv_bus[i]] += Yn[i] * Xh[i, 3] * rot[i] + Kc[i] * H[k]
         # ---- network solve
-        _lu_solve(Lp, Li, Lx, Up, Ui, Ux, perm_r, perm_c, inj, work, vb)
+        _lu_solve(Lp, Li, Lx, Up, Ui, Ux, Uinv, perm_r, perm_c, inj, work, vb)
         v_node[:n_bus] = vb
         for k in range(nbr):
             if br_role[k] != 2:
@@ -187,7 +184,7 @@ def _run(n_steps, n_be, h, wb, t0, rec_every,
                 continue
             io_c = Yn[i] * (Xh[i, 3] * rot[i] - v_node[cv_bus[i]]) + Kc[i] * H[k] if Yn[i] != 0.0 else 0.0j
             i_br[k] = io_c
-            io = io_c / rot[i]
+            io = io_c * np.conj(rot[i])
             for a in range(ni):
                 xc[i, a] = Xh[i, a] + PBo[i, a] * io
             v_node[br_f[k]] = xc[i, 3] * rot[i]
@@ -222,19 +219,22 @@ def _run(n_steps, n_be, h, wb, t0, rec_every,
 
 
 # ---------------------------------------------------------------------------- Python side
-def _inner_matrices(model: Model):
+def _inner_matrices(model: Model, ni: int):
     """A, B_e, B_o at omega = omega_fr = 1 and their omega / omega_fr slopes, exact, from the GFr
-    block's own inner-loop equations (they are linear in the states and inputs, affine in omega)."""
+    block's own inner-loop equations (they are linear in the states and inputs, affine in omega).
+    ``ni`` = 4 leaves out the washout state of a transient virtual impedance when no GFr has one."""
     g = model.gfr
     n = g.n
     one = np.ones(n)
 
     def f(xc, e, io, w, wf):
-        return g.inner_derivatives(xc, e, io, w * one, wf * one)  # (4, n)
+        full = np.zeros((len(INNER), n), complex)
+        full[:ni] = xc
+        return g.inner_derivatives(full, e, io, w * one, wf * one)[:ni]  # (ni, n)
 
-    zero_x, zero = np.zeros((NI, n), complex), np.zeros(n, complex)
-    A, Dw, Dfr = (np.zeros((n, NI, NI), complex) for _ in range(3))
-    for b in range(NI):
+    zero_x, zero = np.zeros((ni, n), complex), np.zeros(n, complex)
+    A, Dw, Dfr = (np.zeros((n, ni, ni), complex) for _ in range(3))
+    for b in range(ni):
         xc = zero_x.copy()
         xc[b] = 1.0
         base = f(xc, zero, zero, 1.0, 1.0)
@@ -262,7 +262,9 @@ class EmtSolver:
         if why:
             raise ValueError(why)
         self.model, self.h = model, float(h)
-        self.A, self.Be, self.Bo, self.Dw, self.Dwo, self.Dfr, self.Dfro = _inner_matrices(model)
+        self.ni = len(INNER) if np.any(model.gfr.wc > 0) else len(INNER) - 1  # v_o is the fourth
+        self.inner = INNER[:self.ni]
+        self.A, self.Be, self.Bo, self.Dw, self.Dwo, self.Dfr, self.Dfro = _inner_matrices(model, self.ni)
         self.t = 0.0
         self._build()
         self.load_state(0.0, model.initial_state(polish=False))
@@ -285,12 +287,15 @@ class EmtSolver:
         role[m.gfr_br] = 2
         self.br_role = role
         # converter companions (own frame), TR with step h
-        I4 = np.eye(NI)
+        I4 = np.eye(self.ni)
         P = np.linalg.inv(I4[None] - 0.5 * h * self.A)
         self.Pm = P
         self.Qm = P @ (I4[None] + 0.5 * h * self.A)
         self.PBe = 0.5 * h * np.einsum("nab,nb->na", P, self.Be)
         self.PBo = 0.5 * h * np.einsum("nab,nb->na", P, self.Bo)
+        self.PDw, self.PDfr = P @ self.Dw, P @ self.Dfr
+        self.PDwo = np.einsum("nab,nb->na", P, self.Dwo)
+        self.PDfro = np.einsum("nab,nb->na", P, self.Dfro)
         zeq = self.PBo[:, 3]
         Gc = self.br_G[m.gfr_br]
         closed = br.closed[m.gfr_br] & m.gfr.in_service
@@ -301,36 +306,26 @@ class EmtSolver:
         cp = m.bus_c[caps] / wb
         self.cap_bus, self.cap_k = caps.astype(np.int64), (2 * cp / h).astype(complex)
         self.cap_G = (2 * cp / h + 1j * m.bus_c[caps]).astype(complex)
-        # nodal matrix over the buses
-        rows, cols, vals = [], [], []
-
-        def stamp(i, j, y):
-            rows.append(i), cols.append(j), vals.append(y)
-
-        for k in range(br.n):
-            if role[k] == 2 or self.br_G[k] == 0:
-                continue
-            f, t, y = br.frm[k], br.to[k], self.br_G[k]
-            if role[k] == 1:
-                stamp(t, t, y)
-                continue
-            stamp(f, f, y)
-            if t >= 0:
-                stamp(t, t, y), stamp(f, t, -y), stamp(t, f, -y)
-        for i in range(n):
-            stamp(m.system.gfr.bus[i], m.system.gfr.bus[i], self.Yn[i])
-        for b, y in zip(caps, self.cap_G):
-            stamp(b, b, y)
-        for b in np.flatnonzero(m.bus_g != 0):
-            stamp(b, b, m.bus_g[b])
-        Y = sp.csc_matrix((np.array(vals, complex), (rows, cols)), shape=(nb, nb))
+        # nodal matrix over the buses: branch companions, converter Norton admittances, capacitors
+        on = (role != 2) & (self.br_G != 0)
+        f, t, y = br.frm[on], br.to[on], self.br_G[on]
+        from_bus = role[on] == 0  # a branch from a known-voltage node stamps only its bus end
+        both = from_bus & (t >= 0)
+        g = m.system.gfr.bus
+        gb = np.flatnonzero(m.bus_g != 0)
+        rows = np.concatenate([f[from_bus], t[t >= 0], f[both], t[both], g, caps, gb])
+        cols = np.concatenate([f[from_bus], t[t >= 0], t[both], f[both], g, caps, gb])
+        vals = np.concatenate([y[from_bus], y[t >= 0], -y[both], -y[both], self.Yn, self.cap_G,
+                               m.bus_g[gb].astype(complex)])
+        Y = sp.csc_matrix((vals, (rows, cols)), shape=(nb, nb))
         lu = spla.splu(Y, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
                        options=dict(SymmetricMode=True))
         L, U = lu.L.tocsc(), lu.U.tocsc()
         L.sort_indices(), U.sort_indices()
+        Ud = U.data[U.indptr[1:] - 1]  # the diagonal is the last entry of each sorted column
         self._lu = (L.indptr.astype(np.int64), L.indices.astype(np.int64), L.data.astype(complex),
                     U.indptr.astype(np.int64), U.indices.astype(np.int64), U.data.astype(complex),
-                    lu.perm_r.astype(np.int64), lu.perm_c.astype(np.int64))
+                    (1.0 / Ud).astype(complex), lu.perm_r.astype(np.int64), lu.perm_c.astype(np.int64))
         self.nnz = L.nnz + U.nnz
         known = m.grid_node if m.grid is not None else np.zeros(0, int)
         self.known_node = np.asarray(known, np.int64)
@@ -353,13 +348,14 @@ class EmtSolver:
         self.i_br = i_br.astype(complex)
         self.v_node = v.astype(complex)
         self.i_cap = np.zeros(self.cap_bus.size, complex)
-        self.xc = np.stack([full[ROW[n]] + 1j * full[ROW[n] + 1] for n in INNER], axis=1).astype(complex)
+        self.xc = np.stack([full[ROW[n]] + 1j * full[ROW[n] + 1] for n in self.inner], axis=1).astype(complex)
         self.sc = np.stack([full[ROW["theta"]], full[ROW["Pf"]], full[ROW["Qf"]], full[ROW["w*"]],
                             full[ROW["E*"]], a["p"], a["q"]], axis=1).astype(float)
         self.hist = np.zeros((g.n, 7))
         self.hist[:, 0] = (a["p"] - a["pf"]) / g.p.tau_f
         self.hist[:, 1] = (a["q"] - a["qf"]) / g.p.tau_f
         self.hist[:, 2] = a["omega"] - 1.0
+        self.rot = np.exp(1j * a["theta"])
         self.n_be = 2
 
     def state(self) -> np.ndarray:
@@ -376,7 +372,7 @@ class EmtSolver:
         cd, cq = _pairs(L.buscap_slice)
         x[:, cd], x[:, cq] = v_node[:, L.buscap_nodes].real, v_node[:, L.buscap_nodes].imag
         full = np.zeros((i_br.shape[0],) + m.gfr.template.shape)
-        for k, name in enumerate(INNER):
+        for k, name in enumerate(self.inner):
             full[:, ROW[name]], full[:, ROW[name] + 1] = xc[..., k].real, xc[..., k].imag
         for k, name in enumerate(("theta", "Pf", "Qf", "w*", "E*")):
             full[:, ROW[name]] = sc[..., k]
@@ -409,7 +405,7 @@ class EmtSolver:
         nrec = n_steps // record_every if record_every else 0
         nbr, nn, ncv = m.br.n, self.v_node.size, self.sc.shape[0]
         rec = (np.zeros(nrec), np.zeros((nrec, nbr), complex), np.zeros((nrec, nn), complex),
-               np.zeros((nrec, ncv, NI), complex), np.zeros((nrec, ncv, 7)))
+               np.zeros((nrec, ncv, self.ni), complex), np.zeros((nrec, ncv, 7)))
         n_half = self.n_be if n_steps > 0 else 0  # two BE half steps replace the first TR step
         g = m.system.gfr
         t, got = _run(n_steps + n_half // 2, n_half, self.h, m.omega_b, self.t, max(record_every, 1),
@@ -418,13 +414,13 @@ class EmtSolver:
                       self.cap_bus, self.cap_k, self.cap_G, self.i_cap, self.known_node, self.known_v,
                       self.known_w, *self._lu,
                       g.bus.astype(np.int64), m.gfr_br.astype(np.int64), self.Pm, self.Qm, self.PBe, self.PBo,
-                      self.Yn, self.Kc, self.Dw, self.Dwo, self.Dfr, self.Dfro,
-                      g.m_p, g.n_q, g.m_d, g.tau_f, self.xc, self.sc, self.hist, m.gfr.in_service,
+                      self.Yn, self.Kc, self.PDw, self.PDwo, self.PDfr, self.PDfro,
+                      g.m_p, g.n_q, g.m_d, g.tau_f, self.xc, self.sc, self.hist, self.rot, m.gfr.in_service,
                       *rec)
         self.t = t
         self.n_be = 0
         t_rec, i_br, v_node, xc, sc = rec
-        return t_rec[:got], self._to_x(i_br[:got], xc[:got], sc[:got], v_node[:got])
+        return Records(t_rec[:got], lambda: self._to_x(i_br[:got], xc[:got], sc[:got], v_node[:got]))
 
     def measure(self) -> dict:
         """Measurements at the current step, from the solver's own arrays (no network solve)."""

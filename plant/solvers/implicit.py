@@ -15,6 +15,7 @@ import numpy as np
 import scipy.linalg as sla
 
 from plant.model import Model
+from plant.solvers import Records
 
 
 class ImplicitSolver:
@@ -77,7 +78,7 @@ class ImplicitSolver:
             if record_every and (k + 1) % record_every == 0:
                 t_rec[(k + 1) // record_every - 1] = self.t
                 x_rec[(k + 1) // record_every - 1] = self.x
-        return t_rec, x_rec
+        return Records(t_rec, lambda: x_rec)
 
     def set_setpoints(self, omega_star=None, e_star=None):
         self.x = self.model.set_setpoints(self.x, omega_star, e_star)

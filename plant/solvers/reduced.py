@@ -16,6 +16,7 @@ from numba import njit
 from plant.devices.gfr import R as ROW
 from plant.model import Model
 from plant.network import incidence
+from plant.solvers import Records
 
 
 def supports(model: Model) -> str | None:
@@ -129,7 +130,7 @@ class ReducedSolver:
         rec_t, rec_y = np.zeros(nrec), np.zeros((nrec,) + self.y.shape)
         self.t, got = _rk4(n_steps, self.h, self.t, self.y, self.Yr, self.vg, self.wg, g.m_p, g.n_q, g.m_d,
                            g.tau_f, self.wstar, self.estar, self.model.omega_b, record_every, rec_t, rec_y)
-        return rec_t[:got], self._to_x(rec_y[:got])
+        return Records(rec_t[:got], lambda: self._to_x(rec_y[:got]))
 
     def set_setpoints(self, omega_star=None, e_star=None):
         for arr, val in ((self.wstar, omega_star), (self.estar, e_star)):

@@ -42,7 +42,8 @@ def test_initial_derivatives_vanish(ieee69, levels):
 def test_every_shipped_scenario_starts_at_rest(path):
     sc = load_scenario(path)
     m = Model(sc.system)
-    f = m.rhs(0.0, m.initial_state())
+    x0 = m.initial_state()
+    f = m.rhs(0.0, x0) - m.rest_derivative(x0)  # a droop power flow below 1 pu rotates rigidly
     # With VFlexP's 1e-6 pu tiny shunts (App. A cases) dv/dt = omega_b / C (3e8 1/s) times the current
     # mismatch at the bus: judge those states by the current mismatch (C / omega_b) dv/dt instead.
     caps = np.r_[m.layout.buscap_slice]

@@ -38,31 +38,25 @@ with the +20 % load step at bus 61 at t = 0.5 s; for ch3_case1 1 s with the +20 
   the EMT solver at h = 5 us; ``reference_check`` then holds a Radau run (same settings) on a
   window around the event, started from the EMT 5 us state, and its max difference to the EMT
   reference (1e-11 pu in omega). With ``quick=True``: the case's own solver at h/10.
-* Baseline (``baseline_rtf``): ``solve_ivp(model.rhs, method="BDF", rtol=1e-6, atol=1e-6)`` on the
-  exact-KCL ODE ``Model.rhs`` (bus voltages solved inside by index reduction), scipy's default
-  dense finite-difference Jacobian (no ``jac``, no ``jac_sparsity``), ``t_eval`` = the 1 ms grid.
-  Driven once for the whole run: one integration from 0 to the event time, the event applied with
-  ``Model.apply_event``, a second integration to the end (events in between: more segments);
-  both segments timed, the event application and the measurement evaluation between them not.
-  Best of ``repeats``. ``baseline_freq_error_pu`` / ``baseline_p_error_pu``: that one-shot run
-  against the reference.
-  Why atol = 1e-6 and not the 1e-8 first proposed: scipy's FD Jacobian uses increments
-  ~sqrt(eps) * max(atol, |y|); with atol = 1e-8 those are ~1e-16 on the ~15 near-zero states of
-  the 69-bus model, under the rhs round-off (~1e-11), so the Jacobian is garbage, Newton fails,
-  and BDF recomputes it every step or two (113 Jacobians and 1.8e-5 s steps in 0.05 s of
-  *steady state*; with an accurate Jacobian the same atol = 1e-8 run takes 5 steps). That is a
-  defect of the FD Jacobian, not of the method. atol = 1e-6 cures the steady state (3
-  Jacobians in 0.05 s) but NOT the 69-bus full-order transient: after the load step BDF still
-  re-evaluates the FD Jacobian ~1700 times in 2 s (``baseline_stats``), so ``baseline_rtf`` of
-  ieee69-full is ~0.01, a straw man; the ratios against it mean little (the prototype's BDF on
-  its own exact-KCL rhs reached RTF 11.7). The atol = 1e-8 figure is measured on 0 .. 0.05 s of
-  steady state (0.01 s with ``quick``): ``baseline_atol1e8_rtf`` (and its solver stats).
+* Baseline (``baseline_rtf``): ``solve_ivp(model.rhs, method="BDF", rtol=1e-6, atol=1e-8)`` on the
+  exact-KCL ODE ``Model.rhs`` (bus voltages solved inside by index reduction), with a dense
+  finite-difference Jacobian (``central_jacobian``: central differences of the same rhs with
+  increments 1e-6 max(1, |x_k|)), ``t_eval`` = the 1 ms grid. Driven once for the whole run: one
+  integration from 0 to the event time, the event applied with ``Model.apply_event``, a second
+  integration to the end; both segments timed. Best of ``repeats``. ``baseline_freq_error_pu`` /
+  ``baseline_p_error_pu``: that run against the reference.
+  Why not scipy's built-in FD Jacobian: it takes increments ~sqrt(eps) * max(atol, |y|), ~1e-16 on
+  the ~15 near-zero states of the 69-bus model, below the rhs round-off (~1e-11); the Jacobian is
+  then garbage, Newton fails and BDF re-evaluates it every step or two (113 Jacobians and 1.8e-5 s
+  steps in 0.05 s of *steady state*). That would make the baseline a straw man, so the baseline
+  gets the accurate dense FD Jacobian; the built-in one is still measured on 0 .. 0.05 s of steady
+  state (0.01 s with ``quick``): ``baseline_scipy_fd_rtf`` and its stats.
   A one-shot baseline slower than 30 s is timed once, not best of ``repeats``.
 * ``baseline_chunked_rtf``: the same solve_ivp restarted every 10 ms (a new ``solve_ivp`` call
   per exchange interval, as a co-simulation with set-point exchanges drives it: every restart
-  rebuilds the FD Jacobian). Timed on a representative window, 0.1 s before the first event to
+  rebuilds the dense FD Jacobian). Timed on a representative window, 0.1 s before the first event to
   0.2 s after it (0.05 s / 0.05 s with ``quick``), started from the reference state at the window
-  start (same BDF settings, atol = 1e-6), event applied at its chunk boundary;
+  start (same BDF settings and Jacobian), event applied at its chunk boundary;
   ``baseline_chunked_rtf`` = window length / wall of
   the window's ``solve_ivp`` calls (the wall per simulated second is taken as representative of
   the whole run; the window holds the event and its transient, the costliest part, so this is,
@@ -96,8 +90,7 @@ from plant.simulate import make_solver
 
 DT_OUT = 1e-3  # output grid [s]
 CHUNK = 10e-3  # co-simulation exchange interval of the chunked baseline [s]
-BASE_OPTS = dict(method="BDF", rtol=1e-6, atol=1e-6)
-BASE_ATOL_SPEC = 1e-8  # the atol first proposed; measured on a short window only (see the docstring)
+BASE_OPTS = dict(method="BDF", rtol=1e-6, atol=1e-8)
 REF_OPTS = dict(method="Radau", rtol=1e-9, atol=1e-11)
 KEYS = ("name", "states", "step_s", "rtf", "wall_per_sim_s", "freq_error_pu", "p_error_pu", "freq_excursion_pu",
         "baseline_rtf", "baseline_chunked_rtf", "baseline_freq_error_pu", "baseline_p_error_pu", "reference")
@@ -257,7 +250,7 @@ def _chunked(case: Case, model: Model, x_ref: np.ndarray, pre: float, post: floa
             ev = pending.pop(0)
             x, _ = m.apply_event(ev.kind, ev.target, ev.params, x)
         tic = time.perf_counter()
-        sol = solve_ivp(m.rhs, (a, b), x, **BASE_OPTS)
+        sol = solve_ivp(m.rhs, (a, b), x, jac=central_jacobian(m), **BASE_OPTS)
         wall += time.perf_counter() - tic
         if not sol.success:
             raise RuntimeError(f"{case.name}: chunked BDF failed at t = {a}: {sol.message}")
@@ -371,16 +364,16 @@ def _run_case(case: Case, quick: bool, repeats: int, refs: dict) -> dict:
     # --- baseline, driven once
     b_walls, b_out = [], None
     for _ in range(repeats):
-        w, f_b, p_b, _, b_stats = _ivp_run(case, model, x0, BASE_OPTS)
+        w, f_b, p_b, _, b_stats = _ivp_run(case, model, x0, BASE_OPTS, jac=True)
         b_walls.append(w)
         b_out = b_out or (f_b, p_b, b_stats)
         if w > 30.0:
             break
     f_b, p_b, b_stats = b_out
-    # --- the baseline with the atol first proposed (1e-8), on a short steady-state window only
+    # --- the same BDF with scipy's built-in FD Jacobian, on a short steady-state window only
     t_spec = 0.01 if quick else 0.05
     tic = time.perf_counter()
-    sol = solve_ivp(model.fresh().rhs, (0.0, t_spec), x0, **dict(BASE_OPTS, atol=BASE_ATOL_SPEC))
+    sol = solve_ivp(model.fresh().rhs, (0.0, t_spec), x0, **BASE_OPTS)
     spec_wall = time.perf_counter() - tic
     spec_stats = dict(nfev=int(sol.nfev), njev=int(sol.njev), nlu=int(sol.nlu), steps=len(sol.t) - 1)
     # --- baseline restarted every 10 ms, on a window
@@ -402,8 +395,8 @@ def _run_case(case: Case, quick: bool, repeats: int, refs: dict) -> dict:
         baseline_chunked_rtf=(win[1] - win[0]) / c_wall, baseline_chunked_window_s=list(win),
         baseline_chunked_wall_s=c_wall,
         baseline_chunked_freq_error_pu=_err(f_c, f_r[idx]), baseline_chunked_p_error_pu=_err(p_c, p_r[idx]),
-        baseline_atol1e8_rtf=t_spec / spec_wall, baseline_atol1e8_window_s=[0.0, t_spec],
-        baseline_atol1e8_stats=spec_stats,
+        baseline_scipy_fd_rtf=t_spec / spec_wall, baseline_scipy_fd_window_s=[0.0, t_spec],
+        baseline_scipy_fd_stats=spec_stats,
         reference=ref_name, reference_check=check, reference_wall_s=ref_wall, reference_stats=ref_stats,
     )
     res["speedup_vs_baseline"] = res["rtf"] / res["baseline_rtf"]
@@ -465,9 +458,9 @@ def format_table(result: dict) -> str:
             extra += (f"; Radau check on {chk['window_s'][0]:.3f}-{chk['window_s'][1]:.3f} s: differs from the reference "
                       f"by {chk['freq_diff_pu']:.1e} pu in w, {chk['p_diff_pu']:.1e} pu in p")
         lines.append(f"{c['name']}: {c['duration_s']:g} s, reference {c['reference']} ({c['reference_wall_s']:.1f} s); "
-                     f"chunked BDF timed on {w[0]:.2f}-{w[1]:.2f} s; BDF atol=1e-8 rtf "
-                     f"{c['baseline_atol1e8_rtf']:.3g} (steady 0-{c['baseline_atol1e8_window_s'][1]:g} s, "
-                     f"{c['baseline_atol1e8_stats']['njev']} Jacobians){extra}")
+                     f"chunked BDF timed on {w[0]:.2f}-{w[1]:.2f} s; BDF with scipy's own FD Jacobian rtf "
+                     f"{c['baseline_scipy_fd_rtf']:.3g} (steady 0-{c['baseline_scipy_fd_window_s'][1]:g} s, "
+                     f"{c['baseline_scipy_fd_stats']['njev']} Jacobians){extra}")
     rows = check_targets(result)
     if rows:
         lines.append("")

@@ -141,13 +141,22 @@ class Model:
         return Layout(names, dyn, bsl, caps, csl, slices)
 
     def _rebuild(self):
-        """Refactor the algebraic network after a topology or impedance change."""
-        self.alg = BusAlgebra(self.br, self.n_nodes, self.n_bus, self.bus_g, self.bus_c, self.omega_b,
-                              injection_buses=self.injection_buses)
-        self._dyn_pos = np.searchsorted(self.layout.branch_states, self.alg.dyn)
-        closed = np.flatnonzero(self.br.closed)
-        self._A_closed = incidence(self.br.frm[closed], self.br.to[closed], self.n_nodes)
-        self._closed = closed
+        """Mark the algebraic network stale after a topology or impedance change; it is refactored
+        when next needed (the EMT and reduced solvers keep matrices of their own)."""
+        self._net = None
+
+    def _network(self):
+        if self._net is None:
+            alg = BusAlgebra(self.br, self.n_nodes, self.n_bus, self.bus_g, self.bus_c, self.omega_b,
+                             injection_buses=self.injection_buses)
+            closed = np.flatnonzero(self.br.closed)
+            self._net = (alg, np.searchsorted(self.layout.branch_states, alg.dyn),
+                         incidence(self.br.frm[closed], self.br.to[closed], self.n_nodes), closed)
+        return self._net
+
+    @property
+    def alg(self) -> BusAlgebra:
+        return self._network()[0]
 
     @property
     def n(self) -> int:
@@ -210,13 +219,14 @@ class Model:
         v, i_br, w_com = self.network_solution(t, x, ctx)
         dx = np.zeros_like(x)
         di = np.zeros(L.branch_states.size, complex)
-        di[self._dyn_pos] = self.alg.dynamic_derivative(v, i_br[self.alg.dyn], w_com)
+        alg, dyn_pos, A_closed, closed = self._network()
+        di[dyn_pos] = alg.dynamic_derivative(v, i_br[alg.dyn], w_com)
         d, q = _pairs(L.branch_slice)
         dx[d], dx[q] = di.real, di.imag
         if L.buscap_nodes.size:
             # (2.31): (C/omega_b) dv/dt = i_in - G v - j omega_com C v, i_in = inj - (A i) over closed branches
             b = L.buscap_nodes
-            i_in = ctx["inj"][b] - (self._A_closed @ i_br[self._closed])[b]
+            i_in = ctx["inj"][b] - (A_closed @ i_br[closed])[b]
             dv = self.omega_b / self.bus_c[b] * (i_in - self.bus_g[b] * v[b] - 1j * w_com * self.bus_c[b] * v[b])
             cd, cq = _pairs(L.buscap_slice)
             dx[cd], dx[cq] = dv.real, dv.imag
@@ -404,6 +414,8 @@ class Model:
         """Zero the currents of opened dynamic branches and restore KCL at index-2 buses with the
         smallest L-weighted change of the other branch currents (flux-linkage conservation at the
         switching instant: the ideal breaker's impulse redistributes the interrupted current)."""
+        if not opened:
+            return x
         L = self.layout
         x = x.copy()
         d, q = _pairs(L.branch_slice)
@@ -412,14 +424,15 @@ class Model:
             pos = np.flatnonzero(L.branch_states == b)
             i[pos] = 0.0
         i[~self.br.closed[L.branch_states]] = 0.0
-        rows2 = self.alg.rows2
+        alg, dyn_pos, _, _ = self._network()
+        rows2 = alg.rows2
         if rows2.size:
-            A2 = self.alg.Ad[rows2]
-            res = -(A2 @ i[self._dyn_pos])
+            A2 = alg.Ad[rows2]
+            res = -(A2 @ i[dyn_pos])
             if np.max(np.abs(res), initial=0.0) > 0:
-                w = self.br.l[self.alg.dyn]
+                w = self.br.l[alg.dyn]
                 S = (A2 @ (A2.T.multiply(1.0 / w[:, None]))).toarray()
                 lam = np.linalg.lstsq(S, res, rcond=None)[0]
-                i[self._dyn_pos] += (A2.T @ lam) / w
+                i[dyn_pos] += (A2.T @ lam) / w
         x[d], x[q] = i.real, i.imag
         return x

@@ -393,9 +393,13 @@ class EmtSolver:
             w[k], e[k] = params.get("omega_star", np.nan), params.get("e_star", np.nan)
             self.set_setpoints(w, e)
             return
-        x, structural = self.model.apply_event(kind, target, params, self.state())
+        x = self.state()
+        x_new, _ = self.model.apply_event(kind, target, params, x)
         self._build()
-        self.load_state(self.t, x)
+        if np.array_equal(x_new, x):  # no current interrupted: the solver's own state carries over
+            self.n_be = 2
+        else:
+            self.load_state(self.t, x_new)
 
     # ------------------------------------------------------------------ stepping
     def advance(self, n_steps: int, record_every: int = 0):

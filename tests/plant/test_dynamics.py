@@ -137,7 +137,8 @@ def test_emt_with_virtual_impedance_and_derivative_droop(washout):
     if washout:
         s = dataclasses.replace(s, gfr=dataclasses.replace(s.gfr, vi_wc=np.full(s.gfr.n, washout)))
     m = Model(s)
-    assert np.max(np.abs(m.rhs(0.0, m.initial_state()))) < 1e-8
+    x0 = m.initial_state()
+    assert np.max(np.abs(m.rhs(0.0, x0) - m.rest_derivative(x0))) < 1e-8  # droop steady state below 1 pu
     ev = [dataclasses.replace(sc.events[0], t=0.02)]
     a = simulate(m, 0.08, 2e-5, "emt", ev, record_every=50)
     b = simulate(m, 0.08, 2e-5, "implicit", ev, record_every=50)

@@ -89,9 +89,12 @@ def _bench(args) -> int:
 
 
 def _run(args) -> int:
-    from bridge.launcher import launch
+    from bridge.launcher import launch, run_in_process
 
-    res = launch(args.scenario, args.mode, args.scale, args.seed, args.out, args.duration, progress=not args.json)
+    if args.reference:
+        res = run_in_process(args.scenario, args.seed, args.out, args.duration)
+    else:
+        res = launch(args.scenario, args.mode, args.scale, args.seed, args.out, args.duration, progress=not args.json)
     if args.json:
         print(json.dumps(res, indent=1))
     else:
@@ -219,6 +222,8 @@ def parser() -> argparse.ArgumentParser:
     rn.add_argument("--seed", type=int, default=0, help="seed of the link emulator (loss, jitter)")
     rn.add_argument("--out", type=Path, help="run folder (default runs/<run>)")
     rn.add_argument("--duration", type=float, help="simulated time [s] (default: the scenario's)")
+    rn.add_argument("--reference", action="store_true",
+                    help="run the in-process reference instead of processes (same result as lockstep, no MCAP)")
     rn.add_argument("--json", action="store_true")
     rn.set_defaults(func=_run)
 

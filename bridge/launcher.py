@@ -81,6 +81,51 @@ def summary(cfg, watch: Watch, mode: str, seed: int, wall: float, files: list[st
         deadline_misses=watch.misses, refused_setpoints=watch.rejected, files=files)
 
 
+def run_in_process(scenario: str | None = None, seed: int = 0, out: Path | None = None,
+                   duration: float | None = None) -> dict:
+    """The in-process reference (bridge/reference.py) with the same summary as a launched run: the
+    lockstep result without processes or middleware, for batch studies (no MCAP)."""
+    from bridge.reference import run_reference
+
+    sc = load_scenario(resolve_scenario(scenario or "default"))
+    cfg = run_config(sc)
+    duration = duration if duration is not None else sc.run.duration
+    t0 = time.monotonic()
+    ref = run_reference(cfg, duration, seed)
+    watch = Watch(t=duration, links=ref.links, meas={m.dg: m for m in ref.meas[-1]})
+    files = []
+    if out is not None:
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        files = [str(out / "summary.json")]
+    result = summary(cfg, watch, "reference", seed, time.monotonic() - t0, files)
+    result["messages_sent"] = ref.sent
+    result["settling"] = settling(cfg, ref)
+    if out is not None:
+        (out / "summary.json").write_text(json.dumps(result, indent=1))
+    return result
+
+
+def settling(cfg, ref) -> dict:
+    """After the last scenario event: when the frequency error, the m_P P spread and the n_Q Q
+    spread come back and stay within 1 % of their peaks [s after the event], and the peaks [pu]."""
+    t = np.array([ms[0].t for ms in ref.meas])
+    events = [e.t for e in cfg.scenario.events if e.t < t[-1]]
+    t_ev = events[-1] if events else 0.0
+    sel = t >= t_ev
+    arr = lambda f: np.array([[f(m) for m in ms] for ms in ref.meas])[sel]  # noqa: E731
+    series = dict(freq=np.max(np.abs(arr(lambda m: m.freq) - cfg.secondary.omega_ref), axis=1),
+                  p_sharing=np.ptp(arr(lambda m: m.m_p * m.p), axis=1),
+                  q_sharing=np.ptp(arr(lambda m: m.n_q * m.q), axis=1))
+    out = {"after_event_s": t_ev}
+    for name, e in series.items():
+        peak = float(e.max())
+        above = np.flatnonzero(e > 0.01 * peak)
+        out[name] = dict(peak_pu=peak, settle_1pct_s=float(t[sel][above[-1]] - t_ev) if above.size else 0.0,
+                         final_pu=float(e[-1]))
+    return out
+
+
 def launch(scenario: str | None = None, mode: str | None = None, scale: float | None = None, seed: int = 0,
            out: Path | None = None, duration: float | None = None, progress: bool = True) -> dict:
     path = resolve_scenario(scenario or "default")

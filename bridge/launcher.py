@@ -53,6 +53,7 @@ class Watch:
     t: float = 0.0
     rtf: float = 0.0
     misses: int = 0
+    late_max: float = 0.0
     rejected: int = 0
     n_msgs: int = 0
     meas: dict = field(default_factory=dict)
@@ -66,7 +67,14 @@ def summary(cfg, watch: Watch, mode: str, seed: int, wall: float, files: list[st
     """Errors at the end of the run: frequency against omega_ref, m_P P and n_Q Q spread (the
     section 2.7 sharing rules), |v| spread, messages per link, deadline misses."""
     sec = cfg.secondary
-    meas = [watch.meas[dg] for dg in cfg.agents if dg in watch.meas]
+    meas = []
+    for dg in cfg.agents:
+        m = watch.meas.get(dg)
+        try:
+            meas.append(M.decode(M.Meas, m) if isinstance(m, bytes) else m)
+        except M.BadMessage:
+            pass
+    meas = [m for m in meas if m is not None]
     f = np.array([m.freq for m in meas])
     mpp = np.array([m.m_p * m.p for m in meas])
     nqq = np.array([m.n_q * m.q for m in meas])
@@ -78,7 +86,7 @@ def summary(cfg, watch: Watch, mode: str, seed: int, wall: float, files: list[st
         p_sharing_error_pu=err(mpp), q_sharing_error_pu=err(nqq), v_spread_pu=float(np.ptp(v)) if v.size else None,
         final={m.dg: dict(freq_pu=m.freq, p_pu=m.p, q_pu=m.q, v_pu=m.v) for m in meas},
         links=[dict(src=s.src, dst=s.dst, sent=s.sent, delivered=s.delivered, dropped=s.dropped) for s in watch.links],
-        deadline_misses=watch.misses, refused_setpoints=watch.rejected, files=files)
+        deadline_misses=watch.misses, late_max_s=watch.late_max, refused_setpoints=watch.rejected, files=files)
 
 
 def run_in_process(scenario: str | None = None, seed: int = 0, out: Path | None = None,
@@ -174,26 +182,25 @@ def launch(scenario: str | None = None, mode: str | None = None, scale: float | 
 
             def on_clock(c):
                 watch.t, watch.rtf, watch.misses, watch.rejected = c.t, c.rtf, c.deadline_misses, c.rejected
+                watch.late_max = c.late_max_s
 
-            def on_meas(m):
-                watch.meas[m.dg] = m
 
             def on_stats(st):
                 watch.links = st.links
+                watch.n_msgs = sum(ln.delivered for ln in st.links)
 
             def on_event(e):
                 if e.source == "plant" and e.text.startswith("plant done"):
                     watch.done.set()
 
-            def on_any(s):
-                watch.n_msgs += 1
+            def on_meas(s):  # keep the newest raw payload per converter: decoded once, at the end
+                watch.meas[str(s.key_expr).rsplit("/", 1)[-1]] = s.payload.to_bytes()
 
             subs = [z.liveliness().declare_subscriber(keys.all_alive, on_alive, history=True),
                     z.declare_subscriber(keys.clock, tolerant(M.Clock, on_clock)),
-                    z.declare_subscriber(f"{keys.root}/plant/meas/*", tolerant(M.Meas, on_meas)),
+                    z.declare_subscriber(f"{keys.root}/plant/meas/*", on_meas),
                     z.declare_subscriber(keys.link_stats, tolerant(M.LinkStats, on_stats)),
-                    z.declare_subscriber(keys.events, tolerant(M.Event, on_event)),
-                    z.declare_subscriber(keys.everything, on_any)]
+                    z.declare_subscriber(keys.events, tolerant(M.Event, on_event))]
             start("recorder", _cli("record", *common, "--out", out / "run.mcap"))
             _wait_alive(watch, {"recorder/recorder"}, procs)
             start("bridge", _cli("bridge", path, *common, "--mode", mode, "--scale", scale, "--seed", seed))
@@ -218,7 +225,7 @@ def launch(scenario: str | None = None, mode: str | None = None, scale: float | 
                     rate = (watch.n_msgs - last[1]) / max(now - last[0], 1e-9)
                     last = (now, watch.n_msgs)
                     bar.n = round(min(watch.t, duration), 2)
-                    bar.set_postfix_str(f"RTF {watch.rtf:5.2f}  {rate:7.0f} msg/s  misses {watch.misses}")
+                    bar.set_postfix_str(f"RTF {watch.rtf:5.2f}  links {rate:6.0f} msg/s  misses {watch.misses}")
                     bar.refresh()
             if bar is not None:
                 bar.n = duration

@@ -96,6 +96,7 @@ class Clock(Struct, frozen=True):
     rtf: float  # real-time factor over the last second of wall time
     deadline_misses: int
     rejected: int  # set points refused so far
+    late_max_s: float = 0.0  # realtime: the worst lateness of a period end against its deadline [wall s]
 
 
 class Profile(Struct, frozen=True):

@@ -26,6 +26,9 @@ def config(mode: str = "client", connect=(DEFAULT_ENDPOINT,), listen=()) -> zeno
     c = zenoh.Config()
     c.insert_json5("mode", json.dumps(mode))
     c.insert_json5("scouting/multicast/enabled", "false")
+    # Shared memory (on by default above 3 kB) stalled the plant's larger profile messages by ~0.1 s
+    # every few seconds in realtime runs; loopback TCP is fast enough for this traffic.
+    c.insert_json5("transport/shared_memory/enabled", "false")
     c.insert_json5("listen/endpoints", json.dumps(list(listen)))
     c.insert_json5("connect/endpoints", json.dumps(list(connect)))
     return c

@@ -14,6 +14,7 @@ in force, and so it does when an agent goes silent.
 from __future__ import annotations
 
 import math
+import os
 import queue
 import signal
 import threading
@@ -117,6 +118,16 @@ class PlantCore:
         return done
 
 
+def _realtime_priority() -> str | None:
+    """Ask for SCHED_FIFO (priority 10) so that the plant meets its period deadlines next to the
+    agents on a small machine; None when the OS refuses (not root, no CAP_SYS_NICE)."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+        return "SCHED_FIFO priority 10"
+    except (PermissionError, OSError, AttributeError):
+        return None
+
+
 def _decode_cmd(keys: Keys, sample) -> tuple[str, M.SetPoint]:
     return str(sample.key_expr).rsplit("/", 1)[-1], M.decode(M.SetPoint, sample.payload.to_bytes())
 
@@ -129,6 +140,7 @@ def run_plant(cfg: RunConfig, run: str, endpoint: str, mode: str, scale: float, 
         signal.signal(sig, lambda *_: stop.set())
     keys, core = Keys(run), PlantCore(cfg)
     lockstep = mode == "lockstep"
+    priority = None if lockstep else _realtime_priority()
     inbox: queue.Queue = queue.Queue()
     alive: set[str] = set()
     alive_lock = threading.Lock()
@@ -189,10 +201,12 @@ def run_plant(cfg: RunConfig, run: str, endpoint: str, mode: str, scale: float, 
             missing = sorted(expected - alive)
         if missing:
             log(f"starting without {missing}", "warn")
+        if not lockstep:
+            log(f"real-time scheduling: {priority or 'not permitted, normal priority'}")
         n_periods = int(round(duration / core.settings.period_s))
         pending: dict[str, M.SetPoint] = {}
         ticks: set[int] = set()
-        misses, wall0, rtf = 0, time.monotonic(), 0.0
+        misses, late_max, wall0, rtf = 0, 0.0, time.monotonic(), 0.0
         rate_mark = (wall0, 0.0)
 
         def drain(block: float | None):
@@ -240,7 +254,7 @@ def run_plant(cfg: RunConfig, run: str, endpoint: str, mode: str, scale: float, 
                 rtf = (core.t - rate_mark[1]) / (now - rate_mark[0])
                 rate_mark = (now, core.t)
             pub_clock.put(M.encode(M.Clock(seq=core.k, t=core.t, wall=time.time(), rtf=rtf, deadline_misses=misses,
-                                           rejected=core.rejected)))
+                                           rejected=core.rejected, late_max_s=late_max)))
             if lockstep:
                 while not stop.is_set():
                     with alive_lock:
@@ -256,10 +270,12 @@ def run_plant(cfg: RunConfig, run: str, endpoint: str, mode: str, scale: float, 
             ticks.discard(core.k)
             for ev in core.advance():
                 log(f"event {ev.kind} {ev.target} {ev.params}")
-            if not lockstep and time.monotonic() > wall0 + core.t / scale:
+            late = time.monotonic() - (wall0 + core.t / scale)
+            if not lockstep and late > 0:
                 misses += 1
+                late_max = max(late_max, late)
         pub_clock.put(M.encode(M.Clock(seq=core.k, t=core.t, wall=time.time(), rtf=rtf, deadline_misses=misses,
-                                       rejected=core.rejected)))
+                                       rejected=core.rejected, late_max_s=late_max)))
         log(f"plant done at t = {core.t:.3f} s ({misses} deadline misses, {core.rejected} refused)")
         token.undeclare()
         for s in subs:

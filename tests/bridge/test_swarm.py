@@ -197,5 +197,5 @@ def test_realtime_run_agrees_with_lockstep(tmp_path):
     ls = np.array([[m.freq for m in ms] for ms in ref.meas])
     got = np.array([[rt[(m.dg, m.seq)]["freq"] for m in ms] for ms in ref.meas])
     exc = np.max(np.abs(ls - 1.0))
-    assert np.max(np.abs(got - ls)) < 0.5 * exc
+    assert np.max(np.abs(got - ls)) < 0.1 * exc  # measured: 2.4 % of the excursion on the default run
     assert res["deadline_misses"] <= 0.1 * len(ref.meas)

@@ -84,7 +84,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 from plant.levels import reduced, with_levels
-from plant.model import Model
+from plant.model import Model, fd_jacobian
 from plant.scenario import load_scenario
 from plant.simulate import make_solver
 
@@ -181,21 +181,10 @@ def _solver_run(case: Case, model: Model, x0: np.ndarray, h: float, measure: boo
 
 
 def central_jacobian(model: Model):
-    """jac(t, x) for solve_ivp: central differences of Model.rhs with increments 1e-6 max(1, |x_k|)
-    (scipy's own FD Jacobian scales its increments with atol, far below the rhs round-off for
-    the near-zero states, see the module docstring)."""
-
-    def jac(t, x):
-        J = np.empty((x.size, x.size))
-        for k in range(x.size):
-            d = 1e-6 * max(1.0, abs(x[k]))
-            xp, xm = x.copy(), x.copy()
-            xp[k] += d
-            xm[k] -= d
-            J[:, k] = (model.rhs(t, xp) - model.rhs(t, xm)) / (2 * d)
-        return J
-
-    return jac
+    """jac(t, x) for solve_ivp: central differences of Model.rhs (``plant.model.fd_jacobian``);
+    scipy's own FD Jacobian scales its increments with atol, far below the rhs round-off for the
+    near-zero states, see the module docstring."""
+    return lambda t, x: fd_jacobian(model.rhs, t, x)
 
 
 def _ivp_run(case: Case, model: Model, x0: np.ndarray, opts: dict, jac: bool = False):

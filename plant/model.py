@@ -44,6 +44,26 @@ class Layout:
         return len(self.names)
 
 
+def fd_jacobian(rhs, t: float, x: np.ndarray, central: bool = True) -> np.ndarray:
+    """Dense finite-difference Jacobian of rhs(t, x), increments 1e-6 max(1, |x_k|) (central) or
+    1e-7 max(1, |x_k|) (forward): for Newton iterations and tests, not for the analysis (which needs
+    an exact linearisation)."""
+    n = x.size
+    J = np.empty((n, n))
+    f0 = None if central else rhs(t, x)
+    for k in range(n):
+        d = (1e-6 if central else 1e-7) * max(1.0, abs(x[k]))
+        xp = x.copy()
+        xp[k] += d
+        if central:
+            xm = x.copy()
+            xm[k] -= d
+            J[:, k] = (rhs(t, xp) - rhs(t, xm)) / (2 * d)
+        else:
+            J[:, k] = (rhs(t, xp) - f0) / d
+    return J
+
+
 def _pairs(sl: slice) -> tuple[slice, slice]:
     return slice(sl.start, sl.stop, 2), slice(sl.start + 1, sl.stop, 2)
 
@@ -251,14 +271,7 @@ class Model:
             g = self.rhs(0.0, x) - (R @ x + c)
             if np.max(np.abs(g)) < 1e-12:
                 break
-            J = np.empty((x.size, x.size))
-            for k in range(x.size):
-                dx = 1e-6 * max(1.0, abs(x[k]))
-                xp, xm = x.copy(), x.copy()
-                xp[k] += dx
-                xm[k] -= dx
-                J[:, k] = (self.rhs(0.0, xp) - self.rhs(0.0, xm)) / (2 * dx)
-            J -= R.toarray()
+            J = fd_jacobian(self.rhs, 0.0, x) - R.toarray()
             # Judge the residual per state as g / (1 + |J_kk|): a state error, not a rate, so that the
             # very fast tiny-shunt and short-line modes do not dominate the comparison.
             scale = 1.0 + np.abs(np.diag(J)) if scale is None else scale

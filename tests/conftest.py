@@ -1,15 +1,56 @@
-"""Session-wide test set-up: keep Rerun (and other XDG users) out of the real home directory
-(notes/middleware.md pitfall 9). The package is installed editable, so no sys.path changes."""
+"""Session-wide test set-up: keep Rerun, the launcher's current-run file (and other XDG users) out
+of the real home directory (notes/middleware.md pitfall 9); a real Zenoh router for the tests that
+need one. The package is installed editable, so no sys.path changes."""
 
 import os
+import socket
+import subprocess
+import sys
+import time
+from contextlib import contextmanager
 
 import pytest
+
+from bridge.launcher import free_port
+
+
+@contextmanager
+def zenoh_router():
+    """A real Zenoh router process on a free loopback port; yields its endpoint."""
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    proc = subprocess.Popen([sys.executable, "-c", f"from bridge.session import run_router; run_router({ep!r})"])
+    try:
+        end = time.monotonic() + 10
+        while True:
+            try:
+                socket.create_connection(("127.0.0.1", port), 0.2).close()
+                break
+            except OSError:
+                assert proc.poll() is None and time.monotonic() < end, "the Zenoh router did not come up"
+                time.sleep(0.05)
+        yield ep
+    finally:
+        proc.terminate()
+        proc.wait(10)
+
+
+@pytest.fixture(scope="module")
+def endpoint():
+    with zenoh_router() as ep:
+        yield ep
+
+
+@pytest.fixture
+def router():
+    with zenoh_router() as ep:
+        yield ep
 
 
 @pytest.fixture(scope="session", autouse=True)
 def _xdg_tmp(tmp_path_factory):
     base = tmp_path_factory.mktemp("xdg")
-    old = {k: os.environ.get(k) for k in ("XDG_CONFIG_HOME", "XDG_DATA_HOME", "XDG_CACHE_HOME")}
+    old = {k: os.environ.get(k) for k in ("XDG_CONFIG_HOME", "XDG_DATA_HOME", "XDG_CACHE_HOME", "XDG_STATE_HOME")}
     for k in old:
         os.environ[k] = str(base / k.lower())
     yield

@@ -274,7 +274,6 @@ class EmtSolver:
     def _build(self):
         m, h, wb = self.model, self.h, self.model.omega_b
         br, nb = m.br, m.n_bus
-        n = m.gfr.n
         alpha = np.where(br.dynamic & br.closed, 0.5 * h * wb / np.where(br.l > 0, br.l, 1.0), 0.0)
         z = br.r + 1j * br.l
         dyn = br.dynamic & br.closed

@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.linalg as sla
 
-from plant.model import Model
+from plant.model import Model, fd_jacobian
 from plant.solvers import Records
 
 
@@ -36,15 +36,8 @@ class ImplicitSolver:
         return self.x.copy()
 
     def jacobian(self, t: float, x: np.ndarray) -> np.ndarray:
-        f0 = self.model.rhs(t, x)
-        J = np.empty((x.size, x.size))
-        for k in range(x.size):
-            dx = 1e-7 * max(1.0, abs(x[k]))
-            xp = x.copy()
-            xp[k] += dx
-            J[:, k] = (self.model.rhs(t, xp) - f0) / dx
         self.n_jac += 1
-        return J
+        return fd_jacobian(self.model.rhs, t, x, central=False)
 
     def _factor(self, t, x, gamma):
         J = self.jacobian(t, x)

@@ -5,13 +5,11 @@ answers against ``SecondaryAgent`` run in-process on the same inputs.
 """
 
 import queue
-import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
 
-import pytest
 import zenoh
 
 from agents.secondary import SecondaryAgent
@@ -23,37 +21,6 @@ from plant.scenario import load_scenario, resolve_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
 SCENARIO = "ch3_case1"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_port(port: int, timeout=10.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        try:
-            socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
-            return
-        except OSError:
-            time.sleep(0.05)
-    raise TimeoutError(f"router on port {port} did not come up")
-
-
-@pytest.fixture
-def router():
-    port = free_port()
-    ep = f"tcp/127.0.0.1:{port}"
-    proc = subprocess.Popen([sys.executable, "-c", f"from bridge.session import run_router; run_router({ep!r})"],
-                            cwd=ROOT)
-    try:
-        wait_port(port)
-        yield ep
-    finally:
-        proc.terminate()
-        proc.wait(timeout=10)
 
 
 def test_agent_process_lockstep(router):

@@ -1,7 +1,6 @@
 """The bridge as a real process over real Zenoh (a router on loopback); the test's own session
 plays the plant and the agents by hand, following the README protocol."""
 
-import socket
 import statistics
 import subprocess
 import sys
@@ -30,37 +29,6 @@ src = "DG2"
 dst = "DG1"
 delay_s = 0.02
 """
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_port(port: int, proc: subprocess.Popen, timeout=10.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        assert proc.poll() is None, "router died"
-        try:
-            socket.create_connection(("127.0.0.1", port), 0.2).close()
-            return
-        except OSError:
-            time.sleep(0.05)
-    raise TimeoutError(f"nothing listens on {port}")
-
-
-@pytest.fixture(scope="module")
-def endpoint():
-    port = free_port()
-    ep = f"tcp/127.0.0.1:{port}"
-    router = subprocess.Popen([sys.executable, "-c", f"from bridge.session import run_router; run_router({ep!r})"])
-    try:
-        wait_port(port, router)
-        yield ep
-    finally:
-        router.terminate()
-        router.wait(10)
 
 
 @pytest.fixture(scope="module")

@@ -3,7 +3,6 @@ after SIGKILL."""
 
 import json
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -19,32 +18,6 @@ from bridge.recorder import read_messages
 from bridge.session import open_session
 
 BLOCK = zenoh.CongestionControl.BLOCK
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@pytest.fixture(scope="module")
-def endpoint():
-    port = free_port()
-    ep = f"tcp/127.0.0.1:{port}"
-    router = subprocess.Popen([sys.executable, "-c", f"from bridge.session import run_router; run_router({ep!r})"])
-    try:
-        end = time.monotonic() + 10
-        while True:
-            try:
-                socket.create_connection(("127.0.0.1", port), 0.2).close()
-                break
-            except OSError:
-                assert router.poll() is None and time.monotonic() < end, "router did not come up"
-                time.sleep(0.05)
-        yield ep
-    finally:
-        router.terminate()
-        router.wait(10)
 
 
 @pytest.fixture

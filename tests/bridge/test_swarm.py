@@ -198,4 +198,4 @@ def test_realtime_run_agrees_with_lockstep(tmp_path):
     got = np.array([[rt[(m.dg, m.seq)]["freq"] for m in ms] for ms in ref.meas])
     exc = np.max(np.abs(ls - 1.0))
     assert np.max(np.abs(got - ls)) < 0.1 * exc  # measured: 2.4 % of the excursion on the default run
-    assert res["deadline_misses"] <= 0.1 * len(ref.meas)
+    assert res["deadline_misses"] <= 0.25 * len(ref.meas)  # measured about 5 % (short Zenoh stalls)

@@ -1,0 +1,15 @@
+"""Small-signal analysis of a linearised plant (spec 03, spec A §3.2-3.4, spec 02b §4.2): modal
+analysis, state relevance (RC), linear model-order reduction and Padé delay blocks."""
+
+from .modal import ModalResult, eigenvalue_sensitivity, modes, participation, phase_magnitude, root_locus
+from .pade import pade, pade3, pade_coefficients, series_delay
+from .reduction import (Reduced, accumulated_relevance, balanced_reduce, modal_reduce, residualise,
+                        select_by_threshold, truncate)
+from .relevance import (Balanced, RelevanceResult, balanced_realization, eig_order, gramians,
+                        hankel_singular_values, relevance)
+
+__all__ = ["ModalResult", "eigenvalue_sensitivity", "modes", "participation", "phase_magnitude", "root_locus",
+           "pade", "pade3", "pade_coefficients", "series_delay", "Reduced", "accumulated_relevance",
+           "balanced_reduce", "modal_reduce", "residualise", "select_by_threshold", "truncate", "Balanced",
+           "RelevanceResult", "balanced_realization", "eig_order", "gramians", "hankel_singular_values",
+           "relevance"]

@@ -59,6 +59,7 @@ class _Bridge:
         self.bad = 0  # malformed payloads so far
         self.t = 0.0  # newest sim time seen [s]
         self.period = None  # lockstep: [seq, agents still to answer, deliveries] of period in progress
+        self.pending = sorted(cfg.links.events, key=lambda e: e[0])  # scheduled (t, LinkCommand)
         self.running = True
 
     # -- wiring ------------------------------------------------------------------------------
@@ -148,6 +149,7 @@ class _Bridge:
 
     def on_clock(self, c: M.Clock) -> None:
         self.t = c.t
+        self.scheduled(c.t)
         if self.mode != "lockstep":
             return
         if self.period is not None:
@@ -196,32 +198,16 @@ class _Bridge:
         query.drop()
 
     def apply(self, cmd: M.LinkCommand) -> str:
-        """Carry out a LinkCommand; returns the reply text, raises ValueError naming the field."""
-        if cmd.op == "show":
-            return f"{len(self.emu.edges)} links"
-        if cmd.op not in ("set", "cut", "restore"):
-            raise ValueError(f"op must be one of set, cut, restore, show; got {cmd.op!r}")
-        for i, e in enumerate(cmd.edges):
-            if len(e) != 2:
-                raise ValueError(f"edges[{i}] must be [src, dst], got {e!r}")
-        edges = [e for e in cmd.edges if tuple(e) in self.emu.edges]
-        skipped = [f"{s}->{d}" for s, d in cmd.edges if (s, d) not in self.emu.edges]
-        if cmd.edges and not edges:
-            raise ValueError(f"edges: none of {', '.join(skipped)} is a link of the communication graph "
-                             f"(links: {', '.join(f'{s}->{d}' for s, d in self.emu.edges)})")
-        if cmd.op == "set":
-            if cmd.delay_s is None and cmd.jitter_s is None and cmd.loss is None:
-                raise ValueError("op 'set' needs at least one of delay_s, jitter_s, loss")
-            self.emu.set(edges, cmd.delay_s, cmd.jitter_s, cmd.loss)
-            what = ", ".join(f"{f} = {v:g}" for f, v in (("delay_s", cmd.delay_s), ("jitter_s", cmd.jitter_s),
-                                                          ("loss", cmd.loss)) if v is not None)
-        else:
-            getattr(self.emu, cmd.op)(edges)
-            what = cmd.op
-        names = ", ".join(f"{s}->{d}" for s, d in edges) or "all links"
-        text = f"{names}: {what}" + (f" (skipped, not links: {', '.join(skipped)})" if skipped else "")
-        self.event(f"links {text}")
+        """Carry out a LinkCommand (bridge.links.LinkEmulator.command) and log it."""
+        text = self.emu.command(cmd)
+        if cmd.op != "show":
+            self.event(f"links {text}")
         return text
+
+    def scheduled(self, t: float) -> None:
+        """Apply the scenario's link events due by sim time t ([[links.event]])."""
+        while self.pending and self.pending[0][0] <= t + 1e-12:
+            self.apply(self.pending.pop(0)[1])
 
 
 def run_bridge(cfg: RunConfig, run: str, endpoint: str = DEFAULT_ENDPOINT, mode: str = "lockstep",

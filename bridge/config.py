@@ -49,6 +49,7 @@ class LinkParams:
 class Links:
     default: LinkParams = LinkParams()
     edges: dict = field(default_factory=dict)  # (src, dst) -> LinkParams
+    events: tuple = ()  # (t [s], messages.LinkCommand): impairment changes during the run
 
     def params(self, src: str, dst: str) -> LinkParams:
         return self.edges.get((src, dst), self.default)
@@ -112,6 +113,29 @@ def _edges(sc: Scenario, raw: dict, agents: tuple) -> tuple:
     raise scenario_error(sc, f"graph must be 'chain', 'ring' or a list of edges, got {graph!r}", "secondary", "graph")
 
 
+def _link_events(sc: Scenario, raw: dict, agents: tuple) -> tuple:
+    """[[links.event]]: t [s], op = set | cut | restore, edges = ["DG3->DG4", "DG2-DG3", ...] ("a-b"
+    both directions; empty: all links), and for set any of delay_s, jitter_s, loss."""
+    from bridge.messages import LinkCommand
+
+    out = []
+    for i, e in enumerate(raw.get("event", [])):
+        bad = set(e) - {"t", "op", "edges", "delay_s", "jitter_s", "loss"}
+        if bad or not isinstance(e.get("t"), (int, float)) or e.get("op") not in ("set", "cut", "restore"):
+            raise scenario_error(sc, f"link event needs t [s] and op set/cut/restore (unknown keys: {sorted(bad)})",
+                                 "links.event", None, i)
+        pairs = []
+        for text in e.get("edges", []):
+            sep = "->" if "->" in text else "-"
+            a, b = (x.strip() for x in text.split(sep, 1)) if sep in text else (text, "")
+            if a not in agents or b not in agents:
+                raise scenario_error(sc, f"link event edge {text!r}: use 'DGa->DGb' or 'DGa-DGb' with converters "
+                                         f"of the case", "links.event", None, i)
+            pairs += [[a, b]] + ([[b, a]] if sep == "-" else [])
+        out.append((float(e["t"]), LinkCommand(e["op"], pairs, e.get("delay_s"), e.get("jitter_s"), e.get("loss"))))
+    return tuple(sorted(out, key=lambda x: x[0]))
+
+
 def run_config(sc: Scenario) -> RunConfig:
     if sc.system.gfr is None:
         raise scenario_error(sc, "the swarm needs grid-forming converters ([gfr])", "")
@@ -140,7 +164,7 @@ def run_config(sc: Scenario) -> RunConfig:
         gains={k: float(v) for k, v in gains.items()})
 
     raw = sc.raw.get("links", {})
-    _check_keys(sc, "links", raw, {"delay_s", "jitter_s", "loss", "edge"})
+    _check_keys(sc, "links", raw, {"delay_s", "jitter_s", "loss", "edge", "event"})
 
     def params(r: dict, sec: str, index: int, base: LinkParams) -> LinkParams:
         p = LinkParams(*(float(r.get(k, getattr(base, k))) for k in ("delay_s", "jitter_s", "loss")),
@@ -155,7 +179,7 @@ def run_config(sc: Scenario) -> RunConfig:
         if e.get("src") not in agents or e.get("dst") not in agents:
             raise scenario_error(sc, f"link edge needs src and dst among {list(agents)}, got {e}", "links.edge", None, i)
         edges[(e["src"], e["dst"])] = params(e, "links.edge", i, default)
-    links = Links(default, edges)
+    links = Links(default, edges, _link_events(sc, raw, agents))
 
     raw = sc.raw.get("plant", {})
     _check_keys(sc, "plant", raw, {"period_s", "mode", "scale", "profile_every", "stale_periods"})

@@ -30,7 +30,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from bridge.config import Links
-from bridge.messages import LinkState
+from bridge.messages import LinkCommand, LinkState
 
 EPS = 1e-12  # [s] tolerance on t_due <= t, absorbs round-off of k * T_s + delay
 
@@ -155,3 +155,31 @@ class LinkEmulator:
         """Parameters and counters of every link, in edge order."""
         return [LinkState(k.src, k.dst, k.delay_s, k.jitter_s, k.loss, k.cut, k.sent, k.delivered, k.dropped)
                 for k in self._order]
+
+    def command(self, cmd: LinkCommand) -> str:
+        """Carry out a LinkCommand (op set, cut, restore or show); returns a one-line account.
+        Listed edges that are not links of the graph are skipped and named; raises ValueError naming
+        the field at fault when nothing is left to act on or the command is malformed."""
+        if cmd.op == "show":
+            return f"{len(self.edges)} links"
+        if cmd.op not in ("set", "cut", "restore"):
+            raise ValueError(f"op must be one of set, cut, restore, show; got {cmd.op!r}")
+        for i, e in enumerate(cmd.edges):
+            if len(e) != 2:
+                raise ValueError(f"edges[{i}] must be [src, dst], got {e!r}")
+        edges = [e for e in cmd.edges if tuple(e) in self._links]
+        skipped = [f"{s}->{d}" for s, d in cmd.edges if (s, d) not in self._links]
+        if cmd.edges and not edges:
+            raise ValueError(f"edges: none of {', '.join(skipped)} is a link of the communication graph "
+                             f"(links: {', '.join(f'{s}->{d}' for s, d in self.edges)})")
+        if cmd.op == "set":
+            if cmd.delay_s is None and cmd.jitter_s is None and cmd.loss is None:
+                raise ValueError("op 'set' needs at least one of delay_s, jitter_s, loss")
+            self.set(edges, cmd.delay_s, cmd.jitter_s, cmd.loss)
+            what = ", ".join(f"{f} = {v:g}" for f, v in (("delay_s", cmd.delay_s), ("jitter_s", cmd.jitter_s),
+                                                          ("loss", cmd.loss)) if v is not None)
+        else:
+            getattr(self, cmd.op)(edges)
+            what = cmd.op
+        names = ", ".join(f"{s}->{d}" for s, d in edges) or "all links"
+        return f"{names}: {what}" + (f" (skipped, not links: {', '.join(skipped)})" if skipped else "")

@@ -32,7 +32,10 @@ def run_reference(cfg: RunConfig, duration: float, seed: int = 0) -> ReferenceRu
     agents = {dg: SecondaryAgent.from_config(cfg, dg) for dg in cfg.agents}
     emu = LinkEmulator(cfg.links, cfg.secondary.edges, seed)
     out = ReferenceRun()
+    pending = list(cfg.links.events)
     for _ in range(int(round(duration / cfg.plant.period_s))):
+        while pending and pending[0][0] <= core.t + 1e-12:  # the bridge applies them on Clock(k)
+            emu.command(pending.pop(0)[1])
         meas = core.measurements()
         due = [M.Delivery(d.src, d.dst, core.k, d.t_sent, core.t, d.msg) for d in emu.due(core.t)]
         sps = {}

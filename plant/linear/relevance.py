@@ -196,7 +196,8 @@ def relevance(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray | None 
     if method == "rel":
         bal = balanced_realization(A, B, C, g_unstable=g_unstable, tol=tol)
         Mraw = np.abs(bal.Mb @ V) * np.abs(W @ bal.Nb).T / bal.d2[:, None]
-        Pbar = Mraw / Mraw.sum(axis=0)
+        tot = Mraw.sum(axis=0)  # 0 for a mode exactly outside the balanced subspace (non-minimal)
+        Pbar = np.divide(Mraw, tot, out=np.zeros_like(Mraw), where=tot > 0)
         rl_hat = bal.g @ Pbar
         if nonminimal == "zero":
             rl_hat[flagged] = 0.0

@@ -30,6 +30,14 @@ def scenario(tmp_path, name="s", extra=""):
 delay_s = 0.02
 jitter_s = 0.005
 loss = 0.2
+[[links.event]]
+t = 0.3
+op = "cut"
+edges = ["DG2-DG3"]
+[[links.event]]
+t = 0.45
+op = "restore"
+edges = ["DG2-DG3"]
 [run]
 duration = 0.6
 step = 1e-4
@@ -123,7 +131,8 @@ def test_lockstep_over_zenoh_equals_the_in_process_reference(lockstep_runs):
     for ln in a["links"]:
         r = ref_links[(ln["src"], ln["dst"])]
         assert (ln["sent"], ln["dropped"]) == (r.sent, r.dropped)
-        assert 0.1 < ln["dropped"] / ln["sent"] < 0.35
+        cut = 15 if ln["src"] == "DG2" and ln["dst"] == "DG3" else 0  # [[links.event]] cut 0.3-0.45 s
+        assert cut <= ln["dropped"] and 0.1 < (ln["dropped"] - cut * 0.8) / ln["sent"] < 0.35
 
 
 def test_same_seed_gives_the_same_mcap_contents(lockstep_runs):

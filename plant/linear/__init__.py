@@ -8,8 +8,9 @@ from .reduction import (Reduced, accumulated_relevance, balanced_reduce, modal_r
 from .relevance import (Balanced, RelevanceResult, balanced_realization, eig_order, gramians,
                         hankel_singular_values, relevance)
 
-__all__ = ["ModalResult", "eigenvalue_sensitivity", "modes", "participation", "phase_magnitude", "root_locus",
-           "pade", "pade3", "pade_coefficients", "series_delay", "Reduced", "accumulated_relevance",
-           "balanced_reduce", "modal_reduce", "residualise", "select_by_threshold", "truncate", "Balanced",
-           "RelevanceResult", "balanced_realization", "eig_order", "gramians", "hankel_singular_values",
-           "relevance"]
+__all__ = [
+    "Balanced", "ModalResult", "Reduced", "RelevanceResult", "accumulated_relevance", "balanced_realization",
+    "balanced_reduce", "eig_order", "eigenvalue_sensitivity", "gramians", "hankel_singular_values",
+    "modal_reduce", "modes", "pade", "pade3", "pade_coefficients", "participation", "phase_magnitude",
+    "relevance", "residualise", "root_locus", "select_by_threshold", "series_delay", "truncate",
+]

@@ -7,8 +7,8 @@ sweep, and the thesis' (phase, magnitude) eigenvalue display (spec 02b §4.3).""
 from __future__ import annotations
 
 import warnings
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Callable, Sequence
 
 import numpy as np
 from scipy.linalg import eig, solve

@@ -4,8 +4,8 @@ App. A §A.4.2): truncation, residualisation (singular perturbation), balanced a
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 

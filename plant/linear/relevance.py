@@ -8,8 +8,8 @@ numerical notes N1-N9 of spec 03 §2.8 are implemented as described in each func
 from __future__ import annotations
 
 import warnings
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Mapping, Sequence
 
 import numpy as np
 from scipy.linalg import block_diag, eigh, matrix_balance, schur, solve_continuous_lyapunov, solve_sylvester, svd
@@ -201,9 +201,9 @@ def relevance(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray | None 
         rl_hat = bal.g @ Pbar
         if nonminimal == "zero":
             rl_hat[flagged] = 0.0
-        bal_fields = dict(hsv=bal.g, Ab=bal.T @ A @ bal.Tinv, Bb=bal.T @ B, Cb=C @ bal.Tinv,
-                          Db=None if D is None else np.atleast_2d(np.asarray(D, dtype=float)),
-                          T=bal.T, Tinv=bal.Tinv, Pbar=Pbar)
+        bal_fields = {"hsv": bal.g, "Ab": bal.T @ A @ bal.Tinv, "Bb": bal.T @ B, "Cb": C @ bal.Tinv,
+                      "Db": None if D is None else np.atleast_2d(np.asarray(D, dtype=float)),
+                      "T": bal.T, "Tinv": bal.Tinv, "Pbar": Pbar}
     elif method == "rel_approx":
         if np.any(m.lam.real >= 0):
             raise ValueError(f"'rel_approx' needs Re(lambda) < 0; offending eigenvalues: {m.lam[m.lam.real >= 0]}")

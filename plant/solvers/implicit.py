@@ -49,7 +49,7 @@ class ImplicitSolver:
             gamma, base = 1.0, self.x  # backward Euler
         else:
             gamma, base = 2.0 / 3.0, (4.0 * self.x - self.x_prev) / 3.0  # BDF2
-        for attempt in range(2):
+        for _ in range(2):
             if self._lu is None or self._lu[1] != gamma:
                 self._factor(self.t, self.x, gamma)
             y = self.x + (self.x - self.x_prev if self.x_prev is not None else 0.0)  # predictor

@@ -6,12 +6,33 @@ import numpy as np
 import pytest
 from scipy.interpolate import pade as scipy_pade
 
-from plant.linear import (accumulated_relevance, balanced_realization, balanced_reduce, eig_order,
-                          eigenvalue_sensitivity, gramians, hankel_singular_values, modal_reduce, modes, pade,
-                          pade3, pade_coefficients, phase_magnitude, relevance, residualise, root_locus,
-                          select_by_threshold, series_delay, truncate)
+from plant.linear import (
+    accumulated_relevance,
+    balanced_realization,
+    balanced_reduce,
+    eig_order,
+    eigenvalue_sensitivity,
+    gramians,
+    hankel_singular_values,
+    modal_reduce,
+    modes,
+    pade,
+    pade3,
+    pade_coefficients,
+    phase_magnitude,
+    relevance,
+    residualise,
+    root_locus,
+    select_by_threshold,
+    series_delay,
+    truncate,
+)
 
-control = pytest.importorskip("control")
+try:
+    import control
+except ImportError:  # the "test" extra installs python-control (and slycot); the rest runs without it
+    control = None
+needs_control = pytest.mark.skipif(control is None, reason="python-control not installed")
 
 # spec 03 §2.10: G(s) = 1/((s+2)(s+3)) in controllable canonical form
 A0 = np.array([[-5.0, -6.0], [1.0, 0.0]])
@@ -80,6 +101,7 @@ def test_random_six_state_diagonal_similarity():
 
 # ---------------------------------------------------------------- Gramians, HSVs, balancing vs python-control
 
+@needs_control
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_gramians_hsv_match_python_control(seed):
     A, B, C, D = random_stable(7, 2, 3, seed)
@@ -101,6 +123,7 @@ def test_gramians_hsv_match_python_control(seed):
             np.testing.assert_allclose(freqresp(*red.ss, s), freqresp(ref.A, ref.B, ref.C, ref.D, s), rtol=1e-6, atol=1e-9)
 
 
+@needs_control
 def test_stiff_hsv_match_python_control():
     """Time constants 1e-6..1e-1: HSVs over many decades agree with SLICOT (via python-control)."""
     A, B, C = stiff_system()
@@ -121,7 +144,7 @@ def test_stiff_hsv_match_python_control():
 # ---------------------------------------------------------------- modal analysis
 
 def test_participation_properties():
-    A, B, C, _ = random_stable(8, 1, 1, seed=3)
+    A = random_stable(8, 1, 1, seed=3)[0]
     m = modes(A)
     np.testing.assert_allclose(m.W @ m.V, np.eye(8), atol=1e-10)
     np.testing.assert_allclose(np.einsum("ij,ji->i", m.W, m.V), 1, atol=1e-10)
@@ -139,12 +162,12 @@ def test_participation_properties():
 
 
 def test_eigenvalue_sensitivity_finite_difference():
-    A, _, _, _ = random_stable(6, 1, 1, seed=4)
+    A = random_stable(6, 1, 1, seed=4)[0]
     dA = np.random.default_rng(5).standard_normal((6, 6))
     m = modes(A)
     h = 1e-6
     lp, lm = (np.linalg.eigvals(A + s * h * dA) for s in (1, -1))
-    match = lambda lam: lam[[np.argmin(np.abs(lam - l0)) for l0 in m.lam]]  # noqa: E731
+    match = lambda lam: lam[[np.argmin(np.abs(lam - l0)) for l0 in m.lam]]
     np.testing.assert_allclose(eigenvalue_sensitivity(m.W, m.V, dA), (match(lp) - match(lm)) / (2 * h),
                                rtol=1e-5, atol=1e-7)
 
@@ -225,6 +248,7 @@ def test_grouped_and_accumulated():
 
 # ---------------------------------------------------------------- reduction (App. B, spec A §3.4)
 
+@needs_control
 def test_residualisation_dc_gain_and_python_control():
     A, B, C, D = random_stable(7, 2, 3, seed=11)
     keep = [0, 2, 3, 6]

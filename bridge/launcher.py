@@ -274,7 +274,7 @@ def _progress(duration: float):
     from tqdm import tqdm
 
     return tqdm(total=duration, unit="sim s", bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} s {postfix}",
-                file=sys.stderr)
+                file=sys.stderr, disable=None)  # no bar when stderr is not a terminal
 
 
 def _wait_port(endpoint: str, procs, timeout: float = 10.0):

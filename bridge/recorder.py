@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import struct
 import logging
 import queue
 import signal
@@ -182,7 +183,7 @@ def read_messages(path: Path) -> Iterator[tuple[str, int, int, dict]]:
                 rec = next(records)
             except StopIteration:
                 return
-            except (McapError, zstandard.ZstdError) as exc:
+            except (McapError, zstandard.ZstdError, struct.error, EOFError) as exc:
                 log.info("%s ends in an incomplete record (%s): stopped there", path, exc)
                 return
             if isinstance(rec, Channel):

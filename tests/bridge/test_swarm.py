@@ -158,6 +158,19 @@ def test_replay_matches_the_mcap(lockstep_runs):
     assert np.array_equal(np.asarray(v), [r[1] for r in rows])
 
 
+def test_a_cut_recording_reads_up_to_the_cut(lockstep_runs, tmp_path):
+    """A file cut anywhere (a killed recorder, a full disk) reads without error up to the cut."""
+    whole = lockstep_runs[3] / "a" / "run.mcap"
+    data = whole.read_bytes()
+    total = sum(1 for _ in read_messages(whole))
+    counts = []
+    for cut in [8, 24, 45, 66, 200] + list(np.linspace(1000, len(data) - 1, 25).astype(int)):
+        part = tmp_path / f"cut{cut}.mcap"
+        part.write_bytes(data[:cut])
+        counts.append(sum(1 for _ in read_messages(part)))
+    assert counts == sorted(counts) and 0 < counts[-1] <= total
+
+
 def _kill_and_open_a_breaker(dg: str, box: dict):
     def action(z, keys, cur):
         pid = int(subprocess.check_output(["pgrep", "-f", "--", f"--dg {dg} --run {cur['run']}"]).split()[0])

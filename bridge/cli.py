@@ -99,7 +99,8 @@ def _run(args) -> int:
         print(json.dumps(res, indent=1))
     else:
         print(f"{res['scenario']} ({res['mode']}, seed {res['seed']}): {res['sim_s']:.2f} s simulated in "
-              f"{res['wall_s']:.1f} s wall, {res['deadline_misses']} deadline misses")
+              f"{res['wall_s']:.1f} s wall, {res['deadline_misses']} deadline misses"
+              + (" (interrupted: every process stopped, files finished)" if res.get("interrupted") else ""))
         print(f"  frequency error {res['freq_error_pu']:.3e} pu, m_P P sharing error {res['p_sharing_error_pu']:.3e} pu,"
               f" n_Q Q sharing error {res['q_sharing_error_pu']:.3e} pu, |v| spread {res['v_spread_pu']:.4f} pu")
         for ln in res["links"]:

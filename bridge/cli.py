@@ -80,6 +80,40 @@ def _simulate(args) -> int:
     return 0
 
 
+def _sweep(text: str) -> np.ndarray:
+    """'start:stop:step' [s] -> the delays of the sweep (stop included)."""
+    try:
+        a, b, c = (float(v) for v in text.split(":"))
+    except ValueError:
+        raise ValueError(f"--delay-sweep wants start:stop:step in s, e.g. 0:0.1:0.005, got {text!r}") from None
+    if not (0 <= a < b and c > 0):
+        raise ValueError(f"--delay-sweep {text!r}: need 0 <= start < stop and step > 0")
+    return np.arange(a, b + 0.5 * c, c)
+
+
+def _analyze(args) -> int:
+    from plant.linear.analyze import report
+
+    eig = args.eig or not (args.participation or args.relevance or args.delay_sweep)
+    rep = report(args.scenario, eig=eig or args.participation, participation=args.participation,
+                 rel=args.relevance, delays=_sweep(args.delay_sweep) if args.delay_sweep else None, plots=args.plots)
+    if args.json:
+        print(json.dumps(rep, indent=1))
+        return 0
+    print(f"{rep['scenario']}: {rep['states']} states (closed loop with the consensus secondary and Pade links)")
+    for e in rep.get("eigenvalues", [])[:25]:
+        dom = ", ".join(e["dominant_states"])
+        print(f"  {e['re']:12.4f} {e['im']:+12.4f}j  {e['freq_hz']:9.3f} Hz  zeta {e['damping']:7.4f}  {dom}")
+    for d in rep.get("relevance", [])[:20]:
+        print(f"  RC {d['rc_max']:.5f} (sum-norm {d['rc_sum']:.2e})  {d['state']}  [{d['element']}]")
+    if "relevance_by_element" in rep:
+        print("  by element: " + ", ".join(f"{k} {v:.3f}" for k, v in rep["relevance_by_element"].items()))
+    if "delay_sweep" in rep:
+        crit = rep["critical_delay_s"]
+        print(f"  critical delay: {'none in the sweep' if crit is None else f'{crit * 1e3:.1f} ms'}")
+    return 0
+
+
 def _bench(args) -> int:
     from plant import bench
 
@@ -215,6 +249,16 @@ def parser() -> argparse.ArgumentParser:
     bn.add_argument("--repeats", type=int, default=3)
     bn.add_argument("--json", action="store_true")
     bn.set_defaults(func=_bench)
+
+    an = sub.add_parser("analyze", help="eigenvalues, participation, state relevance, delay sweep")
+    an.add_argument("scenario")
+    an.add_argument("--eig", action="store_true", help="eigenvalue table sorted by damping")
+    an.add_argument("--participation", action="store_true", help="dominant participating states per mode")
+    an.add_argument("--relevance", action="store_true", help="relevance coefficient of every state")
+    an.add_argument("--delay-sweep", metavar="START:STOP:STEP", help="link delays [s]; finds the critical delay")
+    an.add_argument("--plots", type=Path, help="folder for PNG plots")
+    an.add_argument("--json", action="store_true")
+    an.set_defaults(func=_analyze)
 
     rn = sub.add_parser("run", help="launch the swarm (plant, agents, bridge, recorder) and summarise it")
     rn.add_argument("scenario", nargs="?", help="default: scenarios/default.toml")

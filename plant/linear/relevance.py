@@ -7,6 +7,7 @@ numerical notes N1-N9 of spec 03 §2.8 are implemented as described in each func
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -14,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import block_diag, eigh, matrix_balance, schur, solve_continuous_lyapunov, solve_sylvester, svd
 
-from .modal import ModalResult, modes
+from .modal import ModalResult, modes, participation
 
 RESIDUAL_WARN = 1e-8  # N1
 MINIMAL_TOL = 1e-10  # N8
@@ -226,3 +227,23 @@ def eig_order(modal: ModalResult) -> np.ndarray:
         j = int(np.argmax(np.where(free, modal.P[:, i], -1.0)))
         rank[j], free[j] = pos, False
     return rank
+
+
+def relevance_on_subspace(A: np.ndarray, B: np.ndarray, C: np.ndarray, N: np.ndarray, D: np.ndarray | None = None,
+                          names: Sequence[str] | None = None, **kw) -> RelevanceResult:
+    """Relevance of the original states of a system whose motion lives on range(N).
+
+    ``N`` (n x r, orthonormal columns) spans an A-invariant subspace holding range(A) and range(B):
+    e.g. the states that satisfy KCL at buses joined only by inductors, where the projected network
+    has constant linear invariants (zero eigenvalues no input excites). The Gramians, the balanced
+    realisation and the eigenvalue relevance are those of (N^T A N, N^T B, C N); the participation
+    of the original states uses the eigenvectors mapped back, V_x = N V, W_x = W N^T (3.6), so
+    R_x (3.14)-(3.15) is reported per original state."""
+    r = relevance(N.T @ A @ N, N.T @ B, C @ N, D, **kw)
+    Vx, Wx = N @ r.modal.V, r.modal.W @ N.T
+    P = participation(Vx, Wx)
+    rx_hat = P @ r.r_lambda
+    names = list(names) if names is not None else [f"x{j + 1}" for j in range(A.shape[0])]
+    modal = ModalResult(r.modal.lam, Vx, Wx, P, names, r.modal.cond)
+    return dataclasses.replace(r, names=names, rc_max=rx_hat / rx_hat.max(), rc_sum=rx_hat / rx_hat.sum(),
+                               rx_hat=rx_hat, modal=modal)

@@ -1,0 +1,165 @@
+"""Closed-loop small-signal model: the linearised plant, the consensus secondary laws of every agent
+and a Pade block on every delayed (link, signal) pair (spec 02b 4.1-4.3; thesis 2.7.2, Fig. 2.22).
+
+The laws are not rewritten here: ``agents.secondary.consensus_rates`` is affine in the signals it
+combines, so its coefficients are read off exactly by evaluating it on unit signals. Agent i
+receives from each in-neighbour j, through a link of delay T, the signals of ``messages.Consensus``
+(omega_j, m_Pj P_j, n_Qj Q_j and, when beta != 0, |v_j|), each through its own Pade block as
+Fig. 2.17 draws it; its own signals enter undelayed. The plant's secondary set-point states
+omega*_i, E*_i (zero rows in the open-loop plant) get the law's rates.
+
+Units: pu, seconds, eigenvalues in rad/s.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from agents.secondary import LocalMeas, NeighbourValue, consensus_rates
+from bridge.config import RunConfig
+from plant.linear.pade import pade
+
+OWN = ("omega", "v", "p", "q")  # LocalMeas fields the law reads from the agent's own converter
+SENT = ("omega", "mp_p", "nq_q", "v")  # Consensus fields a neighbour sends
+
+
+@dataclass
+class LinearModel:
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    D: np.ndarray
+    state_names: list[str]
+    input_names: list[str]
+    output_names: list[str]
+
+
+def reference_coefficients(cfg: RunConfig, dg: str, m_p: float, n_q: float) -> dict:
+    """d(rates)/d(omega_ref) and d(rates)/d(v_ref) of agent ``dg`` (non-zero for pinned agents)."""
+    sec = cfg.secondary
+    a, g = sec.in_neighbours(dg), sec.pinning.get(dg, 0.0)
+    me = LocalMeas(0.0, 0.0, 0.0, 0.0, m_p, n_q)
+    nb = {j: NeighbourValue(0.0, 0.0, 0.0, 0.0) for j in a}
+    base = np.array(consensus_rates(me, nb, a, g, sec))
+    return {ref: tuple(np.array(consensus_rates(me, nb, a, g, dataclasses.replace(sec, **{ref: getattr(sec, ref) + 1})))
+                       - base) for ref in ("omega_ref", "v_ref")}
+
+
+def law_coefficients(cfg: RunConfig, dg: str, m_p: float, n_q: float):
+    """Coefficients of (d omega*/dt, d E*/dt) of agent ``dg`` [pu/s per pu]: on its own signals
+    (dict field -> (cw, ce)) and on each in-neighbour's sent signals (dict (j, field) -> (cw, ce)).
+    The law is affine, so rate(unit signal) - rate(0) is its coefficient exactly."""
+    sec = cfg.secondary
+    a, g = sec.in_neighbours(dg), sec.pinning.get(dg, 0.0)
+
+    def rates(own: dict, sent: dict) -> np.ndarray:
+        me = LocalMeas(*(own.get(f, 0.0) for f in OWN), m_p, n_q)
+        nb = {j: NeighbourValue(*(sent.get((j, f), 0.0) for f in SENT)) for j in a}
+        return np.array(consensus_rates(me, nb, a, g, sec))
+
+    base = rates({}, {})
+    own = {f: tuple(rates({f: 1.0}, {}) - base) for f in OWN}
+    nb = {(j, f): tuple(rates({}, {(j, f): 1.0}) - base) for j in a for f in SENT}
+    return own, {k: c for k, c in nb.items() if any(c)}
+
+
+def closed_loop(A: np.ndarray, C: np.ndarray, state_names: list[str], output_names: list[str], cfg: RunConfig,
+                m_p: np.ndarray, n_q: np.ndarray, delay_s: float | None = None, order: int = 3,
+                B: np.ndarray | None = None, D: np.ndarray | None = None,
+                input_names: list[str] | None = None, references: bool = False) -> LinearModel:
+    """The closed loop around the open-loop plant (A, B, C, D).
+
+    ``C`` must contain, for every converter, the outputs "<dg>/freq", "<dg>/v", "<dg>/P", "<dg>/Q";
+    ``state_names`` must name the set-point states "<dg>/w*" and "<dg>/E*". ``delay_s`` is the delay
+    of every link (default: the scenario's [links] delay); per-link delays come from ``cfg.links``
+    when ``delay_s`` is None. The closed-loop outputs are the plant's. ``references`` appends the
+    secondary references omega_ref and v_ref as inputs (Chapter 3's leader set-point inputs)."""
+    n = A.shape[0]
+    row = {name: k for k, name in enumerate(state_names)}
+    out = {name: k for k, name in enumerate(output_names)}
+    agents = list(cfg.agents)
+    signal_row = {}  # (dg, sent field) -> output row giving it from the plant state
+    for i, dg in enumerate(agents):
+        f, v, p, q = (C[out[f"{dg}/{k}"]] for k in ("freq", "v", "P", "Q"))
+        signal_row[dg] = dict(omega=f, v=v, p=p, q=q, mp_p=m_p[i] * p, nq_q=n_q[i] * q)
+    blocks = []  # (i, j, field, Ap, Bp, Cp, Dp)
+    rows_w, rows_e = np.zeros((len(agents), n)), np.zeros((len(agents), n))
+    for i, dg in enumerate(agents):
+        own, nb = law_coefficients(cfg, dg, float(m_p[i]), float(n_q[i]))
+        for fld, (cw, ce) in own.items():
+            rows_w[i] += cw * signal_row[dg][fld]
+            rows_e[i] += ce * signal_row[dg][fld]
+        for (j, fld), (cw, ce) in nb.items():
+            T = cfg.links.params(j, dg).delay_s if delay_s is None else delay_s
+            blocks.append((i, j, fld, cw, ce) + pade(T, order))
+    nz = sum(b[5].shape[0] for b in blocks)
+    Acl = np.zeros((n + nz, n + nz))
+    Acl[:n, :n] = A
+    names = list(state_names)
+    k = n
+    for i, j, fld, cw, ce, Ap, Bp, Cp, Dp in blocks:
+        m = Ap.shape[0]
+        u = signal_row[j][fld]  # the delayed signal's input: a row over the plant state
+        Acl[k:k + m, k:k + m] = Ap
+        Acl[k:k + m, :n] += np.outer(np.ravel(Bp), u)
+        y_z, y_x = np.ravel(Cp), float(np.ravel(Dp)[0]) * u  # delayed output = Cp z + Dp u
+        for r, c in ((row[f"{agents[i]}/w*"], cw), (row[f"{agents[i]}/E*"], ce)):
+            Acl[r, k:k + m] += c * y_z
+            Acl[r, :n] += c * y_x
+        names += [f"Delay-{fld}({j}->{agents[i]})({s + 1})" for s in range(m)]
+        k += m
+    for i, dg in enumerate(agents):  # the agent's own, undelayed signals
+        Acl[row[f"{dg}/w*"], :n] += rows_w[i]
+        Acl[row[f"{dg}/E*"], :n] += rows_e[i]
+    u_names = list(input_names or [])
+    nu = 0 if B is None else B.shape[1]
+    Bcl = np.zeros((n + nz, nu + (2 if references else 0)))
+    if B is not None:
+        Bcl[:n, :nu] = B
+    if references:
+        for i, dg in enumerate(agents):
+            ref = reference_coefficients(cfg, dg, float(m_p[i]), float(n_q[i]))
+            for col, key in ((nu, "omega_ref"), (nu + 1, "v_ref")):
+                Bcl[row[f"{dg}/w*"], col] += ref[key][0]
+                Bcl[row[f"{dg}/E*"], col] += ref[key][1]
+        u_names += ["omega_ref", "v_ref"]
+    Ccl = np.zeros((C.shape[0], n + nz))
+    Ccl[:, :n] = C
+    Dcl = np.zeros((C.shape[0], Bcl.shape[1]))
+    if D is not None:
+        Dcl[:, :nu] = D
+    return LinearModel(Acl, Bcl, Ccl, Dcl, names, u_names, list(output_names))
+
+
+def structural(lam: np.ndarray, tol: float = 1e-7) -> np.ndarray:
+    """Mask of the structural zero eigenvalues (the angle reference of a fixed frame, integrators of
+    states no law moves), which do not decide stability."""
+    return np.abs(lam) < tol
+
+
+def max_real(A: np.ndarray) -> float:
+    lam = np.linalg.eigvals(A)
+    return float(np.max(lam[~structural(lam)].real))
+
+
+def delay_sweep(build, delays) -> list[tuple[float, np.ndarray]]:
+    """Eigenvalues of ``build(T).A`` for every delay T [s] (Figure 2.22)."""
+    return [(float(T), np.linalg.eigvals(build(T).A)) for T in delays]
+
+
+def critical_delay(build, delays, tol: float = 1e-4) -> float | None:
+    """The smallest delay [s] at which an eigenvalue crosses into Re > 0: first unstable point of the
+    sweep, refined by bisection to ``tol``; None if the whole sweep is stable."""
+    stable_T = None
+    for T in delays:
+        if max_real(build(T).A) > 0:
+            lo, hi = (stable_T if stable_T is not None else 0.0), float(T)
+            while hi - lo > tol:
+                mid = 0.5 * (lo + hi)
+                lo, hi = (mid, hi) if max_real(build(mid).A) <= 0 else (lo, mid)
+            return hi
+        stable_T = float(T)
+    return None

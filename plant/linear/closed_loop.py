@@ -141,8 +141,9 @@ def structural(lam: np.ndarray, tol: float = 1e-7) -> np.ndarray:
 
 
 def max_real(A: np.ndarray) -> float:
+    """Largest real part among the non-structural eigenvalues (-inf if there are none)."""
     lam = np.linalg.eigvals(A)
-    return float(np.max(lam[~structural(lam)].real))
+    return float(np.max(lam[~structural(lam)].real, initial=-np.inf))
 
 
 def delay_sweep(build, delays) -> list[tuple[float, np.ndarray]]:

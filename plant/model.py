@@ -44,15 +44,15 @@ class Layout:
         return len(self.names)
 
 
-def fd_jacobian(rhs, t: float, x: np.ndarray, central: bool = True) -> np.ndarray:
+def fd_jacobian(rhs, t: float, x: np.ndarray, central: bool = True, step: float | None = None) -> np.ndarray:
     """Dense finite-difference Jacobian of rhs(t, x), increments 1e-6 max(1, |x_k|) (central) or
-    1e-7 max(1, |x_k|) (forward): for Newton iterations and tests, not for the analysis (which needs
-    an exact linearisation)."""
+    1e-7 max(1, |x_k|) (forward), or ``step`` max(1, |x_k|): for Newton iterations and tests, not
+    for the analysis (which uses the exact ``Model.jacobian``)."""
     n = x.size
     J = np.empty((n, n))
     f0 = None if central else rhs(t, x)
     for k in range(n):
-        d = (1e-6 if central else 1e-7) * max(1.0, abs(x[k]))
+        d = (step if step is not None else 1e-6 if central else 1e-7) * max(1.0, abs(x[k]))
         xp = x.copy()
         xp[k] += d
         if central:
@@ -205,9 +205,11 @@ class Model:
         return x[self.layout.block_slices[self.blocks.index(block)]]
 
     # ------------------------------------------------------------------ evaluation
-    def network_solution(self, t: float, x: np.ndarray, ctx: dict | None = None):
+    def network_solution(self, t: float, x: np.ndarray, ctx: dict | None = None,
+                         bus_injection: np.ndarray | None = None):
         """Node voltages and branch currents (complex, common frame, pu) for the state x, and the
-        common-frame speed omega_com [pu]."""
+        common-frame speed omega_com [pu]. ``bus_injection``: an extra constant current injection
+        into each AC bus (complex, pu; zero by default), the input of ``linearize``."""
         L = self.layout
         ctx = {} if ctx is None else ctx
         d, q = _pairs(L.branch_slice)
@@ -222,6 +224,8 @@ class Model:
                 v[b.terminal_nodes] = b.terminal_voltage(x[sl], i_br, t, ctx)
             if b.injection_buses.size:
                 np.add.at(inj, b.injection_buses, b.injection(x[sl], t, ctx))
+        if bus_injection is not None:
+            inj[:self.n_bus] += bus_injection
         w_com = 1.0
         if self.frame_ref is not None:
             w_com = float(self.frame_ref.frequency(self.block_states(x, self.frame_ref), i_br)[0])
@@ -231,12 +235,12 @@ class Model:
         ctx["inj"] = inj
         return v, i_br, w_com
 
-    def rhs(self, t: float, x: np.ndarray) -> np.ndarray:
+    def rhs(self, t: float, x: np.ndarray, bus_injection: np.ndarray | None = None) -> np.ndarray:
         """dx/dt [pu/s; rad/s for angles]."""
         L = self.layout
         x = np.ascontiguousarray(x)
         ctx: dict = {}
-        v, i_br, w_com = self.network_solution(t, x, ctx)
+        v, i_br, w_com = self.network_solution(t, x, ctx, bus_injection)
         dx = np.zeros_like(x)
         di = np.zeros(L.branch_states.size, complex)
         alg, dyn_pos, A_closed, closed = self._network()
@@ -255,6 +259,195 @@ class Model:
         for b, sl in zip(self.blocks, L.block_slices):
             dx[sl] = b.derivatives(x[sl], v, i_br, w_com, t, ctx)
         return dx
+
+    # ------------------------------------------------------------------ exact linearisation (spec A 3.1)
+    def _check_jvp(self):
+        for b in self.blocks:
+            if not hasattr(b, "derivatives_jvp"):
+                raise NotImplementedError(f"the exact Jacobian of the {type(b).__name__} block ({b.kind}) "
+                                          "is not implemented yet; use plant.model.fd_jacobian")
+
+    def network_solution_jvp(self, t: float, x: np.ndarray, dx: np.ndarray, ctx: dict | None = None,
+                             bus_injection: np.ndarray | None = None, dbus_injection: np.ndarray | None = None):
+        """``network_solution`` and its tangent for the k seed directions ``dx`` (n, k) (and optional
+        tangent bus injections ``dbus_injection`` (n_bus, k), complex): (v, dv, i_br, di_br, w_com, dw_com)."""
+        self._check_jvp()
+        L = self.layout
+        ctx = {} if ctx is None else ctx
+        k = dx.shape[1]
+        d, q = _pairs(L.branch_slice)
+        i_br = np.zeros(self.br.n, complex)
+        i_br[L.branch_states] = x[d] + 1j * x[q]
+        di_br = np.zeros((self.br.n, k), complex)
+        di_br[L.branch_states] = dx[d] + 1j * dx[q]
+        v = np.zeros(self.n_nodes, complex)
+        dv = np.zeros((self.n_nodes, k), complex)
+        cd, cq = _pairs(L.buscap_slice)
+        v[L.buscap_nodes] = x[cd] + 1j * x[cq]
+        dv[L.buscap_nodes] = dx[cd] + 1j * dx[cq]
+        inj = np.zeros(self.n_nodes, complex)
+        dinj = np.zeros((self.n_nodes, k), complex)
+        for b, sl in zip(self.blocks, L.block_slices):
+            if b.terminal_nodes.size:
+                v[b.terminal_nodes], dv[b.terminal_nodes] = b.terminal_voltage_jvp(x[sl], dx[sl], i_br, di_br, t, ctx)
+            if b.injection_buses.size:
+                val, tan = b.injection_jvp(x[sl], dx[sl], t, ctx)
+                np.add.at(inj, b.injection_buses, val)
+                np.add.at(dinj, b.injection_buses, tan)
+        if bus_injection is not None:
+            inj[:self.n_bus] += bus_injection
+        if dbus_injection is not None:
+            dinj[:self.n_bus] += dbus_injection
+        w_com, dw_com = 1.0, np.zeros(k)
+        if self.frame_ref is not None:
+            sl = self.layout.block_slices[self.blocks.index(self.frame_ref)]
+            w, dw = self.frame_ref.frequency_jvp(x[sl], dx[sl], i_br, di_br)
+            w_com, dw_com = float(w[0]), np.asarray(dw[0], float)
+        alg = self.alg
+        alg.solve(v, i_br[alg.dyn], inj, np.zeros(self.n_nodes, complex), w_com)
+        alg.solve_jvp(dv, v, i_br[alg.dyn], di_br[alg.dyn], dinj, w_com, dw_com)
+        i_br[alg.sta] = alg.static_currents(v)
+        di_br[alg.sta] = alg.static_currents(dv)  # linear in v
+        ctx["inj"], ctx["dinj"] = inj, dinj
+        return v, dv, i_br, di_br, w_com, dw_com
+
+    def rhs_jvp(self, t: float, x: np.ndarray, dx: np.ndarray, bus_injection: np.ndarray | None = None,
+                dbus_injection: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(rhs(t, x), J dx) for k seed directions dx (n, k) at once: forward-mode derivative of
+        ``rhs``, mirroring it line by line (plus the tangent of ``bus_injection``)."""
+        L = self.layout
+        x = np.ascontiguousarray(x, float)
+        dx = np.asarray(dx, float)
+        if dx.ndim == 1:
+            f, df = self.rhs_jvp(t, x, dx[:, None], bus_injection, dbus_injection)
+            return f, df[:, 0]
+        ctx: dict = {}
+        v, dv, i_br, di_br, w_com, dw_com = self.network_solution_jvp(t, x, dx, ctx, bus_injection, dbus_injection)
+        f = np.zeros_like(x)
+        df = np.zeros((x.size, dx.shape[1]))
+        alg, dyn_pos, A_closed, closed = self._network()
+        di = np.zeros(L.branch_states.size, complex)
+        ddi = np.zeros((L.branch_states.size, dx.shape[1]), complex)
+        di[dyn_pos] = alg.dynamic_derivative(v, i_br[alg.dyn], w_com)
+        ddi[dyn_pos] = alg.dynamic_derivative_jvp(dv, i_br[alg.dyn], di_br[alg.dyn], w_com, dw_com)
+        d, q = _pairs(L.branch_slice)
+        f[d], f[q] = di.real, di.imag
+        df[d], df[q] = ddi.real, ddi.imag
+        if L.buscap_nodes.size:
+            b = L.buscap_nodes
+            wb_c = (self.omega_b / self.bus_c[b])
+            i_in = ctx["inj"][b] - (A_closed @ i_br[closed])[b]
+            di_in = ctx["dinj"][b] - (A_closed @ di_br[closed])[b]
+            dvb = wb_c * (i_in - self.bus_g[b] * v[b] - 1j * w_com * self.bus_c[b] * v[b])
+            # (2.31): (C/omega_b) dv/dt = i_in - G v - j omega_com C v (product rule in omega_com v)
+            ddvb = wb_c[:, None] * (di_in - self.bus_g[b][:, None] * dv[b]
+                                    - 1j * self.bus_c[b][:, None] * (w_com * dv[b] + v[b][:, None] * dw_com[None, :]))
+            cd, cq = _pairs(L.buscap_slice)
+            f[cd], f[cq] = dvb.real, dvb.imag
+            df[cd], df[cq] = ddvb.real, ddvb.imag
+        for b, sl in zip(self.blocks, L.block_slices):
+            if hasattr(b, "publish_jvp"):
+                b.publish_jvp(x[sl], dx[sl], v, dv, i_br, di_br, t, ctx)
+            else:
+                b.publish(x[sl], v, i_br, t, ctx)
+        for b, sl in zip(self.blocks, L.block_slices):
+            f[sl], df[sl] = b.derivatives_jvp(x[sl], dx[sl], v, dv, i_br, di_br, w_com, dw_com, t, ctx)
+        return f, df
+
+    def jacobian(self, t: float, x: np.ndarray) -> np.ndarray:
+        """Exact d rhs / d x (dense n x n): ``rhs_jvp`` seeded with the identity (all columns at once)."""
+        return self.rhs_jvp(t, x, np.eye(self.n))[1]
+
+    def measurements_jvp(self, t: float, x: np.ndarray, dx: np.ndarray, bus_injection=None, dbus_injection=None):
+        """(measurements, tangents): the GFr's freq, v, P, Q, p, q, v_pcc, theta_pcc, w_star, e_star
+        and their tangents (n_gfr, k) for seeds dx (n, k); other blocks' prefixed as in ``measurements``
+        where they provide ``measure_jvp``."""
+        ctx: dict = {}
+        v, dv, i_br, di_br, _, _ = self.network_solution_jvp(t, x, np.asarray(dx, float), ctx,
+                                                             bus_injection, dbus_injection)
+        out, dout = {}, {}
+        for b, sl in zip(self.blocks, self.layout.block_slices):
+            if not hasattr(b, "measure_jvp"):
+                continue
+            m, dm = b.measure_jvp(x[sl], dx[sl], v, dv, i_br, di_br, ctx)
+            if b is self.gfr:
+                out.update(m), dout.update(dm)
+            else:
+                out.update({f"{b.kind}.{k}": val for k, val in m.items()})
+                dout.update({f"{b.kind}.{k}": val for k, val in dm.items()})
+        return out, dout
+
+    def injection_buses_admissible(self) -> np.ndarray:
+        """AC buses where a current injection is a well-posed input: capacitor-state and index-1
+        buses. At an index-2 bus (only inductive branches) exact KCL makes a current step an impulse
+        in the bus voltage, so a constant injection there has no state-space input matrix."""
+        alg = self.alg
+        ok = np.union1d(self.layout.buscap_nodes, alg.rows1)
+        return ok[ok < self.n_bus]
+
+    def linearize(self, t: float, x: np.ndarray, inputs=("injection",), outputs=("freq", "v", "P", "Q")):
+        """Exact linearisation x' = A x + B u, y = C x + D u at (t, x) (spec A 3.1, (A.5)).
+
+        inputs: "injection" (d and q current injections [pu] into every admissible AC bus, see
+        ``injection_buses_admissible``; names "bus<id>/id", "bus<id>/iq"), "w_star"/"e_star" (the GFr
+        set points, "<DG>/w*", "<DG>/E*": B holds the columns of A for those states, which stay in x
+        with zero rows, as held set points). outputs: GFr measurement names ("freq", "v", "P", "Q",
+        "p", "q", "v_pcc", "theta_pcc", "w_star", "e_star"), one per GFr, named "<DG>/<name>"; other
+        blocks' outputs prefixed with their kind as in ``measurements`` ("sg.freq", "gfl.p",
+        "grid.p", "dc.v"), named "<device>/<name>" (or "<kind>[i]/<name>").
+        Returns (A, B, C, D, input_names, output_names)."""
+        x = np.asarray(x, float)
+        n = self.n
+        A = self.jacobian(t, x)
+        names = self.layout.names
+        in_names: list[str] = []
+        dx_cols, dinj_cols = [], []
+        ids = self.system.net.bus_ids
+        for inp in inputs:
+            if inp == "injection":
+                for bus in self.injection_buses_admissible():
+                    for sfx, val in (("id", 1.0), ("iq", 1j)):
+                        e = np.zeros(self.n_bus, complex)
+                        e[bus] = val
+                        dinj_cols.append((len(in_names), e))
+                        in_names.append(f"bus{ids[bus]}/{sfx}")
+            elif inp in ("w_star", "e_star"):
+                row = {"w_star": "w*", "e_star": "E*"}[inp]
+                for nm in self.gfr.names:
+                    k = names.index(f"{nm}/{row}")
+                    dx_cols.append((len(in_names), k))
+                    in_names.append(f"{nm}/{row}")
+            else:
+                raise ValueError(f"unknown input {inp!r}: use 'injection', 'w_star' or 'e_star'")
+        m = len(in_names)
+        dxu = np.zeros((n, m))
+        for j, k in dx_cols:
+            dxu[k, j] = 1.0
+        dinj = np.zeros((self.n_bus, m), complex)
+        for j, e in dinj_cols:
+            dinj[:, j] = e
+        _, B = self.rhs_jvp(t, x, dxu, dbus_injection=dinj)
+        # Set points are states: their input columns act through x, so B takes A's columns and the
+        # state itself is held (its row of A is zero in the open-loop plant).
+        seeds = np.concatenate([np.eye(n), dxu], axis=1)
+        dinj_all = np.concatenate([np.zeros((self.n_bus, n), complex), dinj], axis=1)
+        meas, dmeas = self.measurements_jvp(t, x, seeds, dbus_injection=dinj_all)
+        out_names: list[str] = []
+        C_rows, D_rows = [], []
+        for o in outputs:
+            if o not in dmeas:
+                raise ValueError(f"unknown output {o!r}: one of {sorted(dmeas)}")
+            tan = np.atleast_2d(dmeas[o])
+            kind, _, key = o.rpartition(".")
+            blk = self.gfr if not kind else next(bl for bl in self.blocks if bl.kind == kind)
+            dev = list(blk.names) if len(blk.names) == tan.shape[0] else [f"{kind}[{i}]" for i in range(tan.shape[0])]
+            for i in range(tan.shape[0]):
+                C_rows.append(tan[i, :n])
+                D_rows.append(tan[i, n:])
+                out_names.append(f"{dev[i]}/{key}")
+        C = np.array(C_rows).reshape(len(out_names), n)
+        D = np.array(D_rows).reshape(len(out_names), m)
+        return A, B, C, D, in_names, out_names
 
     # ------------------------------------------------------------------ initialisation (spec 02a 12)
     def initial_state(self, polish: bool = True) -> np.ndarray:

@@ -148,9 +148,38 @@ class BusAlgebra:
         v_nodes[self.isolated] = 0.0
         return v_nodes
 
+    def solve_jvp(self, dv_nodes: np.ndarray, v_nodes: np.ndarray, i_dyn: np.ndarray, di_dyn: np.ndarray,
+                  dinj: np.ndarray, omega_com: float, domega_com: np.ndarray) -> np.ndarray:
+        """Tangent of ``solve`` for k seed directions at once (last axis k): fill the algebraic rows of
+        ``dv_nodes`` (n_nodes, k) (known rows already set) and return it. ``v_nodes`` is the solved
+        value, ``di_dyn`` (n_dyn, k), ``dinj`` (n_nodes, k) the tangent injections, ``domega_com`` (k,).
+        The same factored matrix, k right-hand sides; the omega_com term is bilinear. The injections'
+        time derivative is zero here as in ``solve`` (current injections sit at index-1 buses)."""
+        if self.lu is None:
+            return dv_nodes
+        i_dyn = i_dyn[:, None]
+        # rhs1 = inj - Ad1 i_d (KCL at index-1 buses)
+        drhs1 = dinj[self.rows1] - self.Ad1 @ di_dyn
+        # rhs2 = Ad2 (a R) i_d + omega_com Ad2 (j omega_b) i_d (d/dt KCL at index-2 buses)
+        drhs2 = (self.Ad2_r @ di_dyn + omega_com * (self.Ad2_w @ di_dyn)
+                 + (self.Ad2_w @ i_dyn) * np.asarray(domega_com)[None, :])
+        drhs = np.concatenate([drhs1, drhs2]) - self.M_known @ dv_nodes[self.known]
+        dv_nodes[self.alg] = self.lu.solve(np.ascontiguousarray(drhs.astype(complex)))
+        dv_nodes[self.isolated] = 0.0
+        return dv_nodes
+
     def static_currents(self, v_nodes: np.ndarray) -> np.ndarray:
-        return self.ys * (self.AsT @ v_nodes)
+        """i_s = y_s (As^T v) (B.9); also the tangent for v_nodes (n_nodes, k) (linear)."""
+        ys = self.ys if v_nodes.ndim == 1 else self.ys[:, None]
+        return ys * (self.AsT @ v_nodes)
 
     def dynamic_derivative(self, v_nodes: np.ndarray, i_dyn: np.ndarray, omega_com: float) -> np.ndarray:
         """d i/dt of the closed dynamic branches [pu/s], (2.30) in the common frame."""
         return self.a * (self.AdT @ v_nodes - self.r_dyn * i_dyn) - 1j * self.omega_b * omega_com * i_dyn
+
+    def dynamic_derivative_jvp(self, dv_nodes, i_dyn, di_dyn, omega_com: float, domega_com) -> np.ndarray:
+        """Tangent of (2.30) for k directions: (n_dyn, k)."""
+        a, r = self.a[:, None], self.r_dyn[:, None]
+        # d/dt i = a (Ad^T v - R i) - j omega_b omega_com i  (product rule in omega_com i)
+        return (a * (self.AdT @ dv_nodes - r * di_dyn) - 1j * self.omega_b * omega_com * di_dyn
+                - 1j * self.omega_b * i_dyn[:, None] * np.asarray(domega_com)[None, :])

@@ -83,6 +83,43 @@ class DcBlock(Block):
             inj += np.bincount(bk.dc_bus, i_b, nd)
         return np.concatenate([wb / dc.bus_c * inj, di_line, di_b, err])
 
+    # ---- tangents (forward mode, last axis k) for the exact linearisation
+    def publish_jvp(self, xb, dxb, v, dv, i_br, di_br, t, ctx):
+        self.publish(xb, v, i_br, t, ctx)
+        ctx["dv_dc"] = self._split(dxb)[0].copy()
+
+    def derivatives_jvp(self, xb, dxb, v, dv, i_br, di_br, omega_com, domega_com, t, ctx):
+        dc, wb, nd = self.dc, self.omega_b, self.dc.n_bus
+        k = dxb.shape[-1]
+        K = lambda a: np.asarray(a)[:, None]
+        f = self.derivatives(xb, v, i_br, omega_com, t, ctx)
+        vd, i_dyn, i_b, zeta = self._split(xb)
+        dvd, di_dyn, di_b, dzeta = self._split(dxb)
+        bus, p_dc = ctx.get("gfl_dc", (np.zeros(0, int), np.zeros(0)))
+        dp_dc = ctx.get("dgfl_dc", np.zeros((0, k)))
+        p_draw = self.p_load + np.bincount(bus, p_dc, nd)
+        dp_draw = np.zeros((nd, k))
+        np.add.at(dp_draw, bus, dp_dc)
+        # line currents: static i = (v_f - v_t)/R, dynamic ones are states
+        dil = (dvd[dc.line_from] - dvd[dc.line_to]) / K(dc.line_r)
+        dil[self.dyn] = di_dyn
+        # inj = -(A i_line) - G v - P/v - I  (A 6.4), quotient rule on P/v
+        dinj = -(self.A @ dil) - K(self.g) * dvd - (dp_draw / K(vd) - K(p_draw / vd ** 2) * dvd)
+        fr, to, r = dc.line_from[self.dyn], dc.line_to[self.dyn], dc.line_r[self.dyn]
+        # (L/omega_b) di/dt = v_f - v_t - R i
+        ddi_line = wb / K(dc.line_l[self.dyn]) * (dvd[fr] - dvd[to] - K(r) * di_dyn)
+        ddi_b = derr = np.zeros((0, k))
+        if self.nb:
+            bk = self.buck
+            vb = vd[bk.dc_bus]
+            derr = -K(bk.p_ref / vb ** 2) * dvd[bk.dc_bus] - di_b  # i* - i, i* = P_ref / v
+            ddi_b = wb / K(bk.l) * (K(bk.k_p) * derr + K(bk.k_i) * dzeta - K(bk.r) * di_b)  # u - v - R i
+            np.add.at(dinj, bk.dc_bus, di_b)
+        return f, np.concatenate([wb / K(dc.bus_c) * dinj, ddi_line, ddi_b, derr])
+
+    def measure_jvp(self, xb, dxb, v, dv, i_br, di_br, ctx):
+        return self.measure(xb, v, i_br, ctx), {"v": self._split(dxb)[0].copy()}
+
     def initial(self, pf, rot, i_br, ctx):
         """PF DC voltages and line currents; buck i = P_ref / v, zeta = R i / K_I (spec A 6.5)."""
         i_b = self.buck.p_ref / pf.v_dc[self.buck.dc_bus] if self.nb else np.zeros(0)

@@ -25,7 +25,7 @@ from __future__ import annotations
 import numpy as np
 
 from plant.devices.base import Block
-from plant.powerflow import converter_loss
+from plant.powerflow import _loss_slope, converter_loss
 from plant.system import GFl
 
 ROWS = ("theta", "PLL", "PIid", "PIiq", "id", "iq", "PIdc")
@@ -96,6 +96,88 @@ class GflBlock(Block):
             d[R["PIdc"]] = v_dc[p.dc_bus] - p.v_dc_ref
         d[:, ~p.closed] = 0.0
         return d
+
+    # ---- tangents (forward mode, last axis k) for the exact linearisation
+    def unpack_jvp(self, dxb):
+        dfull = np.zeros(self.template.shape + dxb.shape[-1:])
+        dfull[self.present] = dxb
+        return dfull
+
+    def algebraic_jvp(self, full, dfull, v, dv, v_dc, dv_dc):
+        """``algebraic`` and its tangent (same keys, (n, k))."""
+        p = self.p
+        K = lambda a: np.asarray(a)[:, None]
+        a = self.algebraic(full, v, v_dc)
+        da = {}
+        v_o, th = K(a["v_o"]), full[R["theta"]]
+        # v_o = v_bus e^{-j delta}
+        da["v_o"] = dv[p.bus] * K(np.exp(-1j * th)) - 1j * v_o * dfull[R["theta"]]
+        # omega_PLL = x_PLL + K_P,PLL v_oq
+        da["omega"] = dfull[R["PLL"]] + K(p.k_p_pll) * da["v_o"].imag
+        p_ref = p.p_ref.astype(float)
+        dp_ref = np.zeros_like(da["omega"])
+        if v_dc is not None:
+            e_dc = v_dc[p.dc_bus] - p.v_dc_ref
+            p_ref = np.where(self.dc_pi, p.k_p_dc * e_dc + p.k_i_dc * full[R["PIdc"]], p_ref)
+            # P_ref = K_P,DC (v_DC - v_DC^ref) + K_I,DC z  (A.10)
+            dp_ref = np.where(K(self.dc_pi), K(p.k_p_dc) * dv_dc[p.dc_bus] + K(p.k_i_dc) * dfull[R["PIdc"]], 0.0)
+        da["i"] = _c(dfull, "id")
+        # i* = (P_ref - j Q_ref) v_o / |v_o|^2  (A.8)-(A.9), quotient rule
+        c = K(p_ref - 1j * p.q_ref)
+        m2 = np.abs(v_o) ** 2
+        dm2 = 2.0 * (np.conj(v_o) * da["v_o"]).real
+        da["i_ref"] = (dp_ref * v_o + c * da["v_o"]) / m2 - c * v_o * dm2 / m2 ** 2
+        # s = v_o conj(i)
+        ds = (da["v_o"] * K(np.conj(a["i"])) + v_o * np.conj(da["i"])) * K(p.closed)
+        da["s"] = ds
+        # P_DC = P_AC + a + b |P_AC| + c P_AC^2  (A.6)
+        pac = a["s"].real
+        da["p_dc"] = ds.real * K(1.0 + _loss_slope(pac, p.loss_b, p.loss_c)) * K(p.closed)
+        return a, da
+
+    def injection_jvp(self, xb, dxb, t, ctx):
+        full, dfull = self.unpack(xb), self.unpack_jvp(dxb)
+        rot = np.exp(1j * full[R["theta"]])[:, None]
+        # i^c = i e^{j delta}: di^c = (di + j i ddelta) e^{j delta}
+        tan = (_c(dfull, "id") + 1j * _c(full, "id")[:, None] * dfull[R["theta"]]) * rot * self.p.closed[:, None]
+        return self.injection(xb, t, ctx), tan
+
+    def publish_jvp(self, xb, dxb, v, dv, i_br, di_br, t, ctx):
+        self.publish(xb, v, i_br, t, ctx)
+        _, da = self.algebraic_jvp(self.unpack(xb), self.unpack_jvp(dxb), v, dv, None, None)
+        ctx["dgfl_dc"] = da["p_dc"][self.ic]
+
+    def derivatives_jvp(self, xb, dxb, v, dv, i_br, di_br, omega_com, domega_com, t, ctx):
+        p, wb = self.p, self.omega_b
+        K = lambda a: np.asarray(a)[:, None]
+        full, dfull = self.unpack(xb), self.unpack_jvp(dxb)
+        v_dc, dv_dc = ctx.get("v_dc"), ctx.get("dv_dc")
+        d = self.derivatives_full(full, v, omega_com, v_dc)
+        a, da = self.algebraic_jvp(full, dfull, v, dv, v_dc, dv_dc)
+        w, i, v_o = K(a["omega"]), K(a["i"]), K(a["v_o"])
+        dw, di, dv_o = da["omega"], da["i"], da["v_o"]
+        derr = da["i_ref"] - da["i"]  # i* - i
+        # v_i = K_PC (i* - i) + K_IC gamma + j omega_PLL L_f i + [v_o]
+        dv_i = (K(p.k_pc) * derr + K(p.k_ic) * _c(dfull, "PIid") + 1j * K(p.l_f) * (dw * i + w * di)
+                + K(p.voltage_ff) * dv_o)
+        # (L_f/omega_b) di/dt = v_i - v_o - R_f i - j omega_PLL L_f i  (2.30)
+        ddi = wb / K(p.l_f) * (dv_i - dv_o - K(p.r_f) * di - 1j * K(p.l_f) * (dw * i + w * di))
+        dd = np.zeros(dfull.shape)
+        dd[R["theta"]] = wb * (dw - np.asarray(domega_com)[None, :])  # d delta/dt = omega_b (omega_PLL - omega_com)
+        dd[R["PLL"]] = K(p.k_i_pll) * dv_o.imag  # dx_PLL/dt = K_I,PLL v_oq
+        dd[R["PIid"]], dd[R["PIiq"]] = derr.real, derr.imag
+        dd[R["id"]], dd[R["iq"]] = ddi.real, ddi.imag
+        if v_dc is not None:
+            dd[R["PIdc"]] = dv_dc[p.dc_bus]  # dz/dt = v_DC - v_DC^ref
+        dd[:, ~p.closed] = 0.0
+        return d[self.present], dd[self.present]
+
+    def measure_jvp(self, xb, dxb, v, dv, i_br, di_br, ctx):
+        a, da = self.algebraic_jvp(self.unpack(xb), self.unpack_jvp(dxb), v, dv, None, None)
+        v_o = a["v_o"][:, None]
+        return self.measure(xb, v, i_br, ctx), {
+            "freq": da["omega"], "p": da["s"].real, "q": da["s"].imag,
+            "v": (np.conj(v_o) * da["v_o"]).real / np.abs(v_o), "p_dc": da["p_dc"]}
 
     # ----------------------------------------------------------------- Block protocol
     def injection(self, xb, t, ctx):

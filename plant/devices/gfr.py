@@ -31,9 +31,15 @@ LEVELS = ("full", "static_cc", "ideal")
 
 
 def _c(full: np.ndarray, name: str) -> np.ndarray:
-    """Complex space vector stored as the rows ``name`` (d) and the next one (q)."""
+    """Complex space vector stored as the rows ``name`` (d) and the next one (q); works on a
+    tangent (rows, n, k) too."""
     k = R[name]
     return full[k] + 1j * full[k + 1]
+
+
+def _k(a) -> np.ndarray:
+    """Per-converter parameter (n,) broadcast against a tangent (n, k)."""
+    return np.asarray(a)[..., None]
 
 
 class GFrBlock(Block):
@@ -86,6 +92,24 @@ class GFrBlock(Block):
     def _frame_angle(self, full):
         return full[R["theta"]] - self.p.m_d * full[R["Pf"]]  # (4.3): theta_i = delta_i - m_D P_f
 
+    def _frame_angle_jvp(self, dfull):
+        return dfull[R["theta"]] - _k(self.p.m_d) * dfull[R["Pf"]]  # (4.3), linear
+
+    def _vi_drop_jvp(self, omega, domega, i_o, di_o, z, dz):
+        """Tangent of ``_vi_drop`` (product rule on (R_VI + j omega L_VI) hpf)."""
+        p, wc = self.p, _k(self.wc)
+        hpf = np.where(self.wc > 0, i_o - z, i_o)
+        dhpf = np.where(wc > 0, di_o - dz, di_o)  # HPF(i_o) = i_o - z
+        return 1j * _k(p.l_vi) * domega * _k(hpf) + _k(p.r_vi + 1j * omega * p.l_vi) * dhpf
+
+    def _v_o_ideal_jvp(self, full, dfull, i_o, di_o):
+        """Tangent of (B.13) v_o = E* - n_Q Q_f - Z_VI(omega) i_o."""
+        p = self.p
+        omega = full[R["w*"]] - p.m_p * full[R["Pf"]]
+        domega = dfull[R["w*"]] - _k(p.m_p) * dfull[R["Pf"]]  # omega = w* - m_P P_f
+        return ((dfull[R["E*"]] - _k(p.n_q) * dfull[R["Qf"]])
+                - self._vi_drop_jvp(omega, domega, i_o, di_o, _c(full, "VIzd"), _c(dfull, "VIzd")))
+
     def _vi_drop(self, omega, i_o, z):
         """Virtual-impedance drop (spec 02a 7): (R_VI + j omega L_VI) times i_o (variant 3) or
         times its washout HPF(i_o) = i_o - z (variants 4 and 5) where ``vi_wc`` > 0."""
@@ -103,6 +127,64 @@ class GFrBlock(Block):
         if self.p.level == "ideal":
             return self._v_o_ideal(full, i_o_c / rot) * rot
         return _c(full, "vod") * rot
+
+    def terminal_voltage_full_jvp(self, full, dfull, i_o_c, di_o_c):
+        """(v_o^c, dv_o^c): tangent of ``terminal_voltage_full`` for dfull (rows, n, k), di_o_c (n, k)."""
+        v = self.terminal_voltage_full(full, i_o_c)
+        theta = self._frame_angle(full)
+        dtheta = self._frame_angle_jvp(dfull)
+        rot = np.exp(1j * theta)
+        drot = 1j * _k(rot) * dtheta  # d exp(j theta) = j exp(j theta) dtheta
+        if self.p.level == "ideal":
+            i_o = i_o_c / rot
+            di_o = (di_o_c - _k(i_o) * drot) / _k(rot)  # quotient rule
+            v_o = self._v_o_ideal(full, i_o)
+            dv_o = self._v_o_ideal_jvp(full, dfull, i_o, di_o)
+        else:
+            v_o, dv_o = _c(full, "vod"), _c(dfull, "vod")
+        return v, dv_o * _k(rot) + _k(v_o) * drot  # v_o^c = v_o e^{j theta}
+
+    def algebraic_jvp(self, full, dfull, i_o_c, di_o_c) -> tuple[dict, dict]:
+        """``algebraic`` and its tangent (same keys; tangents (n, k))."""
+        p = self.p
+        a = self.algebraic(full, i_o_c)
+        da = {}
+        da["theta"] = self._frame_angle_jvp(dfull)
+        # i_o = i_o^c e^{-j theta}
+        da["i_o"] = di_o_c * np.exp(-1j * _k(a["theta"])) - 1j * _k(a["i_o"]) * da["theta"]
+        if p.level == "ideal":
+            da["v_o"] = self._v_o_ideal_jvp(full, dfull, a["i_o"], da["i_o"])
+        else:
+            da["v_o"] = _c(dfull, "vod")
+        # s = v_o conj(i_o)  (2.32)-(2.34)
+        ds = da["v_o"] * _k(np.conj(a["i_o"])) + _k(a["v_o"]) * np.conj(da["i_o"])
+        da["p"], da["q"] = ds.real, ds.imag
+        da["pf"] = dfull[R["Pf"]] if p.lpf else ds.real
+        da["qf"] = dfull[R["Qf"]] if p.lpf else ds.imag
+        da["omega"] = dfull[R["w*"]] - _k(p.m_p) * da["pf"]  # (2.64a)
+        da["e"] = dfull[R["E*"]] - _k(p.n_q) * da["qf"]  # (2.64b)
+        return a, da
+
+    def derivatives_full_jvp(self, full, dfull, i_o_c, di_o_c, omega_com: float, domega_com):
+        """(d, dd): ``derivatives_full`` and its tangent (rows, n, k); domega_com (k,)."""
+        p, wb = self.p, self.omega_b
+        a, da = self.algebraic_jvp(full, dfull, i_o_c, di_o_c)
+        d = self.derivatives_full(full, i_o_c, omega_com)
+        dd = np.zeros(dfull.shape)
+        dd[R["theta"]] = wb * (da["omega"] - np.asarray(domega_com)[None, :])  # spec 02a 6.7
+        if p.lpf:
+            dd[R["Pf"]] = (da["p"] - da["pf"]) / _k(p.tau_f)
+            dd[R["Qf"]] = (da["q"] - da["qf"]) / _k(p.tau_f)
+        w_fr = a["omega"] - p.m_d * d[R["Pf"]] / wb
+        dw_fr = da["omega"] - _k(p.m_d) * dd[R["Pf"]] / wb  # frame speed, (4.3)
+        xc = np.stack([_c(full, name) for name in INNER])
+        dxc = np.stack([_c(dfull, name) for name in INNER])
+        _, ddxc = self.inner_derivatives(xc, a["e"], a["i_o"], a["omega"], w_fr,
+                                         tan=(dxc, da["e"], da["i_o"], da["omega"], dw_fr))
+        for k, name in enumerate(INNER):
+            dd[R[name]], dd[R[name] + 1] = ddxc[k].real, ddxc[k].imag
+        dd[:, ~self.in_service] = 0.0  # _gated
+        return d, dd
 
     def algebraic(self, full: np.ndarray, i_o_c: np.ndarray) -> dict:
         """Own-frame quantities shared by the derivatives and the measurements."""
@@ -134,30 +216,58 @@ class GFrBlock(Block):
             d[R[name]], d[R[name] + 1] = dxc[k].real, dxc[k].imag
         return self._gated(d)
 
-    def inner_derivatives(self, xc, e, i_o, omega, omega_fr):
+    def inner_derivatives(self, xc, e, i_o, omega, omega_fr, tan=None):
         """Inner loops and LC filter in the own frame (Fig. 2.11, (2.30)-(2.31)).
 
         ``xc`` stacks the complex states (phi, gamma, i_l, v_o, z); inputs: the droop voltage set point
         e = E* - n_Q Q_f, the output current i_o, the droop frequency omega (controller decoupling,
         [AMBIG] A5) and the frame speed omega_fr (plant cross-coupling). Linear in (xc, e, i_o) and
         affine in (omega, omega_fr): the EMT solver takes its companion matrices from this function.
-        Rows of absent states (reduced levels) come back as zero."""
+        Rows of absent states (reduced levels) come back as zero.
+
+        With ``tan = (dxc, de, di_o, domega, domega_fr)`` (tangents with a last axis k) it returns
+        (value, tangent): the tangent line ("t_" names) sits under each equation."""
         p, wb = self.p, self.omega_b
         phi, gam, i_l, v_o, z = xc
+        T = tan is not None
+        if T:
+            (t_phi, t_gam, t_il, t_vo, t_z), t_e, t_io, t_w, t_wfr = tan
+            phi_, gam_, i_l_, v_o_, i_o_, omega_, omega_fr_ = (_k(a) for a in (phi, gam, i_l, v_o, i_o, omega, omega_fr))
         dz = self.wc * (i_o - z)  # washout low-pass state: HPF(i_o) = i_o - z
+        if T:
+            t_dz = _k(self.wc) * (t_io - t_z)
         if p.level == "ideal":
-            return np.stack([0 * phi, 0 * gam, 0 * i_l, 0 * v_o, dz])
+            val = np.stack([0 * phi, 0 * gam, 0 * i_l, 0 * v_o, dz])
+            return (val, np.stack([0 * t_phi, 0 * t_gam, 0 * t_il, 0 * t_vo, t_dz])) if T else val
         v_ref = e - self._vi_drop(omega, i_o, z)
         dphi = v_ref - v_o
+        if T:
+            t_dphi = t_e - self._vi_drop_jvp(omega, t_w, i_o, t_io, z, t_z) - t_vo
         i_l_ref = p.k_pv * dphi + p.k_iv * phi + p.f_i * i_o + 1j * omega * p.c_f * v_o
+        if T:
+            t_ilref = (_k(p.k_pv) * t_dphi + _k(p.k_iv) * t_phi + _k(p.f_i) * t_io
+                       + 1j * _k(p.c_f) * (t_w * v_o_ + omega_ * t_vo))
         if p.level == "full":
             dgam = i_l_ref - i_l
             v_i = p.k_pc * dgam + p.k_ic * gam + 1j * omega * p.l_f * i_l + p.voltage_ff * v_o  # (A4)
             di_l = wb / p.l_f * (v_i - v_o - p.r_f * i_l - 1j * omega_fr * p.l_f * i_l)  # (2.30)
+            if T:
+                t_dgam = t_ilref - t_il
+                t_vi = (_k(p.k_pc) * t_dgam + _k(p.k_ic) * t_gam + 1j * _k(p.l_f) * (t_w * i_l_ + omega_ * t_il)
+                        + _k(p.voltage_ff) * t_vo)  # (A4)
+                t_dil = wb / _k(p.l_f) * (t_vi - t_vo - _k(p.r_f) * t_il
+                                          - 1j * _k(p.l_f) * (t_wfr * i_l_ + omega_fr_ * t_il))  # (2.30)
         else:
             i_l, dgam, di_l = i_l_ref, 0 * i_l, 0 * i_l  # (B.12)
+            if T:
+                i_l_, t_il, t_dgam, t_dil = _k(i_l_ref), t_ilref, 0 * t_il, 0 * t_il  # (B.12)
         dv_o = wb / p.c_f * (i_l - i_o - v_o / p.r_cf - 1j * omega_fr * p.c_f * v_o)  # (2.31)
-        return np.stack([dphi, dgam, di_l, dv_o, dz])
+        val = np.stack([dphi, dgam, di_l, dv_o, dz])
+        if not T:
+            return val
+        t_dvo = wb / _k(p.c_f) * (t_il - t_io - t_vo / _k(p.r_cf)
+                                  - 1j * _k(p.c_f) * (t_wfr * v_o_ + omega_fr_ * t_vo))  # (2.31)
+        return val, np.stack([t_dphi, t_dgam, t_dil, t_dvo, t_dz])
 
     def _gated(self, d):
         d[:, ~self.in_service] = 0.0  # a tripped converter is blocked: its states freeze
@@ -180,6 +290,41 @@ class GFrBlock(Block):
 
     def frequency(self, xb, i_br):
         return self.algebraic(self.unpack(xb), i_br[self.branches])["omega"]
+
+    # ---- tangent (forward-mode) versions for the exact linearisation: tangents have a last axis k
+    def unpack_jvp(self, dxb: np.ndarray) -> np.ndarray:
+        dfull = np.zeros(self.template.shape + dxb.shape[-1:])
+        dfull[self.present] = dxb
+        return dfull
+
+    def terminal_voltage_jvp(self, xb, dxb, i_br, di_br, t, ctx):
+        b = self.branches
+        return self.terminal_voltage_full_jvp(self.unpack(xb), self.unpack_jvp(dxb), i_br[b], di_br[b])
+
+    def frequency_jvp(self, xb, dxb, i_br, di_br):
+        b = self.branches
+        a, da = self.algebraic_jvp(self.unpack(xb), self.unpack_jvp(dxb), i_br[b], di_br[b])
+        return a["omega"], da["omega"]
+
+    def derivatives_jvp(self, xb, dxb, v, dv, i_br, di_br, omega_com, domega_com, t, ctx):
+        b = self.branches
+        d, dd = self.derivatives_full_jvp(self.unpack(xb), self.unpack_jvp(dxb), i_br[b], di_br[b],
+                                          omega_com, domega_com)
+        return self.pack(d), dd[self.present]
+
+    def measure_jvp(self, xb, dxb, v, dv, i_br, di_br, ctx):
+        """(measure, tangent of freq, v, P, Q, p, q, v_pcc, theta_pcc, w_star, e_star)."""
+        full, dfull = self.unpack(xb), self.unpack_jvp(dxb)
+        b = self.branches
+        a, da = self.algebraic_jvp(full, dfull, i_br[b], di_br[b])
+        m = self.measure(xb, v, i_br, ctx)
+        v_pcc, dv_pcc = _k(v[self.p.bus]), dv[self.p.bus]
+        absv = lambda z, dz: (np.conj(z) * dz).real / np.abs(z)  # d|a| = Re(conj(a) da)/|a|
+        dm = dict(freq=da["omega"], v=absv(_k(a["v_o"]), da["v_o"]), P=da["pf"], Q=da["qf"], p=da["p"],
+                  q=da["q"], v_pcc=absv(v_pcc, dv_pcc),
+                  theta_pcc=(dv_pcc / v_pcc).imag,  # d angle(a) = Im(da / a)
+                  w_star=dfull[R["w*"]].copy(), e_star=dfull[R["E*"]].copy())
+        return m, dm
 
     def derivatives(self, xb, v, i_br, omega_com, t, ctx):
         return self.pack(self.derivatives_full(self.unpack(xb), i_br[self.branches], omega_com))

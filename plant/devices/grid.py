@@ -37,6 +37,24 @@ class GridBlock(Block):
     def frequency(self, xb, i_br):
         return self.p.f_pu.astype(float)
 
+    # ---- tangents (forward mode, last axis k): the source is independent of the states
+    def terminal_voltage_jvp(self, xb, dxb, i_br, di_br, t, ctx):
+        return self.source(t), np.zeros((self.n, di_br.shape[-1]), complex)
+
+    def frequency_jvp(self, xb, dxb, i_br, di_br):
+        return self.frequency(xb, i_br), np.zeros((self.n, di_br.shape[-1]))
+
+    def derivatives_jvp(self, xb, dxb, v, dv, i_br, di_br, omega_com, domega_com, t, ctx):
+        return np.zeros(0), np.zeros((0, di_br.shape[-1]))
+
+    def measure_jvp(self, xb, dxb, v, dv, i_br, di_br, ctx):
+        i, di = i_br[self.branches], di_br[self.branches]
+        vb, dvb = v[self.p.bus], dv[self.p.bus]
+        ds = dvb * np.conj(i)[:, None] + vb[:, None] * np.conj(di)  # s = v conj(i)
+        return self.measure(xb, v, i_br, ctx), dict(
+            p=ds.real, q=ds.imag, v_pcc=(np.conj(vb)[:, None] * dvb).real / np.abs(vb)[:, None],
+            theta_pcc=(dvb / vb[:, None]).imag)
+
     def initial(self, pf, rot, i_br, ctx):
         v_b = pf.v_bus[self.p.bus]
         i_br[self.branches] = (self.source(0.0) - v_b) / (self.p.r + 1j * self.p.x) * self.p.closed * rot

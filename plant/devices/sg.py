@@ -67,6 +67,48 @@ class SgBlock(Block):
         d_delta = self.omega_b * (omega - omega_com)
         return np.concatenate([d_delta[self.has_theta], d_omega])
 
+    # ---- tangents (forward mode, last axis k) for the exact linearisation
+    def _split_jvp(self, dxb):
+        nt = int(self.has_theta.sum())
+        ddelta = np.zeros((self.n, dxb.shape[-1]))
+        ddelta[self.has_theta] = dxb[:nt]
+        return ddelta, dxb[nt:]
+
+    def _emf_jvp(self, delta, omega, ddelta, domega):
+        e = self._emf(delta, omega)
+        # e = j omega psi_f e^{j delta}: de = j psi_f e^{j delta} domega + j e ddelta
+        return e, 1j * (self.psi_f * np.exp(1j * delta))[:, None] * domega + 1j * e[:, None] * ddelta
+
+    def terminal_voltage_jvp(self, xb, dxb, i_br, di_br, t, ctx):
+        return self._emf_jvp(*self._split(xb), *self._split_jvp(dxb))
+
+    def frequency_jvp(self, xb, dxb, i_br, di_br):
+        return self._split(xb)[1], self._split_jvp(dxb)[1]
+
+    def derivatives_jvp(self, xb, dxb, v, dv, i_br, di_br, omega_com, domega_com, t, ctx):
+        p = self.p
+        f = self.derivatives(xb, v, i_br, omega_com, t, ctx)
+        delta, omega = self._split(xb)
+        ddelta, domega = self._split_jvp(dxb)
+        e, de = self._emf_jvp(delta, omega, ddelta, domega)
+        i, di = i_br[self.branches], di_br[self.branches]
+        t_e = (e * np.conj(i)).real / omega
+        # T_e = Re(e conj(i)) / omega (quotient and product rules)
+        dt_e = ((de * np.conj(i)[:, None] + e[:, None] * np.conj(di)).real - t_e[:, None] * domega) / omega[:, None]
+        # 2H d(omega)/dt = T_m - T_e - D (omega - 1)
+        dd_omega = (-dt_e - p.d[:, None] * domega) / (2.0 * p.h[:, None])
+        # d(delta)/dt = omega_b (omega - omega_com)
+        dd_delta = self.omega_b * (domega - np.asarray(domega_com)[None, :])
+        return f, np.concatenate([dd_delta[self.has_theta], dd_omega])
+
+    def measure_jvp(self, xb, dxb, v, dv, i_br, di_br, ctx):
+        vb, dvb = v[self.p.bus], dv[self.p.bus]
+        i, di = i_br[self.branches], di_br[self.branches]
+        ds = dvb * np.conj(i)[:, None] + vb[:, None] * np.conj(di)  # s = v conj(i)
+        return self.measure(xb, v, i_br, ctx), {
+            "freq": self._split_jvp(dxb)[1].copy(), "p": ds.real, "q": ds.imag,
+            "v": (np.conj(vb)[:, None] * dvb).real / np.abs(vb)[:, None]}
+
     # ----------------------------------------------------------------- initialisation and output
     def _e0(self, pf, rot=1.0):
         """EMF at the power-flow point, e0 = v + (R_s + jL_s) i, i = conj(S / v) (omega = 1 pu)."""

@@ -31,7 +31,7 @@ with the +20 % load step at bus 61 at t = 0.5 s; for ch3_case1 1 s with the +20 
   freq_error_pu / freq_excursion_pu.
 * Reference (``reference`` field): ``scipy.integrate.solve_ivp(method="Radau", rtol=1e-9,
   atol=1e-11)`` on ``Model.rhs`` of the same model, one integration per event-free segment,
-  evaluated on the 1 ms grid with ``t_eval`` (dense output), given a central-difference Jacobian
+  evaluated on the 1 ms grid with ``t_eval`` (dense output), given the exact Jacobian
   (``central_jacobian``: scipy's own FD Jacobian scales its increments with atol, ~1e-19 on the
   near-zero states, below the rhs round-off, and Newton then thrashes). For ``ieee69-full`` and
   ``ieee69-algebraic`` Radau over the whole run takes well over 60 s here, so their reference is
@@ -39,9 +39,8 @@ with the +20 % load step at bus 61 at t = 0.5 s; for ch3_case1 1 s with the +20 
   window around the event, started from the EMT 5 us state, and its max difference to the EMT
   reference (1e-11 pu in omega). With ``quick=True``: the case's own solver at h/10.
 * Baseline (``baseline_rtf``): ``solve_ivp(model.rhs, method="BDF", rtol=1e-6, atol=1e-8)`` on the
-  exact-KCL ODE ``Model.rhs`` (bus voltages solved inside by index reduction), with a dense
-  finite-difference Jacobian (``central_jacobian``: central differences of the same rhs with
-  increments 1e-6 max(1, |x_k|)), ``t_eval`` = the 1 ms grid. Driven once for the whole run: one
+  exact-KCL ODE ``Model.rhs`` (bus voltages solved inside by index reduction), with the model's exact
+  dense Jacobian (``Model.jacobian``), ``t_eval`` = the 1 ms grid. Driven once for the whole run: one
   integration from 0 to the event time, the event applied with ``Model.apply_event``, a second
   integration to the end; both segments timed. Best of ``repeats``. ``baseline_freq_error_pu`` /
   ``baseline_p_error_pu``: that run against the reference.
@@ -49,8 +48,8 @@ with the +20 % load step at bus 61 at t = 0.5 s; for ch3_case1 1 s with the +20 
   the ~15 near-zero states of the 69-bus model, below the rhs round-off (~1e-11); the Jacobian is
   then garbage, Newton fails and BDF re-evaluates it every step or two (113 Jacobians and 1.8e-5 s
   steps in 0.05 s of *steady state*). That would make the baseline a straw man, so the baseline
-  gets the accurate dense FD Jacobian; the built-in one is still measured on 0 .. 0.05 s of steady
-  state (0.01 s with ``quick``): ``baseline_scipy_fd_rtf`` and its stats.
+  gets the exact Jacobian; the built-in one is still measured on 0 .. 0.05 s of steady state
+  (0.01 s with ``quick``): ``baseline_scipy_fd_rtf`` and its stats.
   A one-shot baseline slower than 30 s is timed once, not best of ``repeats``.
 * ``baseline_chunked_rtf``: the same solve_ivp restarted every 10 ms (a new ``solve_ivp`` call
   per exchange interval, as a co-simulation with set-point exchanges drives it: every restart
@@ -84,7 +83,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 from plant.levels import reduced, with_levels
-from plant.model import Model, fd_jacobian
+from plant.model import Model
 from plant.scenario import load_scenario
 from plant.simulate import make_solver
 
@@ -181,10 +180,10 @@ def _solver_run(case: Case, model: Model, x0: np.ndarray, h: float, measure: boo
 
 
 def central_jacobian(model: Model):
-    """jac(t, x) for solve_ivp: central differences of Model.rhs (``plant.model.fd_jacobian``);
-    scipy's own FD Jacobian scales its increments with atol, far below the rhs round-off for the
-    near-zero states, see the module docstring."""
-    return lambda t, x: fd_jacobian(model.rhs, t, x)
+    """jac(t, x) for solve_ivp: the model's exact Jacobian (``Model.jacobian``; scipy's own FD
+    Jacobian scales its increments with atol, far below the rhs round-off for the near-zero states,
+    see the module docstring)."""
+    return model.jacobian
 
 
 def _ivp_run(case: Case, model: Model, x0: np.ndarray, opts: dict, jac: bool = False):
@@ -250,7 +249,7 @@ def _chunked(case: Case, model: Model, x_ref: np.ndarray, pre: float, post: floa
 
 
 def _radau_check(case: Case, model: Model, x_r, f_r, p_r, before: float = 0.005, after: float = 0.015) -> dict:
-    """Radau (the reference settings, central-difference jac) on a short window around the first
+    """Radau (the reference settings, exact jac) on a short window around the first
     event, started from the EMT reference state, against the EMT reference on the same grid."""
     grid, _ = _grid(case)
     ev = case.events[0]
@@ -343,7 +342,7 @@ def _run_case(case: Case, quick: bool, repeats: int, refs: dict) -> dict:
         ref_name, ref_stats = f"{sim_name} h=5e-06 s (Radau on the whole run > 60 s; see reference_check)", {}
     else:
         _, f_r, p_r, x_r, ref_stats = _ivp_run(case, model, x0, REF_OPTS, jac=True)
-        ref_name = "solve_ivp Radau rtol=1e-9 atol=1e-11 on Model.rhs (central-difference jac)"
+        ref_name = "solve_ivp Radau rtol=1e-9 atol=1e-11 on Model.rhs (exact jac)"
     ref_wall = time.perf_counter() - tic
     check = None
     if case.ref == "emt5us" and not quick and case.events:

@@ -464,7 +464,7 @@ class Model:
             g = self.rhs(0.0, x) - (R @ x + c)
             if np.max(np.abs(g)) < 1e-12:
                 break
-            J = fd_jacobian(self.rhs, 0.0, x) - R.toarray()
+            J = self.jacobian(0.0, x) - R.toarray()
             # Judge the residual per state as g / (1 + |J_kk|): a state error, not a rate, so that the
             # very fast tiny-shunt and short-line modes do not dominate the comparison.
             scale = 1.0 + np.abs(np.diag(J)) if scale is None else scale

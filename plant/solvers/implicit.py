@@ -3,9 +3,8 @@
 The fallback and validation path for every model the specialised kernels do not cover (machines,
 grid-following and DC devices, mixed complexity levels). Each step solves
 x_{n+1} - gamma h f(x_{n+1}) = rhs by a simplified Newton iteration whose matrix I - gamma h J is
-factored once and reused while it converges (one or two iterations per step); J is a dense
-finite-difference Jacobian of ``Model.rhs``, refreshed at the start, after every event and
-whenever Newton stalls. BDF2 is L-stable enough for the very fast network and tiny-shunt modes,
+factored once and reused while it converges (one or two iterations per step); J is the model's exact
+Jacobian (``Model.jacobian``), refreshed at the start, after every event and whenever Newton stalls. BDF2 is L-stable enough for the very fast network and tiny-shunt modes,
 where the trapezoidal rule would ring. After an event the history restarts with one BE step.
 """
 
@@ -14,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.linalg as sla
 
-from plant.model import Model, fd_jacobian
+from plant.model import Model
 from plant.solvers import Records
 
 
@@ -37,7 +36,7 @@ class ImplicitSolver:
 
     def jacobian(self, t: float, x: np.ndarray) -> np.ndarray:
         self.n_jac += 1
-        return fd_jacobian(self.model.rhs, t, x, central=False)
+        return self.model.jacobian(t, x)
 
     def _factor(self, t, x, gamma):
         J = self.jacobian(t, x)

@@ -31,16 +31,17 @@ with the +20 % load step at bus 61 at t = 0.5 s; for ch3_case1 1 s with the +20 
   freq_error_pu / freq_excursion_pu.
 * Reference (``reference`` field): ``scipy.integrate.solve_ivp(method="Radau", rtol=1e-9,
   atol=1e-11)`` on ``Model.rhs`` of the same model, one integration per event-free segment,
-  evaluated on the 1 ms grid with ``t_eval`` (dense output), given the exact Jacobian
-  (``central_jacobian``: scipy's own FD Jacobian scales its increments with atol, ~1e-19 on the
-  near-zero states, below the rhs round-off, and Newton then thrashes). For ``ieee69-full`` and
+  evaluated on the 1 ms grid with ``t_eval`` (dense output), given the model's exact Jacobian. For ``ieee69-full`` and
   ``ieee69-algebraic`` Radau over the whole run takes well over 60 s here, so their reference is
   the EMT solver at h = 5 us; ``reference_check`` then holds a Radau run (same settings) on a
   window around the event, started from the EMT 5 us state, and its max difference to the EMT
   reference (1e-11 pu in omega). With ``quick=True``: the case's own solver at h/10.
 * Baseline (``baseline_rtf``): ``solve_ivp(model.rhs, method="BDF", rtol=1e-6, atol=1e-8)`` on the
-  exact-KCL ODE ``Model.rhs`` (bus voltages solved inside by index reduction), with the model's exact
-  dense Jacobian (``Model.jacobian``), ``t_eval`` = the 1 ms grid. Driven once for the whole run: one
+  exact-KCL ODE ``Model.rhs`` (bus voltages solved inside by index reduction), with a dense
+  finite-difference Jacobian (``jacobian_for(model, "fd")``: central differences of the same rhs),
+  ``t_eval`` = the 1 ms grid: the baseline the plant-performance notes define.
+  ``baseline_exact_jac_rtf`` / ``baseline_exact_jac_chunked_rtf``: the same two drives with the
+  model's exact Jacobian (``Model.jacobian``, ~10x cheaper than the FD one), a stronger baseline. Driven once for the whole run: one
   integration from 0 to the event time, the event applied with ``Model.apply_event``, a second
   integration to the end; both segments timed. Best of ``repeats``. ``baseline_freq_error_pu`` /
   ``baseline_p_error_pu``: that run against the reference.
@@ -48,8 +49,8 @@ with the +20 % load step at bus 61 at t = 0.5 s; for ch3_case1 1 s with the +20 
   the ~15 near-zero states of the 69-bus model, below the rhs round-off (~1e-11); the Jacobian is
   then garbage, Newton fails and BDF re-evaluates it every step or two (113 Jacobians and 1.8e-5 s
   steps in 0.05 s of *steady state*). That would make the baseline a straw man, so the baseline
-  gets the exact Jacobian; the built-in one is still measured on 0 .. 0.05 s of steady state
-  (0.01 s with ``quick``): ``baseline_scipy_fd_rtf`` and its stats.
+  gets an accurate dense FD Jacobian; the built-in one is still measured on 0 .. 0.05 s of steady
+  state (0.01 s with ``quick``): ``baseline_scipy_fd_rtf`` and its stats.
   A one-shot baseline slower than 30 s is timed once, not best of ``repeats``.
 * ``baseline_chunked_rtf``: the same solve_ivp restarted every 10 ms (a new ``solve_ivp`` call
   per exchange interval, as a co-simulation with set-point exchanges drives it: every restart
@@ -83,7 +84,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 from plant.levels import reduced, with_levels
-from plant.model import Model
+from plant.model import Model, fd_jacobian
 from plant.scenario import load_scenario
 from plant.simulate import make_solver
 
@@ -179,14 +180,15 @@ def _solver_run(case: Case, model: Model, x0: np.ndarray, h: float, measure: boo
     return wall, np.concatenate(fs), np.concatenate(ps), np.concatenate(xs)
 
 
-def central_jacobian(model: Model):
-    """jac(t, x) for solve_ivp: the model's exact Jacobian (``Model.jacobian``; scipy's own FD
-    Jacobian scales its increments with atol, far below the rhs round-off for the near-zero states,
-    see the module docstring)."""
-    return model.jacobian
+def jacobian_for(model: Model, kind: str):
+    """jac(t, x) for solve_ivp: "fd" a dense central-difference Jacobian of Model.rhs
+    (``fd_jacobian``), "exact" the model's exact Jacobian (``Model.jacobian``). scipy's own FD
+    Jacobian scales its increments with atol, far below the rhs round-off for the near-zero states
+    (see the module docstring), so neither baseline uses it."""
+    return model.jacobian if kind == "exact" else (lambda t, x: fd_jacobian(model.rhs, t, x))
 
 
-def _ivp_run(case: Case, model: Model, x0: np.ndarray, opts: dict, jac: bool = False):
+def _ivp_run(case: Case, model: Model, x0: np.ndarray, opts: dict, jac: str = "exact"):
     """solve_ivp driven once per event-free segment, evaluated on the grid; events by
     Model.apply_event between segments. Returns (wall of the solve_ivp calls, freq, p, x, stats)."""
     grid, bounds = _grid(case)
@@ -199,8 +201,7 @@ def _ivp_run(case: Case, model: Model, x0: np.ndarray, opts: dict, jac: bool = F
         if b > a:
             t_eval = grid[a:b + 1] if k == 0 else grid[a + 1:b + 1]
             tic = time.perf_counter()
-            extra = dict(jac=central_jacobian(m)) if jac else {}
-            sol = solve_ivp(m.rhs, (grid[a], grid[b]), x, t_eval=t_eval, **opts, **extra)
+            sol = solve_ivp(m.rhs, (grid[a], grid[b]), x, t_eval=t_eval, jac=jacobian_for(m, jac), **opts)
             wall += time.perf_counter() - tic
             if not sol.success:
                 raise RuntimeError(f"{case.name}: solve_ivp {opts['method']} failed: {sol.message}")
@@ -217,7 +218,7 @@ def _ivp_run(case: Case, model: Model, x0: np.ndarray, opts: dict, jac: bool = F
     return wall, np.concatenate(fs), np.concatenate(ps), np.concatenate(xs), stats
 
 
-def _chunked(case: Case, model: Model, x_ref: np.ndarray, pre: float, post: float):
+def _chunked(case: Case, model: Model, x_ref: np.ndarray, pre: float, post: float, jac: str = "fd"):
     """solve_ivp BDF restarted every CHUNK s over a window around the first event.
     Returns (window (t0, t1), wall, freq and p at the chunk ends, their grid indices)."""
     grid, _ = _grid(case)
@@ -238,7 +239,7 @@ def _chunked(case: Case, model: Model, x_ref: np.ndarray, pre: float, post: floa
             ev = pending.pop(0)
             x, _ = m.apply_event(ev.kind, ev.target, ev.params, x)
         tic = time.perf_counter()
-        sol = solve_ivp(m.rhs, (a, b), x, jac=central_jacobian(m), **BASE_OPTS)
+        sol = solve_ivp(m.rhs, (a, b), x, jac=jacobian_for(m, jac), **BASE_OPTS)
         wall += time.perf_counter() - tic
         if not sol.success:
             raise RuntimeError(f"{case.name}: chunked BDF failed at t = {a}: {sol.message}")
@@ -257,10 +258,10 @@ def _radau_check(case: Case, model: Model, x_r, f_r, p_r, before: float = 0.005,
     k1 = int(round((ev.t + after) / DT_OUT))
     m = model.fresh()
     tic = time.perf_counter()
-    s1 = solve_ivp(m.rhs, (grid[k0], grid[ke]), x_r[k0], t_eval=grid[k0:ke + 1], jac=central_jacobian(m), **REF_OPTS)
+    s1 = solve_ivp(m.rhs, (grid[k0], grid[ke]), x_r[k0], t_eval=grid[k0:ke + 1], jac=m.jacobian, **REF_OPTS)
     f1, p1 = _outputs(m, s1.t, s1.y.T)
     x, _ = m.apply_event(ev.kind, ev.target, ev.params, s1.y[:, -1])
-    s2 = solve_ivp(m.rhs, (grid[ke], grid[k1]), x, t_eval=grid[ke + 1:k1 + 1], jac=central_jacobian(m), **REF_OPTS)
+    s2 = solve_ivp(m.rhs, (grid[ke], grid[k1]), x, t_eval=grid[ke + 1:k1 + 1], jac=m.jacobian, **REF_OPTS)
     f2, p2 = _outputs(m, s2.t, s2.y.T)
     f, p = np.concatenate([f1, f2]), np.concatenate([p1, p2])
     return dict(window_s=[float(grid[k0]), float(grid[k1])], method="Radau rtol=1e-9 atol=1e-11 from the EMT 5 us state",
@@ -341,7 +342,7 @@ def _run_case(case: Case, quick: bool, repeats: int, refs: dict) -> dict:
         _, f_r, p_r, x_r = _solver_run(case, model, x0, 5e-6, measure=True)
         ref_name, ref_stats = f"{sim_name} h=5e-06 s (Radau on the whole run > 60 s; see reference_check)", {}
     else:
-        _, f_r, p_r, x_r, ref_stats = _ivp_run(case, model, x0, REF_OPTS, jac=True)
+        _, f_r, p_r, x_r, ref_stats = _ivp_run(case, model, x0, REF_OPTS, jac="exact")
         ref_name = "solve_ivp Radau rtol=1e-9 atol=1e-11 on Model.rhs (exact jac)"
     ref_wall = time.perf_counter() - tic
     check = None
@@ -352,12 +353,13 @@ def _run_case(case: Case, quick: bool, repeats: int, refs: dict) -> dict:
     # --- baseline, driven once
     b_walls, b_out = [], None
     for _ in range(repeats):
-        w, f_b, p_b, _, b_stats = _ivp_run(case, model, x0, BASE_OPTS, jac=True)
+        w, f_b, p_b, _, b_stats = _ivp_run(case, model, x0, BASE_OPTS, jac="fd")
         b_walls.append(w)
         b_out = b_out or (f_b, p_b, b_stats)
         if w > 30.0:
             break
     f_b, p_b, b_stats = b_out
+    e_wall = min(_ivp_run(case, model, x0, BASE_OPTS, jac="exact")[0] for _ in range(repeats))
     # --- the same BDF with scipy's built-in FD Jacobian, on a short steady-state window only
     t_spec = 0.01 if quick else 0.05
     tic = time.perf_counter()
@@ -371,6 +373,7 @@ def _run_case(case: Case, quick: bool, repeats: int, refs: dict) -> dict:
         win, w, f_c, p_c, idx = _chunked(case, model, x_r, pre, post)
         c_walls.append(w)
     c_wall = min(c_walls)
+    ce_wall = min(_chunked(case, model, x_r, pre, post, jac="exact")[1] for _ in range(repeats))
     rtf = case.duration / wall
     res = dict(
         name=case.name, states=model.n, solver=sim_name, step_s=case.h, duration_s=case.duration,
@@ -382,6 +385,7 @@ def _run_case(case: Case, quick: bool, repeats: int, refs: dict) -> dict:
         baseline_freq_error_pu=_err(f_b, f_r), baseline_p_error_pu=_err(p_b, p_r),
         baseline_chunked_rtf=(win[1] - win[0]) / c_wall, baseline_chunked_window_s=list(win),
         baseline_chunked_wall_s=c_wall,
+        baseline_exact_jac_rtf=case.duration / e_wall, baseline_exact_jac_chunked_rtf=(win[1] - win[0]) / ce_wall,
         baseline_chunked_freq_error_pu=_err(f_c, f_r[idx]), baseline_chunked_p_error_pu=_err(p_c, p_r[idx]),
         baseline_scipy_fd_rtf=t_spec / spec_wall, baseline_scipy_fd_window_s=[0.0, t_spec],
         baseline_scipy_fd_stats=spec_stats,
@@ -445,6 +449,9 @@ def format_table(result: dict) -> str:
         if chk:
             extra += (f"; Radau check on {chk['window_s'][0]:.3f}-{chk['window_s'][1]:.3f} s: differs from the reference "
                       f"by {chk['freq_diff_pu']:.1e} pu in w, {chk['p_diff_pu']:.1e} pu in p")
+        extra += (f"; with the exact Jacobian BDF runs at rtf {c['baseline_exact_jac_rtf']:.3g} once "
+                  f"(x {c['rtf'] / c['baseline_exact_jac_rtf']:.1f}) and {c['baseline_exact_jac_chunked_rtf']:.3g} "
+                  f"every 10 ms (x {c['rtf'] / c['baseline_exact_jac_chunked_rtf']:.0f})")
         lines.append(f"{c['name']}: {c['duration_s']:g} s, reference {c['reference']} ({c['reference_wall_s']:.1f} s); "
                      f"chunked BDF timed on {w[0]:.2f}-{w[1]:.2f} s; BDF with scipy's own FD Jacobian rtf "
                      f"{c['baseline_scipy_fd_rtf']:.3g} (steady 0-{c['baseline_scipy_fd_window_s'][1]:g} s, "

@@ -3,8 +3,11 @@
 The scenario's plant is linearised exactly at its power-flow operating point in the frame of its
 first converter (Chapter 3: DG1 is the angle reference, so the rotation symmetry of a fixed frame
 leaves no zero eigenvalue), closed with every agent's consensus secondary law and a Pade block per
-delayed (link, signal) pair (``closed_loop``). Inputs: current injections (d, q) at every AC bus;
-outputs: frequency, |v_o|, P and Q of every converter (spec 02b 4.3, spec 03 5.4).
+delayed (link, signal) pair (``closed_loop``). Inputs: the secondary references omega_ref and v_ref
+(Chapter 3's leader set points) and current injections (d, q) at every AC bus that can take one
+(a bus joined only by inductors cannot: a current step there is an impulse in its voltage; add a
+tiny shunt to have them); outputs: frequency, |v_o|, P and Q of every converter (spec 02b 4.3,
+spec 03 5.4).
 """
 
 from __future__ import annotations
@@ -75,7 +78,7 @@ def linear_model(scenario: str, order: int = 3):
 
     def build(delay_s: float | None = None) -> LinearModel:
         return closed_loop(A, C, model.state_names(), y_names, cfg, g.m_p, g.n_q, delay_s=delay_s, order=order,
-                           B=B, D=D, input_names=u_names)
+                           B=B, D=D, input_names=u_names, references=True)
 
     return build, model
 

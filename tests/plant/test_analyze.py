@@ -1,0 +1,82 @@
+"""Small-signal analysis of scenarios: the closed loop with the consensus laws, relevance, delays."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from bridge.config import LinkParams, Links, run_config
+from bridge.reference import run_reference
+from plant.linear.analyze import kcl_basis, linear_model, report, restricted_modes
+from plant.linear.closed_loop import critical_delay, max_real
+from plant.linear.relevance import relevance_on_subspace
+from plant.scenario import load_scenario, resolve_scenario
+
+# Table 3.3 (case 1, no time-scale separation): the eight states "Rel." keeps.
+TABLE_3_3_REL = {"DG2/theta", "DG2/E*", "DG2/w*", "DG1/Pf", "DG2/PIvd", "DG2/PIid", "DG1/w*", "DG1/E*"}
+
+
+def test_chapter3_case1_closed_loop_and_relevance():
+    build, model = linear_model("ch3_case1")
+    lin = build()
+    assert lin.A.shape == (44, 44)  # 2 x 14 + DG2/theta + line, loads (6) + 9 Pade states (Table 3.3)
+    assert sum(name.startswith("Delay-") for name in lin.state_names) == 9
+    N = kcl_basis(model, lin.A.shape[0])
+    assert lin.A.shape[0] - N.shape[1] == 4  # KCL at the two buses (d, q): constants of the motion
+    assert np.all(restricted_modes(lin.A, N, lin.state_names).lam.real < 0)
+    r = relevance_on_subspace(lin.A, lin.B, lin.C, N, lin.D, names=lin.state_names)
+    ranking = [s for s, _ in r.ranking()]
+    assert ranking[0] == "DG2/theta" and r.rc_max.max() == 1.0  # the thesis's most relevant state
+    # Inputs here are the two references only (the thesis adds an unspecified load disturbance, spec 03 A7):
+    # the top eight share six states with the thesis's "Rel." selection.
+    assert len(TABLE_3_3_REL & set(ranking[:8])) >= 6
+    assert np.isclose(r.rc_sum.sum(), 1.0)
+
+
+def test_report_json_contract():
+    rep = report("ch3_case1", eig=True, participation=True, rel=True)
+    e = rep["eigenvalues"][0]
+    assert set(e) >= {"re", "im", "freq_hz", "damping", "dominant_states"} and len(e["dominant_states"]) == 3
+    assert [d["damping"] for d in rep["eigenvalues"]] == sorted(d["damping"] for d in rep["eigenvalues"])
+    r = rep["relevance"][0]
+    assert set(r) >= {"state", "element", "rc_max", "rc_sum"} and r["state"] == "DG2/theta" and r["element"] == "frame"
+    assert rep["critical_delay_s"] is None
+
+
+@pytest.fixture(scope="module")
+def ieee69():
+    return linear_model("default")
+
+
+def test_69_bus_critical_delay(ieee69):
+    """The thesis finds about 60 ms (Fig. 2.22) on its model; with the Table C.1 gains (c_f = c_v = 1) and
+    the chain graph our closed loop loses stability near 0.7 s, on a 0.35 rad/s consensus mode."""
+    build, model = ieee69
+    n = build(0.0).A.shape[0]
+    assert n == 336  # 337 less the reference converter's angle (device frame)
+    T_c = critical_delay(lambda T: _restricted(build, model, T), np.arange(0.3, 1.01, 0.1), tol=1e-3)
+    assert 0.6 < T_c < 0.8
+    A = _restricted(build, model, T_c + 0.01).A
+    lam = np.linalg.eigvals(A)
+    top = lam[np.argmax(lam.real)]
+    assert 0.2 < abs(top.imag) < 0.5
+
+
+def _restricted(build, model, T):
+    lin = build(T)
+    N = kcl_basis(model, lin.A.shape[0])
+    return dataclasses.replace(lin, A=N.T @ lin.A @ N)
+
+
+def test_nonlinear_runs_either_side_of_the_critical_delay(ieee69):
+    """The lockstep-equivalent reference run: the slow oscillation decays at 0.6 s and grows at 0.8 s."""
+    build, model = ieee69
+    assert max_real(_restricted(build, model, 0.6).A) < 0 < max_real(_restricted(build, model, 0.8).A)
+    cfg = run_config(load_scenario(resolve_scenario("default")))
+    growth = {}
+    for T in (0.6, 0.8):
+        ref = run_reference(dataclasses.replace(cfg, links=Links(LinkParams(delay_s=T))), 200.0)
+        t = np.array([ms[0].t for ms in ref.meas])
+        dev = np.array([max(abs(m.freq - 1.0) for m in ms) for ms in ref.meas])
+        growth[T] = dev[t >= 150].max() / dev[(t >= 50) & (t < 100)].max()
+    assert growth[0.6] < 1.0 < growth[0.8]

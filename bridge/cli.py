@@ -96,7 +96,8 @@ def _analyze(args) -> int:
 
     eig = args.eig or not (args.participation or args.relevance or args.delay_sweep)
     rep = report(args.scenario, eig=eig or args.participation, participation=args.participation,
-                 rel=args.relevance, delays=_sweep(args.delay_sweep) if args.delay_sweep else None, plots=args.plots)
+                 rel=args.relevance or args.reduce is not None,
+                 delays=_sweep(args.delay_sweep) if args.delay_sweep else None, plots=args.plots, reduce=args.reduce)
     if args.json:
         print(json.dumps(rep, indent=1))
         return 0
@@ -108,6 +109,12 @@ def _analyze(args) -> int:
         print(f"  RC {d['rc_max']:.5f} (sum-norm {d['rc_sum']:.2e})  {d['state']}  [{d['element']}]")
     if "relevance_by_element" in rep:
         print("  by element: " + ", ".join(f"{k} {v:.3f}" for k, v in rep["relevance_by_element"].items()))
+    if "reduction" in rep:
+        r = rep["reduction"]
+        print(f"  reduction at RC < {r['threshold']:g}: {r['levels']} -> {r['states_reduced']} of {r['states_full']} "
+              f"states; frequency error {r['freq_error_pu']:.2e} pu ({100 * (r['freq_error_rel'] or 0):.1f} % of the "
+              f"excursion), P error {r['p_error_pu']:.2e} pu; RTF {r['rtf_reduced']:.0f} ({r['solver_reduced']}) "
+              f"against {r['rtf_full']:.0f} ({r['solver_full']})")
     if "delay_sweep" in rep:
         crit = rep["critical_delay_s"]
         print(f"  critical delay: {'none in the sweep' if crit is None else f'{crit * 1e3:.1f} ms'}")
@@ -257,6 +264,8 @@ def parser() -> argparse.ArgumentParser:
     an.add_argument("--relevance", action="store_true", help="relevance coefficient of every state")
     an.add_argument("--delay-sweep", metavar="START:STOP:STEP", help="link delays [s]; finds the critical delay")
     an.add_argument("--plots", type=Path, help="folder for PNG plots")
+    an.add_argument("--reduce", type=float, metavar="RC",
+                    help="make every element type whose states all have RC below this algebraic; simulate to check")
     an.add_argument("--json", action="store_true")
     an.set_defaults(func=_analyze)
 

@@ -43,3 +43,22 @@ def with_levels(system: System, *, lines: str | None = None, loads: str | None =
 def reduced(system: System) -> System:
     """The reduced model of the benchmarks: algebraic network, ideal-source converters with filters."""
     return with_levels(system, lines="static", loads="static", gfr="ideal", lc="static", lpf=True)
+
+
+def levels_from_relevance(groups: dict[str, float], threshold: float) -> dict:
+    """Complexity levels for ``with_levels`` from the largest relevance coefficient of each element
+    type (``groups``: the element names of plant.linear.analyze.element_of, the groups of Table 3.7):
+    an element type whose every state is below ``threshold`` becomes algebraic (App. B.2). Lines,
+    Loads, Lc -> static; CC with Lf -> static current loop (B.12), with VC and Cf too -> ideal source
+    (B.13); LPFP and LPFQ -> no power filters (kept when the converter is an ideal source, whose
+    droop would otherwise form an algebraic loop)."""
+    low = {g for g, rc in groups.items() if rc < threshold}
+    kw: dict = {}
+    for group, key in (("Lines", "lines"), ("Loads", "loads"), ("Lc", "lc")):
+        if group in low:
+            kw[key] = "static"
+    if {"CC", "Lf"} <= low:
+        kw["gfr"] = "ideal" if {"VC", "Cf"} <= low and kw.get("lc") == "static" else "static_cc"
+    if {"LPFP", "LPFQ"} <= low and kw.get("gfr") != "ideal":
+        kw["lpf"] = False
+    return kw

@@ -83,11 +83,37 @@ def linear_model(scenario: str, order: int = 3):
     return build, model
 
 
+def validate_reduction(scenario: str, levels: dict, duration: float | None = None) -> dict:
+    """Simulate the scenario with the full model (its own solver) and with the levels chosen, from
+    the same power flow, over its events; errors of frequency and P of every converter on a 1 ms
+    grid (absolute [pu] and relative to the full model's excursion) and both real-time factors."""
+    from plant.levels import with_levels
+    from plant.simulate import simulate
+
+    sc = load_scenario(resolve_scenario(scenario))
+    duration = duration if duration is not None else min(sc.run.duration, 3.0)
+    events = [e for e in sc.events if e.t < duration]
+    full = simulate(Model(sc.system), duration, sc.run.step, "auto", events, record_every=int(round(1e-3 / sc.run.step)))
+    red_model = Model(with_levels(sc.system, **levels))
+    h = 1e-3 if red_model.n < 100 else sc.run.step
+    red = simulate(red_model, duration, h, "auto", events, record_every=int(round(1e-3 / h)))
+    n = min(full.t.size, red.t.size)
+    exc = float(np.max(np.abs(full.outputs["freq"][:n] - full.outputs["freq"][0])))
+    ew = float(np.max(np.abs(full.outputs["freq"][:n] - red.outputs["freq"][:n])))
+    ep = float(np.max(np.abs(full.outputs["P"][:n] - red.outputs["P"][:n])))
+    return dict(levels=levels, states_full=len(full.state_names), states_reduced=len(red.state_names),
+                solver_full=full.meta["solver"], solver_reduced=red.meta["solver"], step_reduced_s=h,
+                rtf_full=full.meta["rtf"], rtf_reduced=red.meta["rtf"], freq_error_pu=ew,
+                freq_error_rel=ew / exc if exc > 0 else None, p_error_pu=ep, duration_s=duration)
+
+
 def report(scenario: str, eig: bool = True, participation: bool = True, rel: bool = True,
-           delays: np.ndarray | None = None, plots: Path | None = None, n_dominant: int = 3) -> dict:
+           delays: np.ndarray | None = None, plots: Path | None = None, n_dominant: int = 3,
+           reduce: float | None = None) -> dict:
     """The JSON contract: {"eigenvalues": [{"re", "im", "freq_hz", "damping", "dominant_states"}],
     "relevance": [{"state", "element", "rc_max", "rc_sum"}], "critical_delay_s": null or a number},
-    plus "states" and, with a sweep, "delay_sweep" (max real part per delay)."""
+    plus "states", "relevance_by_element", with a sweep "delay_sweep" (max real part per delay) and
+    with ``reduce`` a relevance threshold: "reduction" (the levels chosen, validated by simulation)."""
     build, model = linear_model(scenario)
     lin = build()
     kinds = {name: kind for name, kind in zip(model.br.name, model.br.kind)}
@@ -111,6 +137,13 @@ def report(scenario: str, eig: bool = True, participation: bool = True, rel: boo
         for d in out["relevance"]:
             groups[d["element"]] = max(groups.get(d["element"], 0.0), d["rc_max"])
         out["relevance_by_element"] = dict(sorted(groups.items(), key=lambda kv: -kv[1]))
+    if reduce is not None:
+        from plant.levels import levels_from_relevance
+
+        if "relevance_by_element" not in out:
+            raise ValueError("a reduction from the relevance report needs the relevance (--relevance)")
+        out["reduction"] = dict(threshold=reduce, **validate_reduction(
+            scenario, levels_from_relevance(out["relevance_by_element"], reduce)))
     out["critical_delay_s"] = None
     if delays is not None:
         sweep = delay_sweep(build, delays)

@@ -80,3 +80,22 @@ def test_nonlinear_runs_either_side_of_the_critical_delay(ieee69):
         dev = np.array([max(abs(m.freq - 1.0) for m in ms) for ms in ref.meas])
         growth[T] = dev[t >= 150].max() / dev[(t >= 50) & (t < 100)].max()
     assert growth[0.6] < 1.0 < growth[0.8]
+
+
+def test_levels_from_relevance():
+    from plant.levels import levels_from_relevance
+
+    groups = {"omega*": 1.0, "E*": 0.4, "frame": 0.2, "LPFP": 2e-3, "LPFQ": 1e-3, "Lc": 3e-4, "VC": 1e-4,
+              "CC": 9e-5, "Lines": 7e-5, "Lf": 4e-5, "Cf": 3e-5, "Loads": 8e-6}
+    assert levels_from_relevance(groups, 1e-3) == dict(lines="static", loads="static", lc="static", gfr="ideal")
+    assert levels_from_relevance(groups, 1e-4) == dict(lines="static", loads="static", gfr="static_cc")
+    assert levels_from_relevance(groups, 1e-6) == {}
+
+
+def test_reduction_chosen_from_the_relevance_report_69_bus():
+    """Every element type below RC 1e-3 made algebraic: the reduced model follows the full one's load
+    step within a stated error and runs faster."""
+    red = report("default", eig=False, participation=False, rel=True, reduce=1e-3)["reduction"]
+    assert red["levels"]["gfr"] == "ideal" and red["states_reduced"] == 35 and red["states_full"] == 337
+    assert red["freq_error_rel"] < 0.2 and red["p_error_pu"] < 1e-2  # measured: 9.7 %, 3.7e-3 pu
+    assert red["rtf_reduced"] > 2 * red["rtf_full"]

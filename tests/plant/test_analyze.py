@@ -99,3 +99,29 @@ def test_reduction_chosen_from_the_relevance_report_69_bus():
     assert red["levels"]["gfr"] == "ideal" and red["states_reduced"] == 35 and red["states_full"] == 337
     assert red["freq_error_rel"] < 0.2 and red["p_error_pu"] < 1e-2  # measured: 9.7 %, 3.7e-3 pu
     assert red["rtf_reduced"] > 2 * red["rtf_full"]
+
+
+def test_chapter3_case1_with_time_scale_separation_selects_the_thesis_states():
+    """Table 3.4: all three methods keep the same nine states (secondary control, power filters, the
+    follower's frame); our relevance ranking selects exactly these nine, with a gap to the tenth."""
+    table_3_4 = {"DG1/w*", "DG2/w*", "DG1/E*", "DG2/E*", "DG1/Pf", "DG2/Pf", "DG1/Qf", "DG2/Qf", "DG2/theta"}
+    build, model = linear_model("ch3_case1_separated")
+    lin = build()
+    r = relevance_on_subspace(lin.A, lin.B, lin.C, kcl_basis(model, lin.A.shape[0]), lin.D, names=lin.state_names)
+    ranking = r.ranking()
+    assert {s for s, _ in ranking[:9]} == table_3_4
+    assert ranking[9][1] < 0.1 * ranking[8][1]  # measured 0.0083 after 0.26 (thesis: 0.044 after 0.18)
+
+
+@pytest.mark.parametrize("case, expected_hz", [
+    ("appA_case1", [-0.03415, -0.0496 + 50j, -2020.27 + 50j]),
+    ("appA_case2", [-0.03043, -0.06319 + 50j, -113.0 + 50j]),
+])
+def test_appendix_a_eigenvalues_from_the_exact_linearisation(case, expected_hz):
+    """Tables A.3 / A.4 (spec A B1, B2): the physical modes of the exact A, in Hz."""
+    from plant.model import Model
+
+    m = Model(load_scenario(resolve_scenario(case)).system)
+    lam = np.linalg.eigvals(m.jacobian(0.0, m.initial_state())) / (2 * np.pi)
+    for e in expected_hz:
+        assert np.min(np.abs(lam - e) / abs(e)) < 0.02

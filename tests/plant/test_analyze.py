@@ -125,3 +125,42 @@ def test_appendix_a_eigenvalues_from_the_exact_linearisation(case, expected_hz):
     lam = np.linalg.eigvals(m.jacobian(0.0, m.initial_state())) / (2 * np.pi)
     for e in expected_hz:
         assert np.min(np.abs(lam - e) / abs(e)) < 0.02
+
+
+def _relevance_69(kpv_scale: float = 1.0):
+    """RC of the 69-bus closed loop as in section 3.6: T_d = 0 (Table C.1), inputs the references and
+    the bus injections available, outputs frequency, voltage, P, Q of every converter."""
+    from plant.linear.closed_loop import closed_loop
+    from plant.model import Model
+
+    sc = load_scenario(resolve_scenario("ieee69"))
+    s = dataclasses.replace(sc.system, frame="device")
+    g = s.gfr
+    k = np.ones(g.n)
+    k[0] = kpv_scale  # (3.17): VSC1's voltage controller slowed down
+    s = dataclasses.replace(s, gfr=dataclasses.replace(g, k_pv=g.k_pv * k, k_iv=g.k_iv * k))
+    m = Model(s)
+    A, B, C, D, un, yn = m.linearize(0.0, m.initial_state())
+    lin = closed_loop(A, C, m.state_names(), yn, run_config(sc), g.m_p, g.n_q, delay_s=0.0, B=B, D=D,
+                      input_names=un, references=True)
+    return relevance_on_subspace(lin.A, lin.B, lin.C, kcl_basis(m, lin.A.shape[0]), lin.D,
+                                 names=lin.state_names).ranking()
+
+
+def test_69_bus_relevance_keeps_secondary_and_frame_states():
+    """Section 3.6.1: the secondary control and frame states dominate; a large gap after the 20th
+    state, so 20 of 337 are kept (here: 7 omega*, 7 E*, the 6 follower frames)."""
+    ranking = _relevance_69()
+    top20 = {s.split("/")[1] for s, _ in ranking[:20]}
+    assert top20 == {"w*", "E*", "theta"} and len(ranking) == 336
+    assert ranking[20][1] < ranking[19][1] / 5  # measured 0.0022 after 0.0155
+
+
+def test_69_bus_slow_voltage_loop_of_vsc1_becomes_relevant():
+    """Section 3.6.2, (3.17): slowing VSC1's voltage PI makes its VC and CC states relevant. The thesis
+    uses 0.005 K; our model is already unstable there (0.26 +- j5.1 1/s), so 0.01 K, which is lightly
+    damped (-0.034 1/s), shows the effect."""
+    ranking = _relevance_69(0.01)
+    rank = {s: i for i, (s, _) in enumerate(ranking)}
+    assert max(rank[f"DG1/{x}"] for x in ("PIvd", "PIvq", "PIid", "PIiq")) < 20
+    assert min(rank[f"DG2/{x}"] for x in ("PIvd", "PIvq", "PIid", "PIiq")) > 40

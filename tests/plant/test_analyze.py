@@ -164,3 +164,22 @@ def test_69_bus_slow_voltage_loop_of_vsc1_becomes_relevant():
     rank = {s: i for i, (s, _) in enumerate(ranking)}
     assert max(rank[f"DG1/{x}"] for x in ("PIvd", "PIvq", "PIid", "PIiq")) < 20
     assert min(rank[f"DG2/{x}"] for x in ("PIvd", "PIvq", "PIid", "PIiq")) > 40
+
+
+def test_chapter3_case2_coi_frequency_relevance_selects_table_3_6_case_3():
+    """Ten GFr in a chain (268 states with the 1 ms Pade links): with the COI frequency as the only
+    output and the leader's frequency set point as the only input, the 26 most relevant states are
+    the 9 follower frames, the 10 omega* and the P_f of every DG except DG7, DG8 and DG9, exactly the
+    thesis's 26-state model (Table 3.6, case 3), and DG10's frame ranks first (RC 1) as there."""
+    build, model = linear_model("ch3_case2")
+    lin = build()
+    assert lin.A.shape == (268, 268)
+    agents = [f"DG{i}" for i in range(1, 11)]
+    coi = np.mean([lin.C[lin.output_names.index(f"{a}/freq")] for a in agents], axis=0)[None]
+    b = lin.B[:, [lin.input_names.index("omega_ref")]]
+    ranking = relevance_on_subspace(lin.A, b, coi, kcl_basis(model, lin.A.shape[0]), None,
+                                    names=lin.state_names).ranking()
+    top = {s for s, _ in ranking[:26]}
+    expected = ({f"DG{i}/theta" for i in range(2, 11)} | {f"{a}/w*" for a in agents}
+                | {f"DG{i}/Pf" for i in (1, 2, 3, 4, 5, 6, 10)})
+    assert top == expected and ranking[0][0] == "DG10/theta"

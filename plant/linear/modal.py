@@ -101,3 +101,14 @@ def phase_magnitude(lam: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray
     lam = np.asarray(lam)[np.asarray(lam).imag >= 0]
     phase = np.degrees(np.angle(lam)) % 360.0
     return phase, np.abs(lam), (phase > 90.0) & (phase < 270.0)
+
+
+def parameter_sensitivity(build_A: Callable[[float], np.ndarray], alpha: float, rel_step: float = 1e-4):
+    """Eigenvalues of build_A(alpha) and their sensitivities d lambda_i / d alpha (3.2) to a model
+    parameter: w_i^T (dA/d alpha) v_i, with dA/d alpha the central difference of the (exact) state
+    matrices at alpha (1 +- rel_step); ``build_A`` re-solves the operating point for each value, so
+    the sensitivity includes the parameter's effect on the equilibrium."""
+    h = rel_step * max(abs(alpha), 1.0)
+    m = modes(build_A(alpha))
+    dA = (build_A(alpha + h) - build_A(alpha - h)) / (2 * h)
+    return m.lam, eigenvalue_sensitivity(m.W, m.V, dA)

@@ -183,3 +183,32 @@ def test_chapter3_case2_coi_frequency_relevance_selects_table_3_6_case_3():
     expected = ({f"DG{i}/theta" for i in range(2, 11)} | {f"{a}/w*" for a in agents}
                 | {f"DG{i}/Pf" for i in (1, 2, 3, 4, 5, 6, 10)})
     assert top == expected and ranking[0][0] == "DG10/theta"
+
+
+def test_eigenvalue_sensitivity_to_a_plant_parameter():
+    """d lambda / d K_IV of DG1 (the parameter of the Fig. A.12 sweep) on the chapter 3 closed loop, against the
+    eigenvalue shift of an actual parameter change."""
+    from plant.linear.closed_loop import closed_loop
+    from plant.linear.modal import parameter_sensitivity
+    from plant.model import Model
+
+    sc = load_scenario(resolve_scenario("ch3_case1"))
+    cfg = run_config(sc)
+
+    def build(k_iv1):
+        s = dataclasses.replace(sc.system, frame="device")
+        k = s.gfr.k_iv.copy()
+        k[0] = k_iv1
+        s = dataclasses.replace(s, gfr=dataclasses.replace(s.gfr, k_iv=k))
+        m = Model(s)
+        A, B, C, D, un, yn = m.linearize(0.0, m.initial_state())
+        lin = closed_loop(A, C, m.state_names(), yn, cfg, s.gfr.m_p, s.gfr.n_q, delay_s=0.0)
+        N = kcl_basis(m, lin.A.shape[0])
+        return N.T @ lin.A @ N
+
+    k0 = sc.system.gfr.k_iv[0]
+    lam, dlam = parameter_sensitivity(build, k0)
+    i = int(np.argmax(lam.real))  # the slowest mode
+    lam2 = np.linalg.eigvals(build(1.001 * k0))
+    shift = lam2[np.argmin(np.abs(lam2 - lam[i]))] - lam[i]
+    assert abs(shift - 0.001 * k0 * dlam[i]) < 0.02 * abs(shift)

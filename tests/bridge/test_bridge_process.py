@@ -18,6 +18,9 @@ from plant.scenario import SCENARIO_DIR
 
 # 3 converters; DG2 -> DG1 has a 20 ms link, every other link 10 ms (= T_s).
 GRAPH = """
+[plant]
+period_s = 0.01
+
 [secondary]
 graph = [["DG1", "DG2"], ["DG2", "DG3"], ["DG2", "DG1"], ["DG3", "DG1"]]
 
@@ -33,11 +36,9 @@ delay_s = 0.02
 
 @pytest.fixture(scope="module")
 def scenario(tmp_path_factory):
-    text = (SCENARIO_DIR / "ch3_case1.toml").read_text()
-    text = text.replace('names = ["DG1", "DG2"]', 'names = ["DG1", "DG2", "DG3"]')
-    text = text.replace("bus = [1, 2]", "bus = [1, 2, 2]")
-    path = tmp_path_factory.mktemp("sc") / "three.toml"
-    path.write_text(text + GRAPH)
+    path = tmp_path_factory.mktemp("sc") / "three.toml"  # ch3_case1 with a third converter on bus 2
+    path.write_text(f'extends = "{SCENARIO_DIR / "ch3_case1.toml"}"\n[gfr]\nnames = ["DG1", "DG2", "DG3"]\n'
+                    f'bus = [1, 2, 2]\n' + GRAPH)
     return path
 
 

@@ -103,6 +103,7 @@ class Model:
         # Loads: impedance sized by the power flow (spec 02a 4.4); parallel loads are R (static) || L.
         r_l, x_l = np.asarray(self.pf.load_r), np.asarray(self.pf.load_x)
         lnames = loads.names or [f"L{net.bus_ids[b]}" for b in loads.bus]
+        self.load_names = lnames
         self.load_br = np.full(loads.n, -1)
         self.load_br_r = np.full(loads.n, -1)
         for par in (False, True):
@@ -268,9 +269,11 @@ class Model:
                                           "is not implemented yet; use plant.model.fd_jacobian")
 
     def network_solution_jvp(self, t: float, x: np.ndarray, dx: np.ndarray, ctx: dict | None = None,
-                             bus_injection: np.ndarray | None = None, dbus_injection: np.ndarray | None = None):
+                             bus_injection: np.ndarray | None = None, dbus_injection: np.ndarray | None = None,
+                             dadm: np.ndarray | None = None):
         """``network_solution`` and its tangent for the k seed directions ``dx`` (n, k) (and optional
-        tangent bus injections ``dbus_injection`` (n_bus, k), complex): (v, dv, i_br, di_br, w_com, dw_com)."""
+        tangent bus injections ``dbus_injection`` (n_bus, k), complex, and relative branch admittance
+        tangents ``dadm`` (n_branches, k)): (v, dv, i_br, di_br, w_com, dw_com)."""
         self._check_jvp()
         L = self.layout
         ctx = {} if ctx is None else ctx
@@ -305,24 +308,30 @@ class Model:
             w_com, dw_com = float(w[0]), np.asarray(dw[0], float)
         alg = self.alg
         alg.solve(v, i_br[alg.dyn], inj, np.zeros(self.n_nodes, complex), w_com)
-        alg.solve_jvp(dv, v, i_br[alg.dyn], di_br[alg.dyn], dinj, w_com, dw_com)
+        alg.solve_jvp(dv, v, i_br[alg.dyn], di_br[alg.dyn], dinj, w_com, dw_com, dadm)
         i_br[alg.sta] = alg.static_currents(v)
         di_br[alg.sta] = alg.static_currents(dv)  # linear in v
+        if dadm is not None:
+            di_br[alg.sta] += alg.admittance_tangents(dadm)[0] * (alg.AsT @ v)[:, None]
         ctx["inj"], ctx["dinj"] = inj, dinj
         return v, dv, i_br, di_br, w_com, dw_com
 
     def rhs_jvp(self, t: float, x: np.ndarray, dx: np.ndarray, bus_injection: np.ndarray | None = None,
-                dbus_injection: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                dbus_injection: np.ndarray | None = None, dadm: np.ndarray | None = None
+                ) -> tuple[np.ndarray, np.ndarray]:
         """(rhs(t, x), J dx) for k seed directions dx (n, k) at once: forward-mode derivative of
-        ``rhs``, mirroring it line by line (plus the tangent of ``bus_injection``)."""
+        ``rhs``, mirroring it line by line (plus the tangents of ``bus_injection`` and of the relative
+        branch admittances ``dadm``, see ``BusAlgebra.admittance_tangents``)."""
         L = self.layout
         x = np.ascontiguousarray(x, float)
         dx = np.asarray(dx, float)
         if dx.ndim == 1:
-            f, df = self.rhs_jvp(t, x, dx[:, None], bus_injection, dbus_injection)
+            f, df = self.rhs_jvp(t, x, dx[:, None], bus_injection, dbus_injection,
+                                 None if dadm is None else dadm[:, None])
             return f, df[:, 0]
         ctx: dict = {}
-        v, dv, i_br, di_br, w_com, dw_com = self.network_solution_jvp(t, x, dx, ctx, bus_injection, dbus_injection)
+        v, dv, i_br, di_br, w_com, dw_com = self.network_solution_jvp(t, x, dx, ctx, bus_injection,
+                                                                      dbus_injection, dadm)
         f = np.zeros_like(x)
         df = np.zeros((x.size, dx.shape[1]))
         alg, dyn_pos, A_closed, closed = self._network()
@@ -330,6 +339,8 @@ class Model:
         ddi = np.zeros((L.branch_states.size, dx.shape[1]), complex)
         di[dyn_pos] = alg.dynamic_derivative(v, i_br[alg.dyn], w_com)
         ddi[dyn_pos] = alg.dynamic_derivative_jvp(dv, i_br[alg.dyn], di_br[alg.dyn], w_com, dw_com)
+        if dadm is not None:  # d/dt i = a (Ad^T v) - ...: a moves, a R does not
+            ddi[dyn_pos] += alg.admittance_tangents(dadm)[1] * (alg.AdT @ v)[:, None]
         d, q = _pairs(L.branch_slice)
         f[d], f[q] = di.real, di.imag
         df[d], df[q] = ddi.real, ddi.imag
@@ -358,13 +369,14 @@ class Model:
         """Exact d rhs / d x (dense n x n): ``rhs_jvp`` seeded with the identity (all columns at once)."""
         return self.rhs_jvp(t, x, np.eye(self.n))[1]
 
-    def measurements_jvp(self, t: float, x: np.ndarray, dx: np.ndarray, bus_injection=None, dbus_injection=None):
+    def measurements_jvp(self, t: float, x: np.ndarray, dx: np.ndarray, bus_injection=None, dbus_injection=None,
+                         dadm=None):
         """(measurements, tangents): the GFr's freq, v, P, Q, p, q, v_pcc, theta_pcc, w_star, e_star
         and their tangents (n_gfr, k) for seeds dx (n, k); other blocks' prefixed as in ``measurements``
         where they provide ``measure_jvp``."""
         ctx: dict = {}
         v, dv, i_br, di_br, _, _ = self.network_solution_jvp(t, x, np.asarray(dx, float), ctx,
-                                                             bus_injection, dbus_injection)
+                                                             bus_injection, dbus_injection, dadm)
         out, dout = {}, {}
         for b, sl in zip(self.blocks, self.layout.block_slices):
             if not hasattr(b, "measure_jvp"):
@@ -389,7 +401,9 @@ class Model:
         """Exact linearisation x' = A x + B u, y = C x + D u at (t, x) (spec A 3.1, (A.5)).
 
         inputs: "injection" (d and q current injections [pu] into every admissible AC bus, see
-        ``injection_buses_admissible``; names "bus<id>/id", "bus<id>/iq"), "w_star"/"e_star" (the GFr
+        ``injection_buses_admissible``; names "bus<id>/id", "bus<id>/iq"), "load" (the relative
+        admittance change u of every load, all its branches scaled by 1 + u, so u = 0.1 is +10 % of
+        P and Q at given voltage; names "<load>/scale"), "w_star"/"e_star" (the GFr
         set points, "<DG>/w*", "<DG>/E*": B holds the columns of A for those states, which stay in x
         with zero rows, as held set points). outputs: GFr measurement names ("freq", "v", "P", "Q",
         "p", "q", "v_pcc", "theta_pcc", "w_star", "e_star"), one per GFr, named "<DG>/<name>"; other
@@ -401,7 +415,7 @@ class Model:
         A = self.jacobian(t, x)
         names = self.layout.names
         in_names: list[str] = []
-        dx_cols, dinj_cols = [], []
+        dx_cols, dinj_cols, dadm_cols = [], [], []
         ids = self.system.net.bus_ids
         for inp in inputs:
             if inp == "injection":
@@ -411,6 +425,11 @@ class Model:
                         e[bus] = val
                         dinj_cols.append((len(in_names), e))
                         in_names.append(f"bus{ids[bus]}/{sfx}")
+            elif inp == "load":
+                for nm in self.load_names:
+                    dadm_cols.append((len(in_names), [i for i, b in enumerate(self.br.name)
+                                                      if b in (nm, nm + "/R")]))
+                    in_names.append(f"{nm}/scale")
             elif inp in ("w_star", "e_star"):
                 row = {"w_star": "w*", "e_star": "E*"}[inp]
                 for nm in self.gfr.names:
@@ -418,7 +437,7 @@ class Model:
                     dx_cols.append((len(in_names), k))
                     in_names.append(f"{nm}/{row}")
             else:
-                raise ValueError(f"unknown input {inp!r}: use 'injection', 'w_star' or 'e_star'")
+                raise ValueError(f"unknown input {inp!r}: use 'injection', 'load', 'w_star' or 'e_star'")
         m = len(in_names)
         dxu = np.zeros((n, m))
         for j, k in dx_cols:
@@ -426,12 +445,16 @@ class Model:
         dinj = np.zeros((self.n_bus, m), complex)
         for j, e in dinj_cols:
             dinj[:, j] = e
-        _, B = self.rhs_jvp(t, x, dxu, dbus_injection=dinj)
+        dadm = np.zeros((self.br.n, m))
+        for j, ks in dadm_cols:
+            dadm[ks, j] = 1.0
+        _, B = self.rhs_jvp(t, x, dxu, dbus_injection=dinj, dadm=dadm)
         # Set points are states: their input columns act through x, so B takes A's columns and the
         # state itself is held (its row of A is zero in the open-loop plant).
         seeds = np.concatenate([np.eye(n), dxu], axis=1)
         dinj_all = np.concatenate([np.zeros((self.n_bus, n), complex), dinj], axis=1)
-        meas, dmeas = self.measurements_jvp(t, x, seeds, dbus_injection=dinj_all)
+        dadm_all = np.concatenate([np.zeros((self.br.n, n)), dadm], axis=1)
+        meas, dmeas = self.measurements_jvp(t, x, seeds, dbus_injection=dinj_all, dadm=dadm_all)
         out_names: list[str] = []
         C_rows, D_rows = [], []
         for o in outputs:

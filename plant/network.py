@@ -149,10 +149,12 @@ class BusAlgebra:
         return v_nodes
 
     def solve_jvp(self, dv_nodes: np.ndarray, v_nodes: np.ndarray, i_dyn: np.ndarray, di_dyn: np.ndarray,
-                  dinj: np.ndarray, omega_com: float, domega_com: np.ndarray) -> np.ndarray:
+                  dinj: np.ndarray, omega_com: float, domega_com: np.ndarray,
+                  dadm: np.ndarray | None = None) -> np.ndarray:
         """Tangent of ``solve`` for k seed directions at once (last axis k): fill the algebraic rows of
         ``dv_nodes`` (n_nodes, k) (known rows already set) and return it. ``v_nodes`` is the solved
-        value, ``di_dyn`` (n_dyn, k), ``dinj`` (n_nodes, k) the tangent injections, ``domega_com`` (k,).
+        value, ``di_dyn`` (n_dyn, k), ``dinj`` (n_nodes, k) the tangent injections, ``domega_com`` (k,),
+        ``dadm`` (n_branches, k) optional relative admittance tangents (see ``admittance_tangents``).
         The same factored matrix, k right-hand sides; the omega_com term is bilinear. The injections'
         time derivative is zero here as in ``solve`` (current injections sit at index-1 buses)."""
         if self.lu is None:
@@ -163,10 +165,21 @@ class BusAlgebra:
         # rhs2 = Ad2 (a R) i_d + omega_com Ad2 (j omega_b) i_d (d/dt KCL at index-2 buses)
         drhs2 = (self.Ad2_r @ di_dyn + omega_com * (self.Ad2_w @ di_dyn)
                  + (self.Ad2_w @ i_dyn) * np.asarray(domega_com)[None, :])
+        if dadm is not None:
+            d_ys, d_a = self.admittance_tangents(dadm)
+            # The matrix itself moves: d(Ys v) at index-1 rows, d(K v) at index-2 rows.
+            drhs1 = drhs1 - (self.As[self.rows1] @ (d_ys * (self.AsT @ v_nodes)[:, None]))
+            drhs2 = drhs2 - (self.Ad[self.rows2] @ (d_a * (self.AdT @ v_nodes)[:, None]))
         drhs = np.concatenate([drhs1, drhs2]) - self.M_known @ dv_nodes[self.known]
         dv_nodes[self.alg] = self.lu.solve(np.ascontiguousarray(drhs.astype(complex)))
         dv_nodes[self.isolated] = 0.0
         return dv_nodes
+
+    def admittance_tangents(self, dadm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Tangents of y_s and of a = omega_b / L for relative admittance changes ``dadm`` (n_branches,
+        k): scaling a branch's admittance by (1 + u) divides R and L by it, so y_s and a scale with it
+        while a R (the dynamic branch's time constant) stays."""
+        return self.ys[:, None] * dadm[self.sta], self.a[:, None] * dadm[self.dyn]
 
     def static_currents(self, v_nodes: np.ndarray) -> np.ndarray:
         """i_s = y_s (As^T v) (B.9); also the tangent for v_nodes (n_nodes, k) (linear)."""

@@ -164,6 +164,34 @@ def test_linearize_matches_finite_differences(name, inputs):
         assert any(nm.startswith("bus") for nm in un)
 
 
+@pytest.mark.parametrize("name, outputs", [
+    ("ch4_four_dg", ("freq", "v", "P", "Q")),
+    ("ch4_four_dg/static_lc", ("freq", "v", "p", "q")),
+    ("ch3_case1", ("freq", "P")),
+    ("appA_case1", ("sg.freq", "sg.p", "sg.v")),
+])
+def test_linearize_load_inputs_match_load_scale_events(name, outputs):
+    """A load input column is the derivative of the plant under a load_scale event: dynamic and
+    static load branches, parallel R || L loads (Appendix A case 1)."""
+    m = Model(VARIANTS[name])
+    x = m.initial_state()
+    A, B, C, D, un, yn = m.linearize(0.0, x, inputs=("load",), outputs=outputs)
+    assert un == [f"{nm}/scale" for nm in m.load_names] and len(un) > 0
+
+    def scaled(load, factor):
+        mm = m.fresh()
+        mm.apply_event("load_scale", load, {"factor": factor}, x)
+        meas = mm.measurements(0.0, x)
+        return mm.rhs(0.0, x), np.concatenate([np.atleast_1d(meas[o]) for o in outputs])
+
+    h = 1e-6
+    for j, nm in enumerate(un):
+        (fp, yp), (fm, ym) = scaled(nm[:-len("/scale")], 1 + h), scaled(nm[:-len("/scale")], 1 - h)
+        _assert_close(B[:, [j]], ((fp - fm) / (2 * h))[:, None])
+        _assert_close(D[:, [j]], ((yp - ym) / (2 * h))[:, None])
+        assert np.abs(B[:, j]).max() > 0
+
+
 def test_measurements_jvp_values_equal_measurements():
     m = Model(VARIANTS["ch4_four_dg"])
     x = m.initial_state()

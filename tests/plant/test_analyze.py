@@ -62,6 +62,27 @@ def test_69_bus_critical_delay(ieee69):
     assert 0.2 < abs(top.imag) < 0.5
 
 
+def test_69_bus_critical_delay_falls_to_the_thesis_value_with_faster_loops():
+    """c_f = c_v = 7.5 puts the critical delay at the thesis's ~60 ms (scenario fig2_22_gain_7p5), on a
+    0.3 Hz mode; the non-linear reference runs decay at 50 ms and grow at 75 ms (Fig. 2.22's pair)."""
+    build, model = linear_model("fig2_22_gain_7p5")
+    T_c = critical_delay(lambda T: _restricted(build, model, T), np.arange(0.02, 0.12, 0.02), tol=1e-3)
+    assert 0.055 < T_c < 0.07
+    assert _growth(run_config(load_scenario(resolve_scenario("fig2_22_gain_7p5"))), (0.05, 0.075)) == [False, True]
+
+
+def _growth(cfg, delays, duration=200.0):
+    """Whether the frequency oscillation of a reference run grows, for each link delay [s]: its peak
+    after 150 s against its peak in 50-100 s (the load step at 2 s excites it)."""
+    grows = []
+    for T in delays:
+        ref = run_reference(dataclasses.replace(cfg, links=Links(LinkParams(delay_s=T))), duration)
+        t = np.array([ms[0].t for ms in ref.meas])
+        dev = np.array([max(abs(m.freq - 1.0) for m in ms) for ms in ref.meas])
+        grows.append(bool(dev[t >= 150].max() > dev[(t >= 50) & (t < 100)].max()))
+    return grows
+
+
 def _restricted(build, model, T):
     lin = build(T)
     N = kcl_basis(model, lin.A.shape[0])
@@ -72,14 +93,7 @@ def test_nonlinear_runs_either_side_of_the_critical_delay(ieee69):
     """The lockstep-equivalent reference run: the slow oscillation decays at 0.6 s and grows at 0.8 s."""
     build, model = ieee69
     assert max_real(_restricted(build, model, 0.6).A) < 0 < max_real(_restricted(build, model, 0.8).A)
-    cfg = run_config(load_scenario(resolve_scenario("default")))
-    growth = {}
-    for T in (0.6, 0.8):
-        ref = run_reference(dataclasses.replace(cfg, links=Links(LinkParams(delay_s=T))), 200.0)
-        t = np.array([ms[0].t for ms in ref.meas])
-        dev = np.array([max(abs(m.freq - 1.0) for m in ms) for ms in ref.meas])
-        growth[T] = dev[t >= 150].max() / dev[(t >= 50) & (t < 100)].max()
-    assert growth[0.6] < 1.0 < growth[0.8]
+    assert _growth(run_config(load_scenario(resolve_scenario("default"))), (0.6, 0.8)) == [False, True]
 
 
 def test_levels_from_relevance():

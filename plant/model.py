@@ -427,8 +427,7 @@ class Model:
                         in_names.append(f"bus{ids[bus]}/{sfx}")
             elif inp == "load":
                 for nm in self.load_names:
-                    dadm_cols.append((len(in_names), [i for i, b in enumerate(self.br.name)
-                                                      if b in (nm, nm + "/R")]))
+                    dadm_cols.append((len(in_names), self.element_branches(nm)))
                     in_names.append(f"{nm}/scale")
             elif inp in ("w_star", "e_star"):
                 row = {"w_star": "w*", "e_star": "E*"}[inp]
@@ -583,6 +582,10 @@ class Model:
             return self.br.kind[k], k
         raise KeyError(f"no element named {target!r} in case {self.system.name}")
 
+    def element_branches(self, name: str) -> list[int]:
+        """Branch indices of a line or load (a parallel load's L branch and its "/R" branch)."""
+        return [i for i, n in enumerate(self.br.name) if n in (name, name + "/R")]
+
     def apply_event(self, kind: str, target: str, params: dict, x: np.ndarray) -> tuple[np.ndarray, bool]:
         """Apply one event to the plant; returns the new state and whether the network changed
         (a structural event, after which fixed-step solvers restart their history)."""
@@ -599,7 +602,7 @@ class Model:
         if kind in ("load_scale", "load_set"):
             if what != "load":
                 raise ValueError(f"{kind} event: {target!r} is not a load")
-            ks = [i for i, n in enumerate(self.br.name) if n in (target, target + "/R")]
+            ks = self.element_branches(target)
             if kind == "load_scale":  # relative to the load as given: factor 1 restores it
                 f = float(params["factor"])
                 if f <= 0:
@@ -627,7 +630,7 @@ class Model:
             if blk is not None:
                 bs = [blk.branches[k]]
             else:  # a line, or a load with all its branches (R and L of a parallel load)
-                bs = [i for i, n in enumerate(self.br.name) if n in (target, target + "/R")]
+                bs = self.element_branches(target)
             opened = [b for b in bs if self.br.closed[b] and not closed]
             self.br.closed[bs] = closed
             if what == "gfr":

@@ -119,7 +119,9 @@ def report(scenario: str, eig: bool = True, participation: bool = True, rel: boo
     kinds = {name: kind for name, kind in zip(model.br.name, model.br.kind)}
     kinds.update({n: b.kind for b in model.blocks for n in b.names})
     N = kcl_basis(model, lin.A.shape[0])
-    out: dict = {"scenario": scenario, "states": lin.A.shape[0], "kcl_invariants": lin.A.shape[0] - N.shape[1]}
+    # The contract's keys are always there: empty lists for what was not asked.
+    out: dict = {"scenario": scenario, "states": lin.A.shape[0], "kcl_invariants": lin.A.shape[0] - N.shape[1],
+                 "eigenvalues": [], "relevance": [], "critical_delay_s": None}
     md = restricted_modes(lin.A, N, lin.state_names)
     if eig or participation:
         order = np.argsort(md.damping)
@@ -144,7 +146,6 @@ def report(scenario: str, eig: bool = True, participation: bool = True, rel: boo
             raise ValueError("a reduction from the relevance report needs the relevance (--relevance)")
         out["reduction"] = dict(threshold=reduce, **validate_reduction(
             scenario, levels_from_relevance(out["relevance_by_element"], reduce)))
-    out["critical_delay_s"] = None
     if delays is not None:
         sweep = delay_sweep(build, delays)
         out["delay_sweep"] = [dict(delay_s=T, max_re=float(np.max(lam[~structural(lam)].real))) for T, lam in sweep]

@@ -109,7 +109,9 @@ def test_levels_from_relevance():
 def test_reduction_chosen_from_the_relevance_report_69_bus():
     """Every element type below RC 1e-3 made algebraic: the reduced model follows the full one's load
     step within a stated error and runs faster."""
-    red = report("default", eig=False, participation=False, rel=True, reduce=1e-3)["reduction"]
+    rep = report("default", eig=False, participation=False, rel=True, reduce=1e-3)
+    assert rep["eigenvalues"] == [] and rep["critical_delay_s"] is None  # the contract's keys, not asked
+    red = rep["reduction"]
     assert red["levels"]["gfr"] == "ideal" and red["states_reduced"] == 35 and red["states_full"] == 337
     assert red["freq_error_rel"] < 0.2 and red["p_error_pu"] < 1e-2  # measured: 9.7 %, 3.7e-3 pu
     assert red["rtf_reduced"] > 2 * red["rtf_full"]

@@ -97,7 +97,8 @@ def _analyze(args) -> int:
     eig = args.eig or not (args.participation or args.relevance or args.delay_sweep)
     rep = report(args.scenario, eig=eig or args.participation, participation=args.participation,
                  rel=args.relevance or args.reduce is not None,
-                 delays=_sweep(args.delay_sweep) if args.delay_sweep else None, plots=args.plots, reduce=args.reduce)
+                 delays=_sweep(args.delay_sweep) if args.delay_sweep else None, plots=args.plots, reduce=args.reduce,
+                 inputs=args.inputs.split(","), outputs=args.outputs.split(","))
     if args.json:
         print(json.dumps(rep, indent=1))
         return 0
@@ -266,6 +267,10 @@ def parser() -> argparse.ArgumentParser:
     an.add_argument("--plots", type=Path, help="folder for PNG plots")
     an.add_argument("--reduce", type=float, metavar="RC",
                     help="make every element type whose states all have RC below this algebraic; simulate to check")
+    an.add_argument("--inputs", default="injection,references", metavar="LIST",
+                    help="relevance inputs, comma-separated: injection, load, references or input names (omega_ref)")
+    an.add_argument("--outputs", default="freq,v,P,Q", metavar="LIST",
+                    help="relevance outputs: measurements (freq, P, p, theta_pcc, ...), names (DG3/P) or coi")
     an.add_argument("--json", action="store_true")
     an.set_defaults(func=_analyze)
 

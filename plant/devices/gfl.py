@@ -154,7 +154,7 @@ class GflBlock(Block):
         v_dc, dv_dc = ctx.get("v_dc"), ctx.get("dv_dc")
         d = self.derivatives_full(full, v, omega_com, v_dc)
         a, da = self.algebraic_jvp(full, dfull, v, dv, v_dc, dv_dc)
-        w, i, v_o = K(a["omega"]), K(a["i"]), K(a["v_o"])
+        w, i = K(a["omega"]), K(a["i"])
         dw, di, dv_o = da["omega"], da["i"], da["v_o"]
         derr = da["i_ref"] - da["i"]  # i* - i
         # v_i = K_PC (i* - i) + K_IC gamma + j omega_PLL L_f i + [v_o]

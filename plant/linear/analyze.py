@@ -6,8 +6,9 @@ leaves no zero eigenvalue), closed with every agent's consensus secondary law an
 delayed (link, signal) pair (``closed_loop``). Inputs: the secondary references omega_ref and v_ref
 (Chapter 3's leader set points) and current injections (d, q) at every AC bus that can take one
 (a bus joined only by inductors cannot: a current step there is an impulse in its voltage; add a
-tiny shunt to have them); outputs: frequency, |v_o|, P and Q of every converter (spec 02b 4.3,
-spec 03 5.4).
+tiny shunt to have them), optionally load admittances; outputs: frequency, |v_o|, P and Q of every
+converter (spec 02b 4.3, spec 03 5.4) and any other measurement asked. The relevance is computed
+for a chosen subset of both (``io_selection``).
 """
 
 from __future__ import annotations
@@ -66,14 +67,19 @@ def restricted_modes(A: np.ndarray, N: np.ndarray, names: list[str]) -> ModalRes
     return ModalResult(m.lam, V, W, participation(V, W), list(names), m.cond)
 
 
-def linear_model(scenario: str, order: int = 3):
+LAW_OUTPUTS = ("freq", "v", "P", "Q")  # what the consensus laws read; always linearised
+
+
+def linear_model(scenario: str, order: int = 3, inputs=("injection",), outputs=()):
     """(build, model): build(T) is the closed-loop LinearModel with link delay T [s] (None: the
-    scenario's links), from one exact linearisation of the plant."""
+    scenario's links), from one exact linearisation of the plant with the plant ``inputs`` of
+    ``Model.linearize`` (plus the references) and outputs LAW_OUTPUTS + ``outputs``."""
     sc = load_scenario(resolve_scenario(scenario))
     cfg = run_config(sc)
     model = Model(dataclasses.replace(sc.system, frame="device"))
     x0 = model.initial_state()
-    A, B, C, D, u_names, y_names = model.linearize(0.0, x0, inputs=("injection",), outputs=("freq", "v", "P", "Q"))
+    outs = LAW_OUTPUTS + tuple(o for o in outputs if o not in LAW_OUTPUTS)
+    A, B, C, D, u_names, y_names = model.linearize(0.0, x0, inputs=tuple(inputs), outputs=outs)
     g = sc.system.gfr
 
     def build(delay_s: float | None = None) -> LinearModel:
@@ -107,14 +113,54 @@ def validate_reduction(scenario: str, levels: dict, duration: float | None = Non
                 freq_error_rel=ew / exc if exc > 0 else None, p_error_pu=ep, duration_s=duration)
 
 
+INPUT_GROUPS = {"injection": lambda n: n.startswith("bus"), "load": lambda n: n.endswith("/scale"),
+                "references": lambda n: n in ("omega_ref", "v_ref")}
+
+
+def io_selection(lin: LinearModel, inputs, outputs) -> tuple[np.ndarray, np.ndarray, np.ndarray, list, list]:
+    """(B, C, D, input names, output names) of ``lin`` restricted to the chosen inputs (groups of
+    INPUT_GROUPS or input names) and outputs (measurement names such as "freq", selecting that
+    measurement of every device, output names such as "DG3/P", or "coi": the mean frequency of the
+    converters, the centre-of-inertia output of Chapter 3 case 2)."""
+    cols = []
+    for w in inputs:
+        hit = [k for k, n in enumerate(lin.input_names) if INPUT_GROUPS.get(w, lambda n: n == w)(n)]
+        if not hit and w not in INPUT_GROUPS:
+            raise ValueError(f"input {w!r}: neither one of {sorted(INPUT_GROUPS)} nor one of {lin.input_names}")
+        cols += [k for k in hit if k not in cols]
+    if not cols:
+        raise ValueError(f"the inputs {list(inputs)} select none of {lin.input_names}")
+    n_out = len(lin.output_names)
+    rows, names = [], []
+    for w in outputs:
+        hit = [k for k, n in enumerate(lin.output_names)
+               if (n.endswith("/freq") if w == "coi" else n == w or n.endswith("/" + w))]
+        if not hit:
+            raise ValueError(f"output {w!r} selects nothing: 'coi', a measurement or one of {lin.output_names}")
+        if w == "coi":
+            row = np.zeros(n_out)
+            row[hit] = 1.0 / len(hit)
+            rows.append(row)
+            names.append("coi/freq")
+            continue
+        rows += [np.eye(n_out)[k] for k in hit]
+        names += [lin.output_names[k] for k in hit]
+    S = np.array(rows)
+    return lin.B[:, cols], S @ lin.C, S @ lin.D[:, cols], [lin.input_names[k] for k in cols], names
+
+
 def report(scenario: str, eig: bool = True, participation: bool = True, rel: bool = True,
            delays: np.ndarray | None = None, plots: Path | None = None, n_dominant: int = 3,
-           reduce: float | None = None) -> dict:
+           reduce: float | None = None, inputs=("injection", "references"), outputs=LAW_OUTPUTS) -> dict:
     """The JSON contract: {"eigenvalues": [{"re", "im", "freq_hz", "damping", "dominant_states"}],
     "relevance": [{"state", "element", "rc_max", "rc_sum"}], "critical_delay_s": null or a number},
     plus "states", "relevance_by_element", with a sweep "delay_sweep" (max real part per delay) and
-    with ``reduce`` a relevance threshold: "reduction" (the levels chosen, validated by simulation)."""
-    build, model = linear_model(scenario)
+    with ``reduce`` a relevance threshold: "reduction" (the levels chosen, validated by simulation).
+    The relevance is that of the chosen ``inputs`` to the chosen ``outputs`` (see ``io_selection``),
+    listed in "relevance_inputs" and "relevance_outputs"."""
+    plant_inputs = [w for w in ("injection", "load") if w in inputs] or ["injection"]
+    plant_outputs = [w for w in outputs if w != "coi" and "/" not in w]
+    build, model = linear_model(scenario, inputs=plant_inputs, outputs=plant_outputs)
     lin = build()
     kinds = {name: kind for name, kind in zip(model.br.name, model.br.kind)}
     kinds.update({n: b.kind for b in model.blocks for n in b.names})
@@ -131,7 +177,8 @@ def report(scenario: str, eig: bool = True, participation: bool = True, rel: boo
                                    if participation else [])
                               for i in order if not structural(md.lam[i:i + 1])[0]]
     if rel:
-        r = relevance_on_subspace(lin.A, lin.B, lin.C, N, lin.D, names=lin.state_names)
+        B, C, D, out["relevance_inputs"], out["relevance_outputs"] = io_selection(lin, inputs, outputs)
+        r = relevance_on_subspace(lin.A, B, C, N, D, names=lin.state_names)
         out["relevance"] = sorted(
             (dict(state=s, element=element_of(s, kinds), rc_max=float(a), rc_sum=float(b))
              for s, a, b in zip(lin.state_names, r.rc_max, r.rc_sum)), key=lambda d: -d["rc_max"])

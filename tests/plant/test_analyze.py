@@ -187,18 +187,23 @@ def test_chapter3_case2_coi_frequency_relevance_selects_table_3_6_case_3():
     output and the leader's frequency set point as the only input, the 26 most relevant states are
     the 9 follower frames, the 10 omega* and the P_f of every DG except DG7, DG8 and DG9, exactly the
     thesis's 26-state model (Table 3.6, case 3), and DG10's frame ranks first (RC 1) as there."""
-    build, model = linear_model("ch3_case2")
-    lin = build()
-    assert lin.A.shape == (268, 268)
-    agents = [f"DG{i}" for i in range(1, 11)]
-    coi = np.mean([lin.C[lin.output_names.index(f"{a}/freq")] for a in agents], axis=0)[None]
-    b = lin.B[:, [lin.input_names.index("omega_ref")]]
-    ranking = relevance_on_subspace(lin.A, b, coi, kcl_basis(model, lin.A.shape[0]), None,
-                                    names=lin.state_names).ranking()
-    top = {s for s, _ in ranking[:26]}
-    expected = ({f"DG{i}/theta" for i in range(2, 11)} | {f"{a}/w*" for a in agents}
+    rep = report("ch3_case2", eig=False, participation=False, rel=True, inputs=["omega_ref"], outputs=["coi"])
+    assert rep["states"] == 268
+    assert rep["relevance_inputs"] == ["omega_ref"] and rep["relevance_outputs"] == ["coi/freq"]
+    ranking = [d["state"] for d in rep["relevance"]]
+    expected = ({f"DG{i}/theta" for i in range(2, 11)} | {f"DG{i}/w*" for i in range(1, 11)}
                 | {f"DG{i}/Pf" for i in (1, 2, 3, 4, 5, 6, 10)})
-    assert top == expected and ranking[0][0] == "DG10/theta"
+    assert set(ranking[:26]) == expected and ranking[0] == "DG10/theta"
+
+
+def test_report_input_and_output_selection():
+    rep = report("ch3_case1", eig=False, participation=False, rel=True, inputs=["load", "v_ref"], outputs=["p", "DG1/freq"])
+    assert rep["relevance_inputs"] == ["L1/scale", "L2/scale", "v_ref"]
+    assert rep["relevance_outputs"] == ["DG1/p", "DG2/p", "DG1/freq"]
+    assert rep["relevance"][0]["rc_max"] == 1.0
+    for bad in (dict(inputs=["bogus"]), dict(outputs=["nothing"])):
+        with pytest.raises(ValueError, match="bogus|nothing"):
+            report("ch3_case1", eig=False, participation=False, rel=True, **bad)
 
 
 def test_eigenvalue_sensitivity_to_a_plant_parameter():

@@ -114,7 +114,9 @@ def _analyze(args) -> int:
         r = rep["reduction"]
         print(f"  reduction at RC < {r['threshold']:g}: {r['levels']} -> {r['states_reduced']} of {r['states_full']} "
               f"states; frequency error {r['freq_error_pu']:.2e} pu ({100 * (r['freq_error_rel'] or 0):.1f} % of the "
-              f"excursion), P error {r['p_error_pu']:.2e} pu; RTF {r['rtf_reduced']:.0f} ({r['solver_reduced']}) "
+              f"excursion), P error {r['p_error_pu']:.2e} pu; 50 ms after each event on: frequency "
+              f"{100 * (r['freq_error_slow_rel'] or 0):.2f} %, P {r['p_error_slow_pu']:.2e} pu; "
+              f"RTF {r['rtf_reduced']:.0f} ({r['solver_reduced']}) "
               f"against {r['rtf_full']:.0f} ({r['solver_full']})")
     if "delay_sweep" in rep:
         crit = rep["critical_delay_s"]

@@ -92,7 +92,9 @@ def linear_model(scenario: str, order: int = 3, inputs=("injection",), outputs=(
 def validate_reduction(scenario: str, levels: dict, duration: float | None = None) -> dict:
     """Simulate the scenario with the full model (its own solver) and with the levels chosen, from
     the same power flow, over its events; errors of frequency and P of every converter on a 1 ms
-    grid (absolute [pu] and relative to the full model's excursion) and both real-time factors."""
+    grid (absolute [pu] and relative to the full model's excursion) and both real-time factors.
+    "*_error_slow_*" leave out the 50 ms after each event: the electromagnetic transient of a
+    switching, which the algebraic levels do not model by design (App. B.2)."""
     from plant.levels import with_levels
     from plant.simulate import simulate
 
@@ -104,13 +106,20 @@ def validate_reduction(scenario: str, levels: dict, duration: float | None = Non
     h = 1e-3 if red_model.n < 100 else sc.run.step
     red = simulate(red_model, duration, h, "auto", events, record_every=int(round(1e-3 / h)))
     n = min(full.t.size, red.t.size)
+    t = full.t[:n]
+    slow = np.ones(n, bool)
+    for e in events:
+        slow &= ~((t >= e.t) & (t < e.t + 0.05))
     exc = float(np.max(np.abs(full.outputs["freq"][:n] - full.outputs["freq"][0])))
-    ew = float(np.max(np.abs(full.outputs["freq"][:n] - red.outputs["freq"][:n])))
-    ep = float(np.max(np.abs(full.outputs["P"][:n] - red.outputs["P"][:n])))
+    dw = np.abs(full.outputs["freq"][:n] - red.outputs["freq"][:n]).max(axis=1)
+    dp = np.abs(full.outputs["P"][:n] - red.outputs["P"][:n]).max(axis=1)
+    rel = (lambda e: e / exc if exc > 0 else None)
     return dict(levels=levels, states_full=len(full.state_names), states_reduced=len(red.state_names),
                 solver_full=full.meta["solver"], solver_reduced=red.meta["solver"], step_reduced_s=h,
-                rtf_full=full.meta["rtf"], rtf_reduced=red.meta["rtf"], freq_error_pu=ew,
-                freq_error_rel=ew / exc if exc > 0 else None, p_error_pu=ep, duration_s=duration)
+                rtf_full=full.meta["rtf"], rtf_reduced=red.meta["rtf"], freq_error_pu=float(dw.max()),
+                freq_error_rel=rel(float(dw.max())), p_error_pu=float(dp.max()),
+                freq_error_slow_pu=float(dw[slow].max()), freq_error_slow_rel=rel(float(dw[slow].max())),
+                p_error_slow_pu=float(dp[slow].max()), duration_s=duration)
 
 
 INPUT_GROUPS = {"injection": lambda n: n.startswith("bus"), "load": lambda n: n.endswith("/scale"),

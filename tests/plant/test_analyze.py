@@ -114,6 +114,8 @@ def test_reduction_chosen_from_the_relevance_report_69_bus():
     red = rep["reduction"]
     assert red["levels"]["gfr"] == "ideal" and red["states_reduced"] == 35 and red["states_full"] == 337
     assert red["freq_error_rel"] < 0.2 and red["p_error_pu"] < 1e-2  # measured: 9.7 %, 3.7e-3 pu
+    # past the switching transient (50 ms) the slow response is what the reduction keeps: 2.3 %, 8.9e-4 pu
+    assert red["freq_error_slow_rel"] < 0.05 and red["p_error_slow_pu"] < 2e-3
     assert red["rtf_reduced"] > 2 * red["rtf_full"]
 
 

@@ -2,8 +2,8 @@
 
 ``with_levels(system, lines="static", loads="static", gfr="ideal", lc="static", lpf=True)``
 returns a copy; ``None`` keeps an element type as it is. Levels: lines/loads/lc "dynamic" or
-"static" (B.9); gfr "full", "static_cc" (B.12) or "ideal" (B.12 + B.13); lpf False drops the
-power filters.
+"static" (B.9); gfr "full", "static_cc" (B.12) or "ideal" (B.12 + B.13), for all converters or
+per converter as a dict {name: level} (the others keep theirs); lpf False drops the power filters.
 """
 
 from __future__ import annotations
@@ -23,7 +23,8 @@ def _flag(name: str, value: str) -> bool:
     return _RL[value]
 
 
-def with_levels(system: System, *, lines: str | None = None, loads: str | None = None, gfr: str | None = None,
+def with_levels(system: System, *, lines: str | None = None, loads: str | None = None,
+                gfr: str | dict | None = None,
                 lc: str | None = None, lpf: bool | None = None) -> System:
     s = copy.deepcopy(system)
     if lines is not None:
@@ -31,7 +32,12 @@ def with_levels(system: System, *, lines: str | None = None, loads: str | None =
     if loads is not None:
         s.loads.dynamic = np.full(s.loads.n, _flag("loads", loads))
     if s.gfr is not None:
-        if gfr is not None:
+        if isinstance(gfr, dict):
+            unknown = sorted(set(gfr) - set(s.gfr.names))
+            if unknown:
+                raise ValueError(f"gfr levels for {unknown}: no such converter (converters: {list(s.gfr.names)})")
+            s.gfr.level = tuple(gfr.get(nm, lv) for nm, lv in zip(s.gfr.names, s.gfr.levels))
+        elif gfr is not None:
             s.gfr.level = gfr
         if lc is not None:
             s.gfr.lc_dynamic = _flag("lc", lc)

@@ -130,8 +130,9 @@ class GFr:
     # prediction); the initialiser overwrites them with the values consistent with the PF (spec 02a 12).
     omega_star: F
     e_star: F
-    # Flexible complexity (App. B.2): "full", "static_cc" (B.12), "ideal" (B.12 + B.13)
-    level: str = "full"
+    # Flexible complexity (App. B.2): "full", "static_cc" (B.12), "ideal" (B.12 + B.13); one for all
+    # converters or a tuple with one per converter (see ``levels``)
+    level: str | tuple = "full"
     lpf: bool = True
     lc_dynamic: bool = True
     # Washout cut-off [rad/s] of a transient virtual impedance, v_VI = (R_VI + j omega L_VI) HPF(i_o)
@@ -142,6 +143,11 @@ class GFr:
     @property
     def n(self) -> int:
         return _n(self.bus)
+
+    @property
+    def levels(self) -> np.ndarray:
+        """Complexity level of every converter (n,)."""
+        return np.broadcast_to(np.asarray(self.level, dtype=object), (self.n,))
 
 
 @dataclass

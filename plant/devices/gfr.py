@@ -48,23 +48,22 @@ class GFrBlock(Block):
     kind = "gfr"
 
     def __init__(self, p: GFr, omega_b: float, frame_reference: bool):
-        if p.level not in LEVELS:
-            raise ValueError(f"GFr level {p.level!r} is not one of {LEVELS}")
-        if not p.lpf and (p.level == "ideal" or np.any(p.m_d != 0)):
+        levels = p.levels
+        bad = sorted(set(levels) - set(LEVELS))
+        if bad:
+            raise ValueError(f"GFr level {bad[0]!r} is not one of {LEVELS}")
+        # Per converter: current-loop and L_f states (level full), voltage-loop and C_f states (not ideal).
+        self.cc, self.ideal = levels == "full", levels == "ideal"
+        if not p.lpf and (self.ideal.any() or np.any(p.m_d != 0)):
             raise ValueError("a GFr without power filters needs its voltage loop (level full or static_cc) "
                              "and no derivative droop: otherwise the droop equations form an algebraic loop")
         self.p, self.omega_b, self.n, self.names = p, omega_b, p.n, list(p.names)
-        absent = set()
-        if p.level != "full":
-            absent |= {"PIid", "PIiq", "ild", "ilq"}
-        if p.level == "ideal":
-            absent |= {"PIvd", "PIvq", "vod", "voq"}
-        if not p.lpf:
-            absent |= {"Pf", "Qf"}
         self.wc = np.zeros(self.n) if p.vi_wc is None else np.asarray(p.vi_wc, float)
-        if not np.any(self.wc > 0):
-            absent |= {"VIzd", "VIzq"}
-        self.present = np.array([[name not in absent] * self.n for name in ROWS])
+        keep = {"PIid": self.cc, "ild": self.cc, "PIvd": ~self.ideal, "vod": ~self.ideal,
+                "Pf": np.full(self.n, p.lpf), "VIzd": np.full(self.n, np.any(self.wc > 0))}
+        keep.update({"PIiq": self.cc, "ilq": self.cc, "PIvq": ~self.ideal, "voq": ~self.ideal,
+                     "Qf": keep["Pf"], "VIzq": keep["VIzd"]})
+        self.present = np.array([keep.get(name, np.ones(self.n, bool)) for name in ROWS])
         # With the common frame tied to the first converter (frame "device"), its angle is not a state.
         if frame_reference:
             self.present[R["theta"], 0] = False
@@ -121,12 +120,19 @@ class GFrBlock(Block):
         omega = full[R["w*"]] - self.p.m_p * full[R["Pf"]]
         return (full[R["E*"]] - self.p.n_q * full[R["Qf"]]) - self._vi_drop(omega, i_o, _c(full, "VIzd"))
 
+    def _v_o(self, full, i_o):
+        """Own-frame capacitor voltage: the state, or (B.13) for the ideal-source converters."""
+        v = _c(full, "vod")
+        return np.where(self.ideal, self._v_o_ideal(full, i_o), v) if self.ideal.any() else v
+
+    def _v_o_jvp(self, full, dfull, i_o, di_o):
+        dv = _c(dfull, "vod")
+        return np.where(_k(self.ideal), self._v_o_ideal_jvp(full, dfull, i_o, di_o), dv) if self.ideal.any() else dv
+
     def terminal_voltage_full(self, full: np.ndarray, i_o_c: np.ndarray) -> np.ndarray:
         """Capacitor voltage in the common frame, v_o^c = v_o e^{j theta} [pu]."""
         rot = np.exp(1j * self._frame_angle(full))
-        if self.p.level == "ideal":
-            return self._v_o_ideal(full, i_o_c / rot) * rot
-        return _c(full, "vod") * rot
+        return self._v_o(full, i_o_c / rot) * rot
 
     def terminal_voltage_full_jvp(self, full, dfull, i_o_c, di_o_c):
         """(v_o^c, dv_o^c): tangent of ``terminal_voltage_full`` for dfull (rows, n, k), di_o_c (n, k)."""
@@ -135,13 +141,9 @@ class GFrBlock(Block):
         dtheta = self._frame_angle_jvp(dfull)
         rot = np.exp(1j * theta)
         drot = 1j * _k(rot) * dtheta  # d exp(j theta) = j exp(j theta) dtheta
-        if self.p.level == "ideal":
-            i_o = i_o_c / rot
-            di_o = (di_o_c - _k(i_o) * drot) / _k(rot)  # quotient rule
-            v_o = self._v_o_ideal(full, i_o)
-            dv_o = self._v_o_ideal_jvp(full, dfull, i_o, di_o)
-        else:
-            v_o, dv_o = _c(full, "vod"), _c(dfull, "vod")
+        i_o = i_o_c / rot
+        di_o = (di_o_c - _k(i_o) * drot) / _k(rot)  # quotient rule
+        v_o, dv_o = self._v_o(full, i_o), self._v_o_jvp(full, dfull, i_o, di_o)
         return v, dv_o * _k(rot) + _k(v_o) * drot  # v_o^c = v_o e^{j theta}
 
     def algebraic_jvp(self, full, dfull, i_o_c, di_o_c) -> tuple[dict, dict]:
@@ -152,10 +154,7 @@ class GFrBlock(Block):
         da["theta"] = self._frame_angle_jvp(dfull)
         # i_o = i_o^c e^{-j theta}
         da["i_o"] = di_o_c * np.exp(-1j * _k(a["theta"])) - 1j * _k(a["i_o"]) * da["theta"]
-        if p.level == "ideal":
-            da["v_o"] = self._v_o_ideal_jvp(full, dfull, a["i_o"], da["i_o"])
-        else:
-            da["v_o"] = _c(dfull, "vod")
+        da["v_o"] = self._v_o_jvp(full, dfull, a["i_o"], da["i_o"])
         # s = v_o conj(i_o)  (2.32)-(2.34)
         ds = da["v_o"] * _k(np.conj(a["i_o"])) + _k(a["v_o"]) * np.conj(da["i_o"])
         da["p"], da["q"] = ds.real, ds.imag
@@ -191,7 +190,7 @@ class GFrBlock(Block):
         p = self.p
         theta = self._frame_angle(full)
         i_o = i_o_c * np.exp(-1j * theta)
-        v_o = self._v_o_ideal(full, i_o) if p.level == "ideal" else _c(full, "vod")
+        v_o = self._v_o(full, i_o)
         s = v_o * np.conj(i_o)  # (2.32)-(2.34) at the point of control
         pf = full[R["Pf"]] if p.lpf else s.real
         qf = full[R["Qf"]] if p.lpf else s.imag
@@ -236,9 +235,6 @@ class GFrBlock(Block):
         dz = self.wc * (i_o - z)  # washout low-pass state: HPF(i_o) = i_o - z
         if T:
             t_dz = _k(self.wc) * (t_io - t_z)
-        if p.level == "ideal":
-            val = np.stack([0 * phi, 0 * gam, 0 * i_l, 0 * v_o, dz])
-            return (val, np.stack([0 * t_phi, 0 * t_gam, 0 * t_il, 0 * t_vo, t_dz])) if T else val
         v_ref = e - self._vi_drop(omega, i_o, z)
         dphi = v_ref - v_o
         if T:
@@ -247,27 +243,32 @@ class GFrBlock(Block):
         if T:
             t_ilref = (_k(p.k_pv) * t_dphi + _k(p.k_iv) * t_phi + _k(p.f_i) * t_io
                        + 1j * _k(p.c_f) * (t_w * v_o_ + omega_ * t_vo))
-        if p.level == "full":
-            dgam = i_l_ref - i_l
-            v_i = p.k_pc * dgam + p.k_ic * gam + 1j * omega * p.l_f * i_l + p.voltage_ff * v_o  # (A4)
-            di_l = wb / p.l_f * (v_i - v_o - p.r_f * i_l - 1j * omega_fr * p.l_f * i_l)  # (2.30)
+        cc = self.cc
+        dgam = i_l_ref - i_l
+        v_i = p.k_pc * dgam + p.k_ic * gam + 1j * omega * p.l_f * i_l + p.voltage_ff * v_o  # (A4)
+        di_l = wb / p.l_f * (v_i - v_o - p.r_f * i_l - 1j * omega_fr * p.l_f * i_l)  # (2.30)
+        if T:
+            t_dgam = t_ilref - t_il
+            t_vi = (_k(p.k_pc) * t_dgam + _k(p.k_ic) * t_gam + 1j * _k(p.l_f) * (t_w * i_l_ + omega_ * t_il)
+                    + _k(p.voltage_ff) * t_vo)  # (A4)
+            t_dil = wb / _k(p.l_f) * (t_vi - t_vo - _k(p.r_f) * t_il
+                                      - 1j * _k(p.l_f) * (t_wfr * i_l_ + omega_fr_ * t_il))  # (2.30)
+        if not cc.all():  # (B.12) where the current loop is static: i_l = i_l*
+            i_l, dgam, di_l = np.where(cc, i_l, i_l_ref), np.where(cc, dgam, 0), np.where(cc, di_l, 0)
             if T:
-                t_dgam = t_ilref - t_il
-                t_vi = (_k(p.k_pc) * t_dgam + _k(p.k_ic) * t_gam + 1j * _k(p.l_f) * (t_w * i_l_ + omega_ * t_il)
-                        + _k(p.voltage_ff) * t_vo)  # (A4)
-                t_dil = wb / _k(p.l_f) * (t_vi - t_vo - _k(p.r_f) * t_il
-                                          - 1j * _k(p.l_f) * (t_wfr * i_l_ + omega_fr_ * t_il))  # (2.30)
-        else:
-            i_l, dgam, di_l = i_l_ref, 0 * i_l, 0 * i_l  # (B.12)
-            if T:
-                i_l_, t_il, t_dgam, t_dil = _k(i_l_ref), t_ilref, 0 * t_il, 0 * t_il  # (B.12)
+                kc = _k(cc)
+                i_l_, t_il = np.where(kc, i_l_, _k(i_l_ref)), np.where(kc, t_il, t_ilref)
+                t_dgam, t_dil = np.where(kc, t_dgam, 0), np.where(kc, t_dil, 0)
         dv_o = wb / p.c_f * (i_l - i_o - v_o / p.r_cf - 1j * omega_fr * p.c_f * v_o)  # (2.31)
         val = np.stack([dphi, dgam, di_l, dv_o, dz])
+        val[:4, self.ideal] = 0  # (B.13): an ideal source has no inner-loop or filter states
         if not T:
             return val
         t_dvo = wb / _k(p.c_f) * (t_il - t_io - t_vo / _k(p.r_cf)
                                   - 1j * _k(p.c_f) * (t_wfr * v_o_ + omega_fr_ * t_vo))  # (2.31)
-        return val, np.stack([t_dphi, t_dgam, t_dil, t_dvo, t_dz])
+        tan = np.stack([t_dphi, t_dgam, t_dil, t_dvo, t_dz])
+        tan[:4, self.ideal] = 0
+        return val, tan
 
     def _gated(self, d):
         d[:, ~self.in_service] = 0.0  # a tripped converter is blocked: its states freeze
@@ -276,9 +277,9 @@ class GFrBlock(Block):
     # ----------------------------------------------------------------- Block protocol
     def attach(self, br: Branches, next_node: int, n_bus: int) -> int:
         p = self.p
-        if p.level == "ideal" and not p.lc_dynamic and np.any((p.r_vi != 0) | (p.l_vi != 0)):
+        if not p.lc_dynamic and np.any(self.ideal & ((p.r_vi != 0) | (p.l_vi != 0))):
             raise ValueError("an ideal-source GFr with a virtual impedance needs a dynamic L_c")
-        if p.level == "ideal" and np.any(self.wc > 0):
+        if np.any(self.ideal & (self.wc > 0)):
             raise ValueError("a transient virtual impedance needs the GFr voltage loop (level full or static_cc)")
         self.terminal_nodes = np.arange(next_node, next_node + self.n)
         self.branches = br.add(self.names, self.terminal_nodes, p.bus, p.r_c, p.l_c,

@@ -90,20 +90,25 @@ def linear_model(scenario: str, order: int = 3, inputs=("injection",), outputs=(
 
 
 def validate_reduction(scenario: str, levels: dict, duration: float | None = None) -> dict:
-    """Simulate the scenario with the full model (its own solver) and with the levels chosen, from
-    the same power flow, over its events; errors of frequency and P of every converter on a 1 ms
-    grid (absolute [pu] and relative to the full model's excursion) and both real-time factors.
-    "*_error_slow_*" leave out the 50 ms after each event: the electromagnetic transient of a
-    switching, which the algebraic levels do not model by design (App. B.2)."""
+    """``compare_levels`` on a scenario over its events (at most its first 3 s)."""
+    sc = load_scenario(resolve_scenario(scenario))
+    duration = duration if duration is not None else min(sc.run.duration, 3.0)
+    return compare_levels(sc.system, levels, [e for e in sc.events if e.t < duration], duration, sc.run.step)
+
+
+def compare_levels(system, levels: dict, events: list, duration: float, step: float) -> dict:
+    """Simulate ``system`` with the full model (its own solver, step [s]) and with the ``levels`` of
+    ``plant.levels.with_levels`` (1 ms below 100 states), from the same power flow, over ``events``;
+    errors of frequency and P of every converter on a 1 ms grid (absolute [pu] and relative to the
+    full model's excursion) and both real-time factors. "*_error_slow_*" leave out the 50 ms after
+    each event: the electromagnetic transient of a switching, which the algebraic levels do not model
+    by design (App. B.2)."""
     from plant.levels import with_levels
     from plant.simulate import simulate
 
-    sc = load_scenario(resolve_scenario(scenario))
-    duration = duration if duration is not None else min(sc.run.duration, 3.0)
-    events = [e for e in sc.events if e.t < duration]
-    full = simulate(Model(sc.system), duration, sc.run.step, "auto", events, record_every=int(round(1e-3 / sc.run.step)))
-    red_model = Model(with_levels(sc.system, **levels))
-    h = 1e-3 if red_model.n < 100 else sc.run.step
+    full = simulate(Model(system), duration, step, "auto", events, record_every=int(round(1e-3 / step)))
+    red_model = Model(with_levels(system, **levels))
+    h = 1e-3 if red_model.n < 100 else step
     red = simulate(red_model, duration, h, "auto", events, record_every=int(round(1e-3 / h)))
     n = min(full.t.size, red.t.size)
     t = full.t[:n]

@@ -47,7 +47,7 @@ def supports(model: Model) -> str | None:
     if s.gfr is None:
         return "the EMT solver needs at least one grid-forming converter"
     g = s.gfr
-    if g.level != "full" or not g.lpf or not g.lc_dynamic:
+    if not np.all(g.levels == "full") or not g.lpf or not g.lc_dynamic:
         return "the EMT solver needs full-order GFr converters (inner loops, power filters, dynamic L_c)"
     return None
 

@@ -26,7 +26,7 @@ def supports(model: Model) -> str | None:
     if any(b.kind not in ("gfr", "grid") for b in model.blocks):
         return "the reduced solver handles grid-forming converters and main-grid sources only"
     g = s.gfr
-    if g is None or g.level != "ideal" or not g.lpf or g.lc_dynamic:
+    if g is None or not np.all(g.levels == "ideal") or not g.lpf or g.lc_dynamic:
         return "the reduced solver needs ideal-source GFr (level 'ideal', power filters, static L_c)"
     if np.any(model.br.dynamic & model.br.closed) or np.any(model.bus_c > 0):
         return "the reduced solver needs a static network (no dynamic branch, no bus capacitor)"

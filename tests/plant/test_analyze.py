@@ -152,17 +152,40 @@ def _relevance_69(kpv_scale: float = 1.0):
     from plant.model import Model
 
     sc = load_scenario(resolve_scenario("ieee69"))
-    s = dataclasses.replace(sc.system, frame="device")
-    g = s.gfr
-    k = np.ones(g.n)
-    k[0] = kpv_scale  # (3.17): VSC1's voltage controller slowed down
-    s = dataclasses.replace(s, gfr=dataclasses.replace(g, k_pv=g.k_pv * k, k_iv=g.k_iv * k))
-    m = Model(s)
+    g = sc.system.gfr
+    m = Model(dataclasses.replace(_slow_vsc1(sc.system, kpv_scale), frame="device"))
     A, B, C, D, un, yn = m.linearize(0.0, m.initial_state())
     lin = closed_loop(A, C, m.state_names(), yn, run_config(sc), g.m_p, g.n_q, delay_s=0.0, B=B, D=D,
                       input_names=un, references=True)
     return relevance_on_subspace(lin.A, lin.B, lin.C, kcl_basis(m, lin.A.shape[0]), lin.D,
                                  names=lin.state_names).ranking()
+
+
+def _slow_vsc1(system, scale):
+    """(3.17): VSC1's voltage controller gains K_PV, K_IV times ``scale``."""
+    g = system.gfr
+    k = np.ones(g.n)
+    k[0] = scale
+    return dataclasses.replace(system, gfr=dataclasses.replace(g, k_pv=g.k_pv * k, k_iv=g.k_iv * k))
+
+
+def test_69_bus_rc_informed_model_keeps_what_the_conventional_one_loses():
+    """Section 3.6.2, Fig. 3.19: with VSC1's voltage loop slowed (0.01 K), load 61 disconnected at 0.5 s.
+    The conventional reduction (algebraic network, every converter an ideal source: 35 states) misses
+    VSC1's slow voltage dynamics; the RC-informed model, which keeps VSC1's VC, CC, C_f and L_f (rule R2,
+    8 more states) as the relevance ranking says, follows the full 337-state model."""
+    from plant.linear.analyze import compare_levels
+    from plant.scenario import Event
+
+    s = _slow_vsc1(load_scenario(resolve_scenario("ieee69")).system, 0.01)
+    events = [Event(t=0.5, kind="breaker", target="L61", params={"closed": False}, line=0)]
+    net = dict(lines="static", loads="static", lc="static")
+    conventional = compare_levels(s, dict(net, gfr="ideal"), events, 2.0, 1e-4)
+    informed = compare_levels(s, dict(net, gfr={"DG1": "full"} | {f"DG{i}": "ideal" for i in range(2, 8)}),
+                              events, 2.0, 1e-4)
+    assert informed["states_reduced"] == conventional["states_reduced"] + 8 == 43
+    # measured: 0.2 % against 4.1 % of the frequency excursion past the switching transient
+    assert informed["freq_error_slow_rel"] < 0.01 and conventional["freq_error_slow_rel"] > 0.02
 
 
 def test_69_bus_relevance_keeps_secondary_and_frame_states():

@@ -40,6 +40,8 @@ def _variants():
         "ch4_four_dg/static_cc_washout": levels.with_levels(dataclasses.replace(
             s4, gfr=dataclasses.replace(s4.gfr, vi_wc=np.full(4, 30.0))), gfr="static_cc"),
         "ch4_four_dg/ideal_vi": levels.with_levels(s4, gfr="ideal"),
+        # one level per converter (the RC-informed models of section 3.6.2)
+        "ch4_four_dg/mixed_levels": levels.with_levels(s4, gfr={"DG2": "static_cc", "DG3": "ideal"}),
         "ieee69": s69,
         "ieee69/reduced": levels.reduced(s69),
         "ieee69/static_net": levels.with_levels(s69, lines="static", loads="static", lc="static"),

@@ -119,7 +119,7 @@ _GFR = {
     "pf": ("str", "share", None), "p_set": ("float", 0.0, None), "q_set": ("float", 0.0, None),
     "v_set": ("float", 1.0, None), "theta_set": ("float", 0.0, None),
     "omega_star": ("float", 1.0, None), "e_star": ("float", 1.0, None),
-    "level": ("scalar_str", "full", None), "lpf": ("scalar_bool", True, None),
+    "level": ("str", "full", None), "lpf": ("scalar_bool", True, None),
     "lc_dynamic": ("scalar_bool", True, None),
 }
 _GFL = {

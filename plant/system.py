@@ -10,6 +10,7 @@ base frequency (X_pu = L_pu), bus indices are 0-based positions in ``AcNetwork.b
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -131,8 +132,8 @@ class GFr:
     omega_star: F
     e_star: F
     # Flexible complexity (App. B.2): "full", "static_cc" (B.12), "ideal" (B.12 + B.13); one for all
-    # converters or a tuple with one per converter (see ``levels``)
-    level: str | tuple = "full"
+    # converters or a sequence with one per converter (see ``levels``)
+    level: str | Sequence[str] = "full"
     lpf: bool = True
     lc_dynamic: bool = True
     # Washout cut-off [rad/s] of a transient virtual impedance, v_VI = (R_VI + j omega L_VI) HPF(i_o)

@@ -136,3 +136,21 @@ def test_list_length_and_toml_syntax(tmp_path):
 def test_resolve_unknown_name():
     with pytest.raises(ScenarioError, match="no such scenario"):
         resolve_scenario("no_such_case")
+
+
+def test_gfr_level_per_converter(tmp_path):
+    """``level`` is one for all converters or one per converter; a wrong one names the key and line."""
+    from plant.model import Model
+
+    base = Model(load_scenario(resolve_scenario("ch4_four_dg")).system)
+    p = _write(tmp_path, f"""\
+        extends = "{SCENARIO_DIR / 'ch4_four_dg.toml'}"
+        [gfr]
+        level = ["full", "ideal", "static_cc", "full"]
+        """)
+    sys_ = load_scenario(p).system
+    assert list(sys_.gfr.levels) == ["full", "ideal", "static_cc", "full"]
+    assert Model(sys_).n == base.n - 8 - 4
+    bad = _write(tmp_path, p.read_text().replace('"static_cc"', '"fast"'), "bad.toml")
+    with pytest.raises(ScenarioError, match=r"bad\.toml:3:.*'level' = 'fast' is not one of"):
+        load_scenario(bad)

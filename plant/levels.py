@@ -51,20 +51,33 @@ def reduced(system: System) -> System:
     return with_levels(system, lines="static", loads="static", gfr="ideal", lc="static", lpf=True)
 
 
-def levels_from_relevance(groups: dict[str, float], threshold: float) -> dict:
+def levels_from_relevance(groups: dict[str, float], threshold: float,
+                          converters: dict[str, dict[str, float]] | None = None) -> dict:
     """Complexity levels for ``with_levels`` from the largest relevance coefficient of each element
     type (``groups``: the element names of plant.linear.analyze.element_of, the groups of Table 3.7):
     an element type whose every state is below ``threshold`` becomes algebraic (App. B.2). Lines,
     Loads, Lc -> static; CC with Lf -> static current loop (B.12), with VC and Cf too -> ideal source
-    (B.13); LPFP and LPFQ -> no power filters (kept when the converter is an ideal source, whose
-    droop would otherwise form an algebraic loop)."""
+    (B.13); LPFP and LPFQ -> no power filters (kept when a converter is an ideal source, whose
+    droop would otherwise form an algebraic loop). With ``converters`` (converter name -> its own
+    groups) the converter level is chosen per converter, as the RC-informed model of section 3.6.2
+    keeps the inner loops of VSC1 only; a dict {name: level} when they differ."""
     low = {g for g, rc in groups.items() if rc < threshold}
     kw: dict = {}
     for group, key in (("Lines", "lines"), ("Loads", "loads"), ("Lc", "lc")):
         if group in low:
             kw[key] = "static"
-    if {"CC", "Lf"} <= low:
-        kw["gfr"] = "ideal" if {"VC", "Cf"} <= low and kw.get("lc") == "static" else "static_cc"
-    if {"LPFP", "LPFQ"} <= low and kw.get("gfr") != "ideal":
+
+    def level(low_set: set) -> str:
+        if not {"CC", "Lf"} <= low_set:
+            return "full"
+        return "ideal" if {"VC", "Cf"} <= low_set and kw.get("lc") == "static" else "static_cc"
+
+    per = ({name: level({g for g, rc in own.items() if rc < threshold}) for name, own in converters.items()}
+           if converters else {"all": level(low)})
+    if len(set(per.values())) > 1:
+        kw["gfr"] = per
+    elif set(per.values()) != {"full"}:
+        kw["gfr"] = next(iter(per.values()))
+    if {"LPFP", "LPFQ"} <= low and "ideal" not in per.values():
         kw["lpf"] = False
     return kw

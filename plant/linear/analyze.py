@@ -168,7 +168,7 @@ def report(scenario: str, eig: bool = True, participation: bool = True, rel: boo
            reduce: float | None = None, inputs=("injection", "references"), outputs=LAW_OUTPUTS) -> dict:
     """The JSON contract: {"eigenvalues": [{"re", "im", "freq_hz", "damping", "dominant_states"}],
     "relevance": [{"state", "element", "rc_max", "rc_sum"}], "critical_delay_s": null or a number},
-    plus "states", "relevance_by_element", with a sweep "delay_sweep" (max real part per delay) and
+    plus "states", "relevance_by_element", "relevance_by_converter" (GFr name -> element -> max RC), with a sweep "delay_sweep" (max real part per delay) and
     with ``reduce`` a relevance threshold: "reduction" (the levels chosen, validated by simulation).
     The relevance is that of the chosen ``inputs`` to the chosen ``outputs`` (see ``io_selection``),
     listed in "relevance_inputs" and "relevance_outputs"."""
@@ -200,13 +200,19 @@ def report(scenario: str, eig: bool = True, participation: bool = True, rel: boo
         for d in out["relevance"]:
             groups[d["element"]] = max(groups.get(d["element"], 0.0), d["rc_max"])
         out["relevance_by_element"] = dict(sorted(groups.items(), key=lambda kv: -kv[1]))
+        per_gfr: dict = {name: {} for name in model.gfr.names} if model.gfr is not None else {}
+        for d in out["relevance"]:
+            dev = d["state"].partition("/")[0]
+            if dev in per_gfr:
+                per_gfr[dev][d["element"]] = max(per_gfr[dev].get(d["element"], 0.0), d["rc_max"])
+        out["relevance_by_converter"] = per_gfr
     if reduce is not None:
         from plant.levels import levels_from_relevance
 
         if "relevance_by_element" not in out:
             raise ValueError("a reduction from the relevance report needs the relevance (--relevance)")
         out["reduction"] = dict(threshold=reduce, **validate_reduction(
-            scenario, levels_from_relevance(out["relevance_by_element"], reduce)))
+            scenario, levels_from_relevance(out["relevance_by_element"], reduce, out["relevance_by_converter"])))
     if delays is not None:
         sweep = delay_sweep(build, delays)
         out["delay_sweep"] = [dict(delay_s=T, max_re=float(np.max(lam[~structural(lam)].real))) for T, lam in sweep]

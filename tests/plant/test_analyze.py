@@ -104,6 +104,10 @@ def test_levels_from_relevance():
     assert levels_from_relevance(groups, 1e-3) == dict(lines="static", loads="static", lc="static", gfr="ideal")
     assert levels_from_relevance(groups, 1e-4) == dict(lines="static", loads="static", gfr="static_cc")
     assert levels_from_relevance(groups, 1e-6) == {}
+    slow_vsc1 = dict(groups, VC=0.4, Cf=0.4, CC=0.2, Lf=0.05)
+    per = levels_from_relevance(slow_vsc1, 1e-3, {"DG1": slow_vsc1, "DG2": groups})
+    assert per == dict(lines="static", loads="static", lc="static", gfr={"DG1": "full", "DG2": "ideal"})
+    assert levels_from_relevance(groups, 1e-3, {"DG1": groups, "DG2": groups})["gfr"] == "ideal"
 
 
 def test_reduction_chosen_from_the_relevance_report_69_bus():
@@ -145,15 +149,15 @@ def test_appendix_a_eigenvalues_from_the_exact_linearisation(case, expected_hz):
         assert np.min(np.abs(lam - e) / abs(e)) < 0.02
 
 
-def _relevance_69(kpv_scale: float = 1.0):
+def _relevance_69(scenario: str = "ieee69"):
     """RC of the 69-bus closed loop as in section 3.6: T_d = 0 (Table C.1), inputs the references and
     the bus injections available, outputs frequency, voltage, P, Q of every converter."""
     from plant.linear.closed_loop import closed_loop
     from plant.model import Model
 
-    sc = load_scenario(resolve_scenario("ieee69"))
+    sc = load_scenario(resolve_scenario(scenario))
     g = sc.system.gfr
-    m = Model(dataclasses.replace(_slow_vsc1(sc.system, kpv_scale), frame="device"))
+    m = Model(dataclasses.replace(sc.system, frame="device"))
     A, B, C, D, un, yn = m.linearize(0.0, m.initial_state())
     lin = closed_loop(A, C, m.state_names(), yn, run_config(sc), g.m_p, g.n_q, delay_s=0.0, B=B, D=D,
                       input_names=un, references=True)
@@ -161,31 +165,21 @@ def _relevance_69(kpv_scale: float = 1.0):
                                  names=lin.state_names).ranking()
 
 
-def _slow_vsc1(system, scale):
-    """(3.17): VSC1's voltage controller gains K_PV, K_IV times ``scale``."""
-    g = system.gfr
-    k = np.ones(g.n)
-    k[0] = scale
-    return dataclasses.replace(system, gfr=dataclasses.replace(g, k_pv=g.k_pv * k, k_iv=g.k_iv * k))
-
-
 def test_69_bus_rc_informed_model_keeps_what_the_conventional_one_loses():
-    """Section 3.6.2, Fig. 3.19: with VSC1's voltage loop slowed (0.01 K), load 61 disconnected at 0.5 s.
-    The conventional reduction (algebraic network, every converter an ideal source: 35 states) misses
-    VSC1's slow voltage dynamics; the RC-informed model, which keeps VSC1's VC, CC, C_f and L_f (rule R2,
-    8 more states) as the relevance ranking says, follows the full 337-state model."""
+    """Section 3.6.2, Fig. 3.19 (scenario fig3_19_slow_vsc1: VSC1's voltage loop at 0.01 K, load 61
+    disconnected at 0.5 s). The relevance report at 1e-3 keeps VSC1's VC, CC, C_f and L_f and makes
+    the other converters ideal sources (43 states): it follows the full 337-state model, while the
+    conventional reduction (every converter ideal, 35 states) misses VSC1's slow voltage dynamics."""
     from plant.linear.analyze import compare_levels
-    from plant.scenario import Event
 
-    s = _slow_vsc1(load_scenario(resolve_scenario("ieee69")).system, 0.01)
-    events = [Event(t=0.5, kind="breaker", target="L61", params={"closed": False}, line=0)]
-    net = dict(lines="static", loads="static", lc="static")
-    conventional = compare_levels(s, dict(net, gfr="ideal"), events, 2.0, 1e-4)
-    informed = compare_levels(s, dict(net, gfr={"DG1": "full"} | {f"DG{i}": "ideal" for i in range(2, 8)}),
-                              events, 2.0, 1e-4)
-    assert informed["states_reduced"] == conventional["states_reduced"] + 8 == 43
-    # measured: 0.2 % against 4.1 % of the frequency excursion past the switching transient
-    assert informed["freq_error_slow_rel"] < 0.01 and conventional["freq_error_slow_rel"] > 0.02
+    red = report("fig3_19_slow_vsc1", eig=False, participation=False, rel=True, reduce=1e-3)["reduction"]
+    assert red["levels"]["gfr"] == {"DG1": "full"} | {f"DG{i}": "ideal" for i in range(2, 8)}
+    assert red["states_reduced"] == 43
+    sc = load_scenario(resolve_scenario("fig3_19_slow_vsc1"))
+    conventional = compare_levels(sc.system, dict(red["levels"], gfr="ideal"), sc.events, 2.0, sc.run.step)
+    assert conventional["states_reduced"] == 35
+    # measured: 0.23 % against 4.1 % of the frequency excursion past the switching transient
+    assert red["freq_error_slow_rel"] < 0.01 and conventional["freq_error_slow_rel"] > 0.02
 
 
 def test_69_bus_relevance_keeps_secondary_and_frame_states():
@@ -201,7 +195,7 @@ def test_69_bus_slow_voltage_loop_of_vsc1_becomes_relevant():
     """Section 3.6.2, (3.17): slowing VSC1's voltage PI makes its VC and CC states relevant. The thesis
     uses 0.005 K; our model is already unstable there (0.26 +- j5.1 1/s), so 0.01 K, which is lightly
     damped (-0.034 1/s), shows the effect."""
-    ranking = _relevance_69(0.01)
+    ranking = _relevance_69("fig3_19_slow_vsc1")
     rank = {s: i for i, (s, _) in enumerate(ranking)}
     assert max(rank[f"DG1/{x}"] for x in ("PIvd", "PIvq", "PIid", "PIiq")) < 20
     assert min(rank[f"DG2/{x}"] for x in ("PIvd", "PIvq", "PIid", "PIiq")) > 40

@@ -61,3 +61,35 @@ class Block:
 
     def measure(self, xb, v, i_br, ctx: dict) -> dict[str, np.ndarray]:
         return {}
+
+
+class RowBlock(Block):
+    """A block whose states form a (row, device) table: ``rows`` names the rows, ``present``
+    (rows, n) masks the pairs that are states; the others are absent at the block's complexity level
+    (or by configuration) and read as zero."""
+
+    rows: tuple[str, ...] = ()
+    present: np.ndarray
+
+    def state_names(self) -> list[str]:
+        return [f"{self.names[i]}/{self.rows[k]}" for k, i in zip(*np.nonzero(self.present))]
+
+    @property
+    def n_states(self) -> int:
+        return int(self.present.sum())
+
+    def unpack(self, xb: np.ndarray) -> np.ndarray:
+        """State vector -> rows x devices table (absent entries zero)."""
+        full = np.zeros(self.present.shape)
+        full[self.present] = xb
+        return full
+
+    def unpack_jvp(self, dxb: np.ndarray) -> np.ndarray:
+        """Tangents (n_states, k) -> (rows, devices, k)."""
+        dfull = np.zeros(self.present.shape + dxb.shape[-1:])
+        dfull[self.present] = dxb
+        return dfull
+
+    def pack(self, full: np.ndarray) -> np.ndarray:
+        """Rows x devices table -> state vector; a leading batch axis is kept."""
+        return full[..., self.present]

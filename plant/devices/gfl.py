@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from plant.devices.base import Block
+from plant.devices.base import RowBlock
 from plant.powerflow import _loss_slope, converter_loss
 from plant.system import GFl
 
@@ -36,8 +36,9 @@ def _c(full, name):
     return full[R[name]] + 1j * full[R[name] + 1]
 
 
-class GflBlock(Block):
+class GflBlock(RowBlock):
     kind = "gfl"
+    rows = ROWS
 
     def __init__(self, p: GFl, omega_b: float):
         if np.any(p.k_ic <= 0):
@@ -50,20 +51,6 @@ class GflBlock(Block):
         self.present = np.ones((len(ROWS), self.n), bool)
         self.present[R["PIdc"]] = self.dc_pi
         self.ic = np.flatnonzero(p.dc_bus >= 0)  # interlinking converters
-        self.template = np.zeros((len(ROWS), self.n))
-
-    # ----------------------------------------------------------------- layout
-    def state_names(self) -> list[str]:
-        return [f"{self.names[i]}/{ROWS[k]}" for k, i in zip(*np.nonzero(self.present))]
-
-    @property
-    def n_states(self) -> int:
-        return int(self.present.sum())
-
-    def unpack(self, xb):
-        full = self.template.copy()
-        full[self.present] = xb
-        return full
 
     # ----------------------------------------------------------------- equations
     def algebraic(self, full, v, v_dc):
@@ -98,11 +85,6 @@ class GflBlock(Block):
         return d
 
     # ---- tangents (forward mode, last axis k) for the exact linearisation
-    def unpack_jvp(self, dxb):
-        dfull = np.zeros(self.template.shape + dxb.shape[-1:])
-        dfull[self.present] = dxb
-        return dfull
-
     def algebraic_jvp(self, full, dfull, v, dv, v_dc, dv_dc):
         """``algebraic`` and its tangent (same keys, (n, k))."""
         p = self.p
@@ -200,7 +182,7 @@ class GflBlock(Block):
         v_o = np.abs(v_c)
         i = (pf.gfl_p - 1j * pf.gfl_q) / v_o * p.closed
         gam = (p.r_f * i + (~p.voltage_ff) * v_o) / p.k_ic
-        full = self.template.copy()
+        full = np.zeros(self.present.shape)
         full[R["theta"]], full[R["PLL"]] = np.angle(v_c), pf.omega
         full[R["PIid"]], full[R["PIiq"]] = gam.real, gam.imag
         full[R["id"]], full[R["iq"]] = i.real, i.imag

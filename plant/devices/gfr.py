@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from plant.devices.base import Block
+from plant.devices.base import RowBlock
 from plant.network import Branches
 from plant.system import GFr
 
@@ -42,10 +42,11 @@ def _k(a) -> np.ndarray:
     return np.asarray(a)[..., None]
 
 
-class GFrBlock(Block):
+class GFrBlock(RowBlock):
     """Vectorised GFr model; ``present`` masks the (state row, converter) pairs that are states."""
 
     kind = "gfr"
+    rows = ROWS
 
     def __init__(self, p: GFr, omega_b: float, frame_reference: bool):
         levels = p.levels
@@ -68,24 +69,6 @@ class GFrBlock(Block):
         if frame_reference:
             self.present[R["theta"], 0] = False
         self.in_service = np.ones(self.n, bool)
-        self.template = np.zeros((len(ROWS), self.n))
-
-    # ----------------------------------------------------------------- layout
-    def state_names(self) -> list[str]:
-        return [f"{self.p.names[i]}/{ROWS[k]}" for k, i in zip(*np.nonzero(self.present))]
-
-    @property
-    def n_states(self) -> int:
-        return int(self.present.sum())
-
-    def unpack(self, xb: np.ndarray) -> np.ndarray:
-        full = self.template.copy()
-        full[self.present] = xb
-        return full
-
-    def pack(self, full: np.ndarray) -> np.ndarray:
-        """Rows x converters -> state vector; a leading batch axis is kept."""
-        return full[..., self.present]
 
     # ----------------------------------------------------------------- equations
     def _frame_angle(self, full):
@@ -293,11 +276,6 @@ class GFrBlock(Block):
         return self.algebraic(self.unpack(xb), i_br[self.branches])["omega"]
 
     # ---- tangent (forward-mode) versions for the exact linearisation: tangents have a last axis k
-    def unpack_jvp(self, dxb: np.ndarray) -> np.ndarray:
-        dfull = np.zeros(self.template.shape + dxb.shape[-1:])
-        dfull[self.present] = dxb
-        return dfull
-
     def terminal_voltage_jvp(self, xb, dxb, i_br, di_br, t, ctx):
         b = self.branches
         return self.terminal_voltage_full_jvp(self.unpack(xb), self.unpack_jvp(dxb), i_br[b], di_br[b])
@@ -363,7 +341,7 @@ class GFrBlock(Block):
         """Steady state at the power-flow frequency ``omega`` [pu] from the PF capacitor voltage and
         coupling current (spec 02a 12, which takes omega = 1)."""
         p = self.p
-        full = self.template.copy()
+        full = np.zeros(self.present.shape)
         # Own d-axis on v_o + Z_VI i_o, so that v_o* has no q-component (spec 02a 12, step 3); a
         # washout virtual impedance has no drop in steady state.
         z_vi = np.where(self.wc > 0, 0.0, p.r_vi + 1j * omega * p.l_vi)

@@ -172,9 +172,10 @@ def report(scenario: str, eig: bool = True, participation: bool = True, rel: boo
     with ``reduce`` a relevance threshold: "reduction" (the levels chosen, validated by simulation).
     The relevance is that of the chosen ``inputs`` to the chosen ``outputs`` (see ``io_selection``),
     listed in "relevance_inputs" and "relevance_outputs"."""
-    plant_inputs = [w for w in ("injection", "load") if w in inputs] or ["injection"]
-    plant_outputs = [w for w in outputs if w != "coi" and "/" not in w]
-    build, model = linear_model(scenario, inputs=plant_inputs, outputs=plant_outputs)
+    # Linearise with what the selection needs: a group, or a name from it ("L1/scale", "DG3/p").
+    plant_inputs = [g for g in ("injection", "load") if any(w == g or INPUT_GROUPS[g](w) for w in inputs)]
+    plant_outputs = [w.rpartition("/")[2] for w in outputs if w != "coi"]
+    build, model = linear_model(scenario, inputs=plant_inputs or ["injection"], outputs=plant_outputs)
     lin = build()
     kinds = {name: kind for name, kind in zip(model.br.name, model.br.kind)}
     kinds.update({n: b.kind for b in model.blocks for n in b.names})
@@ -196,15 +197,13 @@ def report(scenario: str, eig: bool = True, participation: bool = True, rel: boo
         out["relevance"] = sorted(
             (dict(state=s, element=element_of(s, kinds), rc_max=float(a), rc_sum=float(b))
              for s, a, b in zip(lin.state_names, r.rc_max, r.rc_sum)), key=lambda d: -d["rc_max"])
-        groups = {}
-        for d in out["relevance"]:
-            groups[d["element"]] = max(groups.get(d["element"], 0.0), d["rc_max"])
-        out["relevance_by_element"] = dict(sorted(groups.items(), key=lambda kv: -kv[1]))
+        groups: dict = {}
         per_gfr: dict = {name: {} for name in model.gfr.names} if model.gfr is not None else {}
-        for d in out["relevance"]:
-            dev = d["state"].partition("/")[0]
-            if dev in per_gfr:
-                per_gfr[dev][d["element"]] = max(per_gfr[dev].get(d["element"], 0.0), d["rc_max"])
+        for d in out["relevance"]:  # max RC per element type, overall and per converter
+            for acc in (groups, per_gfr.get(d["state"].partition("/")[0])):
+                if acc is not None:
+                    acc[d["element"]] = max(acc.get(d["element"], 0.0), d["rc_max"])
+        out["relevance_by_element"] = dict(sorted(groups.items(), key=lambda kv: -kv[1]))
         out["relevance_by_converter"] = per_gfr
     if reduce is not None:
         from plant.levels import levels_from_relevance

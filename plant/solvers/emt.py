@@ -370,7 +370,7 @@ class EmtSolver:
         x[:, d], x[:, q] = i_br[:, L.branch_states].real, i_br[:, L.branch_states].imag
         cd, cq = _pairs(L.buscap_slice)
         x[:, cd], x[:, cq] = v_node[:, L.buscap_nodes].real, v_node[:, L.buscap_nodes].imag
-        full = np.zeros((i_br.shape[0],) + m.gfr.template.shape)
+        full = np.zeros((i_br.shape[0],) + m.gfr.present.shape)
         for k, name in enumerate(self.inner):
             full[:, ROW[name]], full[:, ROW[name] + 1] = xc[..., k].real, xc[..., k].imag
         for k, name in enumerate(("theta", "Pf", "Qf", "w*", "E*")):

@@ -117,7 +117,7 @@ class ReducedSolver:
     def _to_x(self, y):
         """Batch (records x converters x 3) -> states in the model layout."""
         m = self.model
-        full = np.zeros((y.shape[0],) + m.gfr.template.shape)
+        full = np.zeros((y.shape[0],) + m.gfr.present.shape)
         full[:, ROW["theta"]], full[:, ROW["Pf"]], full[:, ROW["Qf"]] = y[..., 0], y[..., 1], y[..., 2]
         full[:, ROW["w*"]], full[:, ROW["E*"]] = self.wstar, self.estar
         x = np.zeros((y.shape[0], m.n))

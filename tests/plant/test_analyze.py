@@ -219,6 +219,9 @@ def test_report_input_and_output_selection():
     rep = report("ch3_case1", eig=False, participation=False, rel=True, inputs=["load", "v_ref"], outputs=["p", "DG1/freq"])
     assert rep["relevance_inputs"] == ["L1/scale", "L2/scale", "v_ref"]
     assert rep["relevance_outputs"] == ["DG1/p", "DG2/p", "DG1/freq"]
+    # single names of a group that is linearised only on demand
+    rep = report("ch3_case1", eig=False, participation=False, rel=True, inputs=["L2/scale"], outputs=["DG2/theta_pcc"])
+    assert rep["relevance_inputs"] == ["L2/scale"] and rep["relevance_outputs"] == ["DG2/theta_pcc"]
     assert rep["relevance"][0]["rc_max"] == 1.0
     for bad in (dict(inputs=["bogus"]), dict(outputs=["nothing"])):
         with pytest.raises(ValueError, match="bogus|nothing"):

@@ -155,9 +155,11 @@ def run_plant(cfg: RunConfig, run: str, endpoint: str, mode: str, scale: float, 
         pubs = {dg: z.declare_publisher(keys.meas(dg), congestion_control=zenoh.CongestionControl.BLOCK,
                                         express=True) for dg in core.names}
         pub_clock = z.declare_publisher(keys.clock, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+        pub_profile = z.declare_publisher(keys.profile, congestion_control=zenoh.CongestionControl.BLOCK)
+        pub_events = z.declare_publisher(keys.events, congestion_control=zenoh.CongestionControl.BLOCK)
 
         def log(text, level="info"):
-            z.put(keys.events, M.encode(M.Event(t=core.t, source="plant", text=text, level=level)))
+            pub_events.put(M.encode(M.Event(t=core.t, source="plant", text=text, level=level)))
 
         def on_cmd(s):
             try:
@@ -199,6 +201,16 @@ def run_plant(cfg: RunConfig, run: str, endpoint: str, mode: str, scale: float, 
             time.sleep(0.01)
         with alive_lock:
             missing = sorted(expected - alive)
+            consumed = [pubs[dg] for dg in core.names if f"agent/{dg}" in alive]
+            if "recorder/recorder" in alive:  # it records every key from period 0 on
+                consumed += [*pubs.values(), pub_clock, pub_profile, pub_events]
+        # A live peer's subscription reaches this session through the router some time after its
+        # liveliness token may have: a put before that is dropped here, so wait for the routes.
+        deadline = time.monotonic() + wait_for_peers
+        while not stop.is_set() and time.monotonic() < deadline:
+            if all(pub.matching_status.matching for pub in consumed):
+                break
+            time.sleep(0.005)
         if missing:
             log(f"starting without {missing}", "warn")
         if not lockstep:
@@ -248,7 +260,7 @@ def run_plant(cfg: RunConfig, run: str, endpoint: str, mode: str, scale: float, 
             for dg, msg in zip(core.names, core.measurements()):
                 pubs[dg].put(M.encode(msg))
             if core.k % core.settings.profile_every == 0:
-                z.put(keys.profile, M.encode(core.profile()))
+                pub_profile.put(M.encode(core.profile()))
             now = time.monotonic()
             if now - rate_mark[0] >= 1.0:
                 rtf = (core.t - rate_mark[1]) / (now - rate_mark[0])

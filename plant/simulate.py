@@ -24,7 +24,7 @@ def make_solver(model: Model, name: str = "auto", h: float = 1e-4):
     """"emt" (nodal, compiled), "reduced" (Kron-reduced network, compiled RK4), "implicit" (any
     model), or "auto": the fastest solver that supports the model."""
     if name == "auto":
-        name = "emt" if emt.supports(model) is None else "reduced" if reduced.supports(model) is None else "implicit"
+        name = "reduced" if reduced.supports(model) is None else "emt" if emt.supports(model) is None else "implicit"
     if name == "emt":
         return emt.EmtSolver(model, h)
     if name == "reduced":

@@ -98,17 +98,19 @@ def validate_reduction(scenario: str, levels: dict, duration: float | None = Non
 
 def compare_levels(system, levels: dict, events: list, duration: float, step: float) -> dict:
     """Simulate ``system`` with the full model (its own solver, step [s]) and with the ``levels`` of
-    ``plant.levels.with_levels`` (1 ms below 100 states), from the same power flow, over ``events``;
+    ``plant.levels.with_levels`` (the same step, or 1 ms where only ideal sources on a static network
+    remain: the Kron-reduced RK4 solver), from the same power flow, over ``events``;
     errors of frequency and P of every converter on a 1 ms grid (absolute [pu] and relative to the
     full model's excursion) and both real-time factors. "*_error_slow_*" leave out the 50 ms after
     each event: the electromagnetic transient of a switching, which the algebraic levels do not model
     by design (App. B.2)."""
     from plant.levels import with_levels
     from plant.simulate import simulate
+    from plant.solvers import reduced as reduced_solver
 
     full = simulate(Model(system), duration, step, "auto", events, record_every=int(round(1e-3 / step)))
     red_model = Model(with_levels(system, **levels))
-    h = 1e-3 if red_model.n < 100 else step
+    h = 1e-3 if reduced_solver.supports(red_model) is None else step
     red = simulate(red_model, duration, h, "auto", events, record_every=int(round(1e-3 / h)))
     n = min(full.t.size, red.t.size)
     t = full.t[:n]

@@ -18,9 +18,18 @@ over the buses only (a tree: no fill-in), compiled with numba.
   half steps (critical damping adjustment) restart the TR history consistently; they use the same
   matrix as TR.
 
-Units: pu, seconds. Supports GFr level "full" with power filters, dynamic L_c, the fixed common
-frame, lines/loads dynamic or static, bus capacitors and main-grid sources; any other model goes to
-the implicit solver (plant/solvers/implicit.py).
+* A static network (lines, loads and the main grid's impedance algebraic, no bus capacitor) is
+  Kron-reduced to the converter buses: the kernel then solves a few nodes instead of every bus
+  (7 instead of 69 on the 69-bus case, 3.4x faster per step).
+* The reduced GFr levels (App. B.2) are the same companion with fewer states: "static_cc" (B.12)
+  is still linear in its own frame (zero rows for the current loop, i_l = i_l* inside
+  ``inner_derivatives``); an "ideal" source (B.13) has no inner states and a zero Thevenin
+  impedance, its v_o = E* - n_Q Q_f taken at the predicted Q_f. L_c dynamic or static.
+
+Units: pu, seconds. Supports GFr of any level (per converter) with power filters (an ideal one
+without virtual impedance), the fixed common frame, lines/loads/L_c dynamic or static, bus
+capacitors and main-grid sources; any other model goes to the implicit solver
+(plant/solvers/implicit.py).
 """
 
 from __future__ import annotations
@@ -47,8 +56,10 @@ def supports(model: Model) -> str | None:
     if s.gfr is None:
         return "the EMT solver needs at least one grid-forming converter"
     g = s.gfr
-    if not np.all(g.levels == "full") or not g.lpf or not g.lc_dynamic:
-        return "the EMT solver needs full-order GFr converters (inner loops, power filters, dynamic L_c)"
+    if not g.lpf:
+        return "the EMT solver needs the GFr power filters"
+    if np.any((g.levels == "ideal") & ((g.r_vi != 0) | (g.l_vi != 0))):
+        return "the EMT solver's ideal-source GFr has no virtual impedance"
     return None
 
 
@@ -80,7 +91,7 @@ def _run(n_steps, n_be, h, wb, t0, rec_every,
          cap_bus, cap_k, cap_G, i_cap, known_node, known_v, known_w,
          Lp, Li, Lx, Up, Ui, Ux, Uinv, perm_r, perm_c,
          cv_bus, cv_br, Pm, Qm, PBe, PBo, Yn, Kc, PDw, PDwo, PDfr, PDfro,
-         m_p, n_q, m_d, tau, xc, sc, hist, rot, active,
+         m_p, n_q, m_d, tau, ideal, xc, sc, hist, rot, active,
          rec_t, rec_ibr, rec_vn, rec_xc, rec_sc):
     """Advance ``n_steps`` steps of size h (the first ``n_be`` are backward-Euler half steps).
 
@@ -155,7 +166,7 @@ def _run(n_steps, n_be, h, wb, t0, rec_every,
             dfr = dw - m_d[i] * hist[i, 0] / wb  # frame speed - 1
             cw = (0.5 * hs if be else hs) * dw
             cf = (0.5 * hs if be else hs) * dfr
-            for a in range(ni):
+            for a in range(0 if ideal[i] else ni):
                 acc = (cw * PDwo[i, a] + cf * PDfro[i, a]) * io_n
                 if be:
                     for b2 in range(ni):
@@ -166,6 +177,8 @@ def _run(n_steps, n_be, h, wb, t0, rec_every,
                         acc += (Qm[i, a, b2] + cw * PDw[i, a, b2] + cf * PDfr[i, a, b2]) * xc[i, b2]
                     acc += PBe[i, a] * (e_n + e_p) + PBo[i, a] * io_n
                 Xh[i, a] = acc
+            if ideal[i]:
+                Xh[i, 3] = e_p  # (B.13) at the end of the step; no other inner state
             if Yn[i] != 0.0:
                 inj[cv_bus[i]] += Yn[i] * Xh[i, 3] * rot[i] + Kc[i] * H[k]
         # ---- network solve
@@ -185,7 +198,7 @@ def _run(n_steps, n_be, h, wb, t0, rec_every,
             io_c = Yn[i] * (Xh[i, 3] * rot[i] - v_node[cv_bus[i]]) + Kc[i] * H[k] if Yn[i] != 0.0 else 0.0j
             i_br[k] = io_c
             io = io_c * np.conj(rot[i])
-            for a in range(ni):
+            for a in range(3 if ideal[i] else 0, 4 if ideal[i] else ni):
                 xc[i, a] = Xh[i, a] + PBo[i, a] * io
             v_node[br_f[k]] = xc[i, 3] * rot[i]
             s = xc[i, 3] * np.conj(io)
@@ -278,13 +291,11 @@ class EmtSolver:
         z = br.r + 1j * br.l
         dyn = br.dynamic & br.closed
         G = np.where(dyn, alpha / (1 + alpha * z), np.where(br.closed, 1.0 / np.where(z != 0, z, 1.0), 0.0))
-        self.br_c1 = np.where(dyn, 1.0 / (1 + alpha * z), 0.0).astype(complex)
-        self.br_c2 = np.where(dyn, (1 - alpha * z) / (1 + alpha * z), 0.0).astype(complex)
-        self.br_G = G.astype(complex)
+        c1 = np.where(dyn, 1.0 / (1 + alpha * z), 0.0).astype(complex)
+        c2 = np.where(dyn, (1 - alpha * z) / (1 + alpha * z), 0.0).astype(complex)
         role = np.zeros(br.n, np.int64)
         role[(br.frm >= nb)] = 1
         role[m.gfr_br] = 2
-        self.br_role = role
         # converter companions (own frame), TR with step h
         I4 = np.eye(self.ni)
         P = np.linalg.inv(I4[None] - 0.5 * h * self.A)
@@ -296,7 +307,7 @@ class EmtSolver:
         self.PDwo = np.einsum("nab,nb->na", P, self.Dwo)
         self.PDfro = np.einsum("nab,nb->na", P, self.Dfro)
         zeq = self.PBo[:, 3]
-        Gc = self.br_G[m.gfr_br]
+        Gc = G[m.gfr_br]
         closed = br.closed[m.gfr_br] & m.gfr.in_service
         self.Yn = np.where(closed, Gc / (1 - Gc * zeq), 0.0).astype(complex)
         self.Kc = np.where(closed, 1.0 / (1 - Gc * zeq), 0.0).astype(complex)
@@ -305,18 +316,28 @@ class EmtSolver:
         cp = m.bus_c[caps] / wb
         self.cap_bus, self.cap_k = caps.astype(np.int64), (2 * cp / h).astype(complex)
         self.cap_G = (2 * cp / h + 1j * m.bus_c[caps]).astype(complex)
-        # nodal matrix over the buses: branch companions, converter Norton admittances, capacitors
-        on = (role != 2) & (self.br_G != 0)
-        f, t, y = br.frm[on], br.to[on], self.br_G[on]
+        # nodal matrix over the buses: branch companions, capacitors, static shunts
+        on = (role != 2) & (G != 0)
+        f, t, y = br.frm[on], br.to[on], G[on]
         from_bus = role[on] == 0  # a branch from a known-voltage node stamps only its bus end
         both = from_bus & (t >= 0)
-        g = m.system.gfr.bus
         gb = np.flatnonzero(m.bus_g != 0)
-        rows = np.concatenate([f[from_bus], t[t >= 0], f[both], t[both], g, caps, gb])
-        cols = np.concatenate([f[from_bus], t[t >= 0], t[both], f[both], g, caps, gb])
-        vals = np.concatenate([y[from_bus], y[t >= 0], -y[both], -y[both], self.Yn, self.cap_G,
-                               m.bus_g[gb].astype(complex)])
+        rows = np.concatenate([f[from_bus], t[t >= 0], f[both], t[both], caps, gb])
+        cols = np.concatenate([f[from_bus], t[t >= 0], t[both], f[both], caps, gb])
+        vals = np.concatenate([y[from_bus], y[t >= 0], -y[both], -y[both], self.cap_G, m.bus_g[gb].astype(complex)])
         Y = sp.csc_matrix((vals, (rows, cols)), shape=(nb, nb))
+        net = (br.frm, br.to, role, G, c1, c2, np.arange(m.n_nodes), np.arange(br.n), Y)
+        if not np.any(dyn & (role != 2)) and caps.size == 0:
+            net = self._kron(net)
+        (self.k_frm, self.k_to, self.br_role, self.br_G, self.br_c1, self.br_c2, self.node_model,
+         self.br_model, Y) = net
+        self.k_nbus = Y.shape[0]
+        self.node_of = np.full(m.n_nodes, -1, np.int64)
+        self.node_of[self.node_model] = np.arange(self.node_model.size)
+        self.br_of = np.full(br.n, -1, np.int64)
+        self.br_of[self.br_model[self.br_model >= 0]] = np.flatnonzero(self.br_model >= 0)
+        self.cv_bus = self.node_of[m.system.gfr.bus]
+        Y = (Y + sp.csc_matrix((self.Yn, (self.cv_bus, self.cv_bus)), shape=Y.shape)).tocsc()
         lu = spla.splu(Y, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
                        options=dict(SymmetricMode=True))
         L, U = lu.L.tocsc(), lu.U.tocsc()
@@ -327,13 +348,46 @@ class EmtSolver:
                     (1.0 / Ud).astype(complex), lu.perm_r.astype(np.int64), lu.perm_c.astype(np.int64))
         self.nnz = L.nnz + U.nnz
         known = m.grid_node if m.grid is not None else np.zeros(0, int)
-        self.known_node = np.asarray(known, np.int64)
+        self.known_node = self.node_of[np.asarray(known, np.int64)]
         if m.grid is not None:
             self.known_v = (m.grid.p.v * np.exp(1j * m.grid.p.theta)).astype(complex)
             self.known_w = (wb * (m.grid.p.f_pu - 1.0)).astype(float)
         else:
             self.known_v, self.known_w = np.zeros(0, complex), np.zeros(0)
         self.n_be = 2
+
+    def _kron(self, net):
+        """A static network (every branch but the coupling inductors algebraic, no bus capacitor)
+        seen from the converters' buses K only: Y_red = Y_KK - Y_KU Y_UU^-1 Y_UK, each known-voltage
+        source entering through one transfer branch per K bus (static, G = its share of the source
+        current at that bus); the kernel then solves |K| nodes and loops over the coupling and
+        transfer branches alone. Isolated buses carry no voltage and leave the system."""
+        m = self.model
+        frm, to, role, G, c1, c2, _, _, Y = net
+        nb = m.n_bus
+        K = np.unique(m.system.gfr.bus)
+        U = np.setdiff1d(np.arange(nb), np.concatenate([K, m.alg.isolated]))
+        Yd = Y.toarray()
+        X = np.linalg.solve(Yd[np.ix_(U, U)], Yd[np.ix_(U, K)]) if U.size else np.zeros((0, K.size))
+        Yred = Yd[np.ix_(K, K)] - Yd[np.ix_(K, U)] @ X
+        T = np.zeros((K.size, nb), complex)  # bus injection -> equivalent injection at K
+        T[:, K] = np.eye(K.size)
+        T[:, U] = -X.T  # Y symmetric: (Y_KU Y_UU^-1) = X^T
+        src = np.flatnonzero(role == 1)
+        cpl = m.gfr_br
+        known = np.unique(frm[src])
+        node_model = np.concatenate([K, m.gfr.terminal_nodes, known])
+        node_of = np.full(m.n_nodes, -1, np.int64)
+        node_of[node_model] = np.arange(node_model.size)
+        n_cpl, n_tr = cpl.size, src.size * K.size
+        k_frm = np.concatenate([node_of[frm[cpl]], np.repeat(node_of[frm[src]], K.size)])
+        k_to = np.concatenate([node_of[to[cpl]], np.tile(np.arange(K.size), src.size)])
+        k_G = np.concatenate([G[cpl], (T[:, to[src]] * G[src]).T.ravel()])
+        zeros = np.zeros(n_tr, complex)
+        return (k_frm.astype(np.int64), k_to.astype(np.int64),
+                np.concatenate([np.full(n_cpl, 2), np.ones(n_tr, np.int64)]).astype(np.int64),
+                k_G.astype(complex), np.concatenate([c1[cpl], zeros]), np.concatenate([c2[cpl], zeros]),
+                node_model, np.concatenate([cpl, np.full(n_tr, -1)]), sp.csc_matrix(Yred))
 
     # ------------------------------------------------------------------ state exchange
     def load_state(self, t: float, x: np.ndarray):
@@ -344,10 +398,11 @@ class EmtSolver:
         full = g.unpack(m.block_states(x, g))
         a = g.algebraic(full, i_br[m.gfr_br])
         self.t = float(t)
-        self.i_br = i_br.astype(complex)
-        self.v_node = v.astype(complex)
+        self.i_br = np.where(self.br_model >= 0, i_br[self.br_model], 0.0).astype(complex)
+        self.v_node = v[self.node_model].astype(complex)
         self.i_cap = np.zeros(self.cap_bus.size, complex)
         self.xc = np.stack([full[ROW[n]] + 1j * full[ROW[n] + 1] for n in self.inner], axis=1).astype(complex)
+        self.xc[:, 3] = a["v_o"]  # the state, or the ideal source's (B.13)
         self.sc = np.stack([full[ROW["theta"]], full[ROW["Pf"]], full[ROW["Qf"]], full[ROW["w*"]],
                             full[ROW["E*"]], a["p"], a["q"]], axis=1).astype(float)
         self.hist = np.zeros((g.n, 7))
@@ -367,9 +422,10 @@ class EmtSolver:
         L = m.layout
         x = np.zeros((i_br.shape[0], m.n))
         d, q = _pairs(L.branch_slice)
-        x[:, d], x[:, q] = i_br[:, L.branch_states].real, i_br[:, L.branch_states].imag
+        kb, kn = self.br_of[L.branch_states], self.node_of[L.buscap_nodes]
+        x[:, d], x[:, q] = i_br[:, kb].real, i_br[:, kb].imag
         cd, cq = _pairs(L.buscap_slice)
-        x[:, cd], x[:, cq] = v_node[:, L.buscap_nodes].real, v_node[:, L.buscap_nodes].imag
+        x[:, cd], x[:, cq] = v_node[:, kn].real, v_node[:, kn].imag
         full = np.zeros((i_br.shape[0],) + m.gfr.present.shape)
         for k, name in enumerate(self.inner):
             full[:, ROW[name]], full[:, ROW[name] + 1] = xc[..., k].real, xc[..., k].imag
@@ -394,8 +450,10 @@ class EmtSolver:
             return
         x = self.state()
         x_new, _ = self.model.apply_event(kind, target, params, x)
+        layout = (self.node_model, self.br_model)
         self._build()
-        if np.array_equal(x_new, x):  # no current interrupted: the solver's own state carries over
+        same = all(np.array_equal(a, b) for a, b in zip(layout, (self.node_model, self.br_model)))
+        if same and np.array_equal(x_new, x):  # no current interrupted: the solver's own state carries over
             self.n_be = 2
         else:
             self.load_state(self.t, x_new)
@@ -406,19 +464,19 @@ class EmtSolver:
         ``record_every`` steps."""
         m = self.model
         nrec = n_steps // record_every if record_every else 0
-        nbr, nn, ncv = m.br.n, self.v_node.size, self.sc.shape[0]
+        nbr, nn, ncv = self.i_br.size, self.v_node.size, self.sc.shape[0]
         rec = (np.zeros(nrec), np.zeros((nrec, nbr), complex), np.zeros((nrec, nn), complex),
                np.zeros((nrec, ncv, self.ni), complex), np.zeros((nrec, ncv, 7)))
         n_half = self.n_be if n_steps > 0 else 0  # two BE half steps replace the first TR step
         g = m.system.gfr
         t, got = _run(n_steps + n_half // 2, n_half, self.h, m.omega_b, self.t, max(record_every, 1),
-                      m.br.frm.astype(np.int64), m.br.to.astype(np.int64), self.br_role, self.br_G,
-                      self.br_c1, self.br_c2, self.i_br, self.v_node, m.n_bus,
+                      self.k_frm, self.k_to, self.br_role, self.br_G,
+                      self.br_c1, self.br_c2, self.i_br, self.v_node, self.k_nbus,
                       self.cap_bus, self.cap_k, self.cap_G, self.i_cap, self.known_node, self.known_v,
                       self.known_w, *self._lu,
-                      g.bus.astype(np.int64), m.gfr_br.astype(np.int64), self.Pm, self.Qm, self.PBe, self.PBo,
+                      self.cv_bus, self.br_of[m.gfr_br], self.Pm, self.Qm, self.PBe, self.PBo,
                       self.Yn, self.Kc, self.PDw, self.PDwo, self.PDfr, self.PDfro,
-                      g.m_p, g.n_q, g.m_d, g.tau_f, self.xc, self.sc, self.hist, self.rot, m.gfr.in_service,
+                      g.m_p, g.n_q, g.m_d, g.tau_f, m.gfr.ideal, self.xc, self.sc, self.hist, self.rot, m.gfr.in_service,
                       *rec)
         self.t = t
         self.n_be = 0
@@ -428,7 +486,7 @@ class EmtSolver:
     def measure(self) -> dict:
         """Measurements at the current step, from the solver's own arrays (no network solve)."""
         g = self.model.system.gfr
-        v_pcc = self.v_node[g.bus]
+        v_pcc = self.v_node[self.cv_bus]
         return dict(freq=self.sc[:, 3] - g.m_p * self.sc[:, 1], v=np.abs(self.xc[:, 3]), P=self.sc[:, 1].copy(),
                     Q=self.sc[:, 2].copy(), p=self.sc[:, 5].copy(), q=self.sc[:, 6].copy(), v_pcc=np.abs(v_pcc),
                     theta_pcc=np.angle(v_pcc), w_star=self.sc[:, 3].copy(), e_star=self.sc[:, 4].copy())

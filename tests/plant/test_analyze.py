@@ -174,11 +174,11 @@ def test_69_bus_rc_informed_model_keeps_what_the_conventional_one_loses():
 
     red = report("fig3_19_slow_vsc1", eig=False, participation=False, rel=True, reduce=1e-3)["reduction"]
     assert red["levels"]["gfr"] == {"DG1": "full"} | {f"DG{i}": "ideal" for i in range(2, 8)}
-    assert red["states_reduced"] == 43
+    assert red["states_reduced"] == 43 and red["solver_reduced"] == "emt"  # mixed levels on the EMT kernel
     sc = load_scenario(resolve_scenario("fig3_19_slow_vsc1"))
     conventional = compare_levels(sc.system, dict(red["levels"], gfr="ideal"), sc.events, 2.0, sc.run.step)
     assert conventional["states_reduced"] == 35
-    # measured: 0.23 % against 4.1 % of the frequency excursion past the switching transient
+    # measured: 0.24 % against 4.1 % of the frequency excursion past the switching transient
     assert red["freq_error_slow_rel"] < 0.01 and conventional["freq_error_slow_rel"] > 0.02
 
 

@@ -126,6 +126,53 @@ def test_reduced_kernel_integrates_the_reduced_model(ieee69):
     assert np.max(np.abs(fast.outputs["P"] - slow.outputs["P"])) < 1e-4
 
 
+MIXED = dict(lines="static", loads="static", lc="static", gfr={"DG1": "full"} | {f"DG{i}": "ideal" for i in range(2, 8)})
+
+
+@pytest.mark.parametrize("levels, kron", [(MIXED, True), (dict(lines="static", loads="static", gfr="static_cc"), True),
+                                          (dict(lines="static", gfr={"DG3": "static_cc", "DG5": "ideal"}), False)])
+def test_emt_integrates_reduced_levels(ieee69, levels, kron):
+    """Reduced GFr levels (App. B.2), per converter, on the EMT kernel against BDF2 on the model
+    equations; a static network is solved over the converter buses only (Kron: 7 nodes, not 69)."""
+    from plant.levels import with_levels
+
+    m = Model(with_levels(ieee69.system, **levels))
+    assert (make_solver(m, "emt", 1e-4).k_nbus == 7) == kron
+    emt = _step_run(m, 2e-5, t_end=0.12)
+    imp = _step_run(m, 2e-5, t_end=0.12, solver="implicit")
+    exc = np.max(np.abs(emt.outputs["freq"] - 1.0))
+    assert exc > 1e-5
+    assert np.max(np.abs(emt.outputs["freq"] - imp.outputs["freq"])) < 0.005 * exc
+    assert np.max(np.abs(emt.outputs["P"] - imp.outputs["P"])) < 1e-4
+    assert np.max(np.abs(emt.outputs["v"] - imp.outputs["v"])) < 1e-5
+
+
+@pytest.mark.parametrize("grid_x", [0.0, 0.01])
+def test_emt_kron_network_with_a_main_grid(grid_x):
+    """Chapter 4's system with an algebraic network: a resistive main grid enters the Kron-reduced
+    network as known-voltage transfer branches; an inductive one, closed at 20 ms, turns the network
+    dynamic again (the solver leaves the Kron form mid-run). EMT against BDF2."""
+    from plant.levels import with_levels
+    from plant.scenario import load_scenario, resolve_scenario
+
+    sc = load_scenario(resolve_scenario("ch4_four_dg"))
+    s = with_levels(sc.system, lines="static", loads="static", gfr="static_cc")
+    s.grid = dataclasses.replace(s.grid, x=np.full(s.grid.n, grid_x), r=np.full(s.grid.n, 0.02),
+                                 closed=np.full(s.grid.n, grid_x == 0.0))
+    m = Model(s)
+    sol = make_solver(m, "emt", 5e-5)
+    assert sol.k_nbus == len(set(s.gfr.bus)) and sol.known_node.size == 1
+    ev = [Event(0.02, "breaker", m.grid.names[0], {"closed": True}, 0)] if grid_x else []
+    ev.append(dataclasses.replace(sc.events[0], t=0.04))
+    a = simulate(m, 0.1, 2e-5, "emt", ev, record_every=50)
+    b = simulate(m, 0.1, 2e-5, "implicit", ev, record_every=50)
+    exc = np.max(np.abs(b.outputs["P"] - b.outputs["P"][0]))
+    assert exc > 0.01  # measured: 0.012 pu (resistive grid), 0.057 pu (inductive, closed at 20 ms)
+    assert np.max(np.abs(a.outputs["P"] - b.outputs["P"])) < 1e-3 * exc  # measured 6e-5, 4e-5 of it
+    w_exc = np.max(np.abs(b.outputs["freq"] - 1.0))
+    assert np.max(np.abs(a.outputs["freq"] - b.outputs["freq"])) < 1e-3 * w_exc
+
+
 @pytest.mark.parametrize("washout", [None, 20.0])
 def test_emt_with_virtual_impedance_and_derivative_droop(washout):
     """Chapter 4's converters (virtual inductance, derivative droop m_D): EMT against BDF2 on the

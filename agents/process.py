@@ -1,8 +1,9 @@
 """The agent process: one ``SecondaryAgent`` behind one Zenoh session (README "The swarm").
 
 Subscribes to its measurements, its in-links, its lockstep tick, the run's liveliness tokens
-(an in-neighbour whose agent token disappears leaves the consensus sums until it reappears) and
-the control key. Zenoh callbacks only enqueue (notes/middleware.md pitfall 4); the main loop
+and the control key. An in-neighbour whose agent is gone leaves the consensus sums until it is back
+(an ``Event`` says so each time): in realtime as soon as its liveliness token disappears; in
+lockstep from the period whose ``Tick.dead`` lists it, so that the run stays deterministic. Zenoh callbacks only enqueue (notes/middleware.md pitfall 4); the main loop
 decodes and steps. Every period it publishes ``AgentOut(seq=k)`` (with its ``Consensus`` message
 if it sends one) and then ``SetPoint(seq=k)``.
 
@@ -76,6 +77,12 @@ def run_agent(cfg: RunConfig, dg: str, run: str, endpoint: str, mode: str,
             history=True))
         held.append(s.liveliness().declare_token(keys.alive("agent", dg)))
 
+        def notice(j: str, alive: bool, t: float):
+            if alive == (j in agent.dropped):
+                (agent.restore_neighbour if alive else agent.drop_neighbour)(j)
+                ev_pub.put(encode(Event(t, f"agent/{dg}", f"in-neighbour {j} "
+                                        f"{'back in' if alive else 'left'} the consensus sums")))
+
         def step(m, deliveries):
             sp, msg = agent.step(m, deliveries)
             out_pub.put(encode(AgentOut(dg, m.seq, m.t, msg)))
@@ -90,8 +97,8 @@ def run_agent(cfg: RunConfig, dg: str, run: str, endpoint: str, mode: str,
                 continue
             if kind == "alive":
                 role, ident = key.split("/")[-2:]
-                if role == "agent" and ident in agent.a:
-                    (agent.restore_neighbour if payload else agent.drop_neighbour)(ident)
+                if mode == "realtime" and role == "agent" and ident in agent.a:
+                    notice(ident, payload, last[1])
                 continue
             try:
                 msg = decode(kind, payload)
@@ -121,6 +128,8 @@ def run_agent(cfg: RunConfig, dg: str, run: str, endpoint: str, mode: str,
                 else:
                     dels.setdefault(k, []).append(msg)
                 if k in meas and k in ticks and len(dels.get(k, ())) >= ticks[k].n:
+                    for j in agent.a:
+                        notice(j, j not in ticks[k].dead, meas[k].t)
                     step(meas.pop(k), dels.pop(k, []))
                     for buf in (meas, ticks, dels):
                         for j in [j for j in buf if j <= k]:

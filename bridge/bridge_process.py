@@ -5,7 +5,7 @@ One Zenoh session. Every callback only enqueues; one loop thread owns the link e
 all the work, so there is no shared state and no lock.
 
 * lockstep: on ``Clock(k)`` release the deliveries due by t_k on ``link/<src>/<dst>``
-  (``Delivery.seq = k``, ``t_delivered = t_k``), then ``Tick(dst, k, n)`` to every live agent;
+  (``Delivery.seq = k``, ``t_delivered = t_k``), then ``Tick(dst, k, n, dead)`` to every live agent;
   queue the message of each ``AgentOut(k)`` at its sim time t; once every live agent has answered
   (or vanished: liveliness DELETE), ``Tick("plant", k, total)`` with total = deliveries of period k.
 * realtime: the emulator runs on scaled wall time ``time.monotonic() * scale`` [sim s], so a
@@ -160,8 +160,9 @@ class _Bridge:
         for d in due:
             self.put(self.keys.link(d.src, d.dst), M.Delivery(d.src, d.dst, c.seq, d.t_sent, c.t, d.msg))
             n[d.dst] += 1
+        dead = tuple(sorted(set(self.agents) - self.live))
         for dg in sorted(self.live):
-            self.put(self.keys.tick(dg), M.Tick(dg, c.seq, n[dg]))
+            self.put(self.keys.tick(dg), M.Tick(dg, c.seq, n[dg], dead))
         self.period = [c.seq, set(self.live), len(due)]
         self.finish_period()
 

@@ -80,11 +80,14 @@ class Delivery(Struct, frozen=True):
 
 class Tick(Struct, frozen=True):
     """Bridge -> agent dst (key bridge/tick/<dst>), lockstep only: all deliveries due by period
-    ``seq`` have been sent (``n`` of them)."""
+    ``seq`` have been sent (``n`` of them); ``dead``: the agents whose liveliness the bridge has seen
+    end by then. A lockstep agent takes its neighbours' liveness from here, not from its own
+    liveliness events, so that every agent drops a dead neighbour in the same period."""
 
     dst: str
     seq: int
     n: int
+    dead: tuple[str, ...] = ()
 
 
 class Clock(Struct, frozen=True):

@@ -83,12 +83,17 @@ def test_agent_process_lockstep(router):
                 assert isinstance(ev, Event) and ev.level == "warn" and "Meas" in ev.text
             send((T, Tick("DG2", 3, 0)), (M, meas(3)))
             answer(meas(3), [])
-            # DG1's liveliness token goes: it leaves DG2's sums (set points held)
+            # DG1's liveliness token goes: in lockstep DG1 stays in DG2's sums until a tick lists it
+            # dead (every agent drops it in the same period), then it leaves them (set points held)
             dg1.undeclare()
             time.sleep(0.5)
-            ref.drop_neighbour("DG1")
             send((M, meas(4)), (T, Tick("DG2", 4, 0)))
             answer(meas(4), [])
+            send((M, meas(5)), (T, Tick("DG2", 5, 0, ("DG1",))))
+            ev = got.get(timeout=5)
+            assert isinstance(ev, Event) and ev.text == "in-neighbour DG1 left the consensus sums" and ev.t == 5 * ts
+            ref.drop_neighbour("DG1")
+            answer(meas(5), [])
             assert got.empty()
             send((keys.control, Control("stop")))
             assert agent.wait(timeout=5) == 0

@@ -16,7 +16,7 @@ from bridge.config import run_config
 from bridge.keys import Keys
 from bridge.launcher import current_run_file, launch
 from bridge.recorder import read_messages
-from bridge.reference import run_reference
+from bridge.reference import Outage, run_reference
 from bridge.session import open_session
 from plant.scenario import SCENARIO_DIR, load_scenario
 
@@ -107,24 +107,30 @@ def lockstep_runs(tmp_path_factory):
     return path, a, b, tmp
 
 
-def test_lockstep_over_zenoh_equals_the_in_process_reference(lockstep_runs):
-    path, a, _, tmp = lockstep_runs
-    cfg = run_config(load_scenario(path))
-    ref = run_reference(cfg, 0.6, seed=7)
-    got = {(d["dg"], d["seq"]): d for topic, rows in messages(tmp / "a" / "run.mcap").items()
-           if "/plant/meas/" in topic for d in rows}
-    sp = {(d["dg"], d["seq"]): d for topic, rows in messages(tmp / "a" / "run.mcap").items()
-          if "/plant/cmd/" in topic for d in rows}
+def _assert_equal_to_reference(rows: dict, ref) -> int:
+    """Every recorded measurement and applied set point equals the reference's, bit for bit;
+    returns how many measurements were compared."""
+    got = {(d["dg"], d["seq"]): d for topic, ds in rows.items() if "/plant/meas/" in topic for d in ds}
+    sp = {(d["dg"], d["seq"]): d for topic, ds in rows.items() if "/plant/cmd/" in topic for d in ds}
     n = 0
     for period, sps in zip(ref.meas, ref.setpoints):
         for m in period:
             d = got[(m.dg, m.seq)]
             assert (d["freq"], d["p"], d["q"], d["v"], d["w_star"], d["e_star"]) == \
-                (m.freq, m.p, m.q, m.v, m.w_star, m.e_star)
-            s = sps[m.dg]
-            assert (sp[(m.dg, m.seq)]["omega_star"], sp[(m.dg, m.seq)]["e_star"]) == (s.omega_star, s.e_star)
+                (m.freq, m.p, m.q, m.v, m.w_star, m.e_star), (m.dg, m.seq)
+            if m.dg in sps:
+                s = sps[m.dg]
+                assert (sp[(m.dg, m.seq)]["omega_star"], sp[(m.dg, m.seq)]["e_star"]) == (s.omega_star, s.e_star)
             n += 1
-    assert n == 7 * 60
+    return n
+
+
+def test_lockstep_over_zenoh_equals_the_in_process_reference(lockstep_runs):
+    path, a, _, tmp = lockstep_runs
+    cfg = run_config(load_scenario(path))
+    ref = run_reference(cfg, 0.6, seed=7)
+    assert all(len(sps) == 7 for sps in ref.setpoints)
+    assert _assert_equal_to_reference(messages(tmp / "a" / "run.mcap"), ref) == 7 * 60
     # the malformed payloads were counted and ignored, not applied
     assert a["refused_setpoints"] >= 1
     ref_links = {(ln.src, ln.dst): ln for ln in ref.links}
@@ -183,25 +189,38 @@ def _kill_and_open_a_breaker(dg: str, box: dict):
 
 def test_kill_9_of_an_agent_mid_run(tmp_path):
     """Ring graph: killing DG4 leaves it connected. The plant holds DG4's last set point, the others
-    keep answering, the breaker query is acknowledged, and the MCAP is readable to the end."""
+    keep answering, DG4's out-neighbours drop it in the same period, the breaker query is
+    acknowledged, and the MCAP is readable to the end. Lockstep stays deterministic through both
+    faults: the reference, told the periods the run recorded them at, reproduces every measurement."""
     path = scenario(tmp_path, extra='[secondary]\ngraph = "ring"\n')
     current_run_file().unlink(missing_ok=True)
     box: dict = {}
-    th = threading.Thread(target=_when_running, args=(0.3, _kill_and_open_a_breaker("DG4", box)), daemon=True)
+    th = threading.Thread(target=_when_running, args=(0.2, _kill_and_open_a_breaker("DG4", box)), daemon=True)
     th.start()
-    res = launch(str(path), seed=1, out=tmp_path / "run", progress=False, duration=1.0)
+    res = launch(str(path), seed=1, out=tmp_path / "run", progress=False, duration=1.5)
     th.join(30)
     assert box.get("killed")
     assert box["breaker"].ok and "60-61 opened" in box["breaker"].text
-    assert res["sim_s"] == pytest.approx(1.0)
+    assert res["sim_s"] == pytest.approx(1.5)
     rows = messages(tmp_path / "run" / "run.mcap")
+    events = [d for topic, _, _, d in read_messages(tmp_path / "run" / "run.mcap") if topic.endswith("/events")]
+    assert any(e["text"] == "agent DG4 left" for e in events)
+    # the periods at which the run recorded the faults (the kill lands a few periods after 0.2 s)
+    seqs = lambda suffix: [d["seq"] for topic, ds in rows.items() if topic.endswith(suffix) for d in ds]
+    noticed = min(d["seq"] for topic, ds in rows.items() if "/bridge/tick/" in topic for d in ds if "DG4" in d["dead"])
+    outage = Outage(max(seqs("/agent/DG4/out")), max(seqs("/plant/cmd/DG4")), noticed)
+    assert 20 <= outage.last_setpoint <= outage.last_step < noticed < 130
     dg4 = sorted((d["seq"], d["w_star"]) for topic, ds in rows.items() if topic.endswith("/plant/meas/DG4") for d in ds)
-    late = [w for seq, w in dg4 if seq > 50]
-    assert len(late) > 40 and np.ptp(late) == 0.0  # held
-    cmd5 = [d["seq"] for topic, ds in rows.items() if topic.endswith("/plant/cmd/DG5") for d in ds]
-    assert max(cmd5) == 99  # the others kept answering to the end
-    events = [d["text"] for _, _, _, d in read_messages(tmp_path / "run" / "run.mcap") if "text" in d]
-    assert any("DG4" in e and "left" in e for e in events)
+    held = [w for seq, w in dg4 if seq > outage.last_setpoint]
+    assert len(held) >= 20 and np.ptp(held) == 0.0
+    assert max(seqs("/plant/cmd/DG5")) == 149  # the others kept answering to the end
+    ts = run_config(load_scenario(path)).plant.period_s
+    dropped = {e["source"]: e["t"] for e in events if e["text"] == "in-neighbour DG4 left the consensus sums"}
+    assert dropped == {"agent/DG3": noticed * ts, "agent/DG5": noticed * ts}  # DG4's out-neighbours on the ring
+    opened = [e["t"] for e in events if e["source"] == "plant" and "60-61 opened" in e["text"]]
+    ref = run_reference(run_config(load_scenario(path)), 1.5, seed=1, outages={"DG4": outage},
+                        operations=[(round(opened[0] / ts), "breaker", "60-61", {"closed": False})])
+    assert _assert_equal_to_reference(rows, ref) == 7 * 150
 
 
 def test_realtime_run_agrees_with_lockstep(tmp_path):

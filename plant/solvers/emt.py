@@ -23,16 +23,19 @@ over the buses only (a tree: no fill-in), compiled with numba.
   (7 instead of 69 on the 69-bus case, 3.4x faster per step).
 * The reduced GFr levels (App. B.2) are the same companion with fewer states: "static_cc" (B.12)
   is still linear in its own frame (zero rows for the current loop, i_l = i_l* inside
-  ``inner_derivatives``); an "ideal" source (B.13) has no inner states and a zero Thevenin
-  impedance, its v_o = E* - n_Q Q_f taken at the predicted Q_f. L_c dynamic or static.
+  ``inner_derivatives``); an "ideal" source (B.13) has no inner states: v_o = E* - n_Q Q_f -
+  Z_VI i_o is a Thevenin source (E* - n_Q Q_f at the predicted Q_f, the omega - 1 part of Z_VI
+  explicit) behind Z_VI(omega = 1). L_c dynamic or static.
 
-Units: pu, seconds. Supports GFr of any level (per converter) with power filters (an ideal one
-without virtual impedance), the fixed common frame, lines/loads/L_c dynamic or static, bus
+Units: pu, seconds. Supports GFr of any level (per converter) with power filters, the fixed common
+frame, lines/loads/L_c dynamic or static, bus
 capacitors and main-grid sources; any other model goes to the implicit solver
 (plant/solvers/implicit.py).
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
@@ -58,8 +61,6 @@ def supports(model: Model) -> str | None:
     g = s.gfr
     if not g.lpf:
         return "the EMT solver needs the GFr power filters"
-    if np.any((g.levels == "ideal") & ((g.r_vi != 0) | (g.l_vi != 0))):
-        return "the EMT solver's ideal-source GFr has no virtual impedance"
     return None
 
 
@@ -91,7 +92,7 @@ def _run(n_steps, n_be, h, wb, t0, rec_every,
          cap_bus, cap_k, cap_G, i_cap, known_node, known_v, known_w,
          Lp, Li, Lx, Up, Ui, Ux, Uinv, perm_r, perm_c,
          cv_bus, cv_br, Pm, Qm, PBe, PBo, Yn, Kc, PDw, PDwo, PDfr, PDfro,
-         m_p, n_q, m_d, tau, ideal, xc, sc, hist, rot, active,
+         m_p, n_q, m_d, tau, ideal, zvi_w, xc, sc, hist, rot, active,
          rec_t, rec_ibr, rec_vn, rec_xc, rec_sc):
     """Advance ``n_steps`` steps of size h (the first ``n_be`` are backward-Euler half steps).
 
@@ -177,8 +178,8 @@ def _run(n_steps, n_be, h, wb, t0, rec_every,
                         acc += (Qm[i, a, b2] + cw * PDw[i, a, b2] + cf * PDfr[i, a, b2]) * xc[i, b2]
                     acc += PBe[i, a] * (e_n + e_p) + PBo[i, a] * io_n
                 Xh[i, a] = acc
-            if ideal[i]:
-                Xh[i, 3] = e_p  # (B.13) at the end of the step; no other inner state
+            if ideal[i]:  # (B.13) at the end of the step; no other inner state
+                Xh[i, 3] = e_p + zvi_w[i] * dw * io_n
             if Yn[i] != 0.0:
                 inj[cv_bus[i]] += Yn[i] * Xh[i, 3] * rot[i] + Kc[i] * H[k]
         # ---- network solve
@@ -263,6 +264,36 @@ def _inner_matrices(model: Model, ni: int):
     return A, Be, Bo, Dw, Dwo, Dfr, Dfro
 
 
+def _ideal_source(model: Model) -> tuple[np.ndarray, np.ndarray]:
+    """Each ideal source's v_o = e + (S + (omega - 1) S_w) i_o (B.13: S = -Z_VI at omega = 1):
+    (S, S_w) read off the GFr block's own equation on unit inputs, zero for the other converters."""
+    g = model.gfr
+    full = np.zeros(g.present.shape)
+    full[ROW["w*"]] = 1.0
+    one = np.ones(g.n, complex)
+    s1 = g._v_o_ideal(full, one)
+    full[ROW["w*"]] = 2.0
+    s_w = g._v_o_ideal(full, one) - s1
+    return np.where(g.ideal, s1, 0.0), np.where(g.ideal, s_w, 0.0)
+
+
+class KernelNetwork(NamedTuple):
+    """The network the kernel integrates: branches (ends as kernel node indices, role 0 bus/ground,
+    1 from a known-voltage node, 2 a converter's coupling inductor; TR companion G, c1, c2), the
+    model node and branch behind each kernel node and branch (-1: a Kron transfer branch), and the
+    nodal matrix over the kernel's buses without the converters' Norton admittances."""
+
+    frm: np.ndarray
+    to: np.ndarray
+    role: np.ndarray
+    G: np.ndarray
+    c1: np.ndarray
+    c2: np.ndarray
+    node_model: np.ndarray
+    br_model: np.ndarray
+    Y: sp.csc_matrix
+
+
 class EmtSolver:
     """Fixed-step EMT integration of a ``Model`` (see the module docstring); keeps its internal
     state between calls so that a co-simulation can step it, read measurements and change set
@@ -306,6 +337,8 @@ class EmtSolver:
         self.PDw, self.PDfr = P @ self.Dw, P @ self.Dfr
         self.PDwo = np.einsum("nab,nb->na", P, self.Dwo)
         self.PDfro = np.einsum("nab,nb->na", P, self.Dfro)
+        s1, self.zvi_w = _ideal_source(m)
+        self.PBo[m.gfr.ideal, 3] = s1[m.gfr.ideal]  # v_o = Xh + PBo i_o, as for the other levels
         zeq = self.PBo[:, 3]
         Gc = G[m.gfr_br]
         closed = br.closed[m.gfr_br] & m.gfr.in_service
@@ -326,11 +359,12 @@ class EmtSolver:
         cols = np.concatenate([f[from_bus], t[t >= 0], t[both], f[both], caps, gb])
         vals = np.concatenate([y[from_bus], y[t >= 0], -y[both], -y[both], self.cap_G, m.bus_g[gb].astype(complex)])
         Y = sp.csc_matrix((vals, (rows, cols)), shape=(nb, nb))
-        net = (br.frm, br.to, role, G, c1, c2, np.arange(m.n_nodes), np.arange(br.n), Y)
+        net = KernelNetwork(br.frm.astype(np.int64), br.to.astype(np.int64), role, G.astype(complex), c1, c2,
+                            np.arange(m.n_nodes), np.arange(br.n), Y)
         if not np.any(dyn & (role != 2)) and caps.size == 0:
             net = self._kron(net)
-        (self.k_frm, self.k_to, self.br_role, self.br_G, self.br_c1, self.br_c2, self.node_model,
-         self.br_model, Y) = net
+        self.k_frm, self.k_to, self.br_role, self.br_G, self.br_c1, self.br_c2 = net[:6]
+        self.node_model, self.br_model, Y = net.node_model, net.br_model, net.Y
         self.k_nbus = Y.shape[0]
         self.node_of = np.full(m.n_nodes, -1, np.int64)
         self.node_of[self.node_model] = np.arange(self.node_model.size)
@@ -356,7 +390,7 @@ class EmtSolver:
             self.known_v, self.known_w = np.zeros(0, complex), np.zeros(0)
         self.n_be = 2
 
-    def _kron(self, net):
+    def _kron(self, net: KernelNetwork) -> KernelNetwork:
         """A static network (every branch but the coupling inductors algebraic, no bus capacitor)
         seen from the converters' buses K only: Y_red = Y_KK - Y_KU Y_UU^-1 Y_UK, each known-voltage
         source entering through one transfer branch per K bus (static, G = its share of the source
@@ -384,10 +418,10 @@ class EmtSolver:
         k_to = np.concatenate([node_of[to[cpl]], np.tile(np.arange(K.size), src.size)])
         k_G = np.concatenate([G[cpl], (T[:, to[src]] * G[src]).T.ravel()])
         zeros = np.zeros(n_tr, complex)
-        return (k_frm.astype(np.int64), k_to.astype(np.int64),
-                np.concatenate([np.full(n_cpl, 2), np.ones(n_tr, np.int64)]).astype(np.int64),
-                k_G.astype(complex), np.concatenate([c1[cpl], zeros]), np.concatenate([c2[cpl], zeros]),
-                node_model, np.concatenate([cpl, np.full(n_tr, -1)]), sp.csc_matrix(Yred))
+        return KernelNetwork(k_frm.astype(np.int64), k_to.astype(np.int64),
+                             np.concatenate([np.full(n_cpl, 2), np.ones(n_tr)]).astype(np.int64),
+                             k_G.astype(complex), np.concatenate([c1[cpl], zeros]), np.concatenate([c2[cpl], zeros]),
+                             node_model, np.concatenate([cpl, np.full(n_tr, -1)]), sp.csc_matrix(Yred))
 
     # ------------------------------------------------------------------ state exchange
     def load_state(self, t: float, x: np.ndarray):
@@ -476,7 +510,7 @@ class EmtSolver:
                       self.known_w, *self._lu,
                       self.cv_bus, self.br_of[m.gfr_br], self.Pm, self.Qm, self.PBe, self.PBo,
                       self.Yn, self.Kc, self.PDw, self.PDwo, self.PDfr, self.PDfro,
-                      g.m_p, g.n_q, g.m_d, g.tau_f, m.gfr.ideal, self.xc, self.sc, self.hist, self.rot, m.gfr.in_service,
+                      g.m_p, g.n_q, g.m_d, g.tau_f, m.gfr.ideal, self.zvi_w, self.xc, self.sc, self.hist, self.rot, m.gfr.in_service,
                       *rec)
         self.t = t
         self.n_be = 0

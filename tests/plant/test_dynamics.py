@@ -173,14 +173,18 @@ def test_emt_kron_network_with_a_main_grid(grid_x):
     assert np.max(np.abs(a.outputs["freq"] - b.outputs["freq"])) < 1e-3 * w_exc
 
 
-@pytest.mark.parametrize("washout", [None, 20.0])
-def test_emt_with_virtual_impedance_and_derivative_droop(washout):
+@pytest.mark.parametrize("washout, level", [(None, "full"), (20.0, "full"), (None, "ideal")])
+def test_emt_with_virtual_impedance_and_derivative_droop(washout, level):
     """Chapter 4's converters (virtual inductance, derivative droop m_D): EMT against BDF2 on the
-    model equations, with the quasi-stationary (variant 3) and the washout (variant 4) virtual impedance."""
+    model equations, with the quasi-stationary (variant 3) and the washout (variant 4) virtual
+    impedance, and as ideal sources behind the virtual impedance (B.13)."""
+    from plant.levels import with_levels
     from plant.scenario import load_scenario, resolve_scenario
 
     sc = load_scenario(resolve_scenario("ch4_four_dg"))
-    s = sc.system
+    s = with_levels(sc.system, gfr=level)
+    if level == "ideal":  # with m_D an ideal source behind L_VI + L_c is unstable (354 +- j1967 1/s)
+        s = dataclasses.replace(s, gfr=dataclasses.replace(s.gfr, m_d=np.zeros(s.gfr.n)))
     if washout:
         s = dataclasses.replace(s, gfr=dataclasses.replace(s.gfr, vi_wc=np.full(s.gfr.n, washout)))
     m = Model(s)
@@ -192,3 +196,6 @@ def test_emt_with_virtual_impedance_and_derivative_droop(washout):
     exc = np.max(np.abs(a.outputs["freq"] - 1.0))
     assert exc > 1e-4
     assert np.max(np.abs(a.outputs["freq"] - b.outputs["freq"])) < 0.002 * exc
+    if level == "ideal":  # the Thevenin source's omega-dependent Z_VI: 1e-3 of the Q excursion (9e-3 without it)
+        q_exc = np.max(np.abs(b.outputs["Q"] - b.outputs["Q"][0]))
+        assert np.max(np.abs(a.outputs["Q"] - b.outputs["Q"])) < 3e-3 * q_exc

@@ -84,7 +84,7 @@ class GFrBlock(RowBlock):
         dhpf = np.where(wc > 0, di_o - dz, di_o)  # HPF(i_o) = i_o - z
         return 1j * _k(p.l_vi) * domega * _k(hpf) + _k(p.r_vi + 1j * omega * p.l_vi) * dhpf
 
-    def _v_o_ideal_jvp(self, full, dfull, i_o, di_o):
+    def v_o_ideal_jvp(self, full, dfull, i_o, di_o):
         """Tangent of (B.13) v_o = E* - n_Q Q_f - Z_VI(omega) i_o."""
         p = self.p
         omega = full[R["w*"]] - p.m_p * full[R["Pf"]]
@@ -98,7 +98,7 @@ class GFrBlock(RowBlock):
         hpf = np.where(self.wc > 0, i_o - z, i_o)
         return (self.p.r_vi + 1j * omega * self.p.l_vi) * hpf
 
-    def _v_o_ideal(self, full, i_o):
+    def v_o_ideal(self, full, i_o):
         """(B.13): v_o = v_o* = E* - n_Q Q_f - Z_VI i_o, omega taken from the droop."""
         omega = full[R["w*"]] - self.p.m_p * full[R["Pf"]]
         return (full[R["E*"]] - self.p.n_q * full[R["Qf"]]) - self._vi_drop(omega, i_o, _c(full, "VIzd"))
@@ -106,11 +106,11 @@ class GFrBlock(RowBlock):
     def _v_o(self, full, i_o):
         """Own-frame capacitor voltage: the state, or (B.13) for the ideal-source converters."""
         v = _c(full, "vod")
-        return np.where(self.ideal, self._v_o_ideal(full, i_o), v) if self.ideal.any() else v
+        return np.where(self.ideal, self.v_o_ideal(full, i_o), v) if self.ideal.any() else v
 
     def _v_o_jvp(self, full, dfull, i_o, di_o):
         dv = _c(dfull, "vod")
-        return np.where(_k(self.ideal), self._v_o_ideal_jvp(full, dfull, i_o, di_o), dv) if self.ideal.any() else dv
+        return np.where(_k(self.ideal), self.v_o_ideal_jvp(full, dfull, i_o, di_o), dv) if self.ideal.any() else dv
 
     def terminal_voltage_full(self, full: np.ndarray, i_o_c: np.ndarray) -> np.ndarray:
         """Capacitor voltage in the common frame, v_o^c = v_o e^{j theta} [pu]."""

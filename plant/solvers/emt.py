@@ -271,9 +271,9 @@ def _ideal_source(model: Model) -> tuple[np.ndarray, np.ndarray]:
     full = np.zeros(g.present.shape)
     full[ROW["w*"]] = 1.0
     one = np.ones(g.n, complex)
-    s1 = g._v_o_ideal(full, one)
+    s1 = g.v_o_ideal(full, one)
     full[ROW["w*"]] = 2.0
-    s_w = g._v_o_ideal(full, one) - s1
+    s_w = g.v_o_ideal(full, one) - s1
     return np.where(g.ideal, s1, 0.0), np.where(g.ideal, s_w, 0.0)
 
 

@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from plant.scenario import SOLVERS
 
 
 def _load(name: str):
@@ -61,20 +62,24 @@ def _simulate(args) -> int:
         files.append(str(traj.save(args.out)))
     if args.plot:
         files.append(str(traj.plot(args.plot)))
-    o = traj.outputs
+    final = {label: dict(traj.series(g, sfx)) for label, g, sfx in (("freq_pu", "freq", "freq"), ("p_pu", "P", "p"),
+                                                                     ("q_pu", "Q", "q"), ("v_pu", "v", "v"))}
+    final = {label: {name: float(y[-1]) for name, y in series.items()} for label, series in final.items()}
     summary = dict(states=model.n, duration_s=duration, wall_s=traj.meta["wall_s"], rtf=traj.meta["rtf"],
-                   solver=traj.meta["solver"], step_s=step, max_abs_initial_derivative=f0,
-                   final=dict(freq_pu=o["freq"][-1].tolist(), p_pu=o["P"][-1].tolist(), q_pu=o["Q"][-1].tolist(),
-                              v_pu=o["v"][-1].tolist()),
+                   solver=traj.meta["solver"], step_s=step, max_abs_initial_derivative=f0, final=final,
                    files=files)
+    if "dc.v" in traj.outputs:
+        summary["final"]["dc_v_pu"] = traj.outputs["dc.v"][-1].tolist()
     if args.json:
         print(json.dumps(summary, indent=1))
         return 0
     print(f"{sc.name}: {model.n} states, {duration} s with {summary['solver']} at h = {step:g} s: "
           f"wall {summary['wall_s']:.3f} s, RTF {summary['rtf']:.1f}, max |dx/dt(0)| = {f0:.2e}")
-    for k, name in enumerate(traj.converter_names):
-        print(f"  {name:>6}: f = {o['freq'][-1][k]:.8f} pu  P = {o['P'][-1][k]:.5f}  Q = {o['Q'][-1][k]:.5f}  "
-              f"|v| = {o['v'][-1][k]:.5f}")
+    for name in final["freq_pu"]:
+        print(f"  {name:>6}: f = {final['freq_pu'][name]:.8f} pu  P = {final['p_pu'][name]:.5f}  "
+              f"Q = {final['q_pu'][name]:.5f}  |v| = {final['v_pu'][name]:.5f}")
+    if "dc_v_pu" in summary["final"]:
+        print("  DC buses: v = " + ", ".join(f"{v:.5f}" for v in summary["final"]["dc_v_pu"]) + " pu")
     for f in files:
         print(f"  wrote {f}")
     return 0
@@ -248,7 +253,7 @@ def parser() -> argparse.ArgumentParser:
     sm.add_argument("scenario")
     sm.add_argument("--duration", type=float, help="simulated time [s] (default: the scenario's)")
     sm.add_argument("--step", type=float, help="integration step [s] (default: the scenario's)")
-    sm.add_argument("--solver", choices=("auto", "emt", "reduced", "implicit"))
+    sm.add_argument("--solver", choices=SOLVERS)
     sm.add_argument("--out", type=Path, help="trajectory file (.npz, load with numpy.load)")
     sm.add_argument("--plot", type=Path, help="standard plots (.png)")
     sm.add_argument("--json", action="store_true")
@@ -338,7 +343,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ValueError, KeyError, FileNotFoundError) as exc:
+    except (ValueError, KeyError, FileNotFoundError, RuntimeError) as exc:  # RuntimeError: a solver gave up
         print(f"gridswarm {args.verb}: error: {exc}", file=sys.stderr)
         return 2
 

@@ -66,6 +66,13 @@ with the +20 % load step at bus 61 at t = 0.5 s; for ch3_case1 1 s with the +20 
   against the reference of the FULL-order case (``ieee69-full``), i.e. its model error;
   ``model_freq_error_rel`` = model_freq_error_pu / the full-order excursion.
 
+Appendix A (spec A check B5): ``appendix_a`` holds the 50-s runs of Figs. A.4, A.6 and A.8
+(scenarios ``appA_case{1,2,3}_exact``: exact KCL, the load pulse at 25-26.2 s) with the variable-step
+BDF solver ("adaptive", rtol 1e-6): ``wall_s`` (integration only, best of ``repeats``), ``steps``,
+``freq_error_rel`` of the machine's frequency against a BDF rtol 1e-8 run over the excursion, and
+``vflexp_s``: VFlexP's published time for the same run (Table A.5, an i7 at 2.8 GHz: not measured
+here, so ``x_vflexp`` compares machines too). Quick mode runs case 3 only.
+
 Timing hygiene: the process is pinned to CPU 1 (``os.sched_setaffinity``) for the whole run when
 that CPU exists, and the previous affinity restored afterwards. BLAS/OpenMP thread counts come from
 the caller's environment (set ``OMP_NUM_THREADS=OPENBLAS_NUM_THREADS=1``); ``machine`` records them
@@ -295,6 +302,39 @@ def _machine() -> dict:
 
 
 # ---------------------------------------------------------------------------- the bench
+VFLEXP_S = {"appA_case1_exact": 12.312, "appA_case2_exact": 15.953, "appA_case3_exact": 11.687}  # Table A.5
+
+
+def appendix_a(quick: bool = False, repeats: int = 3) -> list[dict]:
+    """The 50-s Appendix A runs against VFlexP's published times (module docstring)."""
+    from plant.scenario import resolve_scenario
+    from plant.simulate import simulate
+    from plant.solvers.adaptive import AdaptiveSolver
+
+    out = []
+    for name in (["appA_case3_exact"] if quick else list(VFLEXP_S)):
+        sc = load_scenario(resolve_scenario(name))
+        model = Model(sc.system)
+        x0 = model.initial_state()
+
+        def once(**opts):
+            sol = AdaptiveSolver(model.fresh(), sc.run.step, **opts)
+            tr = simulate(model, sc.run.duration, sc.run.step, sol, sc.events, sc.run.record_every, x0)
+            return tr, sol
+
+        ref, _ = once(rtol=1e-8, atol=1e-10)
+        runs = [once() for _ in range(repeats)]
+        tr, sol = min(runs, key=lambda r: r[0].meta["wall_s"])
+        f, f_ref = tr.outputs["sg.freq"][:, 0], ref.outputs["sg.freq"][:, 0]
+        exc = float(np.max(np.abs(f_ref - f_ref[0])))
+        wall = tr.meta["wall_s"]
+        out.append(dict(name=name, states=model.n, method=sol.method, rtol=sol.rtol, duration_s=sc.run.duration,
+                        wall_s=wall, steps=sol.n_steps, jacobians=sol.n_jac,
+                        freq_error_rel=float(np.max(np.abs(f - f_ref))) / exc, freq_excursion_pu=exc,
+                        vflexp_s=VFLEXP_S[name], x_vflexp=VFLEXP_S[name] / wall))
+    return out
+
+
 def run(quick: bool = False, repeats: int = 3, names: list[str] | None = None) -> dict:
     """Measure every case (or only ``names``); see the module docstring for the contract."""
     repeats = 1 if quick else max(1, int(repeats))
@@ -316,11 +356,12 @@ def run(quick: bool = False, repeats: int = 3, names: list[str] | None = None) -
             res = _run_case(case, quick, repeats, refs)
             if names is None or case.name in names:
                 out.append(res)
+        appx = appendix_a(quick, repeats) if names is None else []
     finally:
         if old_aff is not None:
             os.sched_setaffinity(0, old_aff)
     return dict(machine=machine, quick=quick, repeats=repeats, bench_wall_s=time.perf_counter() - tic_all,
-                cases=out)
+                cases=out, appendix_a=appx)
 
 
 def _run_case(case: Case, quick: bool, repeats: int, refs: dict) -> dict:
@@ -456,6 +497,12 @@ def format_table(result: dict) -> str:
                      f"chunked BDF timed on {w[0]:.2f}-{w[1]:.2f} s; BDF with scipy's own FD Jacobian rtf "
                      f"{c['baseline_scipy_fd_rtf']:.3g} (steady 0-{c['baseline_scipy_fd_window_s'][1]:g} s, "
                      f"{c['baseline_scipy_fd_stats']['njev']} Jacobians){extra}")
+    if result.get("appendix_a"):
+        lines += ["", "Appendix A, 50-s runs (spec A B5; VFlexP's times are published ones, i7 2.8 GHz, not measured here):"]
+        for a in result["appendix_a"]:
+            lines.append(f"  {a['name']:<17} {a['states']:>3} states  {a['method']} rtol {a['rtol']:g}: "
+                         f"wall {a['wall_s']:.2f} s, {a['steps']} steps, freq error {a['freq_error_rel']:.1e} of the "
+                         f"{a['freq_excursion_pu']:.2e} pu excursion; VFlexP {a['vflexp_s']:.3f} s (x {a['x_vflexp']:.1f})")
     rows = check_targets(result)
     if rows:
         lines.append("")

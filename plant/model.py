@@ -123,6 +123,8 @@ class Model:
         node = nb
         for b in self.blocks:
             node = b.attach(br, node, nb)
+        for b in self.blocks:
+            b.operating_point(self.pf)
         self.gfr = next((b for b in self.blocks if b.kind == "gfr"), None)
         self.grid = next((b for b in self.blocks if b.kind == "grid"), None)
         self.frame_ref = None

@@ -22,7 +22,7 @@ from plant.units import Bases
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 PASSTHROUGH = ("secondary", "links", "agents", "plant")  # sections other modules validate
 EVENT_KINDS = ("load_scale", "load_set", "breaker", "setpoint", "trip")
-SOLVERS = ("auto", "emt", "reduced", "implicit")
+SOLVERS = ("auto", "emt", "reduced", "implicit", "adaptive")
 
 
 class ScenarioError(ValueError):

@@ -1,9 +1,11 @@
 """Run the plant alone: pick a solver, apply timed events, record trajectories, save and plot.
 
-``simulate(model, ...)`` returns a ``Trajectory`` (states with names, per-converter outputs, times).
+``simulate(model, ...)`` returns a ``Trajectory`` (states with names, every device's outputs, times).
 ``Trajectory.save`` writes one NPZ a researcher loads with ``np.load(path)``: arrays ``t`` [s],
-``x`` (samples x states), ``state_names``, ``converter_names`` and one array per output
-(samples x converters): freq, v, P, Q, p, q, v_pcc [pu], theta_pcc [rad], w_star, e_star [pu].
+``x`` (samples x states), ``state_names``, ``converter_names`` and one array per output of
+``Model.measurements``: the grid-forming converters' freq, v, P, Q, p, q, v_pcc [pu], theta_pcc
+[rad], w_star, e_star [pu] (samples x converters), and the other devices' prefixed with their kind
+("sg.freq", "gfl.p", "dc.v", ...: samples x devices of that kind, in case order).
 """
 
 from __future__ import annotations
@@ -15,14 +17,17 @@ from pathlib import Path
 import numpy as np
 
 from plant.model import Model
-from plant.solvers import emt, implicit, reduced
+from plant.solvers import adaptive, emt, implicit, reduced
 
-OUTPUTS = ("freq", "v", "P", "Q", "p", "q", "v_pcc", "theta_pcc", "w_star", "e_star")
+# Plot panels: (label, GFr output, the other AC devices' output suffix)
+PANELS = (("frequency [Hz]", "freq", "freq"), ("|v| [pu]", "v", "v"), ("P [pu]", "P", "p"), ("Q [pu]", "Q", "q"))
+AC_DEVICES = ("sg", "gfl", "grid")
 
 
 def make_solver(model: Model, name: str = "auto", h: float = 1e-4):
     """"emt" (nodal, compiled), "reduced" (Kron-reduced network, compiled RK4), "implicit" (any
-    model), or "auto": the fastest solver that supports the model."""
+    model, fixed step), "adaptive" (any model, variable-step BDF: long offline runs), or "auto": the
+    fastest fixed-step solver that supports the model."""
     if name == "auto":
         name = "reduced" if reduced.supports(model) is None else "emt" if emt.supports(model) is None else "implicit"
     if name == "emt":
@@ -31,7 +36,9 @@ def make_solver(model: Model, name: str = "auto", h: float = 1e-4):
         return reduced.ReducedSolver(model, h)
     if name == "implicit":
         return implicit.ImplicitSolver(model, h)
-    raise ValueError(f"unknown solver {name!r}; use auto, emt, reduced or implicit")
+    if name == "adaptive":
+        return adaptive.AdaptiveSolver(model, h)
+    raise ValueError(f"unknown solver {name!r}; use auto, emt, reduced, implicit or adaptive")
 
 
 @dataclass
@@ -42,6 +49,7 @@ class Trajectory:
     converter_names: list[str]
     outputs: dict[str, np.ndarray]
     meta: dict = field(default_factory=dict)
+    device_names: dict[str, list[str]] = field(default_factory=dict)  # kind -> names, in case order
 
     def save(self, path: str | Path) -> Path:
         path = Path(path)
@@ -50,23 +58,39 @@ class Trajectory:
                             converter_names=np.array(self.converter_names), **self.outputs)
         return path
 
+    def series(self, gfr_key: str, suffix: str) -> list[tuple[str, np.ndarray]]:
+        """(label, samples) of one quantity for every AC device: the GFr's ``gfr_key`` (|v_o|,
+        filtered P, Q) and the other devices' "<kind>.<suffix>" (terminal values)."""
+        out = [(name, self.outputs[gfr_key][:, k]) for k, name in enumerate(self.converter_names)
+               if gfr_key in self.outputs]
+        for kind in AC_DEVICES:
+            arr = self.outputs.get(f"{kind}.{suffix}")
+            names = self.device_names.get(kind, [])
+            if arr is not None:
+                out += [(names[k] if k < len(names) else f"{kind}{k + 1}", arr[:, k]) for k in range(arr.shape[1])]
+        return out
+
     def plot(self, path: str | Path) -> Path:
-        """The standard four panels (frequency, voltage, P, Q of every converter) as PNG."""
+        """The standard four panels (frequency, voltage, P, Q of every AC source: the grid-forming
+        converters, machines, grid-following converters, the main grid), plus the DC bus voltages of
+        a hybrid case, as PNG."""
         import matplotlib
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        fig, axes = plt.subplots(4, 1, sharex=True, figsize=(8, 9))
+        panels = [(label, self.series(g, sfx)) for label, g, sfx in PANELS]
+        if "dc.v" in self.outputs:
+            panels.append(("DC voltage [pu]", [(f"DC bus {k + 1}", v) for k, v in enumerate(self.outputs["dc.v"].T)]))
+        fig, axes = plt.subplots(len(panels), 1, sharex=True, figsize=(8, 2.25 * len(panels)))
         f_b = self.meta.get("f_hz", 50.0)
-        panels = (("freq", f_b, "frequency [Hz]"), ("v", 1.0, "|v_o| [pu]"), ("P", 1.0, "P_f [pu]"),
-                  ("Q", 1.0, "Q_f [pu]"))
-        for ax, (key, scale, label) in zip(axes, panels):
-            for k, name in enumerate(self.converter_names):
-                ax.plot(self.t, self.outputs[key][:, k] * scale, label=name, lw=1)
+        for ax, (label, lines) in zip(axes, panels):
+            for name, y in lines:
+                ax.plot(self.t, y * (f_b if label.startswith("frequency") else 1.0), label=name, lw=1)
             ax.set_ylabel(label)
             ax.grid(alpha=0.3)
-        axes[0].legend(ncol=min(len(self.converter_names), 7), fontsize=7, loc="best")
+            if lines:
+                ax.legend(ncol=min(len(lines), 7), fontsize=7, loc="best")
         axes[-1].set_xlabel("time [s]")
         fig.suptitle(self.meta.get("case", ""))
         fig.tight_layout()
@@ -77,17 +101,22 @@ class Trajectory:
         return path
 
 
-def simulate(model: Model, duration: float, h: float = 1e-4, solver: str = "auto", events=(),
+def simulate(model: Model, duration: float, h: float = 1e-4, solver="auto", events=(),
              record_every: int = 10, x0: np.ndarray | None = None) -> Trajectory:
     """Integrate ``model`` from ``x0`` (default: the power-flow initial state) for ``duration`` s.
 
-    ``events``: objects with t [s], kind, target, params (plant.scenario.Event); each is applied at
-    the step nearest its time. ``meta['wall_s']`` is the integration wall time (recording excluded).
+    ``solver``: a name for ``make_solver`` or a solver object set up on a model of its own (its
+    options chosen by the caller). ``events``: objects with t [s], kind, target, params
+    (plant.scenario.Event); each is applied at the step nearest its time. ``meta['wall_s']`` is the
+    integration wall time (recording excluded).
     """
     x0 = model.initial_state() if x0 is None else x0
-    if events:
-        model = model.fresh()  # events change the network of the model they act on
-    sol = make_solver(model, solver, h)
+    if isinstance(solver, str):
+        if events:
+            model = model.fresh()  # events change the network of the model they act on
+        sol = make_solver(model, solver, h)
+    else:
+        sol, model = solver, solver.model
     sol.load_state(0.0, x0)
     n_total = int(round(duration / h))
     marks = sorted(events, key=lambda e: e.t)
@@ -112,8 +141,8 @@ def simulate(model: Model, duration: float, h: float = 1e-4, solver: str = "auto
             sol.apply_event(ev.kind, ev.target, ev.params)
             wall += time.perf_counter() - tic
     t, x = np.concatenate(ts), np.concatenate(xs)
-    outputs = {k: np.array([s[k] for s in samples]) for k in OUTPUTS if k in samples[0]}
+    outputs = {k: np.array([s[k] for s in samples]) for k in samples[0]}
     names = list(model.gfr.names) if model.gfr is not None else []
     meta = dict(case=model.system.name, solver=sol.name, step_s=h, duration_s=duration, wall_s=wall,
                 rtf=duration / wall if wall > 0 else float("inf"), f_hz=model.bases.f_hz)
-    return Trajectory(t, x, model.state_names(), names, outputs, meta)
+    return Trajectory(t, x, model.state_names(), names, outputs, meta, {b.kind: list(b.names) for b in model.blocks})

@@ -55,6 +55,10 @@ class Block:
         return np.zeros(0)
 
     # ---- initialisation and output
+    def operating_point(self, pf) -> None:
+        """Take the constants the block's equations hold at the power-flow point (a machine's field
+        flux and mechanical torque); called once when the model is built."""
+
     def initial(self, pf, rot: complex, i_br: np.ndarray, ctx: dict) -> np.ndarray:
         """States at the power-flow operating point; also writes the block's branch currents."""
         return np.zeros(0)

@@ -9,7 +9,7 @@ d delta/dt = omega_b (omega - omega_com), the j omega L_s i term becomes j omega
 States per machine: theta (rotor angle delta; absent for the frame reference), omega, with
     2H d(omega)/dt = T_m - T_e - D (omega - 1),  T_e = Re(e conj(i)) / omega  (= psi_f i_q)  (A 6.6)
     d(delta)/dt = omega_b (omega - omega_com).
-psi_f and T_m are operating-point constants set by ``initial`` from the power flow.
+psi_f and T_m are operating-point constants taken from the power flow when the model is built.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ class SgBlock(Block):
         self.p, self.omega_b, self.n, self.names = p, omega_b, p.n, list(p.names)
         self.has_theta = np.ones(self.n, bool)
         self.has_theta[0] = not frame_reference  # the first machine's rotor defines the common frame
-        self.psi_f = np.full(self.n, np.nan)  # set by ``initial``
+        self.psi_f = np.full(self.n, np.nan)  # set by ``operating_point``
         self.t_m = np.full(self.n, np.nan)
 
     # ----------------------------------------------------------------- layout
@@ -121,11 +121,14 @@ class SgBlock(Block):
         """Rotation by -delta_0 of the first machine, so that its EMF lies on the common q-axis."""
         return np.exp(-1j * (np.angle(self._e0(pf)[0][0]) - np.pi / 2))
 
+    def operating_point(self, pf) -> None:
+        e0, i = self._e0(pf)
+        self.psi_f = np.abs(e0)
+        self.t_m = (e0 * np.conj(i)).real  # T_m = T_e at omega = 1 (both invariant to the frame rotation)
+
     def initial(self, pf, rot, i_br, ctx):
         e0, i = self._e0(pf, rot)
         i_br[self.branches] = i
-        self.psi_f = np.abs(e0)
-        self.t_m = (e0 * np.conj(i)).real  # T_m = T_e at omega = 1
         delta = np.angle(e0) - np.pi / 2
         return np.concatenate([delta[self.has_theta], np.ones(self.n)])
 

@@ -66,3 +66,14 @@ def test_format_table(quick):
     text = bench.format_table(quick)
     for name in CASE_NAMES:
         assert name in text
+
+
+def test_appendix_a_runs(quick):
+    """Spec A B5: the 50-s run (quick: case 3), accurate against its tight reference, with VFlexP's
+    published time beside it (a ratio, not a target: the machines differ)."""
+    (a,) = quick["appendix_a"]
+    assert a["name"] == "appA_case3_exact" and a["states"] == 16 and a["duration_s"] == 50.0
+    assert a["vflexp_s"] == 11.687 and a["x_vflexp"] == pytest.approx(a["vflexp_s"] / a["wall_s"])
+    assert a["freq_excursion_pu"] > 5e-3  # the pulse happened
+    assert a["freq_error_rel"] < 1e-2  # measured 1.4e-4
+    assert 0 < a["steps"] < 50 / 1e-4 / 10  # variable steps: far fewer than a 100 us fixed step takes

@@ -165,3 +165,53 @@ def test_case3_load_pulse_returns_to_steady_state():
     assert dev[0] < 1e-9  # flat before the event
     assert w_min[1] < 1 - 5e-3  # the pulse slows the machine (about -7.5e-3 pu)
     assert np.max(np.abs(x - x0)) < 2e-3 * dev[1]  # back at the operating point
+
+
+def _pulse(t_on=0.5, t_off=1.7):
+    """The scenarios' +10 % pulse at bus 2, moved earlier to keep the runs short."""
+    from plant.scenario import Event
+
+    return [Event(t_on, "load_scale", "L2", {"factor": 1.1}, 0), Event(t_off, "load_scale", "L2", {"factor": 1.0}, 0)]
+
+
+@pytest.mark.parametrize("case", ["appA_case1_exact", "appA_case3_exact"])
+def test_adaptive_solver_follows_the_fixed_step_one(case):
+    """The variable-step BDF (restarted at each event, dense output on the record grid) against the
+    fixed-step BDF2 at 50 us on the same model and pulse; both start from a fresh model (a machine's
+    operating-point constants come with the model, not with its initial state)."""
+    from plant.simulate import simulate
+
+    m = Model(_system(case))
+    a = simulate(m, 2.5, 1e-4, "adaptive", _pulse(), record_every=10)
+    b = simulate(m, 2.5, 5e-5, "implicit", _pulse(), record_every=20)
+    assert a.meta["solver"] == "adaptive" and a.t.size == b.t.size and np.allclose(a.t, b.t)
+    f_a, f_b = a.outputs["sg.freq"][:, 0], b.outputs["sg.freq"][:, 0]
+    exc = np.max(np.abs(f_b - f_b[0]))
+    assert exc > 3e-3
+    assert np.max(np.abs(f_a - f_b)) < 2e-4 * exc  # measured 1.9e-5 (case 1), 2.2e-7 (case 3)
+
+
+def test_nonlinear_and_linearised_responses_to_the_pulse_overlap():
+    """Spec A B4 (Fig. A.4(f)): the machine frequency after the small load pulse, non-linear (adaptive
+    BDF) against the exact linearisation with the load input L2/scale = 0.1 during the pulse."""
+    from scipy.linalg import expm
+
+    from plant.simulate import simulate
+
+    m = Model(_system("appA_case1_exact"))
+    x0 = m.initial_state()
+    A, B, C, D, ins, outs = m.linearize(0.0, x0, inputs=("load",), outputs=("sg.freq",))
+    u_col, y_row = ins.index("L2/scale"), outs.index("SG1/freq")
+    tr = simulate(m, 4.0, 1e-4, "adaptive", _pulse(), record_every=10, x0=x0)
+    h, n = 1e-3, A.shape[0]
+    E = expm(np.block([[A, B[:, [u_col]]], [np.zeros((1, n + 1))]]) * h)  # zero-order hold on u
+    Phi, Gam = E[:n, :n], E[:n, n]
+    dx, y_lin = np.zeros(n), [0.0]
+    for t in tr.t[:-1]:
+        u = 0.1 if 0.5 - 1e-9 <= t < 1.7 - 1e-9 else 0.0
+        dx = Phi @ dx + Gam * u
+        y_lin.append(C[y_row] @ dx + D[y_row, u_col] * (0.1 if 0.5 - 1e-9 <= t + h < 1.7 - 1e-9 else 0.0))
+    dy = tr.outputs["sg.freq"][:, 0] - tr.outputs["sg.freq"][0, 0]
+    exc = np.max(np.abs(dy))
+    assert exc > 3e-3
+    assert np.max(np.abs(dy - np.array(y_lin))) < 0.02 * exc  # measured 0.6 % of the 7.4e-3 pu dip

@@ -1,0 +1,62 @@
+"""Variable-step stiff integration of any ``Model``: scipy's BDF (or Radau) with the exact Jacobian.
+
+The offline counterpart of VFlexP's variable-step Simulink runs (spec A 3.5): once the d-q variables
+settle to constants the step grows to seconds, so long runs of small systems (Appendix A, 50 s with
+a load pulse) cost a fraction of a fixed step. ``advance(n)`` integrates to t + n h in one call and
+samples the dense output every ``record_every`` h (h only sets the time grid); every event
+restarts the integration, as it must at a discontinuity. Each call restarts too, so a co-simulation
+that advances one control period at a time is better served by the fixed-step solvers.
+Units: pu, seconds.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.integrate import solve_ivp
+
+from plant.model import Model
+from plant.solvers import Records
+
+
+class AdaptiveSolver:
+    name = "adaptive"
+
+    def __init__(self, model: Model, h: float, method: str = "BDF", rtol: float = 1e-6, atol: float = 1e-9):
+        self.model, self.h, self.method, self.rtol, self.atol = model, float(h), method, rtol, atol
+        self.t, self.x = 0.0, None
+        self.n_steps = self.n_jac = 0  # accepted steps and Jacobians of all calls so far
+
+    def load_state(self, t: float, x: np.ndarray):
+        self.t, self.x = float(t), np.array(x, float)
+
+    def state(self) -> np.ndarray:
+        return self.x.copy()
+
+    def advance(self, n_steps: int, record_every: int = 0):
+        if n_steps <= 0:
+            return Records(np.zeros(0), lambda: np.zeros((0, self.x.size)))
+        t_end = self.t + n_steps * self.h
+        nrec = n_steps // record_every if record_every else 0
+        t_rec = self.t + self.h * record_every * np.arange(1, nrec + 1)
+        # Time counted from the start of the call: the tiny-shunt transient after an event needs steps
+        # far below the float spacing of an absolute time of tens of seconds.
+        t0, m = self.t, self.model
+        sol = solve_ivp(lambda tau, x: m.rhs(t0 + tau, x), (0.0, t_end - t0), self.x, method=self.method,
+                        jac=lambda tau, x: m.jacobian(t0 + tau, x), rtol=self.rtol, atol=self.atol,
+                        dense_output=nrec > 0)
+        if not sol.success:
+            raise RuntimeError(f"adaptive solver ({self.method}) failed at t = {t0 + sol.t[-1]:.6f} s: {sol.message}")
+        self.n_steps += sol.t.size - 1
+        self.n_jac += sol.njev
+        self.t, self.x = t_end, sol.y[:, -1].copy()
+        x_rec = sol.sol(np.minimum(t_rec, t_end) - t0).T if nrec else np.zeros((0, self.x.size))
+        return Records(t_rec, lambda: x_rec)
+
+    def set_setpoints(self, omega_star=None, e_star=None):
+        self.x = self.model.set_setpoints(self.x, omega_star, e_star)
+
+    def apply_event(self, kind: str, target: str, params: dict):
+        self.x, _ = self.model.apply_event(kind, target, params, self.x)
+
+    def measure(self) -> dict:
+        return self.model.measurements(self.t, self.x)

@@ -28,9 +28,8 @@ over the buses only (a tree: no fill-in), compiled with numba.
   explicit) behind Z_VI(omega = 1). L_c dynamic or static.
 
 Units: pu, seconds. Supports GFr of any level (per converter) with power filters, the fixed common
-frame, lines/loads/L_c dynamic or static, bus
-capacitors and main-grid sources; any other model goes to the implicit solver
-(plant/solvers/implicit.py).
+frame, lines/loads/L_c dynamic or static, bus capacitors and main-grid sources; any other model
+goes to the implicit solver (plant/solvers/implicit.py).
 """
 
 from __future__ import annotations

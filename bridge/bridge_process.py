@@ -9,7 +9,8 @@ all the work, so there is no shared state and no lock.
   queue the message of each ``AgentOut(k)`` at its sim time t; once every live agent has answered
   (or vanished: liveliness DELETE), ``Tick("plant", k, total)`` with total = deliveries of period k.
 * realtime: the emulator runs on scaled wall time ``time.monotonic() * scale`` [sim s], so a
-  sim delay d costs d / scale wall seconds; ``Delivery.seq = 0`` and
+  sim delay d costs d / scale wall seconds, counted from the sender's put (the sample's Zenoh
+  timestamp, ``sent_at``); ``Delivery.seq = 0`` and
   ``t_delivered = t_sent + elapsed wall time * scale``. The loop sleeps until the next due message.
 
 A payload that does not decode to its key's type is counted, logged as an ``Event`` on ``events``
@@ -44,6 +45,18 @@ POLL = 0.1  # [wall s] longest sleep of the loop, bounds the reaction to ``stop`
 JSON = zenoh.Encoding.APPLICATION_JSON
 
 
+def sent_at(sample) -> float:
+    """When ``sample`` was put, on this process's monotonic clock [s]: its Zenoh timestamp (the
+    publisher's clock: the same one on one machine, synchronised ones across machines), so that a
+    link's delay runs from the sender's put and the inbound hop is not added to it; the arrival
+    time if the sample carries no timestamp."""
+    now = time.monotonic()
+    if sample.timestamp is None:
+        return now
+    age = time.time() - sample.timestamp.get_time().timestamp()
+    return now - min(max(age, 0.0), 1.0)  # a skewed clock can make it late, never early or stale
+
+
 class _Bridge:
     def __init__(self, cfg: RunConfig, run: str, session: zenoh.Session, mode: str, scale: float, seed: int):
         if mode not in ("lockstep", "realtime"):
@@ -69,7 +82,7 @@ class _Bridge:
         return [
             s.declare_subscriber(k.clock, lambda x: put(("clock", str(x.key_expr), x.payload.to_bytes()))),
             s.declare_subscriber(f"{k.root}/agent/*/out",
-                                 lambda x: put(("out", str(x.key_expr), x.payload.to_bytes(), time.monotonic()))),
+                                 lambda x: put(("out", str(x.key_expr), x.payload.to_bytes(), sent_at(x)))),
             s.declare_subscriber(k.control, lambda x: put(("control", str(x.key_expr), x.payload.to_bytes()))),
             s.liveliness().declare_subscriber(k.all_alive, lambda x: put(("alive", str(x.key_expr), x.kind)),
                                               history=True),
@@ -109,8 +122,8 @@ class _Bridge:
                 next_stats = time.monotonic() + STATS_EVERY
         self.stats()
 
-    def handle(self, kind: str, key: str, data, t_recv: float = 0.0) -> None:
-        """One inbox item; ``t_recv`` [monotonic wall s] is when an AgentOut arrived."""
+    def handle(self, kind: str, key: str, data, t_sent: float = 0.0) -> None:
+        """One inbox item; ``t_sent`` [monotonic wall s] is when an AgentOut was put (``sent_at``)."""
         if kind == "alive":
             return self.on_alive(key, data)
         if kind == "query":
@@ -126,7 +139,7 @@ class _Bridge:
         if kind == "clock":
             self.on_clock(msg)
         elif kind == "out":
-            self.on_out(msg, t_recv)
+            self.on_out(msg, t_sent)
         elif msg.op == "stop":
             self.running = False
 
@@ -166,12 +179,12 @@ class _Bridge:
         self.period = [c.seq, set(self.live), len(due)]
         self.finish_period()
 
-    def on_out(self, out: M.AgentOut, t_recv: float) -> None:
+    def on_out(self, out: M.AgentOut, t_sent: float) -> None:
         if out.msg is not None:
             if self.mode == "lockstep":
                 self.emu.send(out.src, out.t, out.msg)
             else:
-                self.emu.send(out.src, t_recv * self.scale, (out.t, out.msg))
+                self.emu.send(out.src, t_sent * self.scale, (out.t, out.msg))
         if self.period is not None and out.seq == self.period[0]:
             self.period[1].discard(out.src)
             self.finish_period()

@@ -29,6 +29,8 @@ def config(mode: str = "client", connect=(DEFAULT_ENDPOINT,), listen=()) -> zeno
     # Shared memory (on by default above 3 kB) stalled the plant's larger profile messages by ~0.1 s
     # every few seconds in realtime runs; loopback TCP is fast enough for this traffic.
     c.insert_json5("transport/shared_memory/enabled", "false")
+    # Publishers stamp their samples (HLC time): the bridge times link delays from the sender's put.
+    c.insert_json5("timestamping/enabled", '{"router": true, "peer": true, "client": true}')
     c.insert_json5("listen/endpoints", json.dumps(list(listen)))
     c.insert_json5("connect/endpoints", json.dumps(list(connect)))
     return c

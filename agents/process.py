@@ -3,7 +3,8 @@
 Subscribes to its measurements, its in-links, its lockstep tick, the run's liveliness tokens
 and the control key. An in-neighbour whose agent is gone leaves the consensus sums until it is back
 (an ``Event`` says so each time): in realtime as soon as its liveliness token disappears; in
-lockstep from the period whose ``Tick.dead`` lists it, so that the run stays deterministic. Zenoh callbacks only enqueue (notes/middleware.md pitfall 4); the main loop
+lockstep from the period whose ``Tick.dead`` lists it, so that the run stays deterministic.
+Zenoh callbacks only enqueue (notes/middleware.md pitfall 4); the main loop
 decodes and steps. Every period it publishes ``AgentOut(seq=k)`` (with its ``Consensus`` message
 if it sends one) and then ``SetPoint(seq=k)``.
 

@@ -166,7 +166,7 @@ def _run(n_steps, n_be, h, wb, t0, rec_every,
             dfr = dw - m_d[i] * hist[i, 0] / wb  # frame speed - 1
             cw = (0.5 * hs if be else hs) * dw
             cf = (0.5 * hs if be else hs) * dfr
-            for a in range(0 if ideal[i] else ni):
+            for a in range(0 if ideal[i] else ni):  # an ideal source has only its Thevenin v_o
                 acc = (cw * PDwo[i, a] + cf * PDfro[i, a]) * io_n
                 if be:
                     for b2 in range(ni):
@@ -198,7 +198,7 @@ def _run(n_steps, n_be, h, wb, t0, rec_every,
             io_c = Yn[i] * (Xh[i, 3] * rot[i] - v_node[cv_bus[i]]) + Kc[i] * H[k] if Yn[i] != 0.0 else 0.0j
             i_br[k] = io_c
             io = io_c * np.conj(rot[i])
-            for a in range(3 if ideal[i] else 0, 4 if ideal[i] else ni):
+            for a in range(ni):
                 xc[i, a] = Xh[i, a] + PBo[i, a] * io
             v_node[br_f[k]] = xc[i, 3] * rot[i]
             s = xc[i, 3] * np.conj(io)

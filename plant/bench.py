@@ -88,12 +88,12 @@ import sys
 import time
 
 import numpy as np
-from scipy.integrate import solve_ivp
 
 from plant.levels import reduced, with_levels
 from plant.model import Model, fd_jacobian
 from plant.scenario import load_scenario
-from plant.simulate import make_solver
+from plant.simulate import make_solver, simulate
+from plant.solvers.adaptive import AdaptiveSolver
 
 DT_OUT = 1e-3  # output grid [s]
 CHUNK = 10e-3  # co-simulation exchange interval of the chunked baseline [s]
@@ -196,33 +196,12 @@ def jacobian_for(model: Model, kind: str):
 
 
 def _ivp_run(case: Case, model: Model, x0: np.ndarray, opts: dict, jac: str = "exact"):
-    """solve_ivp driven once per event-free segment, evaluated on the grid; events by
-    Model.apply_event between segments. Returns (wall of the solve_ivp calls, freq, p, x, stats)."""
-    grid, bounds = _grid(case)
+    """solve_ivp (``plant.solvers.adaptive``) once per event-free segment, dense output on the grid,
+    events by Model.apply_event between segments: (wall, freq, p, x, solve_ivp stats)."""
     m = model.fresh()
-    wall, x = 0.0, x0.copy()
-    fs, ps, xs = [], [], []
-    stats = dict(nfev=0, njev=0, nlu=0)
-    for k, ev in enumerate(list(case.events) + [None]):
-        a, b = bounds[k], bounds[k + 1]
-        if b > a:
-            t_eval = grid[a:b + 1] if k == 0 else grid[a + 1:b + 1]
-            tic = time.perf_counter()
-            sol = solve_ivp(m.rhs, (grid[a], grid[b]), x, t_eval=t_eval, jac=jacobian_for(m, jac), **opts)
-            wall += time.perf_counter() - tic
-            if not sol.success:
-                raise RuntimeError(f"{case.name}: solve_ivp {opts['method']} failed: {sol.message}")
-            for key in stats:
-                stats[key] += int(getattr(sol, key))
-            f, p = _outputs(m, sol.t, sol.y.T)
-            fs.append(f), ps.append(p), xs.append(sol.y.T)
-            x = sol.y[:, -1].copy()
-        elif k == 0:
-            f, p = _outputs(m, [0.0], [x0])
-            fs.append(f), ps.append(p), xs.append(x0[None])
-        if ev is not None:
-            x, _ = m.apply_event(ev.kind, ev.target, ev.params, x)
-    return wall, np.concatenate(fs), np.concatenate(ps), np.concatenate(xs), stats
+    sol = AdaptiveSolver(m, DT_OUT, jac=jacobian_for(m, jac), **opts)
+    tr = simulate(m, case.duration, DT_OUT, sol, case.events, 1, x0)
+    return tr.meta["wall_s"], tr.outputs["freq"], tr.outputs["p"], tr.x, sol.stats
 
 
 def _chunked(case: Case, model: Model, x_ref: np.ndarray, pre: float, post: float, jac: str = "fd"):
@@ -240,18 +219,17 @@ def _chunked(case: Case, model: Model, x_ref: np.ndarray, pre: float, post: floa
     marks = sorted(set(np.round(np.arange(t0, t1 + 1e-12, CHUNK), 9)) | {round(t1, 9)}
                    | {round(e.t, 9) for e in case.events if t0 < e.t < t1})
     pending = [e for e in case.events if t0 - 1e-12 < e.t < t1]
+    sol = AdaptiveSolver(m, DT_OUT, jac=jacobian_for(m, jac), **BASE_OPTS)
+    sol.load_state(t0, x)
     wall, fs, ps, idx = 0.0, [], [], []
     for a, b in zip(marks[:-1], marks[1:]):
         while pending and pending[0].t <= a + 1e-12:
             ev = pending.pop(0)
-            x, _ = m.apply_event(ev.kind, ev.target, ev.params, x)
+            sol.apply_event(ev.kind, ev.target, ev.params)
         tic = time.perf_counter()
-        sol = solve_ivp(m.rhs, (a, b), x, jac=jacobian_for(m, jac), **BASE_OPTS)
+        sol.advance(int(round((b - a) / DT_OUT)))  # one solve_ivp call: a co-simulation restart
         wall += time.perf_counter() - tic
-        if not sol.success:
-            raise RuntimeError(f"{case.name}: chunked BDF failed at t = {a}: {sol.message}")
-        x = sol.y[:, -1].copy()
-        f, p = _outputs(m, [b], [x])
+        f, p = _outputs(m, [b], [sol.x])
         fs.append(f[0]), ps.append(p[0]), idx.append(int(round(b / DT_OUT)))
     return (t0, t1), wall, np.array(fs), np.array(ps), np.array(idx)
 
@@ -264,16 +242,18 @@ def _radau_check(case: Case, model: Model, x_r, f_r, p_r, before: float = 0.005,
     k0, ke = int(round((ev.t - before) / DT_OUT)), int(round(ev.t / DT_OUT))
     k1 = int(round((ev.t + after) / DT_OUT))
     m = model.fresh()
+    sol = AdaptiveSolver(m, DT_OUT, **REF_OPTS)
+    sol.load_state(grid[k0], x_r[k0])
     tic = time.perf_counter()
-    s1 = solve_ivp(m.rhs, (grid[k0], grid[ke]), x_r[k0], t_eval=grid[k0:ke + 1], jac=m.jacobian, **REF_OPTS)
-    f1, p1 = _outputs(m, s1.t, s1.y.T)
-    x, _ = m.apply_event(ev.kind, ev.target, ev.params, s1.y[:, -1])
-    s2 = solve_ivp(m.rhs, (grid[ke], grid[k1]), x, t_eval=grid[ke + 1:k1 + 1], jac=m.jacobian, **REF_OPTS)
-    f2, p2 = _outputs(m, s2.t, s2.y.T)
+    r1 = sol.advance(ke - k0, 1)
+    f1, p1 = _outputs(m, np.r_[grid[k0], r1.t], np.vstack([x_r[k0], r1.x]))
+    sol.apply_event(ev.kind, ev.target, ev.params)
+    r2 = sol.advance(k1 - ke, 1)
+    f2, p2 = _outputs(m, r2.t, r2.x)
     f, p = np.concatenate([f1, f2]), np.concatenate([p1, p2])
     return dict(window_s=[float(grid[k0]), float(grid[k1])], method="Radau rtol=1e-9 atol=1e-11 from the EMT 5 us state",
                 freq_diff_pu=_err(f, f_r[k0:k1 + 1]), p_diff_pu=_err(p, p_r[k0:k1 + 1]),
-                wall_s=time.perf_counter() - tic, nfev=int(s1.nfev + s2.nfev), njev=int(s1.njev + s2.njev))
+                wall_s=time.perf_counter() - tic, nfev=sol.stats["nfev"], njev=sol.stats["njev"])
 
 
 def _err(a, b) -> float:
@@ -308,8 +288,6 @@ VFLEXP_S = {"appA_case1_exact": 12.312, "appA_case2_exact": 15.953, "appA_case3_
 def appendix_a(quick: bool = False, repeats: int = 3) -> list[dict]:
     """The 50-s Appendix A runs against VFlexP's published times (module docstring)."""
     from plant.scenario import resolve_scenario
-    from plant.simulate import simulate
-    from plant.solvers.adaptive import AdaptiveSolver
 
     out = []
     for name in (["appA_case3_exact"] if quick else list(VFLEXP_S)):
@@ -329,7 +307,7 @@ def appendix_a(quick: bool = False, repeats: int = 3) -> list[dict]:
         exc = float(np.max(np.abs(f_ref - f_ref[0])))
         wall = tr.meta["wall_s"]
         out.append(dict(name=name, states=model.n, method=sol.method, rtol=sol.rtol, duration_s=sc.run.duration,
-                        wall_s=wall, steps=sol.n_steps, jacobians=sol.n_jac,
+                        wall_s=wall, steps=sol.stats["steps"], jacobians=sol.stats["njev"],
                         freq_error_rel=float(np.max(np.abs(f - f_ref))) / exc, freq_excursion_pu=exc,
                         vflexp_s=VFLEXP_S[name], x_vflexp=VFLEXP_S[name] / wall))
     return out
@@ -403,10 +381,12 @@ def _run_case(case: Case, quick: bool, repeats: int, refs: dict) -> dict:
     e_wall = min(_ivp_run(case, model, x0, BASE_OPTS, jac="exact")[0] for _ in range(repeats))
     # --- the same BDF with scipy's built-in FD Jacobian, on a short steady-state window only
     t_spec = 0.01 if quick else 0.05
+    spec = AdaptiveSolver(model.fresh(), t_spec, jac=None, **BASE_OPTS)
+    spec.load_state(0.0, x0)
     tic = time.perf_counter()
-    sol = solve_ivp(model.fresh().rhs, (0.0, t_spec), x0, **BASE_OPTS)
+    spec.advance(1)
     spec_wall = time.perf_counter() - tic
-    spec_stats = dict(nfev=int(sol.nfev), njev=int(sol.njev), nlu=int(sol.nlu), steps=len(sol.t) - 1)
+    spec_stats = spec.stats
     # --- baseline restarted every 10 ms, on a window
     pre, post = (0.05, 0.05) if quick else (0.1, 0.2)
     c_walls = []

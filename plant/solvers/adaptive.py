@@ -21,10 +21,13 @@ from plant.solvers import Records
 class AdaptiveSolver:
     name = "adaptive"
 
-    def __init__(self, model: Model, h: float, method: str = "BDF", rtol: float = 1e-6, atol: float = 1e-9):
+    def __init__(self, model: Model, h: float, method: str = "BDF", rtol: float = 1e-6, atol: float = 1e-9,
+                 jac="exact"):
+        """``jac``: "exact" (``Model.jacobian``), any jac(t, x), or None (scipy's own finite differences)."""
         self.model, self.h, self.method, self.rtol, self.atol = model, float(h), method, rtol, atol
+        self.jac = model.jacobian if jac == "exact" else jac
         self.t, self.x = 0.0, None
-        self.n_steps = self.n_jac = 0  # accepted steps and Jacobians of all calls so far
+        self.stats = dict(steps=0, nfev=0, njev=0, nlu=0)  # summed over all calls
 
     def load_state(self, t: float, x: np.ndarray):
         self.t, self.x = float(t), np.array(x, float)
@@ -40,14 +43,15 @@ class AdaptiveSolver:
         t_rec = self.t + self.h * record_every * np.arange(1, nrec + 1)
         # Time counted from the start of the call: the tiny-shunt transient after an event needs steps
         # far below the float spacing of an absolute time of tens of seconds.
-        t0, m = self.t, self.model
+        t0, m, jac = self.t, self.model, self.jac
         sol = solve_ivp(lambda tau, x: m.rhs(t0 + tau, x), (0.0, t_end - t0), self.x, method=self.method,
-                        jac=lambda tau, x: m.jacobian(t0 + tau, x), rtol=self.rtol, atol=self.atol,
-                        dense_output=nrec > 0)
+                        jac=None if jac is None else (lambda tau, x: jac(t0 + tau, x)), rtol=self.rtol,
+                        atol=self.atol, dense_output=nrec > 0)
         if not sol.success:
             raise RuntimeError(f"adaptive solver ({self.method}) failed at t = {t0 + sol.t[-1]:.6f} s: {sol.message}")
-        self.n_steps += sol.t.size - 1
-        self.n_jac += sol.njev
+        self.stats["steps"] += sol.t.size - 1
+        for key in ("nfev", "njev", "nlu"):
+            self.stats[key] += int(getattr(sol, key))
         self.t, self.x = t_end, sol.y[:, -1].copy()
         x_rec = sol.sol(np.minimum(t_rec, t_end) - t0).T if nrec else np.zeros((0, self.x.size))
         return Records(t_rec, lambda: x_rec)

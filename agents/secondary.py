@@ -19,9 +19,9 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-from agents.trigger import EventTrigger
-from bridge.config import RunConfig, Secondary
-from bridge.messages import Consensus, Delivery, Meas, SetPoint
+from gridswarm.agents.trigger import EventTrigger
+from gridswarm.bridge.config import RunConfig, Secondary
+from gridswarm.bridge.messages import Consensus, Delivery, Meas, SetPoint
 
 SecondaryParams = Secondary  # c_f, c_v, B, beta, omega_ref, v_ref, t_on, trigger, gains, dwell_s
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from plant.scenario import Scenario, scenario_error
+from gridswarm.plant.scenario import Scenario, scenario_error
 
 
 @dataclass(frozen=True)
@@ -116,7 +116,7 @@ def _edges(sc: Scenario, raw: dict, agents: tuple) -> tuple:
 def _link_events(sc: Scenario, raw: dict, agents: tuple) -> tuple:
     """[[links.event]]: t [s], op = set | cut | restore, edges = ["DG3->DG4", "DG2-DG3", ...] ("a-b"
     both directions; empty: all links), and for set any of delay_s, jitter_s, loss."""
-    from bridge.messages import LinkCommand
+    from gridswarm.bridge.messages import LinkCommand
 
     out = []
     for i, e in enumerate(raw.get("event", [])):

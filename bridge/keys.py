@@ -6,7 +6,7 @@ schemas from it, and every subscriber decodes with the type of its key.
 
 from __future__ import annotations
 
-from bridge import messages as M
+from gridswarm.bridge import messages as M
 
 
 class Keys:

@@ -42,9 +42,9 @@ from mcap.stream_reader import StreamReader
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
-from bridge import messages as M
-from bridge.keys import Keys
-from bridge.session import DEFAULT_ENDPOINT, open_session
+from gridswarm.bridge import messages as M
+from gridswarm.bridge.keys import Keys
+from gridswarm.bridge.session import DEFAULT_ENDPOINT, open_session
 
 log = logging.getLogger("gridswarm.recorder")
 

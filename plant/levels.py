@@ -12,7 +12,7 @@ import copy
 
 import numpy as np
 
-from plant.system import System
+from gridswarm.plant.system import System
 
 _RL = {"dynamic": True, "static": False}
 
@@ -54,7 +54,7 @@ def reduced(system: System) -> System:
 def levels_from_relevance(groups: dict[str, float], threshold: float,
                           converters: dict[str, dict[str, float]] | None = None) -> dict:
     """Complexity levels for ``with_levels`` from the largest relevance coefficient of each element
-    type (``groups``: the element names of plant.linear.analyze.element_of, the groups of Table 3.7):
+    type (``groups``: the element names of gridswarm.app.analyze.element_of, the groups of Table 3.7):
     an element type whose every state is below ``threshold`` becomes algebraic (App. B.2). Lines,
     Loads, Lc -> static; CC with Lf -> static current loop (B.12), with VC and Cf too -> ideal source
     (B.13); LPFP and LPFQ -> no power filters (kept when a converter is an ideal source, whose

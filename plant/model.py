@@ -17,14 +17,14 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from plant import powerflow
-from plant.devices.dc import DcBlock
-from plant.devices.gfl import GflBlock
-from plant.devices.gfr import GFrBlock
-from plant.devices.grid import GridBlock
-from plant.devices.sg import SgBlock
-from plant.network import GROUND, Branches, BusAlgebra, incidence
-from plant.system import System
+from gridswarm.plant import powerflow
+from gridswarm.plant.devices.dc import DcBlock
+from gridswarm.plant.devices.gfl import GflBlock
+from gridswarm.plant.devices.gfr import GFrBlock
+from gridswarm.plant.devices.grid import GridBlock
+from gridswarm.plant.devices.sg import SgBlock
+from gridswarm.plant.network import GROUND, Branches, BusAlgebra, incidence
+from gridswarm.plant.system import System
 
 
 @dataclass
@@ -268,7 +268,7 @@ class Model:
         for b in self.blocks:
             if not hasattr(b, "derivatives_jvp"):
                 raise NotImplementedError(f"the exact Jacobian of the {type(b).__name__} block ({b.kind}) "
-                                          "is not implemented yet; use plant.model.fd_jacobian")
+                                          "is not implemented yet; use gridswarm.plant.model.fd_jacobian")
 
     def network_solution_jvp(self, t: float, x: np.ndarray, dx: np.ndarray, ctx: dict | None = None,
                              bus_injection: np.ndarray | None = None, dbus_injection: np.ndarray | None = None,

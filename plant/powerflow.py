@@ -46,7 +46,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy.sparse.csgraph import connected_components
 
-from plant.system import MainGrid, System
+from gridswarm.plant.system import MainGrid, System
 
 GFR_ROLES = ("share", "slack", "pq", "pv", "droop")
 SG_ROLES = ("slack", "pv")

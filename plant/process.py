@@ -23,12 +23,12 @@ import time
 import numpy as np
 import zenoh
 
-from bridge import messages as M
-from bridge.config import PlantSettings, RunConfig
-from bridge.keys import Keys
-from bridge.session import open_session
-from plant.model import Model
-from plant.simulate import make_solver
+from gridswarm.bridge import messages as M
+from gridswarm.bridge.config import PlantSettings, RunConfig
+from gridswarm.bridge.keys import Keys
+from gridswarm.bridge.session import open_session
+from gridswarm.plant.model import Model
+from gridswarm.plant.simulate import make_solver
 
 
 class PlantCore:

@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from plant.system import AcNetwork, Buck, DcNetwork, GFl, GFr, Loads, MainGrid, SyncGen, System
-from plant.units import Bases
+from gridswarm.plant.system import AcNetwork, Buck, DcNetwork, GFl, GFr, Loads, MainGrid, SyncGen, System
+from gridswarm.plant.units import Bases
 
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 PASSTHROUGH = ("secondary", "links", "agents", "plant")  # sections other modules validate

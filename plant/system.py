@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from plant.units import Bases
+from gridswarm.plant.units import Bases
 
 F = np.ndarray  # float64 array, one entry per element
 I = np.ndarray  # int64 array

@@ -11,7 +11,7 @@ from contextlib import contextmanager
 
 import pytest
 
-from bridge.launcher import free_port
+from gridswarm.app.launcher import free_port
 
 
 @contextmanager
@@ -19,7 +19,7 @@ def zenoh_router():
     """A real Zenoh router process on a free loopback port; yields its endpoint."""
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
-    proc = subprocess.Popen([sys.executable, "-c", f"from bridge.session import run_router; run_router({ep!r})"])
+    proc = subprocess.Popen([sys.executable, "-c", f"from gridswarm.bridge.session import run_router; run_router({ep!r})"])
     try:
         end = time.monotonic() + 10
         while True:

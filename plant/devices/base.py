@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from plant.network import Branches
+from gridswarm.plant.network import Branches
 
 
 class Block:

@@ -18,9 +18,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from plant.devices.base import Block
-from plant.network import incidence
-from plant.system import Buck, DcNetwork
+from gridswarm.plant.devices.base import Block
+from gridswarm.plant.network import incidence
+from gridswarm.plant.system import Buck, DcNetwork
 
 
 class DcBlock(Block):

@@ -24,9 +24,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from plant.devices.base import RowBlock
-from plant.powerflow import _loss_slope, converter_loss
-from plant.system import GFl
+from gridswarm.plant.devices.base import RowBlock
+from gridswarm.plant.powerflow import _loss_slope, converter_loss
+from gridswarm.plant.system import GFl
 
 ROWS = ("theta", "PLL", "PIid", "PIiq", "id", "iq", "PIdc")
 R = {name: k for k, name in enumerate(ROWS)}

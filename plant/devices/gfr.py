@@ -20,9 +20,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from plant.devices.base import RowBlock
-from plant.network import Branches
-from plant.system import GFr
+from gridswarm.plant.devices.base import RowBlock
+from gridswarm.plant.network import Branches
+from gridswarm.plant.system import GFr
 
 ROWS = ("theta", "Pf", "Qf", "PIvd", "PIvq", "PIid", "PIiq", "ild", "ilq", "vod", "voq", "VIzd", "VIzq", "w*", "E*")
 INNER = ("PIvd", "PIid", "ild", "vod", "VIzd")  # complex inner states, in inner_derivatives' order

@@ -16,9 +16,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from plant.devices.base import Block
-from plant.network import Branches
-from plant.system import SyncGen
+from gridswarm.plant.devices.base import Block
+from gridswarm.plant.network import Branches
+from gridswarm.plant.system import SyncGen
 
 
 class SgBlock(Block):

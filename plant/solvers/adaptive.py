@@ -14,8 +14,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from plant.model import Model
-from plant.solvers import Records
+from gridswarm.plant.model import Model
+from gridswarm.plant.solvers import Records
 
 
 class AdaptiveSolver:

@@ -41,9 +41,9 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from numba import njit
 
-from plant.devices.gfr import INNER, R as ROW
-from plant.model import Model, _pairs
-from plant.solvers import Records
+from gridswarm.plant.devices.gfr import INNER, R as ROW
+from gridswarm.plant.model import Model, _pairs
+from gridswarm.plant.solvers import Records
 
 
 

@@ -13,8 +13,8 @@ from __future__ import annotations
 import numpy as np
 import scipy.linalg as sla
 
-from plant.model import Model
-from plant.solvers import Records
+from gridswarm.plant.model import Model
+from gridswarm.plant.solvers import Records
 
 
 class ImplicitSolver:

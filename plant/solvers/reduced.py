@@ -13,10 +13,10 @@ import numpy as np
 import scipy.sparse as sp
 from numba import njit
 
-from plant.devices.gfr import R as ROW
-from plant.model import Model
-from plant.network import incidence
-from plant.solvers import Records
+from gridswarm.plant.devices.gfr import R as ROW
+from gridswarm.plant.model import Model
+from gridswarm.plant.network import incidence
+from gridswarm.plant.solvers import Records
 
 
 def supports(model: Model) -> str | None:

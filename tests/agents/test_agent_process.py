@@ -12,12 +12,12 @@ from pathlib import Path
 
 import zenoh
 
-from agents.secondary import SecondaryAgent
-from bridge.config import run_config
-from bridge.keys import Keys
-from bridge.messages import AgentOut, Consensus, Control, Delivery, Event, Meas, SetPoint, Tick, decode, encode
-from bridge.session import open_session
-from plant.scenario import load_scenario, resolve_scenario
+from gridswarm.agents.secondary import SecondaryAgent
+from gridswarm.bridge.config import run_config
+from gridswarm.bridge.keys import Keys
+from gridswarm.bridge.messages import AgentOut, Consensus, Control, Delivery, Event, Meas, SetPoint, Tick, decode, encode
+from gridswarm.bridge.session import open_session
+from gridswarm.plant.scenario import load_scenario, resolve_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
 SCENARIO = "ch3_case1"
@@ -50,7 +50,7 @@ def test_agent_process_lockstep(router):
         s.declare_subscriber(keys.everything, on_sample)
         s.liveliness().declare_subscriber(keys.alive("agent", "DG2"), lambda x: alive.put(x.kind), history=True)
         dg1 = s.liveliness().declare_token(keys.alive("agent", "DG1"))
-        agent = subprocess.Popen([sys.executable, "-m", "agents.process", "--scenario", SCENARIO, "--dg", "DG2",
+        agent = subprocess.Popen([sys.executable, "-m", "gridswarm.agents.process", "--scenario", SCENARIO, "--dg", "DG2",
                                   "--run", run, "--endpoint", router, "--mode", "lockstep"], cwd=ROOT)
         try:
             assert alive.get(timeout=20) == zenoh.SampleKind.PUT
@@ -117,7 +117,7 @@ def test_agent_process_realtime(router):
     with open_session(router) as s:
         s.declare_subscriber(keys.cmd("DG2"), lambda x: got.put(decode(SetPoint, x.payload.to_bytes())))
         s.liveliness().declare_subscriber(keys.alive("agent", "DG2"), lambda x: alive.put(x.kind), history=True)
-        agent = subprocess.Popen([sys.executable, "-m", "agents.process", "--scenario", SCENARIO, "--dg", "DG2",
+        agent = subprocess.Popen([sys.executable, "-m", "gridswarm.agents.process", "--scenario", SCENARIO, "--dg", "DG2",
                                   "--run", run, "--endpoint", router, "--mode", "realtime"], cwd=ROOT)
         try:
             assert alive.get(timeout=20) == zenoh.SampleKind.PUT

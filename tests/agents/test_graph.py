@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from agents import graph
+from gridswarm.agents import graph
 
 RING = [[0, 1, 0, 1], [1, 0, 1, 0], [0, 1, 0, 1], [1, 0, 1, 0]]  # (2.99)
 G1 = [1, 0, 0, 0]  # DG1 leader

@@ -15,9 +15,9 @@ points change; a message sent at k is delivered at k + delay (in periods).
 import numpy as np
 import pytest
 
-from agents.secondary import LocalMeas, NeighbourValue, SecondaryAgent, consensus_rates
-from bridge.config import Secondary
-from bridge.messages import Consensus, Delivery, Meas
+from gridswarm.agents.secondary import LocalMeas, NeighbourValue, SecondaryAgent, consensus_rates
+from gridswarm.bridge.config import Secondary
+from gridswarm.bridge.messages import Consensus, Delivery, Meas
 
 T_S = 0.01
 M_P = np.array([0.05, 0.04, 0.03, 0.06])

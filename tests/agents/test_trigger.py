@@ -2,7 +2,7 @@
 
 import pytest
 
-from agents.trigger import EventTrigger, psi
+from gridswarm.agents.trigger import EventTrigger, psi
 
 GAINS = dict(v=1e2, w=1e3, p=10.0, q=0.0)
 

@@ -10,11 +10,11 @@ import time
 import pytest
 import zenoh
 
-from bridge import messages as M
-from bridge.bridge_process import links_command, parse_duration, parse_edges
-from bridge.keys import Keys
-from bridge.session import open_session
-from plant.scenario import SCENARIO_DIR
+from gridswarm.bridge import messages as M
+from gridswarm.bridge.bridge_process import links_command, parse_duration, parse_edges
+from gridswarm.bridge.keys import Keys
+from gridswarm.bridge.session import open_session
+from gridswarm.plant.scenario import SCENARIO_DIR
 
 # 3 converters; DG2 -> DG1 has a 20 ms link, every other link 10 ms (= T_s).
 GRAPH = """
@@ -75,7 +75,7 @@ class Collector:
 
 
 def start_bridge(scenario, endpoint, run, session, mode="lockstep"):
-    proc = subprocess.Popen([sys.executable, "-m", "bridge.bridge_process", "--scenario", str(scenario), "--run", run,
+    proc = subprocess.Popen([sys.executable, "-m", "gridswarm.bridge.bridge_process", "--scenario", str(scenario), "--run", run,
                              "--endpoint", endpoint, "--mode", mode, "--scale", "1", "--seed", "3"])
     key = Keys(run).alive("bridge", "bridge")
     end = time.monotonic() + 15

@@ -7,8 +7,8 @@ from pathlib import Path
 import yaml
 import zenoh
 
-from bridge.cli import parser
-from plant.scenario import load_scenario, resolve_scenario
+from gridswarm.app.cli import parser
+from gridswarm.plant.scenario import load_scenario, resolve_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -2,8 +2,8 @@
 
 import pytest
 
-from bridge.config import LinkParams, Links
-from bridge.links import LinkEmulator
+from gridswarm.bridge.config import LinkParams, Links
+from gridswarm.bridge.links import LinkEmulator
 
 EDGES = [("DG1", "DG2", 1.0), ("DG2", "DG3", 1.0), ("DG2", "DG1", 1.0)]
 

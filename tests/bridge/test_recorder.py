@@ -12,10 +12,10 @@ import zenoh
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
-from bridge import messages as M
-from bridge.keys import Keys
-from bridge.recorder import read_messages
-from bridge.session import open_session
+from gridswarm.bridge import messages as M
+from gridswarm.bridge.keys import Keys
+from gridswarm.bridge.recorder import read_messages
+from gridswarm.bridge.session import open_session
 
 BLOCK = zenoh.CongestionControl.BLOCK
 
@@ -27,7 +27,7 @@ def session(endpoint):
 
 
 def start_recorder(endpoint, run, out, session):
-    proc = subprocess.Popen([sys.executable, "-m", "bridge.recorder", "--run", run, "--endpoint", endpoint,
+    proc = subprocess.Popen([sys.executable, "-m", "gridswarm.bridge.recorder", "--run", run, "--endpoint", endpoint,
                              "--out", str(out)])
     key = Keys(run).alive("recorder", "recorder")
     end = time.monotonic() + 15

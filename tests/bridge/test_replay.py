@@ -21,9 +21,9 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 from rerun.chunk import RrdReader
 
-from bridge import messages as M
-from bridge.keys import Keys
-from bridge.replay import _stop, _viewer_binary, main, read_rrd_scalars, replay, serve_web
+from gridswarm.bridge import messages as M
+from gridswarm.bridge.keys import Keys
+from gridswarm.app.replay import _stop, _viewer_binary, main, read_rrd_scalars, replay, serve_web
 
 RUN, DGS, PERIODS, TS = "t1", ("DG1", "DG2", "DG3"), 400, 0.01
 LINKS = [("DG1", "DG2"), ("DG2", "DG1"), ("DG2", "DG3"), ("DG3", "DG2")]

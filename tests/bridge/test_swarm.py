@@ -11,14 +11,14 @@ import numpy as np
 import pytest
 import zenoh
 
-from bridge import messages as M
-from bridge.config import run_config
-from bridge.keys import Keys
-from bridge.launcher import current_run_file, launch
-from bridge.recorder import read_messages
-from bridge.reference import Outage, run_reference
-from bridge.session import open_session
-from plant.scenario import SCENARIO_DIR, load_scenario
+from gridswarm.bridge import messages as M
+from gridswarm.bridge.config import run_config
+from gridswarm.bridge.keys import Keys
+from gridswarm.app.launcher import current_run_file, launch
+from gridswarm.bridge.recorder import read_messages
+from gridswarm.app.reference import Outage, run_reference
+from gridswarm.bridge.session import open_session
+from gridswarm.plant.scenario import SCENARIO_DIR, load_scenario
 
 DETERMINISTIC = ("/plant/meas/", "/plant/cmd/", "/agent/", "/link/", "/bridge/tick/", "/plant/profile")
 
@@ -153,7 +153,7 @@ def test_same_seed_gives_the_same_mcap_contents(lockstep_runs):
 
 
 def test_replay_matches_the_mcap(lockstep_runs):
-    from bridge.replay import read_rrd_scalars, replay
+    from gridswarm.app.replay import read_rrd_scalars, replay
 
     _, _, _, tmp = lockstep_runs
     rrd = replay(tmp / "a" / "run.mcap", tmp / "a" / "run.rrd")

@@ -5,12 +5,12 @@ import dataclasses
 import numpy as np
 import pytest
 
-from bridge.config import LinkParams, Links, run_config
-from bridge.reference import run_reference
-from plant.linear.analyze import kcl_basis, linear_model, report, restricted_modes
-from plant.linear.closed_loop import critical_delay, max_real
-from plant.linear.relevance import relevance_on_subspace
-from plant.scenario import load_scenario, resolve_scenario
+from gridswarm.bridge.config import LinkParams, Links, run_config
+from gridswarm.app.reference import run_reference
+from gridswarm.app.analyze import kcl_basis, linear_model, report, restricted_modes
+from gridswarm.app.closed_loop import critical_delay, max_real
+from gridswarm.plant.linear.relevance import relevance_on_subspace
+from gridswarm.plant.scenario import load_scenario, resolve_scenario
 
 # Table 3.3 (case 1, no time-scale separation): the eight states "Rel." keeps.
 TABLE_3_3_REL = {"DG2/theta", "DG2/E*", "DG2/w*", "DG1/Pf", "DG2/PIvd", "DG2/PIid", "DG1/w*", "DG1/E*"}
@@ -97,7 +97,7 @@ def test_nonlinear_runs_either_side_of_the_critical_delay(ieee69):
 
 
 def test_levels_from_relevance():
-    from plant.levels import levels_from_relevance
+    from gridswarm.plant.levels import levels_from_relevance
 
     groups = {"omega*": 1.0, "E*": 0.4, "frame": 0.2, "LPFP": 2e-3, "LPFQ": 1e-3, "Lc": 3e-4, "VC": 1e-4,
               "CC": 9e-5, "Lines": 7e-5, "Lf": 4e-5, "Cf": 3e-5, "Loads": 8e-6}
@@ -141,7 +141,7 @@ def test_chapter3_case1_with_time_scale_separation_selects_the_thesis_states():
 ])
 def test_appendix_a_eigenvalues_from_the_exact_linearisation(case, expected_hz):
     """Tables A.3 / A.4 (spec A B1, B2): the physical modes of the exact A, in Hz."""
-    from plant.model import Model
+    from gridswarm.plant.model import Model
 
     m = Model(load_scenario(resolve_scenario(case)).system)
     lam = np.linalg.eigvals(m.jacobian(0.0, m.initial_state())) / (2 * np.pi)
@@ -152,8 +152,8 @@ def test_appendix_a_eigenvalues_from_the_exact_linearisation(case, expected_hz):
 def _relevance_69(scenario: str = "ieee69"):
     """RC of the 69-bus closed loop as in section 3.6: T_d = 0 (Table C.1), inputs the references and
     the bus injections available, outputs frequency, voltage, P, Q of every converter."""
-    from plant.linear.closed_loop import closed_loop
-    from plant.model import Model
+    from gridswarm.app.closed_loop import closed_loop
+    from gridswarm.plant.model import Model
 
     sc = load_scenario(resolve_scenario(scenario))
     g = sc.system.gfr
@@ -170,7 +170,7 @@ def test_69_bus_rc_informed_model_keeps_what_the_conventional_one_loses():
     disconnected at 0.5 s). The relevance report at 1e-3 keeps VSC1's VC, CC, C_f and L_f and makes
     the other converters ideal sources (43 states): it follows the full 337-state model, while the
     conventional reduction (every converter ideal, 35 states) misses VSC1's slow voltage dynamics."""
-    from plant.linear.analyze import compare_levels
+    from gridswarm.app.analyze import compare_levels
 
     red = report("fig3_19_slow_vsc1", eig=False, participation=False, rel=True, reduce=1e-3)["reduction"]
     assert red["levels"]["gfr"] == {"DG1": "full"} | {f"DG{i}": "ideal" for i in range(2, 8)}
@@ -231,9 +231,9 @@ def test_report_input_and_output_selection():
 def test_eigenvalue_sensitivity_to_a_plant_parameter():
     """d lambda / d K_IV of DG1 (the parameter of the Fig. A.12 sweep) on the chapter 3 closed loop, against the
     eigenvalue shift of an actual parameter change."""
-    from plant.linear.closed_loop import closed_loop
-    from plant.linear.modal import parameter_sensitivity
-    from plant.model import Model
+    from gridswarm.app.closed_loop import closed_loop
+    from gridswarm.plant.linear.modal import parameter_sensitivity
+    from gridswarm.plant.model import Model
 
     sc = load_scenario(resolve_scenario("ch3_case1"))
     cfg = run_config(sc)

@@ -1,4 +1,4 @@
-"""plant.bench: the quick bench returns every case with the contract's keys, finite numbers and
+"""gridswarm.app.bench: the quick bench returns every case with the contract's keys, finite numbers and
 accurate solvers (no timing assertions: timings depend on the machine and its load)."""
 
 import json
@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from plant import bench
+from gridswarm.app import bench
 
 CASE_NAMES = ("ieee69-full", "ieee69-algebraic", "ieee69-reduced", "ch3-case1")
 

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from bridge.config import run_config
-from plant.linear.closed_loop import LinearModel, closed_loop, critical_delay
-from plant.scenario import load_scenario, resolve_scenario
+from gridswarm.bridge.config import run_config
+from gridswarm.app.closed_loop import LinearModel, closed_loop, critical_delay
+from gridswarm.plant.scenario import load_scenario, resolve_scenario
 
 
 @pytest.fixture(scope="module")

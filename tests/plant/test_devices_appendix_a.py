@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from plant.devices.gfl import GflBlock
-from plant.model import Model
-from plant.scenario import load_scenario
-from plant.system import GFl
+from gridswarm.plant.devices.gfl import GflBlock
+from gridswarm.plant.model import Model
+from gridswarm.plant.scenario import load_scenario
+from gridswarm.plant.system import GFl
 
 CASES = ("appA_case1", "appA_case2", "appA_case3")
 N_STATES = {"appA_case1": 9, "appA_case2": 11, "appA_case3": 20}
@@ -169,7 +169,7 @@ def test_case3_load_pulse_returns_to_steady_state():
 
 def _pulse(t_on=0.5, t_off=1.7):
     """The scenarios' +10 % pulse at bus 2, moved earlier to keep the runs short."""
-    from plant.scenario import Event
+    from gridswarm.plant.scenario import Event
 
     return [Event(t_on, "load_scale", "L2", {"factor": 1.1}, 0), Event(t_off, "load_scale", "L2", {"factor": 1.0}, 0)]
 
@@ -179,7 +179,7 @@ def test_adaptive_solver_follows_the_fixed_step_one(case):
     """The variable-step BDF (restarted at each event, dense output on the record grid) against the
     fixed-step BDF2 at 50 us on the same model and pulse; both start from a fresh model (a machine's
     operating-point constants come with the model, not with its initial state)."""
-    from plant.simulate import simulate
+    from gridswarm.plant.simulate import simulate
 
     m = Model(_system(case))
     a = simulate(m, 2.5, 1e-4, "adaptive", _pulse(), record_every=10)
@@ -196,7 +196,7 @@ def test_nonlinear_and_linearised_responses_to_the_pulse_overlap():
     BDF) against the exact linearisation with the load input L2/scale = 0.1 during the pulse."""
     from scipy.linalg import expm
 
-    from plant.simulate import simulate
+    from gridswarm.plant.simulate import simulate
 
     m = Model(_system("appA_case1_exact"))
     x0 = m.initial_state()

@@ -5,10 +5,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from plant import powerflow
-from plant.model import Model
-from plant.scenario import Event
-from plant.simulate import make_solver, simulate
+from gridswarm.plant import powerflow
+from gridswarm.plant.model import Model
+from gridswarm.plant.scenario import Event
+from gridswarm.plant.simulate import make_solver, simulate
 
 STEP = Event(t=0.05, kind="load_scale", target="L61", params={"factor": 1.2}, line=0)
 
@@ -116,7 +116,7 @@ def test_setpoint_step_moves_the_frequency(ieee69_model):
 
 def test_reduced_kernel_integrates_the_reduced_model(ieee69):
     """The compiled Kron/RK4 kernel against the generic implicit solver on the same reduced model."""
-    from plant.levels import reduced
+    from gridswarm.plant.levels import reduced
 
     m = Model(reduced(ieee69.system))
     fast = simulate(m, 0.3, 1e-3, "reduced", [STEP], record_every=1)
@@ -134,7 +134,7 @@ MIXED = dict(lines="static", loads="static", lc="static", gfr={"DG1": "full"} | 
 def test_emt_integrates_reduced_levels(ieee69, levels, kron):
     """Reduced GFr levels (App. B.2), per converter, on the EMT kernel against BDF2 on the model
     equations; a static network is solved over the converter buses only (Kron: 7 nodes, not 69)."""
-    from plant.levels import with_levels
+    from gridswarm.plant.levels import with_levels
 
     m = Model(with_levels(ieee69.system, **levels))
     assert (make_solver(m, "emt", 1e-4).k_nbus == 7) == kron
@@ -152,8 +152,8 @@ def test_emt_kron_network_with_a_main_grid(grid_x):
     """Chapter 4's system with an algebraic network: a resistive main grid enters the Kron-reduced
     network as known-voltage transfer branches; an inductive one, closed at 20 ms, turns the network
     dynamic again (the solver leaves the Kron form mid-run). EMT against BDF2."""
-    from plant.levels import with_levels
-    from plant.scenario import load_scenario, resolve_scenario
+    from gridswarm.plant.levels import with_levels
+    from gridswarm.plant.scenario import load_scenario, resolve_scenario
 
     sc = load_scenario(resolve_scenario("ch4_four_dg"))
     s = with_levels(sc.system, lines="static", loads="static", gfr="static_cc")
@@ -178,8 +178,8 @@ def test_emt_with_virtual_impedance_and_derivative_droop(washout, level):
     """Chapter 4's converters (virtual inductance, derivative droop m_D): EMT against BDF2 on the
     model equations, with the quasi-stationary (variant 3) and the washout (variant 4) virtual
     impedance, and as ideal sources behind the virtual impedance (B.13)."""
-    from plant.levels import with_levels
-    from plant.scenario import load_scenario, resolve_scenario
+    from gridswarm.plant.levels import with_levels
+    from gridswarm.plant.scenario import load_scenario, resolve_scenario
 
     sc = load_scenario(resolve_scenario("ch4_four_dg"))
     s = with_levels(sc.system, gfr=level)

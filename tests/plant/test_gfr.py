@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from plant.model import Model
-from plant.system import AcNetwork, GFr, Loads, MainGrid, System
-from plant.units import Bases
+from gridswarm.plant.model import Model
+from gridswarm.plant.system import AcNetwork, GFr, Loads, MainGrid, System
+from gridswarm.plant.units import Bases
 
 E0, F0 = np.zeros(0), np.zeros(0, int)
 

@@ -9,10 +9,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from plant import levels
-from plant.devices.base import Block
-from plant.model import Model, fd_jacobian
-from plant.scenario import load_scenario
+from gridswarm.plant import levels
+from gridswarm.plant.devices.base import Block
+from gridswarm.plant.model import Model, fd_jacobian
+from gridswarm.plant.scenario import load_scenario
 
 from test_gfr import stiff_bus_system
 

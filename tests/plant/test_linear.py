@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.interpolate import pade as scipy_pade
 
-from plant.linear import (
+from gridswarm.plant.linear import (
     accumulated_relevance,
     balanced_realization,
     balanced_reduce,

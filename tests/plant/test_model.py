@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from plant.levels import reduced, with_levels
-from plant.model import Model
-from plant.scenario import SCENARIO_DIR, load_scenario
-from plant.simulate import simulate
+from gridswarm.plant.levels import reduced, with_levels
+from gridswarm.plant.model import Model
+from gridswarm.plant.scenario import SCENARIO_DIR, load_scenario
+from gridswarm.plant.simulate import simulate
 
 
 def test_ieee69_has_the_thesis_state_count(ieee69_model):

@@ -8,9 +8,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from plant.powerflow import PowerFlowError, converter_loss, report, slack_only, solve
-from plant.scenario import SCENARIO_DIR, load_scenario
-from plant.system import (
+from gridswarm.plant.powerflow import PowerFlowError, converter_loss, report, slack_only, solve
+from gridswarm.plant.scenario import SCENARIO_DIR, load_scenario
+from gridswarm.plant.system import (
     AcNetwork,
     Buck,
     DcNetwork,
@@ -21,7 +21,7 @@ from plant.system import (
     SyncGen,
     System,
 )
-from plant.units import Bases
+from gridswarm.plant.units import Bases
 
 DATA = SCENARIO_DIR / "data" / "ieee69"  # the CSVs the scenario reads, in ohm and kW at 12.6 kV
 BASES = Bases(3e6, 12.6e3, 50.0)

@@ -6,7 +6,7 @@ import textwrap
 import numpy as np
 import pytest
 
-from plant.scenario import SCENARIO_DIR, ScenarioError, load_scenario, resolve_scenario
+from gridswarm.plant.scenario import SCENARIO_DIR, ScenarioError, load_scenario, resolve_scenario
 
 SHIPPED = sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
 
@@ -140,7 +140,7 @@ def test_resolve_unknown_name():
 
 def test_gfr_level_per_converter(tmp_path):
     """``level`` is one for all converters or one per converter; a wrong one names the key and line."""
-    from plant.model import Model
+    from gridswarm.plant.model import Model
 
     base = Model(load_scenario(resolve_scenario("ch4_four_dg")).system)
     p = _write(tmp_path, f"""\

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from bridge.cli import main
+from gridswarm.app.cli import main
 
 
 @pytest.mark.parametrize("case, devices", [("ch3_case1", ["DG1", "DG2"]), ("appA_case3_exact", ["SG1", "INV1"])])

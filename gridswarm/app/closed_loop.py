@@ -18,9 +18,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agents.secondary import LocalMeas, NeighbourValue, consensus_rates
-from bridge.config import RunConfig
-from plant.linear.pade import pade
+from gridswarm.agents.secondary import LocalMeas, NeighbourValue, consensus_rates
+from gridswarm.bridge.config import RunConfig
+from gridswarm.plant.linear.pade import pade
 
 OWN = ("omega", "v", "p", "q")  # LocalMeas fields the law reads from the agent's own converter
 SENT = ("omega", "mp_p", "nq_q", "v")  # Consensus fields a neighbour sends

@@ -3,7 +3,7 @@
 ``run(quick=False, repeats=3) -> dict`` measures every case of ``CASES`` in one process;
 ``format_table(result) -> str`` prints it. Command line::
 
-    python -c "import json, plant.bench as b; r = b.run(); print(b.format_table(r))"
+    python -c "import json, gridswarm.app.bench as b; r = b.run(); print(b.format_table(r))"
 
 Contract (what every number means)
 ----------------------------------
@@ -89,11 +89,11 @@ import time
 
 import numpy as np
 
-from plant.levels import reduced, with_levels
-from plant.model import Model, fd_jacobian
-from plant.scenario import load_scenario
-from plant.simulate import make_solver, simulate
-from plant.solvers.adaptive import AdaptiveSolver
+from gridswarm.plant.levels import reduced, with_levels
+from gridswarm.plant.model import Model, fd_jacobian
+from gridswarm.plant.scenario import load_scenario
+from gridswarm.plant.simulate import make_solver, simulate
+from gridswarm.plant.solvers.adaptive import AdaptiveSolver
 
 DT_OUT = 1e-3  # output grid [s]
 CHUNK = 10e-3  # co-simulation exchange interval of the chunked baseline [s]
@@ -287,7 +287,7 @@ VFLEXP_S = {"appA_case1_exact": 12.312, "appA_case2_exact": 15.953, "appA_case3_
 
 def appendix_a(quick: bool = False, repeats: int = 3) -> list[dict]:
     """The 50-s Appendix A runs against VFlexP's published times (module docstring)."""
-    from plant.scenario import resolve_scenario
+    from gridswarm.plant.scenario import resolve_scenario
 
     out = []
     for name in (["appA_case3_exact"] if quick else list(VFLEXP_S)):
@@ -492,7 +492,7 @@ def format_table(result: dict) -> str:
     return "\n".join(lines)
 
 
-if __name__ == "__main__":  # python -m plant.bench [--quick] [json path]
+if __name__ == "__main__":  # python -m gridswarm.app.bench [--quick] [json path]
     import json
 
     args = sys.argv[1:]

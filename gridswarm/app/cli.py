@@ -13,17 +13,17 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from plant.scenario import SOLVERS
+from gridswarm.plant.scenario import SOLVERS
 
 
 def _load(name: str):
-    from plant.scenario import load_scenario, resolve_scenario
+    from gridswarm.plant.scenario import load_scenario, resolve_scenario
 
     return load_scenario(resolve_scenario(name))
 
 
 def _powerflow(args) -> int:
-    from plant import powerflow
+    from gridswarm.plant import powerflow
 
     system = _load(args.scenario).system
     if args.slack_only:
@@ -44,8 +44,8 @@ def _powerflow(args) -> int:
 
 
 def _simulate(args) -> int:
-    from plant.model import Model
-    from plant.simulate import simulate
+    from gridswarm.plant.model import Model
+    from gridswarm.plant.simulate import simulate
 
     sc = _load(args.scenario)
     duration = args.duration if args.duration is not None else sc.run.duration
@@ -97,7 +97,7 @@ def _sweep(text: str) -> np.ndarray:
 
 
 def _analyze(args) -> int:
-    from plant.linear.analyze import report
+    from gridswarm.app.analyze import report
 
     eig = args.eig or not (args.participation or args.relevance or args.delay_sweep)
     rep = report(args.scenario, eig=eig or args.participation, participation=args.participation,
@@ -130,7 +130,7 @@ def _analyze(args) -> int:
 
 
 def _bench(args) -> int:
-    from plant import bench
+    from gridswarm.app import bench
 
     result = bench.run(quick=args.quick, repeats=args.repeats)
     print(json.dumps(result, indent=1) if args.json else bench.format_table(result))
@@ -138,7 +138,7 @@ def _bench(args) -> int:
 
 
 def _run(args) -> int:
-    from bridge.launcher import launch, run_in_process
+    from gridswarm.app.launcher import launch, run_in_process
 
     if args.reference:
         res = run_in_process(args.scenario, args.seed, args.out, args.duration)
@@ -166,8 +166,8 @@ def _role_common(p):
 
 
 def _plant(args) -> int:
-    from bridge.config import run_config
-    from plant.process import run_plant
+    from gridswarm.bridge.config import run_config
+    from gridswarm.plant.process import run_plant
 
     cfg = run_config(_load(args.scenario))
     duration = args.duration if args.duration is not None else cfg.scenario.run.duration
@@ -176,16 +176,16 @@ def _plant(args) -> int:
 
 
 def _agent(args) -> int:
-    from agents.process import run_agent
-    from bridge.config import run_config
+    from gridswarm.agents.process import run_agent
+    from gridswarm.bridge.config import run_config
 
     cfg = run_config(_load(args.scenario))
     return run_agent(cfg, args.dg, args.run, args.endpoint, args.mode or cfg.plant.mode) or 0
 
 
 def _bridge(args) -> int:
-    from bridge.bridge_process import run_bridge
-    from bridge.config import run_config
+    from gridswarm.bridge.bridge_process import run_bridge
+    from gridswarm.bridge.config import run_config
 
     cfg = run_config(_load(args.scenario))
     return run_bridge(cfg, args.run, args.endpoint, args.mode or cfg.plant.mode, args.scale or cfg.plant.scale,
@@ -193,21 +193,21 @@ def _bridge(args) -> int:
 
 
 def _record(args) -> int:
-    from bridge.recorder import run_recorder
+    from gridswarm.bridge.recorder import run_recorder
 
     return run_recorder(args.run, args.endpoint, args.out) or 0
 
 
 def _router(args) -> int:
-    from bridge.session import run_router
+    from gridswarm.bridge.session import run_router
 
     run_router(args.endpoint)
     return 0
 
 
 def _links(args) -> int:
-    from bridge.bridge_process import links_command, parse_duration, parse_edges
-    from bridge.launcher import current_run_file
+    from gridswarm.bridge.bridge_process import links_command, parse_duration, parse_edges
+    from gridswarm.app.launcher import current_run_file
 
     cur = json.loads(current_run_file().read_text()) if current_run_file().exists() else {}
     run, endpoint = args.run or cur.get("run"), args.endpoint or cur.get("endpoint")
@@ -231,7 +231,7 @@ def _links(args) -> int:
 
 
 def _replay(args) -> int:
-    from bridge.replay import main
+    from gridswarm.app.replay import main
 
     argv = [str(args.mcap)] + (["--rrd", str(args.rrd)] if args.rrd else []) + (["--spawn"] if args.spawn else []) \
         + (["--web"] if args.web else [])

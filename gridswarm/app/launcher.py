@@ -23,11 +23,11 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from bridge import messages as M
-from bridge.config import run_config
-from bridge.keys import Keys
-from bridge.session import open_session
-from plant.scenario import load_scenario, resolve_scenario
+from gridswarm.bridge import messages as M
+from gridswarm.bridge.config import run_config
+from gridswarm.bridge.keys import Keys
+from gridswarm.bridge.session import open_session
+from gridswarm.plant.scenario import load_scenario, resolve_scenario
 
 
 def current_run_file() -> Path:
@@ -43,7 +43,7 @@ def free_port() -> int:
 
 
 def _cli(*args) -> list[str]:
-    return [sys.executable, "-m", "bridge.cli", *map(str, args)]
+    return [sys.executable, "-m", "gridswarm", *map(str, args)]
 
 
 @dataclass
@@ -93,7 +93,7 @@ def run_in_process(scenario: str | None = None, seed: int = 0, out: Path | None 
                    duration: float | None = None) -> dict:
     """The in-process reference (bridge/reference.py) with the same summary as a launched run: the
     lockstep result without processes or middleware, for batch studies (no MCAP)."""
-    from bridge.reference import run_reference
+    from gridswarm.app.reference import run_reference
 
     sc = load_scenario(resolve_scenario(scenario or "default"))
     cfg = run_config(sc)

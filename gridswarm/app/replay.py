@@ -1,6 +1,6 @@
 """Turn a run's MCAP (bridge/recorder.py) into a Rerun recording with a ready-made layout.
 
-``python -m bridge.replay RUN.mcap [--rrd OUT.rrd] [--spawn | --web [--web-port P]]``
+``python -m gridswarm.app.replay RUN.mcap [--rrd OUT.rrd] [--spawn | --web [--web-port P]]``
 
 The recording (application id "gridswarm", recording id = the run) has two timelines: ``sim_time``
 (duration: the MCAP ``publish_time``, i.e. the message's ``t``; ``t_delivered`` for a Delivery;
@@ -45,7 +45,7 @@ from pathlib import Path
 import msgspec
 import numpy as np
 
-from bridge import messages as M
+from gridswarm.bridge import messages as M
 
 logger = logging.getLogger("gridswarm.replay")
 APP_ID = "gridswarm"
@@ -385,7 +385,7 @@ def read_rrd_scalars(rrd_path: str | Path, entity: str) -> tuple[np.ndarray, np.
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m bridge.replay", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m gridswarm.app.replay", description=__doc__.split("\n\n")[0])
     p.add_argument("mcap", type=Path, help="the run's MCAP file")
     p.add_argument("--rrd", type=Path, help="output .rrd (default: next to the MCAP)")
     view = p.add_mutually_exclusive_group()

@@ -18,14 +18,14 @@ from pathlib import Path
 
 import numpy as np
 
-from bridge.config import run_config
+from gridswarm.bridge.config import run_config
 from scipy.linalg import null_space
 
-from plant.linear.closed_loop import LinearModel, closed_loop, critical_delay, delay_sweep, structural
-from plant.linear.modal import ModalResult, modes, participation, phase_magnitude
-from plant.linear.relevance import relevance_on_subspace
-from plant.model import Model
-from plant.scenario import load_scenario, resolve_scenario
+from gridswarm.app.closed_loop import LinearModel, closed_loop, critical_delay, delay_sweep, structural
+from gridswarm.plant.linear.modal import ModalResult, modes, participation, phase_magnitude
+from gridswarm.plant.linear.relevance import relevance_on_subspace
+from gridswarm.plant.model import Model
+from gridswarm.plant.scenario import load_scenario, resolve_scenario
 
 GROUPS = {"theta": "frame", "Pf": "LPFP", "Qf": "LPFQ", "PIvd": "VC", "PIvq": "VC", "PIid": "CC", "PIiq": "CC",
           "ild": "Lf", "ilq": "Lf", "vod": "Cf", "voq": "Cf", "iod": "Lc", "ioq": "Lc", "VIzd": "VI", "VIzq": "VI",
@@ -104,9 +104,9 @@ def compare_levels(system, levels: dict, events: list, duration: float, step: fl
     full model's excursion) and both real-time factors. "*_error_slow_*" leave out the 50 ms after
     each event: the electromagnetic transient of a switching, which the algebraic levels do not model
     by design (App. B.2)."""
-    from plant.levels import with_levels
-    from plant.simulate import simulate
-    from plant.solvers import reduced as reduced_solver
+    from gridswarm.plant.levels import with_levels
+    from gridswarm.plant.simulate import simulate
+    from gridswarm.plant.solvers import reduced as reduced_solver
 
     full = simulate(Model(system), duration, step, "auto", events, record_every=int(round(1e-3 / step)))
     red_model = Model(with_levels(system, **levels))
@@ -208,7 +208,7 @@ def report(scenario: str, eig: bool = True, participation: bool = True, rel: boo
         out["relevance_by_element"] = dict(sorted(groups.items(), key=lambda kv: -kv[1]))
         out["relevance_by_converter"] = per_gfr
     if reduce is not None:
-        from plant.levels import levels_from_relevance
+        from gridswarm.plant.levels import levels_from_relevance
 
         if "relevance_by_element" not in out:
             raise ValueError("a reduction from the relevance report needs the relevance (--relevance)")

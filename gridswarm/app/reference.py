@@ -13,11 +13,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from agents.secondary import SecondaryAgent
-from bridge import messages as M
-from bridge.config import RunConfig
-from bridge.links import LinkEmulator
-from plant.process import PlantCore
+from gridswarm.agents.secondary import SecondaryAgent
+from gridswarm.bridge import messages as M
+from gridswarm.bridge.config import RunConfig
+from gridswarm.bridge.links import LinkEmulator
+from gridswarm.plant.process import PlantCore
 
 
 @dataclass(frozen=True)

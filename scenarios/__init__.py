@@ -1,0 +1,1 @@
+"""Shipped scenario files (TOML) and case data (CSV): installed as ``gridswarm.scenarios``."""

@@ -373,7 +373,7 @@ class Model:
 
     def measurements_jvp(self, t: float, x: np.ndarray, dx: np.ndarray, bus_injection=None, dbus_injection=None,
                          dadm=None):
-        """(measurements, tangents): the GFr's freq, v, P, Q, p, q, v_pcc, theta_pcc, w_star, e_star
+        """(measurements, tangents): the GFr's freq, v, p_f, q_f, p, q, v_pcc, theta_pcc, w_star, e_star
         and their tangents (n_gfr, k) for seeds dx (n, k); other blocks' prefixed as in ``measurements``
         where they provide ``measure_jvp``."""
         ctx: dict = {}
@@ -399,7 +399,7 @@ class Model:
         ok = np.union1d(self.layout.buscap_nodes, alg.rows1)
         return ok[ok < self.n_bus]
 
-    def linearize(self, t: float, x: np.ndarray, inputs=("injection",), outputs=("freq", "v", "P", "Q")):
+    def linearize(self, t: float, x: np.ndarray, inputs=("injection",), outputs=("freq", "v", "p_f", "q_f")):
         """Exact linearisation x' = A x + B u, y = C x + D u at (t, x) (spec A 3.1, (A.5)).
 
         inputs: "injection" (d and q current injections [pu] into every admissible AC bus, see
@@ -407,7 +407,7 @@ class Model:
         admittance change u of every load, all its branches scaled by 1 + u, so u = 0.1 is +10 % of
         P and Q at given voltage; names "<load>/scale"), "w_star"/"e_star" (the GFr
         set points, "<DG>/w*", "<DG>/E*": B holds the columns of A for those states, which stay in x
-        with zero rows, as held set points). outputs: GFr measurement names ("freq", "v", "P", "Q",
+        with zero rows, as held set points). outputs: GFr measurement names ("freq", "v", "p_f", "q_f",
         "p", "q", "v_pcc", "theta_pcc", "w_star", "e_star"), one per GFr, named "<DG>/<name>"; other
         blocks' outputs prefixed with their kind as in ``measurements`` ("sg.freq", "gfl.p",
         "grid.p", "dc.v"), named "<device>/<name>" (or "<kind>[i]/<name>").

@@ -59,7 +59,7 @@ class PlantCore:
     def measurements(self) -> list[M.Meas]:
         m = self.solver.measure()
         return [M.Meas(dg=dg, seq=self.k, t=self.t, freq=float(m["freq"][i]), v=float(m["v"][i]),
-                       p=float(m["P"][i]), q=float(m["Q"][i]), v_pcc=float(m["v_pcc"][i]),
+                       p=float(m["p_f"][i]), q=float(m["q_f"][i]), v_pcc=float(m["v_pcc"][i]),
                        theta_pcc=float(m["theta_pcc"][i]), w_star=float(m["w_star"][i]),
                        e_star=float(m["e_star"][i]), m_p=float(self.g.m_p[i]), n_q=float(self.g.n_q[i]),
                        in_service=bool(self.model.gfr.in_service[i]))

@@ -3,7 +3,7 @@
 ``simulate(model, ...)`` returns a ``Trajectory`` (states with names, every device's outputs, times).
 ``Trajectory.save`` writes one NPZ a researcher loads with ``np.load(path)``: arrays ``t`` [s],
 ``x`` (samples x states), ``state_names``, ``converter_names`` and one array per output of
-``Model.measurements``: the grid-forming converters' freq, v, P, Q, p, q, v_pcc [pu], theta_pcc
+``Model.measurements``: the grid-forming converters' freq, v, p_f, q_f (filtered P, Q), p, q (instantaneous), v_pcc [pu], theta_pcc
 [rad], w_star, e_star [pu] (samples x converters), and the other devices' prefixed with their kind
 ("sg.freq", "gfl.p", "dc.v", ...: samples x devices of that kind, in case order).
 """
@@ -20,7 +20,7 @@ from gridswarm.plant.model import Model
 from gridswarm.plant.solvers import adaptive, emt, implicit, reduced
 
 # Plot panels: (label, GFr output, the other AC devices' output suffix)
-PANELS = (("frequency [Hz]", "freq", "freq"), ("|v| [pu]", "v", "v"), ("P [pu]", "P", "p"), ("Q [pu]", "Q", "q"))
+PANELS = (("frequency [Hz]", "freq", "freq"), ("|v| [pu]", "v", "v"), ("P [pu]", "p_f", "p"), ("Q [pu]", "q_f", "q"))
 AC_DEVICES = ("sg", "gfl", "grid")
 
 

@@ -67,7 +67,7 @@ def restricted_modes(A: np.ndarray, N: np.ndarray, names: list[str]) -> ModalRes
     return ModalResult(m.lam, V, W, participation(V, W), list(names), m.cond)
 
 
-LAW_OUTPUTS = ("freq", "v", "P", "Q")  # what the consensus laws read; always linearised
+LAW_OUTPUTS = ("freq", "v", "p_f", "q_f")  # what the consensus laws read; always linearised
 
 
 def linear_model(scenario: str, order: int = 3, inputs=("injection",), outputs=()):
@@ -119,7 +119,7 @@ def compare_levels(system, levels: dict, events: list, duration: float, step: fl
         slow &= ~((t >= e.t) & (t < e.t + 0.05))
     exc = float(np.max(np.abs(full.outputs["freq"][:n] - full.outputs["freq"][0])))
     dw = np.abs(full.outputs["freq"][:n] - red.outputs["freq"][:n]).max(axis=1)
-    dp = np.abs(full.outputs["P"][:n] - red.outputs["P"][:n]).max(axis=1)
+    dp = np.abs(full.outputs["p_f"][:n] - red.outputs["p_f"][:n]).max(axis=1)
     rel = (lambda e: e / exc if exc > 0 else None)
     return dict(levels=levels, states_full=len(full.state_names), states_reduced=len(red.state_names),
                 solver_full=full.meta["solver"], solver_reduced=red.meta["solver"], step_reduced_s=h,
@@ -136,7 +136,7 @@ INPUT_GROUPS = {"injection": lambda n: n.startswith("bus"), "load": lambda n: n.
 def io_selection(lin: LinearModel, inputs, outputs) -> tuple[np.ndarray, np.ndarray, np.ndarray, list, list]:
     """(B, C, D, input names, output names) of ``lin`` restricted to the chosen inputs (groups of
     INPUT_GROUPS or input names) and outputs (measurement names such as "freq", selecting that
-    measurement of every device, output names such as "DG3/P", or "coi": the mean frequency of the
+    measurement of every device, output names such as "DG3/p_f", or "coi": the mean frequency of the
     converters, the centre-of-inertia output of Chapter 3 case 2)."""
     cols = []
     for w in inputs:

@@ -62,8 +62,8 @@ def _simulate(args) -> int:
         files.append(str(traj.save(args.out)))
     if args.plot:
         files.append(str(traj.plot(args.plot)))
-    final = {label: dict(traj.series(g, sfx)) for label, g, sfx in (("freq_pu", "freq", "freq"), ("p_pu", "P", "p"),
-                                                                     ("q_pu", "Q", "q"), ("v_pu", "v", "v"))}
+    final = {label: dict(traj.series(g, sfx)) for label, g, sfx in (("freq_pu", "freq", "freq"), ("p_pu", "p_f", "p"),
+                                                                     ("q_pu", "q_f", "q"), ("v_pu", "v", "v"))}
     final = {label: {name: float(y[-1]) for name, y in series.items()} for label, series in final.items()}
     summary = dict(states=model.n, duration_s=duration, wall_s=traj.meta["wall_s"], rtf=traj.meta["rtf"],
                    solver=traj.meta["solver"], step_s=step, max_abs_initial_derivative=f0, final=final,
@@ -276,8 +276,8 @@ def parser() -> argparse.ArgumentParser:
                     help="make every element type whose states all have RC below this algebraic; simulate to check")
     an.add_argument("--inputs", default="injection,references", metavar="LIST",
                     help="relevance inputs, comma-separated: injection, load, references or input names (omega_ref)")
-    an.add_argument("--outputs", default="freq,v,P,Q", metavar="LIST",
-                    help="relevance outputs: measurements (freq, P, p, theta_pcc, ...), names (DG3/P) or coi")
+    an.add_argument("--outputs", default="freq,v,p_f,q_f", metavar="LIST",
+                    help="relevance outputs: measurements (freq, p_f filtered P, p instantaneous p, theta_pcc, ...), names (DG3/p_f) or coi")
     an.add_argument("--json", action="store_true")
     an.set_defaults(func=_analyze)
 

@@ -72,7 +72,7 @@ def closed_loop(A: np.ndarray, C: np.ndarray, state_names: list[str], output_nam
                 input_names: list[str] | None = None, references: bool = False) -> LinearModel:
     """The closed loop around the open-loop plant (A, B, C, D).
 
-    ``C`` must contain, for every converter, the outputs "<dg>/freq", "<dg>/v", "<dg>/P", "<dg>/Q";
+    ``C`` must contain, for every converter, the outputs "<dg>/freq", "<dg>/v", "<dg>/p_f", "<dg>/q_f";
     ``state_names`` must name the set-point states "<dg>/w*" and "<dg>/E*". ``delay_s`` is the delay
     of every link (default: the scenario's [links] delay); per-link delays come from ``cfg.links``
     when ``delay_s`` is None. The closed-loop outputs are the plant's. ``references`` appends the
@@ -83,7 +83,7 @@ def closed_loop(A: np.ndarray, C: np.ndarray, state_names: list[str], output_nam
     agents = list(cfg.agents)
     signal_row = {}  # (dg, sent field) -> output row giving it from the plant state
     for i, dg in enumerate(agents):
-        f, v, p, q = (C[out[f"{dg}/{k}"]] for k in ("freq", "v", "P", "Q"))
+        f, v, p, q = (C[out[f"{dg}/{k}"]] for k in ("freq", "v", "p_f", "q_f"))
         signal_row[dg] = dict(omega=f, v=v, p=p, q=q, mp_p=m_p[i] * p, nq_q=n_q[i] * q)
     blocks = []  # (i, j, field, Ap, Bp, Cp, Dp)
     rows_w, rows_e = np.zeros((len(agents), n)), np.zeros((len(agents), n))

@@ -292,14 +292,14 @@ class GFrBlock(RowBlock):
         return self.pack(d), dd[self.present]
 
     def measure_jvp(self, xb, dxb, v, dv, i_br, di_br, ctx):
-        """(measure, tangent of freq, v, P, Q, p, q, v_pcc, theta_pcc, w_star, e_star)."""
+        """(measure, tangent of freq, v, p_f, q_f, p, q, v_pcc, theta_pcc, w_star, e_star)."""
         full, dfull = self.unpack(xb), self.unpack_jvp(dxb)
         b = self.branches
         a, da = self.algebraic_jvp(full, dfull, i_br[b], di_br[b])
         m = self.measure(xb, v, i_br, ctx)
         v_pcc, dv_pcc = _k(v[self.p.bus]), dv[self.p.bus]
         absv = lambda z, dz: (np.conj(z) * dz).real / np.abs(z)  # d|a| = Re(conj(a) da)/|a|
-        dm = dict(freq=da["omega"], v=absv(_k(a["v_o"]), da["v_o"]), P=da["pf"], Q=da["qf"], p=da["p"],
+        dm = dict(freq=da["omega"], v=absv(_k(a["v_o"]), da["v_o"]), p_f=da["pf"], q_f=da["qf"], p=da["p"],
                   q=da["q"], v_pcc=absv(v_pcc, dv_pcc),
                   theta_pcc=(dv_pcc / v_pcc).imag,  # d angle(a) = Im(da / a)
                   w_star=dfull[R["w*"]].copy(), e_star=dfull[R["E*"]].copy())
@@ -323,7 +323,7 @@ class GFrBlock(RowBlock):
         full = self.unpack(xb)
         a = self.algebraic(full, i_br[self.branches])
         v_pcc = v[self.p.bus]
-        return dict(freq=a["omega"], v=np.abs(a["v_o"]), P=a["pf"], Q=a["qf"], p=a["p"], q=a["q"],
+        return dict(freq=a["omega"], v=np.abs(a["v_o"]), p_f=a["pf"], q_f=a["qf"], p=a["p"], q=a["q"],
                     v_pcc=np.abs(v_pcc), theta_pcc=np.angle(v_pcc), w_star=full[R["w*"]].copy(),
                     e_star=full[R["E*"]].copy())
 

@@ -520,6 +520,6 @@ class EmtSolver:
         """Measurements at the current step, from the solver's own arrays (no network solve)."""
         g = self.model.system.gfr
         v_pcc = self.v_node[self.cv_bus]
-        return dict(freq=self.sc[:, 3] - g.m_p * self.sc[:, 1], v=np.abs(self.xc[:, 3]), P=self.sc[:, 1].copy(),
-                    Q=self.sc[:, 2].copy(), p=self.sc[:, 5].copy(), q=self.sc[:, 6].copy(), v_pcc=np.abs(v_pcc),
+        return dict(freq=self.sc[:, 3] - g.m_p * self.sc[:, 1], v=np.abs(self.xc[:, 3]), p_f=self.sc[:, 1].copy(),
+                    q_f=self.sc[:, 2].copy(), p=self.sc[:, 5].copy(), q=self.sc[:, 6].copy(), v_pcc=np.abs(v_pcc),
                     theta_pcc=np.angle(v_pcc), w_star=self.sc[:, 3].copy(), e_star=self.sc[:, 4].copy())

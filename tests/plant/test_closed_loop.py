@@ -18,7 +18,7 @@ def toy_plant(cfg):
     names = [f"{dg}/{s}" for dg in cfg.agents for s in ("w*", "E*")]
     outs, rows = [], []
     for i, dg in enumerate(cfg.agents):
-        for k, s in (("freq", 2 * i), ("v", 2 * i + 1), ("P", None), ("Q", None)):
+        for k, s in (("freq", 2 * i), ("v", 2 * i + 1), ("p_f", None), ("q_f", None)):
             outs.append(f"{dg}/{k}")
             rows.append(np.eye(len(names))[s] if s is not None else np.zeros(len(names)))
     return np.zeros((len(names), len(names))), np.array(rows), names, outs

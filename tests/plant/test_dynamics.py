@@ -17,7 +17,7 @@ def test_droop_load_step_matches_the_quasi_static_prediction(ieee69, ieee69_mode
     """+20 % at bus 61 with droop only: one common frequency, shares in inverse proportion to m_P."""
     m = ieee69_model
     tr = simulate(m, 10.0, 2e-4, "emt", [dataclasses.replace(STEP, t=0.5)], record_every=1000)
-    w, P = tr.outputs["freq"][-1], tr.outputs["P"][-1]
+    w, P = tr.outputs["freq"][-1], tr.outputs["p_f"][-1]
     assert np.ptp(w) < 1e-9
     # Quasi-static droop prediction: the droop power flow with the initial set points and the new load.
     s = dataclasses.replace(ieee69.system)
@@ -123,7 +123,7 @@ def test_reduced_kernel_integrates_the_reduced_model(ieee69):
     slow = simulate(m, 0.3, 1e-4, "implicit", [STEP], record_every=10)
     exc = np.max(np.abs(slow.outputs["freq"] - 1.0))
     assert np.max(np.abs(fast.outputs["freq"] - slow.outputs["freq"])) < 0.01 * exc
-    assert np.max(np.abs(fast.outputs["P"] - slow.outputs["P"])) < 1e-4
+    assert np.max(np.abs(fast.outputs["p_f"] - slow.outputs["p_f"])) < 1e-4
 
 
 MIXED = dict(lines="static", loads="static", lc="static", gfr={"DG1": "full"} | {f"DG{i}": "ideal" for i in range(2, 8)})
@@ -143,7 +143,7 @@ def test_emt_integrates_reduced_levels(ieee69, levels, kron):
     exc = np.max(np.abs(emt.outputs["freq"] - 1.0))
     assert exc > 1e-5
     assert np.max(np.abs(emt.outputs["freq"] - imp.outputs["freq"])) < 0.005 * exc
-    assert np.max(np.abs(emt.outputs["P"] - imp.outputs["P"])) < 1e-4
+    assert np.max(np.abs(emt.outputs["p_f"] - imp.outputs["p_f"])) < 1e-4
     assert np.max(np.abs(emt.outputs["v"] - imp.outputs["v"])) < 1e-5
 
 
@@ -166,9 +166,9 @@ def test_emt_kron_network_with_a_main_grid(grid_x):
     ev.append(dataclasses.replace(sc.events[0], t=0.04))
     a = simulate(m, 0.1, 2e-5, "emt", ev, record_every=50)
     b = simulate(m, 0.1, 2e-5, "implicit", ev, record_every=50)
-    exc = np.max(np.abs(b.outputs["P"] - b.outputs["P"][0]))
+    exc = np.max(np.abs(b.outputs["p_f"] - b.outputs["p_f"][0]))
     assert exc > 0.01  # measured: 0.012 pu (resistive grid), 0.057 pu (inductive, closed at 20 ms)
-    assert np.max(np.abs(a.outputs["P"] - b.outputs["P"])) < 1e-3 * exc  # measured 6e-5, 4e-5 of it
+    assert np.max(np.abs(a.outputs["p_f"] - b.outputs["p_f"])) < 1e-3 * exc  # measured 6e-5, 4e-5 of it
     w_exc = np.max(np.abs(b.outputs["freq"] - 1.0))
     assert np.max(np.abs(a.outputs["freq"] - b.outputs["freq"])) < 1e-3 * w_exc
 
@@ -197,5 +197,5 @@ def test_emt_with_virtual_impedance_and_derivative_droop(washout, level):
     assert exc > 1e-4
     assert np.max(np.abs(a.outputs["freq"] - b.outputs["freq"])) < 0.002 * exc
     if level == "ideal":  # the Thevenin source's omega-dependent Z_VI: 1e-3 of the Q excursion (9e-3 without it)
-        q_exc = np.max(np.abs(b.outputs["Q"] - b.outputs["Q"][0]))
-        assert np.max(np.abs(a.outputs["Q"] - b.outputs["Q"])) < 3e-3 * q_exc
+        q_exc = np.max(np.abs(b.outputs["q_f"] - b.outputs["q_f"][0]))
+        assert np.max(np.abs(a.outputs["q_f"] - b.outputs["q_f"])) < 3e-3 * q_exc

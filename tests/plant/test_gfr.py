@@ -49,7 +49,7 @@ def test_initialisation_is_an_equilibrium():
     x0 = m.initial_state()
     assert np.max(np.abs(m.rhs(0, x0))) < 1e-12
     meas = m.measurements(0, x0)
-    assert meas["P"][0] == pytest.approx(0.5, abs=1e-12) and meas["Q"][0] == pytest.approx(0.2, abs=1e-12)
+    assert meas["p_f"][0] == pytest.approx(0.5, abs=1e-12) and meas["q_f"][0] == pytest.approx(0.2, abs=1e-12)
 
 
 @pytest.mark.parametrize("voltage_ff, expected", [

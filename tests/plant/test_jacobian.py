@@ -124,7 +124,7 @@ def _meas_inj(m, x, inj):
     ("ch3_case1/device", ("w_star", "e_star")),
 ])
 def test_linearize_matches_finite_differences(name, inputs):
-    outputs = ("freq", "v", "P", "Q", "p", "q", "v_pcc", "theta_pcc")
+    outputs = ("freq", "v", "p_f", "q_f", "p", "q", "v_pcc", "theta_pcc")
     m = Model(VARIANTS[name])
     x = m.initial_state()
     x = x + 1e-4 * np.random.default_rng(3).standard_normal(x.size)
@@ -167,9 +167,9 @@ def test_linearize_matches_finite_differences(name, inputs):
 
 
 @pytest.mark.parametrize("name, outputs", [
-    ("ch4_four_dg", ("freq", "v", "P", "Q")),
+    ("ch4_four_dg", ("freq", "v", "p_f", "q_f")),
     ("ch4_four_dg/static_lc", ("freq", "v", "p", "q")),
-    ("ch3_case1", ("freq", "P")),
+    ("ch3_case1", ("freq", "p_f")),
     ("appA_case1", ("sg.freq", "sg.p", "sg.v")),
 ])
 def test_linearize_load_inputs_match_load_scale_events(name, outputs):
@@ -199,7 +199,7 @@ def test_measurements_jvp_values_equal_measurements():
     x = m.initial_state()
     meas = m.measurements(0.0, x)
     val, tan = m.measurements_jvp(0.0, x, np.eye(m.n))
-    for k in ("freq", "v", "P", "Q", "p", "q", "v_pcc", "theta_pcc"):
+    for k in ("freq", "v", "p_f", "q_f", "p", "q", "v_pcc", "theta_pcc"):
         np.testing.assert_allclose(val[k], meas[k], rtol=0, atol=1e-12)
         assert tan[k].shape == (m.gfr.n, m.n)
 

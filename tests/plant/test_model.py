@@ -21,11 +21,11 @@ def test_steady_state_matches_the_power_flow(ieee69_model):
     m = ieee69_model
     x0 = m.initial_state()
     meas = m.measurements(0.0, x0)
-    np.testing.assert_allclose(meas["P"], m.pf.gfr_p, atol=1e-12)
-    np.testing.assert_allclose(meas["Q"], m.pf.gfr_q, atol=1e-12)
+    np.testing.assert_allclose(meas["p_f"], m.pf.gfr_p, atol=1e-12)
+    np.testing.assert_allclose(meas["q_f"], m.pf.gfr_q, atol=1e-12)
     np.testing.assert_allclose(meas["v"], np.abs(m.pf.gfr_v_o), atol=1e-12)
     np.testing.assert_allclose(meas["freq"], 1.0, atol=1e-14)
-    np.testing.assert_allclose(meas["p"], meas["P"], atol=1e-10)  # filters at rest
+    np.testing.assert_allclose(meas["p"], meas["p_f"], atol=1e-10)  # filters at rest
 
 
 @pytest.mark.parametrize("levels", [dict(), dict(lines="static", loads="static"), "reduced",

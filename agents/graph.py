@@ -1,11 +1,13 @@
-"""Communication-graph utilities (thesis 2.6, eqs. (2.52)-(2.63); spec 02b 1 and 12).
+"""Communication-graph utilities (thesis Section 2.6, eqs. (2.52)-(2.63)).
 
-Orientation (spec 02b 1.1): ``A[i, j] = a_ij`` is the weight of the link **from j to i**, i.e.
-a_ij > 0 means agent i receives from agent j. Row i holds i's in-neighbours; column j the agents
-that receive from j. No self-loops. Nodes are indices 0..N-1 in the order of ``names``.
+Orientation: ``A[i, j] = a_ij`` is the weight of the link **from j to i**, i.e. a_ij > 0 means
+agent i receives from agent j (the convention of (2.52)). Row i holds i's in-neighbours; column j
+the agents that receive from j. No self-loops. Nodes are indices 0..N-1 in the order of ``names``.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -63,7 +65,7 @@ def reachable_from(A, root) -> set[int]:
 
 
 def has_directed_spanning_tree(A) -> bool:
-    """True iff some root reaches every node (spec 02b 1.3, A2): the condition for consensus of
+    """True iff some root reaches every node (Section 2.6.1): the condition for consensus of
     (2.56), equivalent to a simple zero eigenvalue of L."""
     n = len(A)
     return any(len(reachable_from(A, r)) == n for r in range(n))
@@ -93,3 +95,70 @@ def remove_links_from(A, nodes) -> np.ndarray:
     A = np.array(A, float)
     A[:, list(nodes)] = 0.0
     return A
+
+
+@dataclass(frozen=True)
+class CommGraph:
+    """A communication graph by agent name: ``edges`` (src, dst, a_ij) with information flowing
+    src -> dst (a_ij is dst's weight on src), and the pinning gains g_i of the leaders (2.61)."""
+
+    agents: tuple[str, ...]
+    edges: tuple[tuple[str, str, float], ...]
+    pinning: dict[str, float] = field(default_factory=dict)
+
+    def in_neighbours(self, dg: str) -> dict[str, float]:
+        """N_i with a_ij: the agents ``dg`` receives from."""
+        return {s: a for s, d, a in self.edges if d == dg}
+
+    def out_neighbours(self, dg: str) -> list[str]:
+        return [d for s, d, _ in self.edges if s == dg]
+
+    def adjacency(self) -> np.ndarray:
+        return adjacency(self.edges, self.agents)
+
+
+def chain(agents) -> tuple[tuple[str, str, float], ...]:
+    """The directed chain DG1 -> DG2 -> ... (Fig. C.3)."""
+    return tuple((agents[i - 1], agents[i], 1.0) for i in range(1, len(agents)))
+
+
+def ring(agents) -> tuple[tuple[str, str, float], ...]:
+    """The undirected ring: each agent talks to both neighbours, the last closing the loop."""
+    n = len(agents)
+    forward = tuple((agents[i], agents[(i + 1) % n], 1.0) for i in range(n))
+    return forward + tuple((d, s, a) for s, d, a in forward)
+
+
+def agent_name(token: str, agents) -> str:
+    """A converter named in full ("DG3") or by its number ("3" for DG3)."""
+    token = token.strip()
+    if token in agents:
+        return token
+    if token.isdigit() and f"DG{token}" in agents:
+        return f"DG{token}"
+    raise ValueError(f"{token!r} is not a converter (known: {', '.join(agents)}; a number n means DGn)")
+
+
+def parse_edges(spec, agents) -> list[tuple[str, str]]:
+    """Directed (src, dst) pairs from "A->B" (one direction), "A-B" (both), a comma-separated string
+    of these or a list of such strings; names in full or as numbers (3 = DG3); duplicates removed."""
+    parts = spec.split(",") if isinstance(spec, str) else list(spec)
+    out: list[tuple[str, str]] = []
+    for part in parts:
+        if not isinstance(part, str):
+            raise ValueError(f"link {part!r} must be a string 'A->B' or 'A-B'")
+        if "->" in part:
+            a, b = part.split("->", 1)
+            pairs = [(a, b)]
+        elif "-" in part:
+            a, b = part.split("-", 1)
+            pairs = [(a, b), (b, a)]
+        else:
+            raise ValueError(f"link {part.strip()!r} must be 'A->B' (directed) or 'A-B' (both directions)")
+        for a, b in pairs:
+            e = (agent_name(a, agents), agent_name(b, agents))
+            if e[0] == e[1]:
+                raise ValueError(f"link {part.strip()!r} joins {e[0]} to itself")
+            if e not in out:
+                out.append(e)
+    return out

@@ -30,7 +30,7 @@ import threading
 import zenoh
 
 from gridswarm.agents.secondary import SecondaryAgent
-from gridswarm.bridge.config import RunConfig
+from gridswarm.scenario.swarm import RunConfig
 from gridswarm.bridge.keys import Keys
 from gridswarm.bridge.messages import AgentOut, BadMessage, Event, decode, encode
 from gridswarm.bridge.session import DEFAULT_ENDPOINT, open_session
@@ -149,8 +149,8 @@ def main(argv=None) -> int:
     ap.add_argument("--mode", choices=("lockstep", "realtime"), help="clock mode (default: the scenario's [plant] mode)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    from gridswarm.bridge.config import run_config
-    from gridswarm.plant.scenario import ScenarioError, load_scenario, resolve_scenario
+    from gridswarm.scenario.swarm import run_config
+    from gridswarm.scenario import ScenarioError, load_scenario, resolve_scenario
 
     try:
         cfg = run_config(load_scenario(resolve_scenario(args.scenario)))

@@ -1,12 +1,12 @@
-"""Event trigger of the secondary control (thesis 2.7.3, eq. (2.79); spec 02b 5).
+"""Event trigger of the secondary control (thesis Section 2.7.3, eq. (2.79)).
 
 psi_i(t) = A^v |v_i(t) - v_i(tau)| + A^w |omega_i(t) - omega_i(tau)| + A^P |P_i(t) - P_i(tau)|
            + A^Q |Q_i(t) - Q_i(tau)|                                                    (2.79)
 
-on per-unit |v_o|, omega, P, Q (spec 02b A10), tau the time of the last message sent; a message
-goes out when psi > 1. The first evaluation after activation always sends (spec 02b 5.2 step 1),
-and an optional dwell time is the minimum time between two messages (spec 02b 5.3; 0 means the
-evaluation period, i.e. at most one message per control period).
+on per-unit |v_o|, omega, P, Q (our choice: the thesis does not state the units of psi), tau the
+time of the last message sent; a message goes out when psi > 1. The first evaluation after
+activation always sends, and an optional dwell time is the minimum time between two messages (0
+means the evaluation period, i.e. at most one message per control period).
 """
 
 from __future__ import annotations

@@ -33,7 +33,7 @@ from collections import Counter
 import zenoh
 
 from gridswarm.bridge import messages as M
-from gridswarm.bridge.config import RunConfig
+from gridswarm.scenario.swarm import RunConfig
 from gridswarm.bridge.keys import Keys
 from gridswarm.bridge.links import LinkEmulator
 from gridswarm.bridge.session import DEFAULT_ENDPOINT, open_session
@@ -306,8 +306,8 @@ def parse_duration(text: str) -> float:
 
 
 def main(argv=None) -> int:
-    from gridswarm.bridge.config import run_config
-    from gridswarm.plant.scenario import ScenarioError, load_scenario, resolve_scenario
+    from gridswarm.scenario.swarm import run_config
+    from gridswarm.scenario import ScenarioError, load_scenario, resolve_scenario
 
     ap = argparse.ArgumentParser(prog="python -m bridge.bridge_process", description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", required=True, help="scenario file or shipped name")

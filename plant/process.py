@@ -24,7 +24,7 @@ import numpy as np
 import zenoh
 
 from gridswarm.bridge import messages as M
-from gridswarm.bridge.config import PlantSettings, RunConfig
+from gridswarm.scenario.swarm import PlantSettings, RunConfig
 from gridswarm.bridge.keys import Keys
 from gridswarm.bridge.session import open_session
 from gridswarm.plant.model import Model

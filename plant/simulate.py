@@ -107,7 +107,7 @@ def simulate(model: Model, duration: float, h: float = 1e-4, solver="auto", even
 
     ``solver``: a name for ``make_solver`` or a solver object set up on a model of its own (its
     options chosen by the caller). ``events``: objects with t [s], kind, target, params
-    (gridswarm.plant.scenario.Event); each is applied at the step nearest its time. ``meta['wall_s']`` is the
+    (gridswarm.scenario.Event); each is applied at the step nearest its time. ``meta['wall_s']`` is the
     integration wall time (recording excluded).
     """
     x0 = model.initial_state() if x0 is None else x0

@@ -18,14 +18,14 @@ from pathlib import Path
 
 import numpy as np
 
-from gridswarm.bridge.config import run_config
+from gridswarm.scenario.swarm import run_config
 from scipy.linalg import null_space
 
 from gridswarm.app.closed_loop import LinearModel, closed_loop, critical_delay, delay_sweep, structural
 from gridswarm.plant.linear.modal import ModalResult, modes, participation, phase_magnitude
 from gridswarm.plant.linear.relevance import relevance_on_subspace
 from gridswarm.plant.model import Model
-from gridswarm.plant.scenario import load_scenario, resolve_scenario
+from gridswarm.scenario import load_scenario, resolve_scenario
 
 GROUPS = {"theta": "frame", "Pf": "LPFP", "Qf": "LPFQ", "PIvd": "VC", "PIvq": "VC", "PIid": "CC", "PIiq": "CC",
           "ild": "Lf", "ilq": "Lf", "vod": "Cf", "voq": "Cf", "iod": "Lc", "ioq": "Lc", "VIzd": "VI", "VIzq": "VI",

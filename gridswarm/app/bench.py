@@ -91,7 +91,7 @@ import numpy as np
 
 from gridswarm.plant.levels import reduced, with_levels
 from gridswarm.plant.model import Model, fd_jacobian
-from gridswarm.plant.scenario import load_scenario
+from gridswarm.scenario import load_scenario
 from gridswarm.plant.simulate import make_solver, simulate
 from gridswarm.plant.solvers.adaptive import AdaptiveSolver
 
@@ -287,7 +287,7 @@ VFLEXP_S = {"appA_case1_exact": 12.312, "appA_case2_exact": 15.953, "appA_case3_
 
 def appendix_a(quick: bool = False, repeats: int = 3) -> list[dict]:
     """The 50-s Appendix A runs against VFlexP's published times (module docstring)."""
-    from gridswarm.plant.scenario import resolve_scenario
+    from gridswarm.scenario import resolve_scenario
 
     out = []
     for name in (["appA_case3_exact"] if quick else list(VFLEXP_S)):

@@ -13,11 +13,11 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from gridswarm.plant.scenario import SOLVERS
+from gridswarm.scenario import SOLVERS
 
 
 def _load(name: str):
-    from gridswarm.plant.scenario import load_scenario, resolve_scenario
+    from gridswarm.scenario import load_scenario, resolve_scenario
 
     return load_scenario(resolve_scenario(name))
 
@@ -166,7 +166,7 @@ def _role_common(p):
 
 
 def _plant(args) -> int:
-    from gridswarm.bridge.config import run_config
+    from gridswarm.scenario.swarm import run_config
     from gridswarm.plant.process import run_plant
 
     cfg = run_config(_load(args.scenario))
@@ -177,7 +177,7 @@ def _plant(args) -> int:
 
 def _agent(args) -> int:
     from gridswarm.agents.process import run_agent
-    from gridswarm.bridge.config import run_config
+    from gridswarm.scenario.swarm import run_config
 
     cfg = run_config(_load(args.scenario))
     return run_agent(cfg, args.dg, args.run, args.endpoint, args.mode or cfg.plant.mode) or 0
@@ -185,7 +185,7 @@ def _agent(args) -> int:
 
 def _bridge(args) -> int:
     from gridswarm.bridge.bridge_process import run_bridge
-    from gridswarm.bridge.config import run_config
+    from gridswarm.scenario.swarm import run_config
 
     cfg = run_config(_load(args.scenario))
     return run_bridge(cfg, args.run, args.endpoint, args.mode or cfg.plant.mode, args.scale or cfg.plant.scale,

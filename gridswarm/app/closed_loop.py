@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gridswarm.agents.secondary import LocalMeas, NeighbourValue, consensus_rates
-from gridswarm.bridge.config import RunConfig
+from gridswarm.scenario.swarm import RunConfig
 from gridswarm.plant.linear.pade import pade
 
 OWN = ("omega", "v", "p", "q")  # LocalMeas fields the law reads from the agent's own converter

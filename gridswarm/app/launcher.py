@@ -24,10 +24,10 @@ import numpy as np
 import zenoh
 
 from gridswarm.bridge import messages as M
-from gridswarm.bridge.config import run_config
+from gridswarm.scenario.swarm import run_config
 from gridswarm.bridge.keys import Keys
 from gridswarm.bridge.session import open_session
-from gridswarm.plant.scenario import load_scenario, resolve_scenario
+from gridswarm.scenario import load_scenario, resolve_scenario
 
 
 def current_run_file() -> Path:

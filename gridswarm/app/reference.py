@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 from gridswarm.agents.secondary import SecondaryAgent
 from gridswarm.bridge import messages as M
-from gridswarm.bridge.config import RunConfig
+from gridswarm.scenario.swarm import RunConfig
 from gridswarm.bridge.links import LinkEmulator
 from gridswarm.plant.process import PlantCore
 

@@ -13,11 +13,11 @@ from pathlib import Path
 import zenoh
 
 from gridswarm.agents.secondary import SecondaryAgent
-from gridswarm.bridge.config import run_config
+from gridswarm.scenario.swarm import run_config
 from gridswarm.bridge.keys import Keys
 from gridswarm.bridge.messages import AgentOut, Consensus, Control, Delivery, Event, Meas, SetPoint, Tick, decode, encode
 from gridswarm.bridge.session import open_session
-from gridswarm.plant.scenario import load_scenario, resolve_scenario
+from gridswarm.scenario import load_scenario, resolve_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
 SCENARIO = "ch3_case1"

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from gridswarm.agents.secondary import LocalMeas, NeighbourValue, SecondaryAgent, consensus_rates
-from gridswarm.bridge.config import Secondary
+from gridswarm.scenario.swarm import Secondary
 from gridswarm.bridge.messages import Consensus, Delivery, Meas
 
 T_S = 0.01

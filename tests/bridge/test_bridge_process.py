@@ -14,7 +14,7 @@ from gridswarm.bridge import messages as M
 from gridswarm.bridge.bridge_process import links_command, parse_duration, parse_edges
 from gridswarm.bridge.keys import Keys
 from gridswarm.bridge.session import open_session
-from gridswarm.plant.scenario import SCENARIO_DIR
+from gridswarm.scenario import SCENARIO_DIR
 
 # 3 converters; DG2 -> DG1 has a 20 ms link, every other link 10 ms (= T_s).
 GRAPH = """

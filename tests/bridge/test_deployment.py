@@ -8,7 +8,7 @@ import yaml
 import zenoh
 
 from gridswarm.app.cli import parser
-from gridswarm.plant.scenario import load_scenario, resolve_scenario
+from gridswarm.scenario import load_scenario, resolve_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
 

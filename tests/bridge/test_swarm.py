@@ -12,13 +12,13 @@ import pytest
 import zenoh
 
 from gridswarm.bridge import messages as M
-from gridswarm.bridge.config import run_config
+from gridswarm.scenario.swarm import run_config
 from gridswarm.bridge.keys import Keys
 from gridswarm.app.launcher import current_run_file, launch
 from gridswarm.bridge.recorder import read_messages
 from gridswarm.app.reference import Outage, run_reference
 from gridswarm.bridge.session import open_session
-from gridswarm.plant.scenario import SCENARIO_DIR, load_scenario
+from gridswarm.scenario import SCENARIO_DIR, load_scenario
 
 DETERMINISTIC = ("/plant/meas/", "/plant/cmd/", "/agent/", "/link/", "/bridge/tick/", "/plant/profile")
 

@@ -1,7 +1,7 @@
 import pytest
 
 from gridswarm.plant.model import Model
-from gridswarm.plant.scenario import load_scenario, resolve_scenario
+from gridswarm.scenario import load_scenario, resolve_scenario
 
 
 @pytest.fixture(scope="session")

@@ -5,12 +5,12 @@ import dataclasses
 import numpy as np
 import pytest
 
-from gridswarm.bridge.config import LinkParams, Links, run_config
+from gridswarm.scenario.swarm import LinkParams, Links, run_config
 from gridswarm.app.reference import run_reference
 from gridswarm.app.analyze import kcl_basis, linear_model, report, restricted_modes
 from gridswarm.app.closed_loop import critical_delay, max_real
 from gridswarm.plant.linear.relevance import relevance_on_subspace
-from gridswarm.plant.scenario import load_scenario, resolve_scenario
+from gridswarm.scenario import load_scenario, resolve_scenario
 
 # Table 3.3 (case 1, no time-scale separation): the eight states "Rel." keeps.
 TABLE_3_3_REL = {"DG2/theta", "DG2/E*", "DG2/w*", "DG1/Pf", "DG2/PIvd", "DG2/PIid", "DG1/w*", "DG1/E*"}

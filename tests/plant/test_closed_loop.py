@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from gridswarm.bridge.config import run_config
+from gridswarm.scenario.swarm import run_config
 from gridswarm.app.closed_loop import LinearModel, closed_loop, critical_delay
-from gridswarm.plant.scenario import load_scenario, resolve_scenario
+from gridswarm.scenario import load_scenario, resolve_scenario
 
 
 @pytest.fixture(scope="module")

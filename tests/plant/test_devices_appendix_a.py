@@ -15,7 +15,7 @@ from scipy.integrate import solve_ivp
 
 from gridswarm.plant.devices.gfl import GflBlock
 from gridswarm.plant.model import Model
-from gridswarm.plant.scenario import load_scenario
+from gridswarm.scenario import load_scenario
 from gridswarm.plant.system import GFl
 
 CASES = ("appA_case1", "appA_case2", "appA_case3")
@@ -169,7 +169,7 @@ def test_case3_load_pulse_returns_to_steady_state():
 
 def _pulse(t_on=0.5, t_off=1.7):
     """The scenarios' +10 % pulse at bus 2, moved earlier to keep the runs short."""
-    from gridswarm.plant.scenario import Event
+    from gridswarm.scenario import Event
 
     return [Event(t_on, "load_scale", "L2", {"factor": 1.1}, 0), Event(t_off, "load_scale", "L2", {"factor": 1.0}, 0)]
 

@@ -7,7 +7,7 @@ import pytest
 
 from gridswarm.plant import powerflow
 from gridswarm.plant.model import Model
-from gridswarm.plant.scenario import Event
+from gridswarm.scenario import Event
 from gridswarm.plant.simulate import make_solver, simulate
 
 STEP = Event(t=0.05, kind="load_scale", target="L61", params={"factor": 1.2}, line=0)
@@ -153,7 +153,7 @@ def test_emt_kron_network_with_a_main_grid(grid_x):
     network as known-voltage transfer branches; an inductive one, closed at 20 ms, turns the network
     dynamic again (the solver leaves the Kron form mid-run). EMT against BDF2."""
     from gridswarm.plant.levels import with_levels
-    from gridswarm.plant.scenario import load_scenario, resolve_scenario
+    from gridswarm.scenario import load_scenario, resolve_scenario
 
     sc = load_scenario(resolve_scenario("ch4_four_dg"))
     s = with_levels(sc.system, lines="static", loads="static", gfr="static_cc")
@@ -179,7 +179,7 @@ def test_emt_with_virtual_impedance_and_derivative_droop(washout, level):
     model equations, with the quasi-stationary (variant 3) and the washout (variant 4) virtual
     impedance, and as ideal sources behind the virtual impedance (B.13)."""
     from gridswarm.plant.levels import with_levels
-    from gridswarm.plant.scenario import load_scenario, resolve_scenario
+    from gridswarm.scenario import load_scenario, resolve_scenario
 
     sc = load_scenario(resolve_scenario("ch4_four_dg"))
     s = with_levels(sc.system, gfr=level)

@@ -12,7 +12,7 @@ import pytest
 from gridswarm.plant import levels
 from gridswarm.plant.devices.base import Block
 from gridswarm.plant.model import Model, fd_jacobian
-from gridswarm.plant.scenario import load_scenario
+from gridswarm.scenario import load_scenario
 
 from test_gfr import stiff_bus_system
 

@@ -5,7 +5,7 @@ import pytest
 
 from gridswarm.plant.levels import reduced, with_levels
 from gridswarm.plant.model import Model
-from gridswarm.plant.scenario import SCENARIO_DIR, load_scenario
+from gridswarm.scenario import SCENARIO_DIR, load_scenario
 from gridswarm.plant.simulate import simulate
 
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from gridswarm.plant.powerflow import PowerFlowError, converter_loss, report, slack_only, solve
-from gridswarm.plant.scenario import SCENARIO_DIR, load_scenario
+from gridswarm.scenario import SCENARIO_DIR, load_scenario
 from gridswarm.plant.system import (
     AcNetwork,
     Buck,

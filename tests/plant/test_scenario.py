@@ -6,7 +6,7 @@ import textwrap
 import numpy as np
 import pytest
 
-from gridswarm.plant.scenario import SCENARIO_DIR, ScenarioError, load_scenario, resolve_scenario
+from gridswarm.scenario import SCENARIO_DIR, ScenarioError, load_scenario, resolve_scenario
 
 SHIPPED = sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
 

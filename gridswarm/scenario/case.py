@@ -1,32 +1,27 @@
-"""Scenario files: TOML + CSV -> :class:`plant.system.System` in per unit, events and run settings.
+"""The electrical case of a scenario file: [case], [bases], [network], [loads], the device
+sections, [dc], [[events]] and [run] -> a per-unit :class:`~gridswarm.plant.system.System`, its
+timed events and the run settings (format: docs/scenarios.md).
 
-Format documented in README.md, section "Scenario files". SI -> pu conversions follow the thesis
-per-unit system (2.23)-(2.29) and Section 3.2 through :class:`plant.units.Bases` (spec 02a 3.2).
-Every bad input raises :class:`ScenarioError` naming the file, the line and what is wrong.
+SI -> pu conversions follow the thesis per-unit system, eqs. (2.23)-(2.29), through
+:class:`~gridswarm.plant.units.Bases`. Every bad input raises :class:`ScenarioError` naming the
+file, the line and what is wrong.
 """
 
 from __future__ import annotations
 
 import csv
 import math
-import re
-import tomllib
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
 from gridswarm.plant.system import AcNetwork, Buck, DcNetwork, GFl, GFr, Loads, MainGrid, SyncGen, System
 from gridswarm.plant.units import Bases
+from gridswarm.scenario.source import ScenarioError, Source
 
-SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
-PASSTHROUGH = ("secondary", "links", "agents", "plant")  # sections other modules validate
 EVENT_KINDS = ("load_scale", "load_set", "breaker", "setpoint", "trip")
 SOLVERS = ("auto", "emt", "reduced", "implicit", "adaptive")
-
-
-class ScenarioError(ValueError):
-    """A scenario file (or one of its CSV tables) is malformed; the message says where and why."""
+ELECTRICAL = ("bases", "network", "loads", "gfr", "gfl", "sg", "grid", "dc", "buck", "events")
 
 
 @dataclass(frozen=True)
@@ -40,62 +35,38 @@ class Event:
 
 @dataclass(frozen=True)
 class RunSettings:
-    duration: float = 2.0
-    step: float = 1e-4
-    solver: str = "auto"  # "auto" | "emt" | "reduced" | "implicit"
+    duration: float = 2.0  # [s]
+    step: float = 1e-4  # integration step [s]
+    solver: str = "auto"  # one of SOLVERS
     record_every: int = 1  # keep every n-th step in the trajectory
 
 
-@dataclass
-class Scenario:
-    path: Path
+@dataclass(frozen=True)
+class Case:
     name: str
     description: str
-    system: System
+    system: System | None  # None: a file without a network (e.g. [case] and [dispatch] only)
     events: list[Event]
     run: RunSettings
-    raw: dict  # the whole parsed TOML, for sections later issues add ([secondary], [links], ...)
 
 
-def resolve_scenario(name_or_path: str | Path) -> Path:
-    """An existing path as given, else a bare name ("ieee69") looked up in :data:`SCENARIO_DIR`."""
-    p = Path(name_or_path)
-    if p.is_file():
-        return p.resolve()
-    for cand in (SCENARIO_DIR / p, SCENARIO_DIR / f"{p}.toml"):
-        if cand.is_file():
-            return cand
-    known = ", ".join(sorted(q.stem for q in SCENARIO_DIR.glob("*.toml")))
-    raise ScenarioError(f"{name_or_path}: no such scenario file or shipped scenario (shipped: {known})")
-
-
-# ----------------------------------------------------------------------------------------------
-# Source positions: tomllib gives none, so scan the text for table headers and keys.
-
-_HEADER = re.compile(r"^\s*(\[\[?)\s*([A-Za-z_][\w.\-]*)\s*\]\]?")
-_KEY = re.compile(r"^\s*([A-Za-z0-9_\-]+)\s*=")
-
-
-class _Src:
-    def __init__(self, path: Path, text: str):
-        self.path = path
-        self.tables: list[tuple[str, int, dict[str, int]]] = [("", 1, {})]  # (name, line, keys)
-        for no, line in enumerate(text.splitlines(), 1):
-            if m := _HEADER.match(line):
-                self.tables.append((m.group(2), no, {}))
-            elif m := _KEY.match(line):
-                self.tables[-1][2].setdefault(m.group(1), no)
-
-    def line(self, section: str, key: str | None = None, index: int = 0) -> int:
-        hits = [t for t in self.tables if t[0] == section]
-        if index >= len(hits):
-            return 1
-        _, no, keys = hits[index]
-        return keys.get(key, no) if key else no
-
-    def err(self, msg: str, section: str, key: str | None = None, index: int = 0) -> ScenarioError:
-        where = f"[{section}] " if section else ""
-        return ScenarioError(f"{self.path}:{self.line(section, key, index)}: {where}{msg}")
+def parse_case(src: Source, raw: dict) -> Case:
+    """The electrical case of the (``extends``-resolved) TOML tables ``raw``. A file with none of
+    the electrical sections has no system; one with any of them needs [bases] and [network]."""
+    case = _scalars(src, raw, "case")
+    name = case["name"] or src.path.stem
+    r = _scalars(src, raw, "run")
+    for key in ("duration", "step", "record_every"):
+        if r[key] <= 0:
+            raise src.err(f"key '{key}' must be > 0", "run", key)
+    run = RunSettings(**r)
+    if not any(sec in raw for sec in ELECTRICAL):
+        return Case(name, case["description"], None, [], run)
+    for sec in ("bases", "network"):
+        if sec not in raw:
+            raise src.err(f"missing required section [{sec}]", "")
+    system, names = _system(src, raw, name, case["frame"])
+    return Case(name, case["description"], system, _events(src, raw, names), run)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -103,7 +74,7 @@ class _Src:
 # Set points (p_set, v_set, ...) are always pu; only physical parameters follow `units`.
 
 REQ = object()
-_M_D = lambda b, v: v * b.s_va  # rad/W -> rad per pu power, spec 04 (4.3)  # noqa: E731
+_M_D = lambda b, v: v * b.s_va  # rad/W -> rad per pu power, (4.3)  # noqa: E731
 _OMEGA = lambda b, v: v * b.v_v / b.omega_b  # PLL gain (rad/s)/V -> pu  # noqa: E731
 
 _GFR = {
@@ -171,7 +142,7 @@ _CHOICES = {("case", "frame"): ("fixed", "device"), ("network", "units"): ("ohm"
 _TYPES = {"float": (int, float), "int": (int,), "bool": (bool,), "str": (str,), "table": (str, list)}
 
 
-def _check_type(src: _Src, sec: str, key: str, val, typ: str):
+def _check_type(src: Source, sec: str, key: str, val, typ: str):
     ok = isinstance(val, _TYPES[typ]) and not (typ in ("float", "int") and isinstance(val, bool))
     if not ok:
         raise src.err(f"key '{key}' must be {typ}, got {type(val).__name__} {val!r}", sec, key)
@@ -181,7 +152,7 @@ def _check_type(src: _Src, sec: str, key: str, val, typ: str):
     return float(val) if typ == "float" else val
 
 
-def _scalars(src: _Src, raw: dict, sec: str) -> dict:
+def _scalars(src: Source, raw: dict, sec: str) -> dict:
     """Validate a section of scalar keys; returns key -> value with defaults filled in."""
     schema, got = _SCALARS[sec], raw.get(sec, {})
     for key in got:
@@ -198,7 +169,7 @@ def _scalars(src: _Src, raw: dict, sec: str) -> dict:
     return out
 
 
-def _device(src: _Src, raw: dict, sec: str, bases: Bases, bus_of) -> dict | None:
+def _device(src: Source, raw: dict, sec: str, bases: Bases, bus_of) -> dict | None:
     """A device section: every key a scalar (all devices) or a list (one per device); SI -> pu."""
     if sec not in raw:
         return None
@@ -254,7 +225,7 @@ _NONNEG = {"vi_wc", "m_p", "n_q", "m_d", "k_pv", "k_iv", "k_pc", "k_ic", "r_f", 
 _BOOL = {"true": True, "false": False, "1": True, "0": False, "yes": True, "no": False}
 
 
-def _table(src: _Src, sec: str, key: str, value, required: list[str], optional: dict) -> dict:
+def table(src: Source, sec: str, key: str, value, required: list[str], optional: dict) -> dict:
     """Rows -> column lists. ``optional`` maps column -> default. Numbers are floats unless the
     default is an int/bool/str, in which case that type is parsed."""
     if isinstance(value, str):
@@ -303,69 +274,13 @@ def _nocomment(f):
 # ----------------------------------------------------------------------------------------------
 
 
-_TABLE_KEYS = {"network": ("branches", "buses", "shunts"), "loads": ("table",), "dc": ("buses", "lines", "loads")}
-
-
-def _read_toml(path: Path, text: str) -> dict:
-    try:
-        return tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise ScenarioError(f"{path}: invalid TOML: {e}") from None
-
-
-def _extend(src: _Src, path: Path, raw: dict, depth: int = 0) -> dict:
-    """``extends = "base.toml"``: start from the base scenario (path relative to this file) and
-    override it table by table, key by key; arrays such as [[events]] replace the base's. CSV paths
-    of the base stay relative to the base file."""
-    base_path = (path.parent / raw["extends"]).resolve()
-    if not isinstance(raw["extends"], str) or not base_path.is_file():
-        raise src.err(f"extends: no scenario file {raw['extends']!r} next to this one", "", "extends")
-    if depth > 8:
-        raise src.err("extends: the chain of base scenarios is too long (a cycle?)", "", "extends")
-    base = _read_toml(base_path, base_path.read_text())
-    for sec, keys in _TABLE_KEYS.items():
-        for key in keys:
-            val = base.get(sec, {}).get(key)
-            if isinstance(val, str):
-                base[sec][key] = str((base_path.parent / val).resolve())
-    if "extends" in base:
-        base = _extend(src, base_path, base, depth + 1)
-    merged = {k: (dict(v) if isinstance(v, dict) else v) for k, v in base.items()}
-    merged.get("case", {}).pop("name", None)  # an extending file is its own case (default: its file name)
-    for sec, val in raw.items():
-        if sec == "extends":
-            continue
-        merged[sec] = {**merged[sec], **val} if isinstance(val, dict) and isinstance(merged.get(sec), dict) else val
-    return merged
-
-
-def load_scenario(path: str | Path) -> Scenario:
-    """Parse and validate a scenario file into a per-unit :class:`System` (README "Scenario files")."""
-    path = resolve_scenario(path)
-    text = path.read_text()
-    raw = _read_toml(path, text)
-    src = _Src(path, text)
-    if "extends" in raw:
-        raw = _extend(src, path, raw)
-    known = set(_SCALARS) | set(_DEVICES) | {"events"} | set(PASSTHROUGH)  # "extends" is resolved above
-    for sec, val in raw.items():
-        if sec not in known:
-            if not isinstance(val, dict):
-                raise src.err(f"unknown top-level key '{sec}' (keys belong in a section)", "", sec)
-            raise src.err(f"unknown section [{sec}] (known: {', '.join(sorted(known))})", sec)
-        if sec != "events" and not isinstance(val, dict):
-            raise src.err(f"'{sec}' must be a table [{sec}]", "", sec)
-    for sec in ("bases", "network"):
-        if sec not in raw:
-            raise src.err(f"missing required section [{sec}]", "")
-
-    case = _scalars(src, raw, "case")
+def _system(src: Source, raw: dict, name: str, frame: str) -> tuple[System, dict[str, str]]:
+    """The per-unit System and the element names (name -> element kind) for the events."""
     b = _scalars(src, raw, "bases")
     for key in b:
         if b[key] <= 0:
             raise src.err(f"key '{key}' must be > 0", "bases", key)
     bases = Bases(b["s_va"], b["v_v"], b["f_hz"])
-
     net, names = _network(src, raw, bases)
     ids = {int(v): i for i, v in enumerate(net.bus_ids)}
 
@@ -398,35 +313,28 @@ def load_scenario(path: str | Path) -> Scenario:
     if dev["buck"] is not None:
         names.update({n: "buck" for n in dev["buck"]["names"]})
     system = System(
-        name=case["name"] or path.stem, bases=bases, net=net, loads=loads,
+        name=name, bases=bases, net=net, loads=loads,
         gfr=_mk(GFr, dev["gfr"]), gfl=_mk(GFl, dev["gfl"]), sg=_mk(SyncGen, dev["sg"]),
-        grid=_mk(MainGrid, dev["grid"]), dc=dc, buck=_mk(Buck, dev["buck"]), frame=case["frame"],
+        grid=_mk(MainGrid, dev["grid"]), dc=dc, buck=_mk(Buck, dev["buck"]), frame=frame,
     )
-    if case["frame"] == "device" and system.gfr is None and system.sg is None:
+    if frame == "device" and system.gfr is None and system.sg is None:
         raise src.err("frame = 'device' needs a GFr or an SG", "case", "frame")
-
-    r = _scalars(src, raw, "run")
-    for key in ("duration", "step", "record_every"):
-        if r[key] <= 0:
-            raise src.err(f"key '{key}' must be > 0", "run", key)
-    run = RunSettings(**r)
-    events = _events(src, raw, names)
-    return Scenario(path, system.name, case["description"], system, events, run, raw)
+    return system, names
 
 
 def _mk(cls, d: dict | None):
     return None if d is None else cls(**d)
 
 
-def _network(src: _Src, raw: dict, bases: Bases) -> tuple[AcNetwork, dict]:
-    """[network]: branches (r, x at f_b, total charging b; spec A 1.3), extra buses, shunts."""
+def _network(src: Source, raw: dict, bases: Bases) -> tuple[AcNetwork, dict]:
+    """[network]: branches (r, x at f_b, total charging b; thesis Table C.2 and App. A.2), extra buses, shunts."""
     s = _scalars(src, raw, "network")
     u = s["units"]
     sfx = "ohm" if u == "ohm" else "pu"
     opt = {f"b_{'s' if u == 'ohm' else 'pu'}": 0.0, "dynamic": s["dynamic"], "closed": True}
-    br = _table(src, "network", "branches", s["branches"] or [], ["from", "to", f"r_{sfx}", f"x_{sfx}"], opt)
-    extra = _table(src, "network", "buses", s["buses"] or [], ["bus"], {}) if s["buses"] else {"bus": []}
-    sh = _table(src, "network", "shunts", s["shunts"] or [], ["bus"], {"g_pu": 0.0, "b_pu": 0.0, "c_pu": 0.0})
+    br = table(src, "network", "branches", s["branches"] or [], ["from", "to", f"r_{sfx}", f"x_{sfx}"], opt)
+    extra = table(src, "network", "buses", s["buses"] or [], ["bus"], {}) if s["buses"] else {"bus": []}
+    sh = table(src, "network", "shunts", s["shunts"] or [], ["bus"], {"g_pu": 0.0, "b_pu": 0.0, "c_pu": 0.0})
     bus_ids = np.asarray(sorted(set(br["from"]) | set(br["to"]) | set(extra["bus"]) | set(sh["bus"])), np.int64)
     if bus_ids.size == 0:
         raise src.err("the network has no buses (give 'branches' or 'buses')", "network")
@@ -468,11 +376,11 @@ def _network(src: _Src, raw: dict, bases: Bases) -> tuple[AcNetwork, dict]:
 _DEFAULT_LOADS = {k: d for k, (_, d) in _SCALARS["loads"].items()}
 
 
-def _loads(src: _Src, raw: dict, bases: Bases, net: AcNetwork) -> Loads:
-    """[loads]: constant-impedance series/parallel R-L sized at v_sizing (spec 02a 4.4, spec 06 4.6)."""
+def _loads(src: Source, raw: dict, bases: Bases, net: AcNetwork) -> Loads:
+    """[loads]: constant-impedance series/parallel R-L sized at v_sizing (thesis eq. (A.7), App. C)."""
     s = _scalars(src, raw, "loads") if "loads" in raw else {**_DEFAULT_LOADS, "table": []}
     pk, qk = ("p_kw", "q_kvar") if s["units"] == "kw" else ("p_pu", "q_pu")
-    t = _table(src, "loads", "table", s["table"], ["bus", pk, qk],
+    t = table(src, "loads", "table", s["table"], ["bus", pk, qk],
                {"connection": s["connection"], "dynamic": s["dynamic"], "closed": True,
                 "constant_power": s["constant_power"]})
     scale = 1e3 / bases.s_va if s["units"] == "kw" else 1.0
@@ -496,12 +404,12 @@ def _loads(src: _Src, raw: dict, bases: Bases, net: AcNetwork) -> Loads:
     )
 
 
-def _dc(src: _Src, raw: dict) -> DcNetwork:
-    """[dc]: DC buses, lines and loads, all in pu on the DC bases (spec A 6.4)."""
+def _dc(src: Source, raw: dict) -> DcNetwork:
+    """[dc]: DC buses, lines and loads, all in pu on the DC bases (thesis Table A.2, App. B.2)."""
     s = _scalars(src, raw, "dc")
-    bt = _table(src, "dc", "buses", s["buses"], ["bus"], {"c": 0.0, "g": 0.0})
-    lt = _table(src, "dc", "lines", s["lines"] or [], ["from", "to", "r"], {"l": 0.0})
-    ld = _table(src, "dc", "loads", s["loads"] or [], ["bus", "p"], {"kind": "p"})
+    bt = table(src, "dc", "buses", s["buses"], ["bus"], {"c": 0.0, "g": 0.0})
+    lt = table(src, "dc", "lines", s["lines"] or [], ["from", "to", "r"], {"l": 0.0})
+    ld = table(src, "dc", "loads", s["loads"] or [], ["bus", "p"], {"kind": "p"})
     ids = {b: i for i, b in enumerate(bt["bus"])}
     for tab, cols in ((lt, ("from", "to")), (ld, ("bus",))):
         for k, w in enumerate(tab["_where"]):
@@ -534,7 +442,7 @@ _EVENT_KEYS = {  # kind -> (params: key -> (type, required), element kinds it ma
 }
 
 
-def _events(src: _Src, raw: dict, names: dict) -> list[Event]:
+def _events(src: Source, raw: dict, names: dict) -> list[Event]:
     """[[events]]: t [s], kind, target and the kind's parameters, sorted by time (stable)."""
     evs = raw.get("events", [])
     if not isinstance(evs, list):
@@ -575,8 +483,3 @@ def _events(src: _Src, raw: dict, names: dict) -> list[Event]:
     return sorted(out, key=lambda ev: ev.t)
 
 
-def scenario_error(scenario: Scenario, msg: str, section: str, key: str | None = None,
-                   index: int = 0) -> ScenarioError:
-    """A ScenarioError at the file line of ``[section] key`` (for sections parsed elsewhere, such as
-    [secondary], [links] and [plant] in bridge/config.py)."""
-    return _Src(scenario.path, scenario.path.read_text()).err(msg, section, key, index)

@@ -24,8 +24,8 @@ class Meas(Struct, frozen=True):
     t: float
     freq: float  # omega_i, droop frequency [pu]
     v: float  # |v_o,i| [pu]
-    p: float  # filtered P_i [pu]
-    q: float  # filtered Q_i [pu]
+    p_f: float  # filtered P_i, the droop's input [pu]
+    q_f: float  # filtered Q_i [pu]
     v_pcc: float  # |v_pcc| [pu]
     theta_pcc: float  # PCC voltage angle against the 1 pu reference [rad]
     w_star: float  # set points in force [pu]
@@ -46,7 +46,7 @@ class SetPoint(Struct, frozen=True):
 
 
 class Consensus(Struct, frozen=True):
-    """Agent j's message to its out-neighbours (Figure 2.17/2.18, spec 02b 8.1)."""
+    """Agent j's message to its out-neighbours (Figures 2.17, 2.18): the values of (2.68)-(2.76)."""
 
     src: str
     seq: int
@@ -100,6 +100,7 @@ class Clock(Struct, frozen=True):
     deadline_misses: int
     rejected: int  # set points refused so far
     late_max_s: float = 0.0  # realtime: the worst lateness of a period end against its deadline [wall s]
+    done: bool = False  # the last Clock of a run that reached its end: the run is complete
 
 
 class Profile(Struct, frozen=True):

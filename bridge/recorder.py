@@ -16,25 +16,20 @@ MCAP layout:
 zstd chunks of at most 256 KiB, also closed after 1 s of wall time, each handed to the OS at once:
 after a SIGKILL every complete chunk is readable with :func:`read_messages`. SIGTERM, SIGINT, ``stop`` or
 ``Control("stop")`` (after a 1 s grace for the last messages) finish the file (summary, footer).
-Zenoh callbacks only enqueue; one writer thread does the decoding and writing (GIL, notes pitfall 4).
+Zenoh callbacks only enqueue; the role's loop does the decoding and writing.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
-import struct
 import logging
 import queue
-import signal
-import sys
-import threading
+import struct
 import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import msgspec
-import zenoh
 import zstandard
 from mcap.exceptions import McapError
 from mcap.records import Channel, Message
@@ -44,7 +39,8 @@ from mcap.writer import CompressionType, Writer
 
 from gridswarm.bridge import messages as M
 from gridswarm.bridge.keys import Keys
-from gridswarm.bridge.session import DEFAULT_ENDPOINT, open_session
+from gridswarm.bridge.role import Role
+from gridswarm.errors import RunError
 
 log = logging.getLogger("gridswarm.recorder")
 
@@ -100,74 +96,53 @@ class _Writer:
         self.add("alive", None, json.dumps({"key": key, "kind": kind}).encode(), wall_ns, wall_ns)
 
 
-def _drain(inbox: queue.SimpleQueue, w: _Writer) -> None:
-    """Writer thread: write queued items until the None sentinel, closing a chunk every FLUSH_EVERY s."""
-    last_flush = time.monotonic()
-    while True:
+class RecorderRole(Role):
+    """Records run ``run`` into the MCAP file ``path`` until a stop (Control("stop") after a grace
+    of STOP_GRACE s for the last messages; a signal at once); the file is finished on every way out."""
+
+    role = "recorder"
+    stop_grace = STOP_GRACE
+
+    def __init__(self, run: str, endpoint: str, path: Path, **kw):
+        super().__init__(run, endpoint, "recorder", **kw)
+        self.path = Path(path)
+        self.writer: _Writer | None = None
+
+    def declare(self) -> None:
+        self.listen(self.keys.everything, "sample")
+        self.listen_alive()
+
+    def counters(self) -> dict:
+        return dict(messages=self.writer.count if self.writer else 0, malformed=self.malformed)
+
+    def main(self) -> int:
         try:
-            item = inbox.get(timeout=FLUSH_EVERY)
-        except queue.Empty:
-            item = ()
-        if item is None:
-            return
-        if item:
-            getattr(w, item[0])(*item[1:])
-        if time.monotonic() - last_flush >= FLUSH_EVERY:
-            w.w.flush()
+            f = open(self.path, "xb")  # a recording is never overwritten
+        except OSError as exc:
+            raise RunError(f"cannot write the recording {self.path}: {exc.strerror}") from None
+        with f:
+            w = self.writer = _Writer(f, self.keys)
             last_flush = time.monotonic()
-
-
-def _is_stop(payload: bytes) -> bool:
-    try:
-        return M.decode(M.Control, payload).op == "stop"
-    except M.BadMessage:
-        return False
-
-
-def run_recorder(run: str, endpoint: str, path: Path, stop: threading.Event | None = None) -> int:
-    """Record run ``run`` into ``path`` until SIGTERM/SIGINT (main thread only), ``stop`` or
-    Control("stop"); returns the number of messages written."""
-    keys, stop = Keys(run), stop or threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(sig, lambda *_: stop.set())
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    inbox: queue.SimpleQueue = queue.SimpleQueue()
-
-    def on_sample(s: zenoh.Sample) -> None:
-        key = str(s.key_expr)
-        inbox.put(("sample", key, s.payload.to_bytes(), time.time_ns()))
-        if key == keys.control and _is_stop(s.payload.to_bytes()):
-            timer = threading.Timer(STOP_GRACE, stop.set)
-            timer.daemon = True
-            timer.start()
-
-    def on_alive(s: zenoh.Sample) -> None:
-        kind = "put" if s.kind == zenoh.SampleKind.PUT else "delete"
-        inbox.put(("alive", str(s.key_expr), kind, time.time_ns()))
-
-    with open(path, "wb") as f:
-        w = _Writer(f, keys)
-        writer = threading.Thread(target=_drain, args=(inbox, w), name="mcap-writer")
-        writer.start()
-        try:
-            with open_session(endpoint) as session:
-                subs = [session.declare_subscriber(keys.everything, on_sample),
-                        session.liveliness().declare_subscriber(keys.all_alive, on_alive, history=True)]
-                token = session.liveliness().declare_token(keys.alive("recorder", "recorder"))
-                log.info("recorder of run %r ready, writing %s", run, path)
-                while not stop.wait(0.1):
-                    pass
-                token.undeclare()
-                for s in subs:
-                    s.undeclare()
-        finally:
-            inbox.put(None)
-            writer.join()
-            w.w.finish()
-    log.info("recorder wrote %d messages to %s", w.count, path)
-    return w.count
+            try:
+                while True:
+                    try:  # after a stop: only what is queued already
+                        item = self.inbox.get_nowait() if self.stop.is_set() else self.inbox.get(timeout=0.1)
+                    except queue.Empty:
+                        if self.stop.is_set():
+                            break
+                        item = None
+                    if item is not None and item.tag == "sample":
+                        w.sample(item.key, item.data, item.received_ns)
+                    elif item is not None and item.tag == "alive":
+                        w.alive(f"{self.keys.root}/alive/{item.key}", "put" if item.data else "delete",
+                                item.received_ns)
+                    if time.monotonic() - last_flush >= FLUSH_EVERY:
+                        w.w.flush()
+                        last_flush = time.monotonic()
+            finally:
+                w.w.finish()
+        self.log.info("recorder wrote %d messages to %s", w.count, self.path)
+        return 0
 
 
 def read_messages(path: Path) -> Iterator[tuple[str, int, int, dict]]:
@@ -190,18 +165,3 @@ def read_messages(path: Path) -> Iterator[tuple[str, int, int, dict]]:
                 topics[rec.id] = rec.topic
             elif isinstance(rec, Message):
                 yield topics[rec.channel_id], rec.log_time, rec.publish_time, json.loads(rec.data)
-
-
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m bridge.recorder", description=__doc__.splitlines()[0])
-    ap.add_argument("--run", required=True, help="run name (key prefix gs/<run>/)")
-    ap.add_argument("--endpoint", default=DEFAULT_ENDPOINT, help="Zenoh router endpoint")
-    ap.add_argument("--out", required=True, type=Path, help="MCAP file to write")
-    args = ap.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s recorder %(levelname)s %(message)s", stream=sys.stderr)
-    run_recorder(args.run, args.endpoint, args.out)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,20 +1,22 @@
-"""Zenoh session set-up with the project's defaults (shared/notes/middleware.md sections 1, 7).
+"""Zenoh session set-up with the project's defaults (docs/wire.md, "Sessions").
 
 Default: every process is a client of one router (a Python session in router mode: no zenohd
 binary is needed) at ``tcp/127.0.0.1:<port>``; multicast scouting off; nothing listens beyond
 127.0.0.1. ``GS_ZENOH_CONFIG`` (a json5 file) replaces these defaults for multi-machine
-deployments (routers, TLS, access control). Always close sessions (``with open_session(...)``):
-a live callback subscriber keeps a process from exiting.
+deployments (routers, TLS, access control); an endpoint given explicitly still wins over the
+file's connect endpoints. Always close sessions (``with open_session(...)``): a live callback
+subscriber keeps a process from exiting.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import signal
-import threading
+import re
 
 import zenoh
+
+from gridswarm.errors import RunError
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:17447"
 
@@ -22,7 +24,12 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:17447"
 def config(mode: str = "client", connect=(DEFAULT_ENDPOINT,), listen=()) -> zenoh.Config:
     path = os.environ.get("GS_ZENOH_CONFIG")
     if path:
-        return zenoh.Config.from_file(path)
+        c = zenoh.Config.from_file(path)
+        if connect:
+            c.insert_json5("connect/endpoints", json.dumps(list(connect)))
+        if listen:
+            c.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        return c
     c = zenoh.Config()
     c.insert_json5("mode", json.dumps(mode))
     c.insert_json5("scouting/multicast/enabled", "false")
@@ -36,15 +43,22 @@ def config(mode: str = "client", connect=(DEFAULT_ENDPOINT,), listen=()) -> zeno
     return c
 
 
+def zenoh_error(exc: Exception) -> str:
+    """Zenoh's error text without the Rust source location it appends ("... at /root/.cargo/...")."""
+    return re.sub(r"\s+at \S+\.rs:\d+(:\d+)?\.?", "", str(exc)).strip()
+
+
 def open_session(endpoint: str = DEFAULT_ENDPOINT, mode: str = "client") -> zenoh.Session:
-    """A client (or peer) session connected to ``endpoint``."""
-    return zenoh.open(config(mode, connect=[endpoint]))
+    """A client (or peer) session connected to ``endpoint``; RunError if it cannot connect."""
+    try:
+        return zenoh.open(config(mode, connect=[endpoint]))
+    except zenoh.ZError as exc:
+        raise RunError(f"cannot reach the Zenoh router at {endpoint}: {zenoh_error(exc)}") from None
 
 
-def run_router(endpoint: str = DEFAULT_ENDPOINT, stop: threading.Event | None = None) -> None:
-    """Serve as the run's Zenoh router until SIGTERM/SIGINT (or ``stop`` is set)."""
-    stop = stop or threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
-    with zenoh.open(config("router", connect=[], listen=[endpoint])):
-        stop.wait()
+def open_router(endpoint: str) -> zenoh.Session:
+    """A session in router mode listening on ``endpoint`` (and connecting nowhere)."""
+    try:
+        return zenoh.open(config("router", connect=[], listen=[endpoint]))
+    except zenoh.ZError as exc:
+        raise RunError(f"cannot listen on {endpoint}: {zenoh_error(exc)}") from None

@@ -1,6 +1,6 @@
-"""Session-wide test set-up: keep Rerun, the launcher's current-run file (and other XDG users) out
-of the real home directory (notes/middleware.md pitfall 9); a real Zenoh router for the tests that
-need one. The package is installed editable, so no sys.path changes."""
+"""Session-wide test set-up: keep Rerun, the launcher's run state files (and other XDG users) out
+of the real home directory; a real Zenoh router process for the tests that need one; the shared
+69-bus case. The package is installed (editable), so no sys.path changes."""
 
 import os
 import socket
@@ -12,14 +12,17 @@ from contextlib import contextmanager
 import pytest
 
 from gridswarm.app.launcher import free_port
+from gridswarm.plant.model import Model
+from gridswarm.scenario import load_scenario
 
 
 @contextmanager
 def zenoh_router():
-    """A real Zenoh router process on a free loopback port; yields its endpoint."""
+    """A real Zenoh router process (``gridswarm router``) on a free loopback port; yields its endpoint."""
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
-    proc = subprocess.Popen([sys.executable, "-c", f"from gridswarm.bridge.session import run_router; run_router({ep!r})"])
+    proc = subprocess.Popen([sys.executable, "-m", "gridswarm", "router", "--run", "test", "--endpoint", ep],
+                            stderr=subprocess.DEVNULL)
     try:
         end = time.monotonic() + 10
         while True:
@@ -45,6 +48,16 @@ def endpoint():
 def router():
     with zenoh_router() as ep:
         yield ep
+
+
+@pytest.fixture(scope="session")
+def ieee69():
+    return load_scenario("ieee69")
+
+
+@pytest.fixture(scope="session")
+def ieee69_model(ieee69):
+    return Model(ieee69.system)
 
 
 @pytest.fixture(scope="session", autouse=True)

@@ -1,4 +1,4 @@
-"""``gridswarm analyze``: the small-signal report of a scenario (spec 03, spec A 3, spec 02b 4.3).
+"""``gridswarm analyze``: the small-signal report of a scenario (thesis Chapter 3, Appendix A.3, Section 2.7.2).
 
 The scenario's plant is linearised exactly at its power-flow operating point in the frame of its
 first converter (Chapter 3: DG1 is the angle reference, so the rotation symmetry of a fixed frame
@@ -7,7 +7,7 @@ delayed (link, signal) pair (``closed_loop``). Inputs: the secondary references 
 (Chapter 3's leader set points) and current injections (d, q) at every AC bus that can take one
 (a bus joined only by inductors cannot: a current step there is an impulse in its voltage; add a
 tiny shunt to have them), optionally load admittances; outputs: frequency, |v_o|, P and Q of every
-converter (spec 02b 4.3, spec 03 5.4) and any other measurement asked. The relevance is computed
+converter (as in Section 3.5) and any other measurement asked. The relevance is computed
 for a chosen subset of both (``io_selection``).
 """
 
@@ -18,7 +18,6 @@ from pathlib import Path
 
 import numpy as np
 
-from gridswarm.scenario.swarm import run_config
 from scipy.linalg import null_space
 
 from gridswarm.app.closed_loop import LinearModel, closed_loop, critical_delay, delay_sweep, structural
@@ -75,7 +74,7 @@ def linear_model(scenario: str, order: int = 3, inputs=("injection",), outputs=(
     scenario's links), from one exact linearisation of the plant with the plant ``inputs`` of
     ``Model.linearize`` (plus the references) and outputs LAW_OUTPUTS + ``outputs``."""
     sc = load_scenario(resolve_scenario(scenario))
-    cfg = run_config(sc)
+    swarm = sc.needs_swarm()
     model = Model(dataclasses.replace(sc.system, frame="device"))
     x0 = model.initial_state()
     outs = LAW_OUTPUTS + tuple(o for o in outputs if o not in LAW_OUTPUTS)
@@ -83,7 +82,7 @@ def linear_model(scenario: str, order: int = 3, inputs=("injection",), outputs=(
     g = sc.system.gfr
 
     def build(delay_s: float | None = None) -> LinearModel:
-        return closed_loop(A, C, model.state_names(), y_names, cfg, g.m_p, g.n_q, delay_s=delay_s, order=order,
+        return closed_loop(A, C, model.state_names(), y_names, swarm, g.m_p, g.n_q, delay_s=delay_s, order=order,
                            B=B, D=D, input_names=u_names, references=True)
 
     return build, model

@@ -39,7 +39,7 @@ with the +20 % load step at bus 61 at t = 0.5 s; for ch3_case1 1 s with the +20 
 * Baseline (``baseline_rtf``): ``solve_ivp(model.rhs, method="BDF", rtol=1e-6, atol=1e-8)`` on the
   exact-KCL ODE ``Model.rhs`` (bus voltages solved inside by index reduction), with a dense
   finite-difference Jacobian (``jacobian_for(model, "fd")``: central differences of the same rhs),
-  ``t_eval`` = the 1 ms grid: the baseline the plant-performance notes define.
+  ``t_eval`` = the 1 ms grid: our baseline for the plant speed targets.
   ``baseline_exact_jac_rtf`` / ``baseline_exact_jac_chunked_rtf``: the same two drives with the
   model's exact Jacobian (``Model.jacobian``, ~10x cheaper than the FD one), a stronger baseline. Driven once for the whole run: one
   integration from 0 to the event time, the event applied with ``Model.apply_event``, a second
@@ -66,7 +66,7 @@ with the +20 % load step at bus 61 at t = 0.5 s; for ch3_case1 1 s with the +20 
   against the reference of the FULL-order case (``ieee69-full``), i.e. its model error;
   ``model_freq_error_rel`` = model_freq_error_pu / the full-order excursion.
 
-Appendix A (spec A check B5): ``appendix_a`` holds the 50-s runs of Figs. A.4, A.6 and A.8
+Appendix A (Table A.5, the published VFlexP times): ``appendix_a`` holds the 50-s runs of Figs. A.4, A.6 and A.8
 (scenarios ``appA_case{1,2,3}_exact``: exact KCL, the load pulse at 25-26.2 s) with the variable-step
 BDF solver ("adaptive", rtol 1e-6): ``wall_s`` (integration only, best of ``repeats``), ``steps``,
 ``freq_error_rel`` of the machine's frequency against a BDF rtol 1e-8 run over the excursion, and
@@ -425,7 +425,7 @@ def _run_case(case: Case, quick: bool, repeats: int, refs: dict) -> dict:
 
 
 # ---------------------------------------------------------------------------- report
-TARGETS = {  # issue targets (shared/notes/plant-performance.md section 5)
+TARGETS = {  # the project's speed targets for the plant
     "ieee69-full": dict(rtf=50, freq_error_pu=1e-7, freq_error_rel=5e-3, p_error_pu=1e-4,
                         speedup_vs_baseline=5, speedup_vs_chunked=100),
     "ieee69-reduced": dict(rtf=400),
@@ -478,7 +478,7 @@ def format_table(result: dict) -> str:
                      f"{c['baseline_scipy_fd_rtf']:.3g} (steady 0-{c['baseline_scipy_fd_window_s'][1]:g} s, "
                      f"{c['baseline_scipy_fd_stats']['njev']} Jacobians){extra}")
     if result.get("appendix_a"):
-        lines += ["", "Appendix A, 50-s runs (spec A B5; VFlexP's times are published ones, i7 2.8 GHz, not measured here):"]
+        lines += ["", "Appendix A, 50-s runs (Table A.5; VFlexP's times are published ones, i7 2.8 GHz, not measured here):"]
         for a in result["appendix_a"]:
             lines.append(f"  {a['name']:<17} {a['states']:>3} states  {a['method']} rtol {a['rtol']:g}: "
                          f"wall {a['wall_s']:.2f} s, {a['steps']} steps, freq error {a['freq_error_rel']:.1e} of the "

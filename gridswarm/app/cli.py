@@ -1,67 +1,108 @@
-"""The ``gridswarm`` command: one verb per job. Every verb that produces numbers has ``--json``.
+"""The ``gridswarm`` command: one verb per job, the only command-line front-end of the project.
 
-Scenario arguments accept a path or a shipped name (``ieee69``, ``ch3_case1``...); see
-``plant.scenario.resolve_scenario``. Bad input exits with status 2 and a message naming the file,
-line and field at fault.
+SCENARIO is a scenario file (TOML) or the name of a shipped one (``default``, ``ieee69``,
+``ch3_case1``, ...; ``gridswarm run --help`` lists them). Every verb that produces numbers has
+``--json``. Exit status: 0 done, 1 the job ran but failed (a role died, no convergence), 2 bad
+input (the message names the file, line or option at fault), 130 interrupted.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 from pathlib import Path
 
 import numpy as np
-from gridswarm.scenario import SOLVERS
+
+from gridswarm.errors import GridswarmError, InputError
+from gridswarm.scenario import SCENARIO_DIR, SOLVERS, load_scenario
+
+SHIPPED = ", ".join(sorted(p.stem for p in SCENARIO_DIR.glob("*.toml")))
+SCENARIO_HELP = f"a scenario file (.toml) or a shipped name: {SHIPPED}"
 
 
-def _load(name: str):
-    from gridswarm.scenario import load_scenario, resolve_scenario
+def _positive(name: str):
+    def parse(text: str) -> float:
+        try:
+            val = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
+        if not val > 0:
+            raise argparse.ArgumentTypeError(f"{name} must be > 0, got {text}")
+        return val
+    return parse
 
-    return load_scenario(resolve_scenario(name))
 
+def _warn(lines: list[str]) -> None:
+    for line in lines:
+        print(f"gridswarm: warning: {line}", file=sys.stderr)
+
+
+def _operating_point(system) -> None:
+    """Warn about a legal but suspect power-flow operating point (low voltages, unserved loads)."""
+    from gridswarm.plant import powerflow
+    from gridswarm.plant.checks import operating_point_warnings
+
+    result = powerflow.solve(system)
+    if result.converged:
+        _warn(operating_point_warnings(system, result))
+
+
+# -- verbs -------------------------------------------------------------------------------------
 
 def _powerflow(args) -> int:
     from gridswarm.plant import powerflow
+    from gridswarm.plant.checks import operating_point_warnings
 
-    system = _load(args.scenario).system
+    system = load_scenario(args.scenario).needs_system()
     if args.slack_only:
         system = powerflow.slack_only(system)
     result = powerflow.solve(system)
+    if not result.converged:
+        print(f"gridswarm powerflow: error: {system.name}: the power flow did not converge in {result.iterations} "
+              f"iterations (largest mismatch {result.mismatch:.3g} pu)", file=sys.stderr)
+        return 1
+    _warn(operating_point_warnings(system, result))
     rep = powerflow.report(system, result)
     if args.json:
         print(json.dumps(rep, indent=1))
-        return 0 if result.converged else 1
-    print(f"{system.name}: {'converged' if result.converged else 'NOT converged'} in {rep['iterations']} iterations")
+        return 0
+    print(f"{system.name}: converged in {rep['iterations']} iterations")
     print(f"losses {rep['losses_kw']:.3f} kW, {rep['losses_kvar']:.3f} kvar")
     for src in rep["sources"]:
         print(f"  {src.get('name', ''):>8} bus {src['bus']:>3}: {src['p_kw']:10.3f} kW {src['q_kvar']:10.3f} kvar")
     vm = np.array([b["vm_pu"] for b in rep["buses"]])
     k = int(np.argmin(vm))
     print(f"  min |V| = {vm[k]:.5f} pu at bus {rep['buses'][k]['bus']}")
-    return 0 if result.converged else 1
+    return 0
 
 
 def _simulate(args) -> int:
     from gridswarm.plant.model import Model
     from gridswarm.plant.simulate import simulate
 
-    sc = _load(args.scenario)
+    sc = load_scenario(args.scenario)
+    system = sc.needs_system()
     duration = args.duration if args.duration is not None else sc.run.duration
     step = args.step if args.step is not None else sc.run.step
     solver = args.solver or sc.run.solver
-    model = Model(sc.system)
+    _operating_point(system)
+    model = Model(system)
     x0 = model.initial_state()
     # deviation from the power flow's steady state (a rigid rotation if it runs below 1 pu)
     f0 = float(np.max(np.abs(model.rhs(0.0, x0) - model.rest_derivative(x0))))
     events = [e for e in sc.events if e.t <= duration]
     traj = simulate(model, duration, step, solver, events, record_every=sc.run.record_every, x0=x0)
     files = []
-    if args.out:
-        files.append(str(traj.save(args.out)))
-    if args.plot:
-        files.append(str(traj.plot(args.plot)))
+    try:
+        if args.out:
+            files.append(str(traj.save(args.out)))
+        if args.plot:
+            files.append(str(traj.plot(args.plot)))
+    except OSError as exc:
+        raise InputError(f"cannot write {exc.filename}: {exc.strerror}") from None
     final = {label: dict(traj.series(g, sfx)) for label, g, sfx in (("freq_pu", "freq", "freq"), ("p_pu", "p_f", "p"),
                                                                      ("q_pu", "q_f", "q"), ("v_pu", "v", "v"))}
     final = {label: {name: float(y[-1]) for name, y in series.items()} for label, series in final.items()}
@@ -90,9 +131,9 @@ def _sweep(text: str) -> np.ndarray:
     try:
         a, b, c = (float(v) for v in text.split(":"))
     except ValueError:
-        raise ValueError(f"--delay-sweep wants start:stop:step in s, e.g. 0:0.1:0.005, got {text!r}") from None
+        raise InputError(f"--delay-sweep wants start:stop:step in s, e.g. 0:0.1:0.005, got {text!r}") from None
     if not (0 <= a < b and c > 0):
-        raise ValueError(f"--delay-sweep {text!r}: need 0 <= start < stop and step > 0")
+        raise InputError(f"--delay-sweep {text!r}: need 0 <= start < stop and step > 0")
     return np.arange(a, b + 0.5 * c, c)
 
 
@@ -113,9 +154,9 @@ def _analyze(args) -> int:
         print(f"  {e['re']:12.4f} {e['im']:+12.4f}j  {e['freq_hz']:9.3f} Hz  zeta {e['damping']:7.4f}  {dom}")
     for d in rep.get("relevance", [])[:20]:
         print(f"  RC {d['rc_max']:.5f} (sum-norm {d['rc_sum']:.2e})  {d['state']}  [{d['element']}]")
-    if "relevance_by_element" in rep:
+    if rep.get("relevance_by_element"):
         print("  by element: " + ", ".join(f"{k} {v:.3f}" for k, v in rep["relevance_by_element"].items()))
-    if "reduction" in rep:
+    if rep.get("reduction"):
         r = rep["reduction"]
         print(f"  reduction at RC < {r['threshold']:g}: {r['levels']} -> {r['states_reduced']} of {r['states_full']} "
               f"states; frequency error {r['freq_error_pu']:.2e} pu ({100 * (r['freq_error_rel'] or 0):.1f} % of the "
@@ -123,7 +164,7 @@ def _analyze(args) -> int:
               f"{100 * (r['freq_error_slow_rel'] or 0):.2f} %, P {r['p_error_slow_pu']:.2e} pu; "
               f"RTF {r['rtf_reduced']:.0f} ({r['solver_reduced']}) "
               f"against {r['rtf_full']:.0f} ({r['solver_full']})")
-    if "delay_sweep" in rep:
+    if rep.get("delay_sweep"):
         crit = rep["critical_delay_s"]
         print(f"  critical delay: {'none in the sweep' if crit is None else f'{crit * 1e3:.1f} ms'}")
     return 0
@@ -138,82 +179,61 @@ def _bench(args) -> int:
 
 
 def _run(args) -> int:
-    from gridswarm.app.launcher import launch, run_in_process
-
+    sc = load_scenario(args.scenario or "default")
     if args.reference:
-        res = run_in_process(args.scenario, args.seed, args.out, args.duration)
+        from gridswarm.app.reference import reference_summary
+
+        res = reference_summary(sc, args.seed, args.out, args.duration)
     else:
-        res = launch(args.scenario, args.mode, args.scale, args.seed, args.out, args.duration, progress=not args.json)
+        from gridswarm.app.launcher import Launcher
+
+        _operating_point(sc.needs_system())
+        res = Launcher(sc, args.mode, args.scale, args.seed, args.out, args.duration, progress=not args.json,
+                       force=args.force).run()
     if args.json:
         print(json.dumps(res, indent=1))
     else:
         print(f"{res['scenario']} ({res['mode']}, seed {res['seed']}): {res['sim_s']:.2f} s simulated in "
-              f"{res['wall_s']:.1f} s wall, {res['deadline_misses']} deadline misses"
-              + (" (interrupted: every process stopped, files finished)" if res.get("interrupted") else ""))
-        print(f"  frequency error {res['freq_error_pu']:.3e} pu, m_P P sharing error {res['p_sharing_error_pu']:.3e} pu,"
-              f" n_Q Q sharing error {res['q_sharing_error_pu']:.3e} pu, |v| spread {res['v_spread_pu']:.4f} pu")
+              f"{res['wall_s']:.1f} s wall, {res['deadline_misses']} deadline misses, "
+              f"{res['refused_setpoints']} set points refused; {res['ended_by']}")
+        if res["freq_error_pu"] is not None:
+            print(f"  frequency error {res['freq_error_pu']:.3e} pu, m_P P sharing error "
+                  f"{res['p_sharing_error_pu']:.3e} pu, n_Q Q sharing error {res['q_sharing_error_pu']:.3e} pu, "
+                  f"|v| spread {res['v_spread_pu']:.4f} pu")
         for ln in res["links"]:
             print(f"  link {ln['src']}->{ln['dst']}: sent {ln['sent']}, delivered {ln['delivered']}, "
                   f"dropped {ln['dropped']}")
+        for name, r in res.get("roles", {}).items():
+            if r["died_at_s"] is not None:
+                print(f"  {name} ended early at t = {r['died_at_s']:.3f} s (exit status {r['exit_code']})")
         for f in res["files"]:
             print(f"  wrote {f}")
-    return 130 if res.get("interrupted") else 0
-
-
-def _role_common(p):
-    p.add_argument("--run", required=True, help="run name (key prefix gs/<run>/)")
-    p.add_argument("--endpoint", default="tcp/127.0.0.1:17447", help="Zenoh router endpoint")
-
-
-def _plant(args) -> int:
-    from gridswarm.scenario.swarm import run_config
-    from gridswarm.plant.process import run_plant
-
-    cfg = run_config(_load(args.scenario))
-    duration = args.duration if args.duration is not None else cfg.scenario.run.duration
-    return run_plant(cfg, args.run, args.endpoint, args.mode or cfg.plant.mode, args.scale or cfg.plant.scale,
-                     duration)
-
-
-def _agent(args) -> int:
-    from gridswarm.agents.process import run_agent
-    from gridswarm.scenario.swarm import run_config
-
-    cfg = run_config(_load(args.scenario))
-    return run_agent(cfg, args.dg, args.run, args.endpoint, args.mode or cfg.plant.mode) or 0
-
-
-def _bridge(args) -> int:
-    from gridswarm.bridge.bridge_process import run_bridge
-    from gridswarm.scenario.swarm import run_config
-
-    cfg = run_config(_load(args.scenario))
-    return run_bridge(cfg, args.run, args.endpoint, args.mode or cfg.plant.mode, args.scale or cfg.plant.scale,
-                      args.seed) or 0
-
-
-def _record(args) -> int:
-    from gridswarm.bridge.recorder import run_recorder
-
-    return run_recorder(args.run, args.endpoint, args.out) or 0
-
-
-def _router(args) -> int:
-    from gridswarm.bridge.session import run_router
-
-    run_router(args.endpoint)
-    return 0
+    if res.get("interrupted"):
+        return 130
+    return 0 if res.get("completed") else 1
 
 
 def _links(args) -> int:
-    from gridswarm.bridge.bridge_process import links_command, parse_duration, parse_edges
-    from gridswarm.app.launcher import current_run_file
+    from gridswarm.agents.graph import parse_edges
+    from gridswarm.app.launcher import find_run
+    from gridswarm.app.links import links_command, parse_duration
 
-    cur = json.loads(current_run_file().read_text()) if current_run_file().exists() else {}
-    run, endpoint = args.run or cur.get("run"), args.endpoint or cur.get("endpoint")
-    if not run or not endpoint:
-        raise ValueError("no run in progress: pass --run and --endpoint")
-    edges = parse_edges(args.edges, cur.get("agents", [])) if args.op != "show" else []
+    if args.endpoint and args.run:
+        run, endpoint, agents = args.run, args.endpoint, None
+    else:
+        info = find_run(args.run)
+        run, endpoint, agents = info["run"], args.endpoint or info["endpoint"], info["agents"]
+    if args.op == "show":
+        edges = []
+    elif agents is None:
+        raise InputError("with --endpoint, name links in full ('DG3->DG4'): the run's converters are unknown")
+    else:
+        try:
+            edges = parse_edges(args.edges, agents) if args.edges else []
+        except ValueError as exc:
+            raise InputError(f"links {args.op}: {exc}") from None
+    if args.op == "set" and args.delay is None and args.jitter is None and args.loss is None:
+        raise InputError("links set needs at least one of --delay, --jitter, --loss")
     rep = links_command(endpoint, run, args.op, edges, parse_duration(args.delay) if args.delay else None,
                         parse_duration(args.jitter) if args.jitter else None, args.loss)
     if args.json:
@@ -231,42 +251,119 @@ def _links(args) -> int:
 
 
 def _replay(args) -> int:
-    from gridswarm.app.replay import main
+    from gridswarm.app.replay import replay
 
-    argv = [str(args.mcap)] + (["--rrd", str(args.rrd)] if args.rrd else []) + (["--spawn"] if args.spawn else []) \
-        + (["--web"] if args.web else [])
-    return main(argv)
+    out = replay(args.mcap, args.rrd, spawn=args.spawn, web=args.web, web_port=args.web_port)
+    print(out)
+    return 0
+
+
+def _role_logging() -> None:
+    logging.basicConfig(level=logging.INFO, stream=sys.stderr,
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+
+
+def _plant(args) -> int:
+    from gridswarm.plant.role import PlantRole
+
+    sc = load_scenario(args.scenario)
+    swarm = sc.needs_swarm()
+    _role_logging()
+    return PlantRole(sc, args.run, args.endpoint, args.mode or swarm.plant.mode, args.scale or swarm.plant.scale,
+                     args.duration if args.duration is not None else sc.run.duration).run()
+
+
+def _agent(args) -> int:
+    from gridswarm.agents.role import AgentRole
+
+    sc = load_scenario(args.scenario)
+    try:
+        role = AgentRole(sc, args.dg, args.run, args.endpoint, args.mode or sc.needs_swarm().plant.mode)
+    except ValueError as exc:
+        raise InputError(f"--dg: {exc}") from None
+    _role_logging()
+    return role.run()
+
+
+def _bridge(args) -> int:
+    from gridswarm.bridge.network import BridgeRole
+
+    sc = load_scenario(args.scenario)
+    swarm = sc.needs_swarm()
+    _role_logging()
+    return BridgeRole(sc, args.run, args.endpoint, args.mode or swarm.plant.mode, args.scale or swarm.plant.scale,
+                      args.seed).run()
+
+
+def _record(args) -> int:
+    from gridswarm.bridge.recorder import RecorderRole
+
+    _role_logging()
+    return RecorderRole(args.run, args.endpoint, args.out).run()
+
+
+def _router(args) -> int:
+    from gridswarm.bridge.router import RouterRole
+
+    _role_logging()
+    return RouterRole(args.run, args.endpoint).run()
+
+
+# -- the parser --------------------------------------------------------------------------------
+
+class _Parser(argparse.ArgumentParser):
+    """Bad options are one line (no usage block), exit status 2."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
 def parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="gridswarm", description=__doc__.splitlines()[0])
-    sub = p.add_subparsers(dest="verb", required=True)
+    fmt = argparse.RawDescriptionHelpFormatter
+    p = _Parser(prog="gridswarm", description=__doc__, formatter_class=fmt)
+    sub = p.add_subparsers(dest="verb", required=True, metavar="VERB", parser_class=_Parser)
 
-    pf = sub.add_parser("powerflow", help="Newton power flow of a scenario")
-    pf.add_argument("scenario")
+    def verb(name: str, func, summary: str, detail: str, scenario: bool | str = True):
+        q = sub.add_parser(name, help=summary, description=f"{summary}.\n\n{detail}", formatter_class=fmt)
+        if scenario == "optional":
+            q.add_argument("scenario", nargs="?", metavar="SCENARIO", help=SCENARIO_HELP + " (default: default)")
+        elif scenario:
+            q.add_argument("scenario", metavar="SCENARIO", help=SCENARIO_HELP)
+        q.set_defaults(func=func)
+        return q
+
+    pf = verb("powerflow", _powerflow, "Newton power flow of a scenario's network",
+              "Prints the losses, every source's injection and the lowest bus voltage; warns about bus\n"
+              "voltages outside 0.9-1.1 pu and loads that no source serves. --json prints\n"
+              '{"converged", "iterations", "buses": [{"bus", "vm_pu", "va_deg"}], "losses_kw", "losses_kvar",\n'
+              '"sources": [{"bus", "name", "kind", "p_kw", "q_kvar", ...}]}. Exit 1 if it does not converge.')
     pf.add_argument("--slack-only", action="store_true",
                     help="all converters removed, bus 1 the only source at 1.0 pu, loads constant P/Q")
-    pf.add_argument("--json", action="store_true")
-    pf.set_defaults(func=_powerflow)
+    pf.add_argument("--json", action="store_true", help="print the result as JSON")
 
-    sm = sub.add_parser("simulate", help="run the plant alone (no middleware)")
-    sm.add_argument("scenario")
-    sm.add_argument("--duration", type=float, help="simulated time [s] (default: the scenario's)")
-    sm.add_argument("--step", type=float, help="integration step [s] (default: the scenario's)")
-    sm.add_argument("--solver", choices=SOLVERS)
+    sm = verb("simulate", _simulate, "run the plant alone (no middleware, no control above droop)",
+              "Integrates the scenario's model with its [[events]] and prints the final frequency, P, Q and\n"
+              "|v| of every source. --json prints {\"states\", \"duration_s\", \"wall_s\", \"rtf\", \"solver\",\n"
+              '"step_s", "max_abs_initial_derivative", "final": {"freq_pu", "p_pu", "q_pu", "v_pu"}, "files"}.')
+    sm.add_argument("--duration", type=_positive("--duration"), help="simulated time [s] (default: the scenario's)")
+    sm.add_argument("--step", type=_positive("--step"), help="integration step [s] (default: the scenario's)")
+    sm.add_argument("--solver", choices=SOLVERS, help="integrator (default: the scenario's, usually auto)")
     sm.add_argument("--out", type=Path, help="trajectory file (.npz, load with numpy.load)")
     sm.add_argument("--plot", type=Path, help="standard plots (.png)")
-    sm.add_argument("--json", action="store_true")
-    sm.set_defaults(func=_simulate)
+    sm.add_argument("--json", action="store_true", help="print the summary as JSON")
 
-    bn = sub.add_parser("bench", help="plant speed and accuracy against scipy's solve_ivp")
+    bn = verb("bench", _bench, "plant speed and accuracy against scipy's solve_ivp",
+              "Times the integrators on the shipped cases against solve_ivp (BDF) in the same run, and the\n"
+              "Appendix A 50-s runs. --json prints the whole result (cases, machine, targets).", scenario=False)
     bn.add_argument("--quick", action="store_true", help="short runs (seconds), same report shape")
-    bn.add_argument("--repeats", type=int, default=3)
-    bn.add_argument("--json", action="store_true")
-    bn.set_defaults(func=_bench)
+    bn.add_argument("--repeats", type=int, default=3, help="best of this many runs (default 3)")
+    bn.add_argument("--json", action="store_true", help="print the result as JSON")
 
-    an = sub.add_parser("analyze", help="eigenvalues, participation, state relevance, delay sweep")
-    an.add_argument("scenario")
+    an = verb("analyze", _analyze, "small-signal analysis: eigenvalues, participation, state relevance, delay sweep",
+              "Linearises the plant exactly at its operating point, closes it with every agent's secondary\n"
+              "law and Pade link delays, and reports. --json prints {\"scenario\", \"states\", \"eigenvalues\",\n"
+              '"relevance", "relevance_by_element", "reduction", "delay_sweep", "critical_delay_s", ...}\n'
+              "(every key present, empty when not asked).")
     an.add_argument("--eig", action="store_true", help="eigenvalue table sorted by damping")
     an.add_argument("--participation", action="store_true", help="dominant participating states per mode")
     an.add_argument("--relevance", action="store_true", help="relevance coefficient of every state")
@@ -277,65 +374,76 @@ def parser() -> argparse.ArgumentParser:
     an.add_argument("--inputs", default="injection,references", metavar="LIST",
                     help="relevance inputs, comma-separated: injection, load, references or input names (omega_ref)")
     an.add_argument("--outputs", default="freq,v,p_f,q_f", metavar="LIST",
-                    help="relevance outputs: measurements (freq, p_f filtered P, p instantaneous p, theta_pcc, ...), names (DG3/p_f) or coi")
-    an.add_argument("--json", action="store_true")
-    an.set_defaults(func=_analyze)
+                    help="relevance outputs: measurements (freq, p_f filtered P, p instantaneous p, theta_pcc, ...), "
+                         "names (DG3/p_f) or coi")
+    an.add_argument("--json", action="store_true", help="print the report as JSON")
 
-    rn = sub.add_parser("run", help="launch the swarm (plant, agents, bridge, recorder) and summarise it")
-    rn.add_argument("scenario", nargs="?", help="default: scenarios/default.toml")
-    rn.add_argument("--mode", choices=("lockstep", "realtime"))
-    rn.add_argument("--scale", type=float, help="realtime: simulated seconds per wall second (1 = real time)")
+    rn = verb("run", _run, "launch the swarm (router, recorder, bridge, agents, plant) and summarise it",
+              "The main job. Writes the run folder (run.mcap, summary.json, logs/) and prints a summary;\n"
+              "while it runs, `gridswarm links` changes its links. --json prints summary.json:\n"
+              '{"scenario", "mode", "seed", "sim_s", "wall_s", "freq_error_pu", "p_sharing_error_pu",\n'
+              '"q_sharing_error_pu", "v_spread_pu", "final", "links", "deadline_misses", "refused_setpoints",\n'
+              '"completed", "interrupted", "ended_by", "roles": {name: {"exit_code", "died_at_s", ...}},\n'
+              '"cpu_share", "files"}. Exit 1 if a process the run needs died, 130 if interrupted.',
+              scenario="optional")
+    rn.add_argument("--mode", choices=("lockstep", "realtime"), help="clock mode (default: the scenario's)")
+    rn.add_argument("--scale", type=_positive("--scale"),
+                    help="realtime: simulated seconds per wall second (1 = real time)")
     rn.add_argument("--seed", type=int, default=0, help="seed of the link emulator (loss, jitter)")
-    rn.add_argument("--out", type=Path, help="run folder (default runs/<run>)")
-    rn.add_argument("--duration", type=float, help="simulated time [s] (default: the scenario's)")
+    rn.add_argument("--out", type=Path, help="run folder (default: a new runs/<run>)")
+    rn.add_argument("--force", action="store_true", help="replace the run in an existing --out folder")
+    rn.add_argument("--duration", type=_positive("--duration"), help="simulated time [s] (default: the scenario's)")
     rn.add_argument("--reference", action="store_true",
                     help="run the in-process reference instead of processes (same result as lockstep, no MCAP)")
-    rn.add_argument("--json", action="store_true")
-    rn.set_defaults(func=_run)
+    rn.add_argument("--json", action="store_true", help="print summary.json")
 
-    for verb, func, text in (("plant", _plant, "the plant process"), ("agent", _agent, "one agent process"),
-                             ("bridge", _bridge, "the communication network process")):
-        q = sub.add_parser(verb, help=text)
-        q.add_argument("scenario")
-        _role_common(q)
-        q.add_argument("--mode", choices=("lockstep", "realtime"))
-        if verb != "agent":
-            q.add_argument("--scale", type=float)
-        if verb == "agent":
-            q.add_argument("--dg", required=True, help="converter name, e.g. DG3")
-        if verb == "bridge":
-            q.add_argument("--seed", type=int, default=0)
-        if verb == "plant":
-            q.add_argument("--duration", type=float)
-        q.set_defaults(func=func)
-
-    rc = sub.add_parser("record", help="record every message of a run to MCAP")
-    _role_common(rc)
-    rc.add_argument("--out", type=Path, required=True)
-    rc.set_defaults(func=_record)
-
-    ro = sub.add_parser("router", help="a Zenoh router (no zenohd binary needed)")
-    ro.add_argument("--endpoint", default="tcp/127.0.0.1:17447")
-    ro.set_defaults(func=_router)
-
-    ln = sub.add_parser("links", help="show or change link impairments of the run in progress")
+    ln = verb("links", _links, "show or change the link impairments of a run in progress",
+              "Finds the run in progress (or the one named by --run) and asks its bridge. Quote the edges:\n"
+              "`gridswarm links cut 'DG3->DG4'` (-> is a shell redirect otherwise). --json prints\n"
+              '{"ok", "text", "links": [{"src", "dst", "delay_s", "jitter_s", "loss", "cut", "sent", "delivered",\n'
+              '"dropped"}]}.', scenario=False)
     ln.add_argument("op", choices=("set", "cut", "restore", "show"))
-    ln.add_argument("edges", nargs="?", default="", help="'3->4' (one direction), '2-3' (both), comma-separated")
-    ln.add_argument("--delay", help="e.g. 50ms")
-    ln.add_argument("--jitter", help="e.g. 5ms")
+    ln.add_argument("edges", nargs="?", default="",
+                    help="'3->4' or 'DG3->DG4' (one direction), '2-3' (both), comma-separated; none: every link")
+    ln.add_argument("--delay", help="link delay, e.g. 50ms")
+    ln.add_argument("--jitter", help="uniform extra delay, e.g. 5ms")
     ln.add_argument("--loss", type=float, help="loss probability 0..1")
-    ln.add_argument("--run")
-    ln.add_argument("--endpoint")
-    ln.add_argument("--json", action="store_true")
-    ln.set_defaults(func=_links)
+    ln.add_argument("--run", help="run name (default: the one run in progress)")
+    ln.add_argument("--endpoint", help="Zenoh router of the run (default: from the run's state file)")
+    ln.add_argument("--json", action="store_true", help="print the reply as JSON")
 
-    rp = sub.add_parser("replay", help="turn a run's MCAP into a Rerun recording")
-    rp.add_argument("mcap", type=Path)
-    rp.add_argument("--rrd", type=Path)
+    rp = verb("replay", _replay, "turn a run's MCAP into a Rerun recording (and view it)",
+              "Writes the .rrd (default: next to the MCAP) with a ready-made layout and prints its path.",
+              scenario=False)
+    rp.add_argument("mcap", type=Path, help="the run's run.mcap")
+    rp.add_argument("--rrd", type=Path, help="output .rrd (default: next to the MCAP)")
     view = rp.add_mutually_exclusive_group()
     view.add_argument("--spawn", action="store_true", help="open the native viewer (needs a display)")
-    view.add_argument("--web", action="store_true", help="serve the web viewer on 127.0.0.1")
-    rp.set_defaults(func=_replay)
+    view.add_argument("--web", action="store_true", help="serve the web viewer on 127.0.0.1 until Ctrl-C")
+    rp.add_argument("--web-port", type=int, default=0, help="HTTP port of the web viewer (default: a free one)")
+
+    roles = "One process of a run, started by `gridswarm run` (or docker-compose); stops on SIGTERM/SIGINT/SIGHUP\n" \
+            "or Control(\"stop\") on the run's control key."
+    for name, func, summary in (("plant", _plant, "the plant process"), ("agent", _agent, "one agent process"),
+                                ("bridge", _bridge, "the communication network process"),
+                                ("record", _record, "record every message of a run to MCAP"),
+                                ("router", _router, "the run's Zenoh router (no zenohd binary needed)")):
+        q = verb(name, func, summary, roles, scenario=name in ("plant", "agent", "bridge"))
+        q.add_argument("--run", required=True, help="run name (key prefix gs/<run>/)")
+        q.add_argument("--endpoint", default="tcp/127.0.0.1:17447",
+                       help="Zenoh router endpoint (router: where it listens)")
+        if name in ("plant", "agent", "bridge"):
+            q.add_argument("--mode", choices=("lockstep", "realtime"), help="clock mode (default: the scenario's)")
+        if name in ("plant", "bridge"):
+            q.add_argument("--scale", type=_positive("--scale"), help="realtime: sim seconds per wall second")
+        if name == "agent":
+            q.add_argument("--dg", required=True, help="converter name, e.g. DG3")
+        if name == "bridge":
+            q.add_argument("--seed", type=int, default=0, help="seed of loss and jitter")
+        if name == "plant":
+            q.add_argument("--duration", type=_positive("--duration"), help="simulated time [s]")
+        if name == "record":
+            q.add_argument("--out", type=Path, required=True, help="MCAP file to write (never overwritten)")
     return p
 
 
@@ -343,9 +451,12 @@ def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ValueError, KeyError, FileNotFoundError, RuntimeError) as exc:  # RuntimeError: a solver gave up
+    except GridswarmError as exc:
         print(f"gridswarm {args.verb}: error: {exc}", file=sys.stderr)
-        return 2
+        return 2 if isinstance(exc, ValueError) else 1
+    except KeyboardInterrupt:
+        print(f"gridswarm {args.verb}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -1,9 +1,9 @@
 """Closed-loop small-signal model: the linearised plant, the consensus secondary laws of every agent
-and a Pade block on every delayed (link, signal) pair (spec 02b 4.1-4.3; thesis 2.7.2, Fig. 2.22).
+and a Pade block on every delayed (link, signal) pair (thesis Section 2.7.2, Figs. 2.17 and 2.22).
 
 The laws are not rewritten here: ``agents.secondary.consensus_rates`` is affine in the signals it
 combines, so its coefficients are read off exactly by evaluating it on unit signals. Agent i
-receives from each in-neighbour j, through a link of delay T, the signals of ``messages.Consensus``
+receives from each in-neighbour j, through a link of delay T, the signals it broadcasts
 (omega_j, m_Pj P_j, n_Qj Q_j and, when beta != 0, |v_j|), each through its own Pade block as
 Fig. 2.17 draws it; its own signals enter undelayed. The plant's secondary set-point states
 omega*_i, E*_i (zero rows in the open-loop plant) get the law's rates.
@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gridswarm.agents.secondary import LocalMeas, NeighbourValue, consensus_rates
-from gridswarm.scenario.swarm import RunConfig
+from gridswarm.scenario import Swarm
 from gridswarm.plant.linear.pade import pade
 
 OWN = ("omega", "v", "p", "q")  # LocalMeas fields the law reads from the agent's own converter
@@ -37,10 +37,10 @@ class LinearModel:
     output_names: list[str]
 
 
-def reference_coefficients(cfg: RunConfig, dg: str, m_p: float, n_q: float) -> dict:
+def reference_coefficients(swarm: Swarm, dg: str, m_p: float, n_q: float) -> dict:
     """d(rates)/d(omega_ref) and d(rates)/d(v_ref) of agent ``dg`` (non-zero for pinned agents)."""
-    sec = cfg.secondary
-    a, g = sec.in_neighbours(dg), sec.pinning.get(dg, 0.0)
+    sec = swarm.secondary
+    a, g = swarm.graph.in_neighbours(dg), swarm.graph.pinning.get(dg, 0.0)
     me = LocalMeas(0.0, 0.0, 0.0, 0.0, m_p, n_q)
     nb = {j: NeighbourValue(0.0, 0.0, 0.0, 0.0) for j in a}
     base = np.array(consensus_rates(me, nb, a, g, sec))
@@ -48,12 +48,12 @@ def reference_coefficients(cfg: RunConfig, dg: str, m_p: float, n_q: float) -> d
                        - base) for ref in ("omega_ref", "v_ref")}
 
 
-def law_coefficients(cfg: RunConfig, dg: str, m_p: float, n_q: float):
+def law_coefficients(swarm: Swarm, dg: str, m_p: float, n_q: float):
     """Coefficients of (d omega*/dt, d E*/dt) of agent ``dg`` [pu/s per pu]: on its own signals
     (dict field -> (cw, ce)) and on each in-neighbour's sent signals (dict (j, field) -> (cw, ce)).
     The law is affine, so rate(unit signal) - rate(0) is its coefficient exactly."""
-    sec = cfg.secondary
-    a, g = sec.in_neighbours(dg), sec.pinning.get(dg, 0.0)
+    sec = swarm.secondary
+    a, g = swarm.graph.in_neighbours(dg), swarm.graph.pinning.get(dg, 0.0)
 
     def rates(own: dict, sent: dict) -> np.ndarray:
         me = LocalMeas(*(own.get(f, 0.0) for f in OWN), m_p, n_q)
@@ -66,7 +66,7 @@ def law_coefficients(cfg: RunConfig, dg: str, m_p: float, n_q: float):
     return own, {k: c for k, c in nb.items() if any(c)}
 
 
-def closed_loop(A: np.ndarray, C: np.ndarray, state_names: list[str], output_names: list[str], cfg: RunConfig,
+def closed_loop(A: np.ndarray, C: np.ndarray, state_names: list[str], output_names: list[str], swarm: Swarm,
                 m_p: np.ndarray, n_q: np.ndarray, delay_s: float | None = None, order: int = 3,
                 B: np.ndarray | None = None, D: np.ndarray | None = None,
                 input_names: list[str] | None = None, references: bool = False) -> LinearModel:
@@ -74,13 +74,13 @@ def closed_loop(A: np.ndarray, C: np.ndarray, state_names: list[str], output_nam
 
     ``C`` must contain, for every converter, the outputs "<dg>/freq", "<dg>/v", "<dg>/p_f", "<dg>/q_f";
     ``state_names`` must name the set-point states "<dg>/w*" and "<dg>/E*". ``delay_s`` is the delay
-    of every link (default: the scenario's [links] delay); per-link delays come from ``cfg.links``
+    of every link (default: the scenario's [links] delay); per-link delays come from ``swarm.links``
     when ``delay_s`` is None. The closed-loop outputs are the plant's. ``references`` appends the
     secondary references omega_ref and v_ref as inputs (Chapter 3's leader set-point inputs)."""
     n = A.shape[0]
     row = {name: k for k, name in enumerate(state_names)}
     out = {name: k for k, name in enumerate(output_names)}
-    agents = list(cfg.agents)
+    agents = list(swarm.agents)
     signal_row = {}  # (dg, sent field) -> output row giving it from the plant state
     for i, dg in enumerate(agents):
         f, v, p, q = (C[out[f"{dg}/{k}"]] for k in ("freq", "v", "p_f", "q_f"))
@@ -88,12 +88,12 @@ def closed_loop(A: np.ndarray, C: np.ndarray, state_names: list[str], output_nam
     blocks = []  # (i, j, field, Ap, Bp, Cp, Dp)
     rows_w, rows_e = np.zeros((len(agents), n)), np.zeros((len(agents), n))
     for i, dg in enumerate(agents):
-        own, nb = law_coefficients(cfg, dg, float(m_p[i]), float(n_q[i]))
+        own, nb = law_coefficients(swarm, dg, float(m_p[i]), float(n_q[i]))
         for fld, (cw, ce) in own.items():
             rows_w[i] += cw * signal_row[dg][fld]
             rows_e[i] += ce * signal_row[dg][fld]
         for (j, fld), (cw, ce) in nb.items():
-            T = cfg.links.params(j, dg).delay_s if delay_s is None else delay_s
+            T = swarm.links.params(j, dg).delay_s if delay_s is None else delay_s
             blocks.append((i, j, fld, cw, ce) + pade(T, order))
     nz = sum(b[5].shape[0] for b in blocks)
     Acl = np.zeros((n + nz, n + nz))
@@ -121,7 +121,7 @@ def closed_loop(A: np.ndarray, C: np.ndarray, state_names: list[str], output_nam
         Bcl[:n, :nu] = B
     if references:
         for i, dg in enumerate(agents):
-            ref = reference_coefficients(cfg, dg, float(m_p[i]), float(n_q[i]))
+            ref = reference_coefficients(swarm, dg, float(m_p[i]), float(n_q[i]))
             for col, key in ((nu, "omega_ref"), (nu + 1, "v_ref")):
                 Bcl[row[f"{dg}/w*"], col] += ref[key][0]
                 Bcl[row[f"{dg}/E*"], col] += ref[key][1]

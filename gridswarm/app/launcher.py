@@ -1,39 +1,97 @@
-"""``gridswarm run``: start the swarm, watch it, stop it cleanly, summarise it.
+"""``gridswarm run``: start the swarm, watch every process, stop it cleanly, summarise it.
 
-Processes (each its own OS process, spawned, never forked): router, recorder, bridge, one agent
-per converter, plant. The launcher waits for their liveliness tokens, shows a progress bar (sim
-time, real-time factor, messages per second), stops everything on completion or Ctrl-C (Control
-"stop", then SIGTERM, then SIGKILL: no orphan is left) and writes ``summary.json`` beside
-``run.mcap`` in the run folder.
+Processes (each its own OS process, spawned with ``python -m gridswarm <role verb>``, never
+forked, each in its own process group): router, recorder, bridge, one agent per converter, plant.
+The launcher waits for their liveliness tokens, shows a progress bar (sim time, real-time factor,
+messages per second), and watches every child:
+
+* the run is complete when the plant's last ``Clock`` says ``done`` and the plant has exited;
+* an agent that dies is recorded (exit status, sim and wall time) and the run goes on without it;
+* the plant, the bridge, the recorder or the router dying ends the run at once with an error
+  naming it (the run cannot go on without them);
+* SIGTERM, SIGINT (Ctrl-C) and SIGHUP to the launcher stop every child, at any stage.
+
+Every way out writes ``summary.json`` in the run folder (``interrupted``, ``ended_by``, and each
+role's exit status and death time) and stops every child: ``Control("stop")`` on a normal end,
+SIGTERM otherwise, SIGKILL for a child that does not exit in time. A run never overwrites an
+earlier one: the default folder is new (``runs/<run>``), an existing non-empty ``--out`` is
+refused unless ``force``. While it runs, a state file (``<XDG_STATE_HOME>/gridswarm/runs/<run>.json``:
+run, endpoint, agents, folder, launcher pid) lets ``gridswarm links`` find it.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import zenoh
 
+from gridswarm.app.summary import Observed, summary
 from gridswarm.bridge import messages as M
-from gridswarm.scenario.swarm import run_config
 from gridswarm.bridge.keys import Keys
 from gridswarm.bridge.session import open_session
-from gridswarm.scenario import load_scenario, resolve_scenario
+from gridswarm.errors import InputError, RunError
+from gridswarm.scenario import Scenario
+
+ESSENTIAL = ("plant", "bridge", "recorder", "router")  # the run cannot go on without these
+POLL = 0.1  # [wall s] how often the launcher looks at its children
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
 
 
-def current_run_file() -> Path:
-    """Where ``gridswarm links`` finds the run in progress (run name, endpoint, agents)."""
+class Interrupted(Exception):
+    """The launcher received a stop signal."""
+
+
+def state_dir() -> Path:
     base = os.environ.get("XDG_STATE_HOME") or os.path.expanduser("~/.local/state")
-    return Path(base) / "gridswarm" / "current.json"
+    return Path(base) / "gridswarm" / "runs"
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def live_runs() -> list[dict]:
+    """The runs of this user in progress (their launcher is alive), newest first."""
+    runs = []
+    for path in state_dir().glob("*.json"):
+        try:
+            info = json.loads(path.read_text())
+        except (OSError, ValueError):
+            continue
+        if _pid_alive(int(info.get("pid", -1))):
+            runs.append(info)
+    return sorted(runs, key=lambda r: r.get("started", 0), reverse=True)
+
+
+def find_run(name: str | None) -> dict:
+    """The run called ``name``, or the only one in progress; InputError otherwise."""
+    runs = live_runs()
+    if name:
+        for info in runs:
+            if info["run"] == name:
+                return info
+        raise InputError(f"no run {name!r} in progress" + (f" (in progress: {', '.join(r['run'] for r in runs)})"
+                                                           if runs else ""))
+    if not runs:
+        raise InputError("no run in progress (start one with `gridswarm run`)")
+    if len(runs) > 1:
+        raise InputError(f"{len(runs)} runs in progress: choose one with --run ({', '.join(r['run'] for r in runs)})")
+    return runs[0]
 
 
 def free_port() -> int:
@@ -42,277 +100,298 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def _cli(*args) -> list[str]:
-    return [sys.executable, "-m", "gridswarm", *map(str, args)]
+def run_folder(out: Path | None, run: str, force: bool) -> Path:
+    """The run's folder: new, or an existing one only when empty or with ``force``."""
+    folder = Path(out) if out else Path("runs") / run
+    if folder.exists() and not folder.is_dir():
+        raise InputError(f"--out {folder}: exists and is not a folder")
+    if folder.is_dir() and any(folder.iterdir()):
+        if not force:
+            raise InputError(f"--out {folder}: holds an earlier run; choose a new folder or pass --force to replace it")
+        for name in ("run.mcap", "summary.json", "logs"):
+            p = folder / name
+            shutil.rmtree(p) if p.is_dir() else p.unlink(missing_ok=True)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        probe = folder / ".write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise InputError(f"--out {folder}: cannot write there ({exc.strerror})") from None
+    return folder
+
+
+def exit_text(code: int) -> str:
+    if code < 0:
+        try:
+            return f"killed by {signal.Signals(-code).name}"
+        except ValueError:
+            return f"killed by signal {-code}"
+    return f"exit status {code}"
 
 
 @dataclass
-class Watch:
-    """What the launcher learns from the run's traffic."""
+class Child:
+    name: str  # "router", "recorder", "bridge", "plant" or the converter name of an agent
+    proc: subprocess.Popen
+    log: Path
+    exit_code: int | None = None
+    died_at_s: float | None = None  # sim time when it was seen gone (unplanned ends only)
+    died_wall_s: float | None = None  # wall seconds after the launch
 
-    t: float = 0.0
-    rtf: float = 0.0
-    misses: int = 0
-    late_max: float = 0.0
-    rejected: int = 0
-    n_msgs: int = 0
-    meas: dict = field(default_factory=dict)
-    links: list = field(default_factory=list)
-    alive: set = field(default_factory=set)
-    done: threading.Event = field(default_factory=threading.Event)
-    lock: threading.Lock = field(default_factory=threading.Lock)
+    @property
+    def role(self) -> str:
+        return self.name if self.name in ESSENTIAL else "agent"
+
+    def report(self) -> dict:
+        return dict(exit_code=self.exit_code, died_at_s=self.died_at_s, died_wall_s=self.died_wall_s)
 
 
-def summary(cfg, watch: Watch, mode: str, seed: int, wall: float, files: list[str]) -> dict:
-    """Errors at the end of the run: frequency against omega_ref, m_P P and n_Q Q spread (the
-    section 2.7 sharing rules), |v| spread, messages per link, deadline misses."""
-    sec = cfg.secondary
-    meas = []
-    for dg in cfg.agents:
-        m = watch.meas.get(dg)
+class Launcher:
+    """One launched run; ``run()`` returns its summary (also written to summary.json)."""
+
+    def __init__(self, sc: Scenario, mode: str | None = None, scale: float | None = None, seed: int = 0,
+                 out: Path | None = None, duration: float | None = None, progress: bool = True, force: bool = False):
+        self.sc, self.swarm = sc, sc.needs_swarm()
+        self.mode = mode or self.swarm.plant.mode
+        self.scale = scale or self.swarm.plant.scale
+        self.duration = duration if duration is not None else sc.run.duration
+        if not self.duration > 0:
+            raise InputError(f"--duration must be > 0 s, got {self.duration!r}")
+        if not self.scale > 0:
+            raise InputError(f"--scale must be > 0 (sim seconds per wall second), got {self.scale!r}")
+        self.seed, self.progress = seed, progress
+        self.run_name = f"{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
+        self.folder = run_folder(out, self.run_name, force)
+        (self.folder / "logs").mkdir(exist_ok=True)
+        self.keys = Keys(self.run_name)
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.children: list[Child] = []
+        self.seen = Observed()
+        self.meas_raw: dict[str, bytes] = {}
+        self.alive: set[str] = set()
+        self.done = False  # the plant's Clock said done
+        self.delivered = 0
+        self.t0 = time.monotonic()
+        self.state_file = state_dir() / f"{self.run_name}.json"
+
+    # -- children ------------------------------------------------------------------------------
+    def start(self, name: str, *args) -> None:
+        log = self.folder / "logs" / f"{name}.log"
+        cmd = [sys.executable, "-m", "gridswarm", *map(str, args)]
+        with open(log, "wb") as f:
+            proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, start_new_session=True)
+        self.children.append(Child(name, proc, log))
+
+    def check_children(self) -> None:
+        """Record every child that has ended; RunError when the run cannot go on."""
+        for c in self.children:
+            if c.exit_code is not None or c.proc.poll() is None:
+                continue
+            c.exit_code = c.proc.returncode
+            if c.exit_code == 0 and c.name != "router":  # the plant's last Clock may still be on its way
+                deadline = time.monotonic() + 1.0
+                while not self.done and time.monotonic() < deadline:
+                    time.sleep(0.01)
+                if self.done:  # the run is complete: the roles end as the plant leaves
+                    continue
+            c.died_at_s, c.died_wall_s = self.seen.t, round(time.monotonic() - self.t0, 3)
+            if c.role in ESSENTIAL:
+                raise RunError(f"the {c.name} process ended ({exit_text(c.exit_code)}) at t = {self.seen.t:.3f} s; "
+                               f"see {c.log}")
+            print(f"gridswarm run: agent {c.name} ended ({exit_text(c.exit_code)}) at t = {self.seen.t:.3f} s; "
+                  f"the run goes on without it", file=sys.stderr)
+
+    def wait(self, ready, what: str, timeout: float = 60.0) -> None:
+        deadline = time.monotonic() + timeout
+        while not ready():
+            self.check_children()
+            if time.monotonic() > deadline:
+                raise RunError(f"{what} not up after {timeout:g} s; see {self.folder / 'logs'}")
+            time.sleep(0.02)
+
+    def port_open(self) -> bool:
+        host, port = self.endpoint.split("/")[1].rsplit(":", 1)
+        with socket.socket() as s:
+            return s.connect_ex((host, int(port))) == 0
+
+    # -- traffic (Zenoh callbacks: assignments only) -------------------------------------------
+    def on_alive(self, s: zenoh.Sample) -> None:
+        who = str(s.key_expr).split("/alive/", 1)[-1]
+        (self.alive.add if s.kind == zenoh.SampleKind.PUT else self.alive.discard)(who)
+
+    def on_clock(self, s: zenoh.Sample) -> None:
         try:
-            meas.append(M.decode(M.Meas, m) if isinstance(m, bytes) else m)
+            c = M.decode(M.Clock, s.payload.to_bytes())
         except M.BadMessage:
-            pass
-    meas = [m for m in meas if m is not None]
-    f = np.array([m.freq for m in meas])
-    mpp = np.array([m.m_p * m.p for m in meas])
-    nqq = np.array([m.n_q * m.q for m in meas])
-    v = np.array([m.v for m in meas])
-    err = lambda a: float(np.max(np.abs(a - a.mean()))) if a.size else None  # noqa: E731
-    return dict(
-        scenario=cfg.scenario.name, mode=mode, seed=seed, sim_s=watch.t, wall_s=wall,
-        freq_error_pu=float(np.max(np.abs(f - sec.omega_ref))) if f.size else None,
-        p_sharing_error_pu=err(mpp), q_sharing_error_pu=err(nqq), v_spread_pu=float(np.ptp(v)) if v.size else None,
-        final={m.dg: dict(freq_pu=m.freq, p_pu=m.p, q_pu=m.q, v_pu=m.v) for m in meas},
-        links=[dict(src=s.src, dst=s.dst, sent=s.sent, delivered=s.delivered, dropped=s.dropped) for s in watch.links],
-        deadline_misses=watch.misses, late_max_s=watch.late_max, refused_setpoints=watch.rejected, files=files)
+            return  # malformed traffic is for the processes to count
+        self.seen.t, self.seen.rtf, self.seen.deadline_misses = c.t, c.rtf, c.deadline_misses
+        self.seen.refused, self.seen.late_max_s = c.rejected, c.late_max_s
+        self.done = self.done or c.done
 
+    def on_stats(self, s: zenoh.Sample) -> None:
+        try:
+            st = M.decode(M.LinkStats, s.payload.to_bytes())
+        except M.BadMessage:
+            return
+        self.seen.links = st.links
+        self.delivered = sum(ln.delivered for ln in st.links)
 
-def run_in_process(scenario: str | None = None, seed: int = 0, out: Path | None = None,
-                   duration: float | None = None) -> dict:
-    """The in-process reference (bridge/reference.py) with the same summary as a launched run: the
-    lockstep result without processes or middleware, for batch studies (no MCAP)."""
-    from gridswarm.app.reference import run_reference
+    def on_meas(self, s: zenoh.Sample) -> None:  # the newest raw payload per converter, decoded at the end
+        self.meas_raw[str(s.key_expr).rsplit("/", 1)[-1]] = s.payload.to_bytes()
 
-    sc = load_scenario(resolve_scenario(scenario or "default"))
-    cfg = run_config(sc)
-    duration = duration if duration is not None else sc.run.duration
-    t0 = time.monotonic()
-    ref = run_reference(cfg, duration, seed)
-    watch = Watch(t=duration, links=ref.links, meas={m.dg: m for m in ref.meas[-1]})
-    files = []
-    if out is not None:
-        out = Path(out)
-        out.mkdir(parents=True, exist_ok=True)
-        files = [str(out / "summary.json")]
-    result = summary(cfg, watch, "reference", seed, time.monotonic() - t0, files)
-    result["messages_sent"] = ref.sent
-    result["settling"] = settling(cfg, ref)
-    if out is not None:
-        (out / "summary.json").write_text(json.dumps(result, indent=1))
-    return result
+    # -- the run -------------------------------------------------------------------------------
+    def run(self) -> dict:
+        ended_by, interrupted, cpu = "completed", False, {}
+        handlers = self.trap_signals()
+        try:
+            self.write_state()
+            cpu = self.launch()
+        except Interrupted as exc:
+            ended_by, interrupted = f"interrupted by {exc}", True
+        except KeyboardInterrupt:
+            ended_by, interrupted = "interrupted by SIGINT", True
+        except RunError as exc:
+            ended_by = f"error: {exc}"
+        finally:
+            for sig in STOP_SIGNALS:  # a second signal must not cut the clean-up short
+                signal.signal(sig, signal.SIG_IGN)
+            self.stop_all(clean=ended_by == "completed")
+            self.state_file.unlink(missing_ok=True)
+            for sig, h in handlers.items():
+                signal.signal(sig, h)
+        return self.write_summary(ended_by, interrupted, cpu)
 
+    def trap_signals(self) -> dict:
+        def stop(signum, _frame):
+            raise Interrupted(signal.Signals(signum).name)
+        old = {}
+        for sig in STOP_SIGNALS:
+            old[sig] = signal.signal(sig, stop)
+        return old
 
-def settling(cfg, ref) -> dict:
-    """After the last scenario event: when the frequency error, the m_P P spread and the n_Q Q
-    spread come back and stay within 1 % of their peaks [s after the event], and the peaks [pu]."""
-    t = np.array([ms[0].t for ms in ref.meas])
-    events = [e.t for e in cfg.scenario.events if e.t < t[-1]]
-    t_ev = events[-1] if events else 0.0
-    sel = t >= t_ev
-    arr = lambda f: np.array([[f(m) for m in ms] for ms in ref.meas])[sel]  # noqa: E731
-    series = dict(freq=np.max(np.abs(arr(lambda m: m.freq) - cfg.secondary.omega_ref), axis=1),
-                  p_sharing=np.ptp(arr(lambda m: m.m_p * m.p), axis=1),
-                  q_sharing=np.ptp(arr(lambda m: m.n_q * m.q), axis=1))
-    out = {"after_event_s": t_ev}
-    for name, e in series.items():
-        peak = float(e.max())
-        above = np.flatnonzero(e > 0.01 * peak)
-        out[name] = dict(peak_pu=peak, settle_1pct_s=float(t[sel][above[-1]] - t_ev) if above.size else 0.0,
-                         final_pu=float(e[-1]))
-    return out
+    def write_state(self) -> None:
+        self.state_file.parent.mkdir(parents=True, exist_ok=True)
+        self.state_file.write_text(json.dumps(dict(run=self.run_name, endpoint=self.endpoint, agents=list(self.swarm.agents),
+                                                   out=str(self.folder), pid=os.getpid(), started=time.time())))
 
+    def launch(self) -> dict:
+        common = ["--run", self.run_name, "--endpoint", self.endpoint]
+        path = self.sc.path
+        self.start("router", "router", *common)
+        self.wait(self.port_open, "the Zenoh router", 10.0)
+        with open_session(self.endpoint) as z:
+            k = self.keys
+            subs = [z.liveliness().declare_subscriber(k.all_alive, self.on_alive, history=True),
+                    z.declare_subscriber(k.clock, self.on_clock),
+                    z.declare_subscriber(f"{k.root}/plant/meas/*", self.on_meas),
+                    z.declare_subscriber(k.link_stats, self.on_stats)]
+            try:
+                self.start("recorder", "record", *common, "--out", self.folder / "run.mcap")
+                self.wait(lambda: "recorder/recorder" in self.alive, "the recorder")
+                self.start("bridge", "bridge", path, *common, "--mode", self.mode, "--scale", self.scale,
+                           "--seed", self.seed)
+                for dg in self.swarm.agents:
+                    self.start(dg, "agent", path, "--dg", dg, *common, "--mode", self.mode)
+                need = {"bridge/bridge"} | {f"agent/{dg}" for dg in self.swarm.agents}
+                self.wait(lambda: need <= self.alive, "the bridge and the agents")
+                self.start("plant", "plant", path, *common, "--mode", self.mode, "--scale", self.scale,
+                           "--duration", self.duration)
+                cpu = self.watch()
+                z.put(k.control, M.encode(M.Control(op="stop")))
+                self.wait_exit([c for c in self.children if c.name != "router"], 5.0)
+            finally:
+                for s in subs:
+                    s.undeclare()
+        return cpu
 
-def launch(scenario: str | None = None, mode: str | None = None, scale: float | None = None, seed: int = 0,
-           out: Path | None = None, duration: float | None = None, progress: bool = True) -> dict:
-    path = resolve_scenario(scenario or "default")
-    sc = load_scenario(path)
-    cfg = run_config(sc)
-    mode = mode or cfg.plant.mode
-    scale = scale or cfg.plant.scale
-    duration = duration if duration is not None else sc.run.duration
-    run = f"{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
-    out = Path(out) if out else Path("runs") / run
-    out.mkdir(parents=True, exist_ok=True)
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    keys = Keys(run)
-    state = current_run_file()
-    state.parent.mkdir(parents=True, exist_ok=True)
-    state.write_text(json.dumps(dict(run=run, endpoint=endpoint, agents=list(cfg.agents), out=str(out))))
-    common = ["--run", run, "--endpoint", endpoint]
-    procs: list[tuple[str, subprocess.Popen]] = []
-    logs = out / "logs"
-    logs.mkdir(exist_ok=True)
-
-    def start(name: str, args: list[str]):
-        with open(logs / f"{name}.log", "wb") as log:
-            procs.append((name, subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)))
-
-    watch = Watch()
-    t0 = time.monotonic()
-    interrupted, cpu = False, {}
-    try:
-        start("router", _cli("router", "--endpoint", endpoint))
-        _wait_port(endpoint, procs)
-        with open_session(endpoint) as z:
-            def on_alive(s):
-                with watch.lock:
-                    name = "/".join(str(s.key_expr).split("/")[-2:])
-                    (watch.alive.add if s.kind == zenoh.SampleKind.PUT else watch.alive.discard)(name)
-
-            def tolerant(kind, handle):
-                """Malformed traffic is for the processes to count; the launcher only skips it."""
-                def cb(s):
-                    try:
-                        handle(M.decode(kind, s.payload.to_bytes()))
-                    except M.BadMessage:
-                        pass
-                return cb
-
-            def on_clock(c):
-                watch.t, watch.rtf, watch.misses, watch.rejected = c.t, c.rtf, c.deadline_misses, c.rejected
-                watch.late_max = c.late_max_s
-
-
-            def on_stats(st):
-                watch.links = st.links
-                watch.n_msgs = sum(ln.delivered for ln in st.links)
-
-            def on_event(e):
-                if e.source == "plant" and e.text.startswith("plant done"):
-                    watch.done.set()
-
-            def on_meas(s):  # keep the newest raw payload per converter: decoded once, at the end
-                watch.meas[str(s.key_expr).rsplit("/", 1)[-1]] = s.payload.to_bytes()
-
-            subs = [z.liveliness().declare_subscriber(keys.all_alive, on_alive, history=True),
-                    z.declare_subscriber(keys.clock, tolerant(M.Clock, on_clock)),
-                    z.declare_subscriber(f"{keys.root}/plant/meas/*", on_meas),
-                    z.declare_subscriber(keys.link_stats, tolerant(M.LinkStats, on_stats)),
-                    z.declare_subscriber(keys.events, tolerant(M.Event, on_event))]
-            start("recorder", _cli("record", *common, "--out", out / "run.mcap"))
-            _wait_alive(watch, {"recorder/recorder"}, procs)
-            start("bridge", _cli("bridge", path, *common, "--mode", mode, "--scale", scale, "--seed", seed))
-            for dg in cfg.agents:
-                start(dg, _cli("agent", path, "--dg", dg, *common, "--mode", mode))
-            _wait_alive(watch, {"bridge/bridge"} | {f"agent/{dg}" for dg in cfg.agents}, procs)
-            start("plant", _cli("plant", path, *common, "--mode", mode, "--scale", scale, "--duration", duration))
-            cpu0, wall_run = _cpu_seconds(procs), time.monotonic()
-            bar = _progress(duration) if progress else None
-            last = (time.monotonic(), 0)
-            while not watch.done.is_set():
-                ended = {n: p.returncode for n, p in procs if p.poll() is not None and n in ("plant", "router")}
-                if ended.get("plant") == 0:  # finished; its last messages may still be on their way
-                    watch.done.wait(1.0)
-                    break
-                if ended:
-                    name = next(iter(ended))
-                    raise RuntimeError(f"{name} process ended early (code {ended[name]}); see {logs / (name + '.log')}")
-                time.sleep(0.2)
+    def watch(self) -> dict:
+        """Until the plant is done and gone; returns each child's CPU share while the plant ran."""
+        bar = self.bar()
+        cpu0, wall0 = cpu_seconds(self.children), time.monotonic()
+        last = (wall0, 0)
+        plant = next(c for c in self.children if c.name == "plant")
+        try:
+            while not (self.done and plant.exit_code is not None):
+                self.check_children()
+                time.sleep(POLL)
                 if bar is not None:
                     now = time.monotonic()
-                    rate = (watch.n_msgs - last[1]) / max(now - last[0], 1e-9)
-                    last = (now, watch.n_msgs)
-                    bar.n = round(min(watch.t, duration), 2)
-                    bar.set_postfix_str(f"RTF {watch.rtf:5.2f}  links {rate:6.0f} msg/s  misses {watch.misses}")
+                    rate = (self.delivered - last[1]) / max(now - last[0], 1e-9)
+                    last = (now, self.delivered)
+                    bar.n = round(min(self.seen.t, self.duration), 2)
+                    bar.set_postfix_str(f"RTF {self.seen.rtf:5.2f}  links {rate:6.0f} msg/s  "
+                                        f"misses {self.seen.deadline_misses}")
                     bar.refresh()
+        finally:
             if bar is not None:
-                bar.n = duration
                 bar.close()
-            wall_run = time.monotonic() - wall_run
-            cpu = {n: (c - cpu0.get(n, 0.0)) / wall_run for n, c in _cpu_seconds(procs).items()}
-            time.sleep(1.2)  # the bridge publishes its final link counters
-            z.put(keys.control, M.encode(M.Control(op="stop")))
-            time.sleep(0.5)
-            for s in subs:
-                s.undeclare()
-    except KeyboardInterrupt:
-        interrupted = True
-        try:
-            with open_session(endpoint) as z:
-                z.put(keys.control, M.encode(M.Control(op="stop")))
-        except Exception:  # noqa: BLE001 - the router may already be gone
-            pass
-    finally:
-        _stop_all(procs)
-    files = [str(out / "run.mcap"), str(out / "summary.json")]
-    wall = time.monotonic() - t0
-    result = summary(cfg, watch, mode, seed, wall, files)
-    result["interrupted"] = interrupted
-    # CPU share of each process while the plant ran: CPU seconds / wall seconds (1.0 = one core).
-    result["cpu_share"] = {name: round(share, 4) for name, share in cpu.items()}
-    (out / "summary.json").write_text(json.dumps(result, indent=1))
-    return result
+        wall = max(time.monotonic() - wall0, 1e-9)
+        return {n: round((c - cpu0.get(n, 0.0)) / wall, 4) for n, c in cpu_seconds(self.children).items()}
+
+    def bar(self):
+        if not self.progress:
+            return None
+        from tqdm import tqdm
+
+        return tqdm(total=self.duration, unit="sim s", bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} s {postfix}",
+                    file=sys.stderr, disable=None)  # no bar when stderr is not a terminal
+
+    def wait_exit(self, children: list[Child], timeout: float) -> None:
+        deadline = time.monotonic() + timeout
+        while any(c.proc.poll() is None for c in children) and time.monotonic() < deadline:
+            time.sleep(0.02)
+
+    def stop_all(self, clean: bool) -> None:
+        """Every child ends. After a clean end they are stopping already (Control "stop"); else
+        SIGTERM at once. Whatever is still running after the grace gets SIGKILL. The router last."""
+        rest = [c for c in self.children if c.name != "router"]
+        router = [c for c in self.children if c.name == "router"]
+        for group in (rest, router):
+            if not clean or group is router:
+                for c in group:
+                    if c.proc.poll() is None:
+                        _signal_group(c.proc, signal.SIGTERM)
+            self.wait_exit(group, 2.0)
+            for c in group:
+                if c.proc.poll() is None:
+                    _signal_group(c.proc, signal.SIGKILL)
+                    c.proc.wait()
+        for c in self.children:
+            if c.exit_code is None:
+                c.exit_code = c.proc.returncode
+
+    def write_summary(self, ended_by: str, interrupted: bool, cpu: dict) -> dict:
+        for dg, raw in self.meas_raw.items():
+            try:
+                self.seen.meas[dg] = M.decode(M.Meas, raw)
+            except M.BadMessage:
+                pass
+        files = [str(self.folder / "run.mcap"), str(self.folder / "summary.json")]
+        result = summary(self.sc, self.seen, self.mode, self.seed, time.monotonic() - self.t0, files)
+        result.update(run=self.run_name, completed=ended_by == "completed", interrupted=interrupted,
+                      ended_by=ended_by, roles={c.name: c.report() for c in self.children},
+                      cpu_share=cpu)  # CPU seconds / wall seconds while the plant ran (1.0 = one core)
+        (self.folder / "summary.json").write_text(json.dumps(result, indent=1))
+        return result
 
 
-def _cpu_seconds(procs) -> dict[str, float]:
+def _signal_group(proc: subprocess.Popen, sig: int) -> None:
+    try:
+        os.killpg(proc.pid, sig)
+    except ProcessLookupError:
+        pass
+
+
+def cpu_seconds(children: list[Child]) -> dict[str, float]:
     """User + system CPU seconds of each child (and its children) so far."""
     import psutil
 
     out = {}
-    for name, p in procs:
+    for c in children:
         try:
-            proc = psutil.Process(p.pid)
-            out[name] = sum(sum(q.cpu_times()[:2]) for q in [proc] + proc.children(recursive=True))
+            proc = psutil.Process(c.proc.pid)
+            out[c.name] = sum(sum(q.cpu_times()[:2]) for q in [proc] + proc.children(recursive=True))
         except psutil.NoSuchProcess:
             pass
     return out
-
-
-def _progress(duration: float):
-    from tqdm import tqdm
-
-    return tqdm(total=duration, unit="sim s", bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} s {postfix}",
-                file=sys.stderr, disable=None)  # no bar when stderr is not a terminal
-
-
-def _wait_port(endpoint: str, procs, timeout: float = 10.0):
-    host, port = endpoint.split("/")[1].rsplit(":", 1)
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        with socket.socket() as s:
-            if s.connect_ex((host, int(port))) == 0:
-                return
-        time.sleep(0.05)
-    raise RuntimeError(f"the Zenoh router did not come up on {endpoint}")
-
-
-def _wait_alive(watch: Watch, names: set, procs, timeout: float = 60.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        with watch.lock:
-            if names <= watch.alive:
-                return
-        dead = [n for n, p in procs if p.poll() is not None]
-        if dead:
-            raise RuntimeError(f"process {dead[0]} exited during start-up (code {dict(procs)[dead[0]].returncode})")
-        time.sleep(0.05)
-    raise RuntimeError(f"processes not alive after {timeout} s: {sorted(names - watch.alive)}")
-
-
-def _stop_all(procs, grace: float = 5.0):
-    """Every child ends: it stops on Control, else SIGTERM, else SIGKILL (its process group)."""
-    deadline = time.monotonic() + grace
-    for name, p in reversed(procs):  # plant and agents first, the recorder and the router last
-        if name == "router" and p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-        while p.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.05)
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGTERM)
-            try:
-                p.wait(2.0)
-            except subprocess.TimeoutExpired:
-                os.killpg(p.pid, signal.SIGKILL)
-                p.wait()

@@ -1,23 +1,32 @@
 """The in-process reference run: plant, agents and links in one process, no middleware.
 
-It calls the very objects the processes use (``PlantCore``, ``SecondaryAgent``, ``LinkEmulator``)
-in the lockstep order of README.md: period k = measurements, deliveries due by t_k, every agent's
-step, its message onto the links, the set points checked and applied, integration to t_{k+1}.
-Lockstep over Zenoh must reproduce it to round-off (JSON floats round-trip exactly), which is the
-test that the middleware path is faithful. Faults that happen at wall-clock moments in a process
-run (an agent killed, a breaker operated by query) enter as the periods at which the run recorded
-them (``Outage``, ``operations``), so a faulted lockstep run can be reproduced too.
+It calls the very objects the processes use (``PlantCore``, the agents' laws built by
+``agents.role.secondary_law``, ``LinkEmulator``, and the roles' message builders) in the lockstep
+order of docs/wire.md: period k = measurements, deliveries due by t_k, every agent's step, its
+message onto the links, the set points checked (refusals counted, the previous set point kept)
+and applied, integration to t_{k+1}. Lockstep over Zenoh must reproduce it to round-off (JSON
+floats round-trip exactly), which is the test that the middleware path is faithful. Faults that
+happen at wall-clock moments in a process run (an agent killed, a breaker operated by query)
+enter as the periods at which the run recorded them (``Outage``, ``operations``), so a faulted
+lockstep run can be reproduced too.
 """
 
 from __future__ import annotations
 
+import json
+import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
-from gridswarm.agents.secondary import SecondaryAgent
+from gridswarm.agents.role import agent_messages, secondary_law
+from gridswarm.app.launcher import run_folder
+from gridswarm.app.summary import Observed, settling, summary
 from gridswarm.bridge import messages as M
-from gridswarm.scenario.swarm import RunConfig
 from gridswarm.bridge.links import LinkEmulator
-from gridswarm.plant.process import PlantCore
+from gridswarm.errors import InputError
+from gridswarm.plant.core import PlantCore
+from gridswarm.plant.role import command, meas_messages
+from gridswarm.scenario import Scenario
 
 
 @dataclass(frozen=True)
@@ -35,29 +44,32 @@ class Outage:
 @dataclass
 class ReferenceRun:
     meas: list[list[M.Meas]] = field(default_factory=list)  # per period, per converter
-    setpoints: list[dict[str, M.SetPoint]] = field(default_factory=list)
+    setpoints: list[dict[str, M.SetPoint]] = field(default_factory=list)  # accepted, per period
     deliveries: list[list[M.Delivery]] = field(default_factory=list)
     links: list[M.LinkState] = field(default_factory=list)
     sent: dict[str, int] = field(default_factory=dict)
+    refused: dict[str, int] = field(default_factory=dict)  # refused set points per converter
 
 
-def run_reference(cfg: RunConfig, duration: float, seed: int = 0, outages: dict[str, Outage] | None = None,
+def run_reference(sc: Scenario, duration: float, seed: int = 0, outages: dict[str, Outage] | None = None,
                   operations: list[tuple[int, str, str, dict]] = ()) -> ReferenceRun:
     """Run ``duration`` [s] in lockstep order; ``outages`` by agent name, ``operations`` (period,
     kind, target, params) applied to the plant during that period (as the plant applies a breaker
     query between receiving set points and integrating)."""
+    swarm = sc.needs_swarm()
     outages = outages or {}
-    core = PlantCore(cfg)
-    agents = {dg: SecondaryAgent.from_config(cfg, dg) for dg in cfg.agents}
-    emu = LinkEmulator(cfg.links, cfg.secondary.edges, seed)
+    core = PlantCore(sc.needs_system(), sc.events, sc.run.step, sc.run.solver, swarm.plant)
+    agents = {dg: secondary_law(sc, dg) for dg in swarm.agents}
+    emu = LinkEmulator(swarm.links, swarm.graph.edges, seed)
     out = ReferenceRun()
-    pending = list(cfg.links.events)
-    for _ in range(int(round(duration / cfg.plant.period_s))):
-        while pending and pending[0][0] <= core.t + 1e-12:  # the bridge applies them on Clock(k)
-            emu.command(pending.pop(0)[1])
-        meas = core.measurements()
-        due = [M.Delivery(d.src, d.dst, core.k, d.t_sent, core.t, d.msg) for d in emu.due(core.t)]
-        sps = {}
+    scheduled = list(swarm.links.events)
+    for _ in range(int(round(duration / swarm.plant.period_s))):
+        while scheduled and scheduled[0].t <= core.t + 1e-12:  # the bridge applies them on Clock(k)
+            emu.command(scheduled.pop(0))
+        meas = meas_messages(core.k, core.t, core.names, core.readings())
+        listed = {dg for dg in swarm.agents if dg not in outages or core.k < outages[dg].noticed}
+        due = [M.Delivery(d.src, d.dst, core.k, d.t_sent, core.t, d.msg) for d in emu.due(core.t) if d.dst in listed]
+        accepted = {}
         for m in meas:
             gone = outages.get(m.dg)
             if gone is not None and core.k > gone.last_step:
@@ -66,23 +78,45 @@ def run_reference(cfg: RunConfig, duration: float, seed: int = 0, outages: dict[
             for j in agent.a:
                 if j in outages and core.k >= outages[j].noticed:
                     agent.drop_neighbour(j)
-            sp, msg = agent.step(m, [d for d in due if d.dst == m.dg])
-            if msg is not None:
-                emu.send(m.dg, m.t, msg)
+            sent, sp = agent_messages(m.dg, m, agent.step(m, [d.msg for d in due if d.dst == m.dg]))
+            if sent.msg is not None:
+                emu.send(m.dg, m.t, sent.msg)
             if gone is not None and core.k > gone.last_setpoint:
                 continue
-            if core.check(m.dg, sp, lockstep=True) is None:
-                sps[m.dg] = sp
+            if core.check(m.dg, command(sp), lockstep=True) is None:
+                accepted[m.dg] = sp
             else:
-                core.rejected += 1
+                core.refuse(m.dg)
         for k, kind, target, params in operations:
             if k == core.k:
-                core.apply(kind, target, params)
+                core.operate(kind, target, params)
         out.meas.append(meas)
-        out.setpoints.append(sps)
+        out.setpoints.append(accepted)
         out.deliveries.append(due)
-        core.apply_setpoints(sps)
+        core.apply_setpoints([command(sp) for sp in accepted.values()])
         core.advance()
     out.links = emu.state()
     out.sent = {dg: a.sent for dg, a in agents.items()}
+    out.refused = dict(core.refused)
     return out
+
+
+def reference_summary(sc: Scenario, seed: int = 0, out: Path | None = None, duration: float | None = None) -> dict:
+    """The in-process reference with the same summary as a launched run (``gridswarm run
+    --reference``): the lockstep result without processes or middleware, for batch studies (no
+    MCAP; summary.json in ``out`` if given)."""
+    duration = duration if duration is not None else sc.run.duration
+    if not duration > 0:
+        raise InputError(f"--duration must be > 0 s, got {duration!r}")
+    folder = run_folder(out, f"{sc.name}-reference-{time.strftime('%Y%m%d-%H%M%S')}", force=False) if out else None
+    t0 = time.monotonic()
+    ref = run_reference(sc, duration, seed)
+    seen = Observed(t=duration, refused=sum(ref.refused.values()), meas={m.dg: m for m in ref.meas[-1]},
+                    links=ref.links)
+    files = [str(folder / "summary.json")] if folder else []
+    result = summary(sc, seen, "reference", seed, time.monotonic() - t0, files)
+    result.update(completed=True, interrupted=False, ended_by="completed", messages_sent=ref.sent,
+                  refused_by_dg=ref.refused, settling=settling(sc, ref.meas))
+    if folder:
+        (folder / "summary.json").write_text(json.dumps(result, indent=1))
+    return result

@@ -1,6 +1,6 @@
 """Turn a run's MCAP (bridge/recorder.py) into a Rerun recording with a ready-made layout.
 
-``python -m gridswarm.app.replay RUN.mcap [--rrd OUT.rrd] [--spawn | --web [--web-port P]]``
+``gridswarm replay RUN.mcap [--rrd OUT.rrd] [--spawn | --web [--web-port P]]``
 
 The recording (application id "gridswarm", recording id = the run) has two timelines: ``sim_time``
 (duration: the MCAP ``publish_time``, i.e. the message's ``t``; ``t_delivered`` for a Delivery;
@@ -23,14 +23,13 @@ opens it in the native viewer, which needs a display (DISPLAY or WAYLAND_DISPLAY
 ``--web`` serves it to a browser on 127.0.0.1 only: ``rr.serve_web_viewer`` binds 0.0.0.0, so the
 viewer binary of rerun_cli is run as a child in its own process group (``--bind 127.0.0.1``) and
 that group is stopped on Ctrl-C. The Rerun CLI keeps analytics settings in the XDG directories
-(see notes/middleware.md pitfall 9).
+(the tests point them at a temporary folder).
 
 A truncated MCAP (recorder killed) replays up to its last complete chunk.
 """
 
 from __future__ import annotations
 
-import argparse
 import logging
 import os
 import signal
@@ -46,10 +45,12 @@ import msgspec
 import numpy as np
 
 from gridswarm.bridge import messages as M
+from gridswarm.errors import InputError
 
 logger = logging.getLogger("gridswarm.replay")
 APP_ID = "gridswarm"
-_MEAS = {"frequency": "freq", "voltage": "v", "P": "p", "Q": "q",
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+_MEAS = {"frequency": "freq", "voltage": "v", "P": "p_f", "Q": "q_f",
          "applied/omega_star": "w_star", "applied/E_star": "e_star"}
 _CMD = {"omega_star": "omega_star", "E_star": "e_star"}
 _CLOCK = ("rtf", "deadline_misses", "rejected")
@@ -147,7 +148,7 @@ def _read(mcap_path: Path) -> _Run:
             for md in reader.iter_metadata():
                 run.add_metadata(md.metadata)
         return run
-    except (McapError, ZstdError, ValueError, struct.error):  # no summary or a damaged file: read linearly
+    except (McapError, ZstdError, ValueError, OSError, struct.error):  # no summary or a damaged file: read linearly
         run = _Run()
     topics: dict[int, str] = {}
     with open(mcap_path, "rb") as f:
@@ -159,7 +160,7 @@ def _read(mcap_path: Path) -> _Run:
                     run.add(topics[rec.channel_id], rec.data, rec.publish_time, rec.log_time)
                 elif isinstance(rec, Metadata):
                     run.add_metadata(rec.metadata)
-        except (McapError, ZstdError, ValueError, struct.error):  # the incomplete record where the file was cut
+        except (McapError, ZstdError, ValueError, OSError, struct.error):  # the incomplete record where the file was cut
             pass
     return run
 
@@ -339,8 +340,17 @@ def replay(mcap_path: str | Path, rrd_path: str | Path | None = None, spawn: boo
     mcap_path = Path(mcap_path)
     rrd_path = Path(rrd_path) if rrd_path else mcap_path.with_suffix(".rrd")
     if spawn and sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-        raise RuntimeError("--spawn needs a display (DISPLAY or WAYLAND_DISPLAY); use --web instead")
+        raise InputError("--spawn needs a display (DISPLAY or WAYLAND_DISPLAY); use --web instead")
+    try:
+        with open(mcap_path, "rb") as f:
+            magic = f.read(len(MCAP_MAGIC))
+    except OSError as exc:
+        raise InputError(f"{mcap_path}: {exc.strerror}") from None
+    if magic != MCAP_MAGIC:
+        raise InputError(f"{mcap_path}: not an MCAP recording (a run's run.mcap)")
     run = _read(mcap_path)
+    if not run.rows and not run.stats:
+        raise InputError(f"{mcap_path}: holds no messages of a gridswarm run")
     if run.bad:
         logger.warning("%s: skipped %d messages that do not decode to their key's type", mcap_path, run.bad)
     rec = rr.RecordingStream(APP_ID, recording_id=run.run or mcap_path.stem)
@@ -353,6 +363,7 @@ def replay(mcap_path: str | Path, rrd_path: str | Path | None = None, spawn: boo
         subprocess.Popen([_viewer_binary(), "--bind", "127.0.0.1", "--port", "auto", str(rrd_path)],
                          start_new_session=True, env={**os.environ, "RUST_LOG": "warn"})
     if web:
+        signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM stops the viewer like Ctrl-C
         proc, url = serve_web(rrd_path, web_port)
         print(f"web viewer (127.0.0.1 only): {url}  - Ctrl-C to stop", flush=True)
         try:
@@ -382,26 +393,3 @@ def read_rrd_scalars(rrd_path: str | Path, entity: str) -> tuple[np.ndarray, np.
     t, v = np.concatenate(t), np.concatenate(v)
     order = np.argsort(t, kind="stable")
     return t[order] / 1e9, v[order]
-
-
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m gridswarm.app.replay", description=__doc__.split("\n\n")[0])
-    p.add_argument("mcap", type=Path, help="the run's MCAP file")
-    p.add_argument("--rrd", type=Path, help="output .rrd (default: next to the MCAP)")
-    view = p.add_mutually_exclusive_group()
-    view.add_argument("--spawn", action="store_true", help="open the native viewer (needs a display)")
-    view.add_argument("--web", action="store_true", help="serve the web viewer on 127.0.0.1 until Ctrl-C")
-    p.add_argument("--web-port", type=int, default=0, help="HTTP port of the web viewer (default: a free one)")
-    a = p.parse_args(argv)
-    signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM stops --web like Ctrl-C
-    try:
-        out = replay(a.mcap, a.rrd, spawn=a.spawn, web=a.web, web_port=a.web_port)
-    except (OSError, RuntimeError) as exc:
-        print(f"replay: {exc}", file=sys.stderr)
-        return 1
-    print(out)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

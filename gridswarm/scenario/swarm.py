@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 from gridswarm.agents.graph import CommGraph, chain, parse_edges, ring
 from gridswarm.agents.secondary import SecondaryParams
+from gridswarm.plant.core import PlantSettings
 from gridswarm.scenario.source import ScenarioError, Source
 
 MODES = ("lockstep", "realtime")
@@ -50,17 +51,6 @@ class Links:
 
     def params(self, src: str, dst: str) -> LinkParams:
         return self.edges.get((src, dst), self.default)
-
-
-@dataclass(frozen=True)
-class PlantSettings:
-    period_s: float = 0.01  # control period T_s [s]
-    mode: str = "lockstep"  # or "realtime"
-    scale: float = 1.0  # realtime: simulated seconds per wall second
-    profile_every: int = 10  # publish the feeder voltage profile every n periods
-    omega_star_range: tuple[float, float] = (0.95, 1.05)  # accepted set points [pu]
-    e_star_range: tuple[float, float] = (0.8, 1.2)
-    stale_periods: int = 50  # realtime: a set point older than this many periods is refused
 
 
 @dataclass(frozen=True)

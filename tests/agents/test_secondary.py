@@ -1,4 +1,4 @@
-"""Consensus secondary control (spec 02b 3, 5) on a quasi-static toy microgrid.
+"""Consensus secondary control (thesis Sections 2.7.1-2.7.3) on a quasi-static toy microgrid.
 
 Toy network (pu, lossless, algebraic; our choice): N droop sources share one load bus.
 * Frequency: omega_i = omega*_i - m_Pi P_i with a common omega and sum_i P_i = P_load, hence
@@ -6,7 +6,7 @@ Toy network (pu, lossless, algebraic; our choice): N droop sources share one loa
 * Voltage: v_i = E*_i - n_Qi Q_i, source i reaches the load bus (voltage V_L) through a reactance
   X_i with the linearised flow Q_i = (v_i - V_L) / X_i, and sum_i Q_i = Q_load. So
   Q_i = (E*_i - V_L) / (X_i + n_Qi). Unequal X_i make voltage consensus and Q sharing exclusive,
-  as in the thesis (spec 02b 3.2).
+  as in the thesis (Section 2.7.1).
 Lockstep like the swarm: every agent steps on Meas(k) with the deliveries due at k, then the set
 points change; a message sent at k is delivered at k + delay (in periods).
 """
@@ -15,9 +15,9 @@ points change; a message sent at k is delivered at k + delay (in periods).
 import numpy as np
 import pytest
 
-from gridswarm.agents.secondary import LocalMeas, NeighbourValue, SecondaryAgent, consensus_rates
-from gridswarm.scenario.swarm import Secondary
-from gridswarm.bridge.messages import Consensus, Delivery, Meas
+from gridswarm.agents.graph import CommGraph
+from gridswarm.agents.secondary import LocalMeas, NeighbourValue, SecondaryAgent, SecondaryParams, consensus_rates
+from gridswarm.bridge.messages import Consensus, Meas
 
 T_S = 0.01
 M_P = np.array([0.05, 0.04, 0.03, 0.06])
@@ -25,6 +25,7 @@ N_Q = np.array([0.05, 0.04, 0.05, 0.03])
 X = np.array([0.05, 0.10, 0.15, 0.08])
 NAMES = ["DG1", "DG2", "DG3", "DG4"]
 CHAIN = tuple((NAMES[i - 1], NAMES[i], 1.0) for i in range(1, 4))
+GRAPH = CommGraph(tuple(NAMES), CHAIN, {"DG1": 1.0})
 
 
 def toy(w_star, e_star, p_load, q_load):
@@ -36,12 +37,12 @@ def toy(w_star, e_star, p_load, q_load):
 
 
 def params(**kw):
-    return Secondary(**dict(dict(pinning={"DG1": 1.0}, edges=CHAIN), **kw))
+    return SecondaryParams(**kw)
 
 
 def simulate(par, steps, delay=1, load=lambda t: (1.0, 0.6)):
     """Run the swarm; returns (agents, history of (t, omega, p, v, q, w_star, e_star))."""
-    agents = [SecondaryAgent(n, par.in_neighbours(n), par.pinning.get(n, 0.0), par, T_S) for n in NAMES]
+    agents = [SecondaryAgent(n, GRAPH.in_neighbours(n), GRAPH.pinning.get(n, 0.0), par, T_S) for n in NAMES]
     w_star = 1.0 + M_P * np.array([0.3, 0.2, 0.4, 0.1]) + 0.01  # consistent but unshared, off-nominal
     e_star = np.array([1.05, 1.04, 1.06, 1.03])
     queue, hist = [], []
@@ -49,15 +50,16 @@ def simulate(par, steps, delay=1, load=lambda t: (1.0, 0.6)):
         t = k * T_S
         omega, p, v, q = toy(w_star, e_star, *load(t))
         hist.append((t, omega, p, v, q, w_star.copy(), e_star.copy()))
-        due = [d for d in queue if d.seq == k]
-        queue = [d for d in queue if d.seq > k]
+        due = [(dst, msg) for at, dst, msg in queue if at == k]
+        queue = [x for x in queue if x[0] > k]
         new_w, new_e = w_star.copy(), e_star.copy()
         for i, ag in enumerate(agents):
             meas = Meas(ag.name, k, t, omega, v[i], p[i], q[i], v[i], 0.0, w_star[i], e_star[i], M_P[i], N_Q[i])
-            sp, msg = ag.step(meas, [d for d in due if d.dst == ag.name])
-            new_w[i], new_e[i] = sp.omega_star, sp.e_star
-            if msg is not None:
-                queue += [Delivery(ag.name, dst, k + delay, t, (k + delay) * T_S, msg) for dst in par.out_neighbours(ag.name)]
+            out = ag.step(meas, [msg for dst, msg in due if dst == ag.name])
+            new_w[i], new_e[i] = out.omega_star, out.e_star
+            if out.broadcast is not None:
+                msg = Consensus(ag.name, *out.broadcast)
+                queue += [(k + delay, dst, msg) for dst in GRAPH.out_neighbours(ag.name)]
         w_star, e_star = new_w, new_e
     return agents, hist
 
@@ -80,7 +82,7 @@ def test_rates_formula_and_pinning():
 
 
 def test_follower_error_is_plain_consensus_on_omega_star():
-    """Derived note of spec 02b 3.1: with omega_j + m_Pj P_j = omega*_j, e_i = sum a_ij (w*_i - w*_j)."""
+    """With omega_j + m_Pj P_j = omega*_j (the droop at steady state), e_i = sum a_ij (w*_i - w*_j)."""
     rng = np.random.default_rng(1)
     p = params(c_f=1.7)
     for _ in range(20):
@@ -98,36 +100,37 @@ def test_follower_error_is_plain_consensus_on_omega_star():
 
 def test_step_is_euler_of_rates_and_buffers():
     p = params(c_f=1.0, c_v=1.0, t_on=0.05)
-    ag = SecondaryAgent("DG2", p.in_neighbours("DG2"), 0.0, p, T_S)
+    ag = SecondaryAgent("DG2", GRAPH.in_neighbours("DG2"), 0.0, p, T_S)
 
     def meas(k, w_star=1.02, e_star=1.03):
         return Meas("DG2", k, k * T_S, 0.999, 1.01, 0.4, 0.3, 1.0, 0.0, w_star, e_star, 0.05, 0.04)
 
     def dlv(seq, omega, mp_p=0.02):
-        return Delivery("DG1", "DG2", 0, seq * T_S, seq * T_S, Consensus("DG1", seq, seq * T_S, omega, mp_p, 0.01, 1.0))
+        return Consensus("DG1", seq, seq * T_S, omega, mp_p, 0.01, 1.0)
 
     # before t_on: follows the plant's set points, sends nothing
     for k, ws in enumerate((1.02, 1.021, 1.022, 1.023, 1.024)):
-        sp, msg = ag.step(meas(k, w_star=ws), [])
-        assert msg is None and sp.omega_star == ws and sp.seq == k and not ag.active
+        sp, _, msg = ag.step(meas(k, w_star=ws), [])
+        assert msg is None and sp == ws and not ag.active
     # activation: starts from the set points in force; no neighbour value yet -> holds
-    sp, msg = ag.step(meas(5, w_star=1.025), [])
+    sp = ag.step(meas(5, w_star=1.025), [])
+    msg = sp.broadcast
     assert ag.active and msg is not None and msg.mp_p == pytest.approx(0.02) and msg.nq_q == pytest.approx(0.012)
-    assert sp.omega_star == 1.025 and sp.e_star == 1.03 and ag.sent == 1
+    assert msg.seq == 5 and sp.omega_star == 1.025 and sp.e_star == 1.03 and ag.sent == 1
     # with a held neighbour value: Euler of consensus_rates
-    sp, _ = ag.step(meas(6), [dlv(5, 0.998)])
-    dw, de = consensus_rates(LocalMeas.from_meas(meas(6)), {"DG1": NeighbourValue(0.998, 0.02, 0.01, 1.0)},
+    sp = ag.step(meas(6), [dlv(5, 0.998)])
+    dw, de = consensus_rates(LocalMeas.of(meas(6)), {"DG1": NeighbourValue(0.998, 0.02, 0.01, 1.0)},
                              {"DG1": 1.0}, 0.0, p)
     assert sp.omega_star == pytest.approx(1.025 + T_S * dw, abs=1e-15) and sp.e_star == pytest.approx(1.03 + T_S * de, abs=1e-15)
     w0 = sp.omega_star
-    sp, _ = ag.step(meas(7), [dlv(4, 0.9)])  # older than the held one: ignored
+    sp = ag.step(meas(7), [dlv(4, 0.9)])  # older than the held one: ignored
     assert ag.held["DG1"].seq == 5 and ag.ignored == 1
     assert sp.omega_star == pytest.approx(w0 + T_S * dw, abs=1e-15)
     ag.drop_neighbour("DG1")  # liveliness lost: leaves the sums, set points held
-    w1 = ag.step(meas(8), [])[0].omega_star
-    assert ag.step(meas(9), [])[0].omega_star == w1
+    w1 = ag.step(meas(8), [])[0]
+    assert ag.step(meas(9), [])[0] == w1
     ag.restore_neighbour("DG1")
-    assert ag.step(meas(10), [])[0].omega_star != w1
+    assert ag.step(meas(10), [])[0] != w1
     assert ag.sent == 6 and ag.received == 1
 
 
@@ -168,7 +171,7 @@ def test_both_mode_in_between():
 
 
 def test_event_triggered_counts_and_residual():
-    """Spec 02b 10.3: fewer messages for smaller gains; residual error of the order of 1/A."""
+    """(2.79): fewer messages for smaller gains; residual error of the order of 1/A."""
     load = lambda t: (1.0 if t < 20 else 1.3, 0.6 if t < 20 else 0.7)
     count, err = {}, {}
     for A in (1e2, 1e3, 1e4):

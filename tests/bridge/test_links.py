@@ -2,7 +2,7 @@
 
 import pytest
 
-from gridswarm.scenario.swarm import LinkParams, Links
+from gridswarm.scenario import LinkParams, Links
 from gridswarm.bridge.links import LinkEmulator
 
 EDGES = [("DG1", "DG2", 1.0), ("DG2", "DG3", 1.0), ("DG2", "DG1", 1.0)]

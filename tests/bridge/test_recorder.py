@@ -27,7 +27,7 @@ def session(endpoint):
 
 
 def start_recorder(endpoint, run, out, session):
-    proc = subprocess.Popen([sys.executable, "-m", "gridswarm.bridge.recorder", "--run", run, "--endpoint", endpoint,
+    proc = subprocess.Popen([sys.executable, "-m", "gridswarm", "record", "--run", run, "--endpoint", endpoint,
                              "--out", str(out)])
     key = Keys(run).alive("recorder", "recorder")
     end = time.monotonic() + 15
@@ -41,6 +41,7 @@ def meas(dg, k):
     return M.Meas(dg, k, k * 0.01, 1.0, 1.0, 0.5, 0.2, 1.0, 0.0, 1.0, 1.0, 0.03, 0.03)
 
 
+@pytest.mark.zenoh
 def test_sigterm_gives_finished_file(endpoint, session, tmp_path):
     run, out = "rec", tmp_path / "run.mcap"
     keys = Keys(run)
@@ -70,8 +71,8 @@ def test_sigterm_gives_finished_file(endpoint, session, tmp_path):
         metadata = {m.name: m.metadata for m in r.iter_metadata()}
     short = {t.removeprefix(keys.root + "/"): n for t, n in counts.items()}
     assert short.pop("alive") >= 2  # DG1 put and delete (and the recorder's own token)
-    assert short == {"plant/meas/DG1": 100, "plant/meas/DG2": 100, "plant/clock": 100, "events": 20,
-                     "custom/thing": 20, "bad": 1}
+    assert short.pop("events") == 21  # the test's 20 and the recorder's own "started"
+    assert short == {"plant/meas/DG1": 100, "plant/meas/DG2": 100, "plant/clock": 100, "custom/thing": 20, "bad": 1}
     meas_schema = summary.schemas[topics[keys.meas("DG1")].schema_id]
     assert meas_schema.name == "Meas" and meas_schema.encoding == "jsonschema"
     assert "v_pcc" in json.dumps(json.loads(meas_schema.data))
@@ -88,6 +89,7 @@ def test_sigterm_gives_finished_file(endpoint, session, tmp_path):
     assert bad["key"] == keys.clock and bad["payload"] == "garbage"
 
 
+@pytest.mark.zenoh
 def test_sigkill_leaves_readable_chunks(endpoint, session, tmp_path):
     run, out = "kill", tmp_path / "killed.mcap"
     keys = Keys(run)
@@ -110,3 +112,13 @@ def test_sigkill_leaves_readable_chunks(endpoint, session, tmp_path):
     got = [M.decode(M.Meas, json.dumps(d).encode()) for topic, _, _, d in msgs if topic == keys.meas("DG1")]
     assert 3000 <= len(got) <= 4000
     assert [m.seq for m in got] == list(range(len(got)))
+
+
+@pytest.mark.zenoh
+def test_an_existing_recording_is_never_overwritten(endpoint, tmp_path):
+    out = tmp_path / "run.mcap"
+    out.write_bytes(b"an earlier run")
+    proc = subprocess.run([sys.executable, "-m", "gridswarm", "record", "--run", "again", "--endpoint", endpoint,
+                           "--out", str(out)], capture_output=True, text=True, timeout=30)
+    assert proc.returncode == 1 and "cannot write the recording" in proc.stderr
+    assert out.read_bytes() == b"an earlier run"

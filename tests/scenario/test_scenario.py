@@ -62,8 +62,8 @@ d = 1.0
 r_s = 0.01
 l_s = 0.05
 
-[secondary]
-anything = "passed through"
+[run]
+duration = 1.5
 
 [[events]]
 t = 0.1
@@ -81,12 +81,12 @@ def _write(tmp_path, text, name="case.toml"):
 
 def test_good_minimal(tmp_path):
     sc = load_scenario(_write(tmp_path, GOOD))
-    assert sc.name == "case" and sc.raw["secondary"] == {"anything": "passed through"}
+    assert sc.name == "case" and sc.run.duration == 1.5 and sc.swarm is None
     assert sc.system.sg.names == ["SG1"] and sc.events[0].line == 23
 
 
 @pytest.mark.parametrize("old, new, line, words", [
-    ("[secondary]", "[bogus]", 20, ["unknown section", "bogus"]),
+    ("[run]", "[bogus]", 20, ["unknown section", "bogus"]),
     ("h = 3.5", "h = 3.5\nspeed = 2", 16, ["unknown key", "speed"]),
     ("h = 3.5\n", "", 13, ["missing required key", "'h'"]),
     ("d = 1.0", 'd = "one"', 16, ["'d'", "float"]),

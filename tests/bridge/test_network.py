@@ -10,9 +10,11 @@ import time
 import pytest
 import zenoh
 
+from gridswarm.agents.graph import parse_edges
+from gridswarm.app.links import links_command, parse_duration
 from gridswarm.bridge import messages as M
-from gridswarm.bridge.bridge_process import links_command, parse_duration, parse_edges
 from gridswarm.bridge.keys import Keys
+from gridswarm.errors import InputError
 from gridswarm.bridge.session import open_session
 from gridswarm.scenario import SCENARIO_DIR
 
@@ -75,7 +77,7 @@ class Collector:
 
 
 def start_bridge(scenario, endpoint, run, session, mode="lockstep"):
-    proc = subprocess.Popen([sys.executable, "-m", "gridswarm.bridge.bridge_process", "--scenario", str(scenario), "--run", run,
+    proc = subprocess.Popen([sys.executable, "-m", "gridswarm", "bridge", str(scenario), "--run", run,
                              "--endpoint", endpoint, "--mode", mode, "--scale", "1", "--seed", "3"])
     key = Keys(run).alive("bridge", "bridge")
     end = time.monotonic() + 15
@@ -100,6 +102,7 @@ def consensus(src, k):
     return M.Consensus(src, k, k * 0.01, 1.0, 0.1 * k, 0.0, 1.0)
 
 
+@pytest.mark.zenoh
 def test_lockstep_protocol(scenario, endpoint, session):
     run = "lock"
     keys = Keys(run)
@@ -138,8 +141,8 @@ def test_lockstep_protocol(scenario, endpoint, session):
         # a malformed payload and a message on another agent's key: counted, logged, ignored
         session.put(keys.agent_out("DG1"), b"not json")
         session.put(keys.agent_out("DG2"), M.encode(M.AgentOut("DG1", 2, 0.02)))
-        bad = col.wait(lambda k, p: k == keys.events and b"ignored bad message" in p, n=2)
-        assert b"#2" in bad[1][1] and b"agent/DG2/out" in bad[1][1]
+        bad = col.wait(lambda k, p: k == keys.events and b"ignored: " in p, n=2)
+        assert b"agent/DG1/out" in bad[0][1] and b"agent/DG2/out" in bad[1][1] and b"another agent" in bad[1][1]
         n, dels, plant = period(2, [])
         assert n == {"DG1": 1, "DG2": 0, "DG3": 0} and [(d.src, d.dst, d.seq) for d in dels] == [("DG2", "DG1", 2)]
         # DG3 dies mid-period: the plant Tick comes without its AgentOut
@@ -165,6 +168,7 @@ def test_lockstep_protocol(scenario, endpoint, session):
         stop_proc(proc)
 
 
+@pytest.mark.zenoh
 def test_links_command(scenario, endpoint, session):
     run = "admin"
     proc = start_bridge(scenario, endpoint, run, session)
@@ -180,10 +184,12 @@ def test_links_command(scenario, endpoint, session):
         assert r.ok and [(s.src, s.dst) for s in r.links if s.cut] == [("DG2", "DG3")]
         r = links_command(endpoint, run, "restore", [["DG2", "DG3"]])
         assert r.ok and not any(s.cut for s in r.links)
-        for op, edges, kw, word in [("bogus", [], {}, "op"), ("set", [], {"loss": 2.0}, "loss"),
+        for op, edges, kw, word in [("bogus", [], {}, "op"), ("set", [], {"jitter_s": -1.0}, "jitter_s"),
                                     ("set", [], {}, "delay_s"), ("cut", [["DG3", "DG2"]], {}, "edges")]:
             r = links_command(endpoint, run, op, edges, **kw)
             assert not r.ok and word in r.text, r.text
+        with pytest.raises(InputError, match="loss"):
+            links_command(endpoint, run, "set", [], loss=2.0)
         r = links_command(endpoint, "nobody", "show", [], timeout=0.5)
         assert not r.ok and "no bridge" in r.text
     finally:
@@ -192,8 +198,9 @@ def test_links_command(scenario, endpoint, session):
 
 def test_parsers():
     agents = ["DG1", "DG2", "DG3", "DG4"]
-    assert parse_edges("3->4", agents) == [["DG3", "DG4"]]
-    assert parse_edges("DG2-3, 1->2", agents) == [["DG2", "DG3"], ["DG3", "DG2"], ["DG1", "DG2"]]
+    assert parse_edges("3->4", agents) == [("DG3", "DG4")]
+    assert parse_edges("DG2-3, 1->2", agents) == [("DG2", "DG3"), ("DG3", "DG2"), ("DG1", "DG2")]
+    assert parse_edges(["DG2-3", "1->2"], agents) == parse_edges("DG2-3, 1->2", agents)
     for bad in ("3", "3->9", "x-1", "2->2"):
         with pytest.raises(ValueError):
             parse_edges(bad, agents)
@@ -204,6 +211,8 @@ def test_parsers():
             parse_duration(bad)
 
 
+@pytest.mark.zenoh
+@pytest.mark.realtime
 def test_realtime_latency(scenario, endpoint, session):
     run = "rt"
     keys = Keys(run)
@@ -211,8 +220,10 @@ def test_realtime_latency(scenario, endpoint, session):
     sub = session.declare_subscriber(keys.link("DG1", "DG2"),
                                      lambda s: arrived.setdefault(M.decode(M.Delivery, s.payload.to_bytes()).msg.seq,
                                                                   time.monotonic()))
+    token = session.liveliness().declare_token(keys.alive("agent", "DG2"))  # deliveries go to live agents only
     proc = start_bridge(scenario, endpoint, run, session, mode="realtime")
     try:
+        time.sleep(0.2)
         pub = session.declare_publisher(keys.agent_out("DG1"), congestion_control=zenoh.CongestionControl.BLOCK,
                                         express=True)
         sent = {}
@@ -228,4 +239,5 @@ def test_realtime_latency(scenario, endpoint, session):
         assert len(lat) == 200 and abs(med - 10.0) < 1.0 and lat[0] >= 10.0
     finally:
         sub.undeclare()
+        token.undeclare()
         stop_proc(proc)

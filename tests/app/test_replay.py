@@ -21,9 +21,11 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 from rerun.chunk import RrdReader
 
+from gridswarm.app.cli import main
+from gridswarm.app.replay import _stop, _viewer_binary, read_rrd_scalars, replay, serve_web
 from gridswarm.bridge import messages as M
 from gridswarm.bridge.keys import Keys
-from gridswarm.app.replay import _stop, _viewer_binary, main, read_rrd_scalars, replay, serve_web
+from gridswarm.errors import InputError
 
 RUN, DGS, PERIODS, TS = "t1", ("DG1", "DG2", "DG3"), 400, 0.01
 LINKS = [("DG1", "DG2"), ("DG2", "DG1"), ("DG2", "DG3"), ("DG3", "DG2")]
@@ -119,7 +121,7 @@ def replayed(tmp_path_factory):
 
 
 @pytest.mark.parametrize("entity, topic, field", [("dg/DG1/frequency", "plant/meas/DG1", "freq"),
-                                                  ("dg/DG2/P", "plant/meas/DG2", "p"),
+                                                  ("dg/DG2/P", "plant/meas/DG2", "p_f"),
                                                   ("dg/DG3/omega_star", "plant/cmd/DG3", "omega_star"),
                                                   ("plant/rtf", "plant/clock", "rtf")])
 def test_scalars_match_mcap(replayed, entity, topic, field):
@@ -170,7 +172,7 @@ def test_truncated_mcap_replays(replayed, tmp_path):
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(mcap.read_bytes()[: mcap.stat().st_size // 2])
     rrd = tmp_path / "cut.rrd"
-    assert main([str(cut), "--rrd", str(rrd)]) == 0
+    assert main(["replay", str(cut), "--rrd", str(rrd)]) == 0
     t, v = read_rrd_scalars(rrd, "dg/DG1/frequency")
     t_ref, v_ref = _mcap_series(mcap, f"gs/{RUN}/plant/meas/DG1", "freq")
     assert 0 < len(t) < PERIODS
@@ -203,5 +205,16 @@ def test_spawn_needs_display(replayed, monkeypatch):
     mcap, _ = replayed
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
-    with pytest.raises(RuntimeError, match="display"):
+    with pytest.raises(InputError, match="display"):
         replay(mcap, spawn=True)
+
+
+@pytest.mark.parametrize("content", [b"", b"\x89MCAP0\r\n", bytes(range(256)) * 40])
+def test_replay_of_what_is_not_a_recording_is_refused(tmp_path, capsys, content):
+    """An empty file, an MCAP with nothing in it and random bytes: one line, exit 2, no .rrd."""
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(content)
+    assert main(["replay", str(bad)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("gridswarm replay: error: ") and str(bad) in err[0]
+    assert not bad.with_suffix(".rrd").exists()

@@ -5,7 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from gridswarm.scenario.swarm import LinkParams, Links, run_config
+from gridswarm.scenario import LinkParams, Links
 from gridswarm.app.reference import run_reference
 from gridswarm.app.analyze import kcl_basis, linear_model, report, restricted_modes
 from gridswarm.app.closed_loop import critical_delay, max_real
@@ -68,15 +68,16 @@ def test_69_bus_critical_delay_falls_to_the_thesis_value_with_faster_loops():
     build, model = linear_model("fig2_22_gain_7p5")
     T_c = critical_delay(lambda T: _restricted(build, model, T), np.arange(0.02, 0.12, 0.02), tol=1e-3)
     assert 0.055 < T_c < 0.07
-    assert _growth(run_config(load_scenario(resolve_scenario("fig2_22_gain_7p5"))), (0.05, 0.075)) == [False, True]
+    assert _growth(load_scenario("fig2_22_gain_7p5"), (0.05, 0.075)) == [False, True]
 
 
-def _growth(cfg, delays, duration=200.0):
+def _growth(sc, delays, duration=200.0):
     """Whether the frequency oscillation of a reference run grows, for each link delay [s]: its peak
     after 150 s against its peak in 50-100 s (the load step at 2 s excites it)."""
     grows = []
     for T in delays:
-        ref = run_reference(dataclasses.replace(cfg, links=Links(LinkParams(delay_s=T))), duration)
+        swarm = dataclasses.replace(sc.swarm, links=Links(LinkParams(delay_s=T)))
+        ref = run_reference(dataclasses.replace(sc, swarm=swarm), duration)
         t = np.array([ms[0].t for ms in ref.meas])
         dev = np.array([max(abs(m.freq - 1.0) for m in ms) for ms in ref.meas])
         grows.append(bool(dev[t >= 150].max() > dev[(t >= 50) & (t < 100)].max()))
@@ -93,7 +94,7 @@ def test_nonlinear_runs_either_side_of_the_critical_delay(ieee69):
     """The lockstep-equivalent reference run: the slow oscillation decays at 0.6 s and grows at 0.8 s."""
     build, model = ieee69
     assert max_real(_restricted(build, model, 0.6).A) < 0 < max_real(_restricted(build, model, 0.8).A)
-    assert _growth(run_config(load_scenario(resolve_scenario("default"))), (0.6, 0.8)) == [False, True]
+    assert _growth(load_scenario("default"), (0.6, 0.8)) == [False, True]
 
 
 def test_levels_from_relevance():
@@ -159,7 +160,7 @@ def _relevance_69(scenario: str = "ieee69"):
     g = sc.system.gfr
     m = Model(dataclasses.replace(sc.system, frame="device"))
     A, B, C, D, un, yn = m.linearize(0.0, m.initial_state())
-    lin = closed_loop(A, C, m.state_names(), yn, run_config(sc), g.m_p, g.n_q, delay_s=0.0, B=B, D=D,
+    lin = closed_loop(A, C, m.state_names(), yn, sc.swarm, g.m_p, g.n_q, delay_s=0.0, B=B, D=D,
                       input_names=un, references=True)
     return relevance_on_subspace(lin.A, lin.B, lin.C, kcl_basis(m, lin.A.shape[0]), lin.D,
                                  names=lin.state_names).ranking()
@@ -236,7 +237,7 @@ def test_eigenvalue_sensitivity_to_a_plant_parameter():
     from gridswarm.plant.model import Model
 
     sc = load_scenario(resolve_scenario("ch3_case1"))
-    cfg = run_config(sc)
+    cfg = sc.swarm
 
     def build(k_iv1):
         s = dataclasses.replace(sc.system, frame="device")

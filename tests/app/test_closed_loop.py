@@ -3,14 +3,13 @@
 import numpy as np
 import pytest
 
-from gridswarm.scenario.swarm import run_config
 from gridswarm.app.closed_loop import LinearModel, closed_loop, critical_delay
 from gridswarm.scenario import load_scenario, resolve_scenario
 
 
 @pytest.fixture(scope="module")
 def cfg():
-    return run_config(load_scenario(resolve_scenario("ch3_case1")))  # chain DG1 -> DG2, c_f = c_v = 100
+    return load_scenario(resolve_scenario("ch3_case1")).swarm  # chain DG1 -> DG2, c_f = c_v = 100
 
 
 def toy_plant(cfg):

@@ -9,16 +9,21 @@ import time
 
 import numpy as np
 import pytest
-import zenoh
 
-from gridswarm.bridge import messages as M
-from gridswarm.scenario.swarm import run_config
-from gridswarm.bridge.keys import Keys
-from gridswarm.app.launcher import current_run_file, launch
-from gridswarm.bridge.recorder import read_messages
+from gridswarm.app.launcher import Launcher, live_runs
 from gridswarm.app.reference import Outage, run_reference
+from gridswarm.bridge import messages as M
+from gridswarm.bridge.keys import Keys
+from gridswarm.bridge.recorder import read_messages
 from gridswarm.bridge.session import open_session
+from gridswarm.errors import RunError
 from gridswarm.scenario import SCENARIO_DIR, load_scenario
+
+pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
+
+
+def launch(path, **kw):
+    return Launcher(load_scenario(path), progress=False, **kw).run()
 
 DETERMINISTIC = ("/plant/meas/", "/plant/cmd/", "/agent/", "/link/", "/bridge/tick/", "/plant/profile")
 
@@ -62,9 +67,9 @@ def messages(path):
 
 def _when_running(t_sim: float, action):
     """Once the plant's clock passes t_sim [s], call action(session, keys, run info)."""
-    while not current_run_file().exists():
+    while not live_runs():
         time.sleep(0.05)
-    cur = json.loads(current_run_file().read_text())
+    cur = live_runs()[0]
     keys = Keys(cur["run"])
     seen = threading.Event()
 
@@ -79,7 +84,7 @@ def _when_running(t_sim: float, action):
         try:
             z = open_session(cur["endpoint"])
             break
-        except zenoh.ZError:
+        except RunError:
             time.sleep(0.1)
     with z:
         sub = z.declare_subscriber(keys.clock, on_clock)
@@ -98,12 +103,11 @@ def _inject_garbage(z, keys, cur):
 def lockstep_runs(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("swarm")
     path = scenario(tmp)
-    current_run_file().unlink(missing_ok=True)
     th = threading.Thread(target=_when_running, args=(0.2, _inject_garbage), daemon=True)
     th.start()
-    a = launch(str(path), seed=7, out=tmp / "a", progress=False)
+    a = launch(str(path), seed=7, out=tmp / "a")
     th.join(10)
-    b = launch(str(path), seed=7, out=tmp / "b", progress=False)
+    b = launch(str(path), seed=7, out=tmp / "b")
     return path, a, b, tmp
 
 
@@ -116,8 +120,8 @@ def _assert_equal_to_reference(rows: dict, ref) -> int:
     for period, sps in zip(ref.meas, ref.setpoints):
         for m in period:
             d = got[(m.dg, m.seq)]
-            assert (d["freq"], d["p"], d["q"], d["v"], d["w_star"], d["e_star"]) == \
-                (m.freq, m.p, m.q, m.v, m.w_star, m.e_star), (m.dg, m.seq)
+            assert (d["freq"], d["p_f"], d["q_f"], d["v"], d["w_star"], d["e_star"]) == \
+                (m.freq, m.p_f, m.q_f, m.v, m.w_star, m.e_star), (m.dg, m.seq)
             if m.dg in sps:
                 s = sps[m.dg]
                 assert (sp[(m.dg, m.seq)]["omega_star"], sp[(m.dg, m.seq)]["e_star"]) == (s.omega_star, s.e_star)
@@ -127,12 +131,14 @@ def _assert_equal_to_reference(rows: dict, ref) -> int:
 
 def test_lockstep_over_zenoh_equals_the_in_process_reference(lockstep_runs):
     path, a, _, tmp = lockstep_runs
-    cfg = run_config(load_scenario(path))
-    ref = run_reference(cfg, 0.6, seed=7)
+    ref = run_reference(load_scenario(path), 0.6, seed=7)
     assert all(len(sps) == 7 for sps in ref.setpoints)
     assert _assert_equal_to_reference(messages(tmp / "a" / "run.mcap"), ref) == 7 * 60
     # the malformed payloads were counted and ignored, not applied
-    assert a["refused_setpoints"] >= 1
+    events = [d for topic, _, _, d in read_messages(tmp / "a" / "run.mcap") if topic.endswith("/events")]
+    ignored = {e["source"] for e in events if e["text"].startswith("ignored: ")}
+    assert {"plant/plant", "bridge/bridge", "agent/DG3"} <= ignored
+    assert a["completed"] and a["refused_setpoints"] == 0
     ref_links = {(ln.src, ln.dst): ln for ln in ref.links}
     for ln in a["links"]:
         r = ref_links[(ln["src"], ln["dst"])]
@@ -154,6 +160,7 @@ def test_same_seed_gives_the_same_mcap_contents(lockstep_runs):
 
 def test_replay_matches_the_mcap(lockstep_runs):
     from gridswarm.app.replay import read_rrd_scalars, replay
+
 
     _, _, _, tmp = lockstep_runs
     rrd = replay(tmp / "a" / "run.mcap", tmp / "a" / "run.rrd")
@@ -193,11 +200,10 @@ def test_kill_9_of_an_agent_mid_run(tmp_path):
     acknowledged, and the MCAP is readable to the end. Lockstep stays deterministic through both
     faults: the reference, told the periods the run recorded them at, reproduces every measurement."""
     path = scenario(tmp_path, extra='[secondary]\ngraph = "ring"\n')
-    current_run_file().unlink(missing_ok=True)
     box: dict = {}
     th = threading.Thread(target=_when_running, args=(0.2, _kill_and_open_a_breaker("DG4", box)), daemon=True)
     th.start()
-    res = launch(str(path), seed=1, out=tmp_path / "run", progress=False, duration=1.5)
+    res = launch(str(path), seed=1, out=tmp_path / "run", duration=1.5)
     th.join(30)
     assert box.get("killed")
     assert box["breaker"].ok and "60-61 opened" in box["breaker"].text
@@ -214,11 +220,11 @@ def test_kill_9_of_an_agent_mid_run(tmp_path):
     held = [w for seq, w in dg4 if seq > outage.last_setpoint]
     assert len(held) >= 20 and np.ptp(held) == 0.0
     assert max(seqs("/plant/cmd/DG5")) == 149  # the others kept answering to the end
-    ts = run_config(load_scenario(path)).plant.period_s
+    ts = load_scenario(path).swarm.plant.period_s
     dropped = {e["source"]: e["t"] for e in events if e["text"] == "in-neighbour DG4 left the consensus sums"}
     assert dropped == {"agent/DG3": noticed * ts, "agent/DG5": noticed * ts}  # DG4's out-neighbours on the ring
-    opened = [e["t"] for e in events if e["source"] == "plant" and "60-61 opened" in e["text"]]
-    ref = run_reference(run_config(load_scenario(path)), 1.5, seed=1, outages={"DG4": outage},
+    opened = [e["t"] for e in events if e["source"] == "plant/plant" and "60-61 opened" in e["text"]]
+    ref = run_reference(load_scenario(path), 1.5, seed=1, outages={"DG4": outage},
                         operations=[(round(opened[0] / ts), "breaker", "60-61", {"closed": False})])
     assert _assert_equal_to_reference(rows, ref) == 7 * 150
 
@@ -227,8 +233,8 @@ def test_realtime_run_agrees_with_lockstep(tmp_path):
     """Realtime at scale 1: report RTF, deadline misses and CPU shares; same trajectory as lockstep
     within the one-period computation lag of a real-time controller."""
     path = scenario(tmp_path, extra="")
-    res = launch(str(path), mode="realtime", scale=1.0, seed=7, out=tmp_path / "rt", progress=False, duration=2.0)
-    ref = run_reference(run_config(load_scenario(path)), 2.0, seed=7)
+    res = launch(str(path), mode="realtime", scale=1.0, seed=7, out=tmp_path / "rt", duration=2.0)
+    ref = run_reference(load_scenario(path), 2.0, seed=7)
     print(json.dumps({k: res[k] for k in ("wall_s", "deadline_misses", "cpu_share")}, indent=1))
     rt = {}
     for topic, ds in messages(tmp_path / "rt" / "run.mcap").items():

@@ -1,4 +1,4 @@
-"""Integration: a real router and one ``python -m agents.process`` over real Zenoh on loopback.
+"""Integration: a real router and one ``gridswarm agent`` process over real Zenoh on loopback.
 
 The test session plays plant and bridge for DG2 of ch3_case1 (chain DG1 -> DG2) and checks the
 answers against ``SecondaryAgent`` run in-process on the same inputs.
@@ -12,22 +12,29 @@ from pathlib import Path
 
 import zenoh
 
-from gridswarm.agents.secondary import SecondaryAgent
-from gridswarm.scenario.swarm import run_config
+import pytest
+
+from gridswarm.agents.role import agent_messages, secondary_law
 from gridswarm.bridge.keys import Keys
 from gridswarm.bridge.messages import AgentOut, Consensus, Control, Delivery, Event, Meas, SetPoint, Tick, decode, encode
 from gridswarm.bridge.session import open_session
-from gridswarm.scenario import load_scenario, resolve_scenario
+from gridswarm.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
 SCENARIO = "ch3_case1"
 
 
+def start_agent(run, router, mode):
+    return subprocess.Popen([sys.executable, "-m", "gridswarm", "agent", SCENARIO, "--dg", "DG2", "--run", run,
+                             "--endpoint", router, "--mode", mode], cwd=ROOT)
+
+
+@pytest.mark.zenoh
 def test_agent_process_lockstep(router):
-    cfg = run_config(load_scenario(resolve_scenario(SCENARIO)))
-    ts = cfg.plant.period_s
+    sc = load_scenario(SCENARIO)
+    ts = sc.swarm.plant.period_s
     keys, run = Keys("t1"), "t1"
-    ref = SecondaryAgent.from_config(cfg, "DG2")  # the in-process expectation
+    ref = secondary_law(sc, "DG2")  # the in-process expectation
     got: queue.Queue = queue.Queue()
     alive: queue.Queue = queue.Queue()
     block = dict(congestion_control=zenoh.CongestionControl.BLOCK)
@@ -44,14 +51,13 @@ def test_agent_process_lockstep(router):
 
         def on_sample(x):  # one subscriber (one callback thread), so arrival order is kept
             key = str(x.key_expr)
-            if key in watched:
+            if key in watched and b'"started (pid' not in x.payload.to_bytes():
                 got.put(decode(keys.message_type(key), x.payload.to_bytes()))
 
         s.declare_subscriber(keys.everything, on_sample)
         s.liveliness().declare_subscriber(keys.alive("agent", "DG2"), lambda x: alive.put(x.kind), history=True)
         dg1 = s.liveliness().declare_token(keys.alive("agent", "DG1"))
-        agent = subprocess.Popen([sys.executable, "-m", "gridswarm.agents.process", "--scenario", SCENARIO, "--dg", "DG2",
-                                  "--run", run, "--endpoint", router, "--mode", "lockstep"], cwd=ROOT)
+        agent = start_agent(run, router, "lockstep")
         try:
             assert alive.get(timeout=20) == zenoh.SampleKind.PUT
             time.sleep(0.3)  # let the agent's subscriptions reach the router
@@ -62,8 +68,8 @@ def test_agent_process_lockstep(router):
 
             def answer(m, deliveries):
                 out, sp = got.get(timeout=5), got.get(timeout=5)
-                exp_sp, exp_msg = ref.step(m, deliveries)
-                assert isinstance(out, AgentOut) and out.seq == m.seq and out.msg == exp_msg
+                exp_out, exp_sp = agent_messages("DG2", m, ref.step(m, [d.msg for d in deliveries]))
+                assert isinstance(out, AgentOut) and out == exp_out
                 assert isinstance(sp, SetPoint) and sp == exp_sp  # bit-identical through JSON
 
             M, T, L = keys.meas("DG2"), keys.tick("DG2"), keys.link("DG1", "DG2")
@@ -105,11 +111,12 @@ def test_agent_process_lockstep(router):
                 agent.wait()
 
 
+@pytest.mark.zenoh
 def test_agent_process_realtime(router):
     """Realtime: every Meas is answered at once with the deliveries received so far."""
-    cfg = run_config(load_scenario(resolve_scenario(SCENARIO)))
+    sc = load_scenario(SCENARIO)
     keys, run = Keys("t2"), "t2"
-    ref = SecondaryAgent.from_config(cfg, "DG2")
+    ref = secondary_law(sc, "DG2")
     got: queue.Queue = queue.Queue()
     alive: queue.Queue = queue.Queue()
     m = [Meas("DG2", k, k * 0.01, 0.998, 0.99, 0.6, 0.5, 0.98, 0.0, 1.02, 1.01, 0.03, 0.03) for k in range(3)]
@@ -117,8 +124,7 @@ def test_agent_process_realtime(router):
     with open_session(router) as s:
         s.declare_subscriber(keys.cmd("DG2"), lambda x: got.put(decode(SetPoint, x.payload.to_bytes())))
         s.liveliness().declare_subscriber(keys.alive("agent", "DG2"), lambda x: alive.put(x.kind), history=True)
-        agent = subprocess.Popen([sys.executable, "-m", "gridswarm.agents.process", "--scenario", SCENARIO, "--dg", "DG2",
-                                  "--run", run, "--endpoint", router, "--mode", "realtime"], cwd=ROOT)
+        agent = start_agent(run, router, "realtime")
         try:
             assert alive.get(timeout=20) == zenoh.SampleKind.PUT
             time.sleep(0.3)
@@ -127,7 +133,7 @@ def test_agent_process_realtime(router):
                     s.put(keys.link("DG1", "DG2"), encode(x))
                 time.sleep(0.1)
                 s.put(keys.meas("DG2"), encode(m[k]))
-                assert got.get(timeout=5) == ref.step(m[k], dels)[0]
+                assert got.get(timeout=5) == agent_messages("DG2", m[k], ref.step(m[k], [x.msg for x in dels]))[1]
             s.put(keys.control, encode(Control("stop")))
             assert agent.wait(timeout=5) == 0
         finally:

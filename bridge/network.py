@@ -1,0 +1,190 @@
+"""The bridge role: the swarm's communication network (docs/wire.md, "The bridge").
+
+One loop owns the link emulator (bridge/links.py) and does all the work; Zenoh callbacks only
+enqueue, so there is no shared state and no lock.
+
+* lockstep: on ``Clock(k)`` release the deliveries due by t_k on ``link/<src>/<dst>``
+  (``Delivery.seq = k``, ``t_delivered = t_k``), then ``Tick(dst, k, n, dead)`` to every live agent;
+  queue the message of each ``AgentOut(k)`` at its sim time t; once every live agent has answered
+  (or left: liveliness DELETE), ``Tick("plant", k, total)`` with total = deliveries of period k.
+* realtime: the emulator runs on scaled wall time ``time.monotonic() * scale`` [sim s], so a sim
+  delay d costs d / scale wall seconds, counted from the sender's put (the sample's Zenoh
+  timestamp); ``Delivery.seq = 0`` and ``t_delivered = t_sent + elapsed wall time * scale``.
+  The loop sleeps until the next due message.
+
+Messages to an agent that has left are dropped at delivery. ``LinkStats`` go out about once a wall
+second and at the end; every change of a link (a scheduled [[links.event]] or an ``admin/links``
+query) is an ``Event``. The bridge ends on a stop or when the plant leaves the run.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+
+from gridswarm.bridge import messages as M
+from gridswarm.bridge.links import LinkEmulator
+from gridswarm.bridge.role import Item, Role
+from gridswarm.errors import InputError
+from gridswarm.scenario import Scenario
+
+STATS_EVERY = 1.0  # [wall s] LinkStats period
+POLL = 0.1  # [wall s] longest sleep of the loop, bounds the reaction to a stop
+
+
+class BridgeRole(Role):
+    role = "bridge"
+
+    def __init__(self, scenario: Scenario, run: str, endpoint: str, mode: str = "lockstep", scale: float = 1.0,
+                 seed: int = 0, **kw):
+        super().__init__(run, endpoint, "bridge", **kw)
+        if not scale > 0:
+            raise InputError(f"scale must be > 0 (sim seconds per wall second), got {scale!r}")
+        swarm = scenario.needs_swarm()
+        self.mode, self.scale = mode, scale
+        self.emu = LinkEmulator(swarm.links, swarm.graph.edges, seed)
+        self.agents = set(swarm.agents)
+        self.live: set[str] = set()
+        self.pubs: dict[str, object] = {}
+        self.period: tuple[int, set[str], int] | None = None  # lockstep: seq, agents still to answer, deliveries
+        self.scheduled = list(swarm.links.events)  # [[links.event]], by time
+        self.plant_seen = False
+        self.ended = False
+
+    def declare(self) -> None:
+        k = self.keys
+        self.listen(k.clock, "clock")
+        self.listen(f"{k.root}/agent/*/out", "out", timed=True)
+        self.listen_alive()
+        self.serve(k.admin_links, "query")
+
+    def counters(self) -> dict:
+        return dict(malformed=self.malformed, links={f"{s.src}->{s.dst}": (s.sent, s.delivered, s.dropped)
+                                                     for s in self.emu.state()})
+
+    def put(self, key: str, msg) -> None:
+        pub = self.pubs.get(key)
+        if pub is None:
+            pub = self.pubs[key] = self.publisher(key)
+        pub.put(M.encode(msg))
+
+    def stats(self) -> None:
+        self.put(self.keys.link_stats, M.LinkStats(self.t, self.emu.state()))
+
+    # -- the loop ------------------------------------------------------------------------------
+    def main(self) -> int:
+        next_stats = time.monotonic() + STATS_EVERY
+        while not self.stop.is_set() and not self.ended:
+            timeout = min(POLL, next_stats - time.monotonic())
+            nd = self.emu.next_due() if self.mode == "realtime" else None
+            if nd is not None:
+                timeout = min(timeout, nd / self.scale - time.monotonic())
+            self.handle(self.next(max(timeout, 1e-4)))
+            if self.mode == "realtime":
+                self.release_realtime()
+            if time.monotonic() >= next_stats:
+                self.stats()
+                next_stats = time.monotonic() + STATS_EVERY
+        self.stats()
+        return 0
+
+    def handle(self, item: Item | None) -> None:
+        if item is None:
+            return
+        if item.tag == "alive":
+            return self.on_alive(item.key, item.data)
+        if item.tag == "query":
+            return self.on_query(item.data)
+        msg = self.decode(item, M.Clock if item.tag == "clock" else M.AgentOut)
+        if msg is None:
+            return
+        if item.tag == "clock":
+            return self.on_clock(msg)
+        if msg.src != item.key.split("/")[-2]:
+            return self.bad(f"{item.key}: AgentOut from {msg.src!r} on another agent's key")
+        self.on_out(msg, item.sent_at)
+
+    def on_alive(self, who: str, up: bool) -> None:
+        role, _, dg = who.partition("/")
+        if role == "plant":
+            self.plant_seen |= up
+            self.ended = self.plant_seen and not up
+            return
+        if role != "agent":
+            return
+        if dg not in self.agents:
+            return self.event(f"liveliness of unknown agent {dg!r} ignored", "warn")
+        if up:
+            self.live.add(dg)
+            self.event(f"agent {dg} joined")
+            return
+        self.live.discard(dg)
+        self.event(f"agent {dg} left", "warn")
+        if self.period is not None:
+            self.period[1].discard(dg)
+            self.finish_period()
+
+    def on_clock(self, c: M.Clock) -> None:
+        self.t = c.t
+        self.apply_scheduled(c.t)
+        if self.mode != "lockstep":
+            return
+        if self.period is not None:
+            self.event(f"Clock({c.seq}) before all AgentOut({self.period[0]}); still waiting for "
+                       f"{sorted(self.period[1])}, period abandoned", "warn")
+        n: Counter[str] = Counter()
+        for d in self.emu.due(c.t):
+            if d.dst in self.live:
+                self.put(self.keys.link(d.src, d.dst), M.Delivery(d.src, d.dst, c.seq, d.t_sent, c.t, d.msg))
+                n[d.dst] += 1
+        dead = tuple(sorted(self.agents - self.live))
+        for dg in sorted(self.live):
+            self.put(self.keys.tick(dg), M.Tick(dg, c.seq, n[dg], dead))
+        self.period = (c.seq, set(self.live), sum(n.values()))
+        self.finish_period()
+
+    def on_out(self, out: M.AgentOut, t_sent: float) -> None:
+        if out.msg is not None:
+            if self.mode == "lockstep":
+                self.emu.send(out.src, out.t, out.msg)
+            else:
+                self.emu.send(out.src, t_sent * self.scale, (out.t, out.msg))
+        if self.period is not None and out.seq == self.period[0]:
+            self.period[1].discard(out.src)
+            self.finish_period()
+
+    def finish_period(self) -> None:
+        assert self.period is not None
+        seq, waiting, total = self.period
+        if not waiting:
+            self.put(self.keys.tick("plant"), M.Tick("plant", seq, total))
+            self.period = None
+
+    def release_realtime(self) -> None:
+        now = time.monotonic() * self.scale
+        for d in self.emu.due(now):
+            t_sent, msg = d.msg
+            if d.dst in self.live:
+                self.put(self.keys.link(d.src, d.dst),
+                         M.Delivery(d.src, d.dst, 0, t_sent, t_sent + now - d.t_sent, msg))
+
+    # -- link changes --------------------------------------------------------------------------
+    def on_query(self, query) -> None:
+        try:
+            cmd = M.decode(M.LinkCommand, query.payload.to_bytes() if query.payload is not None else b"")
+            reply = M.Reply(True, self.change(cmd), self.t, self.emu.state())
+        except ValueError as exc:  # BadMessage included
+            reply = M.Reply(False, str(exc), self.t, self.emu.state())
+        self.reply(query, self.keys.admin_links, reply)
+
+    def change(self, cmd) -> str:
+        """Carry out a link command (``LinkEmulator.command``) and log it."""
+        text = self.emu.command(cmd)
+        if cmd.op != "show":
+            self.event(f"links {text}")
+        return text
+
+    def apply_scheduled(self, t: float) -> None:
+        """Apply the scenario's link events due by sim time t ([[links.event]])."""
+        while self.scheduled and self.scheduled[0].t <= t + 1e-12:
+            self.change(self.scheduled.pop(0))

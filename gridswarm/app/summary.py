@@ -1,0 +1,68 @@
+"""The summary of a run (summary.json), the same for a launched run and the in-process reference.
+
+Errors at the end of the run, in pu: the frequency against omega_ref, the spread of m_P P and of
+n_Q Q (the sharing rules of Section 2.7), the |v| spread; messages per link; deadline misses and
+refused set points.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gridswarm.bridge import messages as M
+from gridswarm.scenario import Scenario
+
+
+@dataclass
+class Observed:
+    """What a run showed of itself: the newest measurement per converter, the plant clock's
+    health, the link counters; filled by the launcher from the traffic or by the reference."""
+
+    t: float = 0.0  # [s] sim time reached
+    rtf: float = 0.0
+    deadline_misses: int = 0
+    late_max_s: float = 0.0
+    refused: int = 0
+    meas: dict[str, M.Meas] = field(default_factory=dict)
+    links: list[M.LinkState] = field(default_factory=list)
+
+
+def summary(sc: Scenario, seen: Observed, mode: str, seed: int, wall_s: float, files: list[str]) -> dict:
+    swarm = sc.needs_swarm()
+    meas = [seen.meas[dg] for dg in swarm.agents if dg in seen.meas]
+    f = np.array([m.freq for m in meas])
+    mpp = np.array([m.m_p * m.p_f for m in meas])
+    nqq = np.array([m.n_q * m.q_f for m in meas])
+    v = np.array([m.v for m in meas])
+    err = lambda a: float(np.max(np.abs(a - a.mean()))) if a.size else None
+    return dict(
+        scenario=sc.name, mode=mode, seed=seed, sim_s=seen.t, wall_s=wall_s,
+        freq_error_pu=float(np.max(np.abs(f - swarm.secondary.omega_ref))) if f.size else None,
+        p_sharing_error_pu=err(mpp), q_sharing_error_pu=err(nqq), v_spread_pu=float(np.ptp(v)) if v.size else None,
+        final={m.dg: dict(freq_pu=m.freq, p_pu=m.p_f, q_pu=m.q_f, v_pu=m.v) for m in meas},
+        links=[dict(src=s.src, dst=s.dst, sent=s.sent, delivered=s.delivered, dropped=s.dropped) for s in seen.links],
+        deadline_misses=seen.deadline_misses, late_max_s=seen.late_max_s, refused_setpoints=seen.refused,
+        files=files)
+
+
+def settling(sc: Scenario, meas: list[list[M.Meas]]) -> dict:
+    """After the last scenario event: when the frequency error, the m_P P spread and the n_Q Q
+    spread come back and stay within 1 % of their peaks [s after the event], and the peaks [pu]."""
+    swarm = sc.needs_swarm()
+    t = np.array([ms[0].t for ms in meas])
+    events = [e.t for e in sc.events if e.t < t[-1]]
+    t_ev = events[-1] if events else 0.0
+    sel = t >= t_ev
+    arr = lambda f: np.array([[f(m) for m in ms] for ms in meas])[sel]
+    series = dict(freq=np.max(np.abs(arr(lambda m: m.freq) - swarm.secondary.omega_ref), axis=1),
+                  p_sharing=np.ptp(arr(lambda m: m.m_p * m.p_f), axis=1),
+                  q_sharing=np.ptp(arr(lambda m: m.n_q * m.q_f), axis=1))
+    out: dict = {"after_event_s": t_ev}
+    for name, e in series.items():
+        peak = float(e.max())
+        above = np.flatnonzero(e > 0.01 * peak)
+        out[name] = dict(peak_pu=peak, settle_1pct_s=float(t[sel][above[-1]] - t_ev) if above.size else 0.0,
+                         final_pu=float(e[-1]))
+    return out

@@ -1,0 +1,157 @@
+"""The plant stepped one control period at a time, without I/O: solver, timed events, set-point
+checks, operations, readings. The plant role (plant/role.py) wraps it in a process; the
+in-process reference (gridswarm/app/reference.py) drives the very same object.
+
+Set points for DG i are accepted only from agent i's key, when finite, inside the configured
+ranges, and current (lockstep: for this very period; realtime: newer than the last one accepted
+and at most ``stale_periods`` old). A refused set point is counted; the last good one stays in
+force, and so it does when an agent goes silent. Units: pu on the case bases, seconds.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+from gridswarm.plant.model import Model
+from gridswarm.plant.simulate import make_solver
+from gridswarm.plant.system import System
+
+
+@dataclass(frozen=True)
+class PlantSettings:
+    """How the plant serves the swarm (the [plant] section of a scenario)."""
+
+    period_s: float = 0.01  # control period T_s [s]
+    mode: str = "lockstep"  # or "realtime"
+    scale: float = 1.0  # realtime: simulated seconds per wall second
+    profile_every: int = 10  # publish the feeder voltage profile every n periods
+    omega_star_range: tuple[float, float] = (0.95, 1.05)  # accepted set points [pu]
+    e_star_range: tuple[float, float] = (0.8, 1.2)
+    stale_periods: int = 50  # realtime: a set point older than this many periods is refused
+
+
+class Readings(NamedTuple):
+    """Per grid-forming converter, case order, at t = k T_s [pu, rad]."""
+
+    freq: np.ndarray  # omega_i, the droop frequency
+    v: np.ndarray  # |v_o,i|
+    p_f: np.ndarray  # filtered P_i
+    q_f: np.ndarray  # filtered Q_i
+    v_pcc: np.ndarray  # |v_pcc,i|
+    theta_pcc: np.ndarray  # PCC voltage angle against the 1 pu reference [rad]
+    w_star: np.ndarray  # set points in force
+    e_star: np.ndarray
+    m_p: np.ndarray  # droop gains
+    n_q: np.ndarray
+    in_service: np.ndarray  # bool: False once the converter has tripped
+
+
+class Command(NamedTuple):
+    """A set point as the plant checks it: for converter ``dg``, computed for period ``seq``."""
+
+    dg: str
+    seq: int
+    omega_star: float  # [pu]
+    e_star: float  # [pu]
+
+
+class PlantCore:
+    """Solver + events + set-point interface of ``system``, stepped one control period at a time.
+
+    ``events`` are objects with t [s], kind, target, params (the scenario's [[events]]); ``step``
+    [s] is the integration step, ``solver`` a name for ``plant.simulate.make_solver``."""
+
+    def __init__(self, system: System, events, step: float, solver: str, settings: PlantSettings):
+        if system.gfr is None:
+            raise ValueError("the plant of a swarm needs grid-forming converters")
+        self.settings = settings
+        self.model = Model(system)
+        self.h = step
+        self.per_period = int(round(settings.period_s / step))
+        if self.per_period < 1 or abs(self.per_period * step - settings.period_s) > 1e-9:
+            raise ValueError(f"the control period {settings.period_s} s must be a multiple of the "
+                             f"integration step {step} s")
+        self.solver = make_solver(self.model, solver, step)
+        self.solver.load_state(0.0, self.model.initial_state())
+        self.k = 0
+        self.names = list(system.gfr.names)
+        self.index = {dg: i for i, dg in enumerate(self.names)}
+        self.m_p, self.n_q = system.gfr.m_p, system.gfr.n_q
+        self.events = sorted(events, key=lambda e: e.t)
+        self.last_seq = {dg: -1 for dg in self.names}
+        self.refused: Counter[str] = Counter()  # refused set points per converter
+
+    @property
+    def t(self) -> float:
+        return self.k * self.settings.period_s
+
+    @property
+    def rejected(self) -> int:
+        return sum(self.refused.values())
+
+    def readings(self) -> Readings:
+        m = self.solver.measure()
+        return Readings(m["freq"], m["v"], m["p_f"], m["q_f"], m["v_pcc"], m["theta_pcc"], m["w_star"],
+                        m["e_star"], self.m_p, self.n_q, self.model.gfr.in_service.copy())
+
+    def profile(self) -> tuple[np.ndarray, np.ndarray]:
+        """(bus ids, |V| per bus [pu]) of the feeder now."""
+        v, _, _ = self.model.network_solution(self.t, self.solver.state())
+        bus = self.model.system.net.bus_ids
+        return bus, np.abs(v[:bus.size])
+
+    def check(self, key_dg: str, c: Command, lockstep: bool) -> str | None:
+        """Why the set point ``c`` that arrived on ``key_dg``'s key must be refused, or None."""
+        s = self.settings
+        if c.dg != key_dg or key_dg not in self.last_seq:
+            return f"set point for {c.dg!r} arrived on the key of {key_dg!r}"
+        if not (math.isfinite(c.omega_star) and math.isfinite(c.e_star)):
+            return f"{c.dg}: non-finite set point"
+        if not s.omega_star_range[0] <= c.omega_star <= s.omega_star_range[1]:
+            return f"{c.dg}: omega* = {c.omega_star} pu outside {s.omega_star_range}"
+        if not s.e_star_range[0] <= c.e_star <= s.e_star_range[1]:
+            return f"{c.dg}: E* = {c.e_star} pu outside {s.e_star_range}"
+        if lockstep and c.seq != self.k:
+            return f"{c.dg}: set point for period {c.seq} during period {self.k}"
+        if c.seq <= self.last_seq[c.dg] or self.k - c.seq > s.stale_periods:
+            return f"{c.dg}: stale set point (period {c.seq}, now {self.k})"
+        return None
+
+    def refuse(self, dg: str) -> None:
+        self.refused[dg] += 1
+
+    def apply_setpoints(self, commands) -> None:
+        """Put accepted ``Command``s in force from now on (the others keep their last good one)."""
+        w = np.full(len(self.names), np.nan)
+        e = w.copy()
+        for c in commands:
+            i = self.index[c.dg]
+            w[i], e[i] = c.omega_star, c.e_star
+            self.last_seq[c.dg] = c.seq
+        if np.isfinite(w).any():
+            self.solver.set_setpoints(w, e)
+
+    def operate(self, kind: str, target: str, params: dict) -> None:
+        """An operation during the run (a breaker, a load step); ValueError/KeyError if invalid."""
+        self.solver.apply_event(kind, target, params)
+
+    def advance(self) -> list:
+        """Integrate one control period, applying scenario events at their steps; returns them."""
+        t_end = (self.k + 1) * self.settings.period_s
+        done, step0 = [], self.k * self.per_period
+        while self.events and self.events[0].t < t_end - 0.5 * self.h:
+            ev = self.events.pop(0)
+            at = max(int(round(ev.t / self.h)), step0)
+            if at > step0:
+                self.solver.advance(at - step0)
+                step0 = at
+            self.operate(ev.kind, ev.target, ev.params)
+            done.append(ev)
+        self.solver.advance((self.k + 1) * self.per_period - step0)
+        self.k += 1
+        return done

@@ -1,0 +1,227 @@
+"""The plant role: ``PlantCore`` behind Zenoh (docs/wire.md, "Lockstep" and "Realtime").
+
+Every period k it publishes ``Meas(k)`` per converter, the ``Clock`` and, every
+``profile_every`` periods, the feeder ``Profile``; it takes ``SetPoint``s from each agent's own
+key, breaker operations as queries (``BreakerCommand`` -> ``Reply``), and integrates to t_{k+1}.
+
+* lockstep: period k ends when every live agent has answered for k (a refused set point is an
+  answer: the plant keeps the previous one and logs the refusal) and the bridge's ``Tick(k)``
+  says every delivery of period k is out. A lockstep run needs its bridge: one that is missing at
+  the start or leaves during the run ends the run with an error (``RunError``).
+* realtime: period k starts at wall time t_k / scale; whatever arrived by then is used; late
+  periods are counted as deadline misses. The bridge leaving ends the run too (the agents would
+  go deaf).
+
+The last ``Clock`` of a run that reached its end has ``done`` set: that, not an event, tells the
+other processes the run is complete.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+from gridswarm.bridge import messages as M
+from gridswarm.bridge.role import Item, Role
+from gridswarm.errors import RunError
+from gridswarm.plant.core import Command, PlantCore, Readings
+from gridswarm.scenario import Scenario
+
+BRIDGE = "bridge/bridge"
+LOG_REFUSED_EVERY = 100  # after the first refusal of a converter, log every n-th
+
+
+def meas_messages(k: int, t: float, names: list[str], r: Readings) -> list[M.Meas]:
+    """The ``Meas`` messages of period k (t = k T_s [s]) from the plant's readings."""
+    return [M.Meas(dg=dg, seq=k, t=t, freq=float(r.freq[i]), v=float(r.v[i]), p_f=float(r.p_f[i]),
+                   q_f=float(r.q_f[i]), v_pcc=float(r.v_pcc[i]), theta_pcc=float(r.theta_pcc[i]),
+                   w_star=float(r.w_star[i]), e_star=float(r.e_star[i]), m_p=float(r.m_p[i]),
+                   n_q=float(r.n_q[i]), in_service=bool(r.in_service[i]))
+            for i, dg in enumerate(names)]
+
+
+def command(sp: M.SetPoint) -> Command:
+    return Command(sp.dg, sp.seq, sp.omega_star, sp.e_star)
+
+
+def realtime_priority() -> str | None:
+    """Ask for SCHED_FIFO (priority 10) so that the plant meets its period deadlines next to the
+    agents on a small machine; None when the OS refuses (not root, no CAP_SYS_NICE)."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+        return "SCHED_FIFO priority 10"
+    except (PermissionError, OSError, AttributeError):
+        return None
+
+
+class PlantRole(Role):
+    role = "plant"
+
+    def __init__(self, scenario: Scenario, run: str, endpoint: str, mode: str, scale: float, duration: float,
+                 wait_for_peers: float = 60.0, **kw):
+        super().__init__(run, endpoint, "plant", **kw)
+        swarm = scenario.needs_swarm()
+        self.core = PlantCore(scenario.needs_system(), scenario.events, scenario.run.step, scenario.run.solver,
+                              swarm.plant)
+        self.mode, self.scale, self.lockstep = mode, scale, mode == "lockstep"
+        self.n_periods = int(round(duration / swarm.plant.period_s))
+        self.wait_for_peers = wait_for_peers
+        self.alive: set[str] = set()
+        self.pending: dict[str, Command] = {}  # newest accepted set point per converter, not yet applied
+        self.answered: set[str] = set()  # lockstep: agents that answered for the current period
+        self.ticks: set[int] = set()  # lockstep: periods the bridge has closed
+        self.misses, self.late_max, self.rtf = 0, 0.0, 0.0
+
+    def declare(self) -> None:
+        k = self.keys
+        self.pub_meas = {dg: self.publisher(k.meas(dg)) for dg in self.core.names}
+        self.pub_clock = self.publisher(k.clock)
+        self.pub_profile = self.publisher(k.profile, express=False)
+        self.listen(f"{k.root}/plant/cmd/*", "cmd")
+        self.listen(k.tick("plant"), "tick")
+        self.listen_alive()
+        self.serve(k.breaker, "breaker")
+
+    def counters(self) -> dict:
+        return dict(periods=self.core.k, deadline_misses=self.misses, refused=dict(self.core.refused),
+                    malformed=self.malformed)
+
+    # -- start-up ------------------------------------------------------------------------------
+    def wait_for(self, ready, timeout: float) -> bool:
+        """Handle inbox items until ``ready()`` or ``timeout`` s or a stop; returns ready()."""
+        deadline = time.monotonic() + timeout
+        while not ready() and not self.stop.is_set() and time.monotonic() < deadline:
+            self.handle(self.next(0.01))
+        return ready()
+
+    def start_up(self) -> None:
+        agents = {f"agent/{dg}" for dg in self.core.names}
+        self.wait_for(lambda: agents | {BRIDGE} <= self.alive, self.wait_for_peers)
+        if self.stop.is_set():
+            return
+        if BRIDGE not in self.alive:
+            raise RunError(f"no bridge came up within {self.wait_for_peers:g} s: the swarm cannot run without it")
+        missing = sorted(agents - self.alive)
+        if missing:
+            self.event(f"starting without {', '.join(missing)} (their converters hold their set points)", "warn")
+        consumed = [self.pub_meas[dg] for dg in self.core.names if f"agent/{dg}" in self.alive]
+        if "recorder/recorder" in self.alive:  # it records every key from period 0 on
+            consumed += [*self.pub_meas.values(), self.pub_clock, self.pub_profile]
+        # A live peer's subscription reaches this session through the router some time after its
+        # liveliness token may have: a put before that is dropped, so wait for the routes.
+        self.wait_for(lambda: all(p.matching_status.matching for p in consumed), self.wait_for_peers)
+        if not self.lockstep:
+            self.event(f"real-time scheduling: {realtime_priority() or 'not permitted, normal priority'}")
+
+    # -- the inbox -----------------------------------------------------------------------------
+    def handle(self, item: Item | None) -> None:
+        if item is None:
+            return
+        if item.tag == "alive":
+            self.on_alive(item.key, item.data)
+        elif item.tag == "cmd":
+            sp = self.decode(item, M.SetPoint)
+            if sp is not None:
+                self.on_setpoint(item.key.rsplit("/", 1)[-1], sp)
+        elif item.tag == "tick":
+            tick = self.decode(item, M.Tick)
+            if tick is not None:
+                self.ticks.add(tick.seq)
+        elif item.tag == "breaker":
+            self.on_breaker(item.data)
+
+    def on_alive(self, who: str, up: bool) -> None:
+        if up:
+            self.alive.add(who)
+            return
+        self.alive.discard(who)
+        if who == BRIDGE and self.core.k > 0:
+            raise RunError(f"the bridge left at t = {self.core.t:.3f} s: the agents can no longer talk")
+        if who.startswith("agent/") and self.core.k > 0:
+            self.event(f"{who} left at t = {self.core.t:.3f} s: its converter holds its last set point", "warn")
+
+    def on_setpoint(self, key_dg: str, sp: M.SetPoint) -> None:
+        c = command(sp)
+        why = self.core.check(key_dg, c, self.lockstep)
+        held = self.pending.get(c.dg)
+        if why is None and held is not None and held.seq >= c.seq:
+            why = f"{c.dg}: stale set point (period {c.seq}, period {held.seq} already taken)"
+        if self.lockstep and c.dg == key_dg and c.seq == self.core.k:
+            self.answered.add(key_dg)
+        if why is None:
+            self.pending[c.dg] = c
+            return
+        self.core.refuse(key_dg)
+        n = self.core.refused[key_dg]
+        if n == 1 or n % LOG_REFUSED_EVERY == 0:
+            self.event(f"refused set point #{n} of {key_dg} (the previous one stays in force): {why}", "warn")
+
+    def on_breaker(self, query) -> None:
+        try:
+            cmd = M.decode(M.BreakerCommand, query.payload.to_bytes() if query.payload else b"")
+            self.core.operate("breaker", cmd.target, {"closed": cmd.closed})
+            reply = M.Reply(True, f"{cmd.target} {'closed' if cmd.closed else 'opened'} at t = {self.core.t:.4f} s",
+                            self.core.t)
+            self.event(reply.text)
+        except (M.BadMessage, KeyError, ValueError) as exc:
+            reply = M.Reply(False, str(exc).strip("'\""), self.core.t)
+        self.reply(query, self.keys.breaker, reply)
+
+    # -- the periods ---------------------------------------------------------------------------
+    def clock(self, done: bool = False) -> None:
+        c = self.core
+        self.pub_clock.put(M.encode(M.Clock(seq=c.k, t=c.t, wall=time.time(), rtf=self.rtf,
+                                            deadline_misses=self.misses, rejected=c.rejected,
+                                            late_max_s=self.late_max, done=done)))
+
+    def publish(self) -> None:
+        c = self.core
+        for dg, msg in zip(c.names, meas_messages(c.k, c.t, c.names, c.readings())):
+            self.pub_meas[dg].put(M.encode(msg))
+        if c.k % c.settings.profile_every == 0:
+            bus, v = c.profile()
+            self.pub_profile.put(M.encode(M.Profile(t=c.t, bus=bus.tolist(), v=v.tolist())))
+
+    def period_closed(self) -> bool:
+        live = {dg for dg in self.core.names if f"agent/{dg}" in self.alive}
+        return live <= self.answered and self.core.k in self.ticks
+
+    def main(self) -> int:
+        self.start_up()
+        c = self.core
+        wall0 = time.monotonic()
+        mark = (wall0, 0.0)
+        while c.k < self.n_periods and not self.stop.is_set():
+            if not self.lockstep:
+                delay = wall0 + c.t / self.scale - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+            self.publish()
+            now = time.monotonic()
+            if now - mark[0] >= 1.0:
+                self.rtf, mark = (c.t - mark[1]) / (now - mark[0]), (now, c.t)
+            self.clock()
+            if self.lockstep:
+                while not self.period_closed() and not self.stop.is_set():
+                    self.handle(self.next(0.05))
+            while (item := self.next(0)) is not None:
+                self.handle(item)
+            if self.stop.is_set():
+                break
+            self.core.apply_setpoints(self.pending.values())
+            self.pending.clear()
+            self.answered.clear()
+            self.ticks.discard(c.k)
+            self.t = c.t
+            for ev in c.advance():
+                self.event(f"event {ev.kind} {ev.target} {ev.params}")
+            self.t = c.t
+            late = time.monotonic() - (wall0 + c.t / self.scale)
+            if not self.lockstep and late > 0:
+                self.misses += 1
+                self.late_max = max(self.late_max, late)
+        done = c.k >= self.n_periods
+        self.clock(done=done)
+        self.event(f"plant {'done' if done else 'stopped'} at t = {c.t:.3f} s ({self.misses} deadline misses, "
+                   f"{c.rejected} set points refused)")
+        return 0

@@ -12,27 +12,14 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
 
 from gridswarm.plant.model import Model
+from gridswarm.plant.settings import PlantSettings
 from gridswarm.plant.simulate import make_solver
 from gridswarm.plant.system import System
-
-
-@dataclass(frozen=True)
-class PlantSettings:
-    """How the plant serves the swarm (the [plant] section of a scenario)."""
-
-    period_s: float = 0.01  # control period T_s [s]
-    mode: str = "lockstep"  # or "realtime"
-    scale: float = 1.0  # realtime: simulated seconds per wall second
-    profile_every: int = 10  # publish the feeder voltage profile every n periods
-    omega_star_range: tuple[float, float] = (0.95, 1.05)  # accepted set points [pu]
-    e_star_range: tuple[float, float] = (0.8, 1.2)
-    stale_periods: int = 50  # realtime: a set point older than this many periods is refused
 
 
 class Readings(NamedTuple):

@@ -210,7 +210,10 @@ def _run(args) -> int:
             print(f"  wrote {f}")
     if res.get("interrupted"):
         return 130
-    return 0 if res.get("completed") else 1
+    if not res.get("completed"):
+        print(f"gridswarm run: {res['ended_by']}", file=sys.stderr)
+        return 1
+    return 0
 
 
 def _links(args) -> int:

@@ -300,6 +300,9 @@ class Launcher:
                 cpu = self.watch()
                 z.put(k.control, M.encode(M.Control(op="stop")))
                 self.wait_exit([c for c in self.children if c.name != "router"], 5.0)
+            except BaseException:
+                self.stop_all(clean=False)  # before the session closes: the children must not wait for it
+                raise
             finally:
                 for s in subs:
                     s.undeclare()

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 from gridswarm.agents.graph import CommGraph, chain, parse_edges, ring
 from gridswarm.agents.secondary import SecondaryParams
-from gridswarm.plant.core import PlantSettings
+from gridswarm.plant.settings import PlantSettings
 from gridswarm.scenario.source import ScenarioError, Source
 
 MODES = ("lockstep", "realtime")

@@ -1,5 +1,5 @@
-"""Scenario loader: every shipped scenario loads, the 69-bus data matches spec 06 4.5 and
-spec 02a 10.1, and malformed files raise ScenarioError naming the line and key."""
+"""Scenario loader: every shipped scenario loads, the 69-bus data matches Tables C.1 and C.2, and
+malformed files raise ScenarioError naming the line and key."""
 
 import textwrap
 
@@ -19,7 +19,10 @@ def test_all_scenarios_shipped():
 @pytest.mark.parametrize("name", SHIPPED)
 def test_shipped_scenario_loads(name):
     sc = load_scenario(name)
-    assert sc.system.net.n_bus >= 1 and sc.run.duration > 0 and sc.events
+    if sc.system is None:  # a study without a network (the offline dispatch benchmark)
+        assert sc.dispatch is not None
+    else:
+        assert sc.system.net.n_bus >= 1 and sc.run.duration > 0 and sc.events
     assert sc.path == resolve_scenario(SCENARIO_DIR / f"{name}.toml")
 
 
@@ -29,7 +32,7 @@ def test_ieee69_data():
     assert (s.net.n_bus, s.net.n_branch, s.loads.n) == (69, 68, 48)
     assert s.loads.p.sum() * b.s_va / 1e3 == pytest.approx(3801.45, abs=1e-6)
     assert s.loads.q.sum() * b.s_va / 1e3 == pytest.approx(2693.20, abs=1e-6)
-    assert s.net.br_r.sum() * b.z_ohm == pytest.approx(23.6252, abs=1e-9)  # spec 06 4.5
+    assert s.net.br_r.sum() * b.z_ohm == pytest.approx(23.6252, abs=1e-9)  # the sum of Table C.2's resistances
     assert s.gfr.names == [f"DG{i}" for i in range(1, 8)]
     assert list(s.net.bus_ids[s.gfr.bus]) == [1, 11, 21, 31, 41, 51, 61]
     np.testing.assert_allclose(s.gfr.m_p, 9.5493e-4, rtol=1e-4)

@@ -1,0 +1,116 @@
+"""Bad input, as a user types it: one line naming what is wrong, the right exit status, nothing
+started and nothing already recorded lost; legal but suspect cases get a warning."""
+
+import subprocess
+import sys
+
+import pytest
+
+from gridswarm.app.cli import main, parser
+
+CASE = """\
+[bases]
+s_va = 1e6
+v_v = 1e3
+
+[network]
+units = "pu"
+branches = [{{ from = 1, to = 2, r_pu = 0.01, x_pu = 1.0 }}, {{ from = 2, to = 3, r_pu = 0.01, x_pu = 0.1, closed = false }}]
+
+[loads]
+units = "pu"
+table = [{{ bus = 2, p_pu = {p}, q_pu = 0.0, constant_power = {cp} }}, {{ bus = 3, p_pu = 0.1, q_pu = 0.0 }}]
+
+[grid]
+bus = 1
+r = 0.0
+x = 0.001
+"""
+
+
+def one_line(capsys, verb: str) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert err[0].startswith(f"gridswarm {verb}: error: ")
+    return err[0]
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["run", "--duration", "-1"], "--duration must be > 0"),
+    (["simulate", "ch3_case1", "--duration", "-1"], "--duration must be > 0"),
+    (["simulate", "ch3_case1", "--step", "0"], "--step must be > 0"),
+    (["run", "--scale", "0"], "--scale must be > 0"),
+    (["run", "no_such_case"], "no such scenario"),
+    (["run", "--mode", "fast"], "invalid choice"),
+    (["links", "show"], "no run in progress"),
+    (["links", "cut", "3->4", "--run", "nobody"], "no run 'nobody' in progress"),
+])
+def test_bad_input_is_one_line_with_status_2(capsys, argv, words):
+    assert _main(argv) == 2
+    line = one_line(capsys, argv[0])
+    assert words in line, line
+
+
+def _main(argv) -> int:
+    try:
+        return main(argv)
+    except SystemExit as exc:  # argparse's own errors end in SystemExit(2)
+        return exc.code
+
+
+def test_out_that_cannot_be_written(capsys, tmp_path):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder")
+    assert main(["run", "--duration", "1", "--out", str(blocker / "run")]) == 2
+    assert "cannot write there" in one_line(capsys, "run")
+
+
+def test_an_earlier_run_is_never_overwritten(capsys, tmp_path):
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / "run.mcap").write_bytes(b"6 MB of an earlier run")
+    assert main(["run", "--duration", "1", "--out", str(old)]) == 2
+    line = one_line(capsys, "run")
+    assert "holds an earlier run" in line and "--force" in line
+    assert (old / "run.mcap").read_bytes() == b"6 MB of an earlier run"
+
+
+def test_powerflow_warns_about_low_voltage_and_unserved_loads(tmp_path, capsys):
+    path = tmp_path / "weak.toml"
+    path.write_text(CASE.format(p=40.0, cp="false"))  # 0.025 pu of impedance behind 1 pu of reactance
+    assert main(["powerflow", str(path), "--json"]) == 0
+    err = capsys.readouterr().err
+    assert "1 bus voltage(s) below the 0.9 pu band: bus 2 at 0.025 pu" in err
+    assert "1 load(s) in islands without a source, unserved at 0 V: L3" in err
+
+
+def test_powerflow_that_does_not_converge_is_one_line(tmp_path, capsys):
+    path = tmp_path / "collapse.toml"
+    path.write_text(CASE.format(p=5.0, cp="true"))  # 5 pu of constant power through 1 pu of reactance
+    assert main(["powerflow", str(path)]) == 1
+    line = capsys.readouterr().err.strip()
+    assert "\n" not in line and "did not converge" in line
+
+
+def test_links_after_the_run_has_ended_prints_no_rust_paths(capsys):
+    assert main(["links", "show", "--run", "gone", "--endpoint", "tcp/127.0.0.1:9"]) == 1
+    out = capsys.readouterr()
+    assert out.out == "" and ".rs" not in out.err and "cannot reach the Zenoh router" in out.err
+
+
+def test_every_verb_says_what_it_does_and_what_json_prints():
+    p = parser()
+    verbs = p._subparsers._group_actions[0].choices  # noqa: SLF001 - argparse keeps them there only
+    for name, sub in verbs.items():
+        text = sub.format_help()
+        assert len(sub.description.split(".")[0]) > 10, name
+        if any("--json" in a.option_strings for a in sub._actions):
+            assert "--json prints" in text, name
+        if any(a.dest == "scenario" for a in sub._actions):
+            assert "shipped name" in text, name
+
+
+def test_help_runs_as_a_command():
+    """The console entry point and ``python -m gridswarm`` are the same front-end."""
+    out = subprocess.run([sys.executable, "-m", "gridswarm", "--help"], capture_output=True, text=True, check=True)
+    assert "run" in out.stdout and "replay" in out.stdout

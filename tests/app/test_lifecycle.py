@@ -1,0 +1,114 @@
+"""A run cannot hang and cannot orphan: each role type killed with SIGKILL in each clock mode, and
+each stop signal sent to the launcher, against the real processes (``gridswarm run`` as a user
+starts it). Outcomes are checked in seconds: the run ends, says why, writes summary.json and
+leaves no process behind."""
+
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import psutil
+import pytest
+
+from gridswarm.app.launcher import live_runs
+
+pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
+ENDS_WITHIN = 2.5  # [s] from the kill to the launcher's exit (the run ends, children stopped)
+
+
+class Run:
+    """``gridswarm run SCENARIO`` in the background, with its children found by role verb."""
+
+    def __init__(self, tmp_path, mode="lockstep", duration=60.0, scenario="default"):
+        self.out = tmp_path / "run"
+        self.proc = subprocess.Popen([sys.executable, "-m", "gridswarm", "run", scenario, "--mode", mode, "--json",
+                                      "--duration", str(duration), "--out", str(self.out)],
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self.children: list[psutil.Process] = []
+
+    def wait_running(self, timeout=60.0):
+        """Until the plant has stepped a few periods (its log says so) and every child is known."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            assert self.proc.poll() is None, self.proc.communicate()
+            log = self.out / "logs" / "plant.log"
+            if log.exists() and "started" in log.read_text() and live_runs():
+                time.sleep(1.0)
+                self.children = psutil.Process(self.proc.pid).children()
+                return
+            time.sleep(0.1)
+        pytest.fail("the run did not start")
+
+    def role(self, verb: str, dg: str | None = None) -> psutil.Process:
+        for c in self.children:
+            cmd = c.cmdline()
+            if cmd[3] == verb and (dg is None or dg in cmd):
+                return c
+        raise LookupError(verb)
+
+    def finish(self, timeout=30.0) -> tuple[int, dict, str]:
+        out, err = self.proc.communicate(timeout=timeout)
+        summary = json.loads((self.out / "summary.json").read_text())
+        assert json.loads(out) == summary
+        assert not [c for c in self.children if c.is_running() and c.status() != psutil.STATUS_ZOMBIE], "orphans"
+        assert "Traceback" not in err, err
+        return self.proc.returncode, summary, err
+
+
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+@pytest.mark.parametrize("verb, name", [("plant", "plant"), ("bridge", "bridge"), ("record", "recorder"),
+                                        ("router", "router")])
+def test_a_role_the_run_needs_dies(tmp_path, mode, verb, name):
+    run = Run(tmp_path, mode)
+    run.wait_running()
+    victim = run.role(verb)
+    victim.kill()
+    t_kill = time.monotonic()
+    code, summary, err = run.finish()
+    took = time.monotonic() - t_kill
+    print(f"{mode}: {name} killed, the run ended {took:.2f} s later: {summary['ended_by']}")
+    assert took < ENDS_WITHIN
+    assert code == 1 and not summary["completed"] and not summary["interrupted"]
+    assert f"the {name} process ended (killed by SIGKILL)" in summary["ended_by"]
+    assert summary["roles"][name]["exit_code"] == -9 and summary["roles"][name]["died_at_s"] is not None
+    assert err.strip().splitlines()[-1] == f"gridswarm run: {summary['ended_by']}"
+
+
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_an_agent_dies_and_the_run_goes_on(tmp_path, mode):
+    run = Run(tmp_path, mode, duration=4.0)
+    run.wait_running()
+    run.role("agent", "DG4").kill()
+    code, summary, err = run.finish(timeout=120)
+    assert code == 0 and summary["completed"] and summary["sim_s"] == pytest.approx(4.0)
+    dg4 = summary["roles"]["DG4"]
+    assert dg4["exit_code"] == -9 and 0 < dg4["died_at_s"] < 4.0
+    assert all(r["exit_code"] == 0 for n, r in summary["roles"].items() if n != "DG4")
+    assert "agent DG4 ended (killed by SIGKILL)" in err
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT, signal.SIGHUP])
+def test_a_stop_signal_to_the_launcher_stops_every_child(tmp_path, sig):
+    run = Run(tmp_path, "realtime")
+    run.wait_running()
+    run.proc.send_signal(sig)
+    t_sig = time.monotonic()
+    code, summary, _ = run.finish()
+    assert time.monotonic() - t_sig < ENDS_WITHIN + 3.0  # a clean stop: SIGTERM, then a grace
+    assert code == 130 and summary["interrupted"] and summary["ended_by"] == f"interrupted by {sig.name}"
+    assert summary["roles"]["plant"]["exit_code"] is not None
+
+
+def test_ctrl_c_during_start_up(tmp_path):
+    """SIGINT before the plant has started: no traceback, no orphan, a summary that says so."""
+    run = Run(tmp_path, "lockstep")
+    deadline = time.monotonic() + 30
+    while not (run.out / "logs" / "recorder.log").exists():
+        assert time.monotonic() < deadline
+        time.sleep(0.02)
+    run.children = psutil.Process(run.proc.pid).children()
+    run.proc.send_signal(signal.SIGINT)
+    code, summary, _ = run.finish()
+    assert code == 130 and summary["interrupted"] and summary["sim_s"] == 0.0

@@ -1,4 +1,4 @@
-"""Flexible complexity (App. B.2, spec A 1.5): derive a system with chosen levels per element type.
+"""Flexible complexity (App. B.2, §A.2.2): derive a system with chosen levels per element type.
 
 ``with_levels(system, lines="static", loads="static", gfr="ideal", lc="static", lpf=True)``
 returns a copy; ``None`` keeps an element type as it is. Levels: lines/loads/lc "dynamic" or
@@ -12,7 +12,7 @@ import copy
 
 import numpy as np
 
-from gridswarm.plant.system import System
+from .system import System
 
 _RL = {"dynamic": True, "static": False}
 

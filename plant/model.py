@@ -12,19 +12,22 @@ The set-point interface of later issues acts through ``set_setpoints`` (omega*_i
 from __future__ import annotations
 
 import copy
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
+from numpy.typing import ArrayLike
 
-from gridswarm.plant import powerflow
-from gridswarm.plant.devices.dc import DcBlock
-from gridswarm.plant.devices.gfl import GflBlock
-from gridswarm.plant.devices.gfr import GFrBlock
-from gridswarm.plant.devices.grid import GridBlock
-from gridswarm.plant.devices.sg import SgBlock
-from gridswarm.plant.network import GROUND, Branches, BusAlgebra, incidence
-from gridswarm.plant.system import System
+from . import powerflow
+from .devices.base import Block
+from .devices.dc import DcBlock
+from .devices.gfl import GflBlock
+from .devices.gfr import GFrBlock
+from .devices.grid import GridBlock
+from .devices.sg import SgBlock
+from .network import GROUND, Branches, BusAlgebra, incidence
+from .system import System
 
 
 @dataclass
@@ -44,7 +47,8 @@ class Layout:
         return len(self.names)
 
 
-def fd_jacobian(rhs, t: float, x: np.ndarray, central: bool = True, step: float | None = None) -> np.ndarray:
+def fd_jacobian(rhs: Callable[[float, np.ndarray], np.ndarray], t: float, x: np.ndarray, central: bool = True,
+                step: float | None = None) -> np.ndarray:
     """Dense finite-difference Jacobian of rhs(t, x), increments 1e-6 max(1, |x_k|) (central) or
     1e-7 max(1, |x_k|) (forward), or ``step`` max(1, |x_k|): for Newton iterations and tests, not
     for the analysis (which uses the exact ``Model.jacobian``)."""
@@ -68,9 +72,9 @@ def _pairs(sl: slice) -> tuple[slice, slice]:
     return slice(sl.start, sl.stop, 2), slice(sl.start + 1, sl.stop, 2)
 
 
-def make_blocks(system: System, omega_b: float) -> list:
+def make_blocks(system: System, omega_b: float) -> list[Block]:
     """One block per device type present in the case, in case order (GFr, machines, grids, GFl, DC)."""
-    blocks = []
+    blocks: list[Block] = []
     if system.gfr is not None:
         blocks.append(GFrBlock(system.gfr, omega_b, frame_reference=system.frame == "device"))
     if system.sg is not None:
@@ -87,7 +91,7 @@ def make_blocks(system: System, omega_b: float) -> list:
 class Model:
     """The microgrid DAE of a ``System`` with its algebraic part solved inside ``rhs``."""
 
-    def __init__(self, system: System, pf: "powerflow.PowerFlowResult | None" = None):
+    def __init__(self, system: System, pf: powerflow.PowerFlowResult | None = None):
         self.given = system
         self.system = system = copy.deepcopy(system)
         self.bases = system.bases
@@ -100,7 +104,7 @@ class Model:
         br = Branches.empty()
         names = net.br_names or [f"{net.bus_ids[f]}-{net.bus_ids[t]}" for f, t in zip(net.br_from, net.br_to)]
         self.line_br = br.add(names, net.br_from, net.br_to, net.br_r, net.br_x, net.br_dynamic, net.br_closed, "line")
-        # Loads: impedance sized by the power flow (spec 02a 4.4); parallel loads are R (static) || L.
+        # Loads: impedance sized by the power flow (§A.3.1); parallel loads are R (static) || L.
         r_l, x_l = np.asarray(self.pf.load_r), np.asarray(self.pf.load_x)
         lnames = loads.names or [f"L{net.bus_ids[b]}" for b in loads.bus]
         self.load_names = lnames
@@ -125,11 +129,11 @@ class Model:
             node = b.attach(br, node, nb)
         for b in self.blocks:
             b.operating_point(self.pf)
-        self.gfr = next((b for b in self.blocks if b.kind == "gfr"), None)
-        self.grid = next((b for b in self.blocks if b.kind == "grid"), None)
-        self.frame_ref = None
+        self.gfr: GFrBlock | None = next((b for b in self.blocks if isinstance(b, GFrBlock)), None)
+        self.grid: GridBlock | None = next((b for b in self.blocks if isinstance(b, GridBlock)), None)
+        self.frame_ref: GFrBlock | SgBlock | None = None
         if system.frame == "device":
-            self.frame_ref = next((b for b in self.blocks if b.kind in ("gfr", "sg")), None)
+            self.frame_ref = next((b for b in self.blocks if isinstance(b, (GFrBlock, SgBlock))), None)
             if self.frame_ref is None:
                 raise ValueError("frame 'device' needs a grid-forming converter or a machine as the reference")
             if self.grid is not None:
@@ -153,8 +157,8 @@ class Model:
             names += [f"{br.name[k]}/{sfx[0]}", f"{br.name[k]}/{sfx[1]}"]
         bsl = slice(0, len(names))
         caps = np.flatnonzero(self.bus_c > 0)
-        for b in caps:
-            names += [f"bus{self.system.net.bus_ids[b]}/vd", f"bus{self.system.net.bus_ids[b]}/vq"]
+        for bus in caps:
+            names += [f"bus{self.system.net.bus_ids[bus]}/vd", f"bus{self.system.net.bus_ids[bus]}/vq"]
         csl = slice(bsl.stop, len(names))
         slices = []
         for b in self.blocks:
@@ -185,31 +189,39 @@ class Model:
     def n(self) -> int:
         return self.layout.n
 
-    def fresh(self) -> "Model":
+    def fresh(self) -> Model:
         """A new model of the system as given (events mutate a model), reusing the power flow."""
         return Model(self.given, self.pf)
 
+    def need_gfr(self) -> GFrBlock:
+        """The grid-forming converters' block; a ValueError for a case without any."""
+        if self.gfr is None:
+            raise ValueError(f"{self.system.name}: the case has no grid-forming converter")
+        return self.gfr
+
     @property
     def gfr_br(self) -> np.ndarray:
-        return self.gfr.branches
+        return self.need_gfr().branches
 
     @property
     def gfr_node(self) -> np.ndarray:
-        return self.gfr.terminal_nodes
+        return self.need_gfr().terminal_nodes
 
     @property
     def grid_node(self) -> np.ndarray:
+        if self.grid is None:
+            raise ValueError(f"{self.system.name}: the case has no main grid")
         return self.grid.terminal_nodes
 
     def state_names(self) -> list[str]:
         return list(self.layout.names)
 
-    def block_states(self, x: np.ndarray, block) -> np.ndarray:
+    def block_states(self, x: np.ndarray, block: Block) -> np.ndarray:
         return x[self.layout.block_slices[self.blocks.index(block)]]
 
     # ------------------------------------------------------------------ evaluation
     def network_solution(self, t: float, x: np.ndarray, ctx: dict | None = None,
-                         bus_injection: np.ndarray | None = None):
+                         bus_injection: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, float]:
         """Node voltages and branch currents (complex, common frame, pu) for the state x, and the
         common-frame speed omega_com [pu]. ``bus_injection``: an extra constant current injection
         into each AC bus (complex, pu; zero by default), the input of ``linearize``."""
@@ -252,9 +264,9 @@ class Model:
         dx[d], dx[q] = di.real, di.imag
         if L.buscap_nodes.size:
             # (2.31): (C/omega_b) dv/dt = i_in - G v - j omega_com C v, i_in = inj - (A i) over closed branches
-            b = L.buscap_nodes
-            i_in = ctx["inj"][b] - (A_closed @ i_br[closed])[b]
-            dv = self.omega_b / self.bus_c[b] * (i_in - self.bus_g[b] * v[b] - 1j * w_com * self.bus_c[b] * v[b])
+            cb = L.buscap_nodes
+            i_in = ctx["inj"][cb] - (A_closed @ i_br[closed])[cb]
+            dv = self.omega_b / self.bus_c[cb] * (i_in - self.bus_g[cb] * v[cb] - 1j * w_com * self.bus_c[cb] * v[cb])
             cd, cq = _pairs(L.buscap_slice)
             dx[cd], dx[cq] = dv.real, dv.imag
         for b, sl in zip(self.blocks, L.block_slices):
@@ -263,16 +275,16 @@ class Model:
             dx[sl] = b.derivatives(x[sl], v, i_br, w_com, t, ctx)
         return dx
 
-    # ------------------------------------------------------------------ exact linearisation (spec A 3.1)
-    def _check_jvp(self):
+    # ------------------------------------------------------------------ exact linearisation (§A.3.2)
+    def _check_jvp(self) -> None:
         for b in self.blocks:
-            if not hasattr(b, "derivatives_jvp"):
-                raise NotImplementedError(f"the exact Jacobian of the {type(b).__name__} block ({b.kind}) "
-                                          "is not implemented yet; use gridswarm.plant.model.fd_jacobian")
+            if not b.has_tangents():
+                raise b._no_tangent()
 
     def network_solution_jvp(self, t: float, x: np.ndarray, dx: np.ndarray, ctx: dict | None = None,
                              bus_injection: np.ndarray | None = None, dbus_injection: np.ndarray | None = None,
-                             dadm: np.ndarray | None = None):
+                             dadm: np.ndarray | None = None
+                             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float, np.ndarray]:
         """``network_solution`` and its tangent for the k seed directions ``dx`` (n, k) (and optional
         tangent bus injections ``dbus_injection`` (n_bus, k), complex, and relative branch admittance
         tangents ``dadm`` (n_branches, k)): (v, dv, i_br, di_br, w_com, dw_com)."""
@@ -347,22 +359,20 @@ class Model:
         f[d], f[q] = di.real, di.imag
         df[d], df[q] = ddi.real, ddi.imag
         if L.buscap_nodes.size:
-            b = L.buscap_nodes
-            wb_c = (self.omega_b / self.bus_c[b])
-            i_in = ctx["inj"][b] - (A_closed @ i_br[closed])[b]
-            di_in = ctx["dinj"][b] - (A_closed @ di_br[closed])[b]
-            dvb = wb_c * (i_in - self.bus_g[b] * v[b] - 1j * w_com * self.bus_c[b] * v[b])
+            cb = L.buscap_nodes
+            wb_c = (self.omega_b / self.bus_c[cb])
+            i_in = ctx["inj"][cb] - (A_closed @ i_br[closed])[cb]
+            di_in = ctx["dinj"][cb] - (A_closed @ di_br[closed])[cb]
+            dvb = wb_c * (i_in - self.bus_g[cb] * v[cb] - 1j * w_com * self.bus_c[cb] * v[cb])
             # (2.31): (C/omega_b) dv/dt = i_in - G v - j omega_com C v (product rule in omega_com v)
-            ddvb = wb_c[:, None] * (di_in - self.bus_g[b][:, None] * dv[b]
-                                    - 1j * self.bus_c[b][:, None] * (w_com * dv[b] + v[b][:, None] * dw_com[None, :]))
+            ddvb = wb_c[:, None] * (di_in - self.bus_g[cb][:, None] * dv[cb]
+                                    - 1j * self.bus_c[cb][:, None]
+                                    * (w_com * dv[cb] + v[cb][:, None] * dw_com[None, :]))
             cd, cq = _pairs(L.buscap_slice)
             f[cd], f[cq] = dvb.real, dvb.imag
             df[cd], df[cq] = ddvb.real, ddvb.imag
         for b, sl in zip(self.blocks, L.block_slices):
-            if hasattr(b, "publish_jvp"):
-                b.publish_jvp(x[sl], dx[sl], v, dv, i_br, di_br, t, ctx)
-            else:
-                b.publish(x[sl], v, i_br, t, ctx)
+            b.publish_jvp(x[sl], dx[sl], v, dv, i_br, di_br, t, ctx)
         for b, sl in zip(self.blocks, L.block_slices):
             f[sl], df[sl] = b.derivatives_jvp(x[sl], dx[sl], v, dv, i_br, di_br, w_com, dw_com, t, ctx)
         return f, df
@@ -371,8 +381,9 @@ class Model:
         """Exact d rhs / d x (dense n x n): ``rhs_jvp`` seeded with the identity (all columns at once)."""
         return self.rhs_jvp(t, x, np.eye(self.n))[1]
 
-    def measurements_jvp(self, t: float, x: np.ndarray, dx: np.ndarray, bus_injection=None, dbus_injection=None,
-                         dadm=None):
+    def measurements_jvp(self, t: float, x: np.ndarray, dx: np.ndarray, bus_injection: np.ndarray | None = None,
+                         dbus_injection: np.ndarray | None = None, dadm: np.ndarray | None = None
+                         ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
         """(measurements, tangents): the GFr's freq, v, p_f, q_f, p, q, v_pcc, theta_pcc, w_star, e_star
         and their tangents (n_gfr, k) for seeds dx (n, k); other blocks' prefixed as in ``measurements``
         where they provide ``measure_jvp``."""
@@ -381,8 +392,6 @@ class Model:
                                                              bus_injection, dbus_injection, dadm)
         out, dout = {}, {}
         for b, sl in zip(self.blocks, self.layout.block_slices):
-            if not hasattr(b, "measure_jvp"):
-                continue
             m, dm = b.measure_jvp(x[sl], dx[sl], v, dv, i_br, di_br, ctx)
             if b is self.gfr:
                 out.update(m), dout.update(dm)
@@ -399,8 +408,10 @@ class Model:
         ok = np.union1d(self.layout.buscap_nodes, alg.rows1)
         return ok[ok < self.n_bus]
 
-    def linearize(self, t: float, x: np.ndarray, inputs=("injection",), outputs=("freq", "v", "p_f", "q_f")):
-        """Exact linearisation x' = A x + B u, y = C x + D u at (t, x) (spec A 3.1, (A.5)).
+    def linearize(self, t: float, x: np.ndarray, inputs: Sequence[str] = ("injection",),
+                  outputs: Sequence[str] = ("freq", "v", "p_f", "q_f")
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[str], list[str]]:
+        """Exact linearisation x' = A x + B u, y = C x + D u at (t, x) (§A.3.2, (A.5)).
 
         inputs: "injection" (d and q current injections [pu] into every admissible AC bus, see
         ``injection_buses_admissible``; names "bus<id>/id", "bus<id>/iq"), "load" (the relative
@@ -433,7 +444,7 @@ class Model:
                     in_names.append(f"{nm}/scale")
             elif inp in ("w_star", "e_star"):
                 row = {"w_star": "w*", "e_star": "E*"}[inp]
-                for nm in self.gfr.names:
+                for nm in self.need_gfr().names:
                     k = names.index(f"{nm}/{row}")
                     dx_cols.append((len(in_names), k))
                     in_names.append(f"{nm}/{row}")
@@ -463,7 +474,7 @@ class Model:
                 raise ValueError(f"unknown output {o!r}: one of {sorted(dmeas)}")
             tan = np.atleast_2d(dmeas[o])
             kind, _, key = o.rpartition(".")
-            blk = self.gfr if not kind else next(bl for bl in self.blocks if bl.kind == kind)
+            blk: Block = self.need_gfr() if not kind else next(bl for bl in self.blocks if bl.kind == kind)
             dev = list(blk.names) if len(blk.names) == tan.shape[0] else [f"{kind}[{i}]" for i in range(tan.shape[0])]
             for i in range(tan.shape[0]):
                 C_rows.append(tan[i, :n])
@@ -473,9 +484,9 @@ class Model:
         D = np.array(D_rows).reshape(len(out_names), m)
         return A, B, C, D, in_names, out_names
 
-    # ------------------------------------------------------------------ initialisation (spec 02a 12)
+    # ------------------------------------------------------------------ initialisation (§A.3.1)
     def initial_state(self, polish: bool = True) -> np.ndarray:
-        """States from the power flow (spec 02a 12): the steady state, in which dx/dt equals
+        """States from the power flow (§A.3.1, with each block's closed form): the steady state, in which dx/dt equals
         ``rest_derivative`` (zero at a 1 pu power flow, a rigid rotation otherwise) to round-off.
 
         The power flow is exact only to its round-off floor (~1e-11 pu with the 1e5-pu admittances of
@@ -524,7 +535,7 @@ class Model:
 
     def _initial_from_pf(self) -> np.ndarray:
         pf, L = self.pf, self.layout
-        rot = 1.0
+        rot: complex = 1.0
         if self.frame_ref is not None:
             rot = self.frame_ref.reference_rotation(pf)
         v_bus = pf.v_bus * rot
@@ -552,11 +563,13 @@ class Model:
         return x
 
     # ------------------------------------------------------------------ set points and measurements
-    def set_setpoints(self, x: np.ndarray, omega_star=None, e_star=None) -> np.ndarray:
+    def set_setpoints(self, x: np.ndarray, omega_star: ArrayLike | None = None,
+                      e_star: ArrayLike | None = None) -> np.ndarray:
         """Write the secondary set points omega*_i, E*_i [pu] of the GFr (NaN keeps a value)."""
+        g = self.need_gfr()
         x = x.copy()
-        sl = self.layout.block_slices[self.blocks.index(self.gfr)]
-        x[sl] = self.gfr.set_setpoints(x[sl], omega_star, e_star)
+        sl = self.layout.block_slices[self.blocks.index(g)]
+        x[sl] = g.set_setpoints(x[sl], omega_star, e_star)
         return x
 
     def measurements(self, t: float, x: np.ndarray) -> dict[str, np.ndarray]:
@@ -595,12 +608,12 @@ class Model:
         if kind == "setpoint":
             if what != "gfr":
                 raise ValueError(f"setpoint event: {target!r} is not a grid-forming converter")
-            sel = np.full(self.gfr.n, np.nan)
+            sel = np.full(self.need_gfr().n, np.nan)
             w, e = sel.copy(), sel.copy()
             w[k] = params.get("omega_star", np.nan)
             e[k] = params.get("e_star", np.nan)
             return self.set_setpoints(x, w, e), False
-        opened = []
+        opened: list[int] = []
         if kind in ("load_scale", "load_set"):
             if what != "load":
                 raise ValueError(f"{kind} event: {target!r} is not a load")
@@ -626,8 +639,8 @@ class Model:
         elif kind in ("breaker", "trip"):
             closed = bool(params.get("closed", False)) if kind == "breaker" else False
             blk = next((bl for bl in self.blocks if bl.kind == what), None)
-            if what == "gfl":  # no branch of its own: it stops injecting and its states freeze
-                self.system.gfl.closed[k] = closed
+            if isinstance(blk, GflBlock):  # no branch of its own: it stops injecting and its states freeze
+                blk.p.closed[k] = closed
                 return x, False
             if blk is not None:
                 bs = [blk.branches[k]]
@@ -635,10 +648,10 @@ class Model:
                 bs = self.element_branches(target)
             opened = [b for b in bs if self.br.closed[b] and not closed]
             self.br.closed[bs] = closed
-            if what == "gfr":
-                self.system.gfr.pcc_closed[k] = closed
+            if isinstance(blk, GFrBlock):
+                blk.p.pcc_closed[k] = closed
                 if kind == "trip":
-                    self.gfr.in_service[k] = False
+                    blk.in_service[k] = False
         else:
             raise ValueError(f"unknown event kind {kind!r}")
         self._rebuild()

@@ -1,7 +1,8 @@
 """The AC network as one vectorised block of R-L branches and bus nodes, in the common frame.
 
-Every current path is an R-L branch (spec 02a 4.1, (2.30)): lines, loads (to ground), each GFr's
-coupling inductor L_c (VFlexP integrates it in the common frame, spec 02a 6.6), the main grid's
+Every current path is an R-L branch ((2.14)-(2.21), (2.30), (A.1)-(A.4)): lines, loads (to ground),
+each GFr's coupling inductor L_c (our choice, as VFlexP's block: in the common frame, an exact change
+of variables of the own-frame equation), the main grid's
 impedance, a synchronous machine's stator. A branch is dynamic (its current is a state,
 (L/omega_b) di/dt = v_from - v_to - R i - j omega_com L i) or static (B.9, i = v / (R + j omega L)).
 
@@ -10,17 +11,20 @@ capacitor, a grid source, a machine EMF), whose voltage the device states fix. A
 capacitance has a voltage state ((2.31), the VFlexP tiny-shunt option); every other bus voltage is
 algebraic. The algebraic voltages solve one linear system per right-hand-side evaluation
 (``BusAlgebra``): KCL itself at a bus touched by a static element (index 1), the time derivative of
-KCL at a bus joined only by dynamic branches (index 2, exact KCL by index reduction, spec
-notes/plant-performance "proj"). Linear methods preserve the KCL invariant of index-2 buses.
+KCL at a bus joined only by dynamic branches (index 2, exact KCL by index reduction: our
+formulation; a shunt resistor at every bus instead biases P and makes adaptive solvers crawl).
+Linear methods preserve the KCL invariant of index-2 buses.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+from numpy.typing import ArrayLike
 
 GROUND = -1
 
@@ -33,7 +37,7 @@ class Branches:
     frm: np.ndarray  # node index
     to: np.ndarray  # node index or GROUND
     r: np.ndarray  # pu
-    l: np.ndarray  # pu (reactance at base frequency)
+    l: np.ndarray  # noqa: E741 (L) pu (reactance at base frequency)
     dynamic: np.ndarray  # bool
     closed: np.ndarray  # bool
     kind: list[str] = field(default_factory=list)  # "line", "load", "coupling", "grid", "stator"
@@ -42,7 +46,8 @@ class Branches:
     def n(self) -> int:
         return len(self.name)
 
-    def add(self, name, frm, to, r, l, dynamic, closed, kind) -> np.ndarray:
+    def add(self, name: Sequence[str], frm: ArrayLike, to: ArrayLike, r: ArrayLike, l: ArrayLike,  # noqa: E741 (L)
+            dynamic: ArrayLike, closed: ArrayLike, kind: str) -> np.ndarray:
         """Append branches; returns their indices. A branch without inductance is static (a resistor
         has no state)."""
         k = np.arange(self.n, self.n + len(name))
@@ -58,7 +63,7 @@ class Branches:
         return k
 
     @classmethod
-    def empty(cls) -> "Branches":
+    def empty(cls) -> Branches:
         z = np.zeros(0)
         return cls([], z.astype(int), z.astype(int), z, z, z.astype(bool), z.astype(bool), [])
 
@@ -97,7 +102,8 @@ class BusAlgebra:
         self.As = incidence(br.frm[self.sta], br.to[self.sta], n_nodes)
         self.a = omega_b / br.l[self.dyn]
         self.r_dyn = br.r[self.dyn]
-        # Static branches use the base-frequency reactance (VFlexP level "static", spec A 1.5).
+        # Static branches (B.9) use the base-frequency reactance: our choice, VFlexP's level "static"
+        # (its "static omega" would use the frame speed omega(t)).
         self.ys = 1.0 / (br.r[self.sta] + 1j * br.l[self.sta])
         self.omega_b = omega_b
         is_bus = np.arange(n_nodes) < n_bus
@@ -190,7 +196,8 @@ class BusAlgebra:
         """d i/dt of the closed dynamic branches [pu/s], (2.30) in the common frame."""
         return self.a * (self.AdT @ v_nodes - self.r_dyn * i_dyn) - 1j * self.omega_b * omega_com * i_dyn
 
-    def dynamic_derivative_jvp(self, dv_nodes, i_dyn, di_dyn, omega_com: float, domega_com) -> np.ndarray:
+    def dynamic_derivative_jvp(self, dv_nodes: np.ndarray, i_dyn: np.ndarray, di_dyn: np.ndarray, omega_com: float,
+                               domega_com: np.ndarray) -> np.ndarray:
         """Tangent of (2.30) for k directions: (n_dyn, k)."""
         a, r = self.a[:, None], self.r_dyn[:, None]
         # d/dt i = a (Ad^T v - R i) - j omega_b omega_com i  (product rule in omega_com i)

@@ -1,4 +1,5 @@
-"""Newton-Raphson power flow of AC and hybrid AC/DC systems (spec A 2.1, spec 02a 4.4, 6, 12).
+"""Newton-Raphson power flow of AC and hybrid AC/DC systems: the first step of the initialisation of
+§A.3.1 (VFlexP uses MATPOWER with FUBM; this is our own rectangular formulation of the same problem).
 
 Formulation (rectangular, one joint Newton for AC and DC). The AC *nodes* are the buses followed by
 one filter-capacitor node "PC" per connected GFr (voltage v_o, behind R_c + j omega L_c to its PCC)
@@ -46,7 +47,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy.sparse.csgraph import connected_components
 
-from gridswarm.plant.system import MainGrid, System
+from .system import GFl, MainGrid, System
 
 GFR_ROLES = ("share", "slack", "pq", "pv", "droop")
 SG_ROLES = ("slack", "pv")
@@ -57,7 +58,8 @@ class PowerFlowError(ValueError):
 
 
 def converter_loss(p_ac, a, b, c):
-    """Interlinking-converter loss (A.6) with |P_AC| (spec A 7, A-11): a + b |P_AC| + c P_AC^2."""
+    """Interlinking-converter loss (A.6) with |P_AC|: a + b |P_AC| + c P_AC^2. Our choice: (A.6) is
+    written with a signed P_AC, whose linear term would turn negative in rectifier mode."""
     return a + b * np.abs(p_ac) + c * np.square(p_ac)
 
 
@@ -69,13 +71,15 @@ def _loss_slope(p_ac, b, c):
 class PowerFlowResult:
     """Power-flow solution, pu on the case bases, phasors in the common frame.
 
-    Power conventions: GFr ``p``, ``q`` at the PC node, v_o conj(i_o) (spec 02a 12); GFl, SG and
+    Power conventions: GFr ``p``, ``q`` at the PC node, v_o conj(i_o) (where the droop measures
+    them, Fig. 2.12); GFl, SG and
     grid ``p``, ``q`` are injections into their bus; loads ``p``, ``q`` are drawn. ``br_i`` is the
     series current from -> to (charging excluded; zero for open branches), ``dc_i`` the DC line
     current from -> to. ``loss_p``/``loss_q``: sum over the closed branches (including their
     charging) and the GFr coupling impedances; loads, bus shunts and the grid source impedances
     (grid p, q are taken at the bus) are excluded, so that sum(gfr_p) + sum(sg_p) + sum(grid_p) +
-    sum(gfl_p) = sum(load_p) + loss_p + bus-shunt power. An open GFr reports its no-load state v_o = v_set e^{j theta_set}, i_o = 0.
+    sum(gfl_p) = sum(load_p) + loss_p + bus-shunt power. An open GFr reports its no-load state
+    v_o = v_set e^{j theta_set}, i_o = 0.
     """
 
     v_bus: np.ndarray
@@ -106,7 +110,7 @@ class PowerFlowResult:
 
 
 def _load_impedance(p, q, v, parallel):
-    """Series (R + jX) or parallel (R || jX) load drawing p + jq at |V| = v (spec 02a 4.4, A 2.3)."""
+    """Series (R + jX) or parallel (R || jX) load drawing p + jq at |V| = v (the re-sizing of §A.3.1)."""
     with np.errstate(divide="ignore", invalid="ignore"):
         s2 = p * p + q * q
         r = np.where(parallel, v * v / p, v * v * p / s2)
@@ -128,11 +132,19 @@ def _load_admittance(r, x, w, parallel):
     return np.where(parallel, yp, ys), np.where(parallel, dyp, np.nan_to_num(dys))
 
 
+def _no_gfl() -> GFl:
+    """An empty GFl table: the power flow indexes it like any other (a DC network may have no
+    interlinking converter)."""
+    f, i, b = np.zeros(0), np.zeros(0, int), np.zeros(0, bool)
+    return GFl([], i, f, f, f, f, f, f, f, f, b, i, f, f, f, f, f, f, b)
+
+
 class _Problem:
     """Index bookkeeping, residual and Jacobian of one system."""
 
     def __init__(self, s: System):
         self.s = s
+        self.gfl = s.gfl if s.gfl is not None else _no_gfl()
         net, ld = s.net, s.loads
         n = net.n_bus
         gfr_on = np.flatnonzero(s.gfr.pcc_closed) if s.gfr else np.zeros(0, int)
@@ -193,27 +205,25 @@ class _Problem:
         self.ref = np.full(N, -1)  # share reference node
         self.mp, self.nq = np.zeros(N), np.zeros(N)
         self.wstar, self.estar = np.zeros(N), np.zeros(N)
-        owner = {}  # node -> name of the source fixing its voltage
+        owner: dict[int, str] = {}  # node -> name of the source fixing its voltage
 
         def fix(node, k, v, th, who):
             if node in owner:
                 raise PowerFlowError(
-                    f"node {self._node_name(node)} has more than one voltage-controlling source: {owner[node]} and {who}"
+                    f"node {self._node_name(node)} has more than one voltage-controlling source: "
+                    f"{owner[node]} and {who}"
                 )
             owner[node] = who
             kind[node], self.vset[node], self.th[node] = k, v, th
 
         ld = s.loads
         np.add.at(self.sspec, ld.bus[self.load_pq], -(ld.p + 1j * ld.q)[self.load_pq])
-        if s.gfl:
-            g = s.gfl
-            self.dc_ctrl = np.flatnonzero(g.closed & (g.k_i_dc > 0) & (g.dc_bus >= 0))
-            const = g.closed.copy()
-            const[self.dc_ctrl] = False
-            np.add.at(self.sspec, g.bus[const], (g.p_ref + 1j * g.q_ref)[const])
-            np.add.at(self.sspec, g.bus[self.dc_ctrl], 1j * g.q_ref[self.dc_ctrl])
-        else:
-            self.dc_ctrl = np.zeros(0, int)
+        g = self.gfl
+        self.dc_ctrl = np.flatnonzero(g.closed & (g.k_i_dc > 0) & (g.dc_bus >= 0))
+        const = g.closed.copy()
+        const[self.dc_ctrl] = False
+        np.add.at(self.sspec, g.bus[const], (g.p_ref + 1j * g.q_ref)[const])
+        np.add.at(self.sspec, g.bus[self.dc_ctrl], 1j * g.q_ref[self.dc_ctrl])
         self.sspec_other = self.sspec.copy()  # S_spec without SG set points (for SG residuals)
         if s.grid:
             for i in self.grid_on:
@@ -227,7 +237,8 @@ class _Problem:
                 fix(b, "vt" if role == "slack" else "pv", s.sg.v_set[i], s.sg.theta_set[i], s.sg.names[i])
                 if role == "pv":
                     self.sspec[b] += s.sg.p_set[i]
-        shares, droops = {}, {}
+        shares: dict[int, list[tuple[int, int]]] = {}  # island -> (PC node, GFr index) of its sharing GFr
+        droops: dict[int, list[int]] = {}  # island -> PC nodes of its droop GFr
         if s.gfr:
             gf = s.gfr
             for i in self.gfr_on:
@@ -249,22 +260,23 @@ class _Problem:
                         gf.e_star[i],
                         gf.theta_set[i],
                     )
-                    droops.setdefault(self.isl[k], []).append(k)
+                    droops.setdefault(int(self.isl[k]), []).append(int(k))
                 else:
-                    shares.setdefault(self.isl[k], []).append((k, i))
-        for members in shares.values():
-            (r, i0), rest = members[0], members[1:]
-            fix(r, "vt", s.gfr.v_set[i0], s.gfr.theta_set[i0], s.gfr.names[i0])
-            for k, _ in rest:
-                kind[k], self.ref[k] = "share", r
+                    shares.setdefault(int(self.isl[k]), []).append((int(k), int(i)))
+            for members in shares.values():
+                (r, i0), rest = members[0], members[1:]
+                fix(r, "vt", gf.v_set[i0], gf.theta_set[i0], gf.names[i0])
+                for k, _ in rest:
+                    kind[k], self.ref[k] = "share", r
         fixed_isl = {self.isl[k] for k in owner if kind[k] == "vt"}
         self.w_ref = -1  # node whose angle closes the frequency equation (PF.8)
-        for isl in np.flatnonzero(self.live):
+        for isl in map(int, np.flatnonzero(self.live)):
             if isl in fixed_isl:
                 continue
             if isl not in droops:
                 raise PowerFlowError(
-                    f"island with buses {self._island_buses(isl)} has no voltage reference (no slack, sharing, droop GFr, SG slack or main grid)"
+                    f"island with buses {self._island_buses(isl)} has no voltage reference "
+                    "(no slack, sharing, droop GFr, SG slack or main grid)"
                 )
             if self.w_ref >= 0 or self.live.sum() > 1:
                 raise PowerFlowError(
@@ -284,17 +296,16 @@ class _Problem:
 
     # -------------------------------------------------------------------------------------- DC
     def _dc_setup(self):
-        s = self.s
-        g = s.gfl
-        ic = np.flatnonzero(g.closed & (g.dc_bus >= 0)) if g else np.zeros(0, int)
+        s, g = self.s, self.gfl
+        ic = np.flatnonzero(g.closed & (g.dc_bus >= 0))
         if ic.size and s.dc is None:
             raise PowerFlowError(f"GFl {[g.names[i] for i in ic]} have a DC bus but the system has no DC network")
         self.ic = ic  # interlinking converters with a DC side
-        nd = s.dc.n_bus if s.dc else 0
-        self.nd = nd
-        if nd == 0:
-            return
         dc = s.dc
+        nd = dc.n_bus if dc is not None else 0
+        self.nd = nd
+        if dc is None or nd == 0:
+            return
         slack_bus = g.dc_bus[self.dc_ctrl]
         if np.unique(slack_bus).size != slack_bus.size:
             raise PowerFlowError(f"DC bus(es) {sorted(set(dc.bus_ids[slack_bus]))} controlled by more than one GFl")
@@ -358,7 +369,7 @@ class _Problem:
             (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(2 * N + 1, 5 * N + 1)
         )
         ns = self.dc_ctrl.size
-        bus = self.s.gfl.bus[self.dc_ctrl] if ns else np.zeros(0, int)
+        bus = self.gfl.bus[self.dc_ctrl]
         p_row = np.isin(k[bus], ("pq", "pv")).astype(float)  # at a reference bus P_AC only moves the slack
         Cp = sp.csr_matrix((-p_row, (2 * bus, np.arange(ns))), shape=(2 * N + 1, ns))
         return C, Cp, rhs
@@ -391,10 +402,10 @@ class _Problem:
         e[vt] = self.vset[vt] * np.cos(self.th[vt])
         f = np.where(vt, self.vset * np.sin(self.th), 0.0)
         vdc = np.ones(self.nd)
-        g = self.s.gfl
+        g = self.gfl
         if self.nd:
             vdc[g.dc_bus[self.dc_ctrl]] = g.v_dc_ref[self.dc_ctrl]
-        return np.r_[e, f, 1.0, vdc, g.p_ref[self.dc_ctrl] if g else []]
+        return np.r_[e, f, 1.0, vdc, g.p_ref[self.dc_ctrl]]
 
     def split(self, x):
         N, nd = self.N, self.nd
@@ -405,12 +416,12 @@ class _Problem:
         N, nd, ns = self.N, self.nd, self.dc_ctrl.size
         V, w, vdc, pac = self.split(x)
         Y, dY = self.admittance(w)
-        I = Y @ V
-        S = V * np.conj(I)
+        I_node = Y @ V  # injected currents
+        S = V * np.conj(I_node)
         a = np.abs(V)
         ia = np.divide(1.0, a, out=np.zeros(N), where=a > 0)
         z = np.r_[S.real, S.imag, V.real, V.imag, a, w]
-        dI, dV = sp.diags(np.conj(I)), sp.diags(V) @ Y.conj()
+        dI, dV = sp.diags(np.conj(I_node)), sp.diags(V) @ Y.conj()
         dSe, dSf, dSw = dI + dV, 1j * (dI - dV), (V * np.conj(dY @ V))[:, None]
         one, zero, col0 = sp.identity(N), sp.csr_matrix((N, N)), sp.csr_matrix((N, 1))
         Jz = sp.bmat(
@@ -439,7 +450,7 @@ class _Problem:
         nd, ns = self.nd, self.dc_ctrl.size
         if nd == 0:
             return np.zeros(0), sp.csr_matrix((0, 0)), sp.csr_matrix((0, ns))
-        g = self.s.gfl
+        g = self.gfl
         p_ac = self.p_ac_all(pac)
         pdc = p_ac + converter_loss(p_ac, g.loss_a, g.loss_b, g.loss_c)
         Gv = self.G @ v
@@ -452,18 +463,18 @@ class _Problem:
 
     def p_ac_all(self, pac):
         """AC power of every GFl: p_ref, or the unknown P_AC of the DC-voltage controllers."""
-        g = self.s.gfl
+        g = self.gfl
         p = np.where(g.closed, g.p_ref, 0.0)
         p[self.dc_ctrl] = pac
         return p
 
     # --------------------------------------------------------------------------------- result
-    def result(self, x, iterations, converged, mismatch) -> PowerFlowResult:
+    def result(self, x: np.ndarray, iterations: int, converged: bool, mismatch: float) -> PowerFlowResult:
         s, n, N = self.s, self.s.net.n_bus, self.N
         V, w, vdc, pac = self.split(x)
         Y, _ = self.admittance(w)
         S = V * np.conj(Y @ V)
-        pac_bus = s.gfl.bus[self.dc_ctrl] if self.dc_ctrl.size else np.zeros(0, int)
+        pac_bus = self.gfl.bus[self.dc_ctrl]
         # what a voltage-fixing source at a bus injects: all that the specified injections leave
         s_src = S - self.sspec_other - np.bincount(pac_bus, pac, N)
 
@@ -495,10 +506,10 @@ class _Problem:
             s_grid[gn] = V[gr.bus[gn]] * np.conj(i_se[nb + self.gfr_on.size :])
         s_sg = s_src[s.sg.bus] if s.sg else np.zeros(0, complex)
 
-        g = s.gfl
-        p_gfl = self.p_ac_all(pac) if g else np.zeros(0)
-        q_gfl = np.where(g.closed, g.q_ref, 0.0) if g else np.zeros(0)
-        p_dc = np.zeros(g.n if g else 0)
+        g = self.gfl
+        p_gfl = self.p_ac_all(pac)
+        q_gfl = np.where(g.closed, g.q_ref, 0.0)
+        p_dc = np.zeros(g.n)
         if self.ic.size:
             p_dc[self.ic] = p_gfl[self.ic] + converter_loss(
                 p_gfl[self.ic], g.loss_a[self.ic], g.loss_b[self.ic], g.loss_c[self.ic]
@@ -551,7 +562,8 @@ def solve(system: System, *, tol: float = 1e-11, max_iter: int = 30) -> PowerFlo
     Stops when max |F| < ``tol`` (pu power, voltage or frequency), or when the Newton step has
     reached round-off (|dx| <= 1e-13 (1 + |x|)) with max |F| < 1e-8: very short lines or stiff
     sources (admittances ~1e6 pu) put the round-off floor of F above ``tol``. Returns
-    ``converged=False`` after ``max_iter`` steps or a singular Jacobian. Raises :class:`PowerFlowError` if the problem is not
+    ``converged=False`` after ``max_iter`` steps or a singular Jacobian. Raises :class:`PowerFlowError`
+    if the problem is not
     square (an energised island without a voltage reference, two voltage sources on one node, ...).
     """
     prob = _Problem(system)

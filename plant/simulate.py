@@ -3,7 +3,8 @@
 ``simulate(model, ...)`` returns a ``Trajectory`` (states with names, every device's outputs, times).
 ``Trajectory.save`` writes one NPZ a researcher loads with ``np.load(path)``: arrays ``t`` [s],
 ``x`` (samples x states), ``state_names``, ``converter_names`` and one array per output of
-``Model.measurements``: the grid-forming converters' freq, v, p_f, q_f (filtered P, Q), p, q (instantaneous), v_pcc [pu], theta_pcc
+``Model.measurements``: the grid-forming converters' freq, v, p_f, q_f (filtered P, Q), p, q
+(instantaneous), v_pcc [pu], theta_pcc
 [rad], w_star, e_star [pu] (samples x converters), and the other devices' prefixed with their kind
 ("sg.freq", "gfl.p", "dc.v", ...: samples x devices of that kind, in case order).
 """
@@ -11,20 +12,21 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from gridswarm.plant.model import Model
-from gridswarm.plant.solvers import adaptive, emt, implicit, reduced
+from .model import Model
+from .solvers import Solver, adaptive, emt, implicit, reduced
 
 # Plot panels: (label, GFr output, the other AC devices' output suffix)
 PANELS = (("frequency [Hz]", "freq", "freq"), ("|v| [pu]", "v", "v"), ("P [pu]", "p_f", "p"), ("Q [pu]", "q_f", "q"))
 AC_DEVICES = ("sg", "gfl", "grid")
 
 
-def make_solver(model: Model, name: str = "auto", h: float = 1e-4):
+def make_solver(model: Model, name: str = "auto", h: float = 1e-4) -> Solver:
     """"emt" (nodal, compiled), "reduced" (Kron-reduced network, compiled RK4), "implicit" (any
     model, fixed step), "adaptive" (any model, variable-step BDF: long offline runs), or "auto": the
     fastest fixed-step solver that supports the model."""
@@ -54,8 +56,10 @@ class Trajectory:
     def save(self, path: str | Path) -> Path:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        np.savez_compressed(path, t=self.t, x=self.x, state_names=np.array(self.state_names),
-                            converter_names=np.array(self.converter_names), **self.outputs)
+        arrays = {"t": self.t, "x": self.x, "state_names": np.array(self.state_names),
+                  "converter_names": np.array(self.converter_names)} | self.outputs
+        # numpy's stub checks **kwds against its keyword allow_pickle: bool as well
+        np.savez_compressed(path, **arrays)  # type: ignore[arg-type]
         return path
 
     def series(self, gfr_key: str, suffix: str) -> list[tuple[str, np.ndarray]]:
@@ -101,7 +105,7 @@ class Trajectory:
         return path
 
 
-def simulate(model: Model, duration: float, h: float = 1e-4, solver="auto", events=(),
+def simulate(model: Model, duration: float, h: float = 1e-4, solver: str | Solver = "auto", events: Iterable = (),
              record_every: int = 10, x0: np.ndarray | None = None) -> Trajectory:
     """Integrate ``model`` from ``x0`` (default: the power-flow initial state) for ``duration`` s.
 
@@ -133,7 +137,8 @@ def simulate(model: Model, duration: float, h: float = 1e-4, solver="auto", even
             tic = time.perf_counter()
             rec = sol.advance(stop - step, record_every)
             wall += time.perf_counter() - tic
-            ts.append(rec.t), xs.append(rec.x)
+            ts.append(rec.t)
+            xs.append(rec.x)
             samples += [model.measurements(tk, xk) for tk, xk in zip(rec.t, rec.x)]
             step = stop
         if ev is not None:

@@ -2,9 +2,10 @@
 
 This is what a scenario file becomes (plant/scenario.py), what the power flow solves
 (plant/powerflow.py) and what the dynamic model is assembled from (plant/model.py). Each table holds
-NumPy arrays, one entry per element, so a block of any size costs the same code (spec A section 1.2).
+NumPy arrays, one entry per element, so a block of any size costs the same code (thesis §A.2.1).
 
-Conventions (spec 02a section 0): power-invariant d-q, pu on the case bases, reactances at the
+Conventions (thesis §2.3.1-2.3.2): power-invariant d-q (2.12)-(2.13), pu on the case bases
+(2.23)-(2.29), reactances at the
 base frequency (X_pu = L_pu), bus indices are 0-based positions in ``AcNetwork.bus_ids``.
 """
 
@@ -14,15 +15,16 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.typing import ArrayLike
 
-from gridswarm.plant.units import Bases
+from .units import Bases
 
 F = np.ndarray  # float64 array, one entry per element
-I = np.ndarray  # int64 array
+I = np.ndarray  # noqa: E741 (I for integer, next to F and B) int64 array
 B = np.ndarray  # bool array
 
 
-def _n(a) -> int:
+def _n(a: ArrayLike) -> int:
     return int(np.asarray(a).shape[0])
 
 
@@ -35,12 +37,12 @@ class AcNetwork:
     br_to: I  # bus index of the "to" end
     br_r: F  # series resistance [pu]
     br_x: F  # series reactance at base frequency [pu] (= L in pu)
-    br_b: F  # total line charging [pu], lumped half at each end (spec A 1.3)
+    br_b: F  # total line charging [pu] of the Pi line (§A.7), lumped half at each end
     br_closed: B  # line switch state
     br_dynamic: B  # series RL as a state (True) or algebraic (B.9)
     bus_g: F  # shunt conductance [pu]
     bus_b: F  # shunt susceptance [pu]
-    bus_c_extra: F  # extra shunt capacitance [pu]; VFlexP's "tiny shunt" option (spec A 1.4)
+    bus_c_extra: F  # extra shunt capacitance [pu]; VFlexP's 1e-6 pu "tiny shunt" (§A.4.1)
     br_names: list[str] = field(default_factory=list)
 
     @property
@@ -58,7 +60,8 @@ class AcNetwork:
         return int(hits[0])
 
     def bus_capacitance(self) -> F:
-        """C_bus = B_s + sum(b/2) + extra (spec A 1.3), pu; zero means an algebraic bus."""
+        """C_bus = B_s + sum(b/2) + extra, pu (each Pi line lumps half its charging at each end);
+        zero means an algebraic bus."""
         c = self.bus_b + self.bus_c_extra
         half = 0.5 * self.br_b * self.br_closed
         c = c + np.bincount(self.br_from, half, self.n_bus) + np.bincount(self.br_to, half, self.n_bus)
@@ -67,11 +70,12 @@ class AcNetwork:
 
 @dataclass
 class Loads:
-    """Constant-impedance loads (spec 02a 4.4): series or parallel R-L from bus to ground.
+    """Constant-impedance loads (§A.7): series or parallel R-L from bus to ground.
 
     ``p``, ``q`` are the powers the load draws at ``v_sizing`` [pu]; the impedance is sized from them.
-    ``v_sizing`` NaN means "at the power-flow voltage" (VFlexP's re-sizing, spec A 2.2); 1.0 means
-    nominal (the reconstruction that reproduces Table C.1, spec 06 4.6). The power flow treats a
+    ``v_sizing`` NaN means "at the power-flow voltage" (VFlexP's re-sizing, §A.3.1); 1.0 means
+    nominal (our reconstruction for the 69-bus case: it reproduces the operating point of Table C.1
+    within 0.5 %, sizing at the power-flow voltage would not). The power flow treats a
     load whose ``constant_power`` flag is set as constant P/Q (the --slack-only cross-check).
     """
 
@@ -92,7 +96,7 @@ class Loads:
 
 @dataclass
 class GFr:
-    """Grid-forming VSC block (spec 02a section 6): LCL filter, V/I PI loops, droop, LPF.
+    """Grid-forming VSC block (§2.4-2.5, Figs. 2.10-2.12): LCL filter, V/I PI loops, droop, LPF.
 
     Power-flow role per converter (``pf``): "share" (secondary steady state: omega = 1 pu,
     m_P P and n_Q Q equal among sharing converters, the first sharing converter's |v_o| = ``v_set``
@@ -117,10 +121,12 @@ class GFr:
     r_cf: F
     r_c: F
     l_c: F
-    r_vi: F  # virtual impedance (quasi-stationary, spec 02a 7 variant 3); 0 disables
+    r_vi: F  # virtual impedance (quasi-stationary, D'Arco, §2.5.2 Fig. 2.15); 0 disables
     l_vi: F
-    m_d: F  # derivative droop [pu angle per pu power], spec 04 (4.3); 0 disables
-    voltage_ff: B  # v_o feed-forward in the current controller ([AMBIG] A4)
+    m_d: F  # derivative droop [pu angle per pu power], (4.3); 0 disables
+    # v_o feed-forward in the current controller. Our choice: a switch, on in the shipped cases as in
+    # VFlexP's GFr block (whose initialisation implies it); Fig. 2.11 (after Bidram et al.) has none.
+    voltage_ff: B
     pcc_closed: B
     pf: list[str]
     p_set: F
@@ -128,7 +134,7 @@ class GFr:
     v_set: F
     theta_set: F  # rad
     # Droop set points omega*_i, E*_i [pu] for the "droop" power-flow role (quasi-static droop
-    # prediction); the initialiser overwrites them with the values consistent with the PF (spec 02a 12).
+    # prediction); the initialiser overwrites them with the values consistent with the PF (§A.3.1).
     omega_star: F
     e_star: F
     # Flexible complexity (App. B.2): "full", "static_cc" (B.12), "ideal" (B.12 + B.13); one for all
@@ -137,7 +143,7 @@ class GFr:
     lpf: bool = True
     lc_dynamic: bool = True
     # Washout cut-off [rad/s] of a transient virtual impedance, v_VI = (R_VI + j omega L_VI) HPF(i_o)
-    # (spec 02a 7, variant 4 (Paquette & Divan); with L_VI = 0 the transient virtual resistor of
+    # ((2.51), Paquette & Divan; with L_VI = 0 the transient virtual resistor of
     # Qoria, variant 5). None or 0: the quasi-stationary variant 3 (D'Arco).
     vi_wc: F | None = None
 
@@ -153,7 +159,7 @@ class GFr:
 
 @dataclass
 class GFl:
-    """Grid-following VSC / interlinking converter (spec 02a section 9): PLL, (A.8)-(A.9) power
+    """Grid-following VSC / interlinking converter (§2.4, Figs. 2.6-2.9, §A.7): PLL, (A.8)-(A.9) power
     controller, PI current control, L filter; optional DC side with losses (A.6) and DC-voltage PI
     (A.10)."""
 
@@ -184,7 +190,8 @@ class GFl:
 
 @dataclass
 class SyncGen:
-    """Second-order synchronous generator (spec A 6.6): constant flux behind R_s + jL_s."""
+    """Second-order synchronous generator (Table A.2; our reconstruction of its equations, which
+    reproduces the eigenvalues of Tables A.3-A.4): constant flux behind R_s + jL_s."""
 
     names: list[str]
     bus: I
@@ -222,7 +229,7 @@ class MainGrid:
 
 @dataclass
 class DcNetwork:
-    """DC buses, lines and loads (spec A 6.4), pu on the DC bases."""
+    """DC buses, lines and loads (Table A.2; the equations are our reconstruction), pu on the DC bases."""
 
     bus_ids: I
     bus_c: F  # capacitance [pu]; 0 means a static bus
@@ -248,12 +255,14 @@ class DcNetwork:
 
 @dataclass
 class Buck:
-    """Current-controlled buck DC-DC converter feeding a DC bus (spec A 6.5)."""
+    """Current-controlled buck DC-DC converter feeding a DC bus (Table A.7 data; the model is our
+    reconstruction after the SimplusGT buck the thesis takes it from)."""
 
     names: list[str]
     dc_bus: I
     r: F
-    l: F  # in the L/omega_b convention (0.00016 * omega_b for Table A.7, spec A-8)
+    # L in the L/omega_b convention: Table A.7's L = 0.00016 is already wL/omega_0 (pu s), so 0.00016 omega_b
+    l: F  # noqa: E741 (L, the thesis' symbol)
     k_p: F
     k_i: F
     p_ref: F

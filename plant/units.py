@@ -1,4 +1,6 @@
-"""Per-unit system of the thesis, (2.23)-(2.29), and SI -> pu conversions of Section 3.2 (spec 02a).
+"""Per-unit system of the thesis, (2.23)-(2.29), and the SI -> pu conversions of its tabulated
+controller and droop values (Tables 3.1, C.1; our derivation from the bases, the thesis does not
+write them).
 
 Power-invariant d-q (K = sqrt(3/2)): |x_dq| equals the line-to-line RMS voltage, so V_b is the
 nominal line-to-line RMS voltage and S_b = V_b * I_b is the three-phase apparent power.
@@ -38,11 +40,11 @@ class Bases:
     def c_f(self) -> float:  # C_b = 1 / (omega_b Z_b)
         return 1.0 / (self.omega_b * self.z_ohm)
 
-    # SI -> pu, spec 02a section 3.2
+    # SI -> pu (derived from the bases above)
     def r(self, ohm: float) -> float:
         return ohm / self.z_ohm
 
-    def l(self, henry: float) -> float:
+    def l(self, henry: float) -> float:  # noqa: E743 (L, the thesis' symbol; r, l, c for R, L, C)
         return henry / self.l_h
 
     def c(self, farad: float) -> float:
@@ -56,7 +58,9 @@ class Bases:
         return rad_s_per_w * self.s_va / self.omega_b
 
     def n_q(self, v_per_var: float) -> float:
-        """Q-V droop: V/VAr -> pu (V_b is the d-q, i.e. line-to-line RMS, base; [AMBIG] A3)."""
+        """Q-V droop: V/VAr -> pu. Our choice: V_b is the d-q (line-to-line RMS) base of (2.23), as for
+        every other quantity, although Table 3.1's n_Q = 1.14e-3 V/VAr is a round 0.03 pu only per
+        380 V (the phase voltage)."""
         return v_per_var * self.s_va / self.v_v
 
     def k_v_to_a(self, a_per_v: float) -> float:

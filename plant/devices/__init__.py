@@ -1,1 +1,1 @@
-"""Vectorised device blocks (one block per device type, spec A section 1.2)."""
+"""Vectorised device blocks (one block per device type, thesis §A.2.1)."""

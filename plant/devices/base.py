@@ -15,15 +15,21 @@ complex d-q phasors in the common frame at the block boundary, pu, seconds.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
-from gridswarm.plant.network import Branches
+from ..network import Branches
+
+if TYPE_CHECKING:
+    from ..powerflow import PowerFlowResult
 
 
 class Block:
     names: list[str]
     terminal_nodes: np.ndarray = np.zeros(0, int)
     injection_buses: np.ndarray = np.zeros(0, int)
+    branches: np.ndarray  # the block's own branches (voltage type), set by ``attach``
     kind = "device"
 
     # ---- layout
@@ -51,20 +57,58 @@ class Block:
     def publish(self, xb: np.ndarray, v: np.ndarray, i_br: np.ndarray, t: float, ctx: dict) -> None:
         """Put signals other blocks need into ctx (e.g. DC-side power of interlinking converters)."""
 
-    def derivatives(self, xb, v, i_br, omega_com: float, t: float, ctx: dict) -> np.ndarray:
+    def derivatives(self, xb: np.ndarray, v: np.ndarray, i_br: np.ndarray, omega_com: float, t: float,
+                    ctx: dict) -> np.ndarray:
         return np.zeros(0)
 
     # ---- initialisation and output
-    def operating_point(self, pf) -> None:
+    def operating_point(self, pf: PowerFlowResult) -> None:
         """Take the constants the block's equations hold at the power-flow point (a machine's field
         flux and mechanical torque); called once when the model is built."""
 
-    def initial(self, pf, rot: complex, i_br: np.ndarray, ctx: dict) -> np.ndarray:
+    def initial(self, pf: PowerFlowResult, rot: complex, i_br: np.ndarray, ctx: dict) -> np.ndarray:
         """States at the power-flow operating point; also writes the block's branch currents."""
         return np.zeros(0)
 
-    def measure(self, xb, v, i_br, ctx: dict) -> dict[str, np.ndarray]:
+    def measure(self, xb: np.ndarray, v: np.ndarray, i_br: np.ndarray, ctx: dict) -> dict[str, np.ndarray]:
         return {}
+
+    # ---- tangents (forward mode) for the exact linearisation: seeds and tangents have a last axis k.
+    # A block provides ``derivatives_jvp`` and the tangents of what it supplies to the network
+    # (``terminal_voltage_jvp`` or ``injection_jvp``, and ``frequency_jvp`` for a frame reference);
+    # the model checks ``has_tangents`` before it linearises.
+    def has_tangents(self) -> bool:
+        return type(self).derivatives_jvp is not Block.derivatives_jvp
+
+    def _no_tangent(self) -> NotImplementedError:
+        return NotImplementedError(f"the exact Jacobian of the {type(self).__name__} block ({self.kind}) is not "
+                                   "implemented yet; use gridswarm.plant.model.fd_jacobian")
+
+    def terminal_voltage_jvp(self, xb: np.ndarray, dxb: np.ndarray, i_br: np.ndarray, di_br: np.ndarray, t: float,
+                             ctx: dict) -> tuple[np.ndarray, np.ndarray]:
+        raise self._no_tangent()
+
+    def injection_jvp(self, xb: np.ndarray, dxb: np.ndarray, t: float, ctx: dict) -> tuple[np.ndarray, np.ndarray]:
+        raise self._no_tangent()
+
+    def frequency_jvp(self, xb: np.ndarray, dxb: np.ndarray, i_br: np.ndarray,
+                      di_br: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        raise self._no_tangent()
+
+    def publish_jvp(self, xb: np.ndarray, dxb: np.ndarray, v: np.ndarray, dv: np.ndarray, i_br: np.ndarray,
+                    di_br: np.ndarray, t: float, ctx: dict) -> None:
+        """``publish`` and the tangents of what it publishes (none by default)."""
+        self.publish(xb, v, i_br, t, ctx)
+
+    def derivatives_jvp(self, xb: np.ndarray, dxb: np.ndarray, v: np.ndarray, dv: np.ndarray, i_br: np.ndarray,
+                        di_br: np.ndarray, omega_com: float, domega_com: np.ndarray, t: float,
+                        ctx: dict) -> tuple[np.ndarray, np.ndarray]:
+        raise self._no_tangent()
+
+    def measure_jvp(self, xb: np.ndarray, dxb: np.ndarray, v: np.ndarray, dv: np.ndarray, i_br: np.ndarray,
+                    di_br: np.ndarray, ctx: dict) -> tuple[dict, dict]:
+        """(measure, tangents of its outputs); no outputs by default."""
+        return {}, {}
 
 
 class RowBlock(Block):

@@ -1,11 +1,12 @@
-"""DC network and buck DC-DC converters (spec A 6.4-6.5), pu on the DC bases, seconds.
+"""DC network and buck DC-DC converters (Tables A.2, A.7; the equations are our reconstruction, the
+buck after SimplusGT's), pu on the DC bases, seconds.
 
-    DC bus k (A 6.4):   (C_k/omega_b) dv_k/dt = i_buck - (A i_line)_k - G_k v_k - P_k/v_k - I_k
+    DC bus k:           (C_k/omega_b) dv_k/dt = i_buck - (A i_line)_k - G_k v_k - P_k/v_k - I_k
                                                - sum P_DC/v_k (interlinking GFls)
     DC line:            static i = (v_f - v_t)/R, or (L/omega_b) di/dt = v_f - v_t - R i (L > 0)
     DC loads:           "r" constant conductance sized at 1 pu (G = P), "p" constant power P/v,
                         "i" constant current
-    buck (A 6.5):       (L/omega_b) di/dt = u - v - R i,  u = v + K_P (i* - i) + K_I zeta,
+    buck:               (L/omega_b) di/dt = u - v - R i,  u = v + K_P (i* - i) + K_I zeta,
                         d zeta/dt = i* - i,  i* = P_ref / v
 
 Every DC bus is a capacitor state (static DC buses are not supported). States: dc<id>/v per bus,
@@ -18,9 +19,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from gridswarm.plant.devices.base import Block
-from gridswarm.plant.network import incidence
-from gridswarm.plant.system import Buck, DcNetwork
+from ..network import incidence
+from ..system import Buck, DcNetwork
+from .base import Block
 
 
 class DcBlock(Block):
@@ -76,8 +77,8 @@ class DcBlock(Block):
         f, to, r = dc.line_from[self.dyn], dc.line_to[self.dyn], dc.line_r[self.dyn]
         di_line = wb / dc.line_l[self.dyn] * (vd[f] - vd[to] - r * i_dyn)
         di_b = err = np.zeros(0)
-        if self.nb:
-            bk = self.buck
+        bk = self.buck
+        if bk is not None and self.nb:
             err = bk.p_ref / vd[bk.dc_bus] - i_b  # i* - i
             di_b = wb / bk.l * (bk.k_p * err + bk.k_i * zeta - bk.r * i_b)  # u - v - R i
             inj += np.bincount(bk.dc_bus, i_b, nd)
@@ -103,14 +104,14 @@ class DcBlock(Block):
         # line currents: static i = (v_f - v_t)/R, dynamic ones are states
         dil = (dvd[dc.line_from] - dvd[dc.line_to]) / K(dc.line_r)
         dil[self.dyn] = di_dyn
-        # inj = -(A i_line) - G v - P/v - I  (A 6.4), quotient rule on P/v
+        # inj = -(A i_line) - G v - P/v - I (the DC bus equation above), quotient rule on P/v
         dinj = -(self.A @ dil) - K(self.g) * dvd - (dp_draw / K(vd) - K(p_draw / vd ** 2) * dvd)
         fr, to, r = dc.line_from[self.dyn], dc.line_to[self.dyn], dc.line_r[self.dyn]
         # (L/omega_b) di/dt = v_f - v_t - R i
         ddi_line = wb / K(dc.line_l[self.dyn]) * (dvd[fr] - dvd[to] - K(r) * di_dyn)
         ddi_b = derr = np.zeros((0, k))
-        if self.nb:
-            bk = self.buck
+        bk = self.buck
+        if bk is not None and self.nb:
             vb = vd[bk.dc_bus]
             derr = -K(bk.p_ref / vb ** 2) * dvd[bk.dc_bus] - di_b  # i* - i, i* = P_ref / v
             ddi_b = wb / K(bk.l) * (K(bk.k_p) * derr + K(bk.k_i) * dzeta - K(bk.r) * di_b)  # u - v - R i
@@ -121,14 +122,15 @@ class DcBlock(Block):
         return self.measure(xb, v, i_br, ctx), {"v": self._split(dxb)[0].copy()}
 
     def initial(self, pf, rot, i_br, ctx):
-        """PF DC voltages and line currents; buck i = P_ref / v, zeta = R i / K_I (spec A 6.5)."""
-        i_b = self.buck.p_ref / pf.v_dc[self.buck.dc_bus] if self.nb else np.zeros(0)
-        zeta = self.buck.r * i_b / self.buck.k_i if self.nb else np.zeros(0)
+        """PF DC voltages and line currents; buck i = P_ref / v, zeta = R i / K_I (its steady state)."""
+        bk = self.buck
+        i_b = bk.p_ref / pf.v_dc[bk.dc_bus] if bk is not None and self.nb else np.zeros(0)
+        zeta = bk.r * i_b / bk.k_i if bk is not None and self.nb else np.zeros(0)
         return np.concatenate([pf.v_dc, pf.dc_i[self.dyn], i_b, zeta])
 
     def measure(self, xb, v, i_br, ctx):
         vd, i_dyn, i_b, _ = self._split(xb)
         out = {"v": vd.copy(), "i_line": self._line_currents(vd, i_dyn)}
-        if self.nb:
+        if self.buck is not None and self.nb:
             out.update(buck_i=i_b.copy(), buck_p=vd[self.buck.dc_bus] * i_b)
         return out

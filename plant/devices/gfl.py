@@ -1,12 +1,12 @@
-"""Grid-following VSC / interlinking converter (spec 02a 9, spec A 6.2-6.3), pu, seconds.
+"""Grid-following VSC / interlinking converter (§2.4, Figs. 2.6-2.9; §A.7, (A.6)-(A.10)), pu, seconds.
 
 Current type: it injects i e^{j delta} into its bus (common frame). Quantities without superscript
 are in the converter's PLL frame (angle delta, speed omega_PLL); v_o = v_bus^c e^{-j delta}.
 
-    PLL (02a 9.2):       dx_PLL/dt = K_I,PLL v_oq,  omega_PLL = x_PLL + K_P,PLL v_oq,
+    PLL (Fig. 2.7):      dx_PLL/dt = K_I,PLL v_oq,  omega_PLL = x_PLL + K_P,PLL v_oq,
                          d delta/dt = omega_b (omega_PLL - omega_com)
     power control (A.8)-(A.9):  i* = (P_ref - j Q_ref) v_o / |v_o|^2   (v_o conj(i*) = P_ref + jQ_ref)
-    current PI (02a 9.4): d gamma/dt = i* - i,
+    current PI (Fig. 2.9): d gamma/dt = i* - i,
                          v_i = K_PC (i* - i) + K_IC gamma + j omega_PLL L_f i [+ v_o]
     L filter (2.30):     (L_f/omega_b) di/dt = v_i - v_o - R_f i - j omega_PLL L_f i
     DC side (A.6):       P_AC = Re(v_o conj(i)),  P_DC = P_AC + alpha + beta |P_AC| + gamma P_AC^2
@@ -24,9 +24,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from gridswarm.plant.devices.base import RowBlock
-from gridswarm.plant.powerflow import _loss_slope, converter_loss
-from gridswarm.plant.system import GFl
+from ..powerflow import _loss_slope, converter_loss
+from ..system import GFl
+from .base import RowBlock
 
 ROWS = ("theta", "PLL", "PIid", "PIiq", "id", "iq", "PIdc")
 R = {name: k for k, name in enumerate(ROWS)}
@@ -175,7 +175,7 @@ class GflBlock(RowBlock):
         return d[self.present]
 
     def initial(self, pf, rot, i_br, ctx):
-        """Spec A 6.2: PLL on the bus voltage (v_oq = 0), x_PLL = omega, i = conj(S / v_o),
+        """The closed-form steady state (§A.3.1): PLL on the bus voltage (v_oq = 0), x_PLL = omega, i = conj(S / v_o),
         K_IC gamma = R_f i [+ v_o without feed-forward], K_I,DC z = PF P_AC."""
         p = self.p
         v_c = pf.v_bus[p.bus] * rot

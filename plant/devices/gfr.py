@@ -1,4 +1,5 @@
-"""Grid-forming VSC with droop, power low-pass filters and cascaded V/I PI control (spec 02a 6).
+"""Grid-forming VSC with droop, power low-pass filters and cascaded V/I PI control (§2.4-2.5,
+Figs. 2.10-2.12, (2.64)).
 
 One block holds every GFr of a case; each equation below runs over all converters at once.
 Space vectors are complex (x = x_d + j x_q); quantities without superscript are in the
@@ -6,7 +7,7 @@ converter's own frame, which turns at the droop frequency; ``_c`` marks the comm
 The coupling inductor R_c + jL_c is a branch of the network block (common frame, as VFlexP),
 so the block sees its current i_o^c and returns its filter-capacitor voltage v_o^c.
 
-States per converter (spec 02a 6.8, Table 3.7 groups), in this order:
+States per converter (the groups of Table 3.7), in this order:
     theta (frame angle delta), Pf, Qf, PIvd, PIvq, PIid, PIiq, ild, ilq, vod, voq, [VIzd, VIzq], w*, E*.
 VIz is the washout state of a transient virtual impedance (only when ``vi_wc`` > 0).
 w* and E* are the secondary set points omega*_i, E*_i: held by the plant (zero derivative), moved
@@ -19,10 +20,12 @@ Complexity levels (App. B.2): "full"; "static_cc" (B.12: i_l = i_l*, no PIi, Lf 
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import ArrayLike
 
-from gridswarm.plant.devices.base import RowBlock
-from gridswarm.plant.network import Branches
-from gridswarm.plant.system import GFr
+from ..network import Branches
+from ..powerflow import PowerFlowResult
+from ..system import GFr
+from .base import RowBlock
 
 ROWS = ("theta", "Pf", "Qf", "PIvd", "PIvq", "PIid", "PIiq", "ild", "ilq", "vod", "voq", "VIzd", "VIzq", "w*", "E*")
 INNER = ("PIvd", "PIid", "ild", "vod", "VIzd")  # complex inner states, in inner_derivatives' order
@@ -37,7 +40,7 @@ def _c(full: np.ndarray, name: str) -> np.ndarray:
     return full[k] + 1j * full[k + 1]
 
 
-def _k(a) -> np.ndarray:
+def _k(a: ArrayLike) -> np.ndarray:
     """Per-converter parameter (n,) broadcast against a tangent (n, k)."""
     return np.asarray(a)[..., None]
 
@@ -93,8 +96,9 @@ class GFrBlock(RowBlock):
                 - self._vi_drop_jvp(omega, domega, i_o, di_o, _c(full, "VIzd"), _c(dfull, "VIzd")))
 
     def _vi_drop(self, omega, i_o, z):
-        """Virtual-impedance drop (spec 02a 7): (R_VI + j omega L_VI) times i_o (variant 3) or
-        times its washout HPF(i_o) = i_o - z (variants 4 and 5) where ``vi_wc`` > 0."""
+        """Virtual-impedance drop (§2.5.2): (R_VI + j omega L_VI) times i_o (quasi-stationary, D'Arco,
+        Fig. 2.15) or times its washout HPF(i_o) = i_o - z ((2.51), Paquette & Divan; the transient virtual
+        resistor of Fig. 2.16 with L_VI = 0) where ``vi_wc`` > 0."""
         hpf = np.where(self.wc > 0, i_o - z, i_o)
         return (self.p.r_vi + 1j * omega * self.p.l_vi) * hpf
 
@@ -129,7 +133,8 @@ class GFrBlock(RowBlock):
         v_o, dv_o = self._v_o(full, i_o), self._v_o_jvp(full, dfull, i_o, di_o)
         return v, dv_o * _k(rot) + _k(v_o) * drot  # v_o^c = v_o e^{j theta}
 
-    def algebraic_jvp(self, full, dfull, i_o_c, di_o_c) -> tuple[dict, dict]:
+    def algebraic_jvp(self, full: np.ndarray, dfull: np.ndarray, i_o_c: np.ndarray,
+                      di_o_c: np.ndarray) -> tuple[dict, dict]:
         """``algebraic`` and its tangent (same keys; tangents (n, k))."""
         p = self.p
         a = self.algebraic(full, i_o_c)
@@ -147,13 +152,14 @@ class GFrBlock(RowBlock):
         da["e"] = dfull[R["E*"]] - _k(p.n_q) * da["qf"]  # (2.64b)
         return a, da
 
-    def derivatives_full_jvp(self, full, dfull, i_o_c, di_o_c, omega_com: float, domega_com):
+    def derivatives_full_jvp(self, full: np.ndarray, dfull: np.ndarray, i_o_c: np.ndarray, di_o_c: np.ndarray,
+                             omega_com: float, domega_com: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(d, dd): ``derivatives_full`` and its tangent (rows, n, k); domega_com (k,)."""
         p, wb = self.p, self.omega_b
         a, da = self.algebraic_jvp(full, dfull, i_o_c, di_o_c)
         d = self.derivatives_full(full, i_o_c, omega_com)
         dd = np.zeros(dfull.shape)
-        dd[R["theta"]] = wb * (da["omega"] - np.asarray(domega_com)[None, :])  # spec 02a 6.7
+        dd[R["theta"]] = wb * (da["omega"] - np.asarray(domega_com)[None, :])  # frame angle, (3.16)
         if p.lpf:
             dd[R["Pf"]] = (da["p"] - da["pf"]) / _k(p.tau_f)
             dd[R["Qf"]] = (da["q"] - da["qf"]) / _k(p.tau_f)
@@ -186,7 +192,7 @@ class GFrBlock(RowBlock):
         p, wb = self.p, self.omega_b
         a = self.algebraic(full, i_o_c)
         d = np.zeros_like(full)
-        d[R["theta"]] = wb * (a["omega"] - omega_com)  # spec 02a 6.7
+        d[R["theta"]] = wb * (a["omega"] - omega_com)  # frame angle, (3.16) against the common frame
         if p.lpf:
             d[R["Pf"]] = (a["p"] - a["pf"]) / p.tau_f
             d[R["Qf"]] = (a["q"] - a["qf"]) / p.tau_f
@@ -202,8 +208,9 @@ class GFrBlock(RowBlock):
         """Inner loops and LC filter in the own frame (Fig. 2.11, (2.30)-(2.31)).
 
         ``xc`` stacks the complex states (phi, gamma, i_l, v_o, z); inputs: the droop voltage set point
-        e = E* - n_Q Q_f, the output current i_o, the droop frequency omega (controller decoupling,
-        [AMBIG] A5) and the frame speed omega_fr (plant cross-coupling). Linear in (xc, e, i_o) and
+        e = E* - n_Q Q_f, the output current i_o, the droop frequency omega (controller decoupling: our
+        choice, as VFlexP; Fig. 2.11 writes omega, Bidram et al. the nominal value) and the frame speed
+        omega_fr (plant cross-coupling). Linear in (xc, e, i_o) and
         affine in (omega, omega_fr): the EMT solver takes its companion matrices from this function.
         Rows of absent states (reduced levels) come back as zero.
 
@@ -214,7 +221,8 @@ class GFrBlock(RowBlock):
         T = tan is not None
         if T:
             (t_phi, t_gam, t_il, t_vo, t_z), t_e, t_io, t_w, t_wfr = tan
-            phi_, gam_, i_l_, v_o_, i_o_, omega_, omega_fr_ = (_k(a) for a in (phi, gam, i_l, v_o, i_o, omega, omega_fr))
+            phi_, gam_, i_l_, v_o_, i_o_, omega_, omega_fr_ = (_k(a) for a in
+                                                              (phi, gam, i_l, v_o, i_o, omega, omega_fr))
         dz = self.wc * (i_o - z)  # washout low-pass state: HPF(i_o) = i_o - z
         if T:
             t_dz = _k(self.wc) * (t_io - t_z)
@@ -228,12 +236,12 @@ class GFrBlock(RowBlock):
                        + 1j * _k(p.c_f) * (t_w * v_o_ + omega_ * t_vo))
         cc = self.cc
         dgam = i_l_ref - i_l
-        v_i = p.k_pc * dgam + p.k_ic * gam + 1j * omega * p.l_f * i_l + p.voltage_ff * v_o  # (A4)
+        v_i = p.k_pc * dgam + p.k_ic * gam + 1j * omega * p.l_f * i_l + p.voltage_ff * v_o  # [+ v_o] feed-forward
         di_l = wb / p.l_f * (v_i - v_o - p.r_f * i_l - 1j * omega_fr * p.l_f * i_l)  # (2.30)
         if T:
             t_dgam = t_ilref - t_il
             t_vi = (_k(p.k_pc) * t_dgam + _k(p.k_ic) * t_gam + 1j * _k(p.l_f) * (t_w * i_l_ + omega_ * t_il)
-                    + _k(p.voltage_ff) * t_vo)  # (A4)
+                    + _k(p.voltage_ff) * t_vo)  # [+ v_o] feed-forward
             t_dil = wb / _k(p.l_f) * (t_vi - t_vo - _k(p.r_f) * t_il
                                       - 1j * _k(p.l_f) * (t_wfr * i_l_ + omega_fr_ * t_il))  # (2.30)
         if not cc.all():  # (B.12) where the current loop is static: i_l = i_l*
@@ -313,7 +321,7 @@ class GFrBlock(RowBlock):
         i_br[self.branches] = i_o
         return self.pack(self.initial_full(pf.gfr_v_o * rot, i_o, pf.omega))
 
-    def reference_rotation(self, pf) -> complex:
+    def reference_rotation(self, pf: PowerFlowResult) -> complex:
         """Rotation that puts the first converter's own d-axis on the common d-axis (frame "device")."""
         p = self.p
         z_vi = 0.0 if self.wc[0] > 0 else p.r_vi[0] + 1j * p.l_vi[0]
@@ -336,24 +344,25 @@ class GFrBlock(RowBlock):
                 full[R[row]] = np.where(np.isnan(val), full[R[row]], val)
         return self.pack(full)
 
-    # ----------------------------------------------------------------- initialisation (spec 02a 12)
+    # ----------------------------------------------------------------- initialisation (§A.3.1)
     def initial_full(self, v_o_c: np.ndarray, i_o_c: np.ndarray, omega: float = 1.0) -> np.ndarray:
         """Steady state at the power-flow frequency ``omega`` [pu] from the PF capacitor voltage and
-        coupling current (spec 02a 12, which takes omega = 1)."""
+        coupling current: our closed form of the block-wise initialisation of §A.3.1 (VFlexP's takes
+        omega = 1)."""
         p = self.p
         full = np.zeros(self.present.shape)
-        # Own d-axis on v_o + Z_VI i_o, so that v_o* has no q-component (spec 02a 12, step 3); a
+        # Own d-axis on v_o + Z_VI i_o, so that v_o* has no q-component (Fig. 2.12: v*_oq = 0); a
         # washout virtual impedance has no drop in steady state.
         z_vi = np.where(self.wc > 0, 0.0, p.r_vi + 1j * omega * p.l_vi)
         theta = np.angle(v_o_c + z_vi * i_o_c)
         v_o, i_o = v_o_c * np.exp(-1j * theta), i_o_c * np.exp(-1j * theta)
         s = v_o * np.conj(i_o)
-        i_l = i_o + v_o / p.r_cf + 1j * omega * p.c_f * v_o  # step 4
-        phi = (i_l - p.f_i * i_o - 1j * omega * p.c_f * v_o) / p.k_iv  # step 8
-        gam = (p.r_f * i_l + (~p.voltage_ff) * v_o) / p.k_ic  # step 9
+        i_l = i_o + v_o / p.r_cf + 1j * omega * p.c_f * v_o  # C_f at rest, (2.31)
+        phi = (i_l - p.f_i * i_o - 1j * omega * p.c_f * v_o) / p.k_iv  # voltage PI output = i_l (Fig. 2.11)
+        gam = (p.r_f * i_l + (~p.voltage_ff) * v_o) / p.k_ic  # current PI output = v_i, L_f at rest
         full[R["Pf"]], full[R["Qf"]] = s.real, s.imag
         full[R["theta"]] = theta + p.m_d * s.real
-        full[R["w*"]] = omega + p.m_p * s.real  # step 7
+        full[R["w*"]] = omega + p.m_p * s.real  # droop (2.64a) at the power-flow frequency
         full[R["E*"]] = (v_o + z_vi * i_o).real + p.n_q * s.imag
         for name, val in (("PIvd", phi), ("PIid", gam), ("ild", i_l), ("vod", v_o), ("VIzd", i_o)):
             full[R[name]], full[R[name] + 1] = val.real, val.imag

@@ -1,4 +1,4 @@
-"""The main grid: a stiff source v_g e^{j omega_b (f_g - 1) t} behind R_g + jX_g (spec 02a 1, 04 1.1).
+"""The main grid: a stiff source v_g e^{j omega_b (f_g - 1) t} behind R_g + jX_g (§4.2.1).
 
 Its branch is switched by the main-grid PCC breaker. No states; the source phasor turns in the
 common frame when the grid frequency differs from 1 pu.
@@ -8,9 +8,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from gridswarm.plant.devices.base import Block
-from gridswarm.plant.network import Branches
-from gridswarm.plant.system import MainGrid
+from ..network import Branches
+from ..system import MainGrid
+from .base import Block
 
 
 class GridBlock(Block):

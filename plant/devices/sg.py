@@ -1,4 +1,6 @@
-"""Second-order synchronous generator: constant flux psi_f behind R_s + jL_s (spec A 6.6), pu, s.
+"""Second-order synchronous generator: constant flux psi_f behind R_s + jL_s, pu, s. Table A.2
+names the model (Y. Li & Gu 2024); its equations below are our reconstruction, which reproduces the
+eigenvalues of Tables A.3-A.4.
 
 Voltage type. Each machine owns an EMF node with e^c = j omega psi_f e^{j delta} (common frame)
 and a stator branch (kind "stator", R_s + jL_s, from the EMF node to its bus) that the network
@@ -7,7 +9,7 @@ stator equation (L_s/omega_b) di/dt = e - v - R_s i - j omega L_s i: with i^c = 
 d delta/dt = omega_b (omega - omega_com), the j omega L_s i term becomes j omega_com L_s i^c.
 
 States per machine: theta (rotor angle delta; absent for the frame reference), omega, with
-    2H d(omega)/dt = T_m - T_e - D (omega - 1),  T_e = Re(e conj(i)) / omega  (= psi_f i_q)  (A 6.6)
+    2H d(omega)/dt = T_m - T_e - D (omega - 1),  T_e = Re(e conj(i)) / omega  (= psi_f i_q)
     d(delta)/dt = omega_b (omega - omega_com).
 psi_f and T_m are operating-point constants taken from the power flow when the model is built.
 """
@@ -16,9 +18,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from gridswarm.plant.devices.base import Block
-from gridswarm.plant.network import Branches
-from gridswarm.plant.system import SyncGen
+from ..network import Branches
+from ..powerflow import PowerFlowResult
+from ..system import SyncGen
+from .base import Block
 
 
 class SgBlock(Block):
@@ -117,11 +120,11 @@ class SgBlock(Block):
         i = np.conj((pf.sg_p + 1j * pf.sg_q) / v)
         return v + (p.r_s + 1j * p.l_s) * i, i
 
-    def reference_rotation(self, pf) -> complex:
+    def reference_rotation(self, pf: PowerFlowResult) -> complex:
         """Rotation by -delta_0 of the first machine, so that its EMF lies on the common q-axis."""
         return np.exp(-1j * (np.angle(self._e0(pf)[0][0]) - np.pi / 2))
 
-    def operating_point(self, pf) -> None:
+    def operating_point(self, pf: PowerFlowResult) -> None:
         e0, i = self._e0(pf)
         self.psi_f = np.abs(e0)
         self.t_m = (e0 * np.conj(i)).real  # T_m = T_e at omega = 1 (both invariant to the frame rotation)

@@ -1,8 +1,8 @@
-"""Modal analysis of a linear model dx/dt = A x + B u (spec 03 §1, spec A §3.2, thesis §3.2).
+"""Modal analysis of a linear model dx/dt = A x + B u (thesis §3.2, §A.3.3).
 
 Eigen-decomposition (3.3) with W = V^-1 (left eigenvectors are never normalised separately),
 participation factors (3.4)-(3.6), eigenvalue sensitivity (3.2), root loci over a parameter
-sweep, and the thesis' (phase, magnitude) eigenvalue display (spec 02b §4.3)."""
+sweep, and the thesis' (phase, magnitude) eigenvalue display (Figs. 2.22, 2.27)."""
 
 from __future__ import annotations
 
@@ -14,14 +14,14 @@ import numpy as np
 from scipy.linalg import eig, solve
 from scipy.optimize import linear_sum_assignment
 
-COND_WARN = 1e10  # spec 03 §2.8 N6
+COND_WARN = 1e10  # our choice: beyond it (clustered modes of identical converters) W = V^-1 is unreliable
 
 
 def participation(V: np.ndarray, W: np.ndarray) -> np.ndarray:
     """Normalised participation factors (3.6): P[j, i] = |V[j,i]| |W[i,j]| / sum_k |V[k,i]| |W[i,k]|.
 
     Rows are states, columns are modes; every column sums to 1. Invariant to eigenvector scaling
-    and to any diagonal state scaling (spec 03 §1.4)."""
+    and to any diagonal state scaling (x -> S x sends v -> S v, w^T -> w^T S^-1)."""
     M = np.abs(V) * np.abs(W).T
     return M / M.sum(axis=0)
 
@@ -63,7 +63,7 @@ class ModalResult:
 
 
 def modes(A: np.ndarray, names: Sequence[str] | None = None) -> ModalResult:
-    """Eigen-decomposition (3.3) and participation factors (3.6) of A; warns if cond(V) > 1e10 (N6)."""
+    """Eigen-decomposition (3.3) and participation factors (3.6) of A; warns if cond(V) > COND_WARN."""
     A = np.asarray(A, dtype=float)
     lam, V = eig(A)
     order = np.lexsort((lam.imag, lam.real))
@@ -95,7 +95,7 @@ def root_locus(build_A: Callable[[float], np.ndarray], values: Sequence[float]) 
 
 
 def phase_magnitude(lam: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Display coordinates of spec 02b §4.3 (thesis Figs. 2.22, 2.27): for the eigenvalues with
+    """Display coordinates of thesis Figs. 2.22, 2.27 (§2.7.2): for the eigenvalues with
     Im >= 0 only (the positive-imaginary member of each pair), returns (phase in degrees in
     [0, 360), magnitude |lambda|, stable) with stable iff 90 < phase < 270."""
     lam = np.asarray(lam)[np.asarray(lam).imag >= 0]
@@ -103,7 +103,8 @@ def phase_magnitude(lam: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray
     return phase, np.abs(lam), (phase > 90.0) & (phase < 270.0)
 
 
-def parameter_sensitivity(build_A: Callable[[float], np.ndarray], alpha: float, rel_step: float = 1e-4):
+def parameter_sensitivity(build_A: Callable[[float], np.ndarray], alpha: float,
+                          rel_step: float = 1e-4) -> tuple[np.ndarray, np.ndarray]:
     """Eigenvalues of build_A(alpha) and their sensitivities d lambda_i / d alpha (3.2) to a model
     parameter: w_i^T (dA/d alpha) v_i, with dA/d alpha the central difference of the (exact) state
     matrices at alpha (1 +- rel_step); ``build_A`` re-solves the operating point for each value, so

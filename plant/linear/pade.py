@@ -1,11 +1,12 @@
-"""Padé approximation of a constant communication delay e^{-sT} (spec 02b §4.2, spec 03 §4,
-thesis §2.7.2; Olfati-Saber & Murray 2004)."""
+"""Padé approximation of a constant communication delay e^{-sT}: the thesis replaces every delay of
+its linear models by a third-order one (§2.7.2, §3.3.3, App. C; Olfati-Saber & Murray 2004)."""
 
 from __future__ import annotations
 
 from math import factorial
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 SS = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
@@ -23,7 +24,7 @@ def pade_coefficients(order: int) -> np.ndarray:
 
 
 def pade3(T: float) -> SS:
-    """Third-order Padé realisation of spec 02b §4.2 (companion form in s):
+    """Third-order Padé approximation (§2.7.2), realised in companion form in s (our choice of realisation):
     A = [[0,1,0],[0,0,1],[-a0,-a1,-a2]], B = [0,0,1]^T, C = [2 a0, 0, 2 a2], D = -1 with
     a2 = 12/T, a1 = 60/T^2, a0 = 120/T^3. T = 0 gives a pure feed-through D = 1 with no states."""
     if T == 0:
@@ -34,7 +35,8 @@ def pade3(T: float) -> SS:
 
 
 def pade(T: float, order: int = 3) -> SS:
-    """Order-N (N, N) Padé realisation in the well-scaled controllable canonical form of spec 03 §4:
+    """Order-N (N, N) Padé realisation in a well-scaled controllable canonical form (our choice; the
+    realisation Simulink linearises to is not stated):
     A = (1/T) M, B = (1/T) e_1 with M the companion matrix of the monic denominator in p = sT, and
     C the coefficients of numerator - D * denominator; D = (-1)^N. For N = 3: A = (1/T)[[-12,-60,
     -120],[1,0,0],[0,1,0]], C = [24, 0, 240], D = -1 (a diagonal rescaling and reversal of the
@@ -55,7 +57,7 @@ def pade(T: float, order: int = 3) -> SS:
     return M / T, B, (num[1:] - D * den[1:])[None, :], np.full((1, 1), D)
 
 
-def series_delay(A, B, C, D, T: float, order: int = 3) -> SS:
+def series_delay(A: ArrayLike, B: ArrayLike, C: ArrayLike, D: ArrayLike, T: float, order: int = 3) -> SS:
     """Delay every input channel of (A, B, C, D) by T through its own Padé block :func:`pade`
     (u -> R_N(s) u -> system). States: the plant's first, then order states per input channel."""
     A, B, C, D = (np.atleast_2d(np.asarray(M, dtype=float)) for M in (A, B, C, D))

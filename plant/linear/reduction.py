@@ -1,5 +1,5 @@
-"""Linear model-order reduction (spec 03 §3.1, spec A §3.4, thesis App. B eqs. B.1-B.6 and
-App. A §A.4.2): truncation, residualisation (singular perturbation), balanced and modal
+"""Linear model-order reduction (thesis App. B eqs. B.1-B.6 and App. A §A.4.2): truncation,
+residualisation (singular perturbation), balanced and modal
 ("reduced diagonal") residualisation, plus the RC-based selection helpers of thesis §3.4.3."""
 
 from __future__ import annotations
@@ -8,6 +8,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .modal import modes
 from .relevance import balanced_realization
@@ -33,26 +34,27 @@ class Reduced:
         return self.A, self.B, self.C, self.D
 
 
-def _split(n: int, keep) -> tuple[np.ndarray, np.ndarray]:
+def _split(n: int, keep: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
     mask = np.zeros(n, dtype=bool)
     mask[np.asarray(keep)] = True
     return np.flatnonzero(mask), np.flatnonzero(~mask)
 
 
-def _as_arrays(A, B, C, D):
+def _as_arrays(A: ArrayLike, B: ArrayLike, C: ArrayLike,
+               D: ArrayLike | None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     A, B, C = (np.atleast_2d(np.asarray(M)) for M in (A, B, C))
     D = np.zeros((C.shape[0], B.shape[1])) if D is None else np.atleast_2d(np.asarray(D))
     return A, B, C, D
 
 
-def truncate(A, B, C, D, keep) -> Reduced:
+def truncate(A: ArrayLike, B: ArrayLike, C: ArrayLike, D: ArrayLike | None, keep: ArrayLike) -> Reduced:
     """Truncation (B.2): x_dot_r = A11 x_r + B1 u, y = C1 x_r + D u; the DC gain is generally lost."""
     A, B, C, D = _as_arrays(A, B, C, D)
     r, lr = _split(A.shape[0], keep)
     return Reduced(A[np.ix_(r, r)], B[r], C[:, r], D, r, np.zeros((len(lr), len(r))), np.zeros((len(lr), B.shape[1])))
 
 
-def residualise(A, B, C, D, keep) -> Reduced:
+def residualise(A: ArrayLike, B: ArrayLike, C: ArrayLike, D: ArrayLike | None, keep: ArrayLike) -> Reduced:
     """Residualisation (B.3)-(B.6): x_dot_lr = 0 gives x_lr = -A22^-1 (A21 x_r + B2 u) and
     A_r = A11 - A12 A22^-1 A21, B_r = B1 - A12 A22^-1 B2, C_r = C1 - C2 A22^-1 A21,
     D_r = D - C2 A22^-1 B2. Keeps G(0) when A is non-singular. Raises if A22 is singular."""
@@ -68,8 +70,9 @@ def residualise(A, B, C, D, keep) -> Reduced:
     return Reduced(A[np.ix_(r, r)] + A12 @ Kx, B[r] + A12 @ Ku, C[:, r] + C2 @ Kx, D + C2 @ Ku, r, Kx, Ku)
 
 
-def balanced_reduce(A, B, C, D, r: int, method: str = "residualise") -> Reduced:
-    """Reduced-order balanced realisation (spec A §3.4): balance (spec 03 §2.2), keep the r balanced
+def balanced_reduce(A: ArrayLike, B: ArrayLike, C: ArrayLike, D: ArrayLike | None, r: int,
+                    method: str = "residualise") -> Reduced:
+    """Reduced-order balanced realisation (§A.4.2): balance ((3.9)-(3.11), Laub et al. 1987), keep the r balanced
     states with the largest HSVs, residualise (DC gain kept) or truncate (bound 2 sum of neglected g)
     the others. The states are balanced states, not physical ones."""
     A, B, C, D = _as_arrays(A, B, C, D)
@@ -78,8 +81,9 @@ def balanced_reduce(A, B, C, D, r: int, method: str = "residualise") -> Reduced:
     return reduce(bal.T @ A @ bal.Tinv, bal.T @ B, C @ bal.Tinv, D, np.arange(r))
 
 
-def modal_reduce(A, B, C, D, keep_modes: Sequence[int], method: str = "residualise") -> Reduced:
-    """"Reduced diagonal" model (spec A §3.4): modal coordinates, then residualise (or truncate) the
+def modal_reduce(A: ArrayLike, B: ArrayLike, C: ArrayLike, D: ArrayLike | None, keep_modes: Sequence[int],
+                 method: str = "residualise") -> Reduced:
+    """"Reduced diagonal" model (§A.4.2): modal coordinates, then residualise (or truncate) the
     modes not in ``keep_modes`` (indices into :func:`modes` order; must be closed under complex
     conjugation). A real invariant-subspace basis (Re v, Im v per pair) is used, so the reduced
     model is real and block-diagonal in the kept modes, and residualisation keeps G(0)."""
@@ -103,7 +107,8 @@ def modal_reduce(A, B, C, D, keep_modes: Sequence[int], method: str = "residuali
 
 def select_by_threshold(rc: np.ndarray, threshold: float) -> np.ndarray:
     """Indices (ascending) of the states with RC >= threshold; use the same normalisation as the
-    threshold (spec 03 §2.5: App. A thresholds are sum-normalised, the Ch. 3 tables max-normalised)."""
+    threshold (by our reading the thresholds of §A.4.2 are sum-normalised, as VFlexP's RC; the Ch. 3
+    tables are max-normalised, (3.15))."""
     return np.flatnonzero(np.asarray(rc) >= threshold)
 
 

@@ -1,9 +1,10 @@
-"""State relevance (relevance coefficient, RC) of a stable linear model (spec 03 §2, thesis §3.3,
+"""State relevance (relevance coefficient, RC) of a stable linear model (thesis §3.3,
 Tomás-Martín et al. 2023).
 
 Stages: Gramians (3.8) -> square-root balanced realisation (3.9)-(3.11) -> participation of the
-balanced system -> eigenvalue relevance (3.12)-(3.13) -> state relevance (3.14)-(3.15). The
-numerical notes N1-N9 of spec 03 §2.8 are implemented as described in each function."""
+balanced system -> eigenvalue relevance (3.12)-(3.13) -> state relevance (3.14)-(3.15). The thesis
+uses MATLAB's balreal; the numerical safeguards (residual checks, scaling, floors, the handling of
+unstable and non-minimal systems) are our own, described in each function."""
 
 from __future__ import annotations
 
@@ -11,19 +12,20 @@ import dataclasses
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.linalg import block_diag, eigh, matrix_balance, schur, solve_continuous_lyapunov, solve_sylvester, svd
 
 from .modal import ModalResult, modes, participation
 
-RESIDUAL_WARN = 1e-8  # N1
-MINIMAL_TOL = 1e-10  # N8
-HSV_GAP_WARN = 1e-8  # N9
+RESIDUAL_WARN = 1e-8  # relative Lyapunov residual above which a solve is suspect
+MINIMAL_TOL = 1e-10  # scaled modal controllability / observability below which a mode is non-minimal
+HSV_GAP_WARN = 1e-8  # relative gap below which two HSVs count as repeated (P_bar not unique)
 
 
 def _lyap(A: np.ndarray, Q: np.ndarray) -> np.ndarray:
-    """Solve A X + X A^T + Q = 0, symmetrise, warn on a relative residual above 1e-8 (N1)."""
+    """Solve A X + X A^T + Q = 0, symmetrise, warn on a relative residual above RESIDUAL_WARN."""
     X = solve_continuous_lyapunov(A, -Q)
     X = (X + X.T) / 2
     res = np.linalg.norm(A @ X + X @ A.T + Q) / max(np.linalg.norm(Q), np.finfo(float).tiny)
@@ -39,14 +41,16 @@ def gramians(A: np.ndarray, B: np.ndarray, C: np.ndarray) -> tuple[np.ndarray, n
 
 
 def _psd_factor(X: np.ndarray) -> np.ndarray:
-    """L with X = L L^T for a numerically semidefinite X (eigenvalues clipped at 0; N2)."""
+    """L with X = L L^T for a numerically semidefinite X (eigenvalues clipped at 0, where a Cholesky
+    factorisation would fail)."""
     lam, Q = eigh(X)
     return Q * np.sqrt(np.clip(lam, 0.0, None))
 
 
 def _sqrt_balance(A, B, C):
-    """Square-root balancing (Laub et al. 1987, spec 03 §2.2) of a stable (A, B, C) after an exact
-    power-of-two diagonal pre-scaling (N3). Returns (Mb, Nb, g) with Mb Nb = diag(g),
+    """Square-root balancing (Laub et al. 1987, as MATLAB's balreal) of a stable (A, B, C) after an exact
+    power-of-two diagonal pre-scaling (microgrid time constants span 1e-6 to 1e-1 s, Fig. 3.4; the RC is
+    invariant to a diagonal state scaling, so it improves accuracy only). Returns (Mb, Nb, g) with Mb Nb = diag(g),
     T = diag(g)^-1/2 Mb and T^-1 = Nb diag(g)^-1/2 in the original coordinates."""
     _, (d, _) = matrix_balance(A, permute=False, separate=True)
     Wc, Wo = gramians(A * d / d[:, None], B / d[:, None], C * d)
@@ -60,7 +64,8 @@ class Balanced:
     """Balanced realisation x_bar = T x (3.9). ``g`` are the Hankel singular values (descending for
     the stable part; ``g_unstable`` for the appended unstable part). ``Mb``, ``Nb`` are the
     unscaled factors (T = diag(d2)^-1/2 Mb, T^-1 = Nb diag(d2)^-1/2, Mb Nb = diag(d2)), where
-    ``d2`` is g floored at tol*g_1 for the stable part and 1 for the unstable part (N4)."""
+    ``d2`` is g floored at tol*g_1 for the stable part and 1 for the unstable part (T has factors
+    g^-1/2: the product form Mb, Nb keeps tiny HSVs from blowing up the balanced eigenvectors)."""
 
     T: np.ndarray
     Tinv: np.ndarray
@@ -79,11 +84,11 @@ def balanced_realization(A: np.ndarray, B: np.ndarray, C: np.ndarray, *, g_unsta
                          offset: float = 1e-8, tol: float = 1e-14) -> Balanced:
     """Square-root balanced realisation (3.9)-(3.11): T Wc T^T = T^-T Wo T^-1 = diag(g).
 
-    Unstable or marginal modes (Re(s) >= -offset*max(1, |Im s|), N7) raise a ValueError naming
+    Unstable or marginal modes (Re(s) >= -offset*max(1, |Im s|)) raise a ValueError naming
     them unless ``g_unstable`` is a positive float: then, as MATLAB ``balreal`` / VFlexP, the stable
     part is split off by an ordered real Schur form and a Sylvester block-diagonalisation,
     balanced, and the unstable part appended unchanged with HSV ``g_unstable`` (1e6 in VFlexP).
-    HSVs below tol*g_1 are floored for the division by sqrt(g) only, with a warning (N4)."""
+    HSVs below tol*g_1 are floored for the division by sqrt(g) only, with a warning."""
     A, B, C = (np.atleast_2d(np.asarray(M, dtype=float)) for M in (A, B, C))
     n = A.shape[0]
     lam = np.linalg.eigvals(A)
@@ -133,7 +138,7 @@ class RelevanceResult:
     ``modal.lam``): ``r_lambda_hat`` (3.12) and ``r_lambda`` (3.13). ``hsv`` and the balanced
     realisation (Ab, Bb, Cb, Db, T, Tinv) with its participation ``Pbar`` (None for
     method='rel_approx'). ``flagged_modes``: indices of modes found uncontrollable or
-    unobservable (N8)."""
+    unobservable (scaled modal controllability or observability below MINIMAL_TOL)."""
 
     names: list[str]
     rc_max: np.ndarray
@@ -176,15 +181,17 @@ class RelevanceResult:
 def relevance(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray | None = None,
               names: Sequence[str] | None = None, normalisation: str = "max", *, method: str = "rel",
               g_unstable: str | float = "error", nonminimal: str = "zero", tol: float = 1e-14) -> RelevanceResult:
-    """Relevance coefficient of every state (spec 03 §2.9).
+    """Relevance coefficient of every state (§3.3, (3.12)-(3.15)).
 
     method='rel' ("Rel."): R_hat_lambda = g^T P_bar (3.12) with P_bar the participation (3.6) of the
-    balanced system, computed with V_bar = T V and W_bar = W T^-1 (same mode order, N5) in the
-    product form of N4; method='rel_approx' ("Rel. ap."): R_hat_lambda = -1/Re(lambda).
+    balanced system, computed with V_bar = T V and W_bar = W T^-1 (the same mode order by
+    construction, no second eigen-solve to match) in the product form of ``Balanced``;
+    method='rel_approx' ("Rel. ap."): R_hat_lambda = -1/Re(lambda).
     Then R_lambda = R_hat_lambda / max (3.13), R_hat_x = P R_lambda (3.14), R_x = R_hat_x / max
     or / sum (3.15). ``nonminimal='zero'`` sets R_hat_lambda = 0 for modes whose scaled modal
     controllability |w_i^T B|/(|w_i||B|) or observability |C v_i|/(|C||v_i|) is below 1e-10
-    (N8); 'raw' keeps the computed value. D has no effect on the RC (§2.0)."""
+    (our choice: their balanced participation is round-off noise); 'raw' keeps the computed value.
+    D has no effect on the RC (it enters neither the Gramians nor the modes)."""
     if normalisation not in ("max", "sum"):
         raise ValueError("normalisation must be 'max' or 'sum'")
     A, B, C = (np.atleast_2d(np.asarray(M, dtype=float)) for M in (A, B, C))
@@ -218,7 +225,8 @@ def relevance(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray | None 
 
 
 def eig_order(modal: ModalResult) -> np.ndarray:
-    """The "Eig." state order x3 of thesis Tables 3.3-3.4 (reconstruction A6 of spec 03): modes by
+    """The "Eig." state order x3 of thesis Tables 3.3-3.4 (our reconstruction: the thesis gives no
+    algorithm): modes by
     descending time constant -1/Re(lambda); each takes the not-yet-assigned state with the largest
     participation. Returns, per state, its 1-based position in that order (1 = kept first)."""
     rank = np.zeros(len(modal.lam), dtype=int)
@@ -230,7 +238,7 @@ def eig_order(modal: ModalResult) -> np.ndarray:
 
 
 def relevance_on_subspace(A: np.ndarray, B: np.ndarray, C: np.ndarray, N: np.ndarray, D: np.ndarray | None = None,
-                          names: Sequence[str] | None = None, **kw) -> RelevanceResult:
+                          names: Sequence[str] | None = None, **kw: Any) -> RelevanceResult:
     """Relevance of the original states of a system whose motion lives on range(N).
 
     ``N`` (n x r, orthonormal columns) spans an A-invariant subspace holding range(A) and range(B):

@@ -4,11 +4,16 @@ apply_event and measure; ``advance`` returns ``Records``."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
-from typing import Callable
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
+from numpy.typing import ArrayLike
+
+if TYPE_CHECKING:
+    from ..model import Model
 
 
 @dataclass
@@ -22,3 +27,23 @@ class Records:
     @cached_property
     def x(self) -> np.ndarray:
         return self.make_x()
+
+
+class Solver(Protocol):
+    """What ``simulate`` and the plant process need of an integrator (times in s, states in the
+    model layout, set points in pu)."""
+
+    name: str
+    model: Model
+
+    def load_state(self, t: float, x: np.ndarray) -> None: ...
+
+    def advance(self, n_steps: int, record_every: int = 0) -> Records: ...
+
+    def state(self) -> np.ndarray: ...
+
+    def set_setpoints(self, omega_star: ArrayLike | None = None, e_star: ArrayLike | None = None) -> None: ...
+
+    def apply_event(self, kind: str, target: str, params: dict) -> None: ...
+
+    def measure(self) -> dict[str, np.ndarray]: ...

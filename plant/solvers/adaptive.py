@@ -1,6 +1,6 @@
 """Variable-step stiff integration of any ``Model``: scipy's BDF (or Radau) with the exact Jacobian.
 
-The offline counterpart of VFlexP's variable-step Simulink runs (spec A 3.5): once the d-q variables
+The offline counterpart of VFlexP's variable-step Simulink runs (§A.3.4): once the d-q variables
 settle to constants the step grows to seconds, so long runs of small systems (Appendix A, 50 s with
 a load pulse) cost a fraction of a fixed step. ``advance(n)`` integrates to t + n h in one call and
 samples the dense output every ``record_every`` h (h only sets the time grid); every event
@@ -11,31 +11,36 @@ Units: pu, seconds.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy.integrate import solve_ivp
 
-from gridswarm.plant.model import Model
-from gridswarm.plant.solvers import Records
+from ..model import Model
+from . import Records
 
 
 class AdaptiveSolver:
     name = "adaptive"
 
     def __init__(self, model: Model, h: float, method: str = "BDF", rtol: float = 1e-6, atol: float = 1e-9,
-                 jac="exact"):
+                 jac: str | Callable[[float, np.ndarray], np.ndarray] | None = "exact"):
         """``jac``: "exact" (``Model.jacobian``), any jac(t, x), or None (scipy's own finite differences)."""
         self.model, self.h, self.method, self.rtol, self.atol = model, float(h), method, rtol, atol
-        self.jac = model.jacobian if jac == "exact" else jac
-        self.t, self.x = 0.0, None
+        if isinstance(jac, str) and jac != "exact":
+            raise ValueError(f"jac must be 'exact', a function jac(t, x) or None, got {jac!r}")
+        self.jac = model.jacobian if isinstance(jac, str) else jac
         self.stats = dict(steps=0, nfev=0, njev=0, nlu=0)  # summed over all calls
+        self.load_state(0.0, model.initial_state(polish=False))
 
-    def load_state(self, t: float, x: np.ndarray):
+    def load_state(self, t: float, x: np.ndarray) -> None:
         self.t, self.x = float(t), np.array(x, float)
 
     def state(self) -> np.ndarray:
         return self.x.copy()
 
-    def advance(self, n_steps: int, record_every: int = 0):
+    def advance(self, n_steps: int, record_every: int = 0) -> Records:
         if n_steps <= 0:
             return Records(np.zeros(0), lambda: np.zeros((0, self.x.size)))
         t_end = self.t + n_steps * self.h
@@ -56,11 +61,11 @@ class AdaptiveSolver:
         x_rec = sol.sol(np.minimum(t_rec, t_end) - t0).T if nrec else np.zeros((0, self.x.size))
         return Records(t_rec, lambda: x_rec)
 
-    def set_setpoints(self, omega_star=None, e_star=None):
+    def set_setpoints(self, omega_star: ArrayLike | None = None, e_star: ArrayLike | None = None) -> None:
         self.x = self.model.set_setpoints(self.x, omega_star, e_star)
 
-    def apply_event(self, kind: str, target: str, params: dict):
+    def apply_event(self, kind: str, target: str, params: dict) -> None:
         self.x, _ = self.model.apply_event(kind, target, params, self.x)
 
-    def measure(self) -> dict:
+    def measure(self) -> dict[str, np.ndarray]:
         return self.model.measurements(self.t, self.x)

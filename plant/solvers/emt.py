@@ -1,8 +1,9 @@
 """EMT-style nodal solver in the common d-q frame: the plant's real-time integrator.
 
-Chosen by measurement (shared/notes/plant-performance.md sections 3-5): a monolithic implicit
-step spends 85 % of its time in a 4k-nnz sparse LU solve; this form solves a complex nodal system
-over the buses only (a tree: no fill-in), compiled with numba.
+Our choice, by measurement on a prototype of the 69-bus model: a monolithic implicit step spends
+85 % of its time in a 4k-nnz sparse LU solve, and explicit controls with a one-step delay are
+unstable at 100 us; this form solves a complex nodal system over the buses only (a tree: no
+fill-in), compiled with numba.
 
 * Every R-L branch becomes its trapezoidal (TR) companion i_{n+1} = G v_{n+1} + H_n, with
   G = (h a / 2) / (1 + h a z / 2), a = omega_b / L, z = R + jL (omega_com = 1 pu), static branches
@@ -40,11 +41,14 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from numba import njit
+from numpy.typing import ArrayLike
 
-from gridswarm.plant.devices.gfr import INNER, R as ROW
-from gridswarm.plant.model import Model, _pairs
-from gridswarm.plant.solvers import Records
+from gridswarm.errors import InputError
 
+from ..devices.gfr import INNER
+from ..devices.gfr import R as ROW
+from ..model import Model, _pairs
+from . import Records
 
 
 def supports(model: Model) -> str | None:
@@ -63,11 +67,137 @@ def supports(model: Model) -> str | None:
     return None
 
 
+# ---------------------------------------------------------------------------- kernel inputs
+# Columns of the per-converter tables (module-level integers: numba folds them at compile time).
+# sc: the droop, filter and frame states and the powers the corrector needs.
+SC_DELTA = 0  # frame angle delta [rad]
+SC_PF = 1  # filtered active power P_f [pu]
+SC_QF = 2  # filtered reactive power Q_f [pu]
+SC_W_STAR = 3  # frequency set point omega* [pu]
+SC_E_STAR = 4  # voltage set point E* [pu]
+SC_P = 5  # instantaneous p at the end of the last step [pu]
+SC_Q = 6  # instantaneous q at the end of the last step [pu]
+N_SC = 7
+# The model rows behind the first five columns (the last two are outputs, not states).
+SC_ROWS = ((SC_DELTA, "theta"), (SC_PF, "Pf"), (SC_QF, "Qf"), (SC_W_STAR, "w*"), (SC_E_STAR, "E*"))
+# hist: rates at the last two points for the second-order predictor.
+HIST_DPF = 0  # dP_f/dt at the last point [pu/s]
+HIST_DQF = 1  # dQ_f/dt at the last point [pu/s]
+HIST_DW = 2  # omega - 1 at the last point [pu]
+HIST_DPF_PREV = 3  # the same three at the point before
+HIST_DQF_PREV = 4
+HIST_DW_PREV = 5
+HIST_HAS_PREV = 6  # 1.0 when the point before came from a TR step (else the predictor is first order)
+N_HIST = 7
+# xc: the complex inner states in ``INNER`` order; the capacitor voltage v_o is the one the network sees.
+XC_VO = INNER.index("vod")
+# Branch roles in the kernel's network.
+ROLE_BUS = 0  # between buses, or from a bus to ground
+ROLE_KNOWN = 1  # from a known-voltage node (a main-grid source) to a bus
+ROLE_COUPLING = 2  # a converter's coupling inductor: enters through the converter's Norton equivalent
+
+
+class KernelBranches(NamedTuple):
+    """The kernel's branches: ends as kernel node indices (``to`` -1: ground), ``role`` one of
+    ROLE_BUS, ROLE_KNOWN, ROLE_COUPLING, and the TR companion i_{n+1} = G v_{n+1} + H_n with history
+    H_n = c2 i_n + G v_n (TR) or c1 i_n (BE half step); c1 = 0 for a static or open branch."""
+
+    frm: np.ndarray
+    to: np.ndarray
+    role: np.ndarray
+    G: np.ndarray
+    c1: np.ndarray
+    c2: np.ndarray
+
+
+class KernelLU(NamedTuple):
+    """SuperLU factors Pr Y Pc = L U of the nodal matrix (CSC, L with its unit diagonal first);
+    ``Uinv`` the reciprocals of U's diagonal."""
+
+    Lp: np.ndarray
+    Li: np.ndarray
+    Lx: np.ndarray
+    Up: np.ndarray
+    Ui: np.ndarray
+    Ux: np.ndarray
+    Uinv: np.ndarray
+    perm_r: np.ndarray
+    perm_c: np.ndarray
+
+
+class KernelCapacitors(NamedTuple):
+    """Bus capacitors: kernel bus, k = 2 C / (omega_b h) and the TR companion admittance G = k + j C."""
+
+    bus: np.ndarray
+    k: np.ndarray
+    G: np.ndarray
+
+
+class KernelSources(NamedTuple):
+    """Known-voltage nodes (main-grid sources): v_node = v e^{j w t}, w [rad/s]."""
+
+    node: np.ndarray
+    v: np.ndarray
+    w: np.ndarray
+
+
+class KernelConverters(NamedTuple):
+    """Per GFr: PCC bus and coupling branch (kernel indices), the TR companion of its inner loops
+    (x_{n+1} = Xh + PBo i_o,{n+1}: P = (I - h A / 2)^-1, Q = P (I + h A / 2), PBe, PBo the input
+    columns, PDw, PDfr, PDwo, PDfro the omega and frame-speed slopes), its Norton equivalent at the
+    PCC (i_o = Yn (v_o - v_pcc) + Kc H), the droop and filter constants, whether it is an ideal source
+    (B.13) with the omega slope ``zvi_w`` of its virtual impedance, and whether it is in service."""
+
+    bus: np.ndarray
+    br: np.ndarray
+    Pm: np.ndarray
+    Qm: np.ndarray
+    PBe: np.ndarray
+    PBo: np.ndarray
+    Yn: np.ndarray
+    Kc: np.ndarray
+    PDw: np.ndarray
+    PDwo: np.ndarray
+    PDfr: np.ndarray
+    PDfro: np.ndarray
+    m_p: np.ndarray
+    n_q: np.ndarray
+    m_d: np.ndarray
+    tau: np.ndarray
+    ideal: np.ndarray
+    zvi_w: np.ndarray
+    active: np.ndarray
+
+
+class KernelState(NamedTuple):
+    """What the kernel advances in place: branch currents and node voltages (common frame), bus
+    capacitor currents, the converters' inner states ``xc`` (own frame), their ``sc`` and ``hist``
+    tables (columns SC_*, HIST_*) and ``rot`` = e^{j theta} of the last step's rotations."""
+
+    i_br: np.ndarray
+    v_node: np.ndarray
+    i_cap: np.ndarray
+    xc: np.ndarray
+    sc: np.ndarray
+    hist: np.ndarray
+    rot: np.ndarray
+
+
+class KernelRecords(NamedTuple):
+    """Recorded samples: times and copies of the state arrays (records first)."""
+
+    t: np.ndarray
+    i_br: np.ndarray
+    v_node: np.ndarray
+    xc: np.ndarray
+    sc: np.ndarray
+
+
 # ---------------------------------------------------------------------------- compiled kernel
 @njit(cache=True, fastmath=True)
-def _lu_solve(Lp, Li, Lx, Up, Ui, Ux, Uinv, perm_r, perm_c, b, work, out):
-    """Solve A x = b from SuperLU factors Pr A Pc = L U (CSC, L with its unit diagonal first;
-    ``Uinv`` the reciprocals of U's diagonal)."""
+def _lu_solve(lu, b, work, out):
+    """Solve Y x = b from the factors in ``lu`` (a KernelLU as a plain tuple)."""
+    Lp, Li, Lx, Up, Ui, Ux, Uinv, perm_r, perm_c = lu
     n = b.shape[0]
     for i in range(n):
         work[perm_r[i]] = b[i]
@@ -86,20 +216,25 @@ def _lu_solve(Lp, Li, Lx, Up, Ui, Ux, Uinv, perm_r, perm_c, b, work, out):
 
 
 @njit(cache=True, fastmath=True)
-def _run(n_steps, n_be, h, wb, t0, rec_every,
-         br_f, br_t, br_role, br_G, br_c1, br_c2, i_br, v_node, n_bus,
-         cap_bus, cap_k, cap_G, i_cap, known_node, known_v, known_w,
-         Lp, Li, Lx, Up, Ui, Ux, Uinv, perm_r, perm_c,
-         cv_bus, cv_br, Pm, Qm, PBe, PBo, Yn, Kc, PDw, PDwo, PDfr, PDfro,
-         m_p, n_q, m_d, tau, ideal, zvi_w, xc, sc, hist, rot, active,
-         rec_t, rec_ibr, rec_vn, rec_xc, rec_sc):
-    """Advance ``n_steps`` steps of size h (the first ``n_be`` are backward-Euler half steps).
-
-    sc[i] = (delta, P_f, Q_f, omega*, E*, p, q); hist[i] = (dP_f/dt, dQ_f/dt, omega - 1) at the
-    last two points plus a validity flag for the second-order predictor; rot[i] = e^{j theta} used
-    for the last step's rotations (its own-frame i_o comes back with it)."""
-    nbr = br_f.shape[0]
+def _run(n_steps, n_be, h, wb, t0, rec_every, br, lu, caps, src, cv, st, rec):
+    """Advance ``n_steps`` steps of size h (the first ``n_be`` are backward-Euler half steps) from
+    t0: ``br`` a KernelBranches, ``lu`` a KernelLU, ``caps`` KernelCapacitors, ``src`` KernelSources,
+    ``cv`` KernelConverters, ``st`` the KernelState (updated in place) and ``rec`` the KernelRecords
+    (filled every ``rec_every`` steps), each as a plain tuple. Returns (t, number of records)."""
+    # Each input is unpacked once, in its field order, into locals named after the fields: numba
+    # dispatches plain tuples twice as fast as named ones (5 us per call), and a tuple field read
+    # inside the loops would take a new reference each time (slower, and a different fast-math
+    # rounding). tests/plant/test_dynamics.py checks these lines against the field definitions.
+    br_frm, br_to, br_role, br_G, br_c1, br_c2 = br
+    cap_bus, cap_k, cap_G = caps
+    src_node, src_v, src_w = src
+    (cv_bus, cv_br, Pm, Qm, PBe, PBo, Yn, Kc, PDw, PDwo, PDfr, PDfro,
+     m_p, n_q, m_d, tau, ideal, zvi_w, active) = cv
+    i_br, v_node, i_cap, xc, sc, hist, rot = st
+    rec_t, rec_i_br, rec_v_node, rec_xc, rec_sc = rec
+    nbr = br_frm.shape[0]
     ncv = cv_bus.shape[0]
+    n_bus = lu[-1].shape[0]  # perm_c: the nodal system is over the kernel's buses
     inj = np.zeros(n_bus, np.complex128)
     work = np.zeros(n_bus, np.complex128)
     vb = np.zeros(n_bus, np.complex128)
@@ -114,28 +249,28 @@ def _run(n_steps, n_be, h, wb, t0, rec_every,
         be = step < n_be
         hs = 0.5 * h if be else h
         t += hs
-        for k in range(known_node.shape[0]):
-            v_node[known_node[k]] = known_v[k] * np.exp(1j * known_w[k] * t)
+        for k in range(src_node.shape[0]):
+            v_node[src_node[k]] = src_v[k] * np.exp(1j * src_w[k] * t)
         inj[:] = 0.0
-        # ---- companion sources of branches (role 0: bus/ground ends, 1: from a known node)
+        # ---- companion sources of the branches
         for k in range(nbr):
-            f, tt = br_f[k], br_t[k]
+            f, to = br_frm[k], br_to[k]
             if br_c1[k] == 0.0:  # static or open branch: no history
                 H[k] = 0.0
             elif be:
                 H[k] = br_c1[k] * i_br[k]
             else:
                 vf = v_node[f]
-                vt = v_node[tt] if tt >= 0 else 0.0
+                vt = v_node[to] if to >= 0 else 0.0
                 H[k] = br_c2[k] * i_br[k] + br_G[k] * (vf - vt)
-            if br_role[k] == 2:
-                continue  # coupling inductors enter through their converter's Norton equivalent
-            if br_role[k] == 0:
+            if br_role[k] == ROLE_COUPLING:
+                continue  # enters through its converter's Norton equivalent
+            if br_role[k] == ROLE_BUS:
                 inj[f] -= H[k]
-            else:
-                inj[tt] += br_G[k] * v_node[f]
-            if tt >= 0:
-                inj[tt] += H[k]
+            else:  # ROLE_KNOWN: the known voltage drives the bus end
+                inj[to] += br_G[k] * v_node[f]
+            if to >= 0:
+                inj[to] += H[k]
         for c in range(cap_bus.shape[0]):
             b = cap_bus[c]
             if be:
@@ -147,23 +282,23 @@ def _run(n_steps, n_be, h, wb, t0, rec_every,
         for i in range(ncv):
             if not active[i]:
                 continue
-            if be or hist[i, 6] < 0.5:
-                pf_p = sc[i, 1] + hs * hist[i, 0]
-                qf_p = sc[i, 2] + hs * hist[i, 1]
-                dl_p = sc[i, 0] + hs * wb * hist[i, 2]
+            if be or hist[i, HIST_HAS_PREV] < 0.5:
+                pf_p = sc[i, SC_PF] + hs * hist[i, HIST_DPF]
+                qf_p = sc[i, SC_QF] + hs * hist[i, HIST_DQF]
+                dl_p = sc[i, SC_DELTA] + hs * wb * hist[i, HIST_DW]
             else:
-                pf_p = sc[i, 1] + 0.5 * hs * (3.0 * hist[i, 0] - hist[i, 3])
-                qf_p = sc[i, 2] + 0.5 * hs * (3.0 * hist[i, 1] - hist[i, 4])
-                dl_p = sc[i, 0] + 0.5 * hs * wb * (3.0 * hist[i, 2] - hist[i, 5])
+                pf_p = sc[i, SC_PF] + 0.5 * hs * (3.0 * hist[i, HIST_DPF] - hist[i, HIST_DPF_PREV])
+                qf_p = sc[i, SC_QF] + 0.5 * hs * (3.0 * hist[i, HIST_DQF] - hist[i, HIST_DQF_PREV])
+                dl_p = sc[i, SC_DELTA] + 0.5 * hs * wb * (3.0 * hist[i, HIST_DW] - hist[i, HIST_DW_PREV])
             # own-frame output current at t_n with the rotation it was computed with last step
             k = cv_br[i]
             io_n = i_br[k] * np.conj(rot[i])
-            rot[i] = np.exp(1j * (dl_p - m_d[i] * pf_p))
-            e_n = sc[i, 4] - n_q[i] * sc[i, 2]
-            e_p = sc[i, 4] - n_q[i] * qf_p
+            rot[i] = np.exp(1j * (dl_p - m_d[i] * pf_p))  # (4.3): theta = delta - m_D P_f
+            e_n = sc[i, SC_E_STAR] - n_q[i] * sc[i, SC_QF]  # (2.64b) at t_n and predicted
+            e_p = sc[i, SC_E_STAR] - n_q[i] * qf_p
             # remainders of order (omega - 1), explicit: (c_w P D_w + c_fr P D_fr) applied to (x_n, i_o,n)
-            dw = hist[i, 2]  # omega_n - 1
-            dfr = dw - m_d[i] * hist[i, 0] / wb  # frame speed - 1
+            dw = hist[i, HIST_DW]  # omega_n - 1
+            dfr = dw - m_d[i] * hist[i, HIST_DPF] / wb  # frame speed - 1
             cw = (0.5 * hs if be else hs) * dw
             cf = (0.5 * hs if be else hs) * dfr
             for a in range(0 if ideal[i] else ni):  # an ideal source has only its Thevenin v_o
@@ -178,16 +313,16 @@ def _run(n_steps, n_be, h, wb, t0, rec_every,
                     acc += PBe[i, a] * (e_n + e_p) + PBo[i, a] * io_n
                 Xh[i, a] = acc
             if ideal[i]:  # (B.13) at the end of the step; no other inner state
-                Xh[i, 3] = e_p + zvi_w[i] * dw * io_n
+                Xh[i, XC_VO] = e_p + zvi_w[i] * dw * io_n
             if Yn[i] != 0.0:
-                inj[cv_bus[i]] += Yn[i] * Xh[i, 3] * rot[i] + Kc[i] * H[k]
+                inj[cv_bus[i]] += Yn[i] * Xh[i, XC_VO] * rot[i] + Kc[i] * H[k]
         # ---- network solve
-        _lu_solve(Lp, Li, Lx, Up, Ui, Ux, Uinv, perm_r, perm_c, inj, work, vb)
+        _lu_solve(lu, inj, work, vb)
         v_node[:n_bus] = vb
         for k in range(nbr):
-            if br_role[k] != 2:
-                vt = v_node[br_t[k]] if br_t[k] >= 0 else 0.0
-                i_br[k] = br_G[k] * (v_node[br_f[k]] - vt) + H[k]
+            if br_role[k] != ROLE_COUPLING:
+                vt = v_node[br_to[k]] if br_to[k] >= 0 else 0.0
+                i_br[k] = br_G[k] * (v_node[br_frm[k]] - vt) + H[k]
         for c in range(cap_bus.shape[0]):
             i_cap[c] = cap_G[c] * v_node[cap_bus[c]] - Jc[c]
         # ---- converters: inner update, powers, corrector
@@ -195,36 +330,41 @@ def _run(n_steps, n_be, h, wb, t0, rec_every,
             k = cv_br[i]
             if not active[i]:
                 continue
-            io_c = Yn[i] * (Xh[i, 3] * rot[i] - v_node[cv_bus[i]]) + Kc[i] * H[k] if Yn[i] != 0.0 else 0.0j
+            if Yn[i] != 0.0:
+                io_c = Yn[i] * (Xh[i, XC_VO] * rot[i] - v_node[cv_bus[i]]) + Kc[i] * H[k]
+            else:
+                io_c = 0.0j
             i_br[k] = io_c
             io = io_c * np.conj(rot[i])
             for a in range(ni):
                 xc[i, a] = Xh[i, a] + PBo[i, a] * io
-            v_node[br_f[k]] = xc[i, 3] * rot[i]
-            s = xc[i, 3] * np.conj(io)
+            v_node[br_frm[k]] = xc[i, XC_VO] * rot[i]
+            s = xc[i, XC_VO] * np.conj(io)  # (2.34) at the point of control
             c = 0.5 * hs / tau[i]
-            w_old = sc[i, 3] - m_p[i] * sc[i, 1]
+            w_old = sc[i, SC_W_STAR] - m_p[i] * sc[i, SC_PF]  # (2.64a)
             if be:
-                pf_new = (sc[i, 1] + 2.0 * c * s.real) / (1.0 + 2.0 * c)
-                qf_new = (sc[i, 2] + 2.0 * c * s.imag) / (1.0 + 2.0 * c)
-                w_new = sc[i, 3] - m_p[i] * pf_new
-                sc[i, 0] += hs * wb * (w_new - 1.0)
+                pf_new = (sc[i, SC_PF] + 2.0 * c * s.real) / (1.0 + 2.0 * c)
+                qf_new = (sc[i, SC_QF] + 2.0 * c * s.imag) / (1.0 + 2.0 * c)
+                w_new = sc[i, SC_W_STAR] - m_p[i] * pf_new
+                sc[i, SC_DELTA] += hs * wb * (w_new - 1.0)
             else:
-                pf_new = (sc[i, 1] * (1.0 - c) + c * (sc[i, 5] + s.real)) / (1.0 + c)
-                qf_new = (sc[i, 2] * (1.0 - c) + c * (sc[i, 6] + s.imag)) / (1.0 + c)
-                w_new = sc[i, 3] - m_p[i] * pf_new
-                sc[i, 0] += 0.5 * hs * wb * (w_old + w_new - 2.0)
-            hist[i, 3], hist[i, 4], hist[i, 5] = hist[i, 0], hist[i, 1], hist[i, 2]
-            hist[i, 0] = (s.real - pf_new) / tau[i]
-            hist[i, 1] = (s.imag - qf_new) / tau[i]
-            hist[i, 2] = w_new - 1.0
-            hist[i, 6] = 0.0 if be else 1.0
-            sc[i, 1], sc[i, 2], sc[i, 5], sc[i, 6] = pf_new, qf_new, s.real, s.imag
+                pf_new = (sc[i, SC_PF] * (1.0 - c) + c * (sc[i, SC_P] + s.real)) / (1.0 + c)
+                qf_new = (sc[i, SC_QF] * (1.0 - c) + c * (sc[i, SC_Q] + s.imag)) / (1.0 + c)
+                w_new = sc[i, SC_W_STAR] - m_p[i] * pf_new
+                sc[i, SC_DELTA] += 0.5 * hs * wb * (w_old + w_new - 2.0)
+            hist[i, HIST_DPF_PREV] = hist[i, HIST_DPF]
+            hist[i, HIST_DQF_PREV] = hist[i, HIST_DQF]
+            hist[i, HIST_DW_PREV] = hist[i, HIST_DW]
+            hist[i, HIST_DPF] = (s.real - pf_new) / tau[i]
+            hist[i, HIST_DQF] = (s.imag - qf_new) / tau[i]
+            hist[i, HIST_DW] = w_new - 1.0
+            hist[i, HIST_HAS_PREV] = 0.0 if be else 1.0
+            sc[i, SC_PF], sc[i, SC_QF], sc[i, SC_P], sc[i, SC_Q] = pf_new, qf_new, s.real, s.imag
         done += hs / h
         if nrec < rec_t.shape[0] and done >= (nrec + 1) * rec_every - 1e-9:
             rec_t[nrec] = t
-            rec_ibr[nrec] = i_br
-            rec_vn[nrec] = v_node
+            rec_i_br[nrec] = i_br
+            rec_v_node[nrec] = v_node
             rec_xc[nrec] = xc
             rec_sc[nrec] = sc
             nrec += 1
@@ -232,11 +372,11 @@ def _run(n_steps, n_be, h, wb, t0, rec_every,
 
 
 # ---------------------------------------------------------------------------- Python side
-def _inner_matrices(model: Model, ni: int):
+def _inner_matrices(model: Model, ni: int) -> tuple[np.ndarray, ...]:
     """A, B_e, B_o at omega = omega_fr = 1 and their omega / omega_fr slopes, exact, from the GFr
     block's own inner-loop equations (they are linear in the states and inputs, affine in omega).
     ``ni`` = 4 leaves out the washout state of a transient virtual impedance when no GFr has one."""
-    g = model.gfr
+    g = model.need_gfr()
     n = g.n
     one = np.ones(n)
 
@@ -266,7 +406,7 @@ def _inner_matrices(model: Model, ni: int):
 def _ideal_source(model: Model) -> tuple[np.ndarray, np.ndarray]:
     """Each ideal source's v_o = e + (S + (omega - 1) S_w) i_o (B.13: S = -Z_VI at omega = 1):
     (S, S_w) read off the GFr block's own equation on unit inputs, zero for the other converters."""
-    g = model.gfr
+    g = model.need_gfr()
     full = np.zeros(g.present.shape)
     full[ROW["w*"]] = 1.0
     one = np.ones(g.n, complex)
@@ -277,17 +417,11 @@ def _ideal_source(model: Model) -> tuple[np.ndarray, np.ndarray]:
 
 
 class KernelNetwork(NamedTuple):
-    """The network the kernel integrates: branches (ends as kernel node indices, role 0 bus/ground,
-    1 from a known-voltage node, 2 a converter's coupling inductor; TR companion G, c1, c2), the
-    model node and branch behind each kernel node and branch (-1: a Kron transfer branch), and the
-    nodal matrix over the kernel's buses without the converters' Norton admittances."""
+    """The network the kernel integrates: its branches, the model node and branch behind each
+    kernel node and branch (-1: a Kron transfer branch), and the nodal matrix over the kernel's buses
+    without the converters' Norton admittances."""
 
-    frm: np.ndarray
-    to: np.ndarray
-    role: np.ndarray
-    G: np.ndarray
-    c1: np.ndarray
-    c2: np.ndarray
+    branches: KernelBranches
     node_model: np.ndarray
     br_model: np.ndarray
     Y: sp.csc_matrix
@@ -302,10 +436,11 @@ class EmtSolver:
 
     def __init__(self, model: Model, h: float):
         why = supports(model)
-        if why:
-            raise ValueError(why)
+        if why:  # the case asked for a solver that cannot run it
+            raise InputError(why)
         self.model, self.h = model, float(h)
-        self.ni = len(INNER) if np.any(model.gfr.wc > 0) else len(INNER) - 1  # v_o is the fourth
+        g = self.gfr = model.need_gfr()
+        self.ni = len(INNER) if np.any(g.wc > 0) else len(INNER) - 1  # v_o is the fourth
         self.inner = INNER[:self.ni]
         self.A, self.Be, self.Bo, self.Dw, self.Dwo, self.Dfr, self.Dfro = _inner_matrices(model, self.ni)
         self.t = 0.0
@@ -314,8 +449,9 @@ class EmtSolver:
         self.advance(0)  # compile (or load from cache) before anything is timed
 
     # ------------------------------------------------------------------ matrices
-    def _build(self):
+    def _build(self) -> None:
         m, h, wb = self.model, self.h, self.model.omega_b
+        g = self.gfr
         br, nb = m.br, m.n_bus
         alpha = np.where(br.dynamic & br.closed, 0.5 * h * wb / np.where(br.l > 0, br.l, 1.0), 0.0)
         z = br.r + 1j * br.l
@@ -323,9 +459,9 @@ class EmtSolver:
         G = np.where(dyn, alpha / (1 + alpha * z), np.where(br.closed, 1.0 / np.where(z != 0, z, 1.0), 0.0))
         c1 = np.where(dyn, 1.0 / (1 + alpha * z), 0.0).astype(complex)
         c2 = np.where(dyn, (1 - alpha * z) / (1 + alpha * z), 0.0).astype(complex)
-        role = np.zeros(br.n, np.int64)
-        role[(br.frm >= nb)] = 1
-        role[m.gfr_br] = 2
+        role = np.full(br.n, ROLE_BUS, np.int64)
+        role[(br.frm >= nb)] = ROLE_KNOWN
+        role[g.branches] = ROLE_COUPLING
         # converter companions (own frame), TR with step h
         I4 = np.eye(self.ni)
         P = np.linalg.inv(I4[None] - 0.5 * h * self.A)
@@ -337,56 +473,60 @@ class EmtSolver:
         self.PDwo = np.einsum("nab,nb->na", P, self.Dwo)
         self.PDfro = np.einsum("nab,nb->na", P, self.Dfro)
         s1, self.zvi_w = _ideal_source(m)
-        self.PBo[m.gfr.ideal, 3] = s1[m.gfr.ideal]  # v_o = Xh + PBo i_o, as for the other levels
-        zeq = self.PBo[:, 3]
-        Gc = G[m.gfr_br]
-        closed = br.closed[m.gfr_br] & m.gfr.in_service
+        self.PBo[g.ideal, XC_VO] = s1[g.ideal]  # v_o = Xh + PBo i_o, as for the other levels
+        zeq = self.PBo[:, XC_VO]
+        Gc = G[g.branches]
+        closed = br.closed[g.branches] & g.in_service
         self.Yn = np.where(closed, Gc / (1 - Gc * zeq), 0.0).astype(complex)
         self.Kc = np.where(closed, 1.0 / (1 - Gc * zeq), 0.0).astype(complex)
         # bus capacitors
         caps = np.flatnonzero(m.bus_c > 0)
         cp = m.bus_c[caps] / wb
-        self.cap_bus, self.cap_k = caps.astype(np.int64), (2 * cp / h).astype(complex)
-        self.cap_G = (2 * cp / h + 1j * m.bus_c[caps]).astype(complex)
+        self.caps = KernelCapacitors(caps.astype(np.int64), (2 * cp / h).astype(complex),
+                                     (2 * cp / h + 1j * m.bus_c[caps]).astype(complex))
         # nodal matrix over the buses: branch companions, capacitors, static shunts
-        on = (role != 2) & (G != 0)
+        on = (role != ROLE_COUPLING) & (G != 0)
         f, t, y = br.frm[on], br.to[on], G[on]
-        from_bus = role[on] == 0  # a branch from a known-voltage node stamps only its bus end
+        from_bus = role[on] == ROLE_BUS  # a branch from a known-voltage node stamps only its bus end
         both = from_bus & (t >= 0)
         gb = np.flatnonzero(m.bus_g != 0)
         rows = np.concatenate([f[from_bus], t[t >= 0], f[both], t[both], caps, gb])
         cols = np.concatenate([f[from_bus], t[t >= 0], t[both], f[both], caps, gb])
-        vals = np.concatenate([y[from_bus], y[t >= 0], -y[both], -y[both], self.cap_G, m.bus_g[gb].astype(complex)])
+        vals = np.concatenate([y[from_bus], y[t >= 0], -y[both], -y[both], self.caps.G, m.bus_g[gb].astype(complex)])
         Y = sp.csc_matrix((vals, (rows, cols)), shape=(nb, nb))
-        net = KernelNetwork(br.frm.astype(np.int64), br.to.astype(np.int64), role, G.astype(complex), c1, c2,
+        net = KernelNetwork(KernelBranches(br.frm.astype(np.int64), br.to.astype(np.int64), role,
+                                           G.astype(complex), c1, c2),
                             np.arange(m.n_nodes), np.arange(br.n), Y)
-        if not np.any(dyn & (role != 2)) and caps.size == 0:
+        if not np.any(dyn & (role != ROLE_COUPLING)) and caps.size == 0:
             net = self._kron(net)
-        self.k_frm, self.k_to, self.br_role, self.br_G, self.br_c1, self.br_c2 = net[:6]
+        self.branches = net.branches
         self.node_model, self.br_model, Y = net.node_model, net.br_model, net.Y
         self.k_nbus = Y.shape[0]
         self.node_of = np.full(m.n_nodes, -1, np.int64)
         self.node_of[self.node_model] = np.arange(self.node_model.size)
         self.br_of = np.full(br.n, -1, np.int64)
         self.br_of[self.br_model[self.br_model >= 0]] = np.flatnonzero(self.br_model >= 0)
-        self.cv_bus = self.node_of[m.system.gfr.bus]
+        self.cv_bus = self.node_of[g.p.bus]
         Y = (Y + sp.csc_matrix((self.Yn, (self.cv_bus, self.cv_bus)), shape=Y.shape)).tocsc()
         lu = spla.splu(Y, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
                        options=dict(SymmetricMode=True))
         L, U = lu.L.tocsc(), lu.U.tocsc()
         L.sort_indices(), U.sort_indices()
         Ud = U.data[U.indptr[1:] - 1]  # the diagonal is the last entry of each sorted column
-        self._lu = (L.indptr.astype(np.int64), L.indices.astype(np.int64), L.data.astype(complex),
-                    U.indptr.astype(np.int64), U.indices.astype(np.int64), U.data.astype(complex),
-                    (1.0 / Ud).astype(complex), lu.perm_r.astype(np.int64), lu.perm_c.astype(np.int64))
+        self.lu = KernelLU(L.indptr.astype(np.int64), L.indices.astype(np.int64), L.data.astype(complex),
+                           U.indptr.astype(np.int64), U.indices.astype(np.int64), U.data.astype(complex),
+                           (1.0 / Ud).astype(complex), lu.perm_r.astype(np.int64), lu.perm_c.astype(np.int64))
         self.nnz = L.nnz + U.nnz
-        known = m.grid_node if m.grid is not None else np.zeros(0, int)
-        self.known_node = self.node_of[np.asarray(known, np.int64)]
         if m.grid is not None:
-            self.known_v = (m.grid.p.v * np.exp(1j * m.grid.p.theta)).astype(complex)
-            self.known_w = (wb * (m.grid.p.f_pu - 1.0)).astype(float)
+            self.sources = KernelSources(self.node_of[np.asarray(m.grid_node, np.int64)],
+                                         (m.grid.p.v * np.exp(1j * m.grid.p.theta)).astype(complex),
+                                         (wb * (m.grid.p.f_pu - 1.0)).astype(float))
         else:
-            self.known_v, self.known_w = np.zeros(0, complex), np.zeros(0)
+            self.sources = KernelSources(np.zeros(0, np.int64), np.zeros(0, complex), np.zeros(0))
+        self.conv = self._converters()
+        # The kernel takes its inputs as plain tuples (see _run); these change only here.
+        self._kernel_inputs: tuple[tuple, tuple, tuple, tuple, tuple] = (
+            tuple(self.branches), tuple(self.lu), tuple(self.caps), tuple(self.sources), tuple(self.conv))
         self.n_be = 2
 
     def _kron(self, net: KernelNetwork) -> KernelNetwork:
@@ -395,10 +535,11 @@ class EmtSolver:
         source entering through one transfer branch per K bus (static, G = its share of the source
         current at that bus); the kernel then solves |K| nodes and loops over the coupling and
         transfer branches alone. Isolated buses carry no voltage and leave the system."""
-        m = self.model
-        frm, to, role, G, c1, c2, _, _, Y = net
+        m, g = self.model, self.gfr
+        frm, to, role, G, c1, c2 = net.branches
+        Y = net.Y
         nb = m.n_bus
-        K = np.unique(m.system.gfr.bus)
+        K = np.unique(g.p.bus)
         U = np.setdiff1d(np.arange(nb), np.concatenate([K, m.alg.isolated]))
         Yd = Y.toarray()
         X = np.linalg.solve(Yd[np.ix_(U, U)], Yd[np.ix_(U, K)]) if U.size else np.zeros((0, K.size))
@@ -406,10 +547,10 @@ class EmtSolver:
         T = np.zeros((K.size, nb), complex)  # bus injection -> equivalent injection at K
         T[:, K] = np.eye(K.size)
         T[:, U] = -X.T  # Y symmetric: (Y_KU Y_UU^-1) = X^T
-        src = np.flatnonzero(role == 1)
-        cpl = m.gfr_br
+        src = np.flatnonzero(role == ROLE_KNOWN)
+        cpl = g.branches
         known = np.unique(frm[src])
-        node_model = np.concatenate([K, m.gfr.terminal_nodes, known])
+        node_model = np.concatenate([K, g.terminal_nodes, known])
         node_of = np.full(m.n_nodes, -1, np.int64)
         node_of[node_model] = np.arange(node_model.size)
         n_cpl, n_tr = cpl.size, src.size * K.size
@@ -417,31 +558,33 @@ class EmtSolver:
         k_to = np.concatenate([node_of[to[cpl]], np.tile(np.arange(K.size), src.size)])
         k_G = np.concatenate([G[cpl], (T[:, to[src]] * G[src]).T.ravel()])
         zeros = np.zeros(n_tr, complex)
-        return KernelNetwork(k_frm.astype(np.int64), k_to.astype(np.int64),
-                             np.concatenate([np.full(n_cpl, 2), np.ones(n_tr)]).astype(np.int64),
-                             k_G.astype(complex), np.concatenate([c1[cpl], zeros]), np.concatenate([c2[cpl], zeros]),
-                             node_model, np.concatenate([cpl, np.full(n_tr, -1)]), sp.csc_matrix(Yred))
+        k_role = np.concatenate([np.full(n_cpl, ROLE_COUPLING), np.full(n_tr, ROLE_KNOWN)]).astype(np.int64)
+        branches = KernelBranches(k_frm.astype(np.int64), k_to.astype(np.int64), k_role, k_G.astype(complex),
+                                  np.concatenate([c1[cpl], zeros]), np.concatenate([c2[cpl], zeros]))
+        return KernelNetwork(branches, node_model, np.concatenate([cpl, np.full(n_tr, -1)]), sp.csc_matrix(Yred))
 
     # ------------------------------------------------------------------ state exchange
-    def load_state(self, t: float, x: np.ndarray):
+    def load_state(self, t: float, x: np.ndarray) -> None:
         """Take the model state x at time t (restarts the TR history with two BE half steps)."""
         m = self.model
         v, i_br, _ = m.network_solution(t, x)
-        g = m.gfr
+        g = self.gfr
         full = g.unpack(m.block_states(x, g))
-        a = g.algebraic(full, i_br[m.gfr_br])
+        a = g.algebraic(full, i_br[g.branches])
         self.t = float(t)
         self.i_br = np.where(self.br_model >= 0, i_br[self.br_model], 0.0).astype(complex)
         self.v_node = v[self.node_model].astype(complex)
-        self.i_cap = np.zeros(self.cap_bus.size, complex)
+        self.i_cap = np.zeros(self.caps.bus.size, complex)
         self.xc = np.stack([full[ROW[n]] + 1j * full[ROW[n] + 1] for n in self.inner], axis=1).astype(complex)
-        self.xc[:, 3] = a["v_o"]  # the state, or the ideal source's (B.13)
-        self.sc = np.stack([full[ROW["theta"]], full[ROW["Pf"]], full[ROW["Qf"]], full[ROW["w*"]],
-                            full[ROW["E*"]], a["p"], a["q"]], axis=1).astype(float)
-        self.hist = np.zeros((g.n, 7))
-        self.hist[:, 0] = (a["p"] - a["pf"]) / g.p.tau_f
-        self.hist[:, 1] = (a["q"] - a["qf"]) / g.p.tau_f
-        self.hist[:, 2] = a["omega"] - 1.0
+        self.xc[:, XC_VO] = a["v_o"]  # the state, or the ideal source's (B.13)
+        self.sc = np.zeros((g.n, N_SC))
+        for col, row in SC_ROWS:
+            self.sc[:, col] = full[ROW[row]]
+        self.sc[:, SC_P], self.sc[:, SC_Q] = a["p"], a["q"]
+        self.hist = np.zeros((g.n, N_HIST))
+        self.hist[:, HIST_DPF] = (a["p"] - a["pf"]) / g.p.tau_f
+        self.hist[:, HIST_DQF] = (a["q"] - a["qf"]) / g.p.tau_f
+        self.hist[:, HIST_DW] = a["omega"] - 1.0
         self.rot = np.exp(1j * a["theta"])
         self.n_be = 2
 
@@ -449,9 +592,9 @@ class EmtSolver:
         """The current state in the model's layout."""
         return self._to_x(self.i_br[None], self.xc[None], self.sc[None], self.v_node[None])[0]
 
-    def _to_x(self, i_br, xc, sc, v_node):
+    def _to_x(self, i_br: np.ndarray, xc: np.ndarray, sc: np.ndarray, v_node: np.ndarray) -> np.ndarray:
         """Batches of internal arrays (records first) -> states in the model layout."""
-        m = self.model
+        m, g = self.model, self.gfr
         L = m.layout
         x = np.zeros((i_br.shape[0], m.n))
         d, q = _pairs(L.branch_slice)
@@ -459,22 +602,22 @@ class EmtSolver:
         x[:, d], x[:, q] = i_br[:, kb].real, i_br[:, kb].imag
         cd, cq = _pairs(L.buscap_slice)
         x[:, cd], x[:, cq] = v_node[:, kn].real, v_node[:, kn].imag
-        full = np.zeros((i_br.shape[0],) + m.gfr.present.shape)
+        full = np.zeros((i_br.shape[0],) + g.present.shape)
         for k, name in enumerate(self.inner):
             full[:, ROW[name]], full[:, ROW[name] + 1] = xc[..., k].real, xc[..., k].imag
-        for k, name in enumerate(("theta", "Pf", "Qf", "w*", "E*")):
-            full[:, ROW[name]] = sc[..., k]
-        x[:, L.block_slices[m.blocks.index(m.gfr)]] = m.gfr.pack(full)
+        for col, row in SC_ROWS:
+            full[:, ROW[row]] = sc[..., col]
+        x[:, L.block_slices[m.blocks.index(g)]] = g.pack(full)
         return x
 
-    def set_setpoints(self, omega_star=None, e_star=None):
+    def set_setpoints(self, omega_star: ArrayLike | None = None, e_star: ArrayLike | None = None) -> None:
         """Change omega*_i, E*_i [pu] between steps (NaN keeps a value); no refactorisation."""
-        for col, val in ((3, omega_star), (4, e_star)):
+        for col, val in ((SC_W_STAR, omega_star), (SC_E_STAR, e_star)):
             if val is not None:
-                val = np.broadcast_to(np.asarray(val, float), (self.sc.shape[0],))
-                self.sc[:, col] = np.where(np.isnan(val), self.sc[:, col], val)
+                new = np.broadcast_to(np.asarray(val, float), (self.sc.shape[0],))
+                self.sc[:, col] = np.where(np.isnan(new), self.sc[:, col], new)
 
-    def apply_event(self, kind: str, target: str, params: dict):
+    def apply_event(self, kind: str, target: str, params: dict) -> None:
         if kind == "setpoint":
             _, k = self.model.element(target)
             w, e = np.full(self.sc.shape[0], np.nan), np.full(self.sc.shape[0], np.nan)
@@ -492,34 +635,35 @@ class EmtSolver:
             self.load_state(self.t, x_new)
 
     # ------------------------------------------------------------------ stepping
-    def advance(self, n_steps: int, record_every: int = 0):
+    def _converters(self) -> KernelConverters:
+        """The converters' kernel inputs. The droop constants and the service flags are the model's
+        own arrays (a trip changes ``in_service`` in place)."""
+        g, p = self.gfr, self.gfr.p
+        return KernelConverters(self.cv_bus, self.br_of[g.branches], self.Pm, self.Qm, self.PBe, self.PBo,
+                                self.Yn, self.Kc, self.PDw, self.PDwo, self.PDfr, self.PDfro,
+                                p.m_p, p.n_q, p.m_d, p.tau_f, g.ideal, self.zvi_w, g.in_service)
+
+    def advance(self, n_steps: int, record_every: int = 0) -> Records:
         """Advance n_steps of h; returns (times [s], states in the model layout) every
         ``record_every`` steps."""
-        m = self.model
         nrec = n_steps // record_every if record_every else 0
         nbr, nn, ncv = self.i_br.size, self.v_node.size, self.sc.shape[0]
-        rec = (np.zeros(nrec), np.zeros((nrec, nbr), complex), np.zeros((nrec, nn), complex),
-               np.zeros((nrec, ncv, self.ni), complex), np.zeros((nrec, ncv, 7)))
+        rec = KernelRecords(np.zeros(nrec), np.zeros((nrec, nbr), complex), np.zeros((nrec, nn), complex),
+                            np.zeros((nrec, ncv, self.ni), complex), np.zeros((nrec, ncv, N_SC)))
+        state = KernelState(self.i_br, self.v_node, self.i_cap, self.xc, self.sc, self.hist, self.rot)
         n_half = self.n_be if n_steps > 0 else 0  # two BE half steps replace the first TR step
-        g = m.system.gfr
-        t, got = _run(n_steps + n_half // 2, n_half, self.h, m.omega_b, self.t, max(record_every, 1),
-                      self.k_frm, self.k_to, self.br_role, self.br_G,
-                      self.br_c1, self.br_c2, self.i_br, self.v_node, self.k_nbus,
-                      self.cap_bus, self.cap_k, self.cap_G, self.i_cap, self.known_node, self.known_v,
-                      self.known_w, *self._lu,
-                      self.cv_bus, self.br_of[m.gfr_br], self.Pm, self.Qm, self.PBe, self.PBo,
-                      self.Yn, self.Kc, self.PDw, self.PDwo, self.PDfr, self.PDfro,
-                      g.m_p, g.n_q, g.m_d, g.tau_f, m.gfr.ideal, self.zvi_w, self.xc, self.sc, self.hist, self.rot, m.gfr.in_service,
-                      *rec)
+        t, got = _run(n_steps + n_half // 2, n_half, self.h, self.model.omega_b, self.t, max(record_every, 1),
+                      *self._kernel_inputs, tuple(state), tuple(rec))
         self.t = t
         self.n_be = 0
-        t_rec, i_br, v_node, xc, sc = rec
-        return Records(t_rec[:got], lambda: self._to_x(i_br[:got], xc[:got], sc[:got], v_node[:got]))
+        return Records(rec.t[:got], lambda: self._to_x(rec.i_br[:got], rec.xc[:got], rec.sc[:got], rec.v_node[:got]))
 
-    def measure(self) -> dict:
+    def measure(self) -> dict[str, np.ndarray]:
         """Measurements at the current step, from the solver's own arrays (no network solve)."""
-        g = self.model.system.gfr
+        p = self.gfr.p
+        sc = self.sc
         v_pcc = self.v_node[self.cv_bus]
-        return dict(freq=self.sc[:, 3] - g.m_p * self.sc[:, 1], v=np.abs(self.xc[:, 3]), p_f=self.sc[:, 1].copy(),
-                    q_f=self.sc[:, 2].copy(), p=self.sc[:, 5].copy(), q=self.sc[:, 6].copy(), v_pcc=np.abs(v_pcc),
-                    theta_pcc=np.angle(v_pcc), w_star=self.sc[:, 3].copy(), e_star=self.sc[:, 4].copy())
+        return dict(freq=sc[:, SC_W_STAR] - p.m_p * sc[:, SC_PF], v=np.abs(self.xc[:, XC_VO]),
+                    p_f=sc[:, SC_PF].copy(), q_f=sc[:, SC_QF].copy(), p=sc[:, SC_P].copy(), q=sc[:, SC_Q].copy(),
+                    v_pcc=np.abs(v_pcc), theta_pcc=np.angle(v_pcc), w_star=sc[:, SC_W_STAR].copy(),
+                    e_star=sc[:, SC_E_STAR].copy())

@@ -1,7 +1,9 @@
-"""Appendix A device blocks (SG, GFl, DC network, buck) on the shipped cases (spec A 5.2-5.4, 6.2-6.6).
+"""Appendix A device blocks (SG, GFl, DC network, buck) on the shipped cases (thesis §A.4.1: the
+systems of Figs. A.3, A.5 and A.7, data of Tables A.6-A.7).
 
 Eigenvalues come from a central-difference linearisation of Model.rhs (a test helper) and are
-compared in Hz with the reconstructed references of spec A 5.2.1 / 5.3 (checks B1, B2, B3).
+compared in Hz with the VFlexP column of Tables A.3 and A.4; every case starts at rest (no initial
+transient, the point of §A.3.1).
 """
 
 from __future__ import annotations
@@ -11,12 +13,12 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from scipy.integrate import solve_ivp
-
 from gridswarm.plant.devices.gfl import GflBlock
 from gridswarm.plant.model import Model
-from gridswarm.scenario import load_scenario
 from gridswarm.plant.system import GFl
+from scipy.integrate import solve_ivp
+
+from gridswarm.scenario import load_scenario
 
 CASES = ("appA_case1", "appA_case2", "appA_case3")
 N_STATES = {"appA_case1": 9, "appA_case2": 11, "appA_case3": 20}
@@ -81,18 +83,39 @@ def _eig_hz(m):
     return np.linalg.eigvals(_jacobian(lambda x: m.rhs(0.0, x), x0)) / (2 * np.pi)
 
 
-@pytest.mark.parametrize("case, ref", [
-    ("appA_case1", [-0.03415, -0.04951 + 50j, -2020.27 + 50j]),
-    ("appA_case2", [-0.03043, -0.06319 + 50j, -113.0 + 50j]),
-])
-def test_eigenvalues(case, ref):
+def _half_unit(printed: str) -> float:
+    """Half a unit in the last digit of a number as printed ("-0.0487" -> 5e-5, "-1.1e02" -> 5)."""
+    mantissa, _, exp = printed.lower().partition("e")
+    decimals = len(mantissa.partition(".")[2])
+    return 0.5 * 10.0 ** (int(exp or 0) - decimals)
+
+
+# Table A.3 (Fig. A.3) and Table A.4 (Fig. A.5), VFlexP column, as printed (Re, Im) in Hz; the
+# -1e15 and -3.5e07 modes come from VFlexP's 1e-6 pu bus capacitors and 1e-7 pu line, which the
+# shipped cases reproduce. Table A.3 prints -49.99 for both members of the second pair (a sign typo).
+TABLE_A3 = [("-0.0340", "0.0000"), ("-0.0487", "49.99"), ("-2020.2", "50.00"), ("-1e15", "0.0000")]
+TABLE_A4 = [("-0.0304", "0.0000"), ("-0.0632", "50.00"), ("-1.1e02", "50.00"), ("-3.5e07", "50.00")]
+
+
+@pytest.mark.parametrize("case, table", [("appA_case1", TABLE_A3), ("appA_case2", TABLE_A4)])
+def test_eigenvalues_of_tables_a3_a4(case, table):
+    """Each printed eigenvalue, and its conjugate, within 2 % or half a unit of its last printed digit."""
     lam = _eig_hz(Model(_system(case)))
     assert np.all(lam.real < 0)
-    for r in ref:
-        near = lam[np.argmin(np.abs(lam - r))]
-        assert abs(near.real - r.real) < 0.02 * abs(r.real), (r, near)
-        assert abs(near.imag - r.imag) < 0.02 * max(abs(r.imag), 1.0), (r, near)
-        assert np.any(np.abs(lam - np.conj(r)) < 0.02 * abs(r))  # conjugate partner
+    for re, im in table:
+        r = complex(float(re), float(im))
+        tol_re = max(0.02 * abs(r.real), _half_unit(re))
+        tol_im = max(0.02 * max(abs(r.imag), 1.0), _half_unit(im))
+        for target in (r, np.conj(r)):
+            near = lam[np.argmin(np.abs(lam.real - target.real) / tol_re + np.abs(lam.imag - target.imag) / tol_im)]
+            assert abs(near.real - target.real) <= tol_re and abs(near.imag - target.imag) <= tol_im, (target, near)
+    if case == "appA_case2":
+        # The bus-1 capacitor resonance with L_s || X_12, printed -3.3e01 +- j2.3e05 twice (the d-q pair
+        # omega_r +- omega_0): its frequency; its damping depends on resistive details the thesis does not
+        # give (our reconstruction: -8.6 Hz).
+        res = lam[np.abs(lam.imag) > 1e5]
+        assert res.size == 4
+        np.testing.assert_allclose(np.abs(res.imag), 2.3e5, atol=_half_unit("2.3e05"))
 
 
 def _gfl(sign):
@@ -107,8 +130,10 @@ def _gfl(sign):
 
 @pytest.mark.parametrize("sign", [1, -1])
 def test_gfl_on_stiff_bus(sign):
-    """Spec 02a section 11: Table A.7 GFl on 1 at 0.3 rad, P = 0.5, Q = 0.1, feed-forward on.
-    PLL error +v_oq: about -293, -21.5, -10.0 (x2), -2085 (x2) 1/s; -v_oq: one eigenvalue +333."""
+    """The Table A.7 interface converter on a stiff bus 1 at 0.3 rad, P = 0.5, Q = 0.1, feed-forward on.
+    PLL error +v_oq (the sign that locks with the Park convention (2.8)): about -293, -21.5, -10.0 (x2),
+    -2085 (x2) 1/s; -v_oq: one eigenvalue +333. Regression values from an independent derivation of
+    our model, not thesis numbers."""
     b = _gfl(sign)
     v = np.array([np.exp(0.3j)])
     x0 = b.initial(SimpleNamespace(v_bus=v, gfl_p=np.array([0.5]), gfl_q=np.array([0.1]), omega=1.0), 1.0, None, {})
@@ -192,11 +217,10 @@ def test_adaptive_solver_follows_the_fixed_step_one(case):
 
 
 def test_nonlinear_and_linearised_responses_to_the_pulse_overlap():
-    """Spec A B4 (Fig. A.4(f)): the machine frequency after the small load pulse, non-linear (adaptive
+    """Fig. A.4(f) (§A.4.1): the machine frequency after the small load pulse, non-linear (adaptive
     BDF) against the exact linearisation with the load input L2/scale = 0.1 during the pulse."""
-    from scipy.linalg import expm
-
     from gridswarm.plant.simulate import simulate
+    from scipy.linalg import expm
 
     m = Model(_system("appA_case1_exact"))
     x0 = m.initial_state()

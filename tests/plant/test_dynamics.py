@@ -4,11 +4,11 @@ import dataclasses
 
 import numpy as np
 import pytest
-
 from gridswarm.plant import powerflow
 from gridswarm.plant.model import Model
-from gridswarm.scenario import Event
 from gridswarm.plant.simulate import make_solver, simulate
+
+from gridswarm.scenario import Event
 
 STEP = Event(t=0.05, kind="load_scale", target="L61", params={"factor": 1.2}, line=0)
 
@@ -126,7 +126,8 @@ def test_reduced_kernel_integrates_the_reduced_model(ieee69):
     assert np.max(np.abs(fast.outputs["p_f"] - slow.outputs["p_f"])) < 1e-4
 
 
-MIXED = dict(lines="static", loads="static", lc="static", gfr={"DG1": "full"} | {f"DG{i}": "ideal" for i in range(2, 8)})
+MIXED = dict(lines="static", loads="static", lc="static",
+             gfr={"DG1": "full"} | {f"DG{i}": "ideal" for i in range(2, 8)})
 
 
 @pytest.mark.parametrize("levels, kron", [(MIXED, True), (dict(lines="static", loads="static", gfr="static_cc"), True),
@@ -153,6 +154,7 @@ def test_emt_kron_network_with_a_main_grid(grid_x):
     network as known-voltage transfer branches; an inductive one, closed at 20 ms, turns the network
     dynamic again (the solver leaves the Kron form mid-run). EMT against BDF2."""
     from gridswarm.plant.levels import with_levels
+
     from gridswarm.scenario import load_scenario, resolve_scenario
 
     sc = load_scenario(resolve_scenario("ch4_four_dg"))
@@ -161,7 +163,7 @@ def test_emt_kron_network_with_a_main_grid(grid_x):
                                  closed=np.full(s.grid.n, grid_x == 0.0))
     m = Model(s)
     sol = make_solver(m, "emt", 5e-5)
-    assert sol.k_nbus == len(set(s.gfr.bus)) and sol.known_node.size == 1
+    assert sol.k_nbus == len(set(s.gfr.bus)) and sol.sources.node.size == 1
     ev = [Event(0.02, "breaker", m.grid.names[0], {"closed": True}, 0)] if grid_x else []
     ev.append(dataclasses.replace(sc.events[0], t=0.04))
     a = simulate(m, 0.1, 2e-5, "emt", ev, record_every=50)
@@ -179,6 +181,7 @@ def test_emt_with_virtual_impedance_and_derivative_droop(washout, level):
     model equations, with the quasi-stationary (variant 3) and the washout (variant 4) virtual
     impedance, and as ideal sources behind the virtual impedance (B.13)."""
     from gridswarm.plant.levels import with_levels
+
     from gridswarm.scenario import load_scenario, resolve_scenario
 
     sc = load_scenario(resolve_scenario("ch4_four_dg"))
@@ -199,3 +202,36 @@ def test_emt_with_virtual_impedance_and_derivative_droop(washout, level):
     if level == "ideal":  # the Thevenin source's omega-dependent Z_VI: 1e-3 of the Q excursion (9e-3 without it)
         q_exc = np.max(np.abs(b.outputs["q_f"] - b.outputs["q_f"][0]))
         assert np.max(np.abs(a.outputs["q_f"] - b.outputs["q_f"])) < 3e-3 * q_exc
+
+
+def test_kernels_unpack_their_inputs_in_field_order():
+    """The compiled kernels take their NamedTuple inputs as plain tuples (numba dispatches those twice
+    as fast) and unpack each one by position into locals named after the fields (a prefix aside, as
+    br_frm for KernelBranches.frm): every such unpacking must list the fields in their defined order."""
+    import ast
+    import inspect
+    import textwrap
+
+    from gridswarm.plant.solvers import emt, reduced
+
+    expected = {
+        (emt._run, "br"): emt.KernelBranches, (emt._run, "caps"): emt.KernelCapacitors,
+        (emt._run, "src"): emt.KernelSources, (emt._run, "cv"): emt.KernelConverters,
+        (emt._run, "st"): emt.KernelState, (emt._run, "rec"): emt.KernelRecords, (emt._lu_solve, "lu"): emt.KernelLU,
+        (reduced._deriv, "net"): reduced.ReducedNetwork, (reduced._deriv, "cv"): reduced.ReducedConverters,
+    }
+    seen = set()
+    for kernel in {k for k, _ in expected}:
+        tree = ast.parse(textwrap.dedent(inspect.getsource(kernel.py_func)))
+        for node in ast.walk(tree):
+            if (isinstance(node, ast.Assign) and isinstance(node.value, ast.Name)
+                    and isinstance(node.targets[0], ast.Tuple)):
+                cls = expected.get((kernel, node.value.id))
+                if cls is None:
+                    continue
+                names = [t.id for t in node.targets[0].elts]
+                assert len(names) == len(cls._fields), (cls.__name__, names)
+                for name, field in zip(names, cls._fields):
+                    assert name == field or name.endswith("_" + field), (cls.__name__, name, field)
+                seen.add((kernel, node.value.id))
+    assert seen == set(expected)

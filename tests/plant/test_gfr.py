@@ -1,8 +1,10 @@
-"""The GFr block on its own: one converter on a stiff bus (spec 02a section 11 derived checks)."""
+"""The GFr block on its own: one converter with the Table 3.1 parameters (in pu) on a stiff bus.
+
+The slowest eigenvalues are regression values from an independent derivation of our model (single
+GFr, common frame at 1 pu, set points held), not thesis numbers."""
 
 import numpy as np
 import pytest
-
 from gridswarm.plant.model import Model
 from gridswarm.plant.system import AcNetwork, GFr, Loads, MainGrid, System
 from gridswarm.plant.units import Bases
@@ -56,7 +58,7 @@ def test_initialisation_is_an_equilibrium():
     (True, [-8.7, -9.9 + 1.6j, -9.9 - 1.6j, -11.9]),
     (False, [-4.9 + 5.0j, -4.9 - 5.0j, -5.7 + 5.0j, -5.7 - 5.0j]),
 ])
-def test_slowest_modes_match_the_spec_reconstruction(voltage_ff, expected):
+def test_slowest_modes_match_the_independent_derivation(voltage_ff, expected):
     lam = slow_eigenvalues(voltage_ff, 4)
     assert np.all(lam.real < 0)
     for e in expected:

@@ -1,4 +1,5 @@
-"""Exact linearisation (spec A 3.1): Model.jacobian / rhs_jvp / measurements_jvp / linearize against
+"""Exact linearisation (§A.3.2: block by block, no finite differences): Model.jacobian / rhs_jvp /
+measurements_jvp / linearize against
 central finite differences of Model.rhs and Model.measurements (the only place FD is used)."""
 
 from __future__ import annotations
@@ -8,13 +9,12 @@ import dataclasses
 
 import numpy as np
 import pytest
-
 from gridswarm.plant import levels
 from gridswarm.plant.devices.base import Block
 from gridswarm.plant.model import Model, fd_jacobian
-from gridswarm.scenario import load_scenario
-
 from test_gfr import stiff_bus_system
+
+from gridswarm.scenario import load_scenario
 
 
 def _sys(name):
@@ -67,7 +67,8 @@ def _assert_close(J, Jf, rtol=1e-5):
     row = np.max(np.abs(J), axis=1, keepdims=True)
     tol = rtol * np.maximum(1.0, np.abs(J)) + 1e-8 * row
     bad = np.abs(J - Jf) > tol
-    assert not bad.any(), f"{bad.sum()} entries differ, worst at {np.unravel_index(np.argmax(np.abs(J - Jf) - tol), J.shape)}"
+    worst = np.unravel_index(np.argmax(np.abs(J - Jf) - tol), J.shape)
+    assert not bad.any(), f"{bad.sum()} entries differ, worst at {worst}"
 
 
 @pytest.mark.parametrize("name", list(VARIANTS))
@@ -222,7 +223,8 @@ def test_linearize_appendix_a_case3_injection_and_gfl_outputs():
     x = m.initial_state()
     A, B, C, D, un, yn = m.linearize(0.0, x, inputs=("injection",), outputs=("gfl.freq", "sg.freq"))
     assert len(un) == 2 * m.n_bus and un[0].startswith("bus")
-    assert yn == [f"{m.blocks[1].names[0]}/freq" if m.blocks[1].names else "gfl[0]/freq", f"{m.blocks[0].names[0]}/freq"]
+    gfl_name = f"{m.blocks[1].names[0]}/freq" if m.blocks[1].names else "gfl[0]/freq"
+    assert yn == [gfl_name, f"{m.blocks[0].names[0]}/freq"]
     assert [b.kind for b in m.blocks][:2] == ["sg", "gfl"]
     h = 1e-6
     for j in range(len(un)):

@@ -1,11 +1,9 @@
-"""Linear small-signal toolbox (plant.linear): spec 03 §1-§4, spec A §3.2-3.4, spec 02b §4.2."""
+"""Linear small-signal toolbox (plant.linear): thesis §3.2-3.3, §A.3.3, App. B, §2.7.2."""
 
 import warnings
 
 import numpy as np
 import pytest
-from scipy.interpolate import pade as scipy_pade
-
 from gridswarm.plant.linear import (
     accumulated_relevance,
     balanced_realization,
@@ -27,6 +25,7 @@ from gridswarm.plant.linear import (
     series_delay,
     truncate,
 )
+from scipy.interpolate import pade as scipy_pade
 
 try:
     import control
@@ -34,7 +33,7 @@ except ImportError:  # the "test" extra installs python-control (and slycot); th
     control = None
 needs_control = pytest.mark.skipif(control is None, reason="python-control not installed")
 
-# spec 03 §2.10: G(s) = 1/((s+2)(s+3)) in controllable canonical form
+# G(s) = 1/((s+2)(s+3)) in controllable canonical form: every quantity of the RC has a closed form
 A0 = np.array([[-5.0, -6.0], [1.0, 0.0]])
 B0 = np.array([[1.0], [0.0]])
 C0 = np.array([[0.0, 1.0]])
@@ -48,10 +47,12 @@ def random_stable(n, m, p, seed, margin=0.5):
 
 
 def stiff_system(seed=7):
-    """Time constants 1e-6..1e-1 s (spec 03 N3), with weak coupling and a well-conditioned basis."""
+    """Time constants 1e-6..1e-1 s (the spread of a microgrid model, thesis Fig. 3.4), with weak
+    coupling and a well-conditioned basis."""
     rng = np.random.default_rng(seed)
     n = 8
-    core = np.diag(-np.logspace(1, 6, n)) + np.triu(rng.standard_normal((n, n)), 1) * np.logspace(1, 6, n)[None, :] * 0.1
+    rates = np.logspace(1, 6, n)
+    core = np.diag(-rates) + np.triu(rng.standard_normal((n, n)), 1) * rates[None, :] * 0.1
     S = np.eye(n) + 0.3 * rng.standard_normal((n, n))
     return S @ core @ np.linalg.inv(S), rng.standard_normal((n, 2)), rng.standard_normal((3, n))
 
@@ -60,7 +61,7 @@ def freqresp(A, B, C, D, s):
     return C @ np.linalg.solve(s * np.eye(A.shape[0]) - A, B) + D if A.size else D.astype(complex)
 
 
-# ---------------------------------------------------------------- closed-form example (spec 03 §2.10, T1)
+# ---------------------------------------------------------------- closed-form example
 
 def test_closed_form_example():
     r = relevance(A0, B0, C0)
@@ -87,7 +88,8 @@ def test_closed_form_example():
 
 
 def test_random_six_state_diagonal_similarity():
-    """spec 03 §2.10 second check and T3: RC invariant to diagonal scaling 1e-3..1e3 and to permutation."""
+    """The RC is invariant to a diagonal state scaling 1e-3..1e3 (P (3.6) is, and the balanced
+    realisation does not depend on the coordinates), to a permutation and to a uniform I/O scaling."""
     A, B, C, _ = random_stable(6, 2, 3, seed=1)
     rng = np.random.default_rng(2)
     d = 10.0 ** rng.uniform(-3, 3, 6)
@@ -120,17 +122,22 @@ def test_gramians_hsv_match_python_control(seed):
         red = balanced_reduce(A, B, C, D, 4, method=method)
         ref = control.balred(sys, 4, method=ctl)
         for s in (0.0, 0.7j, 5j):
-            np.testing.assert_allclose(freqresp(*red.ss, s), freqresp(ref.A, ref.B, ref.C, ref.D, s), rtol=1e-6, atol=1e-9)
+            np.testing.assert_allclose(freqresp(*red.ss, s), freqresp(ref.A, ref.B, ref.C, ref.D, s),
+                                       rtol=1e-6, atol=1e-9)
 
 
 @needs_control
 def test_stiff_hsv_match_python_control():
-    """Time constants 1e-6..1e-1: HSVs over many decades agree with SLICOT (via python-control)."""
+    """Time constants 1e-6..1e-1: HSVs over many decades agree with SLICOT (via python-control).
+
+    The error of a computed HSV scales with the largest one (they are singular values of a product of
+    Gramian factors), so the small ones are compared relative to g_1: 1e-9 g_1 is 4e-4 of the smallest
+    here (the two libraries differ by about 3e-11 g_1 with numpy 2.4 / scipy 1.17 / slycot 0.7)."""
     A, B, C = stiff_system()
     g = hankel_singular_values(A, B, C)
     ref = control.hsvd(control.ss(A, B, C, 0))
-    big = ref > 1e-9 * ref[0]
-    np.testing.assert_allclose(g[big], ref[big], rtol=1e-5)
+    assert ref[-1] < 1e-5 * ref[0]  # the HSVs do span many decades
+    np.testing.assert_allclose(g, ref, rtol=1e-5, atol=1e-9 * ref[0])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         r = relevance(A, B, C)
@@ -155,10 +162,30 @@ def test_participation_properties():
     for i in pos:
         j = np.argmin(np.abs(m.lam - m.lam[i].conj()))
         np.testing.assert_allclose(m.P[:, i], m.P[:, j], atol=1e-10)
-    np.testing.assert_allclose(m.damping, -m.lam.real / np.abs(m.lam))
-    np.testing.assert_allclose(m.lam_hz, m.lam / (2 * np.pi))
     top = m.dominant_states(0, 2)
     assert top[0][1] == m.P[:, 0].max() and top[0][1] >= top[1][1]
+
+
+def test_damping_and_frequency_of_a_known_oscillator():
+    """x'' + 2 zeta w_n x' + w_n^2 x = 0 (zeta = 0.3, w_n = 2 pi 50 rad/s) and a real mode at -7 1/s,
+    in coordinates scrambled by a similarity: damping ratio zeta, damped frequency
+    50 sqrt(1 - zeta^2) Hz, eigenvalues in Hz -15 +- j 50 sqrt(0.91); a real mode has damping 1, and so,
+    by convention, has a zero eigenvalue."""
+    zeta, wn = 0.3, 2 * np.pi * 50
+    core = np.zeros((3, 3))
+    core[:2, :2] = [[0.0, 1.0], [-wn**2, -2 * zeta * wn]]
+    core[2, 2] = -7.0
+    S = np.eye(3) + 0.3 * np.random.default_rng(16).standard_normal((3, 3))
+    m = modes(S @ core @ np.linalg.inv(S))
+    osc = np.abs(m.lam.imag) > 1.0
+    assert osc.sum() == 2
+    np.testing.assert_allclose(m.damping[osc], zeta, rtol=1e-9)
+    np.testing.assert_allclose(np.abs(m.freq_hz[osc]), 50 * np.sqrt(1 - zeta**2), rtol=1e-9)
+    np.testing.assert_allclose(np.sort_complex(m.lam_hz[osc]), [-15 - 50j * np.sqrt(0.91), -15 + 50j * np.sqrt(0.91)],
+                               rtol=1e-9)
+    np.testing.assert_allclose(m.lam_hz[~osc], -7 / (2 * np.pi), rtol=1e-9)
+    np.testing.assert_allclose(m.damping[~osc], 1.0, rtol=1e-12)
+    np.testing.assert_array_equal(modes(np.diag([0.0, -2.0])).damping, [1.0, 1.0])
 
 
 def test_eigenvalue_sensitivity_finite_difference():
@@ -198,7 +225,7 @@ def test_phase_magnitude_display():
     assert list(stable) == [True, False, True, False]
 
 
-# ---------------------------------------------------------------- numerical care (spec 03 §2.8)
+# ---------------------------------------------------------------- numerical care
 
 def test_unstable_and_marginal_modes():
     A, B, C, _ = random_stable(5, 1, 2, seed=8)
@@ -210,7 +237,8 @@ def test_unstable_and_marginal_modes():
         relevance(Ai, Bi, Ci, method="rel_approx")
     with pytest.warns(UserWarning, match="unstable/marginal"):
         r = relevance(Ai, Bi, Ci, g_unstable=1e6)
-    assert r.hsv[-1] == 1e6 and r.rc_max[-1] == 1 and r.rc_max[:-1].max() < 1e-5  # spec 03 N7 prototype
+    # with VFlexP's HSV of 1e6 for unstable modes the marginal mode dominates the RC
+    assert r.hsv[-1] == 1e6 and r.rc_max[-1] == 1 and r.rc_max[:-1].max() < 1e-5
     np.testing.assert_allclose(r.T @ r.Tinv, np.eye(6), atol=1e-9)
     np.testing.assert_allclose(r.Ab[:5, 5], 0, atol=1e-9)  # stable part split off (block diagonal) ...
     np.testing.assert_allclose(r.Ab[5, :5], 0, atol=1e-9)
@@ -242,11 +270,12 @@ def test_grouped_and_accumulated():
     assert set(s) == {"A", "B", "c"} and list(s.values()) == sorted(s.values(), reverse=True)
     acc = accumulated_relevance(r.rc_max)
     assert acc[-1] == pytest.approx(1) and np.all(np.diff(acc) >= 0)
-    np.testing.assert_allclose(acc[0], r.rc_max.max() / r.rc_max.sum())
-    np.testing.assert_array_equal(select_by_threshold(r.rc_max, 0.5), np.flatnonzero(r.rc_max >= 0.5))
+    # by hand: RC (0.1, 0.4, 0.2, 0.3) sorted 0.4, 0.3, 0.2, 0.1 accumulate to 0.4, 0.7, 0.9, 1
+    np.testing.assert_allclose(accumulated_relevance(np.array([0.1, 0.4, 0.2, 0.3])), [0.4, 0.7, 0.9, 1.0])
+    np.testing.assert_array_equal(select_by_threshold(np.array([0.2, 0.9, 0.5, 0.01, 1.0]), 0.5), [1, 2, 4])
 
 
-# ---------------------------------------------------------------- reduction (App. B, spec A §3.4)
+# ---------------------------------------------------------------- reduction (App. B, §A.4.2)
 
 @needs_control
 def test_residualisation_dc_gain_and_python_control():
@@ -260,13 +289,13 @@ def test_residualisation_dc_gain_and_python_control():
         np.testing.assert_allclose(M, R, rtol=1e-10, atol=1e-12)
     x_r, u = np.random.default_rng(0).standard_normal(4), np.random.default_rng(1).standard_normal(2)
     x_lr = red.Kx @ x_r + red.Ku @ u
-    np.testing.assert_allclose((A[[1, 4, 5]][:, keep] @ x_r + A[np.ix_([1, 4, 5], [1, 4, 5])] @ x_lr + B[[1, 4, 5]] @ u), 0,
+    lr = [1, 4, 5]
+    np.testing.assert_allclose((A[lr][:, keep] @ x_r + A[np.ix_(lr, lr)] @ x_lr + B[lr] @ u), 0,
                                atol=1e-10)
     tr = truncate(A, B, C, D, keep)
-    np.testing.assert_array_equal(tr.A, A[np.ix_(keep, keep)])
-    np.testing.assert_array_equal(tr.C, C[:, keep])
     ref_t = control.model_reduction(control.ss(A, B, C, D), [1, 4, 5], method="truncate")
-    np.testing.assert_allclose(tr.B, ref_t.B)
+    for M, R in zip(tr.ss, (ref_t.A, ref_t.B, ref_t.C, ref_t.D)):
+        np.testing.assert_allclose(M, R, rtol=1e-12, atol=0)
     Ai = A.copy()
     Ai[5, :] = 0  # state 5 is a pure integrator of nothing: A22 singular
     with pytest.raises(ValueError, match="singular"):
@@ -295,12 +324,13 @@ def test_modal_reduce():
         modal_reduce(A, B, C, D, pos[:1])
 
 
-# ---------------------------------------------------------------- Padé (spec 02b §4.2, spec 03 §4)
+# ---------------------------------------------------------------- Padé (§2.7.2)
 
 @pytest.mark.parametrize("T", [1e-3, 1e-2, 0.1])
 def test_pade3_properties(T):
     A, B, C, D = pade3(T)
-    assert D[0, 0] == -1
+    # the (3, 3) approximant of e^{-p} tends to -1 as p -> infinity (leading coefficients -1/120, 1/120)
+    assert freqresp(A, B, C, D, 1j * 1e7 / T)[0, 0] == pytest.approx(-1, abs=1e-5)
     w = np.logspace(-2, 2, 41) / T
     H = np.array([freqresp(A, B, C, D, 1j * wk)[0, 0] for wk in w])
     np.testing.assert_allclose(np.abs(H), 1, atol=1e-9)
@@ -313,7 +343,8 @@ def test_pade3_properties(T):
 
 
 def test_pade_phase_errors_and_orders():
-    """spec 03 §4 phase-error table; orders 1..5 agree with scipy.interpolate.pade."""
+    """Phase error of the third-order approximant against -wT (from its closed form), and orders
+    1..5 against scipy.interpolate.pade."""
     A, B, C, D = pade(1.0, 3)
     np.testing.assert_allclose(A, [[-12, -60, -120], [1, 0, 0], [0, 1, 0]])
     np.testing.assert_allclose(C, [[24, 0, 240]])
@@ -326,7 +357,8 @@ def test_pade_phase_errors_and_orders():
     for N in range(1, 6):
         p, q = scipy_pade(taylor, N, N)
         Ap, Bp, Cp, Dp = pade(T, N)
-        assert Ap.shape == (N, N) and Dp[0, 0] == (-1) ** N
+        assert Ap.shape == (N, N)
+        assert freqresp(Ap, Bp, Cp, Dp, 1j * 1e7 / T)[0, 0] == pytest.approx((-1) ** N, abs=1e-4)  # p -> infinity
         for wT in (0.3, 1.7, 6.0):
             np.testing.assert_allclose(freqresp(Ap, Bp, Cp, Dp, 1j * wT / T)[0, 0], p(1j * wT) / q(1j * wT), rtol=1e-9)
             assert abs(freqresp(Ap, Bp, Cp, Dp, 1j * wT / T)[0, 0]) == pytest.approx(1, abs=1e-9)

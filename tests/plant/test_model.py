@@ -2,11 +2,11 @@
 
 import numpy as np
 import pytest
-
 from gridswarm.plant.levels import reduced, with_levels
 from gridswarm.plant.model import Model
-from gridswarm.scenario import SCENARIO_DIR, load_scenario
 from gridswarm.plant.simulate import simulate
+
+from gridswarm.scenario import SCENARIO_DIR, load_scenario
 
 
 def test_ieee69_has_the_thesis_state_count(ieee69_model):
@@ -17,15 +17,22 @@ def test_ieee69_has_the_thesis_state_count(ieee69_model):
     assert sum(n.endswith("/id") or n.endswith("/iq") for n in names) == 2 * (68 + 48)
 
 
-def test_steady_state_matches_the_power_flow(ieee69_model):
+def test_initial_state_has_the_operating_point_of_table_c1(ieee69_model):
+    """The instantaneous powers at the initial state (capacitor voltages times coupling currents from
+    the network solution) are Table C.1's P_i = 532.54 kW, Q_i = 374.82 kVAr, equal for the seven
+    DGs (our loads, sized at the nominal voltage, draw 0.5 % less active power); the power filters
+    are at rest and the frame angles do not move (omega = 1 pu, the secondary steady state)."""
     m = ieee69_model
     x0 = m.initial_state()
     meas = m.measurements(0.0, x0)
-    np.testing.assert_allclose(meas["p_f"], m.pf.gfr_p, atol=1e-12)
-    np.testing.assert_allclose(meas["q_f"], m.pf.gfr_q, atol=1e-12)
-    np.testing.assert_allclose(meas["v"], np.abs(m.pf.gfr_v_o), atol=1e-12)
-    np.testing.assert_allclose(meas["freq"], 1.0, atol=1e-14)
+    kw = m.bases.s_va / 1e3
+    np.testing.assert_allclose(meas["p"] * kw, 532.54, rtol=6e-3)
+    np.testing.assert_allclose(meas["q"] * kw, 374.82, rtol=1e-3)
+    assert np.ptp(meas["p"]) < 1e-9 and np.ptp(meas["q"]) < 1e-9
     np.testing.assert_allclose(meas["p"], meas["p_f"], atol=1e-10)  # filters at rest
+    np.testing.assert_allclose(meas["q"], meas["q_f"], atol=1e-10)
+    theta = [k for k, name in enumerate(m.state_names()) if name.endswith("/theta")]
+    assert len(theta) == 7 and np.max(np.abs(m.rhs(0.0, x0)[theta])) < 1e-9
 
 
 @pytest.mark.parametrize("levels", [dict(), dict(lines="static", loads="static"), "reduced",
@@ -41,6 +48,8 @@ def test_initial_derivatives_vanish(ieee69, levels):
 @pytest.mark.parametrize("path", sorted(SCENARIO_DIR.glob("*.toml")), ids=lambda p: p.stem)
 def test_every_shipped_scenario_starts_at_rest(path):
     sc = load_scenario(path)
+    if sc.system is None:
+        pytest.skip("a scenario without an electrical network")
     m = Model(sc.system)
     x0 = m.initial_state()
     f = m.rhs(0.0, x0) - m.rest_derivative(x0)  # a droop power flow below 1 pu rotates rigidly

@@ -1,4 +1,4 @@
-"""Power flow: pandapower cross-check, the spec 06 4.6 operating point, droop, hybrid AC/DC, errors."""
+"""Power flow: pandapower cross-check, the Table C.1 operating point, droop, hybrid AC/DC, errors."""
 
 from __future__ import annotations
 
@@ -7,9 +7,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-
 from gridswarm.plant.powerflow import PowerFlowError, converter_loss, report, slack_only, solve
-from gridswarm.scenario import SCENARIO_DIR, load_scenario
 from gridswarm.plant.system import (
     AcNetwork,
     Buck,
@@ -22,6 +20,8 @@ from gridswarm.plant.system import (
     System,
 )
 from gridswarm.plant.units import Bases
+
+from gridswarm.scenario import SCENARIO_DIR, load_scenario
 
 DATA = SCENARIO_DIR / "data" / "ieee69"  # the CSVs the scenario reads, in ohm and kW at 12.6 kV
 BASES = Bases(3e6, 12.6e3, 50.0)
@@ -102,7 +102,7 @@ def _gfr(bus, r_c, l_c, m_p, n_q, pf, v_set=1.0, omega_star=1.0, e_star=1.0):
 
 @pytest.fixture(scope="module")
 def ieee69() -> System:
-    """Tables C.1/C.2 (spec 06 4.2, 4.4): 7 sharing GFr, series R-L loads sized at 1 pu."""
+    """Tables C.1/C.2 (App. C): 7 sharing GFr, series R-L loads sized at 1 pu."""
     return load_scenario(SCENARIO_DIR / "ieee69.toml").system
 
 
@@ -143,10 +143,14 @@ def test_slack_only_matches_pandapower(ieee69):
 
 
 def test_ieee69_share_operating_point(ieee69):
-    """Spec 06 4.6: equal P and Q (529.70 kW, 374.66 kVAr per DG), |v_o| per DG, min V at bus 65."""
+    """Table C.1's operating point, P_i = 532.54 kW and Q_i = 374.82 kVAr for every DG: our loads,
+    constant impedances sized at the nominal voltage, give 529.70 kW (0.5 % less) and 374.66 kVAr
+    (regression values of an independent solve, with its |v_o| per DG and minimum bus voltage)."""
     res = solve(ieee69)
     assert res.converged and res.omega == pytest.approx(1.0, abs=1e-14)
     kw = ieee69.bases.s_va / 1e3
+    np.testing.assert_allclose(res.gfr_p * kw, 532.54, rtol=6e-3)
+    np.testing.assert_allclose(res.gfr_q * kw, 374.82, rtol=1e-3)
     np.testing.assert_allclose(res.gfr_p * kw, 529.70, atol=0.01)
     np.testing.assert_allclose(res.gfr_q * kw, 374.66, atol=0.01)
     np.testing.assert_allclose(np.abs(res.gfr_v_o), [1.0000, 0.9985, 1.0061, 1.0023, 1.0048, 0.9969, 0.9589], atol=5e-5)
@@ -156,9 +160,10 @@ def test_ieee69_share_operating_point(ieee69):
     # power balance: sources at PC = loads + losses (coupling impedances included in the losses)
     assert res.gfr_p.sum() == pytest.approx(res.load_p.sum() + res.loss_p, abs=1e-10)
     assert res.gfr_q.sum() == pytest.approx(res.load_q.sum() + res.loss_q, abs=1e-10)
-    # sized impedance at 1 pu reproduces the drawn power at the PF voltage
+    # a constant impedance sized for (P, Q) at 1 pu draws (P, Q) |V|^2 at the power-flow voltage
     v = np.abs(res.v_bus[ieee69.loads.bus])
-    np.testing.assert_allclose(res.load_p, v**2 * res.load_r / (res.load_r**2 + res.load_x**2), rtol=1e-12)
+    np.testing.assert_allclose(res.load_p, ieee69.loads.p * v**2, rtol=1e-12)
+    np.testing.assert_allclose(res.load_q, ieee69.loads.q * v**2, rtol=1e-12)
 
 
 def _two_gfr(pf, **kw):
@@ -193,7 +198,7 @@ def test_droop_reproduces_share():
     assert a.converged
     np.testing.assert_allclose(share.gfr.m_p * a.gfr_p, share.gfr.m_p[0] * a.gfr_p[0], rtol=1e-12)
     droop = _two_gfr(["droop", "droop"])
-    droop.gfr.omega_star = 1.0 + droop.gfr.m_p * a.gfr_p  # spec 02a 12, step 7
+    droop.gfr.omega_star = 1.0 + droop.gfr.m_p * a.gfr_p  # (2.64a) at omega = 1: the share steady state
     droop.gfr.e_star = np.abs(a.gfr_v_o) + droop.gfr.n_q * a.gfr_q
     b = solve(droop)
     assert b.converged
@@ -258,14 +263,15 @@ def test_hybrid_ac_dc_balance():
     assert res.converged
     v = res.v_dc
     assert v[0] == pytest.approx(1.02, abs=1e-12)
-    # DC side: buck = loads + line loss + P_DC; P_DC = P_AC + a + b|P_AC| + c P_AC^2 (A-11)
+    # DC side: buck = loads + line loss + P_DC; P_DC = P_AC + a + b|P_AC| + c P_AC^2 ((A.6) with |P_AC|)
     p_line = res.dc_i[0] ** 2 * s.dc.line_r[0]
     p_loads = 0.2 + 0.15 * v[1] ** 2
     assert 0.8 == pytest.approx(p_loads + p_line + res.gfl_p_dc[0], abs=1e-10)
     p_ac = res.gfl_p[0]
     assert p_ac > 0  # the DC surplus is exported
     assert res.gfl_p_dc[0] == pytest.approx(p_ac + 0.001 + 0.01 * abs(p_ac) + 0.05 * p_ac**2, abs=1e-14)
-    assert res.gfl_p_dc[0] == pytest.approx(p_ac + converter_loss(p_ac, 0.001, 0.01, 0.05), abs=1e-14)
+    # the loss is even in P_AC: 0.001 + 0.01 * 0.5 + 0.05 * 0.25 = 0.0185 either way
+    np.testing.assert_allclose(converter_loss(np.array([0.5, -0.5]), 0.001, 0.01, 0.05), 0.0185, rtol=1e-14)
     assert res.dc_i[0] * v[0] == pytest.approx(-res.gfl_p_dc[0], abs=1e-10)  # DC bus 1: line carries P_DC in
     # AC side: grid + GFl = load + losses
     assert res.grid_p[0] + p_ac == pytest.approx(res.load_p.sum() + res.loss_p, abs=1e-10)
@@ -324,3 +330,16 @@ def test_dead_island_is_deenergised(ieee69):
     assert set(s.net.bus_ids[live]) == set(range(1, 11))
     assert res.gfr_p[0] == pytest.approx(res.load_p.sum() + res.loss_p, abs=1e-10)
     np.testing.assert_allclose(res.gfr_p[1:], 0.0)
+
+
+def test_dc_network_without_an_interlinking_converter():
+    """A DC network on its own (a buck feeding a DC line and loads, no GFl to the AC side) is a
+    well-posed power flow: the buck's power covers the loads and the line loss."""
+    s = _hybrid()
+    s.gfl = None
+    s.grid.closed[:] = True
+    res = solve(s)
+    assert res.converged and res.gfl_p.size == 0
+    v = res.v_dc
+    p_loads = 0.2 + 0.15 * v[1] ** 2  # constant P and a constant R sized at 1 pu
+    assert 0.8 == pytest.approx(p_loads + res.dc_i[0] ** 2 * s.dc.line_r[0], abs=1e-10)

@@ -19,7 +19,8 @@ from __future__ import annotations
 
 from gridswarm.agents.secondary import Output, SecondaryAgent
 from gridswarm.bridge import messages as M
-from gridswarm.bridge.role import Item, Role
+from gridswarm.bridge.role import Role
+
 from gridswarm.scenario import Scenario
 
 

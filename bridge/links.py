@@ -28,9 +28,9 @@ from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import numpy as np
+from gridswarm.bridge.messages import LinkCommand, LinkState
 
 from gridswarm.scenario import Links
-from gridswarm.bridge.messages import LinkCommand, LinkState
 
 EPS = 1e-12  # [s] tolerance on t_due <= t, absorbs round-off of k * T_s + delay
 

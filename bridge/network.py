@@ -25,6 +25,7 @@ from collections import Counter
 from gridswarm.bridge import messages as M
 from gridswarm.bridge.links import LinkEmulator
 from gridswarm.bridge.role import Item, Role
+
 from gridswarm.errors import InputError
 from gridswarm.scenario import Scenario
 

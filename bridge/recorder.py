@@ -31,15 +31,15 @@ from pathlib import Path
 
 import msgspec
 import zstandard
+from gridswarm.bridge import messages as M
+from gridswarm.bridge.keys import Keys
+from gridswarm.bridge.role import Role
 from mcap.exceptions import McapError
 from mcap.records import Channel, Message
 from mcap.stream_reader import StreamReader
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
-from gridswarm.bridge import messages as M
-from gridswarm.bridge.keys import Keys
-from gridswarm.bridge.role import Role
 from gridswarm.errors import RunError
 
 log = logging.getLogger("gridswarm.recorder")

@@ -32,10 +32,10 @@ import time
 from typing import Any, ClassVar, NamedTuple
 
 import zenoh
-
 from gridswarm.bridge import messages as M
 from gridswarm.bridge.keys import Keys
 from gridswarm.bridge.session import DEFAULT_ENDPOINT, open_session
+
 from gridswarm.errors import RunError
 
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)

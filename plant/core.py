@@ -15,7 +15,6 @@ from collections import Counter
 from typing import NamedTuple
 
 import numpy as np
-
 from gridswarm.plant.model import Model
 from gridswarm.plant.settings import PlantSettings
 from gridswarm.plant.simulate import make_solver

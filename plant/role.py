@@ -23,8 +23,9 @@ import time
 
 from gridswarm.bridge import messages as M
 from gridswarm.bridge.role import Item, Role
-from gridswarm.errors import RunError
 from gridswarm.plant.core import Command, PlantCore, Readings
+
+from gridswarm.errors import RunError
 from gridswarm.scenario import Scenario
 
 BRIDGE = "bridge/bridge"

@@ -17,7 +17,6 @@ import dataclasses
 from pathlib import Path
 
 import numpy as np
-
 from scipy.linalg import null_space
 
 from gridswarm.app.closed_loop import LinearModel, closed_loop, critical_delay, delay_sweep, structural

@@ -91,9 +91,9 @@ import numpy as np
 
 from gridswarm.plant.levels import reduced, with_levels
 from gridswarm.plant.model import Model, fd_jacobian
-from gridswarm.scenario import load_scenario
 from gridswarm.plant.simulate import make_solver, simulate
 from gridswarm.plant.solvers.adaptive import AdaptiveSolver
+from gridswarm.scenario import load_scenario
 
 DT_OUT = 1e-3  # output grid [s]
 CHUNK = 10e-3  # co-simulation exchange interval of the chunked baseline [s]

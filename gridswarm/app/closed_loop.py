@@ -19,8 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from gridswarm.agents.secondary import LocalMeas, NeighbourValue, consensus_rates
-from gridswarm.scenario import Swarm
 from gridswarm.plant.linear.pade import pade
+from gridswarm.scenario import Swarm
 
 OWN = ("omega", "v", "p", "q")  # LocalMeas fields the law reads from the agent's own converter
 SENT = ("omega", "mp_p", "nq_q", "v")  # Consensus fields a neighbour sends

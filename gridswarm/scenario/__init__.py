@@ -16,14 +16,16 @@ from pathlib import Path
 
 from gridswarm.plant.system import System
 from gridswarm.scenario.case import EVENT_KINDS, SOLVERS, Event, RunSettings, parse_case
+from gridswarm.scenario.dispatch import DispatchSettings, parse_dispatch
 from gridswarm.scenario.source import SCENARIO_DIR, ScenarioError, Source, extend, read_toml, resolve_scenario
 from gridswarm.scenario.swarm import LinkChange, LinkParams, Links, PlantSettings, Swarm, parse_swarm
+from gridswarm.scenario.sync import SyncSettings, parse_sync
 
 __all__ = ["EVENT_KINDS", "SCENARIO_DIR", "SOLVERS", "Event", "LinkChange", "LinkParams", "Links", "PlantSettings",
            "RunSettings", "Scenario", "ScenarioError", "Swarm", "load_scenario", "resolve_scenario"]
 
 SECTIONS = ("case", "bases", "network", "loads", "gfr", "gfl", "sg", "grid", "dc", "buck", "events", "run",
-            "secondary", "links", "plant")
+            "secondary", "links", "plant", "sync", "dispatch")
 
 
 @dataclass
@@ -37,6 +39,8 @@ class Scenario:
     swarm: Swarm | None  # None without grid-forming converters
     raw: dict  # the whole parsed TOML (extends resolved)
     source: Source
+    dispatch: DispatchSettings | None = None  # [dispatch]: the tertiary layer (Chapter 5)
+    sync: SyncSettings | None = None  # [sync]: re-synchronisation with the main grid (Chapter 4)
 
     def needs_system(self) -> System:
         """The electrical system, or a ScenarioError for a file that has none."""
@@ -69,4 +73,5 @@ def load_scenario(path: str | Path) -> Scenario:
     case = parse_case(src, raw)
     agents = tuple(case.system.gfr.names) if case.system is not None and case.system.gfr is not None else ()
     return Scenario(path, case.name, case.description, case.system, case.events, case.run,
-                    parse_swarm(src, raw, agents), raw, src)
+                    parse_swarm(src, raw, agents), raw, src, sync=parse_sync(src, raw, agents),
+                    dispatch=parse_dispatch(src, raw, agents))

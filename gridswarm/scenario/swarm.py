@@ -154,7 +154,7 @@ def _links(src: Source, raw: dict, agents: tuple[str, ...]) -> Links:
         t = e.get("t")
         if bad or not isinstance(t, (int, float)) or isinstance(t, bool) or t < 0 or \
                 e.get("op") not in ("set", "cut", "restore"):
-            raise src.err(f"link event needs t >= 0 [s] and op set, cut or restore"
+            raise src.err("link event needs t >= 0 [s] and op set, cut or restore"
                           + (f" (unknown keys: {', '.join(sorted(bad))})" if bad else ""), "links.event", None, i)
         try:
             pairs = tuple(parse_edges(e.get("edges", []), agents))

@@ -10,14 +10,24 @@ import sys
 import time
 from pathlib import Path
 
-import zenoh
-
 import pytest
-
+import zenoh
 from gridswarm.agents.role import agent_messages, secondary_law
 from gridswarm.bridge.keys import Keys
-from gridswarm.bridge.messages import AgentOut, Consensus, Control, Delivery, Event, Meas, SetPoint, Tick, decode, encode
+from gridswarm.bridge.messages import (
+    AgentOut,
+    Consensus,
+    Control,
+    Delivery,
+    Event,
+    Meas,
+    SetPoint,
+    Tick,
+    decode,
+    encode,
+)
 from gridswarm.bridge.session import open_session
+
 from gridswarm.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -4,13 +4,12 @@ import dataclasses
 
 import numpy as np
 import pytest
+from gridswarm.plant.linear.relevance import relevance_on_subspace
 
-from gridswarm.scenario import LinkParams, Links
-from gridswarm.app.reference import run_reference
 from gridswarm.app.analyze import kcl_basis, linear_model, report, restricted_modes
 from gridswarm.app.closed_loop import critical_delay, max_real
-from gridswarm.plant.linear.relevance import relevance_on_subspace
-from gridswarm.scenario import load_scenario, resolve_scenario
+from gridswarm.app.reference import run_reference
+from gridswarm.scenario import LinkParams, Links, load_scenario, resolve_scenario
 
 # Table 3.3 (case 1, no time-scale separation): the eight states "Rel." keeps.
 TABLE_3_3_REL = {"DG2/theta", "DG2/E*", "DG2/w*", "DG1/Pf", "DG2/PIvd", "DG2/PIid", "DG1/w*", "DG1/E*"}
@@ -153,8 +152,9 @@ def test_appendix_a_eigenvalues_from_the_exact_linearisation(case, expected_hz):
 def _relevance_69(scenario: str = "ieee69"):
     """RC of the 69-bus closed loop as in section 3.6: T_d = 0 (Table C.1), inputs the references and
     the bus injections available, outputs frequency, voltage, P, Q of every converter."""
-    from gridswarm.app.closed_loop import closed_loop
     from gridswarm.plant.model import Model
+
+    from gridswarm.app.closed_loop import closed_loop
 
     sc = load_scenario(resolve_scenario(scenario))
     g = sc.system.gfr
@@ -232,9 +232,10 @@ def test_report_input_and_output_selection():
 def test_eigenvalue_sensitivity_to_a_plant_parameter():
     """d lambda / d K_IV of DG1 (the parameter of the Fig. A.12 sweep) on the chapter 3 closed loop, against the
     eigenvalue shift of an actual parameter change."""
-    from gridswarm.app.closed_loop import closed_loop
     from gridswarm.plant.linear.modal import parameter_sensitivity
     from gridswarm.plant.model import Model
+
+    from gridswarm.app.closed_loop import closed_loop
 
     sc = load_scenario(resolve_scenario("ch3_case1"))
     cfg = sc.swarm

@@ -16,6 +16,8 @@ from collections import Counter
 import numpy as np
 import psutil
 import pytest
+from gridswarm.bridge import messages as M
+from gridswarm.bridge.keys import Keys
 from mcap.reader import make_reader
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
@@ -23,8 +25,6 @@ from rerun.chunk import RrdReader
 
 from gridswarm.app.cli import main
 from gridswarm.app.replay import _stop, _viewer_binary, read_rrd_scalars, replay, serve_web
-from gridswarm.bridge import messages as M
-from gridswarm.bridge.keys import Keys
 from gridswarm.errors import InputError
 
 RUN, DGS, PERIODS, TS = "t1", ("DG1", "DG2", "DG3"), 400, 0.01

@@ -9,13 +9,13 @@ import time
 
 import numpy as np
 import pytest
-
-from gridswarm.app.launcher import Launcher, live_runs
-from gridswarm.app.reference import Outage, run_reference
 from gridswarm.bridge import messages as M
 from gridswarm.bridge.keys import Keys
 from gridswarm.bridge.recorder import read_messages
 from gridswarm.bridge.session import open_session
+
+from gridswarm.app.launcher import Launcher, live_runs
+from gridswarm.app.reference import Outage, run_reference
 from gridswarm.errors import RunError
 from gridswarm.scenario import SCENARIO_DIR, load_scenario
 

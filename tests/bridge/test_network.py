@@ -9,13 +9,13 @@ import time
 
 import pytest
 import zenoh
-
 from gridswarm.agents.graph import parse_edges
-from gridswarm.app.links import links_command, parse_duration
 from gridswarm.bridge import messages as M
 from gridswarm.bridge.keys import Keys
-from gridswarm.errors import InputError
 from gridswarm.bridge.session import open_session
+
+from gridswarm.app.links import links_command, parse_duration
+from gridswarm.errors import InputError
 from gridswarm.scenario import SCENARIO_DIR
 
 # 3 converters; DG2 -> DG1 has a 20 ms link, every other link 10 ms (= T_s).

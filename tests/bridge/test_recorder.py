@@ -9,13 +9,12 @@ import time
 
 import pytest
 import zenoh
-from mcap.exceptions import McapError
-from mcap.reader import make_reader
-
 from gridswarm.bridge import messages as M
 from gridswarm.bridge.keys import Keys
 from gridswarm.bridge.recorder import read_messages
 from gridswarm.bridge.session import open_session
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
 
 BLOCK = zenoh.CongestionControl.BLOCK
 

@@ -10,5 +10,10 @@ class InputError(GridswarmError, ValueError):
     """A value given by the user (a CLI option, a set point, a link command) is out of range or malformed."""
 
 
+class ModelError(GridswarmError, ValueError):
+    """The case cannot be modelled as given (a device without the parameters its level needs, a
+    power flow without a voltage reference or without convergence, an ill-posed network)."""
+
+
 class RunError(GridswarmError, RuntimeError):
     """A run could not start or could not finish: a process died, a peer never came up, a solver gave up."""

@@ -20,6 +20,8 @@ from gridswarm.plant.settings import PlantSettings
 from gridswarm.plant.simulate import make_solver
 from gridswarm.plant.system import System
 
+from gridswarm.errors import ModelError
+
 
 class Readings(NamedTuple):
     """Per grid-forming converter, case order, at t = k T_s [pu, rad]."""
@@ -54,13 +56,13 @@ class PlantCore:
 
     def __init__(self, system: System, events, step: float, solver: str, settings: PlantSettings):
         if system.gfr is None:
-            raise ValueError("the plant of a swarm needs grid-forming converters")
+            raise ModelError("the plant of a swarm needs grid-forming converters")
         self.settings = settings
         self.model = Model(system)
         self.h = step
         self.per_period = int(round(settings.period_s / step))
         if self.per_period < 1 or abs(self.per_period * step - settings.period_s) > 1e-9:
-            raise ValueError(f"the control period {settings.period_s} s must be a multiple of the "
+            raise ModelError(f"the control period {settings.period_s} s must be a multiple of the "
                              f"integration step {step} s")
         self.solver = make_solver(self.model, solver, step)
         self.solver.load_state(0.0, self.model.initial_state())

@@ -19,6 +19,8 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike
 
+from gridswarm.errors import InputError, ModelError
+
 from . import powerflow
 from .devices.base import Block
 from .devices.dc import DcBlock
@@ -98,7 +100,7 @@ class Model:
         self.omega_b = system.bases.omega_b
         self.pf = pf if pf is not None else powerflow.solve(system)
         if not self.pf.converged:
-            raise ValueError(f"{system.name}: the power flow did not converge")
+            raise ModelError(f"{system.name}: the power flow did not converge")
         net, loads = system.net, system.loads
         nb = net.n_bus
         br = Branches.empty()
@@ -135,9 +137,9 @@ class Model:
         if system.frame == "device":
             self.frame_ref = next((b for b in self.blocks if isinstance(b, (GFrBlock, SgBlock))), None)
             if self.frame_ref is None:
-                raise ValueError("frame 'device' needs a grid-forming converter or a machine as the reference")
+                raise ModelError("frame 'device' needs a grid-forming converter or a machine as the reference")
             if self.grid is not None:
-                raise ValueError("a main grid needs the fixed common frame (frame = 'fixed'): its phasor would "
+                raise ModelError("a main grid needs the fixed common frame (frame = 'fixed'): its phasor would "
                                  "turn with the integral of the reference device's frequency")
         self.br, self.n_nodes, self.n_bus = br, node, nb
         self._z0 = (br.r.copy(), br.l.copy())  # impedances as given, for load events
@@ -196,7 +198,7 @@ class Model:
     def need_gfr(self) -> GFrBlock:
         """The grid-forming converters' block; a ValueError for a case without any."""
         if self.gfr is None:
-            raise ValueError(f"{self.system.name}: the case has no grid-forming converter")
+            raise ModelError(f"{self.system.name}: the case has no grid-forming converter")
         return self.gfr
 
     @property
@@ -210,7 +212,7 @@ class Model:
     @property
     def grid_node(self) -> np.ndarray:
         if self.grid is None:
-            raise ValueError(f"{self.system.name}: the case has no main grid")
+            raise ModelError(f"{self.system.name}: the case has no main grid")
         return self.grid.terminal_nodes
 
     def state_names(self) -> list[str]:
@@ -449,7 +451,7 @@ class Model:
                     dx_cols.append((len(in_names), k))
                     in_names.append(f"{nm}/{row}")
             else:
-                raise ValueError(f"unknown input {inp!r}: use 'injection', 'load', 'w_star' or 'e_star'")
+                raise InputError(f"unknown input {inp!r}: use 'injection', 'load', 'w_star' or 'e_star'")
         m = len(in_names)
         dxu = np.zeros((n, m))
         for j, k in dx_cols:
@@ -471,7 +473,7 @@ class Model:
         C_rows, D_rows = [], []
         for o in outputs:
             if o not in dmeas:
-                raise ValueError(f"unknown output {o!r}: one of {sorted(dmeas)}")
+                raise InputError(f"unknown output {o!r}: one of {sorted(dmeas)}")
             tan = np.atleast_2d(dmeas[o])
             kind, _, key = o.rpartition(".")
             blk: Block = self.need_gfr() if not kind else next(bl for bl in self.blocks if bl.kind == kind)
@@ -595,7 +597,7 @@ class Model:
         if target in names:
             k = names.index(target)
             return self.br.kind[k], k
-        raise KeyError(f"no element named {target!r} in case {self.system.name}")
+        raise InputError(f"no element named {target!r} in case {self.system.name}")
 
     def element_branches(self, name: str) -> list[int]:
         """Branch indices of a line or load (a parallel load's L branch and its "/R" branch)."""
@@ -607,7 +609,7 @@ class Model:
         what, k = self.element(target)
         if kind == "setpoint":
             if what != "gfr":
-                raise ValueError(f"setpoint event: {target!r} is not a grid-forming converter")
+                raise InputError(f"setpoint event: {target!r} is not a grid-forming converter")
             sel = np.full(self.need_gfr().n, np.nan)
             w, e = sel.copy(), sel.copy()
             w[k] = params.get("omega_star", np.nan)
@@ -616,12 +618,12 @@ class Model:
         opened: list[int] = []
         if kind in ("load_scale", "load_set"):
             if what != "load":
-                raise ValueError(f"{kind} event: {target!r} is not a load")
+                raise InputError(f"{kind} event: {target!r} is not a load")
             ks = self.element_branches(target)
             if kind == "load_scale":  # relative to the load as given: factor 1 restores it
                 f = float(params["factor"])
                 if f <= 0:
-                    raise ValueError(f"load_scale factor must be positive, got {f}")
+                    raise InputError(f"load_scale factor must be positive, got {f}")
                 self.br.r[ks] = self._z0[0][ks] / f
                 self.br.l[ks] = self._z0[1][ks] / f
             else:
@@ -653,7 +655,7 @@ class Model:
                 if kind == "trip":
                     blk.in_service[k] = False
         else:
-            raise ValueError(f"unknown event kind {kind!r}")
+            raise InputError(f"unknown event kind {kind!r}")
         self._rebuild()
         return self._open_branches(x, opened), True
 

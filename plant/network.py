@@ -26,6 +26,8 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from numpy.typing import ArrayLike
 
+from gridswarm.errors import ModelError
+
 GROUND = -1
 
 
@@ -118,7 +120,7 @@ class BusAlgebra:
         idx1 = touched_static[self.alg]
         bad = np.intersect1d(injection_buses, self.alg[~idx1])
         if bad.size:
-            raise ValueError(f"bus index {bad.tolist()} carries a current-type injection but has neither a "
+            raise ModelError(f"bus index {bad.tolist()} carries a current-type injection but has neither a "
                              "shunt capacitance nor a static element; give it a (tiny) shunt capacitor")
         self.known = np.setdiff1d(np.arange(n_nodes), np.concatenate([self.alg, self.isolated]))
         rows1, rows2 = self.alg[idx1], self.alg[~idx1]
@@ -132,7 +134,7 @@ class BusAlgebra:
             try:
                 self.lu = spla.splu(M[:, self.alg].tocsc())
             except RuntimeError as exc:
-                raise ValueError("the algebraic bus equations are singular: a part of the network has "
+                raise ModelError("the algebraic bus equations are singular: a part of the network has "
                                  "no voltage reference") from exc
         self.AdT, self.AsT = self.Ad.T.tocsr(), self.As.T.tocsr()
         self.Ad1 = self.Ad[rows1]

@@ -47,13 +47,15 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy.sparse.csgraph import connected_components
 
+from gridswarm.errors import ModelError
+
 from .system import GFl, MainGrid, System
 
 GFR_ROLES = ("share", "slack", "pq", "pv", "droop")
 SG_ROLES = ("slack", "pv")
 
 
-class PowerFlowError(ValueError):
+class PowerFlowError(ModelError):
     """The power-flow problem is ill-posed (not square, no reference, conflicting sources)."""
 
 

@@ -20,6 +20,7 @@ import numpy as np
 from scipy.linalg import null_space
 
 from gridswarm.app.closed_loop import LinearModel, closed_loop, critical_delay, delay_sweep, structural
+from gridswarm.errors import InputError
 from gridswarm.plant.linear.modal import ModalResult, modes, participation, phase_magnitude
 from gridswarm.plant.linear.relevance import relevance_on_subspace
 from gridswarm.plant.model import Model
@@ -140,17 +141,17 @@ def io_selection(lin: LinearModel, inputs, outputs) -> tuple[np.ndarray, np.ndar
     for w in inputs:
         hit = [k for k, n in enumerate(lin.input_names) if INPUT_GROUPS.get(w, lambda n: n == w)(n)]
         if not hit and w not in INPUT_GROUPS:
-            raise ValueError(f"input {w!r}: neither one of {sorted(INPUT_GROUPS)} nor one of {lin.input_names}")
+            raise InputError(f"input {w!r}: neither one of {sorted(INPUT_GROUPS)} nor one of {lin.input_names}")
         cols += [k for k in hit if k not in cols]
     if not cols:
-        raise ValueError(f"the inputs {list(inputs)} select none of {lin.input_names}")
+        raise InputError(f"the inputs {list(inputs)} select none of {lin.input_names}")
     n_out = len(lin.output_names)
     rows, names = [], []
     for w in outputs:
         hit = [k for k, n in enumerate(lin.output_names)
                if (n.endswith("/freq") if w == "coi" else n == w or n.endswith("/" + w))]
         if not hit:
-            raise ValueError(f"output {w!r} selects nothing: 'coi', a measurement or one of {lin.output_names}")
+            raise InputError(f"output {w!r} selects nothing: 'coi', a measurement or one of {lin.output_names}")
         if w == "coi":
             row = np.zeros(n_out)
             row[hit] = 1.0 / len(hit)
@@ -209,7 +210,7 @@ def report(scenario: str, eig: bool = True, participation: bool = True, rel: boo
         from gridswarm.plant.levels import levels_from_relevance
 
         if "relevance_by_element" not in out:
-            raise ValueError("a reduction from the relevance report needs the relevance (--relevance)")
+            raise InputError("a reduction from the relevance report needs the relevance (--relevance)")
         out["reduction"] = dict(threshold=reduce, **validate_reduction(
             scenario, levels_from_relevance(out["relevance_by_element"], reduce, out["relevance_by_converter"])))
     if delays is not None:

@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from gridswarm.errors import ModelError
+
 from ..network import incidence
 from ..system import Buck, DcNetwork
 from .base import Block
@@ -30,10 +32,10 @@ class DcBlock(Block):
     def __init__(self, dc: DcNetwork, buck: Buck | None, omega_b: float):
         if np.any(dc.bus_c <= 0):
             bad = dc.bus_ids[dc.bus_c <= 0].tolist()
-            raise ValueError(f"DC bus(es) {bad} have zero capacitance; static DC buses are not supported, "
+            raise ModelError(f"DC bus(es) {bad} have zero capacitance; static DC buses are not supported, "
                              "give every DC bus a capacitance c > 0")
         if buck is not None and np.any(buck.k_i <= 0):
-            raise ValueError("buck k_i must be > 0: its integrator holds R i at the operating point")
+            raise ModelError("buck k_i must be > 0: its integrator holds R i at the operating point")
         self.dc, self.buck, self.omega_b = dc, buck, omega_b
         self.names = list(buck.names) if buck is not None else []
         nd = dc.n_bus

@@ -24,6 +24,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from gridswarm.errors import ModelError
+
 from ..powerflow import _loss_slope, converter_loss
 from ..system import GFl
 from .base import RowBlock
@@ -42,10 +44,10 @@ class GflBlock(RowBlock):
 
     def __init__(self, p: GFl, omega_b: float):
         if np.any(p.k_ic <= 0):
-            raise ValueError("GFl k_ic must be > 0: its current integrator holds the operating point")
+            raise ModelError("GFl k_ic must be > 0: its current integrator holds the operating point")
         self.dc_pi = (p.k_i_dc > 0) & (p.dc_bus >= 0)
         if np.any((p.k_p_dc > 0) & ~self.dc_pi):
-            raise ValueError("GFl with k_p_dc > 0 needs k_i_dc > 0 and a DC bus (A.10 is a PI)")
+            raise ModelError("GFl with k_p_dc > 0 needs k_i_dc > 0 and a DC bus (A.10 is a PI)")
         self.p, self.omega_b, self.n, self.names = p, omega_b, p.n, list(p.names)
         self.injection_buses = p.bus.copy()
         self.present = np.ones((len(ROWS), self.n), bool)

@@ -22,6 +22,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike
 
+from gridswarm.errors import ModelError
+
 from ..network import Branches
 from ..powerflow import PowerFlowResult
 from ..system import GFr
@@ -55,11 +57,11 @@ class GFrBlock(RowBlock):
         levels = p.levels
         bad = sorted(set(levels) - set(LEVELS))
         if bad:
-            raise ValueError(f"GFr level {bad[0]!r} is not one of {LEVELS}")
+            raise ModelError(f"GFr level {bad[0]!r} is not one of {LEVELS}")
         # Per converter: current-loop and L_f states (level full), voltage-loop and C_f states (not ideal).
         self.cc, self.ideal = levels == "full", levels == "ideal"
         if not p.lpf and (self.ideal.any() or np.any(p.m_d != 0)):
-            raise ValueError("a GFr without power filters needs its voltage loop (level full or static_cc) "
+            raise ModelError("a GFr without power filters needs its voltage loop (level full or static_cc) "
                              "and no derivative droop: otherwise the droop equations form an algebraic loop")
         self.p, self.omega_b, self.n, self.names = p, omega_b, p.n, list(p.names)
         self.wc = np.zeros(self.n) if p.vi_wc is None else np.asarray(p.vi_wc, float)
@@ -269,9 +271,9 @@ class GFrBlock(RowBlock):
     def attach(self, br: Branches, next_node: int, n_bus: int) -> int:
         p = self.p
         if not p.lc_dynamic and np.any(self.ideal & ((p.r_vi != 0) | (p.l_vi != 0))):
-            raise ValueError("an ideal-source GFr with a virtual impedance needs a dynamic L_c")
+            raise ModelError("an ideal-source GFr with a virtual impedance needs a dynamic L_c")
         if np.any(self.ideal & (self.wc > 0)):
-            raise ValueError("a transient virtual impedance needs the GFr voltage loop (level full or static_cc)")
+            raise ModelError("a transient virtual impedance needs the GFr voltage loop (level full or static_cc)")
         self.terminal_nodes = np.arange(next_node, next_node + self.n)
         self.branches = br.add(self.names, self.terminal_nodes, p.bus, p.r_c, p.l_c,
                                np.full(self.n, p.lc_dynamic), p.pcc_closed, "coupling")

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from gridswarm.errors import ModelError
+
 from ..network import Branches
 from ..system import MainGrid
 from .base import Block
@@ -22,7 +24,7 @@ class GridBlock(Block):
     def attach(self, br: Branches, next_node: int, n_bus: int) -> int:
         self.terminal_nodes = np.arange(next_node, next_node + self.n)
         if np.any((self.p.r <= 0) & (self.p.x <= 0)):
-            raise ValueError("a main grid needs a non-zero source impedance (r or x)")
+            raise ModelError("a main grid needs a non-zero source impedance (r or x)")
         # A purely resistive source impedance is a static branch (no inductor state).
         self.branches = br.add(self.names, self.terminal_nodes, self.p.bus, self.p.r, self.p.x,
                                self.p.x > 0, self.p.closed, "grid")

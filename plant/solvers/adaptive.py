@@ -17,6 +17,8 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy.integrate import solve_ivp
 
+from gridswarm.errors import RunError
+
 from ..model import Model
 from . import Records
 
@@ -53,7 +55,7 @@ class AdaptiveSolver:
                         jac=None if jac is None else (lambda tau, x: jac(t0 + tau, x)), rtol=self.rtol,
                         atol=self.atol, dense_output=nrec > 0)
         if not sol.success:
-            raise RuntimeError(f"adaptive solver ({self.method}) failed at t = {t0 + sol.t[-1]:.6f} s: {sol.message}")
+            raise RunError(f"adaptive solver ({self.method}) failed at t = {t0 + sol.t[-1]:.6f} s: {sol.message}")
         self.stats["steps"] += sol.t.size - 1
         for key in ("nfev", "njev", "nlu"):
             self.stats[key] += int(getattr(sol, key))

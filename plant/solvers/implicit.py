@@ -17,6 +17,8 @@ import numpy as np
 import scipy.linalg as sla
 from numpy.typing import ArrayLike
 
+from gridswarm.errors import RunError
+
 from ..model import Model
 from . import Records
 
@@ -66,7 +68,7 @@ class ImplicitSolver:
                     self.x_prev, self.x, self.t = self.x, y, t1
                     return
             self._lu = None  # stale matrix: refresh once and retry
-        raise RuntimeError(f"implicit solver: Newton did not converge at t = {t1:.6f} s")
+        raise RunError(f"implicit solver: Newton did not converge at t = {t1:.6f} s")
 
     def advance(self, n_steps: int, record_every: int = 0) -> Records:
         nrec = n_steps // record_every if record_every else 0

@@ -21,11 +21,42 @@ from gridswarm.scenario.source import SCENARIO_DIR, ScenarioError, Source, exten
 from gridswarm.scenario.swarm import LinkChange, LinkParams, Links, PlantSettings, Swarm, parse_swarm
 from gridswarm.scenario.sync import SyncSettings, parse_sync
 
-__all__ = ["EVENT_KINDS", "SCENARIO_DIR", "SOLVERS", "Event", "LinkChange", "LinkParams", "Links", "PlantSettings",
-           "RunSettings", "Scenario", "ScenarioError", "Swarm", "load_scenario", "resolve_scenario"]
+__all__ = [
+    "EVENT_KINDS",
+    "SCENARIO_DIR",
+    "SOLVERS",
+    "Event",
+    "LinkChange",
+    "LinkParams",
+    "Links",
+    "PlantSettings",
+    "RunSettings",
+    "Scenario",
+    "ScenarioError",
+    "Swarm",
+    "load_scenario",
+    "resolve_scenario",
+]
 
-SECTIONS = ("case", "bases", "network", "loads", "gfr", "gfl", "sg", "grid", "dc", "buck", "events", "run",
-            "secondary", "links", "plant", "sync", "dispatch")
+SECTIONS = (
+    "case",
+    "bases",
+    "network",
+    "loads",
+    "gfr",
+    "gfl",
+    "sg",
+    "grid",
+    "dc",
+    "buck",
+    "events",
+    "run",
+    "secondary",
+    "links",
+    "plant",
+    "sync",
+    "dispatch",
+)
 
 
 @dataclass
@@ -72,6 +103,16 @@ def load_scenario(path: str | Path) -> Scenario:
             raise src.err(f"'{sec}' must be a table [{sec}]", "", sec)
     case = parse_case(src, raw)
     agents = tuple(case.system.gfr.names) if case.system is not None and case.system.gfr is not None else ()
-    return Scenario(path, case.name, case.description, case.system, case.events, case.run,
-                    parse_swarm(src, raw, agents), raw, src, sync=parse_sync(src, raw, agents),
-                    dispatch=parse_dispatch(src, raw, agents))
+    return Scenario(
+        path,
+        case.name,
+        case.description,
+        case.system,
+        case.events,
+        case.run,
+        parse_swarm(src, raw, agents),
+        raw,
+        src,
+        sync=parse_sync(src, raw, agents),
+        dispatch=parse_dispatch(src, raw, agents),
+    )

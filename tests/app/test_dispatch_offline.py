@@ -1,0 +1,289 @@
+"""The offline dispatch benchmark (thesis Section 5.3.1, Tables 5.2-5.3) and the [dispatch] section.
+
+Table 5.3 numbers are the thesis's: 994.4726 $/h at 202.9 MW for the centralised optimum and both
+triggered algorithms in every delay case; "icost" ends at consensus on a drifted total (optimal for
+that total); "Base" (the non-triggered reference) diverges, ending at a common limit.
+"""
+
+import dataclasses
+import json
+import textwrap
+import warnings
+
+import numpy as np
+import pytest
+from gridswarm.agents import dispatch as ed
+
+from gridswarm.app import dispatch as app
+from gridswarm.scenario import ScenarioError, load_scenario
+from gridswarm.scenario.swarm import LinkParams, Links
+
+TABLE_5_2 = [0.05, 0.1, 0.2]
+
+
+@pytest.fixture(scope="module")
+def bench():
+    return load_scenario("ed_4dg_benchmark").dispatch
+
+
+def test_benchmark_scenario(bench):
+    assert bench.names == ("DG1", "DG2", "DG3", "DG4") and bench.demand_mw == 202.9
+    assert list(bench.delays_s) == TABLE_5_2
+    np.testing.assert_array_equal(bench.costs.c_a, [0.04, 0.03, 0.035, 0.03])  # Table 5.1
+    np.testing.assert_array_equal(bench.costs.c_b, [2, 3, 4, 4])
+    assert bench.graph.adjacency().tolist() == [[0, 1, 0, 1], [1, 0, 1, 0], [0, 1, 0, 1], [1, 0, 1, 0]]  # (5.28)
+    assert bench.gamma == pytest.approx(4.1667 / 2, abs=1e-4)
+
+
+def test_triggered_side_by_side(bench):
+    """Table 5.3, triggered rows: 994.4726 $/h at 202.9 MW in every case, the same iteration count
+    at 50, 100 and 200 ms, a wall-clock time of K tau, and T. icost with fewer iterations than T. ref."""
+    r = app.run_settings(bench, TABLE_5_2, algorithms=("triggered_icost", "triggered_ref"))
+    assert r["centralised"]["cost_per_h"] == pytest.approx(994.4726, abs=1e-4) and r["centralised"]["feasible"]
+    assert r["centralised"]["lambda"] == pytest.approx(6.681901, abs=1e-6)
+    its = {}
+    for run in r["runs"]:
+        assert run["converged"] and not run["diverged"]
+        assert run["cost_per_h"] == pytest.approx(994.4726, abs=1e-4)
+        assert run["p_gen_mw"] == pytest.approx(202.9, abs=1e-4) and abs(run["e_bal_mw"]) < 1e-4
+        assert run["wall_time_to_converge_s"] == pytest.approx(run["iterations"] * run["delay_s"], rel=1e-9)
+        its.setdefault(run["algorithm"], set()).add((run["iterations"], run["messages"]))
+    assert len(its["triggered_icost"]) == 1 and len(its["triggered_ref"]) == 1  # same in every case
+    (k_icost, m_icost), (k_ref, m_ref) = its["triggered_icost"].pop(), its["triggered_ref"].pop()
+    assert k_icost < k_ref and m_icost < m_ref
+
+
+def test_json_contract(bench):
+    r = app.run_settings(dataclasses.replace(bench, sample_s=0.01, horizon_s=2.0), [0.05])
+    json.dumps(r)
+    assert set(r["centralised"]) == {"lambda", "p_mw", "cost_per_h", "feasible"}
+    assert set(r["centralised"]["p_mw"]) == set(bench.names)
+    assert [x["algorithm"] for x in r["runs"]] == ["triggered_icost", "icost", "triggered_ref", "ref"]
+    need = {
+        "algorithm",
+        "delay_s",
+        "cost_per_h",
+        "p_gen_mw",
+        "p_mw",
+        "lambda",
+        "iterations",
+        "messages",
+        "converged",
+        "e_bal_mw",
+        "wall_time_to_converge_s",
+    }
+    for x in r["runs"]:
+        assert need <= set(x) and set(x["p_mw"]) == set(x["lambda"]) == set(bench.names)
+    text = app.format_table(r)
+    assert "Centralised" in text and "Triggered icost" in text and "994.4726" in text and "50 ms" in text
+
+
+def test_nontriggered_icost_drifts_with_the_delay(bench):
+    """icost: consensus is reached, at a total below 202.9 MW that falls further as the delay grows,
+    and the result is the optimum for its own total (Table 5.3's icost rows)."""
+    s = dataclasses.replace(bench, sample_s=0.01, horizon_s=150.0)
+    short = []
+    for d in (0.05, 0.2):
+        o = app.run_periodic(s, "icost", d, s.initial_mw(), record=False)
+        assert o.converged and not o.diverged
+        total = o.p.sum()
+        own = ed.centralised(s.costs, total)
+        assert s.costs.total_cost(o.p) == pytest.approx(own.cost_per_h, abs=1e-3)
+        np.testing.assert_allclose(o.lam, own.lam, atol=1e-4)  # consensus on one lambda
+        short.append(202.9 - total)
+    assert 0 < short[0] < short[1]
+
+
+def test_nontriggered_reference_diverges_above_its_threshold(bench):
+    """ref.: converges for a delay of a few update periods, ends at a common limit beyond a threshold
+    (between 5 and 10 ms with T_s = 1 ms in this model), like Table 5.3's Base rows (0/0, 1904/320)."""
+    s = dataclasses.replace(bench, horizon_s=12.0)
+    ok = app.run_periodic(s, "ref", 0.002, s.initial_mw(), record=False)
+    assert ok.converged and ok.p.sum() == pytest.approx(202.9, abs=1e-3)
+    assert s.costs.total_cost(ok.p) == pytest.approx(994.4726, abs=1e-3)
+    bad = app.run_periodic(s, "ref", 0.05, s.initial_mw(), record=True)
+    assert bad.diverged and not bad.converged
+    t, p = bad.series.t, bad.series.p
+    at_limit = np.all(p == 0, axis=1) | np.all(p == 80, axis=1)
+    assert at_limit[t > 1.0].mean() > 0.5  # most of the time every unit sits at one common limit
+
+
+@pytest.mark.slow
+def test_table_5_3_full():
+    """All five approaches for the three delay cases of Table 5.2 with the default settings."""
+    r = app.run("ed_4dg_benchmark")
+    rows = {(x["algorithm"], x["delay_s"]): x for x in r["runs"]}
+    drift = []
+    for d in TABLE_5_2:
+        for alg in ("triggered_icost", "triggered_ref"):
+            assert rows[alg, d]["cost_per_h"] == pytest.approx(994.4726, abs=1e-4)
+        ic = rows["icost", d]
+        assert ic["converged"] and ic["p_gen_mw"] < 202.9
+        assert ic["cost_per_h"] == pytest.approx(ic["optimal_cost_at_p_gen_per_h"], abs=1e-3)
+        drift.append(202.9 - ic["p_gen_mw"])
+        assert not rows["ref", d]["converged"]
+    assert drift[0] < drift[1] < drift[2]
+    assert rows["triggered_icost", 0.05]["iterations"] < rows["triggered_ref", 0.05]["iterations"]
+
+
+def test_per_link_delays_and_jitter_do_not_change_the_triggered_result(bench):
+    base = app.run_triggered(bench, "triggered_icost", 0.1, bench.initial_mw(), record=False)
+    links = Links(
+        default=LinkParams(delay_s=0.05, jitter_s=0.03),
+        edges={("DG1", "DG2"): LinkParams(delay_s=0.2), ("DG3", "DG4"): LinkParams(delay_s=0.12)},
+    )
+    o = app.run_triggered(bench, "triggered_icost", links, bench.initial_mw(), seed=3, record=False)
+    np.testing.assert_array_equal(o.p, base.p)  # the iterates do not depend on the delays or their order
+    assert o.iterations == base.iterations and o.messages == base.messages
+    assert 0.05 * o.iterations < o.t_converged <= 0.2 * o.iterations + 1e-9  # about K max tau
+
+
+def test_saturating_demand_offline(bench):
+    """5 % load from equal sharing (three adjacent saturated agents): KKT for the demand itself."""
+    s = dataclasses.replace(bench, p0_mw=np.full(4, 10.145 / 4), demand_mw=10.145)
+    o = app.run_triggered(s, "triggered_icost", 0.05, s.initial_mw(), record=False)
+    assert o.converged and ed.is_kkt(s.costs, o.p) and abs(o.p.sum() - 10.145) < 1e-4
+    np.testing.assert_allclose(o.p, [10.145, 0, 0, 0], atol=1e-4)
+
+
+def test_plots(bench, tmp_path):
+    s = dataclasses.replace(bench, sample_s=0.01, horizon_s=3.0)
+    r = app.run_settings(s, [0.1], plot_dir=tmp_path, name="t")
+    assert sorted(p.split("/")[-1] for p in r["plots"]) == ["t_100ms_agents.png", "t_100ms_totals.png"]
+    for p in r["plots"]:
+        with open(p, "rb") as f:
+            assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.slow
+def test_bench_100_agents_under_a_second():
+    r = app.bench(quiet=True)
+    assert r["agents"] == 100
+    for c in r["cases"]:
+        assert c["converged"] and c["messages"] > 0 and abs(c["cost_gap_rel"]) < 1e-6
+        assert abs(c["e_bal_mw"]) < 1e-3 * r["demand_mw"]
+    assert len({c["iterations"] for c in r["cases"]}) == 1
+    assert min(c["compute_s"] for c in r["cases"]) < 1.0
+
+
+# ---------------------------------------------------------------------------------------------
+# [dispatch] in a scenario file
+
+
+def write(tmp_path, body, name="d.toml"):
+    p = tmp_path / name
+    p.write_text(textwrap.dedent(body))
+    return p
+
+
+INLINE = """\
+[case]
+name = "t"
+
+[dispatch]
+costs = [
+  { name = "A", c_a = 0.04, c_b = 2, p_min_mw = 0, p_max_mw = 80 },
+  { name = "B", c_a = 0.03, c_b = 3, p_min_mw = 0, p_max_mw = 80 },
+  { name = "C", c_a = 0.035, c_b = 4, p_min_mw = 0, p_max_mw = 80 },
+]
+demand_mw = 120.0
+"""
+
+
+def test_dispatch_only_file_with_inline_costs(tmp_path):
+    sc = load_scenario(write(tmp_path, INLINE))
+    d = sc.dispatch
+    assert sc.system is None and sc.swarm is None
+    assert d.names == ("A", "B", "C") and d.costs.c_c.tolist() == [0, 0, 0] and d.p0_mw is None
+    assert d.initial_mw().tolist() == [40.0, 40.0, 40.0] and d.secondary == "incremental"
+    assert d.params.limits == "carry" and d.gamma == pytest.approx(ed.auto_gamma(d.costs, d.graph.adjacency()))
+    r = app.run_settings(d, [0.0], algorithms=["triggered_icost"])
+    assert r["runs"][0]["cost_per_h"] == pytest.approx(ed.centralised(d.costs, 120.0).cost_per_h, abs=1e-6)
+
+
+def test_names_follow_the_case_converters(tmp_path):
+    """With a network the rows must be the converters of the case (order: the case's)."""
+    base = load_scenario("ch3_case1")
+    assert base.swarm.agents == ("DG1", "DG2")
+    write(tmp_path, "name,c_a,c_b,p_min_mw,p_max_mw\nDG2,0.03,3,0,1\nDG1,0.04,2,0,1\n", "c.csv")
+    p = write(
+        tmp_path,
+        f"""\
+        extends = "{base.path}"
+        [dispatch]
+        costs = "c.csv"
+        [dispatch.incremental]
+        leader = "DG2"
+        c_p = 5.0
+        """,
+    )
+    d = load_scenario(p).dispatch
+    assert d.names == ("DG1", "DG2") and d.costs.c_b.tolist() == [2.0, 3.0]
+    agent = d.incremental_agent("DG1", 0.01)
+    assert agent.leader == "DG2" and agent.params.c_p == 5.0 and agent.a_p == {"DG2": 1.0} and agent.a_v == {}
+    assert agent.params.s_base_mw == pytest.approx(base.system.bases.s_va / 1e6)
+
+
+@pytest.mark.parametrize(
+    "patch, where, msg",
+    [
+        ("demand_mw = 120.0\nfoo = 1", "foo", "unknown key 'foo'"),
+        ('demand_mw = "x"', "demand_mw", "must be a number"),
+        ("demand_mw = 120.0\ngamma = 9.0", "gamma", "unstable"),
+        ("demand_mw = 120.0\ngamma = { A = 1.0, B = 2.0, C = 1.0 }", "gamma", "unequal gamma"),
+        ('demand_mw = 120.0\ngraph = [["A", "B"], ["B", "A"], ["B", "C"]]', "graph", "C->B|B->C"),
+        ('demand_mw = 120.0\ngraph = [["A", "Z"]]', "graph", "'Z' is not a unit"),
+        ("demand_mw = 120.0\ndelay_s = [0.1, -1]", "delay_s", "delay >= 0"),
+        ('demand_mw = 120.0\nlimits = "cut"', "limits", "must be one of"),
+        ('demand_mw = 120.0\nsecondary = "none"\n[dispatch.incremental]\nc_p = 2', "dispatch.incremental", "needs"),
+        ('demand_mw = 120.0\n[dispatch.incremental]\nleader = "Q"', "leader", "not a unit"),
+        ('demand_mw = 120.0\n[dispatch.incremental]\nsharing = "x"', "sharing", "must be one of"),
+    ],
+)
+def test_bad_dispatch_values(tmp_path, patch, where, msg):
+    text = INLINE.replace("demand_mw = 120.0", patch)
+    p = write(tmp_path, text)
+    lines = text.splitlines()
+    key = where.split(".")[-1] if where != "dispatch.incremental" else "[dispatch.incremental]"
+    line = next(i for i, s in enumerate(lines, 1) if s.startswith(key))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with pytest.raises(ScenarioError, match=msg) as ei:
+            load_scenario(p)
+    assert str(ei.value).startswith(f"{p}:{line}:")
+
+
+def test_directed_but_balanced_graph_warns(tmp_path):
+    ring3 = 'demand_mw = 120.0\ngraph = [["A", "B"], ["B", "C"], ["C", "A"]]'
+    p = write(tmp_path, INLINE.replace("demand_mw = 120.0", ring3))
+    with pytest.warns(UserWarning, match=r"d\.toml:\d+: \[dispatch\] dispatch graph not symmetric"):
+        d = load_scenario(p).dispatch
+    r = app.run_settings(d, [0.0], algorithms=["triggered_icost"])
+    assert r["runs"][0]["p_gen_mw"] == pytest.approx(120.0, abs=1e-6)  # balanced: the total is kept
+
+
+def test_bad_costs_rows_name_the_file_and_line(tmp_path):
+    write(tmp_path, "name,c_a,c_b,p_min_mw,p_max_mw\nA,0.04,2,0,80\nB,0.0,3,0,80\n", "c.csv")
+    p = write(tmp_path, '[dispatch]\ncosts = "c.csv"\ndemand_mw = 50.0\n')
+    with pytest.raises(ScenarioError, match=r"c\.csv:3: c_a = 0 .* must be > 0"):
+        load_scenario(p)
+    write(tmp_path, "name,c_a,c_b,p_min_mw\nA,0.04,2,0\n", "c.csv")
+    with pytest.raises(ScenarioError, match=r"c\.csv:2: missing column 'p_max_mw'"):
+        load_scenario(p)
+    write(tmp_path, "name,c_a,c_b,p_min_mw,p_max_mw\nA,0.04,2,0,80\nA,0.04,2,0,80\n", "c.csv")
+    with pytest.raises(ScenarioError, match=r"c\.csv:3: unit name 'A' is empty or repeated"):
+        load_scenario(p)
+    p = write(tmp_path, "[dispatch]\ndemand_mw = 50.0\n")
+    with pytest.raises(ScenarioError, match=r"d\.toml:1: \[dispatch\] missing required key 'costs'"):
+        load_scenario(p)
+    p = write(tmp_path, INLINE.replace("c_b = 3,", 'c_b = "x",'))
+    with pytest.raises(ScenarioError, match=r"d\.toml:5: \[dispatch\] costs row 2: column 'c_b' has bad value"):
+        load_scenario(p)
+
+
+def test_rows_must_match_the_converters(tmp_path):
+    base = load_scenario("ch3_case1")
+    write(tmp_path, "name,c_a,c_b,p_min_mw,p_max_mw\nDG1,0.04,2,0,1\nDG7,0.04,2,0,1\n", "c.csv")
+    p = write(tmp_path, f'extends = "{base.path}"\n[dispatch]\ncosts = "c.csv"\n')
+    with pytest.raises(ScenarioError, match=r"c\.csv:3: 'DG7' is not a converter of the case"):
+        load_scenario(p)

@@ -36,8 +36,9 @@ def secondary_law(scenario: Scenario, dg: str) -> SecondaryAgent:
     swarm = scenario.needs_swarm()
     if dg not in swarm.agents:
         raise ValueError(f"{dg!r} is not a converter of {scenario.name} ({', '.join(swarm.agents)})")
-    return SecondaryAgent(dg, swarm.graph.in_neighbours(dg), swarm.graph.pinning.get(dg, 0.0), swarm.secondary,
-                          swarm.plant.period_s)
+    return SecondaryAgent(
+        dg, swarm.graph.in_neighbours(dg), swarm.graph.pinning.get(dg, 0.0), swarm.secondary, swarm.plant.period_s
+    )
 
 
 class AgentRole(Role):
@@ -66,8 +67,14 @@ class AgentRole(Role):
 
     def counters(self) -> dict:
         law = self.law
-        return dict(steps=self.steps, stale=self.stale, malformed=self.malformed, sent=law.sent,
-                    received=law.received, ignored=law.ignored)
+        return dict(
+            steps=self.steps,
+            stale=self.stale,
+            malformed=self.malformed,
+            sent=law.sent,
+            received=law.received,
+            ignored=law.ignored,
+        )
 
     def main(self) -> int:
         while not self.stop.is_set():

@@ -192,8 +192,10 @@ def droop_ratio_sum(m_p, leader: int = 0) -> float:
 def closing_conditions(theta_diff: float, dfreq_hz: float, dv_pu: float, p: SyncParams) -> tuple[bool, str]:
     """(all hold, why): |theta_diff| < phase tolerance, |f_g - f_mg| < freq_tol_hz and, unless
     ``volt_tol_pu`` is None, ||v_g| - |v_mg|| < volt_tol_pu. A NaN (not measured) fails its check."""
-    checks = [(abs(theta_diff) / DEG, p.phase_tol_deg, "|theta_diff|", "deg"),
-              (abs(dfreq_hz), p.freq_tol_hz, "|f_g - f_mg|", "Hz")]
+    checks = [
+        (abs(theta_diff) / DEG, p.phase_tol_deg, "|theta_diff|", "deg"),
+        (abs(dfreq_hz), p.freq_tol_hz, "|f_g - f_mg|", "Hz"),
+    ]
     if p.volt_tol_pu is not None:
         checks.append((abs(dv_pu), p.volt_tol_pu, "||v_g| - |v_mg||", "pu"))
     parts, ok = [], True
@@ -341,8 +343,20 @@ class SyncLeader:
                 synchronisation needs a new "sync" command.
     """
 
-    def __init__(self, name: str, in_neighbours: dict, g: float, secondary: SecondaryParams, params: SyncParams,
-                 period_s: float, omega_b: float, s_base: float, f_base_hz: float, m_p1: float, droop_sum: float):
+    def __init__(
+        self,
+        name: str,
+        in_neighbours: dict,
+        g: float,
+        secondary: SecondaryParams,
+        params: SyncParams,
+        period_s: float,
+        omega_b: float,
+        s_base: float,
+        f_base_hz: float,
+        m_p1: float,
+        droop_sum: float,
+    ):
         self.name = name
         self.params = params
         self.period_s = float(period_s)
@@ -374,9 +388,19 @@ class SyncLeader:
         section), with its graph and secondary parameters from ``sc.swarm``."""
         sync, sw, system = sc.sync, sc.needs_swarm(), sc.needs_system()
         k = list(system.gfr.names).index(sync.leader)
-        return cls(sync.leader, sw.graph.in_neighbours(sync.leader), sw.graph.pinning.get(sync.leader, 0.0),
-                   sw.secondary, sync.params, sw.plant.period_s, system.bases.omega_b, system.bases.s_va,
-                   system.bases.f_hz, float(system.gfr.m_p[k]), droop_ratio_sum(system.gfr.m_p, k))
+        return cls(
+            sync.leader,
+            sw.graph.in_neighbours(sync.leader),
+            sw.graph.pinning.get(sync.leader, 0.0),
+            sw.secondary,
+            sync.params,
+            sw.plant.period_s,
+            system.bases.omega_b,
+            system.bases.s_va,
+            system.bases.f_hz,
+            float(system.gfr.m_p[k]),
+            droop_ratio_sum(system.gfr.m_p, k),
+        )
 
     # ---------------------------------------------------------------- the SecondaryAgent interface
     # (in-neighbours, their liveness, counters), so that the agent role drives either law alike
@@ -421,8 +445,9 @@ class SyncLeader:
     def set_p_g(self, p_g: float, relative: bool = False) -> None:
         """A new MG set point P*_g [pu] (or a change of it, ``relative``): applied at the next step
         once grid-connected (kept until then)."""
-        self.pending_steps.append(PowerStep(-math.inf, None if relative else p_g * self.s_base,
-                                            p_g * self.s_base if relative else None))
+        self.pending_steps.append(
+            PowerStep(-math.inf, None if relative else p_g * self.s_base, p_g * self.s_base if relative else None)
+        )
 
     # ---------------------------------------------------------------- helpers
     def _note(self, t: float, text: str, notes: list) -> None:
@@ -452,8 +477,12 @@ class SyncLeader:
             self.w0, self.delta = self._w_now(r), 0.0
         self.x_i = self.delta
         self.t_closed = t
-        self._enter(SyncState.GRID_CONNECTED, t, notes, "breaker closed; power PI (4.12) from "
-                    f"P* = {self.p_set:.4g} pu, Delta omega*_1 = {self.delta:.3g} pu")
+        self._enter(
+            SyncState.GRID_CONNECTED,
+            t,
+            notes,
+            f"breaker closed; power PI (4.12) from P* = {self.p_set:.4g} pu, Delta omega*_1 = {self.delta:.3g} pu",
+        )
 
     def _w_now(self, r: Reading) -> float:
         return self.inner.w_star if self.inner.w_star is not None else r.w_star
@@ -476,8 +505,14 @@ class SyncLeader:
             self._note(t, f"P*_g step: {'P*_g' if pcc else 'P*_1'} = {self.p_set:.4g} pu", notes)
 
     # ---------------------------------------------------------------- the period
-    def step(self, r: Reading, reports: Iterable[Report] = (), pcc: PccReading | None = None,
-             breaker_closed: bool | None = None, reply: CloseReply | None = None) -> LeaderOutput:
+    def step(
+        self,
+        r: Reading,
+        reports: Iterable[Report] = (),
+        pcc: PccReading | None = None,
+        breaker_closed: bool | None = None,
+        reply: CloseReply | None = None,
+    ) -> LeaderOutput:
         """One control period at t = r.t.
 
         ``r``: the leader's own reading (the fields of ``Reading``); ``reports``: its in-neighbours'
@@ -525,9 +560,16 @@ class SyncLeader:
                 self.check.reset()
                 status = ClosingStatus(False, 0.0, False, "no fresh PCC measurement")
             if self.state == st.SYNCHRONISING and status.ready:
-                request = Request("close", p.breaker, t, f"{status.reason}, held {status.held_s:.3g} s "
-                                  f">= {p.hold_s:g} s", self.pcc.theta_diff, self._dfreq_hz(), self.pcc.dv,
-                                  status.held_s)
+                request = Request(
+                    "close",
+                    p.breaker,
+                    t,
+                    f"{status.reason}, held {status.held_s:.3g} s >= {p.hold_s:g} s",
+                    self.pcc.theta_diff,
+                    self._dfreq_hz(),
+                    self.pcc.dv,
+                    status.held_s,
+                )
                 self.t_request = t
                 self._enter(st.CLOSING, t, notes, "closing conditions held")
             elif self.state == st.CLOSING:
@@ -536,10 +578,16 @@ class SyncLeader:
                     back = f"close refused: {reply.text}"
                 elif not status.ok:
                     back = f"closing conditions lost ({status.reason})"
-                    request = Request("cancel_close", p.breaker, t, status.reason,
-                                      self.pcc.theta_diff if self.pcc is not None else math.nan,
-                                      self._dfreq_hz() if self.pcc is not None else math.nan,
-                                      self.pcc.dv if self.pcc is not None else math.nan, 0.0)
+                    request = Request(
+                        "cancel_close",
+                        p.breaker,
+                        t,
+                        status.reason,
+                        self.pcc.theta_diff if self.pcc is not None else math.nan,
+                        self._dfreq_hz() if self.pcc is not None else math.nan,
+                        self.pcc.dv if self.pcc is not None else math.nan,
+                        0.0,
+                    )
                 elif t - self.t_request >= p.close_timeout_s - _T_EPS:
                     back = f"no closed breaker {p.close_timeout_s:g} s after the request"
                 if back is not None:
@@ -549,15 +597,15 @@ class SyncLeader:
             self._enter(st.ISLANDED_SECONDARY, t, notes, f"breaker open: omega*_1 held at {w_before:.6g} pu")
             self.w0, self.delta = math.nan, 0.0
             self.inner.w_star = w_before
-            return LeaderOutput(w_before, out.e_star, out.broadcast, self.state, 0.0, request,
-                                "; ".join(notes) or None)
+            return LeaderOutput(w_before, out.e_star, out.broadcast, self.state, 0.0, request, "; ".join(notes) or None)
         if self.state in (st.GRID_CONNECTED, st.POWER_TRACKING):
             self._apply_power_steps(t, notes)
 
         # ---- set points
         if self.state <= st.ISLANDED_SECONDARY:
-            return LeaderOutput(out.omega_star, out.e_star, out.broadcast, self.state, 0.0, request,
-                                "; ".join(notes) or None)
+            return LeaderOutput(
+                out.omega_star, out.e_star, out.broadcast, self.state, 0.0, request, "; ".join(notes) or None
+            )
         g, e_star = self.gains, out.e_star
         if self.state in (st.SYNCHRONISING, st.CLOSING):
             # A stale PCC measurement (link lost) freezes the PI instead of integrating an old angle.

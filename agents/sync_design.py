@@ -58,13 +58,31 @@ class TwoDGPlant:
     angle_unit: str = "deg"  # unit of the plant output (the PI input)
 
     @classmethod
-    def from_line(cls, v1_v: float, v2_v: float, x12_ohm: float, m_p: float, m_d: float = 0.0, c_f: float = 30.0,
-                  t_d: float = 0.0, angle_unit: str = "deg", m_p2: float | None = None,
-                  m_d2: float | None = None) -> TwoDGPlant:
+    def from_line(
+        cls,
+        v1_v: float,
+        v2_v: float,
+        x12_ohm: float,
+        m_p: float,
+        m_d: float = 0.0,
+        c_f: float = 30.0,
+        t_d: float = 0.0,
+        angle_unit: str = "deg",
+        m_p2: float | None = None,
+        m_d2: float | None = None,
+    ) -> TwoDGPlant:
         """From the two voltage moduli [V, line-to-line RMS] and the reactance between them [ohm];
         equal droops unless ``m_p2`` / ``m_d2`` are given."""
-        return cls(v1_v * v2_v / x12_ohm, m_p, m_p if m_p2 is None else m_p2, m_d, m_d if m_d2 is None else m_d2,
-                   c_f, t_d, angle_unit)
+        return cls(
+            v1_v * v2_v / x12_ohm,
+            m_p,
+            m_p if m_p2 is None else m_p2,
+            m_d,
+            m_d if m_d2 is None else m_d2,
+            c_f,
+            t_d,
+            angle_unit,
+        )
 
     @property
     def k_eff(self) -> float:
@@ -177,12 +195,14 @@ def design_pi(plant, omega_0: float, phi_m: float) -> PIDesign:
         if hi <= 0:
             raise InfeasibleDesign(
                 f"no PI gives a positive phase margin at omega_0 = {omega_0:g} rad/s: the plant's phase there is "
-                f"{math.degrees(phi_p):.1f} deg (<= -180 deg); lower omega_0")
+                f"{math.degrees(phi_p):.1f} deg (<= -180 deg); lower omega_0"
+            )
         raise InfeasibleDesign(
             f"phase margin {math.degrees(phi_m):.1f} deg at omega_0 = {omega_0:g} rad/s needs a controller phase of "
             f"{math.degrees(phi_c):.1f} deg, but a PI gives only (-90, 0) deg: the plant's phase there is "
             f"{math.degrees(phi_p):.1f} deg, so reachable margins are ({max(math.degrees(lo), 0.0):.1f}, "
-            f"{math.degrees(hi):.1f}) deg")
+            f"{math.degrees(hi):.1f}) deg"
+        )
     integral_time = math.tan(phi_c + math.pi / 2) / omega_0  # (4.26)
     x = integral_time * omega_0
     k = x / math.sqrt(1.0 + x * x) / a_p  # (4.27)
@@ -193,7 +213,8 @@ def design_pi(plant, omega_0: float, phi_m: float) -> PIDesign:
         raise InfeasibleDesign(
             f"the PI for omega_0 = {omega_0:g} rad/s, phi_m = {math.degrees(phi_m):.1f} deg (K_PS = {d.k_ps:.4g}, "
             f"K_IS = {d.k_is:.4g}) also crosses 0 dB at {w:.4g} rad/s with a phase margin of {math.degrees(pm):.1f} "
-            f"deg: the closed loop would be unstable")
+            f"deg: the closed loop would be unstable"
+        )
     return d
 
 
@@ -202,8 +223,9 @@ def loop(plant, k_ps: float, k_is: float):
     return lambda s: (k_ps + k_is / np.asarray(s, complex)) * plant(s)
 
 
-def crossovers(plant, k_ps: float, k_is: float, w_min: float = 1e-3, w_max: float = 1e4,
-               points_per_decade: int = 200) -> list[tuple[float, float]]:
+def crossovers(
+    plant, k_ps: float, k_is: float, w_min: float = 1e-3, w_max: float = 1e4, points_per_decade: int = 200
+) -> list[tuple[float, float]]:
     """Every gain crossover |L(j w)| = 1 in [w_min, w_max]: (w [rad/s], phase margin [rad]); the
     plant's phase is unwrapped from ``w_min`` (as in :func:`plant_phase`), the PI's is in (-pi/2, 0]."""
     from scipy import optimize  # imported here: slow to import for scenario loading
@@ -258,10 +280,20 @@ class TwoDGRun(NamedTuple):
     omega_star2: np.ndarray  # [rad/s]
 
 
-def simulate_two_dg(plant: TwoDGPlant, k_ps: float, k_is: float, t_end: float = 30.0, dt: float = 1e-4,
-                    theta_diff0: float = math.pi, omega_star0: float = 2 * math.pi * 49.5, omega_g: float = OMEGA_50,
-                    clip_pu: float | None = None, omega_b: float = OMEGA_50, t_on: float = 0.0,
-                    record_every: int = 10) -> TwoDGRun:
+def simulate_two_dg(
+    plant: TwoDGPlant,
+    k_ps: float,
+    k_is: float,
+    t_end: float = 30.0,
+    dt: float = 1e-4,
+    theta_diff0: float = math.pi,
+    omega_star0: float = 2 * math.pi * 49.5,
+    omega_g: float = OMEGA_50,
+    clip_pu: float | None = None,
+    omega_b: float = OMEGA_50,
+    t_on: float = 0.0,
+    record_every: int = 10,
+) -> TwoDGRun:
     """The two-DG model in time (forward Euler, exact delay line of round(T_d / dt) steps): both DGs
     start at rest at ``omega_star0`` [rad/s] with P_12 = 0, the grid ``theta_diff0`` ahead and
     turning at ``omega_g``; the leader's PI (the law :func:`~gridswarm.agents.sync.pi_law`, with the

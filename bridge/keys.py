@@ -74,7 +74,7 @@ class Keys:
         """The message type published on ``key`` (None for keys outside the run)."""
         if not key.startswith(self.root + "/"):
             return None
-        parts = key[len(self.root) + 1:].split("/")
+        parts = key[len(self.root) + 1 :].split("/")
         return CHANNELS.get(_pattern(parts))
 
 

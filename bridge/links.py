@@ -132,8 +132,9 @@ class LinkEmulator:
             out.append(self._links[key])
         return out
 
-    def set(self, edges, delay_s: float | None = None, jitter_s: float | None = None,
-            loss: float | None = None) -> None:
+    def set(
+        self, edges, delay_s: float | None = None, jitter_s: float | None = None, loss: float | None = None
+    ) -> None:
         """Change delay [s], jitter [s] and/or loss probability of ``edges`` (all if empty)."""
         _check(delay_s, jitter_s, loss)
         for link in self._select(edges):
@@ -153,8 +154,10 @@ class LinkEmulator:
 
     def state(self) -> list[LinkState]:
         """Parameters and counters of every link, in edge order."""
-        return [LinkState(k.src, k.dst, k.delay_s, k.jitter_s, k.loss, k.cut, k.sent, k.delivered, k.dropped)
-                for k in self._order]
+        return [
+            LinkState(k.src, k.dst, k.delay_s, k.jitter_s, k.loss, k.cut, k.sent, k.delivered, k.dropped)
+            for k in self._order
+        ]
 
     def command(self, cmd: LinkCommand) -> str:
         """Carry out a LinkCommand (op set, cut, restore or show); returns a one-line account.
@@ -170,14 +173,19 @@ class LinkEmulator:
         edges = [e for e in cmd.edges if tuple(e) in self._links]
         skipped = [f"{s}->{d}" for s, d in cmd.edges if (s, d) not in self._links]
         if cmd.edges and not edges:
-            raise ValueError(f"edges: none of {', '.join(skipped)} is a link of the communication graph "
-                             f"(links: {', '.join(f'{s}->{d}' for s, d in self.edges)})")
+            raise ValueError(
+                f"edges: none of {', '.join(skipped)} is a link of the communication graph "
+                f"(links: {', '.join(f'{s}->{d}' for s, d in self.edges)})"
+            )
         if cmd.op == "set":
             if cmd.delay_s is None and cmd.jitter_s is None and cmd.loss is None:
                 raise ValueError("op 'set' needs at least one of delay_s, jitter_s, loss")
             self.set(edges, cmd.delay_s, cmd.jitter_s, cmd.loss)
-            what = ", ".join(f"{f} = {v:g}" for f, v in (("delay_s", cmd.delay_s), ("jitter_s", cmd.jitter_s),
-                                                          ("loss", cmd.loss)) if v is not None)
+            what = ", ".join(
+                f"{f} = {v:g}"
+                for f, v in (("delay_s", cmd.delay_s), ("jitter_s", cmd.jitter_s), ("loss", cmd.loss))
+                if v is not None
+            )
         else:
             getattr(self, cmd.op)(edges)
             what = cmd.op

@@ -170,9 +170,26 @@ class Control(Struct, frozen=True):
     op: str
 
 
-TYPES: dict[str, type] = {c.__name__: c for c in (Meas, SetPoint, Consensus, AgentOut, Delivery, Tick, Clock, Profile,
-                                                  LinkState, LinkStats, LinkCommand, BreakerCommand, Reply, Event,
-                                                  Control)}
+TYPES: dict[str, type] = {
+    c.__name__: c
+    for c in (
+        Meas,
+        SetPoint,
+        Consensus,
+        AgentOut,
+        Delivery,
+        Tick,
+        Clock,
+        Profile,
+        LinkState,
+        LinkStats,
+        LinkCommand,
+        BreakerCommand,
+        Reply,
+        Event,
+        Control,
+    )
+}
 _ENC = msgspec.json.Encoder()
 _DEC = {name: msgspec.json.Decoder(t) for name, t in TYPES.items()}
 

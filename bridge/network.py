@@ -36,8 +36,16 @@ POLL = 0.1  # [wall s] longest sleep of the loop, bounds the reaction to a stop
 class BridgeRole(Role):
     role = "bridge"
 
-    def __init__(self, scenario: Scenario, run: str, endpoint: str, mode: str = "lockstep", scale: float = 1.0,
-                 seed: int = 0, **kw):
+    def __init__(
+        self,
+        scenario: Scenario,
+        run: str,
+        endpoint: str,
+        mode: str = "lockstep",
+        scale: float = 1.0,
+        seed: int = 0,
+        **kw,
+    ):
         super().__init__(run, endpoint, "bridge", **kw)
         if not scale > 0:
             raise InputError(f"scale must be > 0 (sim seconds per wall second), got {scale!r}")
@@ -60,8 +68,10 @@ class BridgeRole(Role):
         self.serve(k.admin_links, "query")
 
     def counters(self) -> dict:
-        return dict(malformed=self.malformed, links={f"{s.src}->{s.dst}": (s.sent, s.delivered, s.dropped)
-                                                     for s in self.emu.state()})
+        return dict(
+            malformed=self.malformed,
+            links={f"{s.src}->{s.dst}": (s.sent, s.delivered, s.dropped) for s in self.emu.state()},
+        )
 
     def put(self, key: str, msg) -> None:
         pub = self.pubs.get(key)
@@ -131,8 +141,11 @@ class BridgeRole(Role):
         if self.mode != "lockstep":
             return
         if self.period is not None:
-            self.event(f"Clock({c.seq}) before all AgentOut({self.period[0]}); still waiting for "
-                       f"{sorted(self.period[1])}, period abandoned", "warn")
+            self.event(
+                f"Clock({c.seq}) before all AgentOut({self.period[0]}); still waiting for "
+                f"{sorted(self.period[1])}, period abandoned",
+                "warn",
+            )
         n: Counter[str] = Counter()
         for d in self.emu.due(c.t):
             if d.dst in self.live:
@@ -166,8 +179,9 @@ class BridgeRole(Role):
         for d in self.emu.due(now):
             t_sent, msg = d.msg
             if d.dst in self.live:
-                self.put(self.keys.link(d.src, d.dst),
-                         M.Delivery(d.src, d.dst, 0, t_sent, t_sent + now - d.t_sent, msg))
+                self.put(
+                    self.keys.link(d.src, d.dst), M.Delivery(d.src, d.dst, 0, t_sent, t_sent + now - d.t_sent, msg)
+                )
 
     # -- link changes --------------------------------------------------------------------------
     def on_query(self, query) -> None:

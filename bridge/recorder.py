@@ -70,7 +70,8 @@ class _Writer:
                 sid = self.schemas.get(typ)
                 if sid is None:
                     sid = self.schemas[typ] = self.w.register_schema(
-                        typ.__name__, SchemaEncoding.JSONSchema, json.dumps(M.json_schema(typ)).encode())
+                        typ.__name__, SchemaEncoding.JSONSchema, json.dumps(M.json_schema(typ)).encode()
+                    )
             ch = self.channels[topic] = self.w.register_channel(topic, MessageEncoding.JSON, sid)
         return ch
 
@@ -134,8 +135,9 @@ class RecorderRole(Role):
                     if item is not None and item.tag == "sample":
                         w.sample(item.key, item.data, item.received_ns)
                     elif item is not None and item.tag == "alive":
-                        w.alive(f"{self.keys.root}/alive/{item.key}", "put" if item.data else "delete",
-                                item.received_ns)
+                        w.alive(
+                            f"{self.keys.root}/alive/{item.key}", "put" if item.data else "delete", item.received_ns
+                        )
                     if time.monotonic() - last_flush >= FLUSH_EVERY:
                         w.w.flush()
                         last_flush = time.monotonic()

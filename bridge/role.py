@@ -70,8 +70,9 @@ class Role:
     role: ClassVar[str]  # "plant", "agent", "dso", "bridge", "recorder", "router"
     stop_grace: ClassVar[float] = 0.0  # [wall s] between Control("stop") and the stop (signals: none)
 
-    def __init__(self, run: str, endpoint: str = DEFAULT_ENDPOINT, ident: str | None = None,
-                 stop: threading.Event | None = None):
+    def __init__(
+        self, run: str, endpoint: str = DEFAULT_ENDPOINT, ident: str | None = None, stop: threading.Event | None = None
+    ):
         self.keys = Keys(run)
         self.endpoint = endpoint
         self.ident = ident or self.role
@@ -105,8 +106,7 @@ class Role:
     def publisher(self, key: str, express: bool = True) -> zenoh.Publisher:
         """A publisher that blocks rather than drops (Zenoh's default drops bursts silently)."""
         assert self.session is not None
-        pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
-                                             express=express)
+        pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK, express=express)
         self._declared.append(pub)
         return pub
 
@@ -133,8 +133,9 @@ class Role:
     def serve(self, key: str, tag: str) -> None:
         """Enqueue every query on ``key`` as Item(tag, key, query); the loop replies (``reply``)."""
         assert self.session is not None
-        self._declared.append(self.session.declare_queryable(
-            key, lambda q: self.inbox.put(Item(tag, str(q.key_expr), q))))
+        self._declared.append(
+            self.session.declare_queryable(key, lambda q: self.inbox.put(Item(tag, str(q.key_expr), q)))
+        )
 
     def reply(self, query: zenoh.Query, key: str, msg) -> None:
         query.reply(key, M.encode(msg), encoding=zenoh.Encoding.APPLICATION_JSON)

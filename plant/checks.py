@@ -15,20 +15,22 @@ def operating_point_warnings(system: System, pf: PowerFlowResult, limit: int = 5
     and energised buses outside [V_LOW, V_HIGH] pu (the ``limit`` worst named)."""
     out = []
     ids = system.net.bus_ids
-    vm = np.abs(pf.v_bus[:ids.size])
+    vm = np.abs(pf.v_bus[: ids.size])
     loads = system.loads
     if loads is not None and loads.names:
         dead = [n for n, b, closed in zip(loads.names, loads.bus, loads.closed) if closed and vm[b] == 0.0]
         if dead:
             more = f" and {len(dead) - limit} more" if len(dead) > limit else ""
-            out.append(f"{len(dead)} load(s) in islands without a source, unserved at 0 V: "
-                       f"{', '.join(dead[:limit])}{more}")
+            out.append(
+                f"{len(dead)} load(s) in islands without a source, unserved at 0 V: {', '.join(dead[:limit])}{more}"
+            )
     for name, bad in (("below", (vm > 0) & (vm < V_LOW)), ("above", vm > V_HIGH)):
         k = np.flatnonzero(bad)
         if k.size:
             worst = k[np.argsort(vm[k])] if name == "below" else k[np.argsort(-vm[k])]
             shown = ", ".join(f"bus {ids[i]} at {vm[i]:.3f} pu" for i in worst[:limit])
             more = f" and {k.size - limit} more" if k.size > limit else ""
-            out.append(f"{k.size} bus voltage(s) {name} the {V_LOW if name == 'below' else V_HIGH} pu band: "
-                       f"{shown}{more}")
+            out.append(
+                f"{k.size} bus voltage(s) {name} the {V_LOW if name == 'below' else V_HIGH} pu band: {shown}{more}"
+            )
     return out

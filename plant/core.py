@@ -62,8 +62,9 @@ class PlantCore:
         self.h = step
         self.per_period = int(round(settings.period_s / step))
         if self.per_period < 1 or abs(self.per_period * step - settings.period_s) > 1e-9:
-            raise ModelError(f"the control period {settings.period_s} s must be a multiple of the "
-                             f"integration step {step} s")
+            raise ModelError(
+                f"the control period {settings.period_s} s must be a multiple of the integration step {step} s"
+            )
         self.solver = make_solver(self.model, solver, step)
         self.solver.load_state(0.0, self.model.initial_state())
         self.k = 0
@@ -84,14 +85,25 @@ class PlantCore:
 
     def readings(self) -> Readings:
         m = self.solver.measure()
-        return Readings(m["freq"], m["v"], m["p_f"], m["q_f"], m["v_pcc"], m["theta_pcc"], m["w_star"],
-                        m["e_star"], self.m_p, self.n_q, self.model.gfr.in_service.copy())
+        return Readings(
+            m["freq"],
+            m["v"],
+            m["p_f"],
+            m["q_f"],
+            m["v_pcc"],
+            m["theta_pcc"],
+            m["w_star"],
+            m["e_star"],
+            self.m_p,
+            self.n_q,
+            self.model.gfr.in_service.copy(),
+        )
 
     def profile(self) -> tuple[np.ndarray, np.ndarray]:
         """(bus ids, |V| per bus [pu]) of the feeder now."""
         v, _, _ = self.model.network_solution(self.t, self.solver.state())
         bus = self.model.system.net.bus_ids
-        return bus, np.abs(v[:bus.size])
+        return bus, np.abs(v[: bus.size])
 
     def check(self, key_dg: str, c: Command, lockstep: bool) -> str | None:
         """Why the set point ``c`` that arrived on ``key_dg``'s key must be refused, or None."""

@@ -23,9 +23,15 @@ def _flag(name: str, value: str) -> bool:
     return _RL[value]
 
 
-def with_levels(system: System, *, lines: str | None = None, loads: str | None = None,
-                gfr: str | dict | None = None,
-                lc: str | None = None, lpf: bool | None = None) -> System:
+def with_levels(
+    system: System,
+    *,
+    lines: str | None = None,
+    loads: str | None = None,
+    gfr: str | dict | None = None,
+    lc: str | None = None,
+    lpf: bool | None = None,
+) -> System:
     s = copy.deepcopy(system)
     if lines is not None:
         s.net.br_dynamic = np.full(s.net.n_branch, _flag("lines", lines))
@@ -51,8 +57,9 @@ def reduced(system: System) -> System:
     return with_levels(system, lines="static", loads="static", gfr="ideal", lc="static", lpf=True)
 
 
-def levels_from_relevance(groups: dict[str, float], threshold: float,
-                          converters: dict[str, dict[str, float]] | None = None) -> dict:
+def levels_from_relevance(
+    groups: dict[str, float], threshold: float, converters: dict[str, dict[str, float]] | None = None
+) -> dict:
     """Complexity levels for ``with_levels`` from the largest relevance coefficient of each element
     type (``groups``: the element names of gridswarm.app.analyze.element_of, the groups of Table 3.7):
     an element type whose every state is below ``threshold`` becomes algebraic (App. B.2). Lines,
@@ -72,8 +79,11 @@ def levels_from_relevance(groups: dict[str, float], threshold: float,
             return "full"
         return "ideal" if {"VC", "Cf"} <= low_set and kw.get("lc") == "static" else "static_cc"
 
-    per = ({name: level({g for g, rc in own.items() if rc < threshold}) for name, own in converters.items()}
-           if converters else {"all": level(low)})
+    per = (
+        {name: level({g for g, rc in own.items() if rc < threshold}) for name, own in converters.items()}
+        if converters
+        else {"all": level(low)}
+    )
     if len(set(per.values())) > 1:
         kw["gfr"] = per
     elif set(per.values()) != {"full"}:

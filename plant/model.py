@@ -49,8 +49,13 @@ class Layout:
         return len(self.names)
 
 
-def fd_jacobian(rhs: Callable[[float, np.ndarray], np.ndarray], t: float, x: np.ndarray, central: bool = True,
-                step: float | None = None) -> np.ndarray:
+def fd_jacobian(
+    rhs: Callable[[float, np.ndarray], np.ndarray],
+    t: float,
+    x: np.ndarray,
+    central: bool = True,
+    step: float | None = None,
+) -> np.ndarray:
     """Dense finite-difference Jacobian of rhs(t, x), increments 1e-6 max(1, |x_k|) (central) or
     1e-7 max(1, |x_k|) (forward), or ``step`` max(1, |x_k|): for Newton iterations and tests, not
     for the analysis (which uses the exact ``Model.jacobian``)."""
@@ -118,13 +123,37 @@ class Model:
                 continue
             gnd = np.full(sel.size, GROUND)
             if par:
-                self.load_br[sel] = br.add([lnames[k] for k in sel], loads.bus[sel], gnd, np.zeros(sel.size),
-                                           x_l[sel], loads.dynamic[sel], loads.closed[sel], "load")
-                self.load_br_r[sel] = br.add([lnames[k] + "/R" for k in sel], loads.bus[sel], gnd, r_l[sel],
-                                             np.zeros(sel.size), np.zeros(sel.size, bool), loads.closed[sel], "load")
+                self.load_br[sel] = br.add(
+                    [lnames[k] for k in sel],
+                    loads.bus[sel],
+                    gnd,
+                    np.zeros(sel.size),
+                    x_l[sel],
+                    loads.dynamic[sel],
+                    loads.closed[sel],
+                    "load",
+                )
+                self.load_br_r[sel] = br.add(
+                    [lnames[k] + "/R" for k in sel],
+                    loads.bus[sel],
+                    gnd,
+                    r_l[sel],
+                    np.zeros(sel.size),
+                    np.zeros(sel.size, bool),
+                    loads.closed[sel],
+                    "load",
+                )
             else:
-                self.load_br[sel] = br.add([lnames[k] for k in sel], loads.bus[sel], gnd, r_l[sel], x_l[sel],
-                                           loads.dynamic[sel], loads.closed[sel], "load")
+                self.load_br[sel] = br.add(
+                    [lnames[k] for k in sel],
+                    loads.bus[sel],
+                    gnd,
+                    r_l[sel],
+                    x_l[sel],
+                    loads.dynamic[sel],
+                    loads.closed[sel],
+                    "load",
+                )
         self.blocks = make_blocks(system, self.omega_b)
         node = nb
         for b in self.blocks:
@@ -139,8 +168,10 @@ class Model:
             if self.frame_ref is None:
                 raise ModelError("frame 'device' needs a grid-forming converter or a machine as the reference")
             if self.grid is not None:
-                raise ModelError("a main grid needs the fixed common frame (frame = 'fixed'): its phasor would "
-                                 "turn with the integral of the reference device's frequency")
+                raise ModelError(
+                    "a main grid needs the fixed common frame (frame = 'fixed'): its phasor would "
+                    "turn with the integral of the reference device's frequency"
+                )
         self.br, self.n_nodes, self.n_bus = br, node, nb
         self._z0 = (br.r.copy(), br.l.copy())  # impedances as given, for load events
         self.bus_c = net.bus_capacitance()
@@ -176,11 +207,22 @@ class Model:
 
     def _network(self):
         if self._net is None:
-            alg = BusAlgebra(self.br, self.n_nodes, self.n_bus, self.bus_g, self.bus_c, self.omega_b,
-                             injection_buses=self.injection_buses)
+            alg = BusAlgebra(
+                self.br,
+                self.n_nodes,
+                self.n_bus,
+                self.bus_g,
+                self.bus_c,
+                self.omega_b,
+                injection_buses=self.injection_buses,
+            )
             closed = np.flatnonzero(self.br.closed)
-            self._net = (alg, np.searchsorted(self.layout.branch_states, alg.dyn),
-                         incidence(self.br.frm[closed], self.br.to[closed], self.n_nodes), closed)
+            self._net = (
+                alg,
+                np.searchsorted(self.layout.branch_states, alg.dyn),
+                incidence(self.br.frm[closed], self.br.to[closed], self.n_nodes),
+                closed,
+            )
         return self._net
 
     @property
@@ -222,8 +264,9 @@ class Model:
         return x[self.layout.block_slices[self.blocks.index(block)]]
 
     # ------------------------------------------------------------------ evaluation
-    def network_solution(self, t: float, x: np.ndarray, ctx: dict | None = None,
-                         bus_injection: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, float]:
+    def network_solution(
+        self, t: float, x: np.ndarray, ctx: dict | None = None, bus_injection: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, float]:
         """Node voltages and branch currents (complex, common frame, pu) for the state x, and the
         common-frame speed omega_com [pu]. ``bus_injection``: an extra constant current injection
         into each AC bus (complex, pu; zero by default), the input of ``linearize``."""
@@ -242,7 +285,7 @@ class Model:
             if b.injection_buses.size:
                 np.add.at(inj, b.injection_buses, b.injection(x[sl], t, ctx))
         if bus_injection is not None:
-            inj[:self.n_bus] += bus_injection
+            inj[: self.n_bus] += bus_injection
         w_com = 1.0
         if self.frame_ref is not None:
             w_com = float(self.frame_ref.frequency(self.block_states(x, self.frame_ref), i_br)[0])
@@ -283,10 +326,16 @@ class Model:
             if not b.has_tangents():
                 raise b._no_tangent()
 
-    def network_solution_jvp(self, t: float, x: np.ndarray, dx: np.ndarray, ctx: dict | None = None,
-                             bus_injection: np.ndarray | None = None, dbus_injection: np.ndarray | None = None,
-                             dadm: np.ndarray | None = None
-                             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float, np.ndarray]:
+    def network_solution_jvp(
+        self,
+        t: float,
+        x: np.ndarray,
+        dx: np.ndarray,
+        ctx: dict | None = None,
+        bus_injection: np.ndarray | None = None,
+        dbus_injection: np.ndarray | None = None,
+        dadm: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float, np.ndarray]:
         """``network_solution`` and its tangent for the k seed directions ``dx`` (n, k) (and optional
         tangent bus injections ``dbus_injection`` (n_bus, k), complex, and relative branch admittance
         tangents ``dadm`` (n_branches, k)): (v, dv, i_br, di_br, w_com, dw_com)."""
@@ -314,9 +363,9 @@ class Model:
                 np.add.at(inj, b.injection_buses, val)
                 np.add.at(dinj, b.injection_buses, tan)
         if bus_injection is not None:
-            inj[:self.n_bus] += bus_injection
+            inj[: self.n_bus] += bus_injection
         if dbus_injection is not None:
-            dinj[:self.n_bus] += dbus_injection
+            dinj[: self.n_bus] += dbus_injection
         w_com, dw_com = 1.0, np.zeros(k)
         if self.frame_ref is not None:
             sl = self.layout.block_slices[self.blocks.index(self.frame_ref)]
@@ -332,9 +381,15 @@ class Model:
         ctx["inj"], ctx["dinj"] = inj, dinj
         return v, dv, i_br, di_br, w_com, dw_com
 
-    def rhs_jvp(self, t: float, x: np.ndarray, dx: np.ndarray, bus_injection: np.ndarray | None = None,
-                dbus_injection: np.ndarray | None = None, dadm: np.ndarray | None = None
-                ) -> tuple[np.ndarray, np.ndarray]:
+    def rhs_jvp(
+        self,
+        t: float,
+        x: np.ndarray,
+        dx: np.ndarray,
+        bus_injection: np.ndarray | None = None,
+        dbus_injection: np.ndarray | None = None,
+        dadm: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
         """(rhs(t, x), J dx) for k seed directions dx (n, k) at once: forward-mode derivative of
         ``rhs``, mirroring it line by line (plus the tangents of ``bus_injection`` and of the relative
         branch admittances ``dadm``, see ``BusAlgebra.admittance_tangents``)."""
@@ -342,12 +397,14 @@ class Model:
         x = np.ascontiguousarray(x, float)
         dx = np.asarray(dx, float)
         if dx.ndim == 1:
-            f, df = self.rhs_jvp(t, x, dx[:, None], bus_injection, dbus_injection,
-                                 None if dadm is None else dadm[:, None])
+            f, df = self.rhs_jvp(
+                t, x, dx[:, None], bus_injection, dbus_injection, None if dadm is None else dadm[:, None]
+            )
             return f, df[:, 0]
         ctx: dict = {}
-        v, dv, i_br, di_br, w_com, dw_com = self.network_solution_jvp(t, x, dx, ctx, bus_injection,
-                                                                      dbus_injection, dadm)
+        v, dv, i_br, di_br, w_com, dw_com = self.network_solution_jvp(
+            t, x, dx, ctx, bus_injection, dbus_injection, dadm
+        )
         f = np.zeros_like(x)
         df = np.zeros((x.size, dx.shape[1]))
         alg, dyn_pos, A_closed, closed = self._network()
@@ -362,14 +419,16 @@ class Model:
         df[d], df[q] = ddi.real, ddi.imag
         if L.buscap_nodes.size:
             cb = L.buscap_nodes
-            wb_c = (self.omega_b / self.bus_c[cb])
+            wb_c = self.omega_b / self.bus_c[cb]
             i_in = ctx["inj"][cb] - (A_closed @ i_br[closed])[cb]
             di_in = ctx["dinj"][cb] - (A_closed @ di_br[closed])[cb]
             dvb = wb_c * (i_in - self.bus_g[cb] * v[cb] - 1j * w_com * self.bus_c[cb] * v[cb])
             # (2.31): (C/omega_b) dv/dt = i_in - G v - j omega_com C v (product rule in omega_com v)
-            ddvb = wb_c[:, None] * (di_in - self.bus_g[cb][:, None] * dv[cb]
-                                    - 1j * self.bus_c[cb][:, None]
-                                    * (w_com * dv[cb] + v[cb][:, None] * dw_com[None, :]))
+            ddvb = wb_c[:, None] * (
+                di_in
+                - self.bus_g[cb][:, None] * dv[cb]
+                - 1j * self.bus_c[cb][:, None] * (w_com * dv[cb] + v[cb][:, None] * dw_com[None, :])
+            )
             cd, cq = _pairs(L.buscap_slice)
             f[cd], f[cq] = dvb.real, dvb.imag
             df[cd], df[cq] = ddvb.real, ddvb.imag
@@ -383,15 +442,22 @@ class Model:
         """Exact d rhs / d x (dense n x n): ``rhs_jvp`` seeded with the identity (all columns at once)."""
         return self.rhs_jvp(t, x, np.eye(self.n))[1]
 
-    def measurements_jvp(self, t: float, x: np.ndarray, dx: np.ndarray, bus_injection: np.ndarray | None = None,
-                         dbus_injection: np.ndarray | None = None, dadm: np.ndarray | None = None
-                         ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    def measurements_jvp(
+        self,
+        t: float,
+        x: np.ndarray,
+        dx: np.ndarray,
+        bus_injection: np.ndarray | None = None,
+        dbus_injection: np.ndarray | None = None,
+        dadm: np.ndarray | None = None,
+    ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
         """(measurements, tangents): the GFr's freq, v, p_f, q_f, p, q, v_pcc, theta_pcc, w_star, e_star
         and their tangents (n_gfr, k) for seeds dx (n, k); other blocks' prefixed as in ``measurements``
         where they provide ``measure_jvp``."""
         ctx: dict = {}
-        v, dv, i_br, di_br, _, _ = self.network_solution_jvp(t, x, np.asarray(dx, float), ctx,
-                                                             bus_injection, dbus_injection, dadm)
+        v, dv, i_br, di_br, _, _ = self.network_solution_jvp(
+            t, x, np.asarray(dx, float), ctx, bus_injection, dbus_injection, dadm
+        )
         out, dout = {}, {}
         for b, sl in zip(self.blocks, self.layout.block_slices):
             m, dm = b.measure_jvp(x[sl], dx[sl], v, dv, i_br, di_br, ctx)
@@ -410,9 +476,13 @@ class Model:
         ok = np.union1d(self.layout.buscap_nodes, alg.rows1)
         return ok[ok < self.n_bus]
 
-    def linearize(self, t: float, x: np.ndarray, inputs: Sequence[str] = ("injection",),
-                  outputs: Sequence[str] = ("freq", "v", "p_f", "q_f")
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[str], list[str]]:
+    def linearize(
+        self,
+        t: float,
+        x: np.ndarray,
+        inputs: Sequence[str] = ("injection",),
+        outputs: Sequence[str] = ("freq", "v", "p_f", "q_f"),
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[str], list[str]]:
         """Exact linearisation x' = A x + B u, y = C x + D u at (t, x) (§A.3.2, (A.5)).
 
         inputs: "injection" (d and q current injections [pu] into every admissible AC bus, see
@@ -565,8 +635,9 @@ class Model:
         return x
 
     # ------------------------------------------------------------------ set points and measurements
-    def set_setpoints(self, x: np.ndarray, omega_star: ArrayLike | None = None,
-                      e_star: ArrayLike | None = None) -> np.ndarray:
+    def set_setpoints(
+        self, x: np.ndarray, omega_star: ArrayLike | None = None, e_star: ArrayLike | None = None
+    ) -> np.ndarray:
         """Write the secondary set points omega*_i, E*_i [pu] of the GFr (NaN keeps a value)."""
         g = self.need_gfr()
         x = x.copy()

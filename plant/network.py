@@ -48,8 +48,17 @@ class Branches:
     def n(self) -> int:
         return len(self.name)
 
-    def add(self, name: Sequence[str], frm: ArrayLike, to: ArrayLike, r: ArrayLike, l: ArrayLike,  # noqa: E741 (L)
-            dynamic: ArrayLike, closed: ArrayLike, kind: str) -> np.ndarray:
+    def add(
+        self,
+        name: Sequence[str],
+        frm: ArrayLike,
+        to: ArrayLike,
+        r: ArrayLike,
+        l: ArrayLike,  # noqa: E741 (L)
+        dynamic: ArrayLike,
+        closed: ArrayLike,
+        kind: str,
+    ) -> np.ndarray:
         """Append branches; returns their indices. A branch without inductance is static (a resistor
         has no state)."""
         k = np.arange(self.n, self.n + len(name))
@@ -94,8 +103,16 @@ class BusAlgebra:
     derivative would make the index-2 rows nonlinear); the constructor checks it.
     """
 
-    def __init__(self, br: Branches, n_nodes: int, n_bus: int, bus_g: np.ndarray, bus_c: np.ndarray,
-                 omega_b: float, injection_buses: np.ndarray):
+    def __init__(
+        self,
+        br: Branches,
+        n_nodes: int,
+        n_bus: int,
+        bus_g: np.ndarray,
+        bus_c: np.ndarray,
+        omega_b: float,
+        injection_buses: np.ndarray,
+    ):
         self.n_nodes, self.n_bus = n_nodes, n_bus
         on = br.closed
         self.dyn = np.flatnonzero(on & br.dynamic)
@@ -120,8 +137,10 @@ class BusAlgebra:
         idx1 = touched_static[self.alg]
         bad = np.intersect1d(injection_buses, self.alg[~idx1])
         if bad.size:
-            raise ModelError(f"bus index {bad.tolist()} carries a current-type injection but has neither a "
-                             "shunt capacitance nor a static element; give it a (tiny) shunt capacitor")
+            raise ModelError(
+                f"bus index {bad.tolist()} carries a current-type injection but has neither a "
+                "shunt capacitance nor a static element; give it a (tiny) shunt capacitor"
+            )
         self.known = np.setdiff1d(np.arange(n_nodes), np.concatenate([self.alg, self.isolated]))
         rows1, rows2 = self.alg[idx1], self.alg[~idx1]
         self.rows1, self.rows2 = rows1, rows2
@@ -134,15 +153,17 @@ class BusAlgebra:
             try:
                 self.lu = spla.splu(M[:, self.alg].tocsc())
             except RuntimeError as exc:
-                raise ModelError("the algebraic bus equations are singular: a part of the network has "
-                                 "no voltage reference") from exc
+                raise ModelError(
+                    "the algebraic bus equations are singular: a part of the network has no voltage reference"
+                ) from exc
         self.AdT, self.AsT = self.Ad.T.tocsr(), self.As.T.tocsr()
         self.Ad1 = self.Ad[rows1]
         self.Ad2_r = self.Ad[rows2] @ sp.diags(self.a * self.r_dyn)
         self.Ad2_w = self.Ad[rows2] * (1j * omega_b)
 
-    def solve(self, v_nodes: np.ndarray, i_dyn: np.ndarray, inj: np.ndarray, dinj: np.ndarray,
-              omega_com: float) -> np.ndarray:
+    def solve(
+        self, v_nodes: np.ndarray, i_dyn: np.ndarray, inj: np.ndarray, dinj: np.ndarray, omega_com: float
+    ) -> np.ndarray:
         """Fill the algebraic entries of ``v_nodes`` (known entries already set) and return it.
 
         ``i_dyn``: currents of the closed dynamic branches; ``inj``/``dinj``: net current-type
@@ -156,9 +177,17 @@ class BusAlgebra:
         v_nodes[self.isolated] = 0.0
         return v_nodes
 
-    def solve_jvp(self, dv_nodes: np.ndarray, v_nodes: np.ndarray, i_dyn: np.ndarray, di_dyn: np.ndarray,
-                  dinj: np.ndarray, omega_com: float, domega_com: np.ndarray,
-                  dadm: np.ndarray | None = None) -> np.ndarray:
+    def solve_jvp(
+        self,
+        dv_nodes: np.ndarray,
+        v_nodes: np.ndarray,
+        i_dyn: np.ndarray,
+        di_dyn: np.ndarray,
+        dinj: np.ndarray,
+        omega_com: float,
+        domega_com: np.ndarray,
+        dadm: np.ndarray | None = None,
+    ) -> np.ndarray:
         """Tangent of ``solve`` for k seed directions at once (last axis k): fill the algebraic rows of
         ``dv_nodes`` (n_nodes, k) (known rows already set) and return it. ``v_nodes`` is the solved
         value, ``di_dyn`` (n_dyn, k), ``dinj`` (n_nodes, k) the tangent injections, ``domega_com`` (k,),
@@ -171,8 +200,11 @@ class BusAlgebra:
         # rhs1 = inj - Ad1 i_d (KCL at index-1 buses)
         drhs1 = dinj[self.rows1] - self.Ad1 @ di_dyn
         # rhs2 = Ad2 (a R) i_d + omega_com Ad2 (j omega_b) i_d (d/dt KCL at index-2 buses)
-        drhs2 = (self.Ad2_r @ di_dyn + omega_com * (self.Ad2_w @ di_dyn)
-                 + (self.Ad2_w @ i_dyn) * np.asarray(domega_com)[None, :])
+        drhs2 = (
+            self.Ad2_r @ di_dyn
+            + omega_com * (self.Ad2_w @ di_dyn)
+            + (self.Ad2_w @ i_dyn) * np.asarray(domega_com)[None, :]
+        )
         if dadm is not None:
             d_ys, d_a = self.admittance_tangents(dadm)
             # The matrix itself moves: d(Ys v) at index-1 rows, d(K v) at index-2 rows.
@@ -198,10 +230,14 @@ class BusAlgebra:
         """d i/dt of the closed dynamic branches [pu/s], (2.30) in the common frame."""
         return self.a * (self.AdT @ v_nodes - self.r_dyn * i_dyn) - 1j * self.omega_b * omega_com * i_dyn
 
-    def dynamic_derivative_jvp(self, dv_nodes: np.ndarray, i_dyn: np.ndarray, di_dyn: np.ndarray, omega_com: float,
-                               domega_com: np.ndarray) -> np.ndarray:
+    def dynamic_derivative_jvp(
+        self, dv_nodes: np.ndarray, i_dyn: np.ndarray, di_dyn: np.ndarray, omega_com: float, domega_com: np.ndarray
+    ) -> np.ndarray:
         """Tangent of (2.30) for k directions: (n_dyn, k)."""
         a, r = self.a[:, None], self.r_dyn[:, None]
         # d/dt i = a (Ad^T v - R i) - j omega_b omega_com i  (product rule in omega_com i)
-        return (a * (self.AdT @ dv_nodes - r * di_dyn) - 1j * self.omega_b * omega_com * di_dyn
-                - 1j * self.omega_b * i_dyn[:, None] * np.asarray(domega_com)[None, :])
+        return (
+            a * (self.AdT @ dv_nodes - r * di_dyn)
+            - 1j * self.omega_b * omega_com * di_dyn
+            - 1j * self.omega_b * i_dyn[:, None] * np.asarray(domega_com)[None, :]
+        )

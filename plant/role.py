@@ -34,11 +34,25 @@ LOG_REFUSED_EVERY = 100  # after the first refusal of a converter, log every n-t
 
 def meas_messages(k: int, t: float, names: list[str], r: Readings) -> list[M.Meas]:
     """The ``Meas`` messages of period k (t = k T_s [s]) from the plant's readings."""
-    return [M.Meas(dg=dg, seq=k, t=t, freq=float(r.freq[i]), v=float(r.v[i]), p_f=float(r.p_f[i]),
-                   q_f=float(r.q_f[i]), v_pcc=float(r.v_pcc[i]), theta_pcc=float(r.theta_pcc[i]),
-                   w_star=float(r.w_star[i]), e_star=float(r.e_star[i]), m_p=float(r.m_p[i]),
-                   n_q=float(r.n_q[i]), in_service=bool(r.in_service[i]))
-            for i, dg in enumerate(names)]
+    return [
+        M.Meas(
+            dg=dg,
+            seq=k,
+            t=t,
+            freq=float(r.freq[i]),
+            v=float(r.v[i]),
+            p_f=float(r.p_f[i]),
+            q_f=float(r.q_f[i]),
+            v_pcc=float(r.v_pcc[i]),
+            theta_pcc=float(r.theta_pcc[i]),
+            w_star=float(r.w_star[i]),
+            e_star=float(r.e_star[i]),
+            m_p=float(r.m_p[i]),
+            n_q=float(r.n_q[i]),
+            in_service=bool(r.in_service[i]),
+        )
+        for i, dg in enumerate(names)
+    ]
 
 
 def command(sp: M.SetPoint) -> Command:
@@ -58,12 +72,22 @@ def realtime_priority() -> str | None:
 class PlantRole(Role):
     role = "plant"
 
-    def __init__(self, scenario: Scenario, run: str, endpoint: str, mode: str, scale: float, duration: float,
-                 wait_for_peers: float = 60.0, **kw):
+    def __init__(
+        self,
+        scenario: Scenario,
+        run: str,
+        endpoint: str,
+        mode: str,
+        scale: float,
+        duration: float,
+        wait_for_peers: float = 60.0,
+        **kw,
+    ):
         super().__init__(run, endpoint, "plant", **kw)
         swarm = scenario.needs_swarm()
-        self.core = PlantCore(scenario.needs_system(), scenario.events, scenario.run.step, scenario.run.solver,
-                              swarm.plant)
+        self.core = PlantCore(
+            scenario.needs_system(), scenario.events, scenario.run.step, scenario.run.solver, swarm.plant
+        )
         self.mode, self.scale, self.lockstep = mode, scale, mode == "lockstep"
         self.n_periods = int(round(duration / swarm.plant.period_s))
         self.wait_for_peers = wait_for_peers
@@ -84,8 +108,9 @@ class PlantRole(Role):
         self.serve(k.breaker, "breaker")
 
     def counters(self) -> dict:
-        return dict(periods=self.core.k, deadline_misses=self.misses, refused=dict(self.core.refused),
-                    malformed=self.malformed)
+        return dict(
+            periods=self.core.k, deadline_misses=self.misses, refused=dict(self.core.refused), malformed=self.malformed
+        )
 
     # -- start-up ------------------------------------------------------------------------------
     def wait_for(self, ready, timeout: float) -> bool:
@@ -161,8 +186,9 @@ class PlantRole(Role):
         try:
             cmd = M.decode(M.BreakerCommand, query.payload.to_bytes() if query.payload else b"")
             self.core.operate("breaker", cmd.target, {"closed": cmd.closed})
-            reply = M.Reply(True, f"{cmd.target} {'closed' if cmd.closed else 'opened'} at t = {self.core.t:.4f} s",
-                            self.core.t)
+            reply = M.Reply(
+                True, f"{cmd.target} {'closed' if cmd.closed else 'opened'} at t = {self.core.t:.4f} s", self.core.t
+            )
             self.event(reply.text)
         except (M.BadMessage, KeyError, ValueError) as exc:
             reply = M.Reply(False, str(exc).strip("'\""), self.core.t)
@@ -171,9 +197,20 @@ class PlantRole(Role):
     # -- the periods ---------------------------------------------------------------------------
     def clock(self, done: bool = False) -> None:
         c = self.core
-        self.pub_clock.put(M.encode(M.Clock(seq=c.k, t=c.t, wall=time.time(), rtf=self.rtf,
-                                            deadline_misses=self.misses, rejected=c.rejected,
-                                            late_max_s=self.late_max, done=done)))
+        self.pub_clock.put(
+            M.encode(
+                M.Clock(
+                    seq=c.k,
+                    t=c.t,
+                    wall=time.time(),
+                    rtf=self.rtf,
+                    deadline_misses=self.misses,
+                    rejected=c.rejected,
+                    late_max_s=self.late_max,
+                    done=done,
+                )
+            )
+        )
 
     def publish(self) -> None:
         c = self.core
@@ -223,6 +260,8 @@ class PlantRole(Role):
                 self.late_max = max(self.late_max, late)
         done = c.k >= self.n_periods
         self.clock(done=done)
-        self.event(f"plant {'done' if done else 'stopped'} at t = {c.t:.3f} s ({self.misses} deadline misses, "
-                   f"{c.rejected} set points refused)")
+        self.event(
+            f"plant {'done' if done else 'stopped'} at t = {c.t:.3f} s ({self.misses} deadline misses, "
+            f"{c.rejected} set points refused)"
+        )
         return 0

@@ -27,7 +27,7 @@ AC_DEVICES = ("sg", "gfl", "grid")
 
 
 def make_solver(model: Model, name: str = "auto", h: float = 1e-4) -> Solver:
-    """"emt" (nodal, compiled), "reduced" (Kron-reduced network, compiled RK4), "implicit" (any
+    """ "emt" (nodal, compiled), "reduced" (Kron-reduced network, compiled RK4), "implicit" (any
     model, fixed step), "adaptive" (any model, variable-step BDF: long offline runs), or "auto": the
     fastest fixed-step solver that supports the model."""
     if name == "auto":
@@ -56,8 +56,12 @@ class Trajectory:
     def save(self, path: str | Path) -> Path:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        arrays = {"t": self.t, "x": self.x, "state_names": np.array(self.state_names),
-                  "converter_names": np.array(self.converter_names)} | self.outputs
+        arrays = {
+            "t": self.t,
+            "x": self.x,
+            "state_names": np.array(self.state_names),
+            "converter_names": np.array(self.converter_names),
+        } | self.outputs
         # numpy's stub checks **kwds against its keyword allow_pickle: bool as well
         np.savez_compressed(path, **arrays)  # type: ignore[arg-type]
         return path
@@ -65,8 +69,11 @@ class Trajectory:
     def series(self, gfr_key: str, suffix: str) -> list[tuple[str, np.ndarray]]:
         """(label, samples) of one quantity for every AC device: the GFr's ``gfr_key`` (|v_o|,
         filtered P, Q) and the other devices' "<kind>.<suffix>" (terminal values)."""
-        out = [(name, self.outputs[gfr_key][:, k]) for k, name in enumerate(self.converter_names)
-               if gfr_key in self.outputs]
+        out = [
+            (name, self.outputs[gfr_key][:, k])
+            for k, name in enumerate(self.converter_names)
+            if gfr_key in self.outputs
+        ]
         for kind in AC_DEVICES:
             arr = self.outputs.get(f"{kind}.{suffix}")
             names = self.device_names.get(kind, [])
@@ -105,8 +112,15 @@ class Trajectory:
         return path
 
 
-def simulate(model: Model, duration: float, h: float = 1e-4, solver: str | Solver = "auto", events: Iterable = (),
-             record_every: int = 10, x0: np.ndarray | None = None) -> Trajectory:
+def simulate(
+    model: Model,
+    duration: float,
+    h: float = 1e-4,
+    solver: str | Solver = "auto",
+    events: Iterable = (),
+    record_every: int = 10,
+    x0: np.ndarray | None = None,
+) -> Trajectory:
     """Integrate ``model`` from ``x0`` (default: the power-flow initial state) for ``duration`` s.
 
     ``solver``: a name for ``make_solver`` or a solver object set up on a model of its own (its
@@ -148,6 +162,13 @@ def simulate(model: Model, duration: float, h: float = 1e-4, solver: str | Solve
     t, x = np.concatenate(ts), np.concatenate(xs)
     outputs = {k: np.array([s[k] for s in samples]) for k in samples[0]}
     names = list(model.gfr.names) if model.gfr is not None else []
-    meta = dict(case=model.system.name, solver=sol.name, step_s=h, duration_s=duration, wall_s=wall,
-                rtf=duration / wall if wall > 0 else float("inf"), f_hz=model.bases.f_hz)
+    meta = dict(
+        case=model.system.name,
+        solver=sol.name,
+        step_s=h,
+        duration_s=duration,
+        wall_s=wall,
+        rtf=duration / wall if wall > 0 else float("inf"),
+        f_hz=model.bases.f_hz,
+    )
     return Trajectory(t, x, model.state_names(), names, outputs, meta, {b.kind: list(b.names) for b in model.blocks})

@@ -21,8 +21,9 @@ def zenoh_router():
     """A real Zenoh router process (``gridswarm router``) on a free loopback port; yields its endpoint."""
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
-    proc = subprocess.Popen([sys.executable, "-m", "gridswarm", "router", "--run", "test", "--endpoint", ep],
-                            stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "gridswarm", "router", "--run", "test", "--endpoint", ep], stderr=subprocess.DEVNULL
+    )
     try:
         end = time.monotonic() + 10
         while True:

@@ -8,8 +8,13 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-FOLDERS = {"gridswarm": "gridswarm", "plant": "gridswarm.plant", "agents": "gridswarm.agents", "dso": "gridswarm.dso",
-           "bridge": "gridswarm.bridge"}
+FOLDERS = {
+    "gridswarm": "gridswarm",
+    "plant": "gridswarm.plant",
+    "agents": "gridswarm.agents",
+    "dso": "gridswarm.dso",
+    "bridge": "gridswarm.bridge",
+}
 WIRE = {"gridswarm.bridge.messages", "gridswarm.bridge.keys", "gridswarm.bridge.session", "gridswarm.bridge.links"}
 SKELETON = "gridswarm.bridge.role"
 MIDDLEWARE = {"zenoh", "mcap", "rerun"}  # what layer 1 must not import
@@ -87,10 +92,19 @@ def violations():
 
 
 def test_every_module_is_classified():
-    assert {"gridswarm.plant.model", "gridswarm.plant.role", "gridswarm.agents.secondary", "gridswarm.bridge.messages",
-            "gridswarm.bridge.role", "gridswarm.app.cli", "gridswarm.scenario.swarm"} <= ALL
-    assert [layer(m) for m in ("gridswarm.plant.model", "gridswarm.bridge.links", "gridswarm.agents.role",
-                               "gridswarm.app.launcher")] == [1, 2, 3, 4]
+    assert {
+        "gridswarm.plant.model",
+        "gridswarm.plant.role",
+        "gridswarm.agents.secondary",
+        "gridswarm.bridge.messages",
+        "gridswarm.bridge.role",
+        "gridswarm.app.cli",
+        "gridswarm.scenario.swarm",
+    } <= ALL
+    assert [
+        layer(m)
+        for m in ("gridswarm.plant.model", "gridswarm.bridge.links", "gridswarm.agents.role", "gridswarm.app.launcher")
+    ] == [1, 2, 3, 4]
 
 
 def test_layers_import_only_downward():
@@ -98,12 +112,15 @@ def test_layers_import_only_downward():
     assert not bad, "\n".join(bad)
 
 
-@pytest.mark.parametrize("module, target, word", [
-    ("gridswarm.plant.model", "gridswarm.bridge.messages", "downward"),
-    ("gridswarm.agents.secondary", "zenoh", "middleware"),
-    ("gridswarm.plant.network", "gridswarm.agents.graph", "plant comes first"),
-    ("gridswarm.agents.role", "gridswarm.plant.role", "another role"),
-])
+@pytest.mark.parametrize(
+    "module, target, word",
+    [
+        ("gridswarm.plant.model", "gridswarm.bridge.messages", "downward"),
+        ("gridswarm.agents.secondary", "zenoh", "middleware"),
+        ("gridswarm.plant.network", "gridswarm.agents.graph", "plant comes first"),
+        ("gridswarm.agents.role", "gridswarm.plant.role", "another role"),
+    ],
+)
 def test_the_checker_catches_each_kind(tmp_path, monkeypatch, module, target, word):
     """Each rule fires on a module that breaks it (the check itself can fail)."""
     fake = tmp_path / "fake.py"

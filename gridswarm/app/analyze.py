@@ -26,9 +26,25 @@ from gridswarm.plant.linear.relevance import relevance_on_subspace
 from gridswarm.plant.model import Model
 from gridswarm.scenario import load_scenario, resolve_scenario
 
-GROUPS = {"theta": "frame", "Pf": "LPFP", "Qf": "LPFQ", "PIvd": "VC", "PIvq": "VC", "PIid": "CC", "PIiq": "CC",
-          "ild": "Lf", "ilq": "Lf", "vod": "Cf", "voq": "Cf", "iod": "Lc", "ioq": "Lc", "VIzd": "VI", "VIzq": "VI",
-          "w*": "omega*", "E*": "E*"}
+GROUPS = {
+    "theta": "frame",
+    "Pf": "LPFP",
+    "Qf": "LPFQ",
+    "PIvd": "VC",
+    "PIvq": "VC",
+    "PIid": "CC",
+    "PIiq": "CC",
+    "ild": "Lf",
+    "ilq": "Lf",
+    "vod": "Cf",
+    "voq": "Cf",
+    "iod": "Lc",
+    "ioq": "Lc",
+    "VIzd": "VI",
+    "VIzq": "VI",
+    "w*": "omega*",
+    "E*": "E*",
+}
 
 
 def element_of(name: str, kinds: dict[str, str]) -> str:
@@ -39,8 +55,9 @@ def element_of(name: str, kinds: dict[str, str]) -> str:
     device, _, state = name.rpartition("/")
     if state in GROUPS and kinds.get(device) in ("gfr", "coupling"):
         return GROUPS[state]
-    return {"line": "Lines", "load": "Loads"}.get(kinds.get(device), "Buses" if device.startswith("bus")
-                                                  else kinds.get(device, "other"))
+    return {"line": "Lines", "load": "Loads"}.get(
+        kinds.get(device), "Buses" if device.startswith("bus") else kinds.get(device, "other")
+    )
 
 
 def kcl_basis(model: Model, n_total: int) -> np.ndarray:
@@ -82,8 +99,21 @@ def linear_model(scenario: str, order: int = 3, inputs=("injection",), outputs=(
     g = sc.system.gfr
 
     def build(delay_s: float | None = None) -> LinearModel:
-        return closed_loop(A, C, model.state_names(), y_names, swarm, g.m_p, g.n_q, delay_s=delay_s, order=order,
-                           B=B, D=D, input_names=u_names, references=True)
+        return closed_loop(
+            A,
+            C,
+            model.state_names(),
+            y_names,
+            swarm,
+            g.m_p,
+            g.n_q,
+            delay_s=delay_s,
+            order=order,
+            B=B,
+            D=D,
+            input_names=u_names,
+            references=True,
+        )
 
     return build, model
 
@@ -119,17 +149,31 @@ def compare_levels(system, levels: dict, events: list, duration: float, step: fl
     exc = float(np.max(np.abs(full.outputs["freq"][:n] - full.outputs["freq"][0])))
     dw = np.abs(full.outputs["freq"][:n] - red.outputs["freq"][:n]).max(axis=1)
     dp = np.abs(full.outputs["p_f"][:n] - red.outputs["p_f"][:n]).max(axis=1)
-    rel = (lambda e: e / exc if exc > 0 else None)
-    return dict(levels=levels, states_full=len(full.state_names), states_reduced=len(red.state_names),
-                solver_full=full.meta["solver"], solver_reduced=red.meta["solver"], step_reduced_s=h,
-                rtf_full=full.meta["rtf"], rtf_reduced=red.meta["rtf"], freq_error_pu=float(dw.max()),
-                freq_error_rel=rel(float(dw.max())), p_error_pu=float(dp.max()),
-                freq_error_slow_pu=float(dw[slow].max()), freq_error_slow_rel=rel(float(dw[slow].max())),
-                p_error_slow_pu=float(dp[slow].max()), duration_s=duration)
+    rel = lambda e: e / exc if exc > 0 else None
+    return dict(
+        levels=levels,
+        states_full=len(full.state_names),
+        states_reduced=len(red.state_names),
+        solver_full=full.meta["solver"],
+        solver_reduced=red.meta["solver"],
+        step_reduced_s=h,
+        rtf_full=full.meta["rtf"],
+        rtf_reduced=red.meta["rtf"],
+        freq_error_pu=float(dw.max()),
+        freq_error_rel=rel(float(dw.max())),
+        p_error_pu=float(dp.max()),
+        freq_error_slow_pu=float(dw[slow].max()),
+        freq_error_slow_rel=rel(float(dw[slow].max())),
+        p_error_slow_pu=float(dp[slow].max()),
+        duration_s=duration,
+    )
 
 
-INPUT_GROUPS = {"injection": lambda n: n.startswith("bus"), "load": lambda n: n.endswith("/scale"),
-                "references": lambda n: n in ("omega_ref", "v_ref")}
+INPUT_GROUPS = {
+    "injection": lambda n: n.startswith("bus"),
+    "load": lambda n: n.endswith("/scale"),
+    "references": lambda n: n in ("omega_ref", "v_ref"),
+}
 
 
 def io_selection(lin: LinearModel, inputs, outputs) -> tuple[np.ndarray, np.ndarray, np.ndarray, list, list]:
@@ -139,7 +183,8 @@ def io_selection(lin: LinearModel, inputs, outputs) -> tuple[np.ndarray, np.ndar
     converters, the centre-of-inertia output of Chapter 3 case 2)."""
     cols = []
     for w in inputs:
-        hit = [k for k, n in enumerate(lin.input_names) if INPUT_GROUPS.get(w, lambda n: n == w)(n)]
+        chosen = INPUT_GROUPS.get(w, w.__eq__)
+        hit = [k for k, n in enumerate(lin.input_names) if chosen(n)]
         if not hit and w not in INPUT_GROUPS:
             raise InputError(f"input {w!r}: neither one of {sorted(INPUT_GROUPS)} nor one of {lin.input_names}")
         cols += [k for k in hit if k not in cols]
@@ -148,8 +193,11 @@ def io_selection(lin: LinearModel, inputs, outputs) -> tuple[np.ndarray, np.ndar
     n_out = len(lin.output_names)
     rows, names = [], []
     for w in outputs:
-        hit = [k for k, n in enumerate(lin.output_names)
-               if (n.endswith("/freq") if w == "coi" else n == w or n.endswith("/" + w))]
+        hit = [
+            k
+            for k, n in enumerate(lin.output_names)
+            if (n.endswith("/freq") if w == "coi" else n == w or n.endswith("/" + w))
+        ]
         if not hit:
             raise InputError(f"output {w!r} selects nothing: 'coi', a measurement or one of {lin.output_names}")
         if w == "coi":
@@ -164,12 +212,22 @@ def io_selection(lin: LinearModel, inputs, outputs) -> tuple[np.ndarray, np.ndar
     return lin.B[:, cols], S @ lin.C, S @ lin.D[:, cols], [lin.input_names[k] for k in cols], names
 
 
-def report(scenario: str, eig: bool = True, participation: bool = True, rel: bool = True,
-           delays: np.ndarray | None = None, plots: Path | None = None, n_dominant: int = 3,
-           reduce: float | None = None, inputs=("injection", "references"), outputs=LAW_OUTPUTS) -> dict:
+def report(
+    scenario: str,
+    eig: bool = True,
+    participation: bool = True,
+    rel: bool = True,
+    delays: np.ndarray | None = None,
+    plots: Path | None = None,
+    n_dominant: int = 3,
+    reduce: float | None = None,
+    inputs=("injection", "references"),
+    outputs=LAW_OUTPUTS,
+) -> dict:
     """The JSON contract: {"eigenvalues": [{"re", "im", "freq_hz", "damping", "dominant_states"}],
     "relevance": [{"state", "element", "rc_max", "rc_sum"}], "critical_delay_s": null or a number},
-    plus "states", "relevance_by_element", "relevance_by_converter" (GFr name -> element -> max RC), with a sweep "delay_sweep" (max real part per delay) and
+    plus "states", "relevance_by_element", "relevance_by_converter" (GFr name -> element -> max RC),
+    with a sweep "delay_sweep" (max real part per delay) and
     with ``reduce`` a relevance threshold: "reduction" (the levels chosen, validated by simulation).
     The relevance is that of the chosen ``inputs`` to the chosen ``outputs`` (see ``io_selection``),
     listed in "relevance_inputs" and "relevance_outputs"."""
@@ -182,22 +240,38 @@ def report(scenario: str, eig: bool = True, participation: bool = True, rel: boo
     kinds.update({n: b.kind for b in model.blocks for n in b.names})
     N = kcl_basis(model, lin.A.shape[0])
     # The contract's keys are always there: empty lists for what was not asked.
-    out: dict = {"scenario": scenario, "states": lin.A.shape[0], "kcl_invariants": lin.A.shape[0] - N.shape[1],
-                 "eigenvalues": [], "relevance": [], "critical_delay_s": None}
+    out: dict = {
+        "scenario": scenario,
+        "states": lin.A.shape[0],
+        "kcl_invariants": lin.A.shape[0] - N.shape[1],
+        "eigenvalues": [],
+        "relevance": [],
+        "critical_delay_s": None,
+    }
     md = restricted_modes(lin.A, N, lin.state_names)
     if eig or participation:
         order = np.argsort(md.damping)
-        out["eigenvalues"] = [dict(re=float(md.lam[i].real), im=float(md.lam[i].imag),
-                                   freq_hz=float(md.lam[i].imag / (2 * np.pi)), damping=float(md.damping[i]),
-                                   dominant_states=[s for s, _ in md.dominant_states(i, n_dominant)]
-                                   if participation else [])
-                              for i in order if not structural(md.lam[i:i + 1])[0]]
+        out["eigenvalues"] = [
+            dict(
+                re=float(md.lam[i].real),
+                im=float(md.lam[i].imag),
+                freq_hz=float(md.lam[i].imag / (2 * np.pi)),
+                damping=float(md.damping[i]),
+                dominant_states=[s for s, _ in md.dominant_states(i, n_dominant)] if participation else [],
+            )
+            for i in order
+            if not structural(md.lam[i : i + 1])[0]
+        ]
     if rel:
         B, C, D, out["relevance_inputs"], out["relevance_outputs"] = io_selection(lin, inputs, outputs)
         r = relevance_on_subspace(lin.A, B, C, N, D, names=lin.state_names)
         out["relevance"] = sorted(
-            (dict(state=s, element=element_of(s, kinds), rc_max=float(a), rc_sum=float(b))
-             for s, a, b in zip(lin.state_names, r.rc_max, r.rc_sum)), key=lambda d: -d["rc_max"])
+            (
+                dict(state=s, element=element_of(s, kinds), rc_max=float(a), rc_sum=float(b))
+                for s, a, b in zip(lin.state_names, r.rc_max, r.rc_sum)
+            ),
+            key=lambda d: -d["rc_max"],
+        )
         groups: dict = {}
         per_gfr: dict = {name: {} for name in model.gfr.names} if model.gfr is not None else {}
         for d in out["relevance"]:  # max RC per element type, overall and per converter
@@ -211,8 +285,12 @@ def report(scenario: str, eig: bool = True, participation: bool = True, rel: boo
 
         if "relevance_by_element" not in out:
             raise InputError("a reduction from the relevance report needs the relevance (--relevance)")
-        out["reduction"] = dict(threshold=reduce, **validate_reduction(
-            scenario, levels_from_relevance(out["relevance_by_element"], reduce, out["relevance_by_converter"])))
+        out["reduction"] = dict(
+            threshold=reduce,
+            **validate_reduction(
+                scenario, levels_from_relevance(out["relevance_by_element"], reduce, out["relevance_by_converter"])
+            ),
+        )
     if delays is not None:
         sweep = delay_sweep(build, delays)
         out["delay_sweep"] = [dict(delay_s=T, max_re=float(np.max(lam[~structural(lam)].real))) for T, lam in sweep]

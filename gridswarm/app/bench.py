@@ -41,10 +41,10 @@ with the +20 % load step at bus 61 at t = 0.5 s; for ch3_case1 1 s with the +20 
   finite-difference Jacobian (``jacobian_for(model, "fd")``: central differences of the same rhs),
   ``t_eval`` = the 1 ms grid: our baseline for the plant speed targets.
   ``baseline_exact_jac_rtf`` / ``baseline_exact_jac_chunked_rtf``: the same two drives with the
-  model's exact Jacobian (``Model.jacobian``, ~10x cheaper than the FD one), a stronger baseline. Driven once for the whole run: one
-  integration from 0 to the event time, the event applied with ``Model.apply_event``, a second
-  integration to the end; both segments timed. Best of ``repeats``. ``baseline_freq_error_pu`` /
-  ``baseline_p_error_pu``: that run against the reference.
+  model's exact Jacobian (``Model.jacobian``, ~10x cheaper than the FD one), a stronger baseline.
+  Driven once for the whole run: one integration from 0 to the event time, the event applied
+  with ``Model.apply_event``, a second integration to the end; both segments timed. Best of
+  ``repeats``. ``baseline_freq_error_pu`` / ``baseline_p_error_pu``: that run against the reference.
   Why not scipy's built-in FD Jacobian: it takes increments ~sqrt(eps) * max(atol, |y|), ~1e-16 on
   the ~15 near-zero states of the 69-bus model, below the rhs round-off (~1e-11); the Jacobian is
   then garbage, Newton fails and BDF re-evaluates it every step or two (113 Jacobians and 1.8e-5 s
@@ -99,8 +99,21 @@ DT_OUT = 1e-3  # output grid [s]
 CHUNK = 10e-3  # co-simulation exchange interval of the chunked baseline [s]
 BASE_OPTS = dict(method="BDF", rtol=1e-6, atol=1e-8)
 REF_OPTS = dict(method="Radau", rtol=1e-9, atol=1e-11)
-KEYS = ("name", "states", "step_s", "rtf", "wall_per_sim_s", "freq_error_pu", "p_error_pu", "freq_excursion_pu",
-        "baseline_rtf", "baseline_chunked_rtf", "baseline_freq_error_pu", "baseline_p_error_pu", "reference")
+KEYS = (
+    "name",
+    "states",
+    "step_s",
+    "rtf",
+    "wall_per_sim_s",
+    "freq_error_pu",
+    "p_error_pu",
+    "freq_excursion_pu",
+    "baseline_rtf",
+    "baseline_chunked_rtf",
+    "baseline_freq_error_pu",
+    "baseline_p_error_pu",
+    "reference",
+)
 REDUCED_KEYS = ("model_freq_error_pu", "model_p_error_pu", "model_freq_error_rel")
 
 
@@ -134,8 +147,15 @@ def cases(quick: bool = False) -> list[Case]:
     d3, e3 = timing(s3)
     return [
         Case("ieee69-full", s69.system, "emt", 1e-4, d69, e69, ref="emt5us"),
-        Case("ieee69-algebraic", with_levels(s69.system, lines="static", loads="static"), "emt", 1e-4, d69, e69,
-             ref="emt5us"),
+        Case(
+            "ieee69-algebraic",
+            with_levels(s69.system, lines="static", loads="static"),
+            "emt",
+            1e-4,
+            d69,
+            e69,
+            ref="emt5us",
+        ),
         Case("ieee69-reduced", reduced(s69.system), "reduced", 1e-3, d69, e69, full_ref="ieee69-full"),
         Case("ch3-case1", sys3, "auto", 1e-4, d3, e3),
     ]
@@ -216,8 +236,11 @@ def _chunked(case: Case, model: Model, x_ref: np.ndarray, pre: float, post: floa
         if ev.t <= t0 - 1e-12:
             m.apply_event(ev.kind, ev.target, ev.params, x_ref[0])
     x = x_ref[int(round(t0 / DT_OUT))].copy()
-    marks = sorted(set(np.round(np.arange(t0, t1 + 1e-12, CHUNK), 9)) | {round(t1, 9)}
-                   | {round(e.t, 9) for e in case.events if t0 < e.t < t1})
+    marks = sorted(
+        set(np.round(np.arange(t0, t1 + 1e-12, CHUNK), 9))
+        | {round(t1, 9)}
+        | {round(e.t, 9) for e in case.events if t0 < e.t < t1}
+    )
     pending = [e for e in case.events if t0 - 1e-12 < e.t < t1]
     sol = AdaptiveSolver(m, DT_OUT, jac=jacobian_for(m, jac), **BASE_OPTS)
     sol.load_state(t0, x)
@@ -251,9 +274,15 @@ def _radau_check(case: Case, model: Model, x_r, f_r, p_r, before: float = 0.005,
     r2 = sol.advance(k1 - ke, 1)
     f2, p2 = _outputs(m, r2.t, r2.x)
     f, p = np.concatenate([f1, f2]), np.concatenate([p1, p2])
-    return dict(window_s=[float(grid[k0]), float(grid[k1])], method="Radau rtol=1e-9 atol=1e-11 from the EMT 5 us state",
-                freq_diff_pu=_err(f, f_r[k0:k1 + 1]), p_diff_pu=_err(p, p_r[k0:k1 + 1]),
-                wall_s=time.perf_counter() - tic, nfev=sol.stats["nfev"], njev=sol.stats["njev"])
+    return dict(
+        window_s=[float(grid[k0]), float(grid[k1])],
+        method="Radau rtol=1e-9 atol=1e-11 from the EMT 5 us state",
+        freq_diff_pu=_err(f, f_r[k0 : k1 + 1]),
+        p_diff_pu=_err(p, p_r[k0 : k1 + 1]),
+        wall_s=time.perf_counter() - tic,
+        nfev=sol.stats["nfev"],
+        njev=sol.stats["njev"],
+    )
 
 
 def _err(a, b) -> float:
@@ -274,15 +303,30 @@ def _machine() -> dict:
         load = os.getloadavg()
     except OSError:
         load = None
-    return dict(cpu=cpu, n_cpus=os.cpu_count(), platform=platform.platform(), python=sys.version.split()[0],
-                numpy=np.__version__, scipy=scipy.__version__, numba=numba.__version__,
-                threads={k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS",
-                                                        "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")},
-                loadavg_at_start=load)
+    return dict(
+        cpu=cpu,
+        n_cpus=os.cpu_count(),
+        platform=platform.platform(),
+        python=sys.version.split()[0],
+        numpy=np.__version__,
+        scipy=scipy.__version__,
+        numba=numba.__version__,
+        threads={
+            k: os.environ.get(k)
+            for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")
+        },
+        loadavg_at_start=load,
+    )
 
 
 # ---------------------------------------------------------------------------- the bench
 VFLEXP_S = {"appA_case1_exact": 12.312, "appA_case2_exact": 15.953, "appA_case3_exact": 11.687}  # Table A.5
+
+
+def _adaptive_run(sc, model: Model, x0: np.ndarray, **opts):
+    """One variable-step BDF run of ``sc`` (solver options ``opts``): (trajectory, solver)."""
+    sol = AdaptiveSolver(model.fresh(), sc.run.step, **opts)
+    return simulate(model, sc.run.duration, sc.run.step, sol, sc.events, sc.run.record_every, x0), sol
 
 
 def appendix_a(quick: bool = False, repeats: int = 3) -> list[dict]:
@@ -290,26 +334,33 @@ def appendix_a(quick: bool = False, repeats: int = 3) -> list[dict]:
     from gridswarm.scenario import resolve_scenario
 
     out = []
-    for name in (["appA_case3_exact"] if quick else list(VFLEXP_S)):
+    for name in ["appA_case3_exact"] if quick else list(VFLEXP_S):
         sc = load_scenario(resolve_scenario(name))
         model = Model(sc.system)
         x0 = model.initial_state()
 
-        def once(**opts):
-            sol = AdaptiveSolver(model.fresh(), sc.run.step, **opts)
-            tr = simulate(model, sc.run.duration, sc.run.step, sol, sc.events, sc.run.record_every, x0)
-            return tr, sol
-
-        ref, _ = once(rtol=1e-8, atol=1e-10)
-        runs = [once() for _ in range(repeats)]
+        ref, _ = _adaptive_run(sc, model, x0, rtol=1e-8, atol=1e-10)
+        runs = [_adaptive_run(sc, model, x0) for _ in range(repeats)]
         tr, sol = min(runs, key=lambda r: r[0].meta["wall_s"])
         f, f_ref = tr.outputs["sg.freq"][:, 0], ref.outputs["sg.freq"][:, 0]
         exc = float(np.max(np.abs(f_ref - f_ref[0])))
         wall = tr.meta["wall_s"]
-        out.append(dict(name=name, states=model.n, method=sol.method, rtol=sol.rtol, duration_s=sc.run.duration,
-                        wall_s=wall, steps=sol.stats["steps"], jacobians=sol.stats["njev"],
-                        freq_error_rel=float(np.max(np.abs(f - f_ref))) / exc, freq_excursion_pu=exc,
-                        vflexp_s=VFLEXP_S[name], x_vflexp=VFLEXP_S[name] / wall))
+        out.append(
+            dict(
+                name=name,
+                states=model.n,
+                method=sol.method,
+                rtol=sol.rtol,
+                duration_s=sc.run.duration,
+                wall_s=wall,
+                steps=sol.stats["steps"],
+                jacobians=sol.stats["njev"],
+                freq_error_rel=float(np.max(np.abs(f - f_ref))) / exc,
+                freq_excursion_pu=exc,
+                vflexp_s=VFLEXP_S[name],
+                x_vflexp=VFLEXP_S[name] / wall,
+            )
+        )
     return out
 
 
@@ -328,8 +379,11 @@ def run(quick: bool = False, repeats: int = 3, names: list[str] | None = None) -
     out = []
     try:
         for case in cases(quick):
-            if names is not None and case.name not in names and not any(
-                    c.full_ref == case.name for c in cases(quick) if c.name in names):
+            if (
+                names is not None
+                and case.name not in names
+                and not any(c.full_ref == case.name for c in cases(quick) if c.name in names)
+            ):
                 continue
             res = _run_case(case, quick, repeats, refs)
             if names is None or case.name in names:
@@ -338,8 +392,14 @@ def run(quick: bool = False, repeats: int = 3, names: list[str] | None = None) -
     finally:
         if old_aff is not None:
             os.sched_setaffinity(0, old_aff)
-    return dict(machine=machine, quick=quick, repeats=repeats, bench_wall_s=time.perf_counter() - tic_all,
-                cases=out, appendix_a=appx)
+    return dict(
+        machine=machine,
+        quick=quick,
+        repeats=repeats,
+        bench_wall_s=time.perf_counter() - tic_all,
+        cases=out,
+        appendix_a=appx,
+    )
 
 
 def _run_case(case: Case, quick: bool, repeats: int, refs: dict) -> dict:
@@ -397,20 +457,39 @@ def _run_case(case: Case, quick: bool, repeats: int, refs: dict) -> dict:
     ce_wall = min(_chunked(case, model, x_r, pre, post, jac="exact")[1] for _ in range(repeats))
     rtf = case.duration / wall
     res = dict(
-        name=case.name, states=model.n, solver=sim_name, step_s=case.h, duration_s=case.duration,
+        name=case.name,
+        states=model.n,
+        solver=sim_name,
+        step_s=case.h,
+        duration_s=case.duration,
         events=[dict(t=e.t, kind=e.kind, target=e.target, params=e.params) for e in case.events],
-        rtf=rtf, wall_per_sim_s=1.0 / rtf, wall_s=wall, wall_s_all=walls,
-        freq_error_pu=_err(f_s, f_r), p_error_pu=_err(p_s, p_r), freq_excursion_pu=excursion,
+        rtf=rtf,
+        wall_per_sim_s=1.0 / rtf,
+        wall_s=wall,
+        wall_s_all=walls,
+        freq_error_pu=_err(f_s, f_r),
+        p_error_pu=_err(p_s, p_r),
+        freq_excursion_pu=excursion,
         freq_error_rel=_err(f_s, f_r) / excursion,
-        baseline_rtf=case.duration / min(b_walls), baseline_wall_s=min(b_walls), baseline_stats=b_stats,
-        baseline_freq_error_pu=_err(f_b, f_r), baseline_p_error_pu=_err(p_b, p_r),
-        baseline_chunked_rtf=(win[1] - win[0]) / c_wall, baseline_chunked_window_s=list(win),
+        baseline_rtf=case.duration / min(b_walls),
+        baseline_wall_s=min(b_walls),
+        baseline_stats=b_stats,
+        baseline_freq_error_pu=_err(f_b, f_r),
+        baseline_p_error_pu=_err(p_b, p_r),
+        baseline_chunked_rtf=(win[1] - win[0]) / c_wall,
+        baseline_chunked_window_s=list(win),
         baseline_chunked_wall_s=c_wall,
-        baseline_exact_jac_rtf=case.duration / e_wall, baseline_exact_jac_chunked_rtf=(win[1] - win[0]) / ce_wall,
-        baseline_chunked_freq_error_pu=_err(f_c, f_r[idx]), baseline_chunked_p_error_pu=_err(p_c, p_r[idx]),
-        baseline_scipy_fd_rtf=t_spec / spec_wall, baseline_scipy_fd_window_s=[0.0, t_spec],
+        baseline_exact_jac_rtf=case.duration / e_wall,
+        baseline_exact_jac_chunked_rtf=(win[1] - win[0]) / ce_wall,
+        baseline_chunked_freq_error_pu=_err(f_c, f_r[idx]),
+        baseline_chunked_p_error_pu=_err(p_c, p_r[idx]),
+        baseline_scipy_fd_rtf=t_spec / spec_wall,
+        baseline_scipy_fd_window_s=[0.0, t_spec],
         baseline_scipy_fd_stats=spec_stats,
-        reference=ref_name, reference_check=check, reference_wall_s=ref_wall, reference_stats=ref_stats,
+        reference=ref_name,
+        reference_check=check,
+        reference_wall_s=ref_wall,
+        reference_stats=ref_stats,
     )
     res["speedup_vs_baseline"] = res["rtf"] / res["baseline_rtf"]
     res["speedup_vs_chunked"] = res["rtf"] / res["baseline_chunked_rtf"]
@@ -426,8 +505,9 @@ def _run_case(case: Case, quick: bool, repeats: int, refs: dict) -> dict:
 
 # ---------------------------------------------------------------------------- report
 TARGETS = {  # the project's speed targets for the plant
-    "ieee69-full": dict(rtf=50, freq_error_pu=1e-7, freq_error_rel=5e-3, p_error_pu=1e-4,
-                        speedup_vs_baseline=5, speedup_vs_chunked=100),
+    "ieee69-full": dict(
+        rtf=50, freq_error_pu=1e-7, freq_error_rel=5e-3, p_error_pu=1e-4, speedup_vs_baseline=5, speedup_vs_chunked=100
+    ),
     "ieee69-reduced": dict(rtf=400),
 }
 
@@ -445,13 +525,17 @@ def check_targets(result: dict) -> list[tuple[str, str, float, float, bool]]:
 
 def format_table(result: dict) -> str:
     m = result["machine"]
-    lines = [f"plant bench ({'quick' if result.get('quick') else 'full'}, best of {result.get('repeats')}): "
-             f"{m['cpu']}, {m['n_cpus']} cpu, pinned to {m['pinned_cpu']}; python {m['python']}, numpy "
-             f"{m['numpy']}, scipy {m['scipy']}, numba {m['numba']}; threads {m['threads']}; "
-             f"load at start {m['loadavg_at_start']}; bench wall {result.get('bench_wall_s', float('nan')):.1f} s"]
-    hdr = (f"{'case':<17} {'states':>6} {'solver':>7} {'h':>7} {'rtf':>8} {'ms/sim s':>9} {'err w':>9} "
-           f"{'err w/exc':>9} {'err p':>9} {'excursion':>9} {'BDF rtf':>8} {'x BDF':>7} {'BDF10ms':>8} "
-           f"{'x 10ms':>7} {'BDF err w':>9} {'BDF err p':>9}")
+    lines = [
+        f"plant bench ({'quick' if result.get('quick') else 'full'}, best of {result.get('repeats')}): "
+        f"{m['cpu']}, {m['n_cpus']} cpu, pinned to {m['pinned_cpu']}; python {m['python']}, numpy "
+        f"{m['numpy']}, scipy {m['scipy']}, numba {m['numba']}; threads {m['threads']}; "
+        f"load at start {m['loadavg_at_start']}; bench wall {result.get('bench_wall_s', float('nan')):.1f} s"
+    ]
+    hdr = (
+        f"{'case':<17} {'states':>6} {'solver':>7} {'h':>7} {'rtf':>8} {'ms/sim s':>9} {'err w':>9} "
+        f"{'err w/exc':>9} {'err p':>9} {'excursion':>9} {'BDF rtf':>8} {'x BDF':>7} {'BDF10ms':>8} "
+        f"{'x 10ms':>7} {'BDF err w':>9} {'BDF err p':>9}"
+    )
     lines += [hdr, "-" * len(hdr)]
     for c in result["cases"]:
         lines.append(
@@ -459,36 +543,56 @@ def format_table(result: dict) -> str:
             f"{c['wall_per_sim_s'] * 1e3:>9.2f} {c['freq_error_pu']:>9.2e} {c['freq_error_rel']:>9.2e} "
             f"{c['p_error_pu']:>9.2e} {c['freq_excursion_pu']:>9.2e} {c['baseline_rtf']:>8.2f} "
             f"{c['speedup_vs_baseline']:>7.1f} {c['baseline_chunked_rtf']:>8.3f} {c['speedup_vs_chunked']:>7.0f} "
-            f"{c['baseline_freq_error_pu']:>9.2e} {c['baseline_p_error_pu']:>9.2e}")
+            f"{c['baseline_freq_error_pu']:>9.2e} {c['baseline_p_error_pu']:>9.2e}"
+        )
     lines.append("")
     for c in result["cases"]:
         w = c["baseline_chunked_window_s"]
-        extra = (f"; model error vs {c['model_reference']} reference: w {c['model_freq_error_pu']:.2e} pu "
-                 f"({100 * c['model_freq_error_rel']:.1f} % of excursion), p {c['model_p_error_pu']:.2e} pu"
-                 if "model_freq_error_pu" in c else "")
+        extra = (
+            f"; model error vs {c['model_reference']} reference: w {c['model_freq_error_pu']:.2e} pu "
+            f"({100 * c['model_freq_error_rel']:.1f} % of excursion), p {c['model_p_error_pu']:.2e} pu"
+            if "model_freq_error_pu" in c
+            else ""
+        )
         chk = c.get("reference_check")
         if chk:
-            extra += (f"; Radau check on {chk['window_s'][0]:.3f}-{chk['window_s'][1]:.3f} s: differs from the reference "
-                      f"by {chk['freq_diff_pu']:.1e} pu in w, {chk['p_diff_pu']:.1e} pu in p")
-        extra += (f"; with the exact Jacobian BDF runs at rtf {c['baseline_exact_jac_rtf']:.3g} once "
-                  f"(x {c['rtf'] / c['baseline_exact_jac_rtf']:.1f}) and {c['baseline_exact_jac_chunked_rtf']:.3g} "
-                  f"every 10 ms (x {c['rtf'] / c['baseline_exact_jac_chunked_rtf']:.0f})")
-        lines.append(f"{c['name']}: {c['duration_s']:g} s, reference {c['reference']} ({c['reference_wall_s']:.1f} s); "
-                     f"chunked BDF timed on {w[0]:.2f}-{w[1]:.2f} s; BDF with scipy's own FD Jacobian rtf "
-                     f"{c['baseline_scipy_fd_rtf']:.3g} (steady 0-{c['baseline_scipy_fd_window_s'][1]:g} s, "
-                     f"{c['baseline_scipy_fd_stats']['njev']} Jacobians){extra}")
+            extra += (
+                f"; Radau check on {chk['window_s'][0]:.3f}-{chk['window_s'][1]:.3f} s: differs from the reference "
+                f"by {chk['freq_diff_pu']:.1e} pu in w, {chk['p_diff_pu']:.1e} pu in p"
+            )
+        extra += (
+            f"; with the exact Jacobian BDF runs at rtf {c['baseline_exact_jac_rtf']:.3g} once "
+            f"(x {c['rtf'] / c['baseline_exact_jac_rtf']:.1f}) and {c['baseline_exact_jac_chunked_rtf']:.3g} "
+            f"every 10 ms (x {c['rtf'] / c['baseline_exact_jac_chunked_rtf']:.0f})"
+        )
+        lines.append(
+            f"{c['name']}: {c['duration_s']:g} s, reference {c['reference']} ({c['reference_wall_s']:.1f} s); "
+            f"chunked BDF timed on {w[0]:.2f}-{w[1]:.2f} s; BDF with scipy's own FD Jacobian rtf "
+            f"{c['baseline_scipy_fd_rtf']:.3g} (steady 0-{c['baseline_scipy_fd_window_s'][1]:g} s, "
+            f"{c['baseline_scipy_fd_stats']['njev']} Jacobians){extra}"
+        )
     if result.get("appendix_a"):
-        lines += ["", "Appendix A, 50-s runs (Table A.5; VFlexP's times are published ones, i7 2.8 GHz, not measured here):"]
+        lines += [
+            "",
+            "Appendix A, 50-s runs (Table A.5; VFlexP's times are published ones, i7 2.8 GHz, not measured here):",
+        ]
         for a in result["appendix_a"]:
-            lines.append(f"  {a['name']:<17} {a['states']:>3} states  {a['method']} rtol {a['rtol']:g}: "
-                         f"wall {a['wall_s']:.2f} s, {a['steps']} steps, freq error {a['freq_error_rel']:.1e} of the "
-                         f"{a['freq_excursion_pu']:.2e} pu excursion; VFlexP {a['vflexp_s']:.3f} s (x {a['x_vflexp']:.1f})")
+            lines.append(
+                f"  {a['name']:<17} {a['states']:>3} states  {a['method']} rtol {a['rtol']:g}: "
+                f"wall {a['wall_s']:.2f} s, {a['steps']} steps, freq error {a['freq_error_rel']:.1e} of the "
+                f"{a['freq_excursion_pu']:.2e} pu excursion; VFlexP {a['vflexp_s']:.3f} s (x {a['x_vflexp']:.1f})"
+            )
     rows = check_targets(result)
     if rows:
         lines.append("")
-        lines.append("issue targets: " + "; ".join(
-            f"{n} {k} {v:.3g} ({'>=' if k in ('rtf', 'speedup_vs_baseline', 'speedup_vs_chunked') else '<='} "
-            f"{t:g}) {'met' if ok else 'MISSED'}" for n, k, v, t, ok in rows))
+        lines.append(
+            "issue targets: "
+            + "; ".join(
+                f"{n} {k} {v:.3g} ({'>=' if k in ('rtf', 'speedup_vs_baseline', 'speedup_vs_chunked') else '<='} "
+                f"{t:g}) {'met' if ok else 'MISSED'}"
+                for n, k, v, t, ok in rows
+            )
+        )
     return "\n".join(lines)
 
 

@@ -32,6 +32,7 @@ def _positive(name: str):
         if not val > 0:
             raise argparse.ArgumentTypeError(f"{name} must be > 0, got {text}")
         return val
+
     return parse
 
 
@@ -52,6 +53,7 @@ def _operating_point(system) -> None:
 
 # -- verbs -------------------------------------------------------------------------------------
 
+
 def _powerflow(args) -> int:
     from gridswarm.plant import powerflow
     from gridswarm.plant.checks import operating_point_warnings
@@ -61,8 +63,11 @@ def _powerflow(args) -> int:
         system = powerflow.slack_only(system)
     result = powerflow.solve(system)
     if not result.converged:
-        print(f"gridswarm powerflow: error: {system.name}: the power flow did not converge in {result.iterations} "
-              f"iterations (largest mismatch {result.mismatch:.3g} pu)", file=sys.stderr)
+        print(
+            f"gridswarm powerflow: error: {system.name}: the power flow did not converge in {result.iterations} "
+            f"iterations (largest mismatch {result.mismatch:.3g} pu)",
+            file=sys.stderr,
+        )
         return 1
     _warn(operating_point_warnings(system, result))
     rep = powerflow.report(system, result)
@@ -103,22 +108,41 @@ def _simulate(args) -> int:
             files.append(str(traj.plot(args.plot)))
     except OSError as exc:
         raise InputError(f"cannot write {exc.filename}: {exc.strerror}") from None
-    final = {label: dict(traj.series(g, sfx)) for label, g, sfx in (("freq_pu", "freq", "freq"), ("p_pu", "p_f", "p"),
-                                                                     ("q_pu", "q_f", "q"), ("v_pu", "v", "v"))}
+    final = {
+        label: dict(traj.series(g, sfx))
+        for label, g, sfx in (
+            ("freq_pu", "freq", "freq"),
+            ("p_pu", "p_f", "p"),
+            ("q_pu", "q_f", "q"),
+            ("v_pu", "v", "v"),
+        )
+    }
     final = {label: {name: float(y[-1]) for name, y in series.items()} for label, series in final.items()}
-    summary = dict(states=model.n, duration_s=duration, wall_s=traj.meta["wall_s"], rtf=traj.meta["rtf"],
-                   solver=traj.meta["solver"], step_s=step, max_abs_initial_derivative=f0, final=final,
-                   files=files)
+    summary = dict(
+        states=model.n,
+        duration_s=duration,
+        wall_s=traj.meta["wall_s"],
+        rtf=traj.meta["rtf"],
+        solver=traj.meta["solver"],
+        step_s=step,
+        max_abs_initial_derivative=f0,
+        final=final,
+        files=files,
+    )
     if "dc.v" in traj.outputs:
         summary["final"]["dc_v_pu"] = traj.outputs["dc.v"][-1].tolist()
     if args.json:
         print(json.dumps(summary, indent=1))
         return 0
-    print(f"{sc.name}: {model.n} states, {duration} s with {summary['solver']} at h = {step:g} s: "
-          f"wall {summary['wall_s']:.3f} s, RTF {summary['rtf']:.1f}, max |dx/dt(0)| = {f0:.2e}")
+    print(
+        f"{sc.name}: {model.n} states, {duration} s with {summary['solver']} at h = {step:g} s: "
+        f"wall {summary['wall_s']:.3f} s, RTF {summary['rtf']:.1f}, max |dx/dt(0)| = {f0:.2e}"
+    )
     for name in final["freq_pu"]:
-        print(f"  {name:>6}: f = {final['freq_pu'][name]:.8f} pu  P = {final['p_pu'][name]:.5f}  "
-              f"Q = {final['q_pu'][name]:.5f}  |v| = {final['v_pu'][name]:.5f}")
+        print(
+            f"  {name:>6}: f = {final['freq_pu'][name]:.8f} pu  P = {final['p_pu'][name]:.5f}  "
+            f"Q = {final['q_pu'][name]:.5f}  |v| = {final['v_pu'][name]:.5f}"
+        )
     if "dc_v_pu" in summary["final"]:
         print("  DC buses: v = " + ", ".join(f"{v:.5f}" for v in summary["final"]["dc_v_pu"]) + " pu")
     for f in files:
@@ -141,10 +165,17 @@ def _analyze(args) -> int:
     from gridswarm.app.analyze import report
 
     eig = args.eig or not (args.participation or args.relevance or args.delay_sweep)
-    rep = report(args.scenario, eig=eig or args.participation, participation=args.participation,
-                 rel=args.relevance or args.reduce is not None,
-                 delays=_sweep(args.delay_sweep) if args.delay_sweep else None, plots=args.plots, reduce=args.reduce,
-                 inputs=args.inputs.split(","), outputs=args.outputs.split(","))
+    rep = report(
+        args.scenario,
+        eig=eig or args.participation,
+        participation=args.participation,
+        rel=args.relevance or args.reduce is not None,
+        delays=_sweep(args.delay_sweep) if args.delay_sweep else None,
+        plots=args.plots,
+        reduce=args.reduce,
+        inputs=args.inputs.split(","),
+        outputs=args.outputs.split(","),
+    )
     if args.json:
         print(json.dumps(rep, indent=1))
         return 0
@@ -158,12 +189,14 @@ def _analyze(args) -> int:
         print("  by element: " + ", ".join(f"{k} {v:.3f}" for k, v in rep["relevance_by_element"].items()))
     if rep.get("reduction"):
         r = rep["reduction"]
-        print(f"  reduction at RC < {r['threshold']:g}: {r['levels']} -> {r['states_reduced']} of {r['states_full']} "
-              f"states; frequency error {r['freq_error_pu']:.2e} pu ({100 * (r['freq_error_rel'] or 0):.1f} % of the "
-              f"excursion), P error {r['p_error_pu']:.2e} pu; 50 ms after each event on: frequency "
-              f"{100 * (r['freq_error_slow_rel'] or 0):.2f} %, P {r['p_error_slow_pu']:.2e} pu; "
-              f"RTF {r['rtf_reduced']:.0f} ({r['solver_reduced']}) "
-              f"against {r['rtf_full']:.0f} ({r['solver_full']})")
+        print(
+            f"  reduction at RC < {r['threshold']:g}: {r['levels']} -> {r['states_reduced']} of {r['states_full']} "
+            f"states; frequency error {r['freq_error_pu']:.2e} pu ({100 * (r['freq_error_rel'] or 0):.1f} % of the "
+            f"excursion), P error {r['p_error_pu']:.2e} pu; 50 ms after each event on: frequency "
+            f"{100 * (r['freq_error_slow_rel'] or 0):.2f} %, P {r['p_error_slow_pu']:.2e} pu; "
+            f"RTF {r['rtf_reduced']:.0f} ({r['solver_reduced']}) "
+            f"against {r['rtf_full']:.0f} ({r['solver_full']})"
+        )
     if rep.get("delay_sweep"):
         crit = rep["critical_delay_s"]
         print(f"  critical delay: {'none in the sweep' if crit is None else f'{crit * 1e3:.1f} ms'}")
@@ -188,21 +221,28 @@ def _run(args) -> int:
         from gridswarm.app.launcher import Launcher
 
         _operating_point(sc.needs_system())
-        res = Launcher(sc, args.mode, args.scale, args.seed, args.out, args.duration, progress=not args.json,
-                       force=args.force).run()
+        res = Launcher(
+            sc, args.mode, args.scale, args.seed, args.out, args.duration, progress=not args.json, force=args.force
+        ).run()
     if args.json:
         print(json.dumps(res, indent=1))
     else:
-        print(f"{res['scenario']} ({res['mode']}, seed {res['seed']}): {res['sim_s']:.2f} s simulated in "
-              f"{res['wall_s']:.1f} s wall, {res['deadline_misses']} deadline misses, "
-              f"{res['refused_setpoints']} set points refused; {res['ended_by']}")
+        print(
+            f"{res['scenario']} ({res['mode']}, seed {res['seed']}): {res['sim_s']:.2f} s simulated in "
+            f"{res['wall_s']:.1f} s wall, {res['deadline_misses']} deadline misses, "
+            f"{res['refused_setpoints']} set points refused; {res['ended_by']}"
+        )
         if res["freq_error_pu"] is not None:
-            print(f"  frequency error {res['freq_error_pu']:.3e} pu, m_P P sharing error "
-                  f"{res['p_sharing_error_pu']:.3e} pu, n_Q Q sharing error {res['q_sharing_error_pu']:.3e} pu, "
-                  f"|v| spread {res['v_spread_pu']:.4f} pu")
+            print(
+                f"  frequency error {res['freq_error_pu']:.3e} pu, m_P P sharing error "
+                f"{res['p_sharing_error_pu']:.3e} pu, n_Q Q sharing error {res['q_sharing_error_pu']:.3e} pu, "
+                f"|v| spread {res['v_spread_pu']:.4f} pu"
+            )
         for ln in res["links"]:
-            print(f"  link {ln['src']}->{ln['dst']}: sent {ln['sent']}, delivered {ln['delivered']}, "
-                  f"dropped {ln['dropped']}")
+            print(
+                f"  link {ln['src']}->{ln['dst']}: sent {ln['sent']}, delivered {ln['delivered']}, "
+                f"dropped {ln['dropped']}"
+            )
         for name, r in res.get("roles", {}).items():
             if r["died_at_s"] is not None:
                 print(f"  {name} ended early at t = {r['died_at_s']:.3f} s (exit status {r['exit_code']})")
@@ -237,14 +277,39 @@ def _links(args) -> int:
             raise InputError(f"links {args.op}: {exc}") from None
     if args.op == "set" and args.delay is None and args.jitter is None and args.loss is None:
         raise InputError("links set needs at least one of --delay, --jitter, --loss")
-    rep = links_command(endpoint, run, args.op, edges, parse_duration(args.delay) if args.delay else None,
-                        parse_duration(args.jitter) if args.jitter else None, args.loss)
+    rep = links_command(
+        endpoint,
+        run,
+        args.op,
+        edges,
+        parse_duration(args.delay) if args.delay else None,
+        parse_duration(args.jitter) if args.jitter else None,
+        args.loss,
+    )
     if args.json:
-        print(json.dumps(dict(ok=rep.ok, text=rep.text, links=[dict(src=ln.src, dst=ln.dst, delay_s=ln.delay_s,
-                                                                       jitter_s=ln.jitter_s, loss=ln.loss, cut=ln.cut,
-                                                                       sent=ln.sent, delivered=ln.delivered,
-                                                                       dropped=ln.dropped) for ln in rep.links]),
-                         indent=1))
+        print(
+            json.dumps(
+                dict(
+                    ok=rep.ok,
+                    text=rep.text,
+                    links=[
+                        dict(
+                            src=ln.src,
+                            dst=ln.dst,
+                            delay_s=ln.delay_s,
+                            jitter_s=ln.jitter_s,
+                            loss=ln.loss,
+                            cut=ln.cut,
+                            sent=ln.sent,
+                            delivered=ln.delivered,
+                            dropped=ln.dropped,
+                        )
+                        for ln in rep.links
+                    ],
+                ),
+                indent=1,
+            )
+        )
     else:
         print(rep.text)
         for ln in rep.links:
@@ -262,8 +327,7 @@ def _replay(args) -> int:
 
 
 def _role_logging() -> None:
-    logging.basicConfig(level=logging.INFO, stream=sys.stderr,
-                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(name)s %(levelname)s %(message)s")
 
 
 def _plant(args) -> int:
@@ -272,8 +336,14 @@ def _plant(args) -> int:
     sc = load_scenario(args.scenario)
     swarm = sc.needs_swarm()
     _role_logging()
-    return PlantRole(sc, args.run, args.endpoint, args.mode or swarm.plant.mode, args.scale or swarm.plant.scale,
-                     args.duration if args.duration is not None else sc.run.duration).run()
+    return PlantRole(
+        sc,
+        args.run,
+        args.endpoint,
+        args.mode or swarm.plant.mode,
+        args.scale or swarm.plant.scale,
+        args.duration if args.duration is not None else sc.run.duration,
+    ).run()
 
 
 def _agent(args) -> int:
@@ -294,8 +364,9 @@ def _bridge(args) -> int:
     sc = load_scenario(args.scenario)
     swarm = sc.needs_swarm()
     _role_logging()
-    return BridgeRole(sc, args.run, args.endpoint, args.mode or swarm.plant.mode, args.scale or swarm.plant.scale,
-                      args.seed).run()
+    return BridgeRole(
+        sc, args.run, args.endpoint, args.mode or swarm.plant.mode, args.scale or swarm.plant.scale, args.seed
+    ).run()
 
 
 def _record(args) -> int:
@@ -313,6 +384,7 @@ def _router(args) -> int:
 
 
 # -- the parser --------------------------------------------------------------------------------
+
 
 class _Parser(argparse.ArgumentParser):
     """Bad options are one line (no usage block), exit status 2."""
@@ -335,19 +407,30 @@ def parser() -> argparse.ArgumentParser:
         q.set_defaults(func=func)
         return q
 
-    pf = verb("powerflow", _powerflow, "Newton power flow of a scenario's network",
-              "Prints the losses, every source's injection and the lowest bus voltage; warns about bus\n"
-              "voltages outside 0.9-1.1 pu and loads that no source serves. --json prints\n"
-              '{"converged", "iterations", "buses": [{"bus", "vm_pu", "va_deg"}], "losses_kw", "losses_kvar",\n'
-              '"sources": [{"bus", "name", "kind", "p_kw", "q_kvar", ...}]}. Exit 1 if it does not converge.')
-    pf.add_argument("--slack-only", action="store_true",
-                    help="all converters removed, bus 1 the only source at 1.0 pu, loads constant P/Q")
+    pf = verb(
+        "powerflow",
+        _powerflow,
+        "Newton power flow of a scenario's network",
+        "Prints the losses, every source's injection and the lowest bus voltage; warns about bus\n"
+        "voltages outside 0.9-1.1 pu and loads that no source serves. --json prints\n"
+        '{"converged", "iterations", "buses": [{"bus", "vm_pu", "va_deg"}], "losses_kw", "losses_kvar",\n'
+        '"sources": [{"bus", "name", "kind", "p_kw", "q_kvar", ...}]}. Exit 1 if it does not converge.',
+    )
+    pf.add_argument(
+        "--slack-only",
+        action="store_true",
+        help="all converters removed, bus 1 the only source at 1.0 pu, loads constant P/Q",
+    )
     pf.add_argument("--json", action="store_true", help="print the result as JSON")
 
-    sm = verb("simulate", _simulate, "run the plant alone (no middleware, no control above droop)",
-              "Integrates the scenario's model with its [[events]] and prints the final frequency, P, Q and\n"
-              "|v| of every source. --json prints {\"states\", \"duration_s\", \"wall_s\", \"rtf\", \"solver\",\n"
-              '"step_s", "max_abs_initial_derivative", "final": {"freq_pu", "p_pu", "q_pu", "v_pu"}, "files"}.')
+    sm = verb(
+        "simulate",
+        _simulate,
+        "run the plant alone (no middleware, no control above droop)",
+        "Integrates the scenario's model with its [[events]] and prints the final frequency, P, Q and\n"
+        '|v| of every source. --json prints {"states", "duration_s", "wall_s", "rtf", "solver",\n'
+        '"step_s", "max_abs_initial_derivative", "final": {"freq_pu", "p_pu", "q_pu", "v_pu"}, "files"}.',
+    )
     sm.add_argument("--duration", type=_positive("--duration"), help="simulated time [s] (default: the scenario's)")
     sm.add_argument("--step", type=_positive("--step"), help="integration step [s] (default: the scenario's)")
     sm.add_argument("--solver", choices=SOLVERS, help="integrator (default: the scenario's, usually auto)")
@@ -355,59 +438,97 @@ def parser() -> argparse.ArgumentParser:
     sm.add_argument("--plot", type=Path, help="standard plots (.png)")
     sm.add_argument("--json", action="store_true", help="print the summary as JSON")
 
-    bn = verb("bench", _bench, "plant speed and accuracy against scipy's solve_ivp",
-              "Times the integrators on the shipped cases against solve_ivp (BDF) in the same run, and the\n"
-              "Appendix A 50-s runs. --json prints the whole result (cases, machine, targets).", scenario=False)
+    bn = verb(
+        "bench",
+        _bench,
+        "plant speed and accuracy against scipy's solve_ivp",
+        "Times the integrators on the shipped cases against solve_ivp (BDF) in the same run, and the\n"
+        "Appendix A 50-s runs. --json prints the whole result (cases, machine, targets).",
+        scenario=False,
+    )
     bn.add_argument("--quick", action="store_true", help="short runs (seconds), same report shape")
     bn.add_argument("--repeats", type=int, default=3, help="best of this many runs (default 3)")
     bn.add_argument("--json", action="store_true", help="print the result as JSON")
 
-    an = verb("analyze", _analyze, "small-signal analysis: eigenvalues, participation, state relevance, delay sweep",
-              "Linearises the plant exactly at its operating point, closes it with every agent's secondary\n"
-              "law and Pade link delays, and reports. --json prints {\"scenario\", \"states\", \"eigenvalues\",\n"
-              '"relevance", "relevance_by_element", "reduction", "delay_sweep", "critical_delay_s", ...}\n'
-              "(every key present, empty when not asked).")
+    an = verb(
+        "analyze",
+        _analyze,
+        "small-signal analysis: eigenvalues, participation, state relevance, delay sweep",
+        "Linearises the plant exactly at its operating point, closes it with every agent's secondary\n"
+        'law and Pade link delays, and reports. --json prints {"scenario", "states", "eigenvalues",\n'
+        '"relevance", "relevance_by_element", "reduction", "delay_sweep", "critical_delay_s", ...}\n'
+        "(every key present, empty when not asked).",
+    )
     an.add_argument("--eig", action="store_true", help="eigenvalue table sorted by damping")
     an.add_argument("--participation", action="store_true", help="dominant participating states per mode")
     an.add_argument("--relevance", action="store_true", help="relevance coefficient of every state")
     an.add_argument("--delay-sweep", metavar="START:STOP:STEP", help="link delays [s]; finds the critical delay")
     an.add_argument("--plots", type=Path, help="folder for PNG plots")
-    an.add_argument("--reduce", type=float, metavar="RC",
-                    help="make every element type whose states all have RC below this algebraic; simulate to check")
-    an.add_argument("--inputs", default="injection,references", metavar="LIST",
-                    help="relevance inputs, comma-separated: injection, load, references or input names (omega_ref)")
-    an.add_argument("--outputs", default="freq,v,p_f,q_f", metavar="LIST",
-                    help="relevance outputs: measurements (freq, p_f filtered P, p instantaneous p, theta_pcc, ...), "
-                         "names (DG3/p_f) or coi")
+    an.add_argument(
+        "--reduce",
+        type=float,
+        metavar="RC",
+        help="make every element type whose states all have RC below this algebraic; simulate to check",
+    )
+    an.add_argument(
+        "--inputs",
+        default="injection,references",
+        metavar="LIST",
+        help="relevance inputs, comma-separated: injection, load, references or input names (omega_ref)",
+    )
+    an.add_argument(
+        "--outputs",
+        default="freq,v,p_f,q_f",
+        metavar="LIST",
+        help="relevance outputs: measurements (freq, p_f filtered P, p instantaneous p, theta_pcc, ...), "
+        "names (DG3/p_f) or coi",
+    )
     an.add_argument("--json", action="store_true", help="print the report as JSON")
 
-    rn = verb("run", _run, "launch the swarm (router, recorder, bridge, agents, plant) and summarise it",
-              "The main job. Writes the run folder (run.mcap, summary.json, logs/) and prints a summary;\n"
-              "while it runs, `gridswarm links` changes its links. --json prints summary.json:\n"
-              '{"scenario", "mode", "seed", "sim_s", "wall_s", "freq_error_pu", "p_sharing_error_pu",\n'
-              '"q_sharing_error_pu", "v_spread_pu", "final", "links", "deadline_misses", "refused_setpoints",\n'
-              '"completed", "interrupted", "ended_by", "roles": {name: {"exit_code", "died_at_s", ...}},\n'
-              '"cpu_share", "files"}. Exit 1 if a process the run needs died, 130 if interrupted.',
-              scenario="optional")
+    rn = verb(
+        "run",
+        _run,
+        "launch the swarm (router, recorder, bridge, agents, plant) and summarise it",
+        "The main job. Writes the run folder (run.mcap, summary.json, logs/) and prints a summary;\n"
+        "while it runs, `gridswarm links` changes its links. --json prints summary.json:\n"
+        '{"scenario", "mode", "seed", "sim_s", "wall_s", "freq_error_pu", "p_sharing_error_pu",\n'
+        '"q_sharing_error_pu", "v_spread_pu", "final", "links", "deadline_misses", "refused_setpoints",\n'
+        '"completed", "interrupted", "ended_by", "roles": {name: {"exit_code", "died_at_s", ...}},\n'
+        '"cpu_share", "files"}. Exit 1 if a process the run needs died, 130 if interrupted.',
+        scenario="optional",
+    )
     rn.add_argument("--mode", choices=("lockstep", "realtime"), help="clock mode (default: the scenario's)")
-    rn.add_argument("--scale", type=_positive("--scale"),
-                    help="realtime: simulated seconds per wall second (1 = real time)")
+    rn.add_argument(
+        "--scale", type=_positive("--scale"), help="realtime: simulated seconds per wall second (1 = real time)"
+    )
     rn.add_argument("--seed", type=int, default=0, help="seed of the link emulator (loss, jitter)")
     rn.add_argument("--out", type=Path, help="run folder (default: a new runs/<run>)")
     rn.add_argument("--force", action="store_true", help="replace the run in an existing --out folder")
     rn.add_argument("--duration", type=_positive("--duration"), help="simulated time [s] (default: the scenario's)")
-    rn.add_argument("--reference", action="store_true",
-                    help="run the in-process reference instead of processes (same result as lockstep, no MCAP)")
+    rn.add_argument(
+        "--reference",
+        action="store_true",
+        help="run the in-process reference instead of processes (same result as lockstep, no MCAP)",
+    )
     rn.add_argument("--json", action="store_true", help="print summary.json")
 
-    ln = verb("links", _links, "show or change the link impairments of a run in progress",
-              "Finds the run in progress (or the one named by --run) and asks its bridge. Quote the edges:\n"
-              "`gridswarm links cut 'DG3->DG4'` (-> is a shell redirect otherwise). --json prints\n"
-              '{"ok", "text", "links": [{"src", "dst", "delay_s", "jitter_s", "loss", "cut", "sent", "delivered",\n'
-              '"dropped"}]}.', scenario=False)
+    ln = verb(
+        "links",
+        _links,
+        "show or change the link impairments of a run in progress",
+        "Finds the run in progress (or the one named by --run) and asks its bridge. Quote the edges:\n"
+        "`gridswarm links cut 'DG3->DG4'` (-> is a shell redirect otherwise). --json prints\n"
+        '{"ok", "text", "links": [{"src", "dst", "delay_s", "jitter_s", "loss", "cut", "sent", "delivered",\n'
+        '"dropped"}]}.',
+        scenario=False,
+    )
     ln.add_argument("op", choices=("set", "cut", "restore", "show"))
-    ln.add_argument("edges", nargs="?", default="",
-                    help="'3->4' or 'DG3->DG4' (one direction), '2-3' (both), comma-separated; none: every link")
+    ln.add_argument(
+        "edges",
+        nargs="?",
+        default="",
+        help="'3->4' or 'DG3->DG4' (one direction), '2-3' (both), comma-separated; none: every link",
+    )
     ln.add_argument("--delay", help="link delay, e.g. 50ms")
     ln.add_argument("--jitter", help="uniform extra delay, e.g. 5ms")
     ln.add_argument("--loss", type=float, help="loss probability 0..1")
@@ -415,9 +536,13 @@ def parser() -> argparse.ArgumentParser:
     ln.add_argument("--endpoint", help="Zenoh router of the run (default: from the run's state file)")
     ln.add_argument("--json", action="store_true", help="print the reply as JSON")
 
-    rp = verb("replay", _replay, "turn a run's MCAP into a Rerun recording (and view it)",
-              "Writes the .rrd (default: next to the MCAP) with a ready-made layout and prints its path.",
-              scenario=False)
+    rp = verb(
+        "replay",
+        _replay,
+        "turn a run's MCAP into a Rerun recording (and view it)",
+        "Writes the .rrd (default: next to the MCAP) with a ready-made layout and prints its path.",
+        scenario=False,
+    )
     rp.add_argument("mcap", type=Path, help="the run's run.mcap")
     rp.add_argument("--rrd", type=Path, help="output .rrd (default: next to the MCAP)")
     view = rp.add_mutually_exclusive_group()
@@ -425,16 +550,22 @@ def parser() -> argparse.ArgumentParser:
     view.add_argument("--web", action="store_true", help="serve the web viewer on 127.0.0.1 until Ctrl-C")
     rp.add_argument("--web-port", type=int, default=0, help="HTTP port of the web viewer (default: a free one)")
 
-    roles = "One process of a run, started by `gridswarm run` (or docker-compose); stops on SIGTERM/SIGINT/SIGHUP\n" \
-            "or Control(\"stop\") on the run's control key."
-    for name, func, summary in (("plant", _plant, "the plant process"), ("agent", _agent, "one agent process"),
-                                ("bridge", _bridge, "the communication network process"),
-                                ("record", _record, "record every message of a run to MCAP"),
-                                ("router", _router, "the run's Zenoh router (no zenohd binary needed)")):
+    roles = (
+        "One process of a run, started by `gridswarm run` (or docker-compose); stops on SIGTERM/SIGINT/SIGHUP\n"
+        'or Control("stop") on the run\'s control key.'
+    )
+    for name, func, summary in (
+        ("plant", _plant, "the plant process"),
+        ("agent", _agent, "one agent process"),
+        ("bridge", _bridge, "the communication network process"),
+        ("record", _record, "record every message of a run to MCAP"),
+        ("router", _router, "the run's Zenoh router (no zenohd binary needed)"),
+    ):
         q = verb(name, func, summary, roles, scenario=name in ("plant", "agent", "bridge"))
         q.add_argument("--run", required=True, help="run name (key prefix gs/<run>/)")
-        q.add_argument("--endpoint", default="tcp/127.0.0.1:17447",
-                       help="Zenoh router endpoint (router: where it listens)")
+        q.add_argument(
+            "--endpoint", default="tcp/127.0.0.1:17447", help="Zenoh router endpoint (router: where it listens)"
+        )
         if name in ("plant", "agent", "bridge"):
             q.add_argument("--mode", choices=("lockstep", "realtime"), help="clock mode (default: the scenario's)")
         if name in ("plant", "bridge"):

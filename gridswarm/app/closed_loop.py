@@ -44,8 +44,12 @@ def reference_coefficients(swarm: Swarm, dg: str, m_p: float, n_q: float) -> dic
     me = LocalMeas(0.0, 0.0, 0.0, 0.0, m_p, n_q)
     nb = {j: NeighbourValue(0.0, 0.0, 0.0, 0.0) for j in a}
     base = np.array(consensus_rates(me, nb, a, g, sec))
-    return {ref: tuple(np.array(consensus_rates(me, nb, a, g, dataclasses.replace(sec, **{ref: getattr(sec, ref) + 1})))
-                       - base) for ref in ("omega_ref", "v_ref")}
+    return {
+        ref: tuple(
+            np.array(consensus_rates(me, nb, a, g, dataclasses.replace(sec, **{ref: getattr(sec, ref) + 1}))) - base
+        )
+        for ref in ("omega_ref", "v_ref")
+    }
 
 
 def law_coefficients(swarm: Swarm, dg: str, m_p: float, n_q: float):
@@ -66,10 +70,21 @@ def law_coefficients(swarm: Swarm, dg: str, m_p: float, n_q: float):
     return own, {k: c for k, c in nb.items() if any(c)}
 
 
-def closed_loop(A: np.ndarray, C: np.ndarray, state_names: list[str], output_names: list[str], swarm: Swarm,
-                m_p: np.ndarray, n_q: np.ndarray, delay_s: float | None = None, order: int = 3,
-                B: np.ndarray | None = None, D: np.ndarray | None = None,
-                input_names: list[str] | None = None, references: bool = False) -> LinearModel:
+def closed_loop(
+    A: np.ndarray,
+    C: np.ndarray,
+    state_names: list[str],
+    output_names: list[str],
+    swarm: Swarm,
+    m_p: np.ndarray,
+    n_q: np.ndarray,
+    delay_s: float | None = None,
+    order: int = 3,
+    B: np.ndarray | None = None,
+    D: np.ndarray | None = None,
+    input_names: list[str] | None = None,
+    references: bool = False,
+) -> LinearModel:
     """The closed loop around the open-loop plant (A, B, C, D).
 
     ``C`` must contain, for every converter, the outputs "<dg>/freq", "<dg>/v", "<dg>/p_f", "<dg>/q_f";
@@ -103,11 +118,11 @@ def closed_loop(A: np.ndarray, C: np.ndarray, state_names: list[str], output_nam
     for i, j, fld, cw, ce, Ap, Bp, Cp, Dp in blocks:
         m = Ap.shape[0]
         u = signal_row[j][fld]  # the delayed signal's input: a row over the plant state
-        Acl[k:k + m, k:k + m] = Ap
-        Acl[k:k + m, :n] += np.outer(np.ravel(Bp), u)
+        Acl[k : k + m, k : k + m] = Ap
+        Acl[k : k + m, :n] += np.outer(np.ravel(Bp), u)
         y_z, y_x = np.ravel(Cp), float(np.ravel(Dp)[0]) * u  # delayed output = Cp z + Dp u
         for r, c in ((row[f"{agents[i]}/w*"], cw), (row[f"{agents[i]}/E*"], ce)):
-            Acl[r, k:k + m] += c * y_z
+            Acl[r, k : k + m] += c * y_z
             Acl[r, :n] += c * y_x
         names += [f"Delay-{fld}({j}->{agents[i]})({s + 1})" for s in range(m)]
         k += m

@@ -85,8 +85,9 @@ def find_run(name: str | None) -> dict:
         for info in runs:
             if info["run"] == name:
                 return info
-        raise InputError(f"no run {name!r} in progress" + (f" (in progress: {', '.join(r['run'] for r in runs)})"
-                                                           if runs else ""))
+        raise InputError(
+            f"no run {name!r} in progress" + (f" (in progress: {', '.join(r['run'] for r in runs)})" if runs else "")
+        )
     if not runs:
         raise InputError("no run in progress (start one with `gridswarm run`)")
     if len(runs) > 1:
@@ -150,8 +151,17 @@ class Child:
 class Launcher:
     """One launched run; ``run()`` returns its summary (also written to summary.json)."""
 
-    def __init__(self, sc: Scenario, mode: str | None = None, scale: float | None = None, seed: int = 0,
-                 out: Path | None = None, duration: float | None = None, progress: bool = True, force: bool = False):
+    def __init__(
+        self,
+        sc: Scenario,
+        mode: str | None = None,
+        scale: float | None = None,
+        seed: int = 0,
+        out: Path | None = None,
+        duration: float | None = None,
+        progress: bool = True,
+        force: bool = False,
+    ):
         self.sc, self.swarm = sc, sc.needs_swarm()
         self.mode = mode or self.swarm.plant.mode
         self.scale = scale or self.swarm.plant.scale
@@ -197,10 +207,14 @@ class Launcher:
                     continue
             c.died_at_s, c.died_wall_s = self.seen.t, round(time.monotonic() - self.t0, 3)
             if c.role in ESSENTIAL:
-                raise RunError(f"the {c.name} process ended ({exit_text(c.exit_code)}) at t = {self.seen.t:.3f} s; "
-                               f"see {c.log}")
-            print(f"gridswarm run: agent {c.name} ended ({exit_text(c.exit_code)}) at t = {self.seen.t:.3f} s; "
-                  f"the run goes on without it", file=sys.stderr)
+                raise RunError(
+                    f"the {c.name} process ended ({exit_text(c.exit_code)}) at t = {self.seen.t:.3f} s; see {c.log}"
+                )
+            print(
+                f"gridswarm run: agent {c.name} ended ({exit_text(c.exit_code)}) at t = {self.seen.t:.3f} s; "
+                f"the run goes on without it",
+                file=sys.stderr,
+            )
 
     def wait(self, ready, what: str, timeout: float = 60.0) -> None:
         deadline = time.monotonic() + timeout
@@ -265,6 +279,7 @@ class Launcher:
     def trap_signals(self) -> dict:
         def stop(signum, _frame):
             raise Interrupted(signal.Signals(signum).name)
+
         old = {}
         for sig in STOP_SIGNALS:
             old[sig] = signal.signal(sig, stop)
@@ -272,8 +287,18 @@ class Launcher:
 
     def write_state(self) -> None:
         self.state_file.parent.mkdir(parents=True, exist_ok=True)
-        self.state_file.write_text(json.dumps(dict(run=self.run_name, endpoint=self.endpoint, agents=list(self.swarm.agents),
-                                                   out=str(self.folder), pid=os.getpid(), started=time.time())))
+        self.state_file.write_text(
+            json.dumps(
+                dict(
+                    run=self.run_name,
+                    endpoint=self.endpoint,
+                    agents=list(self.swarm.agents),
+                    out=str(self.folder),
+                    pid=os.getpid(),
+                    started=time.time(),
+                )
+            )
+        )
 
     def launch(self) -> dict:
         common = ["--run", self.run_name, "--endpoint", self.endpoint]
@@ -282,21 +307,34 @@ class Launcher:
         self.wait(self.port_open, "the Zenoh router", 10.0)
         with open_session(self.endpoint) as z:
             k = self.keys
-            subs = [z.liveliness().declare_subscriber(k.all_alive, self.on_alive, history=True),
-                    z.declare_subscriber(k.clock, self.on_clock),
-                    z.declare_subscriber(f"{k.root}/plant/meas/*", self.on_meas),
-                    z.declare_subscriber(k.link_stats, self.on_stats)]
+            subs = [
+                z.liveliness().declare_subscriber(k.all_alive, self.on_alive, history=True),
+                z.declare_subscriber(k.clock, self.on_clock),
+                z.declare_subscriber(f"{k.root}/plant/meas/*", self.on_meas),
+                z.declare_subscriber(k.link_stats, self.on_stats),
+            ]
             try:
                 self.start("recorder", "record", *common, "--out", self.folder / "run.mcap")
                 self.wait(lambda: "recorder/recorder" in self.alive, "the recorder")
-                self.start("bridge", "bridge", path, *common, "--mode", self.mode, "--scale", self.scale,
-                           "--seed", self.seed)
+                self.start(
+                    "bridge", "bridge", path, *common, "--mode", self.mode, "--scale", self.scale, "--seed", self.seed
+                )
                 for dg in self.swarm.agents:
                     self.start(dg, "agent", path, "--dg", dg, *common, "--mode", self.mode)
                 need = {"bridge/bridge"} | {f"agent/{dg}" for dg in self.swarm.agents}
                 self.wait(lambda: need <= self.alive, "the bridge and the agents")
-                self.start("plant", "plant", path, *common, "--mode", self.mode, "--scale", self.scale,
-                           "--duration", self.duration)
+                self.start(
+                    "plant",
+                    "plant",
+                    path,
+                    *common,
+                    "--mode",
+                    self.mode,
+                    "--scale",
+                    self.scale,
+                    "--duration",
+                    self.duration,
+                )
                 cpu = self.watch()
                 z.put(k.control, M.encode(M.Control(op="stop")))
                 self.wait_exit([c for c in self.children if c.name != "router"], 5.0)
@@ -323,8 +361,9 @@ class Launcher:
                     rate = (self.delivered - last[1]) / max(now - last[0], 1e-9)
                     last = (now, self.delivered)
                     bar.n = round(min(self.seen.t, self.duration), 2)
-                    bar.set_postfix_str(f"RTF {self.seen.rtf:5.2f}  links {rate:6.0f} msg/s  "
-                                        f"misses {self.seen.deadline_misses}")
+                    bar.set_postfix_str(
+                        f"RTF {self.seen.rtf:5.2f}  links {rate:6.0f} msg/s  misses {self.seen.deadline_misses}"
+                    )
                     bar.refresh()
         finally:
             if bar is not None:
@@ -337,8 +376,13 @@ class Launcher:
             return None
         from tqdm import tqdm
 
-        return tqdm(total=self.duration, unit="sim s", bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} s {postfix}",
-                    file=sys.stderr, disable=None)  # no bar when stderr is not a terminal
+        return tqdm(
+            total=self.duration,
+            unit="sim s",
+            bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} s {postfix}",
+            file=sys.stderr,
+            disable=None,
+        )  # no bar when stderr is not a terminal
 
     def wait_exit(self, children: list[Child], timeout: float) -> None:
         deadline = time.monotonic() + timeout
@@ -372,9 +416,14 @@ class Launcher:
                 pass
         files = [str(self.folder / "run.mcap"), str(self.folder / "summary.json")]
         result = summary(self.sc, self.seen, self.mode, self.seed, time.monotonic() - self.t0, files)
-        result.update(run=self.run_name, completed=ended_by == "completed", interrupted=interrupted,
-                      ended_by=ended_by, roles={c.name: c.report() for c in self.children},
-                      cpu_share=cpu)  # CPU seconds / wall seconds while the plant ran (1.0 = one core)
+        result.update(
+            run=self.run_name,
+            completed=ended_by == "completed",
+            interrupted=interrupted,
+            ended_by=ended_by,
+            roles={c.name: c.report() for c in self.children},
+            cpu_share=cpu,
+        )  # CPU seconds / wall seconds while the plant ran (1.0 = one core)
         (self.folder / "summary.json").write_text(json.dumps(result, indent=1))
         return result
 

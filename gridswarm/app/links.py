@@ -21,8 +21,16 @@ def parse_duration(text: str) -> float:
     return float(m.group(1)) * _UNITS[m.group(2)]
 
 
-def links_command(endpoint: str, run: str, op: str, edges=(), delay_s: float | None = None,
-                  jitter_s: float | None = None, loss: float | None = None, timeout: float = 2.0) -> M.Reply:
+def links_command(
+    endpoint: str,
+    run: str,
+    op: str,
+    edges=(),
+    delay_s: float | None = None,
+    jitter_s: float | None = None,
+    loss: float | None = None,
+    timeout: float = 2.0,
+) -> M.Reply:
     """Send a LinkCommand to the bridge of ``run``; its Reply, or ok=False if none came in ``timeout`` s."""
     if loss is not None and not 0 <= loss <= 1:
         raise InputError(f"--loss must be a probability in [0, 1], got {loss!r}")

@@ -51,8 +51,13 @@ class ReferenceRun:
     refused: dict[str, int] = field(default_factory=dict)  # refused set points per converter
 
 
-def run_reference(sc: Scenario, duration: float, seed: int = 0, outages: dict[str, Outage] | None = None,
-                  operations: list[tuple[int, str, str, dict]] = ()) -> ReferenceRun:
+def run_reference(
+    sc: Scenario,
+    duration: float,
+    seed: int = 0,
+    outages: dict[str, Outage] | None = None,
+    operations: list[tuple[int, str, str, dict]] = (),
+) -> ReferenceRun:
     """Run ``duration`` [s] in lockstep order; ``outages`` by agent name, ``operations`` (period,
     kind, target, params) applied to the plant during that period (as the plant applies a breaker
     query between receiving set points and integrating)."""
@@ -111,12 +116,19 @@ def reference_summary(sc: Scenario, seed: int = 0, out: Path | None = None, dura
     folder = run_folder(out, f"{sc.name}-reference-{time.strftime('%Y%m%d-%H%M%S')}", force=False) if out else None
     t0 = time.monotonic()
     ref = run_reference(sc, duration, seed)
-    seen = Observed(t=duration, refused=sum(ref.refused.values()), meas={m.dg: m for m in ref.meas[-1]},
-                    links=ref.links)
+    seen = Observed(
+        t=duration, refused=sum(ref.refused.values()), meas={m.dg: m for m in ref.meas[-1]}, links=ref.links
+    )
     files = [str(folder / "summary.json")] if folder else []
     result = summary(sc, seen, "reference", seed, time.monotonic() - t0, files)
-    result.update(completed=True, interrupted=False, ended_by="completed", messages_sent=ref.sent,
-                  refused_by_dg=ref.refused, settling=settling(sc, ref.meas))
+    result.update(
+        completed=True,
+        interrupted=False,
+        ended_by="completed",
+        messages_sent=ref.sent,
+        refused_by_dg=ref.refused,
+        settling=settling(sc, ref.meas),
+    )
     if folder:
         (folder / "summary.json").write_text(json.dumps(result, indent=1))
     return result

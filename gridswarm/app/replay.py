@@ -50,12 +50,25 @@ from gridswarm.errors import InputError
 logger = logging.getLogger("gridswarm.replay")
 APP_ID = "gridswarm"
 MCAP_MAGIC = b"\x89MCAP0\r\n"
-_MEAS = {"frequency": "freq", "voltage": "v", "P": "p_f", "Q": "q_f",
-         "applied/omega_star": "w_star", "applied/E_star": "e_star"}
+_MEAS = {
+    "frequency": "freq",
+    "voltage": "v",
+    "P": "p_f",
+    "Q": "q_f",
+    "applied/omega_star": "w_star",
+    "applied/E_star": "e_star",
+}
 _CMD = {"omega_star": "omega_star", "E_star": "e_star"}
 _CLOCK = ("rtf", "deadline_misses", "rejected")
-_LEVELS = {"trace": "TRACE", "debug": "DEBUG", "info": "INFO", "warn": "WARN", "warning": "WARN",
-           "error": "ERROR", "critical": "CRITICAL"}
+_LEVELS = {
+    "trace": "TRACE",
+    "debug": "DEBUG",
+    "info": "INFO",
+    "warn": "WARN",
+    "warning": "WARN",
+    "error": "ERROR",
+    "critical": "CRITICAL",
+}
 _LIVE, _CUT = (80, 140, 220), (220, 50, 50)
 
 
@@ -99,14 +112,16 @@ class _Run:
                     self.stats.append((pub, log, M.decode(M.LinkStats, data).links))
                 case ["events"]:
                     m = M.decode(M.Event, data)
-                    self.rows["events",].append((pub, log, f"{m.source}: {m.text}",
-                                                  _LEVELS.get(m.level.lower(), "INFO")))
+                    self.rows["events",].append(
+                        (pub, log, f"{m.source}: {m.text}", _LEVELS.get(m.level.lower(), "INFO"))
+                    )
                 case ["alive"]:
                     a = msgspec.json.decode(data)
                     gone = str(a.get("kind", "")).lower() == "delete"
                     who = str(a.get("key", "")).split("/alive/", 1)[-1]
-                    self.rows["alive",].append((None, log, f"{who} {'gone' if gone else 'up'}",
-                                                "WARN" if gone else "INFO"))
+                    self.rows["alive",].append(
+                        (None, log, f"{who} {'gone' if gone else 'up'}", "WARN" if gone else "INFO")
+                    )
         except (M.BadMessage, msgspec.DecodeError, AttributeError):
             self.bad += 1
 
@@ -160,7 +175,13 @@ def _read(mcap_path: Path) -> _Run:
                     run.add(topics[rec.channel_id], rec.data, rec.publish_time, rec.log_time)
                 elif isinstance(rec, Metadata):
                     run.add_metadata(rec.metadata)
-        except (McapError, ZstdError, ValueError, OSError, struct.error):  # the incomplete record where the file was cut
+        except (
+            McapError,
+            ZstdError,
+            ValueError,
+            OSError,
+            struct.error,
+        ):  # the incomplete record where the file was cut
             pass
     return run
 
@@ -182,23 +203,29 @@ def _columns(rows: list, collapse: bool = False):
 class _Writer:
     def __init__(self, rec):
         import rerun as rr
+
         self.rr, self.rec = rr, rec
 
     def indexes(self, pub, log):
-        return [self.rr.TimeColumn("sim_time", duration=pub.astype("timedelta64[ns]")),
-                self.rr.TimeColumn("wall", timestamp=log.astype("datetime64[ns]"))]
+        return [
+            self.rr.TimeColumn("sim_time", duration=pub.astype("timedelta64[ns]")),
+            self.rr.TimeColumn("wall", timestamp=log.astype("datetime64[ns]")),
+        ]
 
     def scalars(self, entity: str, pub, log, values, name: str, step: bool = False) -> None:
         rr = self.rr
-        self.rec.log(entity, rr.SeriesLines(names=name, interpolation_mode="StepAfter" if step else None),
-                     static=True)
-        self.rec.send_columns(entity, indexes=self.indexes(pub, log),
-                              columns=rr.Scalars.columns(scalars=np.asarray(values, np.float64)))
+        self.rec.log(entity, rr.SeriesLines(names=name, interpolation_mode="StepAfter" if step else None), static=True)
+        self.rec.send_columns(
+            entity, indexes=self.indexes(pub, log), columns=rr.Scalars.columns(scalars=np.asarray(values, np.float64))
+        )
 
     def text(self, entity: str, rows: list) -> None:
         pub, log, (text, level) = _columns(rows)
-        self.rec.send_columns(entity, indexes=self.indexes(pub, log),
-                              columns=self.rr.TextLog.columns(text=text.tolist(), level=level.tolist()))
+        self.rec.send_columns(
+            entity,
+            indexes=self.indexes(pub, log),
+            columns=self.rr.TextLog.columns(text=text.tolist(), level=level.tolist()),
+        )
 
     def at(self, pub: int, log: int) -> None:
         self.rec.set_time("sim_time", duration=np.timedelta64(pub, "ns"))
@@ -218,7 +245,7 @@ def _log_all(w: _Writer, run: _Run) -> None:
     for (dg,) in run.names("sent"):
         rows = sorted(run.rows["sent", dg], key=lambda r: r[0])
         counts = np.cumsum([sent for _, _, sent in rows])
-        pub, log, (count,) = _columns([(p, l, n) for (p, l, _), n in zip(rows, counts)], collapse=True)
+        pub, log, (count,) = _columns([(p, w, n) for (p, w, _), n in zip(rows, counts)], collapse=True)
         w.scalars(f"messages/sent_per_agent/{dg}", pub, log, count, dg, step=True)
     for src, dst in run.names("delivered"):
         rows = sorted(run.rows["delivered", src, dst], key=lambda r: r[0])
@@ -254,7 +281,7 @@ def _log_graph(w: _Writer, run: _Run) -> None:
     nodes = sorted({n for link in links for n in link} | {dg for (dg,) in run.names("meas")})
     if not nodes:
         return
-    states = [(p, l, {(ls.src, ls.dst) for ls in lss if ls.cut}) for p, l, lss in sorted(run.stats, key=lambda s: s[0])]
+    states = [(p, w, {(ls.src, ls.dst) for ls in lss if ls.cut}) for p, w, lss in sorted(run.stats, key=lambda s: s[0])]
     states.insert(0, (*run.t0(), states[0][2] if states else set()))
     shown = None
     for pub, log, cut in states:
@@ -263,10 +290,15 @@ def _log_graph(w: _Writer, run: _Run) -> None:
         shown = cut
         n_cut = {n: sum(n in link for link in cut) for n in nodes}
         w.at(pub, log)
-        w.rec.log("comm/graph",
-                  rr.GraphNodes(nodes, labels=[f"{n} ({n_cut[n]} cut)" if n_cut[n] else n for n in nodes],
-                                colors=[_CUT if n_cut[n] else _LIVE for n in nodes]),
-                  rr.GraphEdges(sorted(links - cut), graph_type="directed"))
+        w.rec.log(
+            "comm/graph",
+            rr.GraphNodes(
+                nodes,
+                labels=[f"{n} ({n_cut[n]} cut)" if n_cut[n] else n for n in nodes],
+                colors=[_CUT if n_cut[n] else _LIVE for n in nodes],
+            ),
+            rr.GraphEdges(sorted(links - cut), graph_type="directed"),
+        )
 
 
 def _blueprint(run: _Run):
@@ -279,25 +311,38 @@ def _blueprint(run: _Run):
 
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Grid(per_dg("Frequency ω [pu]", "frequency"), per_dg("Voltage |v| [pu]", "voltage"),
-                     per_dg("Active power P [pu]", "P"), per_dg("Reactive power Q [pu]", "Q"),
-                     per_dg("Set point ω* [pu]", "omega_star"), per_dg("Set point E* [pu]", "E_star"),
-                     grid_columns=2, name="Converters"),
+            rrb.Grid(
+                per_dg("Frequency ω [pu]", "frequency"),
+                per_dg("Voltage |v| [pu]", "voltage"),
+                per_dg("Active power P [pu]", "P"),
+                per_dg("Reactive power Q [pu]", "Q"),
+                per_dg("Set point ω* [pu]", "omega_star"),
+                per_dg("Set point E* [pu]", "E_star"),
+                grid_columns=2,
+                name="Converters",
+            ),
             rrb.Vertical(
-                rrb.Horizontal(rrb.GraphView(name="Communication graph", origin="comm"),
-                               rrb.BarChartView(name="Feeder voltage profile [pu]", origin="feeder/voltage")),
+                rrb.Horizontal(
+                    rrb.GraphView(name="Communication graph", origin="comm"),
+                    rrb.BarChartView(name="Feeder voltage profile [pu]", origin="feeder/voltage"),
+                ),
                 rrb.TimeSeriesView(name="Messages per link (delivered, dropped)", origin="links"),
                 rrb.TimeSeriesView(name="Messages sent per agent", origin="messages/sent_per_agent"),
-                rrb.Horizontal(rrb.TextLogView(name="Events", origin="events"),
-                               rrb.TimeSeriesView(name="Plant clock", origin="plant")),
-                name="Network and plant"),
-            column_shares=[3, 2]),
+                rrb.Horizontal(
+                    rrb.TextLogView(name="Events", origin="events"),
+                    rrb.TimeSeriesView(name="Plant clock", origin="plant"),
+                ),
+                name="Network and plant",
+            ),
+            column_shares=[3, 2],
+        ),
         rrb.TimePanel(timeline="sim_time"),
     )
 
 
 def _viewer_binary() -> str:
     import rerun_cli
+
     return str(Path(rerun_cli.__file__).parent / "rerun")
 
 
@@ -312,9 +357,21 @@ def serve_web(rrd_path: str | Path, web_port: int = 0) -> tuple[subprocess.Popen
     free gRPC port) as a child in its own process group; return it and the URL to open. Stop it
     with ``os.killpg(proc.pid, signal.SIGTERM)``."""
     web_port, grpc_port = web_port or _free_port(), _free_port()
-    proc = subprocess.Popen([_viewer_binary(), "--serve-web", "--bind", "127.0.0.1", "--port", str(grpc_port),
-                             "--web-viewer-port", str(web_port), str(rrd_path)],
-                            start_new_session=True, env={**os.environ, "RUST_LOG": "warn"})
+    proc = subprocess.Popen(
+        [
+            _viewer_binary(),
+            "--serve-web",
+            "--bind",
+            "127.0.0.1",
+            "--port",
+            str(grpc_port),
+            "--web-viewer-port",
+            str(web_port),
+            str(rrd_path),
+        ],
+        start_new_session=True,
+        env={**os.environ, "RUST_LOG": "warn"},
+    )
     return proc, f"http://127.0.0.1:{web_port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc_port}%2Fproxy"
 
 
@@ -329,8 +386,9 @@ def _stop(proc: subprocess.Popen) -> None:
         proc.wait()
 
 
-def replay(mcap_path: str | Path, rrd_path: str | Path | None = None, spawn: bool = False, web: bool = False,
-           web_port: int = 0) -> Path:
+def replay(
+    mcap_path: str | Path, rrd_path: str | Path | None = None, spawn: bool = False, web: bool = False, web_port: int = 0
+) -> Path:
     """Write the Rerun recording of ``mcap_path`` to ``rrd_path`` (default: the MCAP's path with
     suffix .rrd) and return its path. ``spawn``: open it in the native viewer (needs a display;
     returns at once, the viewer keeps running). ``web``: serve it on 127.0.0.1 and block until
@@ -339,7 +397,11 @@ def replay(mcap_path: str | Path, rrd_path: str | Path | None = None, spawn: boo
 
     mcap_path = Path(mcap_path)
     rrd_path = Path(rrd_path) if rrd_path else mcap_path.with_suffix(".rrd")
-    if spawn and sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+    if (
+        spawn
+        and sys.platform.startswith("linux")
+        and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+    ):
         raise InputError("--spawn needs a display (DISPLAY or WAYLAND_DISPLAY); use --web instead")
     try:
         with open(mcap_path, "rb") as f:
@@ -360,8 +422,11 @@ def replay(mcap_path: str | Path, rrd_path: str | Path | None = None, spawn: boo
     rec.flush()
     rec.disconnect()
     if spawn:
-        subprocess.Popen([_viewer_binary(), "--bind", "127.0.0.1", "--port", "auto", str(rrd_path)],
-                         start_new_session=True, env={**os.environ, "RUST_LOG": "warn"})
+        subprocess.Popen(
+            [_viewer_binary(), "--bind", "127.0.0.1", "--port", "auto", str(rrd_path)],
+            start_new_session=True,
+            env={**os.environ, "RUST_LOG": "warn"},
+        )
     if web:
         signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM stops the viewer like Ctrl-C
         proc, url = serve_web(rrd_path, web_port)
@@ -384,8 +449,11 @@ def read_rrd_scalars(rrd_path: str | Path, entity: str) -> tuple[np.ndarray, np.
     from rerun.chunk import RrdReader
 
     t, v = [np.zeros(0, np.int64)], [np.zeros(0)]
-    stream = RrdReader(rrd_path).stream().filter(content="/" + entity.lstrip("/"), has_timeline="sim_time",
-                                                 components="Scalars:scalars")
+    stream = (
+        RrdReader(rrd_path)
+        .stream()
+        .filter(content="/" + entity.lstrip("/"), has_timeline="sim_time", components="Scalars:scalars")
+    )
     for chunk in stream:
         batch = chunk.to_record_batch()
         t.append(batch.column("sim_time").cast(pa.int64()).to_numpy())

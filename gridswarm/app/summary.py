@@ -38,13 +38,22 @@ def summary(sc: Scenario, seen: Observed, mode: str, seed: int, wall_s: float, f
     v = np.array([m.v for m in meas])
     err = lambda a: float(np.max(np.abs(a - a.mean()))) if a.size else None
     return dict(
-        scenario=sc.name, mode=mode, seed=seed, sim_s=seen.t, wall_s=wall_s,
+        scenario=sc.name,
+        mode=mode,
+        seed=seed,
+        sim_s=seen.t,
+        wall_s=wall_s,
         freq_error_pu=float(np.max(np.abs(f - swarm.secondary.omega_ref))) if f.size else None,
-        p_sharing_error_pu=err(mpp), q_sharing_error_pu=err(nqq), v_spread_pu=float(np.ptp(v)) if v.size else None,
+        p_sharing_error_pu=err(mpp),
+        q_sharing_error_pu=err(nqq),
+        v_spread_pu=float(np.ptp(v)) if v.size else None,
         final={m.dg: dict(freq_pu=m.freq, p_pu=m.p_f, q_pu=m.q_f, v_pu=m.v) for m in meas},
         links=[dict(src=s.src, dst=s.dst, sent=s.sent, delivered=s.delivered, dropped=s.dropped) for s in seen.links],
-        deadline_misses=seen.deadline_misses, late_max_s=seen.late_max_s, refused_setpoints=seen.refused,
-        files=files)
+        deadline_misses=seen.deadline_misses,
+        late_max_s=seen.late_max_s,
+        refused_setpoints=seen.refused,
+        files=files,
+    )
 
 
 def settling(sc: Scenario, meas: list[list[M.Meas]]) -> dict:
@@ -56,13 +65,16 @@ def settling(sc: Scenario, meas: list[list[M.Meas]]) -> dict:
     t_ev = events[-1] if events else 0.0
     sel = t >= t_ev
     arr = lambda f: np.array([[f(m) for m in ms] for ms in meas])[sel]
-    series = dict(freq=np.max(np.abs(arr(lambda m: m.freq) - swarm.secondary.omega_ref), axis=1),
-                  p_sharing=np.ptp(arr(lambda m: m.m_p * m.p_f), axis=1),
-                  q_sharing=np.ptp(arr(lambda m: m.n_q * m.q_f), axis=1))
+    series = dict(
+        freq=np.max(np.abs(arr(lambda m: m.freq) - swarm.secondary.omega_ref), axis=1),
+        p_sharing=np.ptp(arr(lambda m: m.m_p * m.p_f), axis=1),
+        q_sharing=np.ptp(arr(lambda m: m.n_q * m.q_f), axis=1),
+    )
     out: dict = {"after_event_s": t_ev}
     for name, e in series.items():
         peak = float(e.max())
         above = np.flatnonzero(e > 0.01 * peak)
-        out[name] = dict(peak_pu=peak, settle_1pct_s=float(t[sel][above[-1]] - t_ev) if above.size else 0.0,
-                         final_pu=float(e[-1]))
+        out[name] = dict(
+            peak_pu=peak, settle_1pct_s=float(t[sel][above[-1]] - t_ev) if above.size else 0.0, final_pu=float(e[-1])
+        )
     return out

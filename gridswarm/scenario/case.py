@@ -10,6 +10,7 @@ file, the line and what is wrong.
 from __future__ import annotations
 
 import csv
+import functools
 import math
 from dataclasses import dataclass
 
@@ -78,67 +79,131 @@ _M_D = lambda b, v: v * b.s_va  # rad/W -> rad per pu power, (4.3)  # noqa: E731
 _OMEGA = lambda b, v: v * b.v_v / b.omega_b  # PLL gain (rad/s)/V -> pu  # noqa: E731
 
 _GFR = {
-    "bus": ("int", REQ, None), "names": ("str", None, None), "units": ("str", "pu", None),
-    "m_p": ("float", REQ, Bases.m_p), "n_q": ("float", REQ, Bases.n_q), "tau_f": ("float", REQ, None),
-    "k_pv": ("float", REQ, Bases.k_v_to_a), "k_iv": ("float", REQ, Bases.k_v_to_a),
-    "k_pc": ("float", REQ, Bases.k_a_to_v), "k_ic": ("float", REQ, Bases.k_a_to_v),
-    "f_i": ("float", REQ, None), "r_f": ("float", REQ, Bases.r), "l_f": ("float", REQ, Bases.l),
-    "c_f": ("float", REQ, Bases.c), "r_cf": ("float", REQ, Bases.r), "r_c": ("float", REQ, Bases.r),
-    "l_c": ("float", REQ, Bases.l), "r_vi": ("float", 0.0, Bases.r), "l_vi": ("float", 0.0, Bases.l),
+    "bus": ("int", REQ, None),
+    "names": ("str", None, None),
+    "units": ("str", "pu", None),
+    "m_p": ("float", REQ, Bases.m_p),
+    "n_q": ("float", REQ, Bases.n_q),
+    "tau_f": ("float", REQ, None),
+    "k_pv": ("float", REQ, Bases.k_v_to_a),
+    "k_iv": ("float", REQ, Bases.k_v_to_a),
+    "k_pc": ("float", REQ, Bases.k_a_to_v),
+    "k_ic": ("float", REQ, Bases.k_a_to_v),
+    "f_i": ("float", REQ, None),
+    "r_f": ("float", REQ, Bases.r),
+    "l_f": ("float", REQ, Bases.l),
+    "c_f": ("float", REQ, Bases.c),
+    "r_cf": ("float", REQ, Bases.r),
+    "r_c": ("float", REQ, Bases.r),
+    "l_c": ("float", REQ, Bases.l),
+    "r_vi": ("float", 0.0, Bases.r),
+    "l_vi": ("float", 0.0, Bases.l),
     "vi_wc": ("float", 0.0, None),
-    "m_d": ("float", 0.0, _M_D), "voltage_ff": ("bool", True, None), "pcc_closed": ("bool", True, None),
-    "pf": ("str", "share", None), "p_set": ("float", 0.0, None), "q_set": ("float", 0.0, None),
-    "v_set": ("float", 1.0, None), "theta_set": ("float", 0.0, None),
-    "omega_star": ("float", 1.0, None), "e_star": ("float", 1.0, None),
-    "level": ("str", "full", None), "lpf": ("scalar_bool", True, None),
+    "m_d": ("float", 0.0, _M_D),
+    "voltage_ff": ("bool", True, None),
+    "pcc_closed": ("bool", True, None),
+    "pf": ("str", "share", None),
+    "p_set": ("float", 0.0, None),
+    "q_set": ("float", 0.0, None),
+    "v_set": ("float", 1.0, None),
+    "theta_set": ("float", 0.0, None),
+    "omega_star": ("float", 1.0, None),
+    "e_star": ("float", 1.0, None),
+    "level": ("str", "full", None),
+    "lpf": ("scalar_bool", True, None),
     "lc_dynamic": ("scalar_bool", True, None),
 }
 _GFL = {
-    "bus": ("int", REQ, None), "names": ("str", None, None), "units": ("str", "pu", None),
-    "r_f": ("float", REQ, Bases.r), "l_f": ("float", REQ, Bases.l),
-    "k_pc": ("float", REQ, Bases.k_a_to_v), "k_ic": ("float", REQ, Bases.k_a_to_v),
-    "k_p_pll": ("float", REQ, _OMEGA), "k_i_pll": ("float", REQ, _OMEGA),
-    "p_ref": ("float", 0.0, None), "q_ref": ("float", 0.0, None), "voltage_ff": ("bool", True, None),
-    "dc_bus": ("int", -1, None), "loss_a": ("float", 0.0, None), "loss_b": ("float", 0.0, None),
-    "loss_c": ("float", 0.0, None), "k_p_dc": ("float", 0.0, None), "k_i_dc": ("float", 0.0, None),
-    "v_dc_ref": ("float", 1.0, None), "closed": ("bool", True, None),
+    "bus": ("int", REQ, None),
+    "names": ("str", None, None),
+    "units": ("str", "pu", None),
+    "r_f": ("float", REQ, Bases.r),
+    "l_f": ("float", REQ, Bases.l),
+    "k_pc": ("float", REQ, Bases.k_a_to_v),
+    "k_ic": ("float", REQ, Bases.k_a_to_v),
+    "k_p_pll": ("float", REQ, _OMEGA),
+    "k_i_pll": ("float", REQ, _OMEGA),
+    "p_ref": ("float", 0.0, None),
+    "q_ref": ("float", 0.0, None),
+    "voltage_ff": ("bool", True, None),
+    "dc_bus": ("int", -1, None),
+    "loss_a": ("float", 0.0, None),
+    "loss_b": ("float", 0.0, None),
+    "loss_c": ("float", 0.0, None),
+    "k_p_dc": ("float", 0.0, None),
+    "k_i_dc": ("float", 0.0, None),
+    "v_dc_ref": ("float", 1.0, None),
+    "closed": ("bool", True, None),
 }
 _SG = {
-    "bus": ("int", REQ, None), "names": ("str", None, None), "units": ("str", "pu", None),
-    "h": ("float", REQ, None), "d": ("float", REQ, None), "r_s": ("float", REQ, Bases.r),
-    "l_s": ("float", REQ, Bases.l), "pf": ("str", "slack", None), "p_set": ("float", 0.0, None),
-    "v_set": ("float", 1.0, None), "theta_set": ("float", 0.0, None),
+    "bus": ("int", REQ, None),
+    "names": ("str", None, None),
+    "units": ("str", "pu", None),
+    "h": ("float", REQ, None),
+    "d": ("float", REQ, None),
+    "r_s": ("float", REQ, Bases.r),
+    "l_s": ("float", REQ, Bases.l),
+    "pf": ("str", "slack", None),
+    "p_set": ("float", 0.0, None),
+    "v_set": ("float", 1.0, None),
+    "theta_set": ("float", 0.0, None),
 }
 _GRID = {
-    "bus": ("int", REQ, None), "names": ("str", None, None), "units": ("str", "pu", None),
-    "v": ("float", 1.0, None), "theta": ("float", 0.0, None), "f_pu": ("float", 1.0, None),
-    "r": ("float", REQ, Bases.r), "x": ("float", REQ, Bases.r), "closed": ("bool", True, None),
+    "bus": ("int", REQ, None),
+    "names": ("str", None, None),
+    "units": ("str", "pu", None),
+    "v": ("float", 1.0, None),
+    "theta": ("float", 0.0, None),
+    "f_pu": ("float", 1.0, None),
+    "r": ("float", REQ, Bases.r),
+    "x": ("float", REQ, Bases.r),
+    "closed": ("bool", True, None),
 }
 _BUCK = {
-    "dc_bus": ("int", REQ, None), "names": ("str", None, None), "r": ("float", REQ, None),
-    "l": ("float", REQ, None), "k_p": ("float", REQ, None), "k_i": ("float", REQ, None),
+    "dc_bus": ("int", REQ, None),
+    "names": ("str", None, None),
+    "r": ("float", REQ, None),
+    "l": ("float", REQ, None),
+    "k_p": ("float", REQ, None),
+    "k_i": ("float", REQ, None),
     "p_ref": ("float", 0.0, None),
 }
 _SCALARS = {
     "case": {"name": ("str", None), "description": ("str", ""), "frame": ("str", "fixed")},
     "bases": {"s_va": ("float", REQ), "v_v": ("float", REQ), "f_hz": ("float", 50.0)},
-    "network": {"branches": ("table", None), "buses": ("table", None), "shunts": ("table", None),
-                "units": ("str", "ohm"), "tiny_shunt_c": ("float", 0.0), "dynamic": ("bool", True)},
-    "loads": {"table": ("table", REQ), "units": ("str", "kw"), "sizing": ("str", "nominal"),
-              "connection": ("str", "series"), "dynamic": ("bool", True),
-              "constant_power": ("bool", False)},
+    "network": {
+        "branches": ("table", None),
+        "buses": ("table", None),
+        "shunts": ("table", None),
+        "units": ("str", "ohm"),
+        "tiny_shunt_c": ("float", 0.0),
+        "dynamic": ("bool", True),
+    },
+    "loads": {
+        "table": ("table", REQ),
+        "units": ("str", "kw"),
+        "sizing": ("str", "nominal"),
+        "connection": ("str", "series"),
+        "dynamic": ("bool", True),
+        "constant_power": ("bool", False),
+    },
     "dc": {"buses": ("table", REQ), "lines": ("table", None), "loads": ("table", None)},
-    "run": {"duration": ("float", 2.0), "step": ("float", 1e-4), "solver": ("str", "auto"),
-            "record_every": ("int", 1)},
+    "run": {"duration": ("float", 2.0), "step": ("float", 1e-4), "solver": ("str", "auto"), "record_every": ("int", 1)},
 }
 _DEVICES = {"gfr": _GFR, "gfl": _GFL, "sg": _SG, "grid": _GRID, "buck": _BUCK}
 _PREFIX = {"gfr": "DG", "gfl": "INV", "sg": "SG", "grid": "grid", "buck": "BUCK"}
-_CHOICES = {("case", "frame"): ("fixed", "device"), ("network", "units"): ("ohm", "pu"),
-            ("loads", "units"): ("kw", "pu"), ("loads", "sizing"): ("nominal", "powerflow"),
-            ("loads", "connection"): ("series", "parallel"), ("run", "solver"): SOLVERS,
-            ("sg", "pf"): ("slack", "pv"), ("units",): ("si", "pu"),
-            ("pf",): ("share", "slack", "pq", "pv", "droop"),
-            ("level",): ("full", "static_cc", "ideal")}
+_CHOICES = {
+    ("case", "frame"): ("fixed", "device"),
+    ("network", "units"): ("ohm", "pu"),
+    ("loads", "units"): ("kw", "pu"),
+    ("loads", "sizing"): ("nominal", "powerflow"),
+    ("loads", "connection"): ("series", "parallel"),
+    ("run", "solver"): SOLVERS,
+    ("sg", "pf"): ("slack", "pv"),
+    ("units",): ("si", "pu"),
+    ("pf",): ("share", "slack", "pq", "pv", "droop"),
+    ("level",): ("full", "static_cc", "ideal"),
+}
 _TYPES = {"float": (int, float), "int": (int,), "bool": (bool,), "str": (str,), "table": (str, list)}
 
 
@@ -215,8 +280,30 @@ def _device(src: Source, raw: dict, sec: str, bases: Bases, bus_of) -> dict | No
 
 
 _POSITIVE = {"tau_f", "l_f", "c_f", "r_cf", "l_c", "h", "l_s", "l"}
-_NONNEG = {"vi_wc", "m_p", "n_q", "m_d", "k_pv", "k_iv", "k_pc", "k_ic", "r_f", "r_c", "r_vi", "l_vi", "d",
-           "r_s", "r", "x", "k_p", "k_i", "k_p_pll", "k_i_pll", "k_p_dc", "k_i_dc"}
+_NONNEG = {
+    "vi_wc",
+    "m_p",
+    "n_q",
+    "m_d",
+    "k_pv",
+    "k_iv",
+    "k_pc",
+    "k_ic",
+    "r_f",
+    "r_c",
+    "r_vi",
+    "l_vi",
+    "d",
+    "r_s",
+    "r",
+    "x",
+    "k_p",
+    "k_i",
+    "k_p_pll",
+    "k_i_pll",
+    "k_p_dc",
+    "k_i_dc",
+}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -313,9 +400,17 @@ def _system(src: Source, raw: dict, name: str, frame: str) -> tuple[System, dict
     if dev["buck"] is not None:
         names.update({n: "buck" for n in dev["buck"]["names"]})
     system = System(
-        name=name, bases=bases, net=net, loads=loads,
-        gfr=_mk(GFr, dev["gfr"]), gfl=_mk(GFl, dev["gfl"]), sg=_mk(SyncGen, dev["sg"]),
-        grid=_mk(MainGrid, dev["grid"]), dc=dc, buck=_mk(Buck, dev["buck"]), frame=frame,
+        name=name,
+        bases=bases,
+        net=net,
+        loads=loads,
+        gfr=_mk(GFr, dev["gfr"]),
+        gfl=_mk(GFl, dev["gfl"]),
+        sg=_mk(SyncGen, dev["sg"]),
+        grid=_mk(MainGrid, dev["grid"]),
+        dc=dc,
+        buck=_mk(Buck, dev["buck"]),
+        frame=frame,
     )
     if frame == "device" and system.gfr is None and system.sg is None:
         raise src.err("frame = 'device' needs a GFr or an SG", "case", "frame")
@@ -365,10 +460,18 @@ def _network(src: Source, raw: dict, bases: Bases) -> tuple[AcNetwork, dict]:
     if s["tiny_shunt_c"] < 0:
         raise src.err("key 'tiny_shunt_c' must be >= 0", "network", "tiny_shunt_c")
     net = AcNetwork(
-        bus_ids=bus_ids, br_from=np.asarray([idx[v] for v in br["from"]], np.int64),
-        br_to=np.asarray([idx[v] for v in br["to"]], np.int64), br_r=r, br_x=x, br_b=bb,
-        br_closed=np.asarray(br["closed"], bool), br_dynamic=np.asarray(br["dynamic"], bool),
-        bus_g=g, bus_b=bsh, bus_c_extra=c, br_names=list(names),
+        bus_ids=bus_ids,
+        br_from=np.asarray([idx[v] for v in br["from"]], np.int64),
+        br_to=np.asarray([idx[v] for v in br["to"]], np.int64),
+        br_r=r,
+        br_x=x,
+        br_b=bb,
+        br_closed=np.asarray(br["closed"], bool),
+        br_dynamic=np.asarray(br["dynamic"], bool),
+        bus_g=g,
+        bus_b=bsh,
+        bus_c_extra=c,
+        br_names=list(names),
     )
     return net, names
 
@@ -380,9 +483,14 @@ def _loads(src: Source, raw: dict, bases: Bases, net: AcNetwork) -> Loads:
     """[loads]: constant-impedance series/parallel R-L sized at v_sizing (thesis eq. (A.7), App. C)."""
     s = _scalars(src, raw, "loads") if "loads" in raw else {**_DEFAULT_LOADS, "table": []}
     pk, qk = ("p_kw", "q_kvar") if s["units"] == "kw" else ("p_pu", "q_pu")
-    t = table(src, "loads", "table", s["table"], ["bus", pk, qk],
-               {"connection": s["connection"], "dynamic": s["dynamic"], "closed": True,
-                "constant_power": s["constant_power"]})
+    t = table(
+        src,
+        "loads",
+        "table",
+        s["table"],
+        ["bus", pk, qk],
+        {"connection": s["connection"], "dynamic": s["dynamic"], "closed": True, "constant_power": s["constant_power"]},
+    )
     scale = 1e3 / bases.s_va if s["units"] == "kw" else 1.0
     seen = set()
     for w, bus, conn in zip(t["_where"], t["bus"], t["connection"]):
@@ -396,11 +504,14 @@ def _loads(src: Source, raw: dict, bases: Bases, net: AcNetwork) -> Loads:
     n = len(t["bus"])
     return Loads(
         bus=np.asarray([net.bus_index(b) for b in t["bus"]], np.int64),
-        p=np.asarray(t[pk], float) * scale, q=np.asarray(t[qk], float) * scale,
+        p=np.asarray(t[pk], float) * scale,
+        q=np.asarray(t[qk], float) * scale,
         v_sizing=np.full(n, 1.0 if s["sizing"] == "nominal" else math.nan),
         parallel=np.asarray([c == "parallel" for c in t["connection"]], bool),
-        dynamic=np.asarray(t["dynamic"], bool), closed=np.asarray(t["closed"], bool),
-        constant_power=np.asarray(t["constant_power"], bool), names=[f"L{b}" for b in t["bus"]],
+        dynamic=np.asarray(t["dynamic"], bool),
+        closed=np.asarray(t["closed"], bool),
+        constant_power=np.asarray(t["constant_power"], bool),
+        names=[f"L{b}" for b in t["bus"]],
     )
 
 
@@ -423,13 +534,16 @@ def _dc(src: Source, raw: dict) -> DcNetwork:
         if ld["kind"][k] not in ("r", "p", "i"):
             raise ScenarioError(f"{w}: DC load kind {ld['kind'][k]!r} is not r, p or i")
     return DcNetwork(
-        bus_ids=np.asarray(bt["bus"], np.int64), bus_c=np.asarray(bt["c"], float),
+        bus_ids=np.asarray(bt["bus"], np.int64),
+        bus_c=np.asarray(bt["c"], float),
         bus_g=np.asarray(bt["g"], float),
         line_from=np.asarray([ids[v] for v in lt["from"]], np.int64),
         line_to=np.asarray([ids[v] for v in lt["to"]], np.int64),
-        line_r=np.asarray(lt["r"], float), line_l=np.asarray(lt["l"], float),
+        line_r=np.asarray(lt["r"], float),
+        line_l=np.asarray(lt["l"], float),
         load_bus=np.asarray([ids[v] for v in ld["bus"]], np.int64),
-        load_p=np.asarray(ld["p"], float), load_kind=list(ld["kind"]),
+        load_p=np.asarray(ld["p"], float),
+        load_kind=list(ld["kind"]),
     )
 
 
@@ -442,6 +556,10 @@ _EVENT_KEYS = {  # kind -> (params: key -> (type, required), element kinds it ma
 }
 
 
+def _event_error(src: Source, index: int, msg: str, key: str | None = None) -> ScenarioError:
+    return src.err(msg, "events", key, index)
+
+
 def _events(src: Source, raw: dict, names: dict) -> list[Event]:
     """[[events]]: t [s], kind, target and the kind's parameters, sorted by time (stable)."""
     evs = raw.get("events", [])
@@ -450,7 +568,7 @@ def _events(src: Source, raw: dict, names: dict) -> list[Event]:
     out = []
     for i, e in enumerate(evs):
         line = src.line("events", None, i)
-        err = lambda msg, key=None: src.err(msg, "events", key, i)  # noqa: E731
+        err = functools.partial(_event_error, src, i)
         for key in ("t", "kind", "target"):
             if key not in e:
                 raise err(f"missing required key '{key}'")
@@ -481,5 +599,3 @@ def _events(src: Source, raw: dict, names: dict) -> list[Event]:
             raise err("key 'factor' must be >= 0", "factor")
         out.append(Event(float(t), kind, target, params, line))
     return sorted(out, key=lambda ev: ev.t)
-
-

@@ -13,8 +13,12 @@ from gridswarm.errors import GridswarmError
 
 SCENARIO_DIR = Path(gridswarm.scenarios.__file__).resolve().parent
 # Table-valued keys whose string values are CSV paths, relative to the file that gives them.
-TABLE_KEYS = {"network": ("branches", "buses", "shunts"), "loads": ("table",), "dc": ("buses", "lines", "loads"),
-              "dispatch": ("costs",)}
+TABLE_KEYS = {
+    "network": ("branches", "buses", "shunts"),
+    "loads": ("table",),
+    "dc": ("buses", "lines", "loads"),
+    "dispatch": ("costs",),
+}
 
 _HEADER = re.compile(r"^\s*(\[\[?)\s*([A-Za-z_][\w.\-]*)\s*\]\]?")
 _KEY = re.compile(r"^\s*([A-Za-z0-9_\-]+)\s*=")

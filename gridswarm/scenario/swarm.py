@@ -105,8 +105,25 @@ def _graph(sec: _Section, agents: tuple[str, ...]) -> tuple:
 
 
 def _secondary(src: Source, raw: dict, agents: tuple[str, ...]) -> tuple[SecondaryParams, CommGraph]:
-    sec = _Section(src, raw, "secondary", {"c_f", "c_v", "B", "beta", "omega_ref", "v_ref", "t_on", "leader",
-                                           "graph", "trigger", "trigger_gains", "dwell_s"})
+    sec = _Section(
+        src,
+        raw,
+        "secondary",
+        {
+            "c_f",
+            "c_v",
+            "B",
+            "beta",
+            "omega_ref",
+            "v_ref",
+            "t_on",
+            "leader",
+            "graph",
+            "trigger",
+            "trigger_gains",
+            "dwell_s",
+        },
+    )
     leader = sec.raw.get("leader", agents[0])
     leaders = [leader] if isinstance(leader, str) else leader
     for ld in leaders:
@@ -117,26 +134,34 @@ def _secondary(src: Source, raw: dict, agents: tuple[str, ...]) -> tuple[Seconda
         raise sec.err(f"trigger must be 'periodic' or 'event', got {trig!r}", "trigger")
     g = sec.raw.get("trigger_gains", 1e3)
     gains = {k: g for k in "vwpq"} if isinstance(g, (int, float)) and not isinstance(g, bool) else g
-    if not isinstance(gains, dict) or set(gains) != set("vwpq") or any(
-            not isinstance(v, (int, float)) or isinstance(v, bool) or v < 0 for v in gains.values()):
-        raise sec.err("trigger_gains must be a number or a table {v, w, p, q} of non-negative numbers",
-                      "trigger_gains")
+    if (
+        not isinstance(gains, dict)
+        or set(gains) != set("vwpq")
+        or any(not isinstance(v, (int, float)) or isinstance(v, bool) or v < 0 for v in gains.values())
+    ):
+        raise sec.err("trigger_gains must be a number or a table {v, w, p, q} of non-negative numbers", "trigger_gains")
     params = SecondaryParams(
-        **{k: sec.get(k, getattr(SecondaryParams, k), float)
-           for k in ("c_f", "c_v", "B", "beta", "omega_ref", "v_ref", "t_on", "dwell_s")},
-        trigger=trig, gains={k: float(v) for k, v in gains.items()})
+        **{
+            k: sec.get(k, getattr(SecondaryParams, k), float)
+            for k in ("c_f", "c_v", "B", "beta", "omega_ref", "v_ref", "t_on", "dwell_s")
+        },
+        trigger=trig,
+        gains={k: float(v) for k, v in gains.items()},
+    )
     return params, CommGraph(agents, _graph(sec, agents), {ld: 1.0 for ld in leaders})
 
 
 def _link_params(sec: _Section, r: dict, index: int, base: LinkParams, where: str) -> LinkParams:
     try:
-        p = LinkParams(*(float(r.get(k, getattr(base, k))) for k in ("delay_s", "jitter_s", "loss")),
-                       bool(r.get("cut", base.cut)))
+        p = LinkParams(
+            *(float(r.get(k, getattr(base, k))) for k in ("delay_s", "jitter_s", "loss")), bool(r.get("cut", base.cut))
+        )
     except (TypeError, ValueError):
         raise sec.src.err(f"link parameters must be numbers: {r}", where, None, index) from None
     if p.delay_s < 0 or p.jitter_s < 0 or not 0 <= p.loss <= 1:
-        raise sec.src.err(f"link parameters out of range (delay_s, jitter_s >= 0 s, 0 <= loss <= 1): {p}",
-                          where, None, index)
+        raise sec.src.err(
+            f"link parameters out of range (delay_s, jitter_s >= 0 s, 0 <= loss <= 1): {p}", where, None, index
+        )
     return p
 
 
@@ -152,10 +177,20 @@ def _links(src: Source, raw: dict, agents: tuple[str, ...]) -> Links:
     for i, e in enumerate(sec.raw.get("event", [])):
         bad = set(e) - {"t", "op", "edges", "delay_s", "jitter_s", "loss"}
         t = e.get("t")
-        if bad or not isinstance(t, (int, float)) or isinstance(t, bool) or t < 0 or \
-                e.get("op") not in ("set", "cut", "restore"):
-            raise src.err("link event needs t >= 0 [s] and op set, cut or restore"
-                          + (f" (unknown keys: {', '.join(sorted(bad))})" if bad else ""), "links.event", None, i)
+        if (
+            bad
+            or not isinstance(t, (int, float))
+            or isinstance(t, bool)
+            or t < 0
+            or e.get("op") not in ("set", "cut", "restore")
+        ):
+            raise src.err(
+                "link event needs t >= 0 [s] and op set, cut or restore"
+                + (f" (unknown keys: {', '.join(sorted(bad))})" if bad else ""),
+                "links.event",
+                None,
+                i,
+            )
         try:
             pairs = tuple(parse_edges(e.get("edges", []), agents))
         except ValueError as exc:
@@ -163,7 +198,9 @@ def _links(src: Source, raw: dict, agents: tuple[str, ...]) -> Links:
         vals = {k: e.get(k) for k in ("delay_s", "jitter_s", "loss")}
         if e["op"] == "set":
             if all(v is None for v in vals.values()):
-                raise src.err("a 'set' link event needs at least one of delay_s, jitter_s, loss", "links.event", None, i)
+                raise src.err(
+                    "a 'set' link event needs at least one of delay_s, jitter_s, loss", "links.event", None, i
+                )
             _link_params(sec, {k: v for k, v in vals.items() if v is not None}, i, LinkParams(), "links.event")
         events.append(LinkChange(float(t), e["op"], pairs, *(None if v is None else float(v) for v in vals.values())))
     return Links(default, edges, tuple(sorted(events, key=lambda c: c.t)))
@@ -171,9 +208,13 @@ def _links(src: Source, raw: dict, agents: tuple[str, ...]) -> Links:
 
 def _plant(src: Source, raw: dict) -> PlantSettings:
     sec = _Section(src, raw, "plant", {"period_s", "mode", "scale", "profile_every", "stale_periods"})
-    plant = PlantSettings(period_s=sec.get("period_s", 0.01, float), mode=sec.get("mode", "lockstep", str),
-                          scale=sec.get("scale", 1.0, float), profile_every=sec.get("profile_every", 10, int),
-                          stale_periods=sec.get("stale_periods", 50, int))
+    plant = PlantSettings(
+        period_s=sec.get("period_s", 0.01, float),
+        mode=sec.get("mode", "lockstep", str),
+        scale=sec.get("scale", 1.0, float),
+        profile_every=sec.get("profile_every", 10, int),
+        stale_periods=sec.get("stale_periods", 50, int),
+    )
     if plant.mode not in MODES:
         raise sec.err(f"mode must be 'lockstep' or 'realtime', got {plant.mode!r}", "mode")
     for key in ("period_s", "scale", "profile_every", "stale_periods"):

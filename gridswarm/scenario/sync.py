@@ -45,9 +45,32 @@ from gridswarm.agents.sync_design import InfeasibleDesign, PIDesign, TwoDGPlant,
 from gridswarm.scenario.source import ScenarioError, Source
 from gridswarm.scenario.swarm import parse_swarm
 
-_KEYS = {"leader", "t_start", "k_ps", "k_is", "angle_unit", "clip_pu", "phase_tol_deg", "freq_tol_hz", "volt_tol_pu",
-         "hold_s", "close_timeout_s", "pcc_stale_s", "pcc_delay_s", "slip_filter_s", "k_pp_per_mp", "k_ip_per_mp",
-         "k_pp", "k_ip", "p_feedback", "k_pv", "k_iv", "breaker", "design", "setpoint"}
+_KEYS = {
+    "leader",
+    "t_start",
+    "k_ps",
+    "k_is",
+    "angle_unit",
+    "clip_pu",
+    "phase_tol_deg",
+    "freq_tol_hz",
+    "volt_tol_pu",
+    "hold_s",
+    "close_timeout_s",
+    "pcc_stale_s",
+    "pcc_delay_s",
+    "slip_filter_s",
+    "k_pp_per_mp",
+    "k_ip_per_mp",
+    "k_pp",
+    "k_ip",
+    "p_feedback",
+    "k_pv",
+    "k_iv",
+    "breaker",
+    "design",
+    "setpoint",
+}
 _DESIGN_KEYS = {"omega_0", "phi_m_deg", "x12_ohm", "v_v", "v1_v", "v2_v", "m_p", "m_d", "c_f", "delay_s"}
 _STEP_KEYS = {"after_close_s", "p_g_kw", "dp_g_kw"}
 
@@ -80,8 +103,9 @@ class _Table:
     def err(self, msg: str, key: str | None = None) -> ScenarioError:
         return self.src.err(msg, self.section, key, self.index)
 
-    def num(self, key: str, default=None, lo: float | None = None, hi: float | None = None, lo_open=False,
-            required=False):
+    def num(
+        self, key: str, default=None, lo: float | None = None, hi: float | None = None, lo_open=False, required=False
+    ):
         if key not in self.raw:
             if required:
                 raise self.err(f"missing key '{key}'")
@@ -107,11 +131,16 @@ def _design(src: Source, raw: dict, d: dict, angle_unit: str) -> SyncDesign:
     sec = _Table(src, d, "sync.design", _DESIGN_KEYS)
     v_default = raw.get("bases", {}).get("v_v")
     v = sec.num("v_v", v_default, lo=0, lo_open=True, required=v_default is None)
-    plant = TwoDGPlant.from_line(sec.num("v1_v", v, lo=0, lo_open=True), sec.num("v2_v", v, lo=0, lo_open=True),
-                                 sec.num("x12_ohm", lo=0, lo_open=True, required=True),
-                                 sec.num("m_p", lo=0, lo_open=True, required=True), sec.num("m_d", 0.0, lo=0),
-                                 sec.num("c_f", lo=0, lo_open=True, required=True),
-                                 sec.num("delay_s", lo=0, required=True), angle_unit)
+    plant = TwoDGPlant.from_line(
+        sec.num("v1_v", v, lo=0, lo_open=True),
+        sec.num("v2_v", v, lo=0, lo_open=True),
+        sec.num("x12_ohm", lo=0, lo_open=True, required=True),
+        sec.num("m_p", lo=0, lo_open=True, required=True),
+        sec.num("m_d", 0.0, lo=0),
+        sec.num("c_f", lo=0, lo_open=True, required=True),
+        sec.num("delay_s", lo=0, required=True),
+        angle_unit,
+    )
     omega_0 = sec.num("omega_0", lo=0, lo_open=True, required=True)
     phi_m = math.radians(sec.num("phi_m_deg", lo=0, hi=180, lo_open=True, required=True))
     try:
@@ -170,14 +199,20 @@ def parse_sync(src: Source, raw: dict, agents: tuple[str, ...]) -> SyncSettings 
     if "breaker" in sync and not isinstance(sync["breaker"], str):
         raise sec.err(f"breaker must be the grid contactor's name, got {sync['breaker']!r}", "breaker")
     if ("k_pp" in sync) != ("k_ip" in sync):
-        raise sec.err("give both k_pp and k_ip (SI), or neither (then k_pp_per_mp, k_ip_per_mp)",
-                      "k_pp" if "k_pp" in sync else "k_ip")
+        raise sec.err(
+            "give both k_pp and k_ip (SI), or neither (then k_pp_per_mp, k_ip_per_mp)",
+            "k_pp" if "k_pp" in sync else "k_ip",
+        )
     if "k_pp" in sync and ("k_pp_per_mp" in sync or "k_ip_per_mp" in sync):
-        raise sec.err("give the power PI either in SI (k_pp, k_ip) or relative to m_P1 (k_pp_per_mp, k_ip_per_mp)",
-                      "k_pp")
+        raise sec.err(
+            "give the power PI either in SI (k_pp, k_ip) or relative to m_P1 (k_pp_per_mp, k_ip_per_mp)", "k_pp"
+        )
     t_start = sec.num("t_start", None, lo=0)
     params = SyncParams(
-        t_start=t_start, k_ps=k_ps, k_is=k_is, angle_unit=angle_unit,
+        t_start=t_start,
+        k_ps=k_ps,
+        k_is=k_is,
+        angle_unit=angle_unit,
         clip_pu=sec.num("clip_pu", None, lo=0, lo_open=True),
         phase_tol_deg=sec.num("phase_tol_deg", SyncParams.phase_tol_deg, lo=0, hi=180, lo_open=True),
         freq_tol_hz=sec.num("freq_tol_hz", SyncParams.freq_tol_hz, lo=0, lo_open=True),
@@ -188,18 +223,27 @@ def parse_sync(src: Source, raw: dict, agents: tuple[str, ...]) -> SyncSettings 
         slip_filter_s=sec.num("slip_filter_s", SyncParams.slip_filter_s, lo=0),
         k_pp_per_mp=sec.num("k_pp_per_mp", SyncParams.k_pp_per_mp, lo=0),
         k_ip_per_mp=sec.num("k_ip_per_mp", SyncParams.k_ip_per_mp, lo=0),
-        k_pp=sec.num("k_pp", None, lo=0), k_ip=sec.num("k_ip", None, lo=0),
+        k_pp=sec.num("k_pp", None, lo=0),
+        k_ip=sec.num("k_ip", None, lo=0),
         p_feedback=sec.choice("p_feedback", "leader", ("leader", "pcc")),
         setpoints=_setpoints(src, sync.get("setpoint", [])),
-        k_pv=sec.num("k_pv", 0.0, lo=0), k_iv=sec.num("k_iv", 0.0, lo=0),
-        breaker=sync.get("breaker", "grid"))
+        k_pv=sec.num("k_pv", 0.0, lo=0),
+        k_iv=sec.num("k_iv", 0.0, lo=0),
+        breaker=sync.get("breaker", "grid"),
+    )
     delay = sec.num("pcc_delay_s", 0.0, lo=0)
     if params.pcc_stale_s <= delay:
-        raise sec.err(f"pcc_stale_s ({params.pcc_stale_s:g} s) must exceed pcc_delay_s ({delay:g} s): every PCC "
-                      "measurement would arrive stale and the leader could never close", "pcc_stale_s")
+        raise sec.err(
+            f"pcc_stale_s ({params.pcc_stale_s:g} s) must exceed pcc_delay_s ({delay:g} s): every PCC "
+            "measurement would arrive stale and the leader could never close",
+            "pcc_stale_s",
+        )
     # The followers' consensus (4.5) must carry the leader's set point to every converter.
     swarm = parse_swarm(src, raw, agents)
     if swarm is not None and not leader_reaches_all(swarm.graph, leader):
-        raise sec.err(f"the communication graph has no spanning tree rooted at the sync leader {leader}: "
-                      "some converters would not follow its frequency set point", "leader")
+        raise sec.err(
+            f"the communication graph has no spanning tree rooted at the sync leader {leader}: "
+            "some converters would not follow its frequency set point",
+            "leader",
+        )
     return SyncSettings(leader, params, delay, design)

@@ -57,8 +57,9 @@ class Block:
     def publish(self, xb: np.ndarray, v: np.ndarray, i_br: np.ndarray, t: float, ctx: dict) -> None:
         """Put signals other blocks need into ctx (e.g. DC-side power of interlinking converters)."""
 
-    def derivatives(self, xb: np.ndarray, v: np.ndarray, i_br: np.ndarray, omega_com: float, t: float,
-                    ctx: dict) -> np.ndarray:
+    def derivatives(
+        self, xb: np.ndarray, v: np.ndarray, i_br: np.ndarray, omega_com: float, t: float, ctx: dict
+    ) -> np.ndarray:
         return np.zeros(0)
 
     # ---- initialisation and output
@@ -81,32 +82,63 @@ class Block:
         return type(self).derivatives_jvp is not Block.derivatives_jvp
 
     def _no_tangent(self) -> NotImplementedError:
-        return NotImplementedError(f"the exact Jacobian of the {type(self).__name__} block ({self.kind}) is not "
-                                   "implemented yet; use gridswarm.plant.model.fd_jacobian")
+        return NotImplementedError(
+            f"the exact Jacobian of the {type(self).__name__} block ({self.kind}) is not "
+            "implemented yet; use gridswarm.plant.model.fd_jacobian"
+        )
 
-    def terminal_voltage_jvp(self, xb: np.ndarray, dxb: np.ndarray, i_br: np.ndarray, di_br: np.ndarray, t: float,
-                             ctx: dict) -> tuple[np.ndarray, np.ndarray]:
+    def terminal_voltage_jvp(
+        self, xb: np.ndarray, dxb: np.ndarray, i_br: np.ndarray, di_br: np.ndarray, t: float, ctx: dict
+    ) -> tuple[np.ndarray, np.ndarray]:
         raise self._no_tangent()
 
     def injection_jvp(self, xb: np.ndarray, dxb: np.ndarray, t: float, ctx: dict) -> tuple[np.ndarray, np.ndarray]:
         raise self._no_tangent()
 
-    def frequency_jvp(self, xb: np.ndarray, dxb: np.ndarray, i_br: np.ndarray,
-                      di_br: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def frequency_jvp(
+        self, xb: np.ndarray, dxb: np.ndarray, i_br: np.ndarray, di_br: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         raise self._no_tangent()
 
-    def publish_jvp(self, xb: np.ndarray, dxb: np.ndarray, v: np.ndarray, dv: np.ndarray, i_br: np.ndarray,
-                    di_br: np.ndarray, t: float, ctx: dict) -> None:
+    def publish_jvp(
+        self,
+        xb: np.ndarray,
+        dxb: np.ndarray,
+        v: np.ndarray,
+        dv: np.ndarray,
+        i_br: np.ndarray,
+        di_br: np.ndarray,
+        t: float,
+        ctx: dict,
+    ) -> None:
         """``publish`` and the tangents of what it publishes (none by default)."""
         self.publish(xb, v, i_br, t, ctx)
 
-    def derivatives_jvp(self, xb: np.ndarray, dxb: np.ndarray, v: np.ndarray, dv: np.ndarray, i_br: np.ndarray,
-                        di_br: np.ndarray, omega_com: float, domega_com: np.ndarray, t: float,
-                        ctx: dict) -> tuple[np.ndarray, np.ndarray]:
+    def derivatives_jvp(
+        self,
+        xb: np.ndarray,
+        dxb: np.ndarray,
+        v: np.ndarray,
+        dv: np.ndarray,
+        i_br: np.ndarray,
+        di_br: np.ndarray,
+        omega_com: float,
+        domega_com: np.ndarray,
+        t: float,
+        ctx: dict,
+    ) -> tuple[np.ndarray, np.ndarray]:
         raise self._no_tangent()
 
-    def measure_jvp(self, xb: np.ndarray, dxb: np.ndarray, v: np.ndarray, dv: np.ndarray, i_br: np.ndarray,
-                    di_br: np.ndarray, ctx: dict) -> tuple[dict, dict]:
+    def measure_jvp(
+        self,
+        xb: np.ndarray,
+        dxb: np.ndarray,
+        v: np.ndarray,
+        dv: np.ndarray,
+        i_br: np.ndarray,
+        di_br: np.ndarray,
+        ctx: dict,
+    ) -> tuple[dict, dict]:
         """(measure, tangents of its outputs); no outputs by default."""
         return {}, {}
 

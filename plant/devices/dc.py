@@ -32,8 +32,10 @@ class DcBlock(Block):
     def __init__(self, dc: DcNetwork, buck: Buck | None, omega_b: float):
         if np.any(dc.bus_c <= 0):
             bad = dc.bus_ids[dc.bus_c <= 0].tolist()
-            raise ModelError(f"DC bus(es) {bad} have zero capacitance; static DC buses are not supported, "
-                             "give every DC bus a capacitance c > 0")
+            raise ModelError(
+                f"DC bus(es) {bad} have zero capacitance; static DC buses are not supported, "
+                "give every DC bus a capacitance c > 0"
+            )
         if buck is not None and np.any(buck.k_i <= 0):
             raise ModelError("buck k_i must be > 0: its integrator holds R i at the operating point")
         self.dc, self.buck, self.omega_b = dc, buck, omega_b
@@ -47,9 +49,12 @@ class DcBlock(Block):
         self.i_load = np.bincount(dc.load_bus[kind == "i"], dc.load_p[kind == "i"], nd)
         self.nb = buck.n if buck is not None else 0
         ids = dc.bus_ids
-        self._names = ([f"dc{b}/v" for b in ids]
-                       + [f"dc{ids[f]}-{ids[t]}/i" for f, t in zip(dc.line_from[self.dyn], dc.line_to[self.dyn])]
-                       + [f"{b}/i" for b in self.names] + [f"{b}/PIi" for b in self.names])
+        self._names = (
+            [f"dc{b}/v" for b in ids]
+            + [f"dc{ids[f]}-{ids[t]}/i" for f, t in zip(dc.line_from[self.dyn], dc.line_to[self.dyn])]
+            + [f"{b}/i" for b in self.names]
+            + [f"{b}/PIi" for b in self.names]
+        )
 
     def state_names(self) -> list[str]:
         return list(self._names)
@@ -57,8 +62,8 @@ class DcBlock(Block):
     def _split(self, xb):
         nd, nl = self.dc.n_bus, int(self.dyn.sum())
         v = xb[:nd]
-        i_dyn = xb[nd:nd + nl]
-        i_b, zeta = xb[nd + nl:nd + nl + self.nb], xb[nd + nl + self.nb:]
+        i_dyn = xb[nd : nd + nl]
+        i_b, zeta = xb[nd + nl : nd + nl + self.nb], xb[nd + nl + self.nb :]
         return v, i_dyn, i_b, zeta
 
     def _line_currents(self, v, i_dyn):
@@ -107,7 +112,7 @@ class DcBlock(Block):
         dil = (dvd[dc.line_from] - dvd[dc.line_to]) / K(dc.line_r)
         dil[self.dyn] = di_dyn
         # inj = -(A i_line) - G v - P/v - I (the DC bus equation above), quotient rule on P/v
-        dinj = -(self.A @ dil) - K(self.g) * dvd - (dp_draw / K(vd) - K(p_draw / vd ** 2) * dvd)
+        dinj = -(self.A @ dil) - K(self.g) * dvd - (dp_draw / K(vd) - K(p_draw / vd**2) * dvd)
         fr, to, r = dc.line_from[self.dyn], dc.line_to[self.dyn], dc.line_r[self.dyn]
         # (L/omega_b) di/dt = v_f - v_t - R i
         ddi_line = wb / K(dc.line_l[self.dyn]) * (dvd[fr] - dvd[to] - K(r) * di_dyn)
@@ -115,7 +120,7 @@ class DcBlock(Block):
         bk = self.buck
         if bk is not None and self.nb:
             vb = vd[bk.dc_bus]
-            derr = -K(bk.p_ref / vb ** 2) * dvd[bk.dc_bus] - di_b  # i* - i, i* = P_ref / v
+            derr = -K(bk.p_ref / vb**2) * dvd[bk.dc_bus] - di_b  # i* - i, i* = P_ref / v
             ddi_b = wb / K(bk.l) * (K(bk.k_p) * derr + K(bk.k_i) * dzeta - K(bk.r) * di_b)  # u - v - R i
             np.add.at(dinj, bk.dc_bus, di_b)
         return f, np.concatenate([wb / K(dc.bus_c) * dinj, ddi_line, ddi_b, derr])

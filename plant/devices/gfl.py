@@ -110,7 +110,7 @@ class GflBlock(RowBlock):
         c = K(p_ref - 1j * p.q_ref)
         m2 = np.abs(v_o) ** 2
         dm2 = 2.0 * (np.conj(v_o) * da["v_o"]).real
-        da["i_ref"] = (dp_ref * v_o + c * da["v_o"]) / m2 - c * v_o * dm2 / m2 ** 2
+        da["i_ref"] = (dp_ref * v_o + c * da["v_o"]) / m2 - c * v_o * dm2 / m2**2
         # s = v_o conj(i)
         ds = (da["v_o"] * K(np.conj(a["i"])) + v_o * np.conj(da["i"])) * K(p.closed)
         da["s"] = ds
@@ -142,8 +142,12 @@ class GflBlock(RowBlock):
         dw, di, dv_o = da["omega"], da["i"], da["v_o"]
         derr = da["i_ref"] - da["i"]  # i* - i
         # v_i = K_PC (i* - i) + K_IC gamma + j omega_PLL L_f i + [v_o]
-        dv_i = (K(p.k_pc) * derr + K(p.k_ic) * _c(dfull, "PIid") + 1j * K(p.l_f) * (dw * i + w * di)
-                + K(p.voltage_ff) * dv_o)
+        dv_i = (
+            K(p.k_pc) * derr
+            + K(p.k_ic) * _c(dfull, "PIid")
+            + 1j * K(p.l_f) * (dw * i + w * di)
+            + K(p.voltage_ff) * dv_o
+        )
         # (L_f/omega_b) di/dt = v_i - v_o - R_f i - j omega_PLL L_f i  (2.30)
         ddi = wb / K(p.l_f) * (dv_i - dv_o - K(p.r_f) * di - 1j * K(p.l_f) * (dw * i + w * di))
         dd = np.zeros(dfull.shape)
@@ -160,8 +164,12 @@ class GflBlock(RowBlock):
         a, da = self.algebraic_jvp(self.unpack(xb), self.unpack_jvp(dxb), v, dv, None, None)
         v_o = a["v_o"][:, None]
         return self.measure(xb, v, i_br, ctx), {
-            "freq": da["omega"], "p": da["s"].real, "q": da["s"].imag,
-            "v": (np.conj(v_o) * da["v_o"]).real / np.abs(v_o), "p_dc": da["p_dc"]}
+            "freq": da["omega"],
+            "p": da["s"].real,
+            "q": da["s"].imag,
+            "v": (np.conj(v_o) * da["v_o"]).real / np.abs(v_o),
+            "p_dc": da["p_dc"],
+        }
 
     # ----------------------------------------------------------------- Block protocol
     def injection(self, xb, t, ctx):

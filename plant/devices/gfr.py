@@ -61,14 +61,30 @@ class GFrBlock(RowBlock):
         # Per converter: current-loop and L_f states (level full), voltage-loop and C_f states (not ideal).
         self.cc, self.ideal = levels == "full", levels == "ideal"
         if not p.lpf and (self.ideal.any() or np.any(p.m_d != 0)):
-            raise ModelError("a GFr without power filters needs its voltage loop (level full or static_cc) "
-                             "and no derivative droop: otherwise the droop equations form an algebraic loop")
+            raise ModelError(
+                "a GFr without power filters needs its voltage loop (level full or static_cc) "
+                "and no derivative droop: otherwise the droop equations form an algebraic loop"
+            )
         self.p, self.omega_b, self.n, self.names = p, omega_b, p.n, list(p.names)
         self.wc = np.zeros(self.n) if p.vi_wc is None else np.asarray(p.vi_wc, float)
-        keep = {"PIid": self.cc, "ild": self.cc, "PIvd": ~self.ideal, "vod": ~self.ideal,
-                "Pf": np.full(self.n, p.lpf), "VIzd": np.full(self.n, np.any(self.wc > 0))}
-        keep.update({"PIiq": self.cc, "ilq": self.cc, "PIvq": ~self.ideal, "voq": ~self.ideal,
-                     "Qf": keep["Pf"], "VIzq": keep["VIzd"]})
+        keep = {
+            "PIid": self.cc,
+            "ild": self.cc,
+            "PIvd": ~self.ideal,
+            "vod": ~self.ideal,
+            "Pf": np.full(self.n, p.lpf),
+            "VIzd": np.full(self.n, np.any(self.wc > 0)),
+        }
+        keep.update(
+            {
+                "PIiq": self.cc,
+                "ilq": self.cc,
+                "PIvq": ~self.ideal,
+                "voq": ~self.ideal,
+                "Qf": keep["Pf"],
+                "VIzq": keep["VIzd"],
+            }
+        )
         self.present = np.array([keep.get(name, np.ones(self.n, bool)) for name in ROWS])
         # With the common frame tied to the first converter (frame "device"), its angle is not a state.
         if frame_reference:
@@ -94,8 +110,9 @@ class GFrBlock(RowBlock):
         p = self.p
         omega = full[R["w*"]] - p.m_p * full[R["Pf"]]
         domega = dfull[R["w*"]] - _k(p.m_p) * dfull[R["Pf"]]  # omega = w* - m_P P_f
-        return ((dfull[R["E*"]] - _k(p.n_q) * dfull[R["Qf"]])
-                - self._vi_drop_jvp(omega, domega, i_o, di_o, _c(full, "VIzd"), _c(dfull, "VIzd")))
+        return (dfull[R["E*"]] - _k(p.n_q) * dfull[R["Qf"]]) - self._vi_drop_jvp(
+            omega, domega, i_o, di_o, _c(full, "VIzd"), _c(dfull, "VIzd")
+        )
 
     def _vi_drop(self, omega, i_o, z):
         """Virtual-impedance drop (§2.5.2): (R_VI + j omega L_VI) times i_o (quasi-stationary, D'Arco,
@@ -135,8 +152,9 @@ class GFrBlock(RowBlock):
         v_o, dv_o = self._v_o(full, i_o), self._v_o_jvp(full, dfull, i_o, di_o)
         return v, dv_o * _k(rot) + _k(v_o) * drot  # v_o^c = v_o e^{j theta}
 
-    def algebraic_jvp(self, full: np.ndarray, dfull: np.ndarray, i_o_c: np.ndarray,
-                      di_o_c: np.ndarray) -> tuple[dict, dict]:
+    def algebraic_jvp(
+        self, full: np.ndarray, dfull: np.ndarray, i_o_c: np.ndarray, di_o_c: np.ndarray
+    ) -> tuple[dict, dict]:
         """``algebraic`` and its tangent (same keys; tangents (n, k))."""
         p = self.p
         a = self.algebraic(full, i_o_c)
@@ -154,8 +172,15 @@ class GFrBlock(RowBlock):
         da["e"] = dfull[R["E*"]] - _k(p.n_q) * da["qf"]  # (2.64b)
         return a, da
 
-    def derivatives_full_jvp(self, full: np.ndarray, dfull: np.ndarray, i_o_c: np.ndarray, di_o_c: np.ndarray,
-                             omega_com: float, domega_com: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def derivatives_full_jvp(
+        self,
+        full: np.ndarray,
+        dfull: np.ndarray,
+        i_o_c: np.ndarray,
+        di_o_c: np.ndarray,
+        omega_com: float,
+        domega_com: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray]:
         """(d, dd): ``derivatives_full`` and its tangent (rows, n, k); domega_com (k,)."""
         p, wb = self.p, self.omega_b
         a, da = self.algebraic_jvp(full, dfull, i_o_c, di_o_c)
@@ -169,8 +194,9 @@ class GFrBlock(RowBlock):
         dw_fr = da["omega"] - _k(p.m_d) * dd[R["Pf"]] / wb  # frame speed, (4.3)
         xc = np.stack([_c(full, name) for name in INNER])
         dxc = np.stack([_c(dfull, name) for name in INNER])
-        _, ddxc = self.inner_derivatives(xc, a["e"], a["i_o"], a["omega"], w_fr,
-                                         tan=(dxc, da["e"], da["i_o"], da["omega"], dw_fr))
+        _, ddxc = self.inner_derivatives(
+            xc, a["e"], a["i_o"], a["omega"], w_fr, tan=(dxc, da["e"], da["i_o"], da["omega"], dw_fr)
+        )
         for k, name in enumerate(INNER):
             dd[R[name]], dd[R[name] + 1] = ddxc[k].real, ddxc[k].imag
         dd[:, ~self.in_service] = 0.0  # _gated
@@ -223,8 +249,9 @@ class GFrBlock(RowBlock):
         T = tan is not None
         if T:
             (t_phi, t_gam, t_il, t_vo, t_z), t_e, t_io, t_w, t_wfr = tan
-            phi_, gam_, i_l_, v_o_, i_o_, omega_, omega_fr_ = (_k(a) for a in
-                                                              (phi, gam, i_l, v_o, i_o, omega, omega_fr))
+            phi_, gam_, i_l_, v_o_, i_o_, omega_, omega_fr_ = (
+                _k(a) for a in (phi, gam, i_l, v_o, i_o, omega, omega_fr)
+            )
         dz = self.wc * (i_o - z)  # washout low-pass state: HPF(i_o) = i_o - z
         if T:
             t_dz = _k(self.wc) * (t_io - t_z)
@@ -234,18 +261,27 @@ class GFrBlock(RowBlock):
             t_dphi = t_e - self._vi_drop_jvp(omega, t_w, i_o, t_io, z, t_z) - t_vo
         i_l_ref = p.k_pv * dphi + p.k_iv * phi + p.f_i * i_o + 1j * omega * p.c_f * v_o
         if T:
-            t_ilref = (_k(p.k_pv) * t_dphi + _k(p.k_iv) * t_phi + _k(p.f_i) * t_io
-                       + 1j * _k(p.c_f) * (t_w * v_o_ + omega_ * t_vo))
+            t_ilref = (
+                _k(p.k_pv) * t_dphi
+                + _k(p.k_iv) * t_phi
+                + _k(p.f_i) * t_io
+                + 1j * _k(p.c_f) * (t_w * v_o_ + omega_ * t_vo)
+            )
         cc = self.cc
         dgam = i_l_ref - i_l
         v_i = p.k_pc * dgam + p.k_ic * gam + 1j * omega * p.l_f * i_l + p.voltage_ff * v_o  # [+ v_o] feed-forward
         di_l = wb / p.l_f * (v_i - v_o - p.r_f * i_l - 1j * omega_fr * p.l_f * i_l)  # (2.30)
         if T:
             t_dgam = t_ilref - t_il
-            t_vi = (_k(p.k_pc) * t_dgam + _k(p.k_ic) * t_gam + 1j * _k(p.l_f) * (t_w * i_l_ + omega_ * t_il)
-                    + _k(p.voltage_ff) * t_vo)  # [+ v_o] feed-forward
-            t_dil = wb / _k(p.l_f) * (t_vi - t_vo - _k(p.r_f) * t_il
-                                      - 1j * _k(p.l_f) * (t_wfr * i_l_ + omega_fr_ * t_il))  # (2.30)
+            t_vi = (
+                _k(p.k_pc) * t_dgam
+                + _k(p.k_ic) * t_gam
+                + 1j * _k(p.l_f) * (t_w * i_l_ + omega_ * t_il)
+                + _k(p.voltage_ff) * t_vo
+            )  # [+ v_o] feed-forward
+            t_dil = (
+                wb / _k(p.l_f) * (t_vi - t_vo - _k(p.r_f) * t_il - 1j * _k(p.l_f) * (t_wfr * i_l_ + omega_fr_ * t_il))
+            )  # (2.30)
         if not cc.all():  # (B.12) where the current loop is static: i_l = i_l*
             i_l, dgam, di_l = np.where(cc, i_l, i_l_ref), np.where(cc, dgam, 0), np.where(cc, di_l, 0)
             if T:
@@ -257,8 +293,9 @@ class GFrBlock(RowBlock):
         val[:4, self.ideal] = 0  # (B.13): an ideal source has no inner-loop or filter states
         if not T:
             return val
-        t_dvo = wb / _k(p.c_f) * (t_il - t_io - t_vo / _k(p.r_cf)
-                                  - 1j * _k(p.c_f) * (t_wfr * v_o_ + omega_fr_ * t_vo))  # (2.31)
+        t_dvo = (
+            wb / _k(p.c_f) * (t_il - t_io - t_vo / _k(p.r_cf) - 1j * _k(p.c_f) * (t_wfr * v_o_ + omega_fr_ * t_vo))
+        )  # (2.31)
         tan = np.stack([t_dphi, t_dgam, t_dil, t_dvo, t_dz])
         tan[:4, self.ideal] = 0
         return val, tan
@@ -275,8 +312,16 @@ class GFrBlock(RowBlock):
         if np.any(self.ideal & (self.wc > 0)):
             raise ModelError("a transient virtual impedance needs the GFr voltage loop (level full or static_cc)")
         self.terminal_nodes = np.arange(next_node, next_node + self.n)
-        self.branches = br.add(self.names, self.terminal_nodes, p.bus, p.r_c, p.l_c,
-                               np.full(self.n, p.lc_dynamic), p.pcc_closed, "coupling")
+        self.branches = br.add(
+            self.names,
+            self.terminal_nodes,
+            p.bus,
+            p.r_c,
+            p.l_c,
+            np.full(self.n, p.lc_dynamic),
+            p.pcc_closed,
+            "coupling",
+        )
         return next_node + self.n
 
     def terminal_voltage(self, xb, i_br, t, ctx):
@@ -297,8 +342,9 @@ class GFrBlock(RowBlock):
 
     def derivatives_jvp(self, xb, dxb, v, dv, i_br, di_br, omega_com, domega_com, t, ctx):
         b = self.branches
-        d, dd = self.derivatives_full_jvp(self.unpack(xb), self.unpack_jvp(dxb), i_br[b], di_br[b],
-                                          omega_com, domega_com)
+        d, dd = self.derivatives_full_jvp(
+            self.unpack(xb), self.unpack_jvp(dxb), i_br[b], di_br[b], omega_com, domega_com
+        )
         return self.pack(d), dd[self.present]
 
     def measure_jvp(self, xb, dxb, v, dv, i_br, di_br, ctx):
@@ -309,10 +355,18 @@ class GFrBlock(RowBlock):
         m = self.measure(xb, v, i_br, ctx)
         v_pcc, dv_pcc = _k(v[self.p.bus]), dv[self.p.bus]
         absv = lambda z, dz: (np.conj(z) * dz).real / np.abs(z)  # d|a| = Re(conj(a) da)/|a|
-        dm = dict(freq=da["omega"], v=absv(_k(a["v_o"]), da["v_o"]), p_f=da["pf"], q_f=da["qf"], p=da["p"],
-                  q=da["q"], v_pcc=absv(v_pcc, dv_pcc),
-                  theta_pcc=(dv_pcc / v_pcc).imag,  # d angle(a) = Im(da / a)
-                  w_star=dfull[R["w*"]].copy(), e_star=dfull[R["E*"]].copy())
+        dm = dict(
+            freq=da["omega"],
+            v=absv(_k(a["v_o"]), da["v_o"]),
+            p_f=da["pf"],
+            q_f=da["qf"],
+            p=da["p"],
+            q=da["q"],
+            v_pcc=absv(v_pcc, dv_pcc),
+            theta_pcc=(dv_pcc / v_pcc).imag,  # d angle(a) = Im(da / a)
+            w_star=dfull[R["w*"]].copy(),
+            e_star=dfull[R["E*"]].copy(),
+        )
         return m, dm
 
     def derivatives(self, xb, v, i_br, omega_com, t, ctx):
@@ -333,9 +387,18 @@ class GFrBlock(RowBlock):
         full = self.unpack(xb)
         a = self.algebraic(full, i_br[self.branches])
         v_pcc = v[self.p.bus]
-        return dict(freq=a["omega"], v=np.abs(a["v_o"]), p_f=a["pf"], q_f=a["qf"], p=a["p"], q=a["q"],
-                    v_pcc=np.abs(v_pcc), theta_pcc=np.angle(v_pcc), w_star=full[R["w*"]].copy(),
-                    e_star=full[R["E*"]].copy())
+        return dict(
+            freq=a["omega"],
+            v=np.abs(a["v_o"]),
+            p_f=a["pf"],
+            q_f=a["qf"],
+            p=a["p"],
+            q=a["q"],
+            v_pcc=np.abs(v_pcc),
+            theta_pcc=np.angle(v_pcc),
+            w_star=full[R["w*"]].copy(),
+            e_star=full[R["E*"]].copy(),
+        )
 
     def set_setpoints(self, xb, omega_star=None, e_star=None):
         """Write omega*_i, E*_i [pu] (NaN keeps a value)."""

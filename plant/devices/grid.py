@@ -26,8 +26,9 @@ class GridBlock(Block):
         if np.any((self.p.r <= 0) & (self.p.x <= 0)):
             raise ModelError("a main grid needs a non-zero source impedance (r or x)")
         # A purely resistive source impedance is a static branch (no inductor state).
-        self.branches = br.add(self.names, self.terminal_nodes, self.p.bus, self.p.r, self.p.x,
-                               self.p.x > 0, self.p.closed, "grid")
+        self.branches = br.add(
+            self.names, self.terminal_nodes, self.p.bus, self.p.r, self.p.x, self.p.x > 0, self.p.closed, "grid"
+        )
         return next_node + self.n
 
     def source(self, t: float) -> np.ndarray:
@@ -54,8 +55,11 @@ class GridBlock(Block):
         vb, dvb = v[self.p.bus], dv[self.p.bus]
         ds = dvb * np.conj(i)[:, None] + vb[:, None] * np.conj(di)  # s = v conj(i)
         return self.measure(xb, v, i_br, ctx), dict(
-            p=ds.real, q=ds.imag, v_pcc=(np.conj(vb)[:, None] * dvb).real / np.abs(vb)[:, None],
-            theta_pcc=(dvb / vb[:, None]).imag)
+            p=ds.real,
+            q=ds.imag,
+            v_pcc=(np.conj(vb)[:, None] * dvb).real / np.abs(vb)[:, None],
+            theta_pcc=(dvb / vb[:, None]).imag,
+        )
 
     def initial(self, pf, rot, i_br, ctx):
         v_b = pf.v_bus[self.p.bus]

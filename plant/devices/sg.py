@@ -48,8 +48,16 @@ class SgBlock(Block):
 
     def attach(self, br: Branches, next_node: int, n_bus: int) -> int:
         self.terminal_nodes = np.arange(next_node, next_node + self.n)
-        self.branches = br.add(self.names, self.terminal_nodes, self.p.bus, self.p.r_s, self.p.l_s,
-                               np.ones(self.n, bool), np.ones(self.n, bool), "stator")
+        self.branches = br.add(
+            self.names,
+            self.terminal_nodes,
+            self.p.bus,
+            self.p.r_s,
+            self.p.l_s,
+            np.ones(self.n, bool),
+            np.ones(self.n, bool),
+            "stator",
+        )
         return next_node + self.n
 
     # ----------------------------------------------------------------- equations
@@ -109,8 +117,11 @@ class SgBlock(Block):
         i, di = i_br[self.branches], di_br[self.branches]
         ds = dvb * np.conj(i)[:, None] + vb[:, None] * np.conj(di)  # s = v conj(i)
         return self.measure(xb, v, i_br, ctx), {
-            "freq": self._split_jvp(dxb)[1].copy(), "p": ds.real, "q": ds.imag,
-            "v": (np.conj(vb)[:, None] * dvb).real / np.abs(vb)[:, None]}
+            "freq": self._split_jvp(dxb)[1].copy(),
+            "p": ds.real,
+            "q": ds.imag,
+            "v": (np.conj(vb)[:, None] * dvb).real / np.abs(vb)[:, None],
+        }
 
     # ----------------------------------------------------------------- initialisation and output
     def _e0(self, pf, rot=1.0):

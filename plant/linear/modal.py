@@ -71,8 +71,11 @@ def modes(A: np.ndarray, names: Sequence[str] | None = None) -> ModalResult:
     W = solve(V, np.eye(len(lam), dtype=V.dtype))
     cond = float(np.linalg.cond(V))
     if cond > COND_WARN:
-        warnings.warn(f"eigenvector matrix is ill-conditioned (cond(V) = {cond:.2e}); "
-                      "participation factors are unreliable (clustered eigenvalues)", stacklevel=2)
+        warnings.warn(
+            f"eigenvector matrix is ill-conditioned (cond(V) = {cond:.2e}); "
+            "participation factors are unreliable (clustered eigenvalues)",
+            stacklevel=2,
+        )
     names = list(names) if names is not None else [f"x{j + 1}" for j in range(len(lam))]
     return ModalResult(lam, V, W, participation(V, W), names, cond)
 
@@ -103,8 +106,9 @@ def phase_magnitude(lam: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray
     return phase, np.abs(lam), (phase > 90.0) & (phase < 270.0)
 
 
-def parameter_sensitivity(build_A: Callable[[float], np.ndarray], alpha: float,
-                          rel_step: float = 1e-4) -> tuple[np.ndarray, np.ndarray]:
+def parameter_sensitivity(
+    build_A: Callable[[float], np.ndarray], alpha: float, rel_step: float = 1e-4
+) -> tuple[np.ndarray, np.ndarray]:
     """Eigenvalues of build_A(alpha) and their sensitivities d lambda_i / d alpha (3.2) to a model
     parameter: w_i^T (dA/d alpha) v_i, with dA/d alpha the central difference of the (exact) state
     matrices at alpha (1 +- rel_step); ``build_A`` re-solves the operating point for each value, so

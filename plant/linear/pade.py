@@ -19,8 +19,12 @@ def pade_coefficients(order: int) -> np.ndarray:
     """c_k = (2N-k)! N! / ((2N)! k! (N-k)!), k = 0..N: denominator sum c_k (sT)^k, numerator
     sum (-1)^k c_k (sT)^k (N = 3: [1, 1/2, 1/10, 1/120])."""
     N = order
-    return np.array([factorial(2 * N - k) * factorial(N) / (factorial(2 * N) * factorial(k) * factorial(N - k))
-                     for k in range(N + 1)])
+    return np.array(
+        [
+            factorial(2 * N - k) * factorial(N) / (factorial(2 * N) * factorial(k) * factorial(N - k))
+            for k in range(N + 1)
+        ]
+    )
 
 
 def pade3(T: float) -> SS:

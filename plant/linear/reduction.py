@@ -40,8 +40,9 @@ def _split(n: int, keep: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
     return np.flatnonzero(mask), np.flatnonzero(~mask)
 
 
-def _as_arrays(A: ArrayLike, B: ArrayLike, C: ArrayLike,
-               D: ArrayLike | None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _as_arrays(
+    A: ArrayLike, B: ArrayLike, C: ArrayLike, D: ArrayLike | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     A, B, C = (np.atleast_2d(np.asarray(M)) for M in (A, B, C))
     D = np.zeros((C.shape[0], B.shape[1])) if D is None else np.atleast_2d(np.asarray(D))
     return A, B, C, D
@@ -62,16 +63,19 @@ def residualise(A: ArrayLike, B: ArrayLike, C: ArrayLike, D: ArrayLike | None, k
     r, lr = _split(A.shape[0], keep)
     A22 = A[np.ix_(lr, lr)]
     if lr.size and np.linalg.cond(A22) > A22_COND_MAX:
-        raise ValueError("A22 of the eliminated states is singular (e.g. it contains a pure integrator); "
-                         "residualisation is undefined")
+        raise ValueError(
+            "A22 of the eliminated states is singular (e.g. it contains a pure integrator); "
+            "residualisation is undefined"
+        )
     K = -np.linalg.solve(A22, np.hstack([A[np.ix_(lr, r)], B[lr]])) if lr.size else np.zeros((0, len(r) + B.shape[1]))
-    Kx, Ku = K[:, :len(r)], K[:, len(r):]
+    Kx, Ku = K[:, : len(r)], K[:, len(r) :]
     A12, C2 = A[np.ix_(r, lr)], C[:, lr]
     return Reduced(A[np.ix_(r, r)] + A12 @ Kx, B[r] + A12 @ Ku, C[:, r] + C2 @ Kx, D + C2 @ Ku, r, Kx, Ku)
 
 
-def balanced_reduce(A: ArrayLike, B: ArrayLike, C: ArrayLike, D: ArrayLike | None, r: int,
-                    method: str = "residualise") -> Reduced:
+def balanced_reduce(
+    A: ArrayLike, B: ArrayLike, C: ArrayLike, D: ArrayLike | None, r: int, method: str = "residualise"
+) -> Reduced:
     """Reduced-order balanced realisation (§A.4.2): balance ((3.9)-(3.11), Laub et al. 1987), keep the r balanced
     states with the largest HSVs, residualise (DC gain kept) or truncate (bound 2 sum of neglected g)
     the others. The states are balanced states, not physical ones."""
@@ -81,9 +85,15 @@ def balanced_reduce(A: ArrayLike, B: ArrayLike, C: ArrayLike, D: ArrayLike | Non
     return reduce(bal.T @ A @ bal.Tinv, bal.T @ B, C @ bal.Tinv, D, np.arange(r))
 
 
-def modal_reduce(A: ArrayLike, B: ArrayLike, C: ArrayLike, D: ArrayLike | None, keep_modes: Sequence[int],
-                 method: str = "residualise") -> Reduced:
-    """"Reduced diagonal" model (§A.4.2): modal coordinates, then residualise (or truncate) the
+def modal_reduce(
+    A: ArrayLike,
+    B: ArrayLike,
+    C: ArrayLike,
+    D: ArrayLike | None,
+    keep_modes: Sequence[int],
+    method: str = "residualise",
+) -> Reduced:
+    """ "Reduced diagonal" model (§A.4.2): modal coordinates, then residualise (or truncate) the
     modes not in ``keep_modes`` (indices into :func:`modes` order; must be closed under complex
     conjugation). A real invariant-subspace basis (Re v, Im v per pair) is used, so the reduced
     model is real and block-diagonal in the kept modes, and residualisation keeps G(0)."""

@@ -80,8 +80,15 @@ def _unstable(lam: np.ndarray, offset: float) -> np.ndarray:
     return lam.real >= -offset * np.maximum(1.0, np.abs(lam.imag))
 
 
-def balanced_realization(A: np.ndarray, B: np.ndarray, C: np.ndarray, *, g_unstable: str | float = "error",
-                         offset: float = 1e-8, tol: float = 1e-14) -> Balanced:
+def balanced_realization(
+    A: np.ndarray,
+    B: np.ndarray,
+    C: np.ndarray,
+    *,
+    g_unstable: str | float = "error",
+    offset: float = 1e-8,
+    tol: float = 1e-14,
+) -> Balanced:
     """Square-root balanced realisation (3.9)-(3.11): T Wc T^T = T^-T Wo T^-1 = diag(g).
 
     Unstable or marginal modes (Re(s) >= -offset*max(1, |Im s|)) raise a ValueError naming
@@ -95,11 +102,16 @@ def balanced_realization(A: np.ndarray, B: np.ndarray, C: np.ndarray, *, g_unsta
     bad = _unstable(lam, offset)
     if bad.any():
         if isinstance(g_unstable, str) or not 0 < g_unstable < np.inf:
-            raise ValueError(f"the Gramians need an asymptotically stable A; unstable or marginal "
-                             f"eigenvalues: {np.sort_complex(lam[bad])}. Remove integrator invariances "
-                             f"(e.g. choose a reference angle) or pass g_unstable=1e6 (VFlexP).")
-        warnings.warn(f"{bad.sum()} unstable/marginal modes given HSV {g_unstable:g}: the relevance is "
-                      "only approximate and dominated by them", stacklevel=2)
+            raise ValueError(
+                f"the Gramians need an asymptotically stable A; unstable or marginal "
+                f"eigenvalues: {np.sort_complex(lam[bad])}. Remove integrator invariances "
+                f"(e.g. choose a reference angle) or pass g_unstable=1e6 (VFlexP)."
+            )
+        warnings.warn(
+            f"{bad.sum()} unstable/marginal modes given HSV {g_unstable:g}: the relevance is "
+            "only approximate and dominated by them",
+            stacklevel=2,
+        )
         S, Z, ns = schur(A, output="real", sort=lambda re, im: re < -offset * max(1.0, abs(im)))
         X = solve_sylvester(S[:ns, :ns], -S[ns:, ns:], -S[:ns, ns:])
         F = np.eye(n)
@@ -116,8 +128,11 @@ def balanced_realization(A: np.ndarray, B: np.ndarray, C: np.ndarray, *, g_unsta
         g = g1
     floor = tol * g1[0] if ns else 0.0
     if np.any(g1 < floor):
-        warnings.warn(f"{np.sum(g1 < floor)} Hankel singular values below tol*g_1 = {floor:.1e} were floored "
-                      "(non-minimal or numerically negligible states)", stacklevel=2)
+        warnings.warn(
+            f"{np.sum(g1 < floor)} Hankel singular values below tol*g_1 = {floor:.1e} were floored "
+            "(non-minimal or numerically negligible states)",
+            stacklevel=2,
+        )
     kept = g1[g1 >= floor]
     if kept.size > 1 and np.any(-np.diff(kept) / kept[:-1] < HSV_GAP_WARN):
         warnings.warn("repeated Hankel singular values: the balanced basis (and P_bar) is not unique", stacklevel=2)
@@ -178,9 +193,19 @@ class RelevanceResult:
         return dict(sorted(out.items(), key=lambda kv: -kv[1]))
 
 
-def relevance(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray | None = None,
-              names: Sequence[str] | None = None, normalisation: str = "max", *, method: str = "rel",
-              g_unstable: str | float = "error", nonminimal: str = "zero", tol: float = 1e-14) -> RelevanceResult:
+def relevance(
+    A: np.ndarray,
+    B: np.ndarray,
+    C: np.ndarray,
+    D: np.ndarray | None = None,
+    names: Sequence[str] | None = None,
+    normalisation: str = "max",
+    *,
+    method: str = "rel",
+    g_unstable: str | float = "error",
+    nonminimal: str = "zero",
+    tol: float = 1e-14,
+) -> RelevanceResult:
     """Relevance coefficient of every state (§3.3, (3.12)-(3.15)).
 
     method='rel' ("Rel."): R_hat_lambda = g^T P_bar (3.12) with P_bar the participation (3.6) of the
@@ -209,9 +234,16 @@ def relevance(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray | None 
         rl_hat = bal.g @ Pbar
         if nonminimal == "zero":
             rl_hat[flagged] = 0.0
-        bal_fields = {"hsv": bal.g, "Ab": bal.T @ A @ bal.Tinv, "Bb": bal.T @ B, "Cb": C @ bal.Tinv,
-                      "Db": None if D is None else np.atleast_2d(np.asarray(D, dtype=float)),
-                      "T": bal.T, "Tinv": bal.Tinv, "Pbar": Pbar}
+        bal_fields = {
+            "hsv": bal.g,
+            "Ab": bal.T @ A @ bal.Tinv,
+            "Bb": bal.T @ B,
+            "Cb": C @ bal.Tinv,
+            "Db": None if D is None else np.atleast_2d(np.asarray(D, dtype=float)),
+            "T": bal.T,
+            "Tinv": bal.Tinv,
+            "Pbar": Pbar,
+        }
     elif method == "rel_approx":
         if np.any(m.lam.real >= 0):
             raise ValueError(f"'rel_approx' needs Re(lambda) < 0; offending eigenvalues: {m.lam[m.lam.real >= 0]}")
@@ -220,8 +252,18 @@ def relevance(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray | None 
         raise ValueError("method must be 'rel' or 'rel_approx'")
     r_lambda = rl_hat / rl_hat.max()
     rx_hat = m.P @ r_lambda
-    return RelevanceResult(m.names, rx_hat / rx_hat.max(), rx_hat / rx_hat.sum(), rx_hat, r_lambda, rl_hat,
-                           m, normalisation, flagged, **bal_fields)
+    return RelevanceResult(
+        m.names,
+        rx_hat / rx_hat.max(),
+        rx_hat / rx_hat.sum(),
+        rx_hat,
+        r_lambda,
+        rl_hat,
+        m,
+        normalisation,
+        flagged,
+        **bal_fields,
+    )
 
 
 def eig_order(modal: ModalResult) -> np.ndarray:
@@ -237,8 +279,15 @@ def eig_order(modal: ModalResult) -> np.ndarray:
     return rank
 
 
-def relevance_on_subspace(A: np.ndarray, B: np.ndarray, C: np.ndarray, N: np.ndarray, D: np.ndarray | None = None,
-                          names: Sequence[str] | None = None, **kw: Any) -> RelevanceResult:
+def relevance_on_subspace(
+    A: np.ndarray,
+    B: np.ndarray,
+    C: np.ndarray,
+    N: np.ndarray,
+    D: np.ndarray | None = None,
+    names: Sequence[str] | None = None,
+    **kw: Any,
+) -> RelevanceResult:
     """Relevance of the original states of a system whose motion lives on range(N).
 
     ``N`` (n x r, orthonormal columns) spans an A-invariant subspace holding range(A) and range(B):
@@ -253,5 +302,6 @@ def relevance_on_subspace(A: np.ndarray, B: np.ndarray, C: np.ndarray, N: np.nda
     rx_hat = P @ r.r_lambda
     names = list(names) if names is not None else [f"x{j + 1}" for j in range(A.shape[0])]
     modal = ModalResult(r.modal.lam, Vx, Wx, P, names, r.modal.cond)
-    return dataclasses.replace(r, names=names, rc_max=rx_hat / rx_hat.max(), rc_sum=rx_hat / rx_hat.sum(),
-                               rx_hat=rx_hat, modal=modal)
+    return dataclasses.replace(
+        r, names=names, rc_max=rx_hat / rx_hat.max(), rc_sum=rx_hat / rx_hat.sum(), rx_hat=rx_hat, modal=modal
+    )

@@ -26,8 +26,15 @@ from . import Records
 class AdaptiveSolver:
     name = "adaptive"
 
-    def __init__(self, model: Model, h: float, method: str = "BDF", rtol: float = 1e-6, atol: float = 1e-9,
-                 jac: str | Callable[[float, np.ndarray], np.ndarray] | None = "exact"):
+    def __init__(
+        self,
+        model: Model,
+        h: float,
+        method: str = "BDF",
+        rtol: float = 1e-6,
+        atol: float = 1e-9,
+        jac: str | Callable[[float, np.ndarray], np.ndarray] | None = "exact",
+    ):
         """``jac``: "exact" (``Model.jacobian``), any jac(t, x), or None (scipy's own finite differences)."""
         self.model, self.h, self.method, self.rtol, self.atol = model, float(h), method, rtol, atol
         if isinstance(jac, str) and jac != "exact":
@@ -51,9 +58,16 @@ class AdaptiveSolver:
         # Time counted from the start of the call: the tiny-shunt transient after an event needs steps
         # far below the float spacing of an absolute time of tens of seconds.
         t0, m, jac = self.t, self.model, self.jac
-        sol = solve_ivp(lambda tau, x: m.rhs(t0 + tau, x), (0.0, t_end - t0), self.x, method=self.method,
-                        jac=None if jac is None else (lambda tau, x: jac(t0 + tau, x)), rtol=self.rtol,
-                        atol=self.atol, dense_output=nrec > 0)
+        sol = solve_ivp(
+            lambda tau, x: m.rhs(t0 + tau, x),
+            (0.0, t_end - t0),
+            self.x,
+            method=self.method,
+            jac=None if jac is None else (lambda tau, x: jac(t0 + tau, x)),
+            rtol=self.rtol,
+            atol=self.atol,
+            dense_output=nrec > 0,
+        )
         if not sol.success:
             raise RunError(f"adaptive solver ({self.method}) failed at t = {t0 + sol.t[-1]:.6f} s: {sol.message}")
         self.stats["steps"] += sol.t.size - 1

@@ -228,8 +228,7 @@ def _run(n_steps, n_be, h, wb, t0, rec_every, br, lu, caps, src, cv, st, rec):
     br_frm, br_to, br_role, br_G, br_c1, br_c2 = br
     cap_bus, cap_k, cap_G = caps
     src_node, src_v, src_w = src
-    (cv_bus, cv_br, Pm, Qm, PBe, PBo, Yn, Kc, PDw, PDwo, PDfr, PDfro,
-     m_p, n_q, m_d, tau, ideal, zvi_w, active) = cv
+    (cv_bus, cv_br, Pm, Qm, PBe, PBo, Yn, Kc, PDw, PDwo, PDfr, PDfro, m_p, n_q, m_d, tau, ideal, zvi_w, active) = cv
     i_br, v_node, i_cap, xc, sc, hist, rot = st
     rec_t, rec_i_br, rec_v_node, rec_xc, rec_sc = rec
     nbr = br_frm.shape[0]
@@ -441,7 +440,7 @@ class EmtSolver:
         self.model, self.h = model, float(h)
         g = self.gfr = model.need_gfr()
         self.ni = len(INNER) if np.any(g.wc > 0) else len(INNER) - 1  # v_o is the fourth
-        self.inner = INNER[:self.ni]
+        self.inner = INNER[: self.ni]
         self.A, self.Be, self.Bo, self.Dw, self.Dwo, self.Dfr, self.Dfro = _inner_matrices(model, self.ni)
         self.t = 0.0
         self._build()
@@ -482,8 +481,9 @@ class EmtSolver:
         # bus capacitors
         caps = np.flatnonzero(m.bus_c > 0)
         cp = m.bus_c[caps] / wb
-        self.caps = KernelCapacitors(caps.astype(np.int64), (2 * cp / h).astype(complex),
-                                     (2 * cp / h + 1j * m.bus_c[caps]).astype(complex))
+        self.caps = KernelCapacitors(
+            caps.astype(np.int64), (2 * cp / h).astype(complex), (2 * cp / h + 1j * m.bus_c[caps]).astype(complex)
+        )
         # nodal matrix over the buses: branch companions, capacitors, static shunts
         on = (role != ROLE_COUPLING) & (G != 0)
         f, t, y = br.frm[on], br.to[on], G[on]
@@ -494,9 +494,12 @@ class EmtSolver:
         cols = np.concatenate([f[from_bus], t[t >= 0], t[both], f[both], caps, gb])
         vals = np.concatenate([y[from_bus], y[t >= 0], -y[both], -y[both], self.caps.G, m.bus_g[gb].astype(complex)])
         Y = sp.csc_matrix((vals, (rows, cols)), shape=(nb, nb))
-        net = KernelNetwork(KernelBranches(br.frm.astype(np.int64), br.to.astype(np.int64), role,
-                                           G.astype(complex), c1, c2),
-                            np.arange(m.n_nodes), np.arange(br.n), Y)
+        net = KernelNetwork(
+            KernelBranches(br.frm.astype(np.int64), br.to.astype(np.int64), role, G.astype(complex), c1, c2),
+            np.arange(m.n_nodes),
+            np.arange(br.n),
+            Y,
+        )
         if not np.any(dyn & (role != ROLE_COUPLING)) and caps.size == 0:
             net = self._kron(net)
         self.branches = net.branches
@@ -508,25 +511,39 @@ class EmtSolver:
         self.br_of[self.br_model[self.br_model >= 0]] = np.flatnonzero(self.br_model >= 0)
         self.cv_bus = self.node_of[g.p.bus]
         Y = (Y + sp.csc_matrix((self.Yn, (self.cv_bus, self.cv_bus)), shape=Y.shape)).tocsc()
-        lu = spla.splu(Y, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                       options=dict(SymmetricMode=True))
+        lu = spla.splu(Y, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options=dict(SymmetricMode=True))
         L, U = lu.L.tocsc(), lu.U.tocsc()
         L.sort_indices(), U.sort_indices()
         Ud = U.data[U.indptr[1:] - 1]  # the diagonal is the last entry of each sorted column
-        self.lu = KernelLU(L.indptr.astype(np.int64), L.indices.astype(np.int64), L.data.astype(complex),
-                           U.indptr.astype(np.int64), U.indices.astype(np.int64), U.data.astype(complex),
-                           (1.0 / Ud).astype(complex), lu.perm_r.astype(np.int64), lu.perm_c.astype(np.int64))
+        self.lu = KernelLU(
+            L.indptr.astype(np.int64),
+            L.indices.astype(np.int64),
+            L.data.astype(complex),
+            U.indptr.astype(np.int64),
+            U.indices.astype(np.int64),
+            U.data.astype(complex),
+            (1.0 / Ud).astype(complex),
+            lu.perm_r.astype(np.int64),
+            lu.perm_c.astype(np.int64),
+        )
         self.nnz = L.nnz + U.nnz
         if m.grid is not None:
-            self.sources = KernelSources(self.node_of[np.asarray(m.grid_node, np.int64)],
-                                         (m.grid.p.v * np.exp(1j * m.grid.p.theta)).astype(complex),
-                                         (wb * (m.grid.p.f_pu - 1.0)).astype(float))
+            self.sources = KernelSources(
+                self.node_of[np.asarray(m.grid_node, np.int64)],
+                (m.grid.p.v * np.exp(1j * m.grid.p.theta)).astype(complex),
+                (wb * (m.grid.p.f_pu - 1.0)).astype(float),
+            )
         else:
             self.sources = KernelSources(np.zeros(0, np.int64), np.zeros(0, complex), np.zeros(0))
         self.conv = self._converters()
         # The kernel takes its inputs as plain tuples (see _run); these change only here.
         self._kernel_inputs: tuple[tuple, tuple, tuple, tuple, tuple] = (
-            tuple(self.branches), tuple(self.lu), tuple(self.caps), tuple(self.sources), tuple(self.conv))
+            tuple(self.branches),
+            tuple(self.lu),
+            tuple(self.caps),
+            tuple(self.sources),
+            tuple(self.conv),
+        )
         self.n_be = 2
 
     def _kron(self, net: KernelNetwork) -> KernelNetwork:
@@ -559,8 +576,14 @@ class EmtSolver:
         k_G = np.concatenate([G[cpl], (T[:, to[src]] * G[src]).T.ravel()])
         zeros = np.zeros(n_tr, complex)
         k_role = np.concatenate([np.full(n_cpl, ROLE_COUPLING), np.full(n_tr, ROLE_KNOWN)]).astype(np.int64)
-        branches = KernelBranches(k_frm.astype(np.int64), k_to.astype(np.int64), k_role, k_G.astype(complex),
-                                  np.concatenate([c1[cpl], zeros]), np.concatenate([c2[cpl], zeros]))
+        branches = KernelBranches(
+            k_frm.astype(np.int64),
+            k_to.astype(np.int64),
+            k_role,
+            k_G.astype(complex),
+            np.concatenate([c1[cpl], zeros]),
+            np.concatenate([c2[cpl], zeros]),
+        )
         return KernelNetwork(branches, node_model, np.concatenate([cpl, np.full(n_tr, -1)]), sp.csc_matrix(Yred))
 
     # ------------------------------------------------------------------ state exchange
@@ -639,21 +662,53 @@ class EmtSolver:
         """The converters' kernel inputs. The droop constants and the service flags are the model's
         own arrays (a trip changes ``in_service`` in place)."""
         g, p = self.gfr, self.gfr.p
-        return KernelConverters(self.cv_bus, self.br_of[g.branches], self.Pm, self.Qm, self.PBe, self.PBo,
-                                self.Yn, self.Kc, self.PDw, self.PDwo, self.PDfr, self.PDfro,
-                                p.m_p, p.n_q, p.m_d, p.tau_f, g.ideal, self.zvi_w, g.in_service)
+        return KernelConverters(
+            self.cv_bus,
+            self.br_of[g.branches],
+            self.Pm,
+            self.Qm,
+            self.PBe,
+            self.PBo,
+            self.Yn,
+            self.Kc,
+            self.PDw,
+            self.PDwo,
+            self.PDfr,
+            self.PDfro,
+            p.m_p,
+            p.n_q,
+            p.m_d,
+            p.tau_f,
+            g.ideal,
+            self.zvi_w,
+            g.in_service,
+        )
 
     def advance(self, n_steps: int, record_every: int = 0) -> Records:
         """Advance n_steps of h; returns (times [s], states in the model layout) every
         ``record_every`` steps."""
         nrec = n_steps // record_every if record_every else 0
         nbr, nn, ncv = self.i_br.size, self.v_node.size, self.sc.shape[0]
-        rec = KernelRecords(np.zeros(nrec), np.zeros((nrec, nbr), complex), np.zeros((nrec, nn), complex),
-                            np.zeros((nrec, ncv, self.ni), complex), np.zeros((nrec, ncv, N_SC)))
+        rec = KernelRecords(
+            np.zeros(nrec),
+            np.zeros((nrec, nbr), complex),
+            np.zeros((nrec, nn), complex),
+            np.zeros((nrec, ncv, self.ni), complex),
+            np.zeros((nrec, ncv, N_SC)),
+        )
         state = KernelState(self.i_br, self.v_node, self.i_cap, self.xc, self.sc, self.hist, self.rot)
         n_half = self.n_be if n_steps > 0 else 0  # two BE half steps replace the first TR step
-        t, got = _run(n_steps + n_half // 2, n_half, self.h, self.model.omega_b, self.t, max(record_every, 1),
-                      *self._kernel_inputs, tuple(state), tuple(rec))
+        t, got = _run(
+            n_steps + n_half // 2,
+            n_half,
+            self.h,
+            self.model.omega_b,
+            self.t,
+            max(record_every, 1),
+            *self._kernel_inputs,
+            tuple(state),
+            tuple(rec),
+        )
         self.t = t
         self.n_be = 0
         return Records(rec.t[:got], lambda: self._to_x(rec.i_br[:got], rec.xc[:got], rec.sc[:got], rec.v_node[:got]))
@@ -663,7 +718,15 @@ class EmtSolver:
         p = self.gfr.p
         sc = self.sc
         v_pcc = self.v_node[self.cv_bus]
-        return dict(freq=sc[:, SC_W_STAR] - p.m_p * sc[:, SC_PF], v=np.abs(self.xc[:, XC_VO]),
-                    p_f=sc[:, SC_PF].copy(), q_f=sc[:, SC_QF].copy(), p=sc[:, SC_P].copy(), q=sc[:, SC_Q].copy(),
-                    v_pcc=np.abs(v_pcc), theta_pcc=np.angle(v_pcc), w_star=sc[:, SC_W_STAR].copy(),
-                    e_star=sc[:, SC_E_STAR].copy())
+        return dict(
+            freq=sc[:, SC_W_STAR] - p.m_p * sc[:, SC_PF],
+            v=np.abs(self.xc[:, XC_VO]),
+            p_f=sc[:, SC_PF].copy(),
+            q_f=sc[:, SC_QF].copy(),
+            p=sc[:, SC_P].copy(),
+            q=sc[:, SC_Q].copy(),
+            v_pcc=np.abs(v_pcc),
+            theta_pcc=np.angle(v_pcc),
+            w_star=sc[:, SC_W_STAR].copy(),
+            e_star=sc[:, SC_E_STAR].copy(),
+        )

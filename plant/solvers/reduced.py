@@ -177,8 +177,9 @@ class ReducedSolver:
             net = ReducedNetwork(self.Yr, self.vg, self.wg)
             cv = ReducedConverters(p.m_p, p.n_q, p.m_d, p.tau_f, self.wstar, self.estar)
             self._inputs = (tuple(net), tuple(cv))
-        self.t, got = _rk4(n_steps, self.h, self.t, self.y, *self._inputs, self.model.omega_b, record_every,
-                           rec_t, rec_y)
+        self.t, got = _rk4(
+            n_steps, self.h, self.t, self.y, *self._inputs, self.model.omega_b, record_every, rec_t, rec_y
+        )
         return Records(rec_t[:got], lambda: self._to_x(rec_y[:got]))
 
     def set_setpoints(self, omega_star: ArrayLike | None = None, e_star: ArrayLike | None = None) -> None:

@@ -35,8 +35,24 @@ SCENARIO = "ch3_case1"
 
 
 def start_agent(run, router, mode):
-    return subprocess.Popen([sys.executable, "-m", "gridswarm", "agent", SCENARIO, "--dg", "DG2", "--run", run,
-                             "--endpoint", router, "--mode", mode], cwd=ROOT)
+    return subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "gridswarm",
+            "agent",
+            SCENARIO,
+            "--dg",
+            "DG2",
+            "--run",
+            run,
+            "--endpoint",
+            router,
+            "--mode",
+            mode,
+        ],
+        cwd=ROOT,
+    )
 
 
 @pytest.mark.zenoh

@@ -11,7 +11,6 @@ Lockstep like the swarm: every agent steps on Meas(k) with the deliveries due at
 points change; a message sent at k is delivered at k + delay (in periods).
 """
 
-
 import numpy as np
 import pytest
 from gridswarm.agents.graph import CommGraph
@@ -118,9 +117,12 @@ def test_step_is_euler_of_rates_and_buffers():
     assert msg.seq == 5 and sp.omega_star == 1.025 and sp.e_star == 1.03 and ag.sent == 1
     # with a held neighbour value: Euler of consensus_rates
     sp = ag.step(meas(6), [dlv(5, 0.998)])
-    dw, de = consensus_rates(LocalMeas.of(meas(6)), {"DG1": NeighbourValue(0.998, 0.02, 0.01, 1.0)},
-                             {"DG1": 1.0}, 0.0, p)
-    assert sp.omega_star == pytest.approx(1.025 + T_S * dw, abs=1e-15) and sp.e_star == pytest.approx(1.03 + T_S * de, abs=1e-15)
+    dw, de = consensus_rates(
+        LocalMeas.of(meas(6)), {"DG1": NeighbourValue(0.998, 0.02, 0.01, 1.0)}, {"DG1": 1.0}, 0.0, p
+    )
+    assert sp.omega_star == pytest.approx(1.025 + T_S * dw, abs=1e-15) and sp.e_star == pytest.approx(
+        1.03 + T_S * de, abs=1e-15
+    )
     w0 = sp.omega_star
     sp = ag.step(meas(7), [dlv(4, 0.9)])  # older than the held one: ignored
     assert ag.held["DG1"].seq == 5 and ag.ignored == 1

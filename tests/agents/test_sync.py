@@ -46,8 +46,19 @@ DEG = math.pi / 180
 
 def reading(t, p_f=0.25, w_star=1.0, seq=None, freq=None, e_star=1.0, in_service=True):
     seq = int(round(t / T_S)) if seq is None else seq
-    return NS(seq=seq, t=t, freq=w_star - M_P * p_f if freq is None else freq, v=1.0, p_f=p_f, q_f=0.0,
-              w_star=w_star, e_star=e_star, m_p=M_P, n_q=1e-3, in_service=in_service)
+    return NS(
+        seq=seq,
+        t=t,
+        freq=w_star - M_P * p_f if freq is None else freq,
+        v=1.0,
+        p_f=p_f,
+        q_f=0.0,
+        w_star=w_star,
+        e_star=e_star,
+        m_p=M_P,
+        n_q=1e-3,
+        in_service=in_service,
+    )
 
 
 def pcc(t, theta_deg, df_hz=0.0, dv=0.0, p_pcc=math.nan):
@@ -56,8 +67,9 @@ def pcc(t, theta_deg, df_hz=0.0, dv=0.0, p_pcc=math.nan):
 
 def leader(params=None, g=0.0, secondary=None, **kw):
     params = params or SyncParams(**kw)
-    return SyncLeader("DG1", {}, g, secondary or SecondaryParams(c_f=30.0, c_v=0.0), params, T_S, OMEGA_B, S_B, F_B,
-                      M_P, 4.0)
+    return SyncLeader(
+        "DG1", {}, g, secondary or SecondaryParams(c_f=30.0, c_v=0.0), params, T_S, OMEGA_B, S_B, F_B, M_P, 4.0
+    )
 
 
 # ---------------------------------------------------------------------------------------- measurement
@@ -167,8 +179,16 @@ def test_closing_check_hold_uses_measurement_time():
 # ---------------------------------------------------------------------------------------- state machine
 
 
-def run_script(ld, theta_deg, t_end, df_hz=lambda t: 0.0, dv=lambda t: 0.0, delay=0, p_f=lambda t: 0.25,
-               dso=lambda req, k: ("close", 1)):
+def run_script(
+    ld,
+    theta_deg,
+    t_end,
+    df_hz=lambda t: 0.0,
+    dv=lambda t: 0.0,
+    delay=0,
+    p_f=lambda t: 0.25,
+    dso=lambda req, k: ("close", 1),
+):
     """Step ``ld`` with scripted PCC angles; the DSO answers a close request after n periods (closing the
     breaker: ``("close", n)``), refuses it (``("refuse", n)``) or ignores it (None)."""
     out, answer, closed = [], None, False
@@ -182,8 +202,9 @@ def run_script(ld, theta_deg, t_end, df_hz=lambda t: 0.0, dv=lambda t: 0.0, dela
             else:
                 reply = NS(ok=False, text="not permitted")
             answer = None
-        o = ld.step(reading(t, p_f(t), w_star=ld.inner.w_star if ld.inner.w_star is not None else 1.0), [], m,
-                    breaker, reply)
+        o = ld.step(
+            reading(t, p_f(t), w_star=ld.inner.w_star if ld.inner.w_star is not None else 1.0), [], m, breaker, reply
+        )
         if o.request is not None and o.request.kind == "close":
             a = dso(o.request, k)
             answer = None if a is None else (a[0], k + a[1])
@@ -196,8 +217,12 @@ def first(out, cond):
 
 
 def test_sequence_s0_to_s5_with_bumpless_switch():
-    ld = leader(t_start=1.0, hold_s=1.0, setpoints=(PowerStep(2.0, None, 4000.0),),
-                secondary=SecondaryParams(c_f=30.0, c_v=0.0, t_on=0.5))
+    ld = leader(
+        t_start=1.0,
+        hold_s=1.0,
+        setpoints=(PowerStep(2.0, None, 4000.0),),
+        secondary=SecondaryParams(c_f=30.0, c_v=0.0, t_on=0.5),
+    )
     theta = lambda t: max(0.0, 30.0 * (4.0 - t) / 3.0)  # 30 deg at 1 s, 0 from 4 s on
     out = run_script(ld, theta, 10.0)
     states = [o.state for _, o, _ in out]
@@ -397,14 +422,39 @@ def test_closed_loop_sync_close_and_track():
     mg = ToyMG()
     names = ["DG1", "DG2", "DG3", "DG4"]
     sec = SecondaryParams(c_f=30.0, c_v=0.0)
-    ld = SyncLeader("DG1", {}, 0.0, sec, SyncParams(t_start=1.0, setpoints=(PowerStep(5.0, None, 4000.0),)), T_S,
-                    OMEGA_B, S_B, F_B, M_P, droop_ratio_sum(mg.m_p))
+    ld = SyncLeader(
+        "DG1",
+        {},
+        0.0,
+        sec,
+        SyncParams(t_start=1.0, setpoints=(PowerStep(5.0, None, 4000.0),)),
+        T_S,
+        OMEGA_B,
+        S_B,
+        F_B,
+        M_P,
+        droop_ratio_sum(mg.m_p),
+    )
     fol = [SecondaryAgent(names[i], {names[i - 1]: 1.0}, 0.0, sec, T_S) for i in range(1, 4)]
     inbox, close_at, hist = {n: [] for n in names}, None, []
     for k in range(int(round(26.0 / T_S))):
         p, th, p_grid = mg.flows()
-        rs = [NS(seq=k, t=mg.t, freq=mg.w_star[i] - M_P * mg.pf[i], v=1.0, p_f=mg.pf[i], q_f=0.0, w_star=mg.w_star[i],
-                 e_star=1.0, m_p=M_P, n_q=0.0, in_service=True) for i in range(4)]
+        rs = [
+            NS(
+                seq=k,
+                t=mg.t,
+                freq=mg.w_star[i] - M_P * mg.pf[i],
+                v=1.0,
+                p_f=mg.pf[i],
+                q_f=0.0,
+                w_star=mg.w_star[i],
+                e_star=1.0,
+                m_p=M_P,
+                n_q=0.0,
+                in_service=True,
+            )
+            for i in range(4)
+        ]
         m = NS(t=mg.t, theta_diff=th, dfreq=math.nan, dv=0.0, p_pcc=-p_grid)  # slip estimated by the leader
         breaker = None
         if close_at is not None and k >= close_at:
@@ -427,9 +477,9 @@ def test_closed_loop_sync_close_and_track():
     t_close = t[k_close]
     # synchronised in about the reduced model's 8.6-8.9 s (thesis lab: "ten seconds, approximately")
     assert 7.0 < t_close - 1.0 < 11.0
-    assert np.all(np.abs(th[k_close - int(1.0 / T_S):k_close]) < math.radians(2.0))
+    assert np.all(np.abs(th[k_close - int(1.0 / T_S) : k_close]) < math.radians(2.0))
     assert abs(w1[k_close] - w1[k_close - 1]) < 1e-12  # bumpless switch to (4.12)
-    dp = np.max(np.abs(pf[k_close:k_close + 100] - pf[k_close - 1]))
+    dp = np.max(np.abs(pf[k_close : k_close + 100] - pf[k_close - 1]))
     assert dp < 0.02  # < 200 W per converter at the close ("negligible")
     # +4 kW for the MG: every converter +1 kW = 0.1 pu, shared equally (4.9), (4.13)
     assert np.allclose(pf[-1], pf[k_close - 1].mean() + 0.1, atol=2e-3)
@@ -447,15 +497,19 @@ def write(tmp_path, body):
     from gridswarm.scenario import SCENARIO_DIR
 
     f = tmp_path / "case.toml"
-    f.write_text(f'extends = "{SCENARIO_DIR / "ch4_four_dg.toml"}"\n\n[secondary]\nc_f = 30.0\nc_v = 0.0\n'
-                 f'leader = []\n\n{body}')
+    f.write_text(
+        f'extends = "{SCENARIO_DIR / "ch4_four_dg.toml"}"\n\n[secondary]\nc_f = 30.0\nc_v = 0.0\nleader = []\n\n{body}'
+    )
     return f
 
 
 def test_sync_section_loads(tmp_path):
     from gridswarm.scenario import load_scenario
 
-    sc = load_scenario(write(tmp_path, """[sync]
+    sc = load_scenario(
+        write(
+            tmp_path,
+            """[sync]
 t_start = 5.0
 clip_pu = 0.003
 volt_tol_pu = false
@@ -477,7 +531,9 @@ p_g_kw = 14.0
 [[sync.setpoint]]
 after_close_s = 5.0
 dp_g_kw = 4.0
-"""))
+""",
+        )
+    )
     s = sc.sync
     assert s.leader == "DG1" and s.pcc_delay_s == 0.0032 and s.params.volt_tol_pu is None
     assert s.params.k_ps == pytest.approx(0.0155, rel=0.005) and s.params.k_is == pytest.approx(0.0062, rel=0.01)
@@ -490,20 +546,26 @@ dp_g_kw = 4.0
     assert load_scenario(write(tmp_path, "")).sync is None
 
 
-@pytest.mark.parametrize("body, match", [
-    ("[sync]\nleader = 'DG9'\n", "leader 'DG9' is not a converter"),
-    ("[sync]\nk_pss = 0.1\n", "unknown key 'k_pss'"),
-    ("[sync]\nhold_s = -1\n", "hold_s' must be >= 0"),
-    ("[sync]\nk_ps = 0.01\n[sync.design]\nomega_0 = 1.0\n", "either k_ps and k_is or a"),
-    ("[sync]\n[sync.design]\nomega_0 = 1.0\nphi_m_deg = 95\nx12_ohm = 6.2832\nm_p = 2e-4\nc_f = 30\ndelay_s = 0.03\n",
-     "no PI meets this design.*reachable margins"),
-    ("[sync]\n[sync.design]\nomega_0 = 1.0\nphi_m_deg = 60\n", "missing key 'x12_ohm'"),
-    ("[sync]\n[[sync.setpoint]]\nafter_close_s = 1\np_g_kw = 1\ndp_g_kw = 1\n", "exactly one of p_g_kw"),
-    ("[sync]\npcc_delay_s = 0.3\n", "pcc_stale_s .* must exceed pcc_delay_s"),
-    ("[sync]\nleader = 'DG3'\n", "no spanning tree rooted at the sync leader DG3"),
-    ("[sync]\nk_pp = 2e-5\n", "give both k_pp and k_ip"),
-    ("[sync]\np_feedback = 'grid'\n", "p_feedback' must be one of"),
-])
+@pytest.mark.parametrize(
+    "body, match",
+    [
+        ("[sync]\nleader = 'DG9'\n", "leader 'DG9' is not a converter"),
+        ("[sync]\nk_pss = 0.1\n", "unknown key 'k_pss'"),
+        ("[sync]\nhold_s = -1\n", "hold_s' must be >= 0"),
+        ("[sync]\nk_ps = 0.01\n[sync.design]\nomega_0 = 1.0\n", "either k_ps and k_is or a"),
+        (
+            "[sync]\n[sync.design]\nomega_0 = 1.0\nphi_m_deg = 95\nx12_ohm = 6.2832\nm_p = 2e-4\nc_f = 30\n"
+            "delay_s = 0.03\n",
+            "no PI meets this design.*reachable margins",
+        ),
+        ("[sync]\n[sync.design]\nomega_0 = 1.0\nphi_m_deg = 60\n", "missing key 'x12_ohm'"),
+        ("[sync]\n[[sync.setpoint]]\nafter_close_s = 1\np_g_kw = 1\ndp_g_kw = 1\n", "exactly one of p_g_kw"),
+        ("[sync]\npcc_delay_s = 0.3\n", "pcc_stale_s .* must exceed pcc_delay_s"),
+        ("[sync]\nleader = 'DG3'\n", "no spanning tree rooted at the sync leader DG3"),
+        ("[sync]\nk_pp = 2e-5\n", "give both k_pp and k_ip"),
+        ("[sync]\np_feedback = 'grid'\n", "p_feedback' must be one of"),
+    ],
+)
 def test_sync_section_errors(tmp_path, body, match):
     from gridswarm.scenario import ScenarioError, load_scenario
 

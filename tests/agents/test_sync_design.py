@@ -147,8 +147,16 @@ def test_time_domain_model_matches_the_linear_closed_loop():
 
     for m_d in (0.0, M_D):
         p = table_4_2(0.0032, m_d)
-        r = simulate_two_dg(p, 0.0155, 0.0062, t_end=8.0, dt=1e-4, record_every=10, theta_diff0=math.radians(5.0),
-                            omega_star0=2 * math.pi * 50)
+        r = simulate_two_dg(
+            p,
+            0.0155,
+            0.0062,
+            t_end=8.0,
+            dt=1e-4,
+            record_every=10,
+            theta_diff0=math.radians(5.0),
+            omega_star0=2 * math.pi * 50,
+        )
         A, B, C, _ = p.state_space(3)
         n = A.shape[0]
         Acl = np.zeros((n + 1, n + 1))  # states: plant, PI integrator; input theta_g [deg]
@@ -162,9 +170,10 @@ def test_time_domain_model_matches_the_linear_closed_loop():
         assert np.max(np.abs(r.p12 - y[:, 1])) < 0.005 * np.max(np.abs(y[:, 1]))  # measured 0.07 %
 
 
-
-@pytest.mark.parametrize("t_d, m_d, ts, peak_kw", [
-    (0.03, 0.0, 12.9, 2.40), (0.03, M_D, 12.9, 0.88), (0.0032, 0.0, 13.0, 1.41), (0.0032, M_D, 13.0, 0.51)])
+@pytest.mark.parametrize(
+    "t_d, m_d, ts, peak_kw",
+    [(0.03, 0.0, 12.9, 2.40), (0.03, M_D, 12.9, 0.88), (0.0032, 0.0, 13.0, 1.41), (0.0032, M_D, 13.0, 0.51)],
+)
 def test_table_4_3_design_transient(t_d, m_d, ts, peak_kw):
     """The Table 4.2 transient (MG at 49.5 Hz, grid 180 deg ahead) with the Table 4.3 gains. Sync time and
     peak are our reduced model's values (the thesis gives them only in Fig. 4.5), kept as regression anchors."""
@@ -177,8 +186,9 @@ def test_table_4_3_design_transient(t_d, m_d, ts, peak_kw):
 def test_derivative_droop_halves_the_peak():
     """Section 4.4.2: with m_D = 5.33e-5 the peak is (at least) halved - here cut 2.7 times - while the
     synchronisation time is almost unchanged."""
-    runs = {m: simulate_two_dg(table_4_2(0.03, m), 0.0155, 0.0062, t_end=25.0, dt=2e-4, record_every=5)
-            for m in (0.0, M_D)}
+    runs = {
+        m: simulate_two_dg(table_4_2(0.03, m), 0.0155, 0.0062, t_end=25.0, dt=2e-4, record_every=5) for m in (0.0, M_D)
+    }
     ratio = peak_abs(runs[0.0].p12) / peak_abs(runs[M_D].p12)
     assert 2.0 < ratio < 3.5
     ts = [sync_time(r.t, r.theta_diff) for r in runs.values()]

@@ -61,6 +61,7 @@ def test_69_bus_critical_delay(ieee69):
     assert 0.2 < abs(top.imag) < 0.5
 
 
+@pytest.mark.slow
 def test_69_bus_critical_delay_falls_to_the_thesis_value_with_faster_loops():
     """c_f = c_v = 7.5 puts the critical delay at the thesis's ~60 ms (scenario fig2_22_gain_7p5), on a
     0.3 Hz mode; the non-linear reference runs decay at 50 ms and grow at 75 ms (Fig. 2.22's pair)."""
@@ -89,6 +90,7 @@ def _restricted(build, model, T):
     return dataclasses.replace(lin, A=N.T @ lin.A @ N)
 
 
+@pytest.mark.slow
 def test_nonlinear_runs_either_side_of_the_critical_delay(ieee69):
     """The lockstep-equivalent reference run: the slow oscillation decays at 0.6 s and grows at 0.8 s."""
     build, model = ieee69
@@ -99,8 +101,20 @@ def test_nonlinear_runs_either_side_of_the_critical_delay(ieee69):
 def test_levels_from_relevance():
     from gridswarm.plant.levels import levels_from_relevance
 
-    groups = {"omega*": 1.0, "E*": 0.4, "frame": 0.2, "LPFP": 2e-3, "LPFQ": 1e-3, "Lc": 3e-4, "VC": 1e-4,
-              "CC": 9e-5, "Lines": 7e-5, "Lf": 4e-5, "Cf": 3e-5, "Loads": 8e-6}
+    groups = {
+        "omega*": 1.0,
+        "E*": 0.4,
+        "frame": 0.2,
+        "LPFP": 2e-3,
+        "LPFQ": 1e-3,
+        "Lc": 3e-4,
+        "VC": 1e-4,
+        "CC": 9e-5,
+        "Lines": 7e-5,
+        "Lf": 4e-5,
+        "Cf": 3e-5,
+        "Loads": 8e-6,
+    }
     assert levels_from_relevance(groups, 1e-3) == dict(lines="static", loads="static", lc="static", gfr="ideal")
     assert levels_from_relevance(groups, 1e-4) == dict(lines="static", loads="static", gfr="static_cc")
     assert levels_from_relevance(groups, 1e-6) == {}
@@ -135,10 +149,13 @@ def test_chapter3_case1_with_time_scale_separation_selects_the_thesis_states():
     assert ranking[9][1] < 0.1 * ranking[8][1]  # measured 0.0083 after 0.26 (thesis: 0.044 after 0.18)
 
 
-@pytest.mark.parametrize("case, expected_hz", [
-    ("appA_case1", [-0.03415, -0.0496 + 50j, -2020.27 + 50j]),
-    ("appA_case2", [-0.03043, -0.06319 + 50j, -113.0 + 50j]),
-])
+@pytest.mark.parametrize(
+    "case, expected_hz",
+    [
+        ("appA_case1", [-0.03415, -0.0496 + 50j, -2020.27 + 50j]),
+        ("appA_case2", [-0.03043, -0.06319 + 50j, -113.0 + 50j]),
+    ],
+)
 def test_appendix_a_eigenvalues_from_the_exact_linearisation(case, expected_hz):
     """Tables A.3 / A.4 (spec A B1, B2): the physical modes of the exact A, in Hz."""
     from gridswarm.plant.model import Model
@@ -160,10 +177,12 @@ def _relevance_69(scenario: str = "ieee69"):
     g = sc.system.gfr
     m = Model(dataclasses.replace(sc.system, frame="device"))
     A, B, C, D, un, yn = m.linearize(0.0, m.initial_state())
-    lin = closed_loop(A, C, m.state_names(), yn, sc.swarm, g.m_p, g.n_q, delay_s=0.0, B=B, D=D,
-                      input_names=un, references=True)
-    return relevance_on_subspace(lin.A, lin.B, lin.C, kcl_basis(m, lin.A.shape[0]), lin.D,
-                                 names=lin.state_names).ranking()
+    lin = closed_loop(
+        A, C, m.state_names(), yn, sc.swarm, g.m_p, g.n_q, delay_s=0.0, B=B, D=D, input_names=un, references=True
+    )
+    return relevance_on_subspace(
+        lin.A, lin.B, lin.C, kcl_basis(m, lin.A.shape[0]), lin.D, names=lin.state_names
+    ).ranking()
 
 
 def test_69_bus_rc_informed_model_keeps_what_the_conventional_one_loses():
@@ -211,13 +230,18 @@ def test_chapter3_case2_coi_frequency_relevance_selects_table_3_6_case_3():
     assert rep["states"] == 268
     assert rep["relevance_inputs"] == ["omega_ref"] and rep["relevance_outputs"] == ["coi/freq"]
     ranking = [d["state"] for d in rep["relevance"]]
-    expected = ({f"DG{i}/theta" for i in range(2, 11)} | {f"DG{i}/w*" for i in range(1, 11)}
-                | {f"DG{i}/Pf" for i in (1, 2, 3, 4, 5, 6, 10)})
+    expected = (
+        {f"DG{i}/theta" for i in range(2, 11)}
+        | {f"DG{i}/w*" for i in range(1, 11)}
+        | {f"DG{i}/Pf" for i in (1, 2, 3, 4, 5, 6, 10)}
+    )
     assert set(ranking[:26]) == expected and ranking[0] == "DG10/theta"
 
 
 def test_report_input_and_output_selection():
-    rep = report("ch3_case1", eig=False, participation=False, rel=True, inputs=["load", "v_ref"], outputs=["p", "DG1/freq"])
+    rep = report(
+        "ch3_case1", eig=False, participation=False, rel=True, inputs=["load", "v_ref"], outputs=["p", "DG1/freq"]
+    )
     assert rep["relevance_inputs"] == ["L1/scale", "L2/scale", "v_ref"]
     assert rep["relevance_outputs"] == ["DG1/p", "DG2/p", "DG1/freq"]
     # single names of a group that is linearised only on demand

@@ -10,6 +10,8 @@ from gridswarm.app import bench
 
 CASE_NAMES = ("ieee69-full", "ieee69-algebraic", "ieee69-reduced", "ch3-case1")
 
+pytestmark = pytest.mark.slow  # runs the quick bench once (about 10 s)
+
 
 @pytest.fixture(scope="module")
 def quick():

@@ -15,7 +15,10 @@ v_v = 1e3
 
 [network]
 units = "pu"
-branches = [{{ from = 1, to = 2, r_pu = 0.01, x_pu = 1.0 }}, {{ from = 2, to = 3, r_pu = 0.01, x_pu = 0.1, closed = false }}]
+branches = [
+    {{ from = 1, to = 2, r_pu = 0.01, x_pu = 1.0 }},
+    {{ from = 2, to = 3, r_pu = 0.01, x_pu = 0.1, closed = false }},
+]
 
 [loads]
 units = "pu"
@@ -35,16 +38,19 @@ def one_line(capsys, verb: str) -> str:
     return err[0]
 
 
-@pytest.mark.parametrize("argv, words", [
-    (["run", "--duration", "-1"], "--duration must be > 0"),
-    (["simulate", "ch3_case1", "--duration", "-1"], "--duration must be > 0"),
-    (["simulate", "ch3_case1", "--step", "0"], "--step must be > 0"),
-    (["run", "--scale", "0"], "--scale must be > 0"),
-    (["run", "no_such_case"], "no such scenario"),
-    (["run", "--mode", "fast"], "invalid choice"),
-    (["links", "show"], "no run in progress"),
-    (["links", "cut", "3->4", "--run", "nobody"], "no run 'nobody' in progress"),
-])
+@pytest.mark.parametrize(
+    "argv, words",
+    [
+        (["run", "--duration", "-1"], "--duration must be > 0"),
+        (["simulate", "ch3_case1", "--duration", "-1"], "--duration must be > 0"),
+        (["simulate", "ch3_case1", "--step", "0"], "--step must be > 0"),
+        (["run", "--scale", "0"], "--scale must be > 0"),
+        (["run", "no_such_case"], "no such scenario"),
+        (["run", "--mode", "fast"], "invalid choice"),
+        (["links", "show"], "no run in progress"),
+        (["links", "cut", "3->4", "--run", "nobody"], "no run 'nobody' in progress"),
+    ],
+)
 def test_bad_input_is_one_line_with_status_2(capsys, argv, words):
     assert _main(argv) == 2
     line = one_line(capsys, argv[0])

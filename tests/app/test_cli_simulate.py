@@ -30,4 +30,5 @@ def test_simulate_with_a_solver_that_cannot_run_the_case(capsys):
     """A solver that does not support the model is refused with one line naming why, code 2."""
     assert main(["simulate", "ch3_case1", "--solver", "reduced", "--duration", "0.1"]) == 2
     err = capsys.readouterr().err.strip()
-    assert err == "gridswarm simulate: error: the reduced solver needs ideal-source GFr (level 'ideal', power filters, static L_c)"
+    reason = "the reduced solver needs ideal-source GFr (level 'ideal', power filters, static L_c)"
+    assert err == f"gridswarm simulate: error: {reason}"

@@ -63,8 +63,9 @@ def test_reference_inputs_drive_the_leader_only(cfg):
 
 def test_critical_delay_is_found_by_sweep_and_bisection():
     def build(T):  # a mode crossing the imaginary axis at T = 0.2 s
-        return LinearModel(np.array([[5.0 * T - 1.0]]), np.zeros((1, 0)), np.zeros((0, 1)), np.zeros((0, 0)),
-                           ["x"], [], [])
+        return LinearModel(
+            np.array([[5.0 * T - 1.0]]), np.zeros((1, 0)), np.zeros((0, 1)), np.zeros((0, 0)), ["x"], [], []
+        )
 
     assert critical_delay(build, np.arange(0.0, 0.5, 0.05)) == pytest.approx(0.2, abs=2e-4)
     assert critical_delay(build, np.arange(0.0, 0.15, 0.05)) is None

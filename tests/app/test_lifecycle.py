@@ -23,9 +23,25 @@ class Run:
 
     def __init__(self, tmp_path, mode="lockstep", duration=60.0, scenario="default"):
         self.out = tmp_path / "run"
-        self.proc = subprocess.Popen([sys.executable, "-m", "gridswarm", "run", scenario, "--mode", mode, "--json",
-                                      "--duration", str(duration), "--out", str(self.out)],
-                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self.proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "gridswarm",
+                "run",
+                scenario,
+                "--mode",
+                mode,
+                "--json",
+                "--duration",
+                str(duration),
+                "--out",
+                str(self.out),
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         self.children: list[psutil.Process] = []
 
     def wait_running(self, timeout=60.0):
@@ -58,8 +74,9 @@ class Run:
 
 
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])
-@pytest.mark.parametrize("verb, name", [("plant", "plant"), ("bridge", "bridge"), ("record", "recorder"),
-                                        ("router", "router")])
+@pytest.mark.parametrize(
+    "verb, name", [("plant", "plant"), ("bridge", "bridge"), ("record", "recorder"), ("router", "router")]
+)
 def test_a_role_the_run_needs_dies(tmp_path, mode, verb, name):
     run = Run(tmp_path, mode)
     run.wait_running()

@@ -46,19 +46,25 @@ def _write_mcap(path):
         def put(topic, msg, wall, t=None):
             typ = type(msg)
             if typ not in schemas:
-                schemas[typ] = w.register_schema(typ.__name__, SchemaEncoding.JSONSchema,
-                                                 json.dumps(M.json_schema(typ)).encode())
+                schemas[typ] = w.register_schema(
+                    typ.__name__, SchemaEncoding.JSONSchema, json.dumps(M.json_schema(typ)).encode()
+                )
             if topic not in channels:
                 channels[topic] = w.register_channel(topic, MessageEncoding.JSON, schemas[typ])
             t = getattr(msg, "t", None)
-            w.add_message(channels[topic], log_time=wall, publish_time=wall if t is None else round(t * 1e9),
-                          data=M.encode(msg))
+            w.add_message(
+                channels[topic], log_time=wall, publish_time=wall if t is None else round(t * 1e9), data=M.encode(msg)
+            )
 
         def alive(key, kind, wall):
             if "alive" not in channels:
                 channels["alive"] = w.register_channel("alive", MessageEncoding.JSON, 0)
-            w.add_message(channels["alive"], log_time=wall, publish_time=wall,
-                          data=json.dumps({"key": key, "kind": kind}).encode())
+            w.add_message(
+                channels["alive"],
+                log_time=wall,
+                publish_time=wall,
+                data=json.dumps({"key": key, "kind": kind}).encode(),
+            )
 
         for dg in DGS:
             alive(keys.alive("agent", dg), "put", WALL0 - 10**8)
@@ -67,8 +73,25 @@ def _write_mcap(path):
         for k in range(PERIODS):
             t, wall = k * TS, WALL0 + k * 4_000_000
             for dg in DGS:
-                put(keys.meas(dg), M.Meas(dg, k, t, 1 + 1e-3 * rng.standard_normal(), 1 + 0.01 * rng.random(),
-                                          rng.random(), rng.random() - 0.5, 0.99, 0.01, 1.0, 1.0, 0.05, 0.1), wall + 1)
+                put(
+                    keys.meas(dg),
+                    M.Meas(
+                        dg,
+                        k,
+                        t,
+                        1 + 1e-3 * rng.standard_normal(),
+                        1 + 0.01 * rng.random(),
+                        rng.random(),
+                        rng.random() - 0.5,
+                        0.99,
+                        0.01,
+                        1.0,
+                        1.0,
+                        0.05,
+                        0.1,
+                    ),
+                    wall + 1,
+                )
             put(keys.clock, M.Clock(k, t, wall / 1e9, 2.5 + 0.1 * rng.random(), k // 100, 0), wall + 2)
             for src, dst, msg in queued:
                 put(keys.link(src, dst), M.Delivery(src, dst, k, t - TS, t, msg), wall + 3)
@@ -92,9 +115,27 @@ def _write_mcap(path):
             if k % 50 == 0:
                 put(keys.profile, M.Profile(t, list(range(1, 14)), (1 - 0.002 * np.arange(13)).tolist()), wall + 7)
             if k % 100 == 99 or k == CUT_AT:
-                put(keys.link_stats, M.LinkStats(t, [M.LinkState(s, d, 0.01, 0, 0, k >= CUT_AT and "DG3" in (s, d),
-                                                                 sent[s, d], delivered[s, d], dropped[s, d])
-                                                     for s, d in LINKS]), wall + 8)
+                put(
+                    keys.link_stats,
+                    M.LinkStats(
+                        t,
+                        [
+                            M.LinkState(
+                                s,
+                                d,
+                                0.01,
+                                0,
+                                0,
+                                k >= CUT_AT and "DG3" in (s, d),
+                                sent[s, d],
+                                delivered[s, d],
+                                dropped[s, d],
+                            )
+                            for s, d in LINKS
+                        ],
+                    ),
+                    wall + 8,
+                )
             if k == CUT_AT:
                 put(keys.events, M.Event(t, "bridge", "cut DG2<->DG3", "warn"), wall + 9)
                 alive(keys.alive("agent", "DG3"), "delete", wall + 9)
@@ -120,10 +161,15 @@ def replayed(tmp_path_factory):
     return mcap, rrd
 
 
-@pytest.mark.parametrize("entity, topic, field", [("dg/DG1/frequency", "plant/meas/DG1", "freq"),
-                                                  ("dg/DG2/P", "plant/meas/DG2", "p_f"),
-                                                  ("dg/DG3/omega_star", "plant/cmd/DG3", "omega_star"),
-                                                  ("plant/rtf", "plant/clock", "rtf")])
+@pytest.mark.parametrize(
+    "entity, topic, field",
+    [
+        ("dg/DG1/frequency", "plant/meas/DG1", "freq"),
+        ("dg/DG2/P", "plant/meas/DG2", "p_f"),
+        ("dg/DG3/omega_star", "plant/cmd/DG3", "omega_star"),
+        ("plant/rtf", "plant/clock", "rtf"),
+    ],
+)
 def test_scalars_match_mcap(replayed, entity, topic, field):
     mcap, rrd = replayed
     assert rrd == mcap.with_suffix(".rrd") and rrd.exists()
@@ -155,8 +201,14 @@ def test_recording_contents(replayed):
     assert recording.recording_id == RUN and recording.application_id == "gridswarm"
     assert reader.blueprints()
     entities = {c.entity_path for c in reader.stream()}
-    assert {"/feeder/voltage", "/comm/graph", "/events", "/events/alive", "/plant/deadline_misses",
-            "/dg/DG2/applied/E_star"} <= entities
+    assert {
+        "/feeder/voltage",
+        "/comm/graph",
+        "/events",
+        "/events/alive",
+        "/plant/deadline_misses",
+        "/dg/DG2/applied/E_star",
+    } <= entities
     graph = [c.to_record_batch() for c in RrdReader(rrd).stream().filter(content="/comm/graph")]
     edges = [e for b in graph for e in b.column("GraphEdges:edges").to_pylist() if e is not None]
     assert [len(e) for e in edges] == [4, 2]  # all links live, then DG2<->DG3 cut

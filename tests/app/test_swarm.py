@@ -25,12 +25,13 @@ pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
 def launch(path, **kw):
     return Launcher(load_scenario(path), progress=False, **kw).run()
 
+
 DETERMINISTIC = ("/plant/meas/", "/plant/cmd/", "/agent/", "/link/", "/bridge/tick/", "/plant/profile")
 
 
 def scenario(tmp_path, name="s", extra=""):
     path = tmp_path / f"{name}.toml"
-    path.write_text(f'''extends = "{SCENARIO_DIR / 'default.toml'}"
+    path.write_text(f'''extends = "{SCENARIO_DIR / "default.toml"}"
 [links]
 delay_s = 0.02
 jitter_s = 0.005
@@ -120,8 +121,14 @@ def _assert_equal_to_reference(rows: dict, ref) -> int:
     for period, sps in zip(ref.meas, ref.setpoints):
         for m in period:
             d = got[(m.dg, m.seq)]
-            assert (d["freq"], d["p_f"], d["q_f"], d["v"], d["w_star"], d["e_star"]) == \
-                (m.freq, m.p_f, m.q_f, m.v, m.w_star, m.e_star), (m.dg, m.seq)
+            assert (d["freq"], d["p_f"], d["q_f"], d["v"], d["w_star"], d["e_star"]) == (
+                m.freq,
+                m.p_f,
+                m.q_f,
+                m.v,
+                m.w_star,
+                m.e_star,
+            ), (m.dg, m.seq)
             if m.dg in sps:
                 s = sps[m.dg]
                 assert (sp[(m.dg, m.seq)]["omega_star"], sp[(m.dg, m.seq)]["e_star"]) == (s.omega_star, s.e_star)
@@ -161,11 +168,14 @@ def test_same_seed_gives_the_same_mcap_contents(lockstep_runs):
 def test_replay_matches_the_mcap(lockstep_runs):
     from gridswarm.app.replay import read_rrd_scalars, replay
 
-
     _, _, _, tmp = lockstep_runs
     rrd = replay(tmp / "a" / "run.mcap", tmp / "a" / "run.rrd")
-    rows = sorted((d["t"], d["freq"]) for topic, ds in messages(tmp / "a" / "run.mcap").items()
-                  if topic.endswith("/plant/meas/DG3") for d in ds)
+    rows = sorted(
+        (d["t"], d["freq"])
+        for topic, ds in messages(tmp / "a" / "run.mcap").items()
+        if topic.endswith("/plant/meas/DG3")
+        for d in ds
+    )
     t, v = read_rrd_scalars(rrd, "dg/DG3/frequency")
     np.testing.assert_allclose(t, [r[0] for r in rows], rtol=0, atol=1e-9)  # Rerun keeps ns durations
     assert np.array_equal(np.asarray(v), [r[1] for r in rows])
@@ -191,6 +201,7 @@ def _kill_and_open_a_breaker(dg: str, box: dict):
         box["killed"] = True
         reply = list(z.get(keys.breaker, payload=M.encode(M.BreakerCommand("60-61", closed=False)), timeout=10))
         box["breaker"] = M.decode(M.Reply, reply[0].ok.payload.to_bytes())
+
     return action
 
 
@@ -224,8 +235,13 @@ def test_kill_9_of_an_agent_mid_run(tmp_path):
     dropped = {e["source"]: e["t"] for e in events if e["text"] == "in-neighbour DG4 left the consensus sums"}
     assert dropped == {"agent/DG3": noticed * ts, "agent/DG5": noticed * ts}  # DG4's out-neighbours on the ring
     opened = [e["t"] for e in events if e["source"] == "plant/plant" and "60-61 opened" in e["text"]]
-    ref = run_reference(load_scenario(path), 1.5, seed=1, outages={"DG4": outage},
-                        operations=[(round(opened[0] / ts), "breaker", "60-61", {"closed": False})])
+    ref = run_reference(
+        load_scenario(path),
+        1.5,
+        seed=1,
+        outages={"DG4": outage},
+        operations=[(round(opened[0] / ts), "breaker", "60-61", {"closed": False})],
+    )
     assert _assert_equal_to_reference(rows, ref) == 7 * 150
 
 

@@ -39,8 +39,10 @@ delay_s = 0.02
 @pytest.fixture(scope="module")
 def scenario(tmp_path_factory):
     path = tmp_path_factory.mktemp("sc") / "three.toml"  # ch3_case1 with a third converter on bus 2
-    path.write_text(f'extends = "{SCENARIO_DIR / "ch3_case1.toml"}"\n[gfr]\nnames = ["DG1", "DG2", "DG3"]\n'
-                    f'bus = [1, 2, 2]\n' + GRAPH)
+    path.write_text(
+        f'extends = "{SCENARIO_DIR / "ch3_case1.toml"}"\n[gfr]\nnames = ["DG1", "DG2", "DG3"]\n'
+        f"bus = [1, 2, 2]\n" + GRAPH
+    )
     return path
 
 
@@ -77,8 +79,25 @@ class Collector:
 
 
 def start_bridge(scenario, endpoint, run, session, mode="lockstep"):
-    proc = subprocess.Popen([sys.executable, "-m", "gridswarm", "bridge", str(scenario), "--run", run,
-                             "--endpoint", endpoint, "--mode", mode, "--scale", "1", "--seed", "3"])
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "gridswarm",
+            "bridge",
+            str(scenario),
+            "--run",
+            run,
+            "--endpoint",
+            endpoint,
+            "--mode",
+            mode,
+            "--scale",
+            "1",
+            "--seed",
+            "3",
+        ]
+    )
     key = Keys(run).alive("bridge", "bridge")
     end = time.monotonic() + 15
     while not any(r.ok for r in session.liveliness().get(key, timeout=0.5)):
@@ -136,7 +155,10 @@ def test_lockstep_protocol(scenario, endpoint, session):
         n, dels, plant = period(1, [])
         assert n == {"DG1": 1, "DG2": 1, "DG3": 1} and plant.n == 3  # the 10 ms links, one period later
         assert sorted((d.src, d.dst, d.seq, d.t_sent, d.t_delivered) for d in dels) == [
-            ("DG1", "DG2", 1, 0.0, 0.01), ("DG2", "DG3", 1, 0.0, 0.01), ("DG3", "DG1", 1, 0.0, 0.01)]
+            ("DG1", "DG2", 1, 0.0, 0.01),
+            ("DG2", "DG3", 1, 0.0, 0.01),
+            ("DG3", "DG1", 1, 0.0, 0.01),
+        ]
         assert all(d.msg == consensus(d.src, 0) for d in dels)
         # a malformed payload and a message on another agent's key: counted, logged, ignored
         session.put(keys.agent_out("DG1"), b"not json")
@@ -160,8 +182,13 @@ def test_lockstep_protocol(scenario, endpoint, session):
         pub(keys.control, M.Control("stop"))
         assert proc.wait(5) == 0
         counters = lambda p: {(s.src, s.dst): (s.sent, s.delivered) for s in M.decode(M.LinkStats, p).links}
-        col.wait(lambda k, p: k == keys.link_stats and counters(p) == {
-            ("DG1", "DG2"): (1, 1), ("DG2", "DG3"): (1, 1), ("DG2", "DG1"): (1, 1), ("DG3", "DG1"): (1, 1)})
+        col.wait(
+            lambda k, p: (
+                k == keys.link_stats
+                and counters(p)
+                == {("DG1", "DG2"): (1, 1), ("DG2", "DG3"): (1, 1), ("DG2", "DG1"): (1, 1), ("DG3", "DG1"): (1, 1)}
+            )
+        )
     finally:
         for t in tokens.values():
             t.undeclare()
@@ -184,8 +211,12 @@ def test_links_command(scenario, endpoint, session):
         assert r.ok and [(s.src, s.dst) for s in r.links if s.cut] == [("DG2", "DG3")]
         r = links_command(endpoint, run, "restore", [["DG2", "DG3"]])
         assert r.ok and not any(s.cut for s in r.links)
-        for op, edges, kw, word in [("bogus", [], {}, "op"), ("set", [], {"jitter_s": -1.0}, "jitter_s"),
-                                    ("set", [], {}, "delay_s"), ("cut", [["DG3", "DG2"]], {}, "edges")]:
+        for op, edges, kw, word in [
+            ("bogus", [], {}, "op"),
+            ("set", [], {"jitter_s": -1.0}, "jitter_s"),
+            ("set", [], {}, "delay_s"),
+            ("cut", [["DG3", "DG2"]], {}, "edges"),
+        ]:
             r = links_command(endpoint, run, op, edges, **kw)
             assert not r.ok and word in r.text, r.text
         with pytest.raises(InputError, match="loss"):
@@ -205,7 +236,8 @@ def test_parsers():
         with pytest.raises(ValueError):
             parse_edges(bad, agents)
     assert [parse_duration(t) for t in ("50ms", "0.05", "10 ms", "2s", "100us")] == pytest.approx(
-        [0.05, 0.05, 0.01, 2.0, 1e-4])
+        [0.05, 0.05, 0.01, 2.0, 1e-4]
+    )
     for bad in ("-1ms", "ten ms", "5 min", ""):
         with pytest.raises(ValueError, match="duration"):
             parse_duration(bad)
@@ -217,15 +249,17 @@ def test_realtime_latency(scenario, endpoint, session):
     run = "rt"
     keys = Keys(run)
     arrived = {}
-    sub = session.declare_subscriber(keys.link("DG1", "DG2"),
-                                     lambda s: arrived.setdefault(M.decode(M.Delivery, s.payload.to_bytes()).msg.seq,
-                                                                  time.monotonic()))
+    sub = session.declare_subscriber(
+        keys.link("DG1", "DG2"),
+        lambda s: arrived.setdefault(M.decode(M.Delivery, s.payload.to_bytes()).msg.seq, time.monotonic()),
+    )
     token = session.liveliness().declare_token(keys.alive("agent", "DG2"))  # deliveries go to live agents only
     proc = start_bridge(scenario, endpoint, run, session, mode="realtime")
     try:
         time.sleep(0.2)
-        pub = session.declare_publisher(keys.agent_out("DG1"), congestion_control=zenoh.CongestionControl.BLOCK,
-                                        express=True)
+        pub = session.declare_publisher(
+            keys.agent_out("DG1"), congestion_control=zenoh.CongestionControl.BLOCK, express=True
+        )
         sent = {}
         for k in range(200):
             sent[k] = time.monotonic()
@@ -234,8 +268,10 @@ def test_realtime_latency(scenario, endpoint, session):
         time.sleep(0.1)
         lat = sorted((arrived[k] - sent[k]) * 1e3 for k in arrived)
         med = statistics.median(lat)
-        print(f"realtime one-way latency over a 10 ms link [ms]: n={len(lat)} min={lat[0]:.3f} median={med:.3f} "
-              f"p90={lat[int(0.9 * len(lat))]:.3f} max={lat[-1]:.3f}")
+        print(
+            f"realtime one-way latency over a 10 ms link [ms]: n={len(lat)} min={lat[0]:.3f} median={med:.3f} "
+            f"p90={lat[int(0.9 * len(lat))]:.3f} max={lat[-1]:.3f}"
+        )
         assert len(lat) == 200 and abs(med - 10.0) < 1.0 and lat[0] >= 10.0
     finally:
         sub.undeclare()

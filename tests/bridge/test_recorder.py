@@ -26,8 +26,9 @@ def session(endpoint):
 
 
 def start_recorder(endpoint, run, out, session):
-    proc = subprocess.Popen([sys.executable, "-m", "gridswarm", "record", "--run", run, "--endpoint", endpoint,
-                             "--out", str(out)])
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "gridswarm", "record", "--run", run, "--endpoint", endpoint, "--out", str(out)]
+    )
     key = Keys(run).alive("recorder", "recorder")
     end = time.monotonic() + 15
     while not any(r.ok for r in session.liveliness().get(key, timeout=0.5)):
@@ -88,6 +89,7 @@ def test_sigterm_gives_finished_file(endpoint, session, tmp_path):
     assert bad["key"] == keys.clock and bad["payload"] == "garbage"
 
 
+@pytest.mark.slow
 @pytest.mark.zenoh
 def test_sigkill_leaves_readable_chunks(endpoint, session, tmp_path):
     run, out = "kill", tmp_path / "killed.mcap"
@@ -117,7 +119,11 @@ def test_sigkill_leaves_readable_chunks(endpoint, session, tmp_path):
 def test_an_existing_recording_is_never_overwritten(endpoint, tmp_path):
     out = tmp_path / "run.mcap"
     out.write_bytes(b"an earlier run")
-    proc = subprocess.run([sys.executable, "-m", "gridswarm", "record", "--run", "again", "--endpoint", endpoint,
-                           "--out", str(out)], capture_output=True, text=True, timeout=30)
+    proc = subprocess.run(
+        [sys.executable, "-m", "gridswarm", "record", "--run", "again", "--endpoint", endpoint, "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
     assert proc.returncode == 1 and "cannot write the recording" in proc.stderr
     assert out.read_bytes() == b"an earlier run"

@@ -72,9 +72,26 @@ def test_states_and_zero_initial_transient(built):
 def test_state_names_case3():
     m = Model(_system("appA_case3"))
     assert m.state_names() == [
-        "1-2/id", "1-2/iq", "SG1/id", "SG1/iq", "bus1/vd", "bus1/vq", "bus2/vd", "bus2/vq", "SG1/omega",
-        "INV1/theta", "INV1/PLL", "INV1/PIid", "INV1/PIiq", "INV1/id", "INV1/iq", "INV1/PIdc",
-        "dc3/v", "dc4/v", "BUCK1/i", "BUCK1/PIi",
+        "1-2/id",
+        "1-2/iq",
+        "SG1/id",
+        "SG1/iq",
+        "bus1/vd",
+        "bus1/vq",
+        "bus2/vd",
+        "bus2/vq",
+        "SG1/omega",
+        "INV1/theta",
+        "INV1/PLL",
+        "INV1/PIid",
+        "INV1/PIiq",
+        "INV1/id",
+        "INV1/iq",
+        "INV1/PIdc",
+        "dc3/v",
+        "dc4/v",
+        "BUCK1/i",
+        "BUCK1/PIi",
     ]
 
 
@@ -121,10 +138,27 @@ def test_eigenvalues_of_tables_a3_a4(case, table):
 def _gfl(sign):
     one = lambda v: np.array([v], float)
     no = np.array([False])
-    p = GFl(["INV1"], np.array([0]), r_f=one(1e-4), l_f=one(0.15), k_pc=one(1.0), k_ic=one(10.0),
-            k_p_pll=one(sign * 1.0), k_i_pll=one(sign * 20.0), p_ref=one(0.5), q_ref=one(0.1),
-            voltage_ff=~no, dc_bus=np.array([-1]), loss_a=one(0), loss_b=one(0), loss_c=one(0),
-            k_p_dc=one(0), k_i_dc=one(0), v_dc_ref=one(1), closed=~no)
+    p = GFl(
+        ["INV1"],
+        np.array([0]),
+        r_f=one(1e-4),
+        l_f=one(0.15),
+        k_pc=one(1.0),
+        k_ic=one(10.0),
+        k_p_pll=one(sign * 1.0),
+        k_i_pll=one(sign * 20.0),
+        p_ref=one(0.5),
+        q_ref=one(0.1),
+        voltage_ff=~no,
+        dc_bus=np.array([-1]),
+        loss_a=one(0),
+        loss_b=one(0),
+        loss_c=one(0),
+        k_p_dc=one(0),
+        k_i_dc=one(0),
+        v_dc_ref=one(1),
+        closed=~no,
+    )
     return GflBlock(p, 100 * np.pi)
 
 
@@ -171,6 +205,7 @@ def test_dc_bus_without_capacitance_is_rejected():
         Model(s)
 
 
+@pytest.mark.slow
 def test_case3_load_pulse_returns_to_steady_state():
     """+10 % at bus 2 for 1.2 s (the scenario's 25-26.2 s pulse, moved to 1-2.2 s), Radau on Model.rhs."""
     m = Model(_system("appA_case3"))
@@ -199,6 +234,7 @@ def _pulse(t_on=0.5, t_off=1.7):
     return [Event(t_on, "load_scale", "L2", {"factor": 1.1}, 0), Event(t_off, "load_scale", "L2", {"factor": 1.0}, 0)]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", ["appA_case1_exact", "appA_case3_exact"])
 def test_adaptive_solver_follows_the_fixed_step_one(case):
     """The variable-step BDF (restarted at each event, dense output on the record grid) against the
@@ -216,6 +252,7 @@ def test_adaptive_solver_follows_the_fixed_step_one(case):
     assert np.max(np.abs(f_a - f_b)) < 2e-4 * exc  # measured 1.9e-5 (case 1), 2.2e-7 (case 3)
 
 
+@pytest.mark.slow
 def test_nonlinear_and_linearised_responses_to_the_pulse_overlap():
     """Fig. A.4(f) (§A.4.1): the machine frequency after the small load pulse, non-linear (adaptive
     BDF) against the exact linearisation with the load input L2/scale = 0.1 during the pulse."""

@@ -54,6 +54,7 @@ def test_emt_accuracy_over_the_load_step(ieee69_model):
     assert err_p <= 1e-4
 
 
+@pytest.mark.slow
 def test_emt_agrees_with_the_implicit_solver_on_the_model_equations(ieee69_model):
     """The EMT kernel discretises the same equations as Model.rhs: compare with the generic BDF2."""
     emt = _step_run(ieee69_model, 2e-5, t_end=0.12)
@@ -126,12 +127,20 @@ def test_reduced_kernel_integrates_the_reduced_model(ieee69):
     assert np.max(np.abs(fast.outputs["p_f"] - slow.outputs["p_f"])) < 1e-4
 
 
-MIXED = dict(lines="static", loads="static", lc="static",
-             gfr={"DG1": "full"} | {f"DG{i}": "ideal" for i in range(2, 8)})
+MIXED = dict(
+    lines="static", loads="static", lc="static", gfr={"DG1": "full"} | {f"DG{i}": "ideal" for i in range(2, 8)}
+)
 
 
-@pytest.mark.parametrize("levels, kron", [(MIXED, True), (dict(lines="static", loads="static", gfr="static_cc"), True),
-                                          (dict(lines="static", gfr={"DG3": "static_cc", "DG5": "ideal"}), False)])
+@pytest.mark.parametrize(
+    "levels, kron",
+    [
+        (MIXED, True),
+        (dict(lines="static", loads="static", gfr="static_cc"), True),
+        (dict(lines="static", gfr={"DG3": "static_cc", "DG5": "ideal"}), False),
+    ],
+)
+@pytest.mark.slow
 def test_emt_integrates_reduced_levels(ieee69, levels, kron):
     """Reduced GFr levels (App. B.2), per converter, on the EMT kernel against BDF2 on the model
     equations; a static network is solved over the converter buses only (Kron: 7 nodes, not 69)."""
@@ -148,6 +157,7 @@ def test_emt_integrates_reduced_levels(ieee69, levels, kron):
     assert np.max(np.abs(emt.outputs["v"] - imp.outputs["v"])) < 1e-5
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("grid_x", [0.0, 0.01])
 def test_emt_kron_network_with_a_main_grid(grid_x):
     """Chapter 4's system with an algebraic network: a resistive main grid enters the Kron-reduced
@@ -159,8 +169,9 @@ def test_emt_kron_network_with_a_main_grid(grid_x):
 
     sc = load_scenario(resolve_scenario("ch4_four_dg"))
     s = with_levels(sc.system, lines="static", loads="static", gfr="static_cc")
-    s.grid = dataclasses.replace(s.grid, x=np.full(s.grid.n, grid_x), r=np.full(s.grid.n, 0.02),
-                                 closed=np.full(s.grid.n, grid_x == 0.0))
+    s.grid = dataclasses.replace(
+        s.grid, x=np.full(s.grid.n, grid_x), r=np.full(s.grid.n, 0.02), closed=np.full(s.grid.n, grid_x == 0.0)
+    )
     m = Model(s)
     sol = make_solver(m, "emt", 5e-5)
     assert sol.k_nbus == len(set(s.gfr.bus)) and sol.sources.node.size == 1
@@ -175,6 +186,7 @@ def test_emt_kron_network_with_a_main_grid(grid_x):
     assert np.max(np.abs(a.outputs["freq"] - b.outputs["freq"])) < 1e-3 * w_exc
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("washout, level", [(None, "full"), (20.0, "full"), (None, "ideal")])
 def test_emt_with_virtual_impedance_and_derivative_droop(washout, level):
     """Chapter 4's converters (virtual inductance, derivative droop m_D): EMT against BDF2 on the
@@ -215,17 +227,25 @@ def test_kernels_unpack_their_inputs_in_field_order():
     from gridswarm.plant.solvers import emt, reduced
 
     expected = {
-        (emt._run, "br"): emt.KernelBranches, (emt._run, "caps"): emt.KernelCapacitors,
-        (emt._run, "src"): emt.KernelSources, (emt._run, "cv"): emt.KernelConverters,
-        (emt._run, "st"): emt.KernelState, (emt._run, "rec"): emt.KernelRecords, (emt._lu_solve, "lu"): emt.KernelLU,
-        (reduced._deriv, "net"): reduced.ReducedNetwork, (reduced._deriv, "cv"): reduced.ReducedConverters,
+        (emt._run, "br"): emt.KernelBranches,
+        (emt._run, "caps"): emt.KernelCapacitors,
+        (emt._run, "src"): emt.KernelSources,
+        (emt._run, "cv"): emt.KernelConverters,
+        (emt._run, "st"): emt.KernelState,
+        (emt._run, "rec"): emt.KernelRecords,
+        (emt._lu_solve, "lu"): emt.KernelLU,
+        (reduced._deriv, "net"): reduced.ReducedNetwork,
+        (reduced._deriv, "cv"): reduced.ReducedConverters,
     }
     seen = set()
     for kernel in {k for k, _ in expected}:
         tree = ast.parse(textwrap.dedent(inspect.getsource(kernel.py_func)))
         for node in ast.walk(tree):
-            if (isinstance(node, ast.Assign) and isinstance(node.value, ast.Name)
-                    and isinstance(node.targets[0], ast.Tuple)):
+            if (
+                isinstance(node, ast.Assign)
+                and isinstance(node.value, ast.Name)
+                and isinstance(node.targets[0], ast.Tuple)
+            ):
                 cls = expected.get((kernel, node.value.id))
                 if cls is None:
                     continue

@@ -29,16 +29,24 @@ def _variants():
         "ch3_case1/static_cc": levels.with_levels(s3, gfr="static_cc"),
         "ch3_case1/ideal": levels.with_levels(s3, gfr="ideal"),
         "ch3_case1/no_lpf": levels.with_levels(s3, lpf=False),
-        "ch3_case1/static_cc_no_lpf_device": dataclasses.replace(levels.with_levels(s3, gfr="static_cc", lpf=False),
-                                                                 frame="device"),
+        "ch3_case1/static_cc_no_lpf_device": dataclasses.replace(
+            levels.with_levels(s3, gfr="static_cc", lpf=False), frame="device"
+        ),
         "ch4_four_dg": s4,
         "ch4_four_dg/static_lc": levels.with_levels(s4, lc="static", lines="static", loads="static"),
         # transient (washout) virtual impedance, variants 4/5, with R_VI, mixed voltage feed-forward
         "ch4_four_dg/washout_vi": dataclasses.replace(
-            s4, gfr=dataclasses.replace(s4.gfr, vi_wc=np.array([20.0, 20.0, 0.0, 50.0]),
-                                        r_vi=np.full(4, 0.05), voltage_ff=np.array([True, False, True, False]))),
-        "ch4_four_dg/static_cc_washout": levels.with_levels(dataclasses.replace(
-            s4, gfr=dataclasses.replace(s4.gfr, vi_wc=np.full(4, 30.0))), gfr="static_cc"),
+            s4,
+            gfr=dataclasses.replace(
+                s4.gfr,
+                vi_wc=np.array([20.0, 20.0, 0.0, 50.0]),
+                r_vi=np.full(4, 0.05),
+                voltage_ff=np.array([True, False, True, False]),
+            ),
+        ),
+        "ch4_four_dg/static_cc_washout": levels.with_levels(
+            dataclasses.replace(s4, gfr=dataclasses.replace(s4.gfr, vi_wc=np.full(4, 30.0))), gfr="static_cc"
+        ),
         "ch4_four_dg/ideal_vi": levels.with_levels(s4, gfr="ideal"),
         # one level per converter (the RC-informed models of section 3.6.2)
         "ch4_four_dg/mixed_levels": levels.with_levels(s4, gfr={"DG2": "static_cc", "DG3": "ideal"}),
@@ -50,11 +58,15 @@ def _variants():
         "appA_case3": a3,
         # dynamic DC line, a constant-power DC load, converter losses (A.6), fixed frame
         "appA_case3/variant": dataclasses.replace(
-            a3, frame="fixed",
-            dc=dataclasses.replace(a3.dc, line_l=np.full(a3.dc.line_l.shape, 0.05),
-                                   load_kind=["p"] + list(a3.dc.load_kind[1:])),
-            gfl=dataclasses.replace(a3.gfl, loss_a=np.full(a3.gfl.n, 1e-3), loss_b=np.full(a3.gfl.n, 0.01),
-                                    loss_c=np.full(a3.gfl.n, 0.02))),
+            a3,
+            frame="fixed",
+            dc=dataclasses.replace(
+                a3.dc, line_l=np.full(a3.dc.line_l.shape, 0.05), load_kind=["p"] + list(a3.dc.load_kind[1:])
+            ),
+            gfl=dataclasses.replace(
+                a3.gfl, loss_a=np.full(a3.gfl.n, 1e-3), loss_b=np.full(a3.gfl.n, 0.01), loss_c=np.full(a3.gfl.n, 0.02)
+            ),
+        ),
     }
 
 
@@ -94,10 +106,13 @@ def test_rhs_jvp_value_and_single_direction():
     assert np.allclose(df, m.jacobian(0.0, x) @ dx, rtol=1e-12, atol=1e-9)
 
 
-@pytest.mark.parametrize("voltage_ff, expected", [
-    (True, [-8.7, -9.9 + 1.6j, -9.9 - 1.6j, -11.9]),
-    (False, [-4.9 + 5.0j, -4.9 - 5.0j, -5.7 + 5.0j, -5.7 - 5.0j]),
-])
+@pytest.mark.parametrize(
+    "voltage_ff, expected",
+    [
+        (True, [-8.7, -9.9 + 1.6j, -9.9 - 1.6j, -11.9]),
+        (False, [-4.9 + 5.0j, -4.9 - 5.0j, -5.7 + 5.0j, -5.7 - 5.0j]),
+    ],
+)
 def test_exact_eigenvalues_of_the_stiff_bus_gfr(voltage_ff, expected):
     m = Model(stiff_bus_system(voltage_ff))
     lam = np.linalg.eigvals(m.jacobian(0.0, m.initial_state()))
@@ -119,11 +134,14 @@ def _meas_inj(m, x, inj):
     return out
 
 
-@pytest.mark.parametrize("name, inputs", [
-    ("ch4_four_dg", ("injection", "w_star", "e_star")),
-    ("ch4_four_dg/static_lc", ("injection", "w_star")),
-    ("ch3_case1/device", ("w_star", "e_star")),
-])
+@pytest.mark.parametrize(
+    "name, inputs",
+    [
+        ("ch4_four_dg", ("injection", "w_star", "e_star")),
+        ("ch4_four_dg/static_lc", ("injection", "w_star")),
+        ("ch3_case1/device", ("w_star", "e_star")),
+    ],
+)
 def test_linearize_matches_finite_differences(name, inputs):
     outputs = ("freq", "v", "p_f", "q_f", "p", "q", "v_pcc", "theta_pcc")
     m = Model(VARIANTS[name])
@@ -167,12 +185,15 @@ def test_linearize_matches_finite_differences(name, inputs):
         assert any(nm.startswith("bus") for nm in un)
 
 
-@pytest.mark.parametrize("name, outputs", [
-    ("ch4_four_dg", ("freq", "v", "p_f", "q_f")),
-    ("ch4_four_dg/static_lc", ("freq", "v", "p", "q")),
-    ("ch3_case1", ("freq", "p_f")),
-    ("appA_case1", ("sg.freq", "sg.p", "sg.v")),
-])
+@pytest.mark.parametrize(
+    "name, outputs",
+    [
+        ("ch4_four_dg", ("freq", "v", "p_f", "q_f")),
+        ("ch4_four_dg/static_lc", ("freq", "v", "p", "q")),
+        ("ch3_case1", ("freq", "p_f")),
+        ("appA_case1", ("sg.freq", "sg.p", "sg.v")),
+    ],
+)
 def test_linearize_load_inputs_match_load_scale_events(name, outputs):
     """A load input column is the derivative of the plant under a load_scale event: dynamic and
     static load branches, parallel R || L loads (Appendix A case 1)."""
@@ -189,7 +210,7 @@ def test_linearize_load_inputs_match_load_scale_events(name, outputs):
 
     h = 1e-6
     for j, nm in enumerate(un):
-        (fp, yp), (fm, ym) = scaled(nm[:-len("/scale")], 1 + h), scaled(nm[:-len("/scale")], 1 - h)
+        (fp, yp), (fm, ym) = scaled(nm[: -len("/scale")], 1 + h), scaled(nm[: -len("/scale")], 1 - h)
         _assert_close(B[:, [j]], ((fp - fm) / (2 * h))[:, None])
         _assert_close(D[:, [j]], ((yp - ym) / (2 * h))[:, None])
         assert np.abs(B[:, j]).max() > 0
@@ -264,8 +285,7 @@ def test_jacobian_after_events():
     m = Model(VARIANTS["ch4_four_dg"])
     x = m.initial_state()
     x, _ = m.apply_event("trip", m.gfr.names[1], {}, x)
-    x, _ = m.apply_event("load_scale", m.system.loads.names[0] if m.system.loads.names else "L1",
-                         {"factor": 1.5}, x)
+    x, _ = m.apply_event("load_scale", m.system.loads.names[0] if m.system.loads.names else "L1", {"factor": 1.5}, x)
     _assert_close(m.jacobian(0.0, x), fd_jacobian(m.rhs, 0.0, x))
     m = Model(VARIANTS["appA_case3"])
     x = m.initial_state()

@@ -63,6 +63,7 @@ def freqresp(A, B, C, D, s):
 
 # ---------------------------------------------------------------- closed-form example
 
+
 def test_closed_form_example():
     r = relevance(A0, B0, C0)
     np.testing.assert_allclose(r.modal.lam, [-3, -2], atol=1e-12)
@@ -103,6 +104,7 @@ def test_random_six_state_diagonal_similarity():
 
 # ---------------------------------------------------------------- Gramians, HSVs, balancing vs python-control
 
+
 @needs_control
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_gramians_hsv_match_python_control(seed):
@@ -122,8 +124,9 @@ def test_gramians_hsv_match_python_control(seed):
         red = balanced_reduce(A, B, C, D, 4, method=method)
         ref = control.balred(sys, 4, method=ctl)
         for s in (0.0, 0.7j, 5j):
-            np.testing.assert_allclose(freqresp(*red.ss, s), freqresp(ref.A, ref.B, ref.C, ref.D, s),
-                                       rtol=1e-6, atol=1e-9)
+            np.testing.assert_allclose(
+                freqresp(*red.ss, s), freqresp(ref.A, ref.B, ref.C, ref.D, s), rtol=1e-6, atol=1e-9
+            )
 
 
 @needs_control
@@ -150,6 +153,7 @@ def test_stiff_hsv_match_python_control():
 
 # ---------------------------------------------------------------- modal analysis
 
+
 def test_participation_properties():
     A = random_stable(8, 1, 1, seed=3)[0]
     m = modes(A)
@@ -173,7 +177,7 @@ def test_damping_and_frequency_of_a_known_oscillator():
     by convention, has a zero eigenvalue."""
     zeta, wn = 0.3, 2 * np.pi * 50
     core = np.zeros((3, 3))
-    core[:2, :2] = [[0.0, 1.0], [-wn**2, -2 * zeta * wn]]
+    core[:2, :2] = [[0.0, 1.0], [-(wn**2), -2 * zeta * wn]]
     core[2, 2] = -7.0
     S = np.eye(3) + 0.3 * np.random.default_rng(16).standard_normal((3, 3))
     m = modes(S @ core @ np.linalg.inv(S))
@@ -181,8 +185,9 @@ def test_damping_and_frequency_of_a_known_oscillator():
     assert osc.sum() == 2
     np.testing.assert_allclose(m.damping[osc], zeta, rtol=1e-9)
     np.testing.assert_allclose(np.abs(m.freq_hz[osc]), 50 * np.sqrt(1 - zeta**2), rtol=1e-9)
-    np.testing.assert_allclose(np.sort_complex(m.lam_hz[osc]), [-15 - 50j * np.sqrt(0.91), -15 + 50j * np.sqrt(0.91)],
-                               rtol=1e-9)
+    np.testing.assert_allclose(
+        np.sort_complex(m.lam_hz[osc]), [-15 - 50j * np.sqrt(0.91), -15 + 50j * np.sqrt(0.91)], rtol=1e-9
+    )
     np.testing.assert_allclose(m.lam_hz[~osc], -7 / (2 * np.pi), rtol=1e-9)
     np.testing.assert_allclose(m.damping[~osc], 1.0, rtol=1e-12)
     np.testing.assert_array_equal(modes(np.diag([0.0, -2.0])).damping, [1.0, 1.0])
@@ -195,8 +200,9 @@ def test_eigenvalue_sensitivity_finite_difference():
     h = 1e-6
     lp, lm = (np.linalg.eigvals(A + s * h * dA) for s in (1, -1))
     match = lambda lam: lam[[np.argmin(np.abs(lam - l0)) for l0 in m.lam]]
-    np.testing.assert_allclose(eigenvalue_sensitivity(m.W, m.V, dA), (match(lp) - match(lm)) / (2 * h),
-                               rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(
+        eigenvalue_sensitivity(m.W, m.V, dA), (match(lp) - match(lm)) / (2 * h), rtol=1e-5, atol=1e-7
+    )
 
 
 def test_root_locus_tracks_modes():
@@ -226,6 +232,7 @@ def test_phase_magnitude_display():
 
 
 # ---------------------------------------------------------------- numerical care
+
 
 def test_unstable_and_marginal_modes():
     A, B, C, _ = random_stable(5, 1, 2, seed=8)
@@ -277,6 +284,7 @@ def test_grouped_and_accumulated():
 
 # ---------------------------------------------------------------- reduction (App. B, §A.4.2)
 
+
 @needs_control
 def test_residualisation_dc_gain_and_python_control():
     A, B, C, D = random_stable(7, 2, 3, seed=11)
@@ -290,8 +298,7 @@ def test_residualisation_dc_gain_and_python_control():
     x_r, u = np.random.default_rng(0).standard_normal(4), np.random.default_rng(1).standard_normal(2)
     x_lr = red.Kx @ x_r + red.Ku @ u
     lr = [1, 4, 5]
-    np.testing.assert_allclose((A[lr][:, keep] @ x_r + A[np.ix_(lr, lr)] @ x_lr + B[lr] @ u), 0,
-                               atol=1e-10)
+    np.testing.assert_allclose((A[lr][:, keep] @ x_r + A[np.ix_(lr, lr)] @ x_lr + B[lr] @ u), 0, atol=1e-10)
     tr = truncate(A, B, C, D, keep)
     ref_t = control.model_reduction(control.ss(A, B, C, D), [1, 4, 5], method="truncate")
     for M, R in zip(tr.ss, (ref_t.A, ref_t.B, ref_t.C, ref_t.D)):
@@ -326,6 +333,7 @@ def test_modal_reduce():
 
 # ---------------------------------------------------------------- Padé (§2.7.2)
 
+
 @pytest.mark.parametrize("T", [1e-3, 1e-2, 0.1])
 def test_pade3_properties(T):
     A, B, C, D = pade3(T)
@@ -336,8 +344,11 @@ def test_pade3_properties(T):
     np.testing.assert_allclose(np.abs(H), 1, atol=1e-9)
     low = w * T <= 3
     assert np.max(np.abs(np.unwrap(np.angle(H))[low] + w[low] * T)) < 0.02
-    np.testing.assert_allclose(np.sort_complex(np.linalg.eigvals(A) * T),
-                               np.sort_complex([-4.6444, -3.6778 + 3.5088j, -3.6778 - 3.5088j]), atol=1e-4)
+    np.testing.assert_allclose(
+        np.sort_complex(np.linalg.eigvals(A) * T),
+        np.sort_complex([-4.6444, -3.6778 + 3.5088j, -3.6778 - 3.5088j]),
+        atol=1e-4,
+    )
     assert freqresp(A, B, C, D, 0)[0, 0].real == pytest.approx(1, rel=1e-12)
     np.testing.assert_allclose(freqresp(*pade(T, 3), 1j * 2.1 / T), freqresp(A, B, C, D, 1j * 2.1 / T), rtol=1e-10)
 

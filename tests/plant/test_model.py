@@ -35,8 +35,10 @@ def test_initial_state_has_the_operating_point_of_table_c1(ieee69_model):
     assert len(theta) == 7 and np.max(np.abs(m.rhs(0.0, x0)[theta])) < 1e-9
 
 
-@pytest.mark.parametrize("levels", [dict(), dict(lines="static", loads="static"), "reduced",
-                                    dict(gfr="static_cc"), dict(gfr="full", lpf=False)])
+@pytest.mark.parametrize(
+    "levels",
+    [dict(), dict(lines="static", loads="static"), "reduced", dict(gfr="static_cc"), dict(gfr="full", lpf=False)],
+)
 def test_initial_derivatives_vanish(ieee69, levels):
     system = reduced(ieee69.system) if levels == "reduced" else with_levels(ieee69.system, **levels)
     m = Model(system)

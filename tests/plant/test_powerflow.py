@@ -106,6 +106,7 @@ def ieee69() -> System:
     return load_scenario(SCENARIO_DIR / "ieee69.toml").system
 
 
+@pytest.mark.slow
 def test_slack_only_matches_pandapower(ieee69):
     pp = pytest.importorskip("pandapower")
     net = pp.create_empty_network(sn_mva=3.0, f_hz=50.0)

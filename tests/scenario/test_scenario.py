@@ -12,8 +12,16 @@ SHIPPED = sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
 
 
 def test_all_scenarios_shipped():
-    assert {"ieee69", "ch3_case1", "ch3_case2", "ch4_two_dg", "ch4_four_dg",
-            "appA_case1", "appA_case2", "appA_case3"} <= set(SHIPPED)
+    assert {
+        "ieee69",
+        "ch3_case1",
+        "ch3_case2",
+        "ch4_two_dg",
+        "ch4_four_dg",
+        "appA_case1",
+        "appA_case2",
+        "appA_case3",
+    } <= set(SHIPPED)
 
 
 @pytest.mark.parametrize("name", SHIPPED)
@@ -88,20 +96,23 @@ def test_good_minimal(tmp_path):
     assert sc.system.sg.names == ["SG1"] and sc.events[0].line == 23
 
 
-@pytest.mark.parametrize("old, new, line, words", [
-    ("[run]", "[bogus]", 20, ["unknown section", "bogus"]),
-    ("h = 3.5", "h = 3.5\nspeed = 2", 16, ["unknown key", "speed"]),
-    ("h = 3.5\n", "", 13, ["missing required key", "'h'"]),
-    ("d = 1.0", 'd = "one"', 16, ["'d'", "float"]),
-    ("bus = 1\n", "bus = 7\n", 14, ["bus 7", "not in the network"]),
-    ('kind = "load_scale"', 'kind = "explode"', 25, ["unknown event kind", "explode"]),
-    ('target = "L2"', 'target = "L9"', 26, ["'L9'", "not an element"]),
-    ("factor = 1.1", "factor = -1.0", 27, ["'factor'", ">= 0"]),
-    ("factor = 1.1", "gain = 1.1", 27, ["unknown key", "gain"]),
-    ("l_s = 0.05", "l_s = 0.0", 18, ["'l_s'", "> 0"]),
-    ("v_v = 1e3", "v_v = -1e3", 3, ["'v_v'", "> 0"]),
-    ('units = "pu"\nbranches', 'units = "kv"\nbranches', 6, ["'units'", "ohm"]),
-])
+@pytest.mark.parametrize(
+    "old, new, line, words",
+    [
+        ("[run]", "[bogus]", 20, ["unknown section", "bogus"]),
+        ("h = 3.5", "h = 3.5\nspeed = 2", 16, ["unknown key", "speed"]),
+        ("h = 3.5\n", "", 13, ["missing required key", "'h'"]),
+        ("d = 1.0", 'd = "one"', 16, ["'d'", "float"]),
+        ("bus = 1\n", "bus = 7\n", 14, ["bus 7", "not in the network"]),
+        ('kind = "load_scale"', 'kind = "explode"', 25, ["unknown event kind", "explode"]),
+        ('target = "L2"', 'target = "L9"', 26, ["'L9'", "not an element"]),
+        ("factor = 1.1", "factor = -1.0", 27, ["'factor'", ">= 0"]),
+        ("factor = 1.1", "gain = 1.1", 27, ["unknown key", "gain"]),
+        ("l_s = 0.05", "l_s = 0.0", 18, ["'l_s'", "> 0"]),
+        ("v_v = 1e3", "v_v = -1e3", 3, ["'v_v'", "> 0"]),
+        ('units = "pu"\nbranches', 'units = "kv"\nbranches', 6, ["'units'", "ohm"]),
+    ],
+)
 def test_malformed(tmp_path, old, new, line, words):
     assert old in GOOD
     p = _write(tmp_path, GOOD.replace(old, new, 1))
@@ -115,8 +126,9 @@ def test_malformed(tmp_path, old, new, line, words):
 
 def test_bad_impedance_and_csv_rows(tmp_path):
     (tmp_path / "br.csv").write_text("from,to,r_ohm,x_ohm\n1,2,0.1,0.2\n2,3,-0.1,0.2\n")
-    text = GOOD.replace('units = "pu"\nbranches = [{ from = 1, to = 2, r_pu = 0.01, x_pu = 0.1 }]',
-                        'units = "ohm"\nbranches = "br.csv"')
+    text = GOOD.replace(
+        'units = "pu"\nbranches = [{ from = 1, to = 2, r_pu = 0.01, x_pu = 0.1 }]', 'units = "ohm"\nbranches = "br.csv"'
+    )
     with pytest.raises(ScenarioError, match=r"br\.csv:3: negative impedance"):
         load_scenario(_write(tmp_path, text))
     (tmp_path / "br.csv").write_text("from,to,r_ohm,x_ohm\n1,2,0.1,0.2\n2,3,0.1\n")
@@ -146,11 +158,14 @@ def test_gfr_level_per_converter(tmp_path):
     from gridswarm.plant.model import Model
 
     base = Model(load_scenario(resolve_scenario("ch4_four_dg")).system)
-    p = _write(tmp_path, f"""\
-        extends = "{SCENARIO_DIR / 'ch4_four_dg.toml'}"
+    p = _write(
+        tmp_path,
+        f"""\
+        extends = "{SCENARIO_DIR / "ch4_four_dg.toml"}"
         [gfr]
         level = ["full", "ideal", "static_cc", "full"]
-        """)
+        """,
+    )
     sys_ = load_scenario(p).system
     assert list(sys_.gfr.levels) == ["full", "ideal", "static_cc", "full"]
     assert Model(sys_).n == base.n - 8 - 4

@@ -318,6 +318,30 @@ def _links(args) -> int:
     return 0 if rep.ok else 1
 
 
+def _delays(text: str) -> list[float]:
+    try:
+        vals = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise InputError(f"--delays wants comma-separated seconds, e.g. 0.05,0.1,0.2; got {text!r}") from None
+    if any(not v >= 0 for v in vals):
+        raise InputError(f"--delays must be >= 0 s, got {text!r}")
+    return vals
+
+
+def _dispatch(args) -> int:
+    from gridswarm.app import dispatch
+
+    if args.bench:
+        result = dispatch.bench()
+        print(json.dumps(result, indent=1) if args.json else dispatch.format_bench(result))
+        return 0
+    if args.scenario is None:
+        raise InputError("give a SCENARIO with a [dispatch] section (or --bench)")
+    result = dispatch.run(args.scenario, _delays(args.delays) if args.delays else None, plot_dir=args.plot)
+    print(json.dumps(result, indent=1) if args.json else dispatch.format_table(result))
+    return 0
+
+
 def _replay(args) -> int:
     from gridswarm.app.replay import replay
 
@@ -535,6 +559,23 @@ def parser() -> argparse.ArgumentParser:
     ln.add_argument("--run", help="run name (default: the one run in progress)")
     ln.add_argument("--endpoint", help="Zenoh router of the run (default: from the run's state file)")
     ln.add_argument("--json", action="store_true", help="print the reply as JSON")
+
+    dp = verb(
+        "dispatch",
+        _dispatch,
+        "economic dispatch offline: the centralised optimum and the consensus algorithms side by side",
+        "Runs the centralised dispatch and, on links with the given delays, the proposed consensus ED\n"
+        "(triggered and not) and the reference algorithm of Yang et al. (triggered and not): Table 5.3 of\n"
+        "the thesis. SCENARIO needs a [dispatch] section (it may have no network). --json prints\n"
+        '{"centralised": {"lambda", "p_mw", "cost_per_h", "feasible"}, "runs": [{"algorithm", "delay_s",\n'
+        '"cost_per_h", "p_gen_mw", "p_mw", "lambda", "iterations", "messages", "converged", "e_bal_mw",\n'
+        '"wall_time_to_converge_s"}]}; with --bench, the 100-agent timing {"agents", "links", "cases": [...]}.',
+        scenario="optional",
+    )
+    dp.add_argument("--delays", metavar="S,S,...", help="link delays [s] (default: the scenario's delay_s)")
+    dp.add_argument("--plot", type=Path, metavar="DIR", help="folder for PNG plots")
+    dp.add_argument("--bench", action="store_true", help="time the consensus on 100 agents (no SCENARIO)")
+    dp.add_argument("--json", action="store_true", help="print the result as JSON")
 
     rp = verb(
         "replay",

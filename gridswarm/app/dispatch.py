@@ -523,7 +523,6 @@ def bench(
     seed: int = 1,
     delays: Iterable[float] = (0.05, 0.1, 0.2),
     gamma: float | None = None,
-    quiet: bool = False,
 ) -> dict:
     """The offline consensus (triggered proposed ED) on ``n`` agents with random costs and limits on a
     random connected symmetric graph (:func:`random_instance`): per delay case, the iterations,
@@ -561,11 +560,18 @@ def bench(
             "saturated": int(np.sum((o.p <= s.costs.p_min) | (o.p >= s.costs.p_max))),
         }
         out["cases"].append(case)
-        if not quiet:
-            print(
-                f"{n} agents, {len(s.graph.edges)} links, delay {d * 1e3:g} ms: {o.iterations} iterations, "
-                f"{o.messages} messages, converged in {o.t_converged if o.t_converged is not None else math.nan:.2f} "
-                f"s simulated, {o.compute_s:.3f} s real; e_bal {case['e_bal_mw']:+.2e} MW, "
-                f"cost gap {case['cost_gap_rel']:.1e}"
-            )
     return out
+
+
+def format_bench(result: dict) -> str:
+    """One line per delay case of :func:`bench`."""
+    lines = []
+    for c in result["cases"]:
+        t = c["wall_time_to_converge_s"]
+        lines.append(
+            f"{result['agents']} agents, {result['links']} links, delay {c['delay_s'] * 1e3:g} ms: "
+            f"{c['iterations']} iterations, {c['messages']} messages, converged in "
+            f"{t if t is not None else math.nan:.2f} s simulated, {c['compute_s']:.3f} s real; "
+            f"e_bal {c['e_bal_mw']:+.2e} MW, cost gap {c['cost_gap_rel']:.1e}"
+        )
+    return "\n".join(lines)

@@ -157,7 +157,7 @@ def test_plots(bench, tmp_path):
 
 @pytest.mark.slow
 def test_bench_100_agents_under_a_second():
-    r = app.bench(quiet=True)
+    r = app.bench()
     assert r["agents"] == 100
     for c in r["cases"]:
         assert c["converged"] and c["messages"] > 0 and abs(c["cost_gap_rel"]) < 1e-6

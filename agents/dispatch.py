@@ -535,7 +535,7 @@ class IcostAgent:
         if not gamma > 0:
             raise ValueError(f"{name}: gamma must be > 0, got {gamma!r}")
         self.name, self.unit, self.gamma, self.params = name, unit, float(gamma), params
-        self.a = {j: float(w) for j, w in in_neighbours.items() if w > 0}
+        self.set_neighbours(in_neighbours)
         self.run: int | None = None
         self.k = 0
         self.p = self.lam_v = math.nan
@@ -545,13 +545,7 @@ class IcostAgent:
         self.clipped_mw = 0.0
         self.carry_mw = 0.0
         self.entries = 0  # times the unit ran into a limit during the run
-        self._d = sum(self.a.values())
         self._carry = params.limits == "carry"
-        # a relay sub-round has settled when its change moves Gamma_i and lambda_v,i well below the
-        # stopping tolerances
-        self._settled = _RELAY_SETTLED * min(
-            params.eps_p / (self.gamma * self._d) if self._d else math.inf, params.eps_lam
-        )
         self.sent = 0  # broadcasts
         self.history: list[tuple[int, float, float]] | None = None  # (k, P*, lambda_v) if enabled
         self._sub = 0  # last sub-round sent in iteration k
@@ -602,6 +596,26 @@ class IcostAgent:
         elif msg.k > self.k:
             self._ahead.setdefault(msg.k, []).append(msg)
         return self._advance()
+
+    def set_neighbours(self, in_neighbours: Mapping[str, float]) -> None:
+        """The in-neighbours a_ij of the next run (between runs only: e.g. without one that left)."""
+        self.a = {j: float(w) for j, w in in_neighbours.items() if w > 0}
+        self._d = sum(self.a.values())
+        # a relay sub-round has settled when its change moves Gamma_i and lambda_v,i well below the
+        # stopping tolerances
+        self._settled = _RELAY_SETTLED * min(
+            self.params.eps_p / (self.gamma * self._d) if self._d else math.inf, self.params.eps_lam
+        )
+
+    @property
+    def progress(self) -> tuple:
+        """(run, k, sub-round, done): changes whenever the agent moves on."""
+        return (self.run, self.k, self._sub, self.done)
+
+    @property
+    def neighbours_done(self) -> bool:
+        """Every in-neighbour has stopped (none of them needs this agent's messages any more)."""
+        return set(self._held) >= set(self.a)
 
     def result(self) -> EdResult:
         return EdResult(

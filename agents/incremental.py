@@ -216,6 +216,8 @@ class IncrementalAgent:
         self.handovers = 0
         self._pending: tuple[float, float | None] | None = None
         self._nbrs = set(self.a_w) | set(self.a_p) | set(self.a_v) | set(self.a_q)
+        self.a = {j: 1.0 for j in sorted(self._nbrs)}  # every agent it listens to, for liveness
+        self.dropped: set[str] = set()
 
     # -- tertiary input
 
@@ -252,6 +254,13 @@ class IncrementalAgent:
             self.received += 1
             if m.epoch > self.epoch:
                 self.leader, self.epoch = m.leader, m.epoch
+
+    def drop_neighbour(self, name: str) -> None:
+        """j left the run: it leaves every sum (its held report is kept for a return)."""
+        self.dropped.add(name)
+
+    def restore_neighbour(self, name: str) -> None:
+        self.dropped.discard(name)
 
     # -- the law
 
@@ -299,7 +308,7 @@ class IncrementalAgent:
         dv, dq = r.v - prm.v_ref, r.q_f - self.q_ref_t
         self.k, dc = self._k(r.p_f, dp, r.m_p)
         y = self.k * dp
-        nb = {j: m for j, m in self.held.items() if m.active}
+        nb = {j: m for j, m in self.held.items() if m.active and j not in self.dropped}
         lead = self.is_leader
         g = 1.0 if lead else 0.0  # (2.91); g^P = g^Q = 0 (2.92)
 

@@ -1,8 +1,11 @@
 """The agent role: one converter's control laws behind one Zenoh session (docs/wire.md).
 
-It listens to its measurements, its in-links (deliveries from the bridge), its lockstep tick and
-the run's liveliness, and every period publishes ``AgentOut(seq=k)`` (with its ``Consensus``
-message if the law sends one) and then ``SetPoint(seq=k)``.
+``AgentCore`` is the agent without I/O: its secondary law (the consensus secondary of Section 2.7,
+or the incremental secondary of Section 2.8 under a dispatch), its economic-dispatch runs (Chapter
+5) and the messages it publishes; the in-process reference drives the very same object.
+``AgentRole`` wraps it in a process: it listens to its measurements, its in-links (deliveries from
+the bridge), its lockstep tick and the run's liveliness, and every period publishes
+``AgentOut(seq=k)`` (the messages of every layer it sends for period k) and then ``SetPoint(seq=k)``.
 
 * lockstep: period k is stepped once ``Meas(k)``, ``Tick(k)`` and the tick's n deliveries of
   period k are all in (any arrival order). An in-neighbour leaves the consensus sums from the
@@ -17,28 +20,154 @@ The agent ends on a stop (signal or ``Control("stop")``) or when the plant leave
 
 from __future__ import annotations
 
-from gridswarm.agents.secondary import Output, SecondaryAgent
-from gridswarm.bridge import messages as M
-from gridswarm.bridge.role import Role
+import math
 
+from gridswarm.agents.incremental import IncrementalAgent
+from gridswarm.agents.secondary import Broadcast, SecondaryAgent
+from gridswarm.bridge import messages as M
+from gridswarm.bridge.role import Item, Role
 from gridswarm.scenario import Scenario
 
-
-def agent_messages(dg: str, meas: M.Meas, out: Output) -> tuple[M.AgentOut, M.SetPoint]:
-    """What agent ``dg`` publishes for the period of ``meas`` after its law returned ``out``."""
-    b = out.broadcast
-    msg = None if b is None else M.Consensus(dg, b.seq, b.t, b.omega, b.mp_p, b.nq_q, b.v, b.active)
-    return M.AgentOut(dg, meas.seq, meas.t, msg), M.SetPoint(dg, meas.seq, meas.t, out.omega_star, out.e_star)
+_T_EPS = 1e-9  # [s] tolerance on t >= t_next for t = k T_s in floating point
 
 
-def secondary_law(scenario: Scenario, dg: str) -> SecondaryAgent:
-    """Agent ``dg``'s secondary control as the scenario configures it."""
-    swarm = scenario.needs_swarm()
-    if dg not in swarm.agents:
-        raise ValueError(f"{dg!r} is not a converter of {scenario.name} ({', '.join(swarm.agents)})")
-    return SecondaryAgent(
-        dg, swarm.graph.in_neighbours(dg), swarm.graph.pinning.get(dg, 0.0), swarm.secondary, swarm.plant.period_s
+def payload(dg: str, b) -> M.Consensus | M.Incremental:
+    """The wire message of a secondary law's broadcast ``b`` of agent ``dg``."""
+    if isinstance(b, Broadcast):
+        return M.Consensus(dg, b.seq, b.t, b.omega, b.mp_p, b.nq_q, b.v, b.active)
+    return M.Incremental(
+        dg,
+        b.seq,
+        b.t,
+        b.dw_ref,
+        b.dw,
+        b.k_dp,
+        b.dv,
+        b.dq,
+        None if math.isnan(b.dc) else b.dc,
+        b.sat,
+        b.leader,
+        b.epoch,
+        b.active,
     )
+
+
+class AgentCore:
+    """Agent ``dg`` of scenario ``sc``, stepped once per control period: ``step(meas, deliveries)``
+    returns the period's ``AgentOut``, its ``SetPoint`` and any ``DispatchStatus`` to publish.
+
+    Dispatch runs (when the scenario has [dispatch]): run n starts at t = start_s + n period_s from
+    the measured P_i (5.20), after the unit's cost in force at that time is taken; dispatch messages
+    are handled as they are delivered; when the agent's run is done its P* and lambda_v go to the
+    incremental secondary as the tertiary set point. A waiting agent re-sends the messages of its
+    last two iterations every ``retransmit_s`` without progress (a lost message is sent again; a
+    neighbour is never more than one iteration ahead, and the receivers drop duplicates), until it
+    and all its neighbours are done. In-neighbours that have left the run are left out of the next
+    run (they leave every neighbour's graph together, which keeps it balanced)."""
+
+    def __init__(self, sc: Scenario, dg: str):
+        swarm = sc.needs_swarm()
+        if dg not in swarm.agents:
+            raise ValueError(f"{dg!r} is not a converter of {sc.name} ({', '.join(swarm.agents)})")
+        self.dg, self.period_s = dg, swarm.plant.period_s
+        d = sc.dispatch
+        self.dispatch = d if d is not None and dg in d.names else None
+        if self.dispatch is not None and self.dispatch.incremental is not None:
+            self.law = self.dispatch.incremental_agent(dg, self.period_s)
+        else:
+            self.law = SecondaryAgent(
+                dg, swarm.graph.in_neighbours(dg), swarm.graph.pinning.get(dg, 0.0), swarm.secondary, self.period_s
+            )
+        self.s_base_mw = sc.needs_system().bases.s_va / 1e6
+        self.ed = self.dispatch.icost_agent(dg) if self.dispatch is not None else None
+        self.ed_graph = dict(self.ed.a) if self.ed is not None else {}
+        self.run = -1  # the newest dispatch run started
+        self.costs = self.dispatch.costs if self.dispatch is not None else None
+        self.ed_kept: list[M.Dispatch] = []  # this run's messages of the last two iterations
+        self.ed_mark: tuple = ()  # (run, k, sub, done) at the last progress
+        self.ed_quiet_since = 0.0  # [s] sim time of the last progress
+        self.ed_sent = self.ed_resent = 0
+        self.ed_applied = -1  # the run whose result the secondary has
+        self.ed_reported: tuple = ()  # (run, k, done) of the last DispatchStatus
+
+    # -- the secondary law's neighbours (liveness) -----------------------------------------------
+    @property
+    def a(self) -> dict:
+        return self.law.a
+
+    @property
+    def dropped(self) -> set:
+        return self.law.dropped
+
+    def drop_neighbour(self, j: str) -> None:
+        self.law.drop_neighbour(j)
+
+    def restore_neighbour(self, j: str) -> None:
+        self.law.restore_neighbour(j)
+
+    def counters(self) -> dict:
+        law = self.law
+        out = dict(sent=law.sent, received=law.received, ignored=law.ignored)
+        if self.ed is not None:
+            out.update(dispatch_runs=self.run + 1, dispatch_sent=self.ed_sent, dispatch_resent=self.ed_resent)
+        return out
+
+    # -- one period ----------------------------------------------------------------------------
+    def step(self, meas: M.Meas, deliveries: list[M.Delivery]) -> tuple[M.AgentOut, M.SetPoint, list]:
+        # one order whatever the arrival order across links (each link keeps its own order)
+        deliveries = sorted(deliveries, key=lambda d: d.src)
+        reports = [d.msg for d in deliveries if not isinstance(d.msg, M.Dispatch)]
+        out = self.law.step(meas, reports)
+        msgs: list = [] if out.broadcast is None else [payload(self.dg, out.broadcast)]
+        status = []
+        if self.ed is not None:
+            msgs += self.dispatch_step(meas, [d.msg for d in deliveries if isinstance(d.msg, M.Dispatch)])
+            status = self.dispatch_status(meas.t)
+        return (
+            M.AgentOut(self.dg, meas.seq, meas.t, msgs),
+            M.SetPoint(self.dg, meas.seq, meas.t, out.omega_star, out.e_star),
+            status,
+        )
+
+    def dispatch_step(self, meas: M.Meas, received: list[M.Dispatch]) -> list[M.Dispatch]:
+        d, ed, t = self.dispatch, self.ed, meas.t
+        costs = d.costs_at(t)
+        if costs is not self.costs:
+            self.costs = costs
+            ed.unit = costs.unit(self.dg)
+            if isinstance(self.law, IncrementalAgent):
+                self.law.unit = ed.unit
+        out = []
+        if t >= d.start_s + (self.run + 1) * d.period_s - _T_EPS:
+            self.run += 1
+            self.ed_kept = []
+            ed.set_neighbours({j: w for j, w in self.ed_graph.items() if j not in self.law.dropped})
+            out += ed.start(self.run, meas.p_f * self.s_base_mw)
+        for m in received:
+            out += ed.receive(m)
+        wire = [M.Dispatch(**m._asdict()) for m in out]
+        self.ed_kept = [m for m in self.ed_kept if m.k >= ed.k - 1] + wire
+        again = []
+        if ed.progress != self.ed_mark:
+            self.ed_mark, self.ed_quiet_since = ed.progress, t
+        elif t - self.ed_quiet_since >= d.retransmit_s - _T_EPS and not (ed.done and ed.neighbours_done):
+            again = [m for m in self.ed_kept if m not in wire]
+            self.ed_resent += len(again)
+            self.ed_quiet_since = t
+        self.ed_sent += len(wire) + len(again)
+        if ed.done and self.ed_applied < ed.run and isinstance(self.law, IncrementalAgent):
+            r = ed.result()
+            self.law.set_dispatch(r.p_mw, r.lam_v)
+            self.ed_applied = ed.run
+        return wire + again
+
+    def dispatch_status(self, t: float) -> list[M.DispatchStatus]:
+        ed = self.ed
+        if self.run < 0 or self.ed_reported == (ed.run, ed.k, ed.done):
+            return []
+        self.ed_reported = (ed.run, ed.k, ed.done)
+        r = ed.result()
+        return [M.DispatchStatus(self.dg, t, r.run, r.k, r.p_mw, r.lam_v, r.sat, r.done, r.converged, self.ed_sent)]
 
 
 class AgentRole(Role):
@@ -46,7 +175,7 @@ class AgentRole(Role):
 
     def __init__(self, scenario: Scenario, dg: str, run: str, endpoint: str, mode: str, **kw):
         super().__init__(run, endpoint, dg, **kw)
-        self.law = secondary_law(scenario, dg)
+        self.core = AgentCore(scenario, dg)
         self.dg, self.lockstep = dg, mode == "lockstep"
         self.meas: dict[int, M.Meas] = {}  # lockstep buffers by period
         self.ticks: dict[int, M.Tick] = {}
@@ -55,26 +184,20 @@ class AgentRole(Role):
         self.last_seq = -1
         self.steps = self.stale = 0
         self.plant_seen = False
+        self.sources = sorted(set(self.core.a) | set(self.core.ed_graph))
 
     def declare(self) -> None:
         k = self.keys
         self.pub_out, self.pub_cmd = self.publisher(k.agent_out(self.dg)), self.publisher(k.cmd(self.dg))
+        self.pub_status = self.publisher(k.dispatch_status(self.dg), express=False)
         self.listen(k.meas(self.dg), "Meas")
         self.listen(k.tick(self.dg), "Tick")
-        for src in self.law.a:
+        for src in self.sources:
             self.listen(k.link(src, self.dg), "Delivery")
         self.listen_alive()
 
     def counters(self) -> dict:
-        law = self.law
-        return dict(
-            steps=self.steps,
-            stale=self.stale,
-            malformed=self.malformed,
-            sent=law.sent,
-            received=law.received,
-            ignored=law.ignored,
-        )
+        return dict(steps=self.steps, stale=self.stale, malformed=self.malformed, **self.core.counters())
 
     def main(self) -> int:
         while not self.stop.is_set():
@@ -107,7 +230,7 @@ class AgentRole(Role):
             if not up and self.plant_seen:
                 self.event("the plant left the run: stopping")
                 return True
-        elif role == "agent" and not self.lockstep and ident in self.law.a:
+        elif role == "agent" and not self.lockstep and ident in self.core.a:
             self.notice(ident, up)
         return False
 
@@ -118,9 +241,8 @@ class AgentRole(Role):
         while (item := self.next(0)) is not None:
             if item.tag == "Meas" and (m := self.decode(item, M.Meas)) is not None and m.dg == self.dg:
                 if m.seq > meas.seq:
-                    meas, self.stale = m, self.stale + 1
-                else:
-                    self.stale += 1
+                    meas = m
+                self.stale += 1
             elif item.tag == "Delivery" and (d := self.decode(item, M.Delivery)) is not None and d.dst == self.dg:
                 self.received.append(d)
             else:
@@ -141,7 +263,7 @@ class AgentRole(Role):
             self.deliveries.setdefault(k, []).append(msg)
         if k in self.meas and k in self.ticks and len(self.deliveries.get(k, ())) >= self.ticks[k].n:
             self.t = self.meas[k].t
-            for j in self.law.a:
+            for j in self.core.a:
                 self.notice(j, j not in self.ticks[k].dead)
             self.step(self.meas.pop(k), self.deliveries.pop(k, []))
             for buf in (self.meas, self.ticks, self.deliveries):
@@ -150,14 +272,16 @@ class AgentRole(Role):
 
     def notice(self, j: str, alive: bool) -> None:
         """In-neighbour j joined or left: it enters or leaves the consensus sums (an event says so)."""
-        if alive == (j in self.law.dropped):
-            (self.law.restore_neighbour if alive else self.law.drop_neighbour)(j)
+        if alive == (j in self.core.dropped):
+            (self.core.restore_neighbour if alive else self.core.drop_neighbour)(j)
             self.event(f"in-neighbour {j} {'back in' if alive else 'left'} the consensus sums")
 
     def step(self, meas: M.Meas, deliveries: list[M.Delivery]) -> None:
         self.t = meas.t
-        out, sp = agent_messages(self.dg, meas, self.law.step(meas, [d.msg for d in deliveries]))
+        out, sp, status = self.core.step(meas, deliveries)
         self.pub_out.put(M.encode(out))
         self.pub_cmd.put(M.encode(sp))
+        for s in status:
+            self.pub_status.put(M.encode(s))
         self.steps += 1
         self.last_seq = meas.seq

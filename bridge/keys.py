@@ -25,6 +25,9 @@ class Keys:
     def agent_out(self, dg: str) -> str:
         return f"{self.root}/agent/{dg}/out"
 
+    def dispatch_status(self, dg: str) -> str:
+        return f"{self.root}/agent/{dg}/dispatch"
+
     def link(self, src: str, dst: str) -> str:
         return f"{self.root}/link/{src}/{dst}"
 
@@ -82,7 +85,7 @@ def _pattern(parts: list[str]) -> str:
     if parts[:2] == ["plant", "meas"] or parts[:2] == ["plant", "cmd"] or parts[:2] == ["bridge", "tick"]:
         return "/".join(parts[:2]) + "/*"
     if parts[0] == "agent" and len(parts) == 3:
-        return "agent/*/out"
+        return f"agent/*/{parts[2]}"
     if parts[0] == "link" and len(parts) == 3:
         return "link/*/*"
     return "/".join(parts)
@@ -94,6 +97,7 @@ CHANNELS: dict[str, type] = {
     "plant/clock": M.Clock,
     "plant/profile": M.Profile,
     "agent/*/out": M.AgentOut,
+    "agent/*/dispatch": M.DispatchStatus,
     "link/*/*": M.Delivery,
     "bridge/tick/*": M.Tick,
     "bridge/stats": M.LinkStats,

@@ -93,9 +93,11 @@ class LinkEmulator:
     def edges(self) -> list[tuple[str, str]]:
         return list(self._links)
 
-    def send(self, src: str, t_sent: float, msg) -> None:
-        """Queue one copy of ``msg`` on every out-link of ``src`` (sent at ``t_sent``)."""
-        for link in self._out.get(src, ()):
+    def send(self, src: str, t_sent: float, msg, dsts=None) -> None:
+        """Queue one copy of ``msg`` on the links from ``src`` to each of ``dsts`` (default: every
+        out-link of ``src``), sent at ``t_sent``."""
+        links = self._out.get(src, ()) if dsts is None else [self._links[src, d] for d in dsts]
+        for link in links:
             u, v = link.rng.random(2)
             link.sent += 1
             if link.cut or v < link.loss:

@@ -45,7 +45,10 @@ class SetPoint(Struct, frozen=True):
     e_star: float  # [pu]
 
 
-class Consensus(Struct, frozen=True):
+# -- what agents tell each other, carried by the bridge over the links (tagged: "type" on the wire)
+
+
+class Consensus(Struct, frozen=True, tag=True):
     """Agent j's message to its out-neighbours (Figures 2.17, 2.18): the values of (2.68)-(2.76)."""
 
     src: str
@@ -58,13 +61,49 @@ class Consensus(Struct, frozen=True):
     active: bool = True  # False: the sender's converter is out of service; receivers drop it
 
 
-class AgentOut(Struct, frozen=True):
-    """Agent -> bridge (key agent/<dg>/out), once per period: its message if it sent one."""
+class Incremental(Struct, frozen=True, tag=True):
+    """Agent j's message in the incremental secondary of Section 2.8 ((2.80)-(2.83)); pu."""
 
     src: str
     seq: int
     t: float
-    msg: Consensus | None = None
+    dw_ref: float  # Delta omega^ref_j
+    dw: float  # Delta omega_j = omega_j - omega^ref,T
+    k_dp: float  # k_j Delta P_j (k^cost with cost-based sharing), or the relay value while clamped
+    dv: float  # Delta |v_j|
+    dq: float  # Delta Q_j
+    dc: float | None  # dc_j of (2.96), None without cost data
+    sat: int  # 0, +1 / -1: the secondary P set point clamped at P_max / P_min
+    leader: str  # the leader as j knows it
+    epoch: int  # leader hand-overs so far (highest wins)
+    active: bool = True
+
+
+class Dispatch(Struct, frozen=True, tag=True):
+    """Agent j's message in the consensus economic dispatch (5.24): only lambda_v,j of iteration k."""
+
+    src: str
+    run: int  # dispatch run id (one run every [dispatch] period_s)
+    k: int  # iteration
+    sub: int  # relay sub-round within iteration k (0 first)
+    lam_v: float  # lambda_v,j(k) [$/MWh]
+    last: bool = True  # no further sub-round of iteration k follows from j
+    sat: int = 0  # 0 free, +1 at P_max, -1 at P_min
+    quiet: bool = False  # j's local convergence test held at iteration k - 1
+    done: bool = False  # j has stopped; its lam_v holds for the rest of the run
+
+
+Payload = Consensus | Incremental | Dispatch
+
+
+class AgentOut(Struct, frozen=True):
+    """Agent -> bridge (key agent/<dg>/out), once per period: the messages it sends for period
+    ``seq`` (each goes to the out-neighbours of its layer's graph)."""
+
+    src: str
+    seq: int
+    t: float
+    msgs: list[Payload] = []
 
 
 class Delivery(Struct, frozen=True):
@@ -75,7 +114,23 @@ class Delivery(Struct, frozen=True):
     seq: int  # the period at whose start it is delivered (lockstep) or 0 (realtime)
     t_sent: float
     t_delivered: float
-    msg: Consensus
+    msg: Payload
+
+
+class DispatchStatus(Struct, frozen=True):
+    """Agent -> all (key agent/<dg>/dispatch): where its dispatch run stands, at every iteration
+    it completes (at most once a period) and when it is done."""
+
+    src: str
+    t: float  # [s]
+    run: int
+    k: int  # iterations done
+    p_mw: float  # P*_i(k) [MW]
+    lam_v: float  # lambda_v,i(k) [$/MWh]
+    sat: int
+    done: bool
+    converged: bool
+    sent: int  # dispatch messages sent in this run (retransmissions included)
 
 
 class Tick(Struct, frozen=True):
@@ -176,7 +231,10 @@ TYPES: dict[str, type] = {
         Meas,
         SetPoint,
         Consensus,
+        Incremental,
+        Dispatch,
         AgentOut,
+        DispatchStatus,
         Delivery,
         Tick,
         Clock,

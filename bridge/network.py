@@ -25,6 +25,7 @@ from collections import Counter
 from gridswarm.bridge import messages as M
 from gridswarm.bridge.links import LinkEmulator
 from gridswarm.bridge.role import Item, Role
+from gridswarm.bridge.routes import Routes
 
 from gridswarm.errors import InputError
 from gridswarm.scenario import Scenario
@@ -51,7 +52,8 @@ class BridgeRole(Role):
             raise InputError(f"scale must be > 0 (sim seconds per wall second), got {scale!r}")
         swarm = scenario.needs_swarm()
         self.mode, self.scale = mode, scale
-        self.emu = LinkEmulator(swarm.links, swarm.graph.edges, seed)
+        self.routes = Routes(scenario)
+        self.emu = LinkEmulator(swarm.links, self.routes.edges(), seed)
         self.agents = set(swarm.agents)
         self.live: set[str] = set()
         self.pubs: dict[str, object] = {}
@@ -158,11 +160,12 @@ class BridgeRole(Role):
         self.finish_period()
 
     def on_out(self, out: M.AgentOut, t_sent: float) -> None:
-        if out.msg is not None:
+        for msg in out.msgs:
+            dsts = self.routes.destinations(out.src, msg)
             if self.mode == "lockstep":
-                self.emu.send(out.src, out.t, out.msg)
+                self.emu.send(out.src, out.t, msg, dsts)
             else:
-                self.emu.send(out.src, t_sent * self.scale, (out.t, out.msg))
+                self.emu.send(out.src, t_sent * self.scale, (out.t, msg), dsts)
         if self.period is not None and out.seq == self.period[0]:
             self.period[1].discard(out.src)
             self.finish_period()

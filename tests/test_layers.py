@@ -15,7 +15,13 @@ FOLDERS = {
     "dso": "gridswarm.dso",
     "bridge": "gridswarm.bridge",
 }
-WIRE = {"gridswarm.bridge.messages", "gridswarm.bridge.keys", "gridswarm.bridge.session", "gridswarm.bridge.links"}
+WIRE = {
+    "gridswarm.bridge.messages",
+    "gridswarm.bridge.keys",
+    "gridswarm.bridge.session",
+    "gridswarm.bridge.links",
+    "gridswarm.bridge.routes",
+}
 SKELETON = "gridswarm.bridge.role"
 MIDDLEWARE = {"zenoh", "mcap", "rerun"}  # what layer 1 must not import
 

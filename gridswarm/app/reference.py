@@ -1,7 +1,7 @@
 """The in-process reference run: plant, agents and links in one process, no middleware.
 
-It calls the very objects the processes use (``PlantCore``, the agents' laws built by
-``agents.role.secondary_law``, ``LinkEmulator``, and the roles' message builders) in the lockstep
+It calls the very objects the processes use (``PlantCore``, ``AgentCore``, ``LinkEmulator`` with
+the bridge's ``Routes``, and the plant role's message builders) in the lockstep
 order of docs/wire.md: period k = measurements, deliveries due by t_k, every agent's step, its
 message onto the links, the set points checked (refusals counted, the previous set point kept)
 and applied, integration to t_{k+1}. Lockstep over Zenoh must reproduce it to round-off (JSON
@@ -18,11 +18,12 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from gridswarm.agents.role import agent_messages, secondary_law
+from gridswarm.agents.role import AgentCore
 from gridswarm.app.launcher import run_folder
 from gridswarm.app.summary import Observed, settling, summary
 from gridswarm.bridge import messages as M
 from gridswarm.bridge.links import LinkEmulator
+from gridswarm.bridge.routes import Routes
 from gridswarm.errors import InputError
 from gridswarm.plant.core import PlantCore
 from gridswarm.plant.role import command, meas_messages
@@ -49,6 +50,7 @@ class ReferenceRun:
     links: list[M.LinkState] = field(default_factory=list)
     sent: dict[str, int] = field(default_factory=dict)
     refused: dict[str, int] = field(default_factory=dict)  # refused set points per converter
+    status: list[M.DispatchStatus] = field(default_factory=list)  # the agents' dispatch progress
 
 
 def run_reference(
@@ -64,8 +66,9 @@ def run_reference(
     swarm = sc.needs_swarm()
     outages = outages or {}
     core = PlantCore(sc.needs_system(), sc.events, sc.run.step, sc.run.solver, swarm.plant)
-    agents = {dg: secondary_law(sc, dg) for dg in swarm.agents}
-    emu = LinkEmulator(swarm.links, swarm.graph.edges, seed)
+    agents = {dg: AgentCore(sc, dg) for dg in swarm.agents}
+    routes = Routes(sc)
+    emu = LinkEmulator(swarm.links, routes.edges(), seed)
     out = ReferenceRun()
     scheduled = list(swarm.links.events)
     for _ in range(int(round(duration / swarm.plant.period_s))):
@@ -83,9 +86,10 @@ def run_reference(
             for j in agent.a:
                 if j in outages and core.k >= outages[j].noticed:
                     agent.drop_neighbour(j)
-            sent, sp = agent_messages(m.dg, m, agent.step(m, [d.msg for d in due if d.dst == m.dg]))
-            if sent.msg is not None:
-                emu.send(m.dg, m.t, sent.msg)
+            sent, sp, status = agent.step(m, [d for d in due if d.dst == m.dg])
+            for msg in sent.msgs:
+                emu.send(m.dg, m.t, msg, routes.destinations(m.dg, msg))
+            out.status += status
             if gone is not None and core.k > gone.last_setpoint:
                 continue
             if core.check(m.dg, command(sp), lockstep=True) is None:
@@ -101,7 +105,7 @@ def run_reference(
         core.apply_setpoints([command(sp) for sp in accepted.values()])
         core.advance()
     out.links = emu.state()
-    out.sent = {dg: a.sent for dg, a in agents.items()}
+    out.sent = {dg: a.law.sent for dg, a in agents.items()}
     out.refused = dict(core.refused)
     return out
 

@@ -104,7 +104,7 @@ class _Run:
                     m = M.decode(M.Profile, data)
                     self.rows["profile",].append((pub, log, m.bus, m.v))
                 case ["agent", dg, "out"]:
-                    self.rows["sent", dg].append((pub, log, M.decode(M.AgentOut, data).msg is not None))
+                    self.rows["sent", dg].append((pub, log, len(M.decode(M.AgentOut, data).msgs)))
                 case ["link", src, dst]:
                     m = M.decode(M.Delivery, data)
                     self.rows["delivered", src, dst].append((round(m.t_delivered * 1e9), log))

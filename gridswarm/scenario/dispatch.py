@@ -69,7 +69,11 @@ _KEYS = {
     "horizon_s",
     "secondary",
     "incremental",
+    "start_s",
+    "retransmit_s",
+    "random_costs",
 }
+_RANDOM_KEYS = {"every_s", "seed", "c_a", "c_b"}
 _INC_KEYS = {
     "leader",
     "graph",
@@ -121,6 +125,17 @@ class DispatchSettings:
     secondary: str = "incremental"  # or "none"
     incremental: IncrementalSettings | None = None
     names: tuple[str, ...] = field(default=())
+    start_s: float = 0.0  # first dispatch run of a plant run [s]; then one every period_s
+    retransmit_s: float = 1.0  # a waiting agent re-sends its last messages after this long [s]
+    cost_changes: tuple[tuple[float, Costs], ...] = ()  # (t [s], the costs from then on), by time
+
+    def costs_at(self, t: float) -> Costs:
+        """The cost table in force at sim time ``t`` [s]."""
+        costs = self.costs
+        for t_change, c in self.cost_changes:
+            if t_change <= t + 1e-9:
+                costs = c
+        return costs
 
     def __post_init__(self):
         if not self.names:
@@ -310,6 +325,45 @@ def _incremental(src: Source, raw: dict, names: tuple[str, ...], ed_graph, s_bas
     return IncrementalSettings(graph, CommGraph(names, tuple(v_edges), {leader: 1.0}), leader, IncrementalParams(**kw))
 
 
+def _random_costs(src: Source, d: dict, costs: Costs, duration_s: float) -> tuple:
+    """[dispatch.random_costs]: every ``every_s`` seconds each unit draws c_a ~ U[c_a] and
+    c_b ~ U[c_b] (Section 5.3.2: c_b in [2, 4] $/MWh, c_a in [0.02, 0.04] $/MW^2h), from one
+    seeded generator, limits and c_c kept; the schedule up to the run's duration."""
+    r = d.get("random_costs")
+    if r is None:
+        return ()
+    sec = f"{SEC}.random_costs"
+    if not isinstance(r, dict):
+        raise src.err("random_costs must be a table", SEC, "random_costs")
+    for key in r:
+        if key not in _RANDOM_KEYS:
+            raise src.err(f"unknown key '{key}' (known: {', '.join(sorted(_RANDOM_KEYS))})", sec, key)
+    every = _num(src, sec, r, "every_s", 100.0)
+    seed = _num(src, sec, r, "seed", 0, positive=False, integer=True)
+    ranges = {}
+    for key, default in (("c_a", [0.02, 0.04]), ("c_b", [2.0, 4.0])):
+        lo_hi = r.get(key, default)
+        if not (
+            isinstance(lo_hi, list)
+            and len(lo_hi) == 2
+            and all(isinstance(v, (int, float)) for v in lo_hi)
+            and 0 <= lo_hi[0] <= lo_hi[1]
+        ):
+            raise src.err(f"key '{key}' must be [low, high] with 0 <= low <= high, got {lo_hi!r}", sec, key)
+        ranges[key] = lo_hi
+    if ranges["c_a"][0] <= 0:
+        raise src.err("key 'c_a': the quadratic coefficient must stay > 0", sec, "c_a")
+    rng = np.random.default_rng(seed)
+    out = []
+    t = every
+    while t < duration_s - 1e-9:
+        c_b = rng.uniform(*ranges["c_b"], costs.n)
+        c_a = rng.uniform(*ranges["c_a"], costs.n)
+        out.append((float(t), Costs(costs.names, c_a, c_b, costs.c_c.copy(), costs.p_min.copy(), costs.p_max.copy())))
+        t += every
+    return tuple(out)
+
+
 def parse_dispatch(src: Source, raw: dict, agents: tuple[str, ...]) -> DispatchSettings | None:
     """The [dispatch] section of the (``extends``-resolved) TOML tables ``raw``, or None without one.
     ``agents``: the case's converter names, or () for a file without a network (names then come
@@ -406,7 +460,13 @@ def parse_dispatch(src: Source, raw: dict, agents: tuple[str, ...]) -> DispatchS
     s_base = raw.get("bases", {}).get("s_va")
     s_base_mva = float(s_base) / 1e6 if isinstance(s_base, (int, float)) and s_base > 0 else 100.0
     inc = _incremental(src, d, names, edges, s_base_mva) if secondary == "incremental" else None
+    start = _num(src, SEC, d, "start_s", 0.0, positive=False)
+    if start < 0:
+        raise src.err("key 'start_s' must be >= 0 s", SEC, "start_s")
     return DispatchSettings(
+        start_s=start,
+        retransmit_s=_num(src, SEC, d, "retransmit_s", 1.0),
+        cost_changes=_random_costs(src, d, costs, float(raw.get("run", {}).get("duration", 2.0))),
         costs=costs,
         graph=graph,
         gamma=float(gamma),

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from gridswarm.agents.role import agent_messages, secondary_law
+from gridswarm.agents.role import AgentCore
 from gridswarm.bridge.keys import Keys
 from gridswarm.bridge.messages import (
     AgentOut,
@@ -60,7 +60,7 @@ def test_agent_process_lockstep(router):
     sc = load_scenario(SCENARIO)
     ts = sc.swarm.plant.period_s
     keys, run = Keys("t1"), "t1"
-    ref = secondary_law(sc, "DG2")  # the in-process expectation
+    ref = AgentCore(sc, "DG2")  # the in-process expectation
     got: queue.Queue = queue.Queue()
     alive: queue.Queue = queue.Queue()
     block = dict(congestion_control=zenoh.CongestionControl.BLOCK)
@@ -94,7 +94,7 @@ def test_agent_process_lockstep(router):
 
             def answer(m, deliveries):
                 out, sp = got.get(timeout=5), got.get(timeout=5)
-                exp_out, exp_sp = agent_messages("DG2", m, ref.step(m, [d.msg for d in deliveries]))
+                exp_out, exp_sp, _ = ref.step(m, deliveries)
                 assert isinstance(out, AgentOut) and out == exp_out
                 assert isinstance(sp, SetPoint) and sp == exp_sp  # bit-identical through JSON
 
@@ -142,7 +142,7 @@ def test_agent_process_realtime(router):
     """Realtime: every Meas is answered at once with the deliveries received so far."""
     sc = load_scenario(SCENARIO)
     keys, run = Keys("t2"), "t2"
-    ref = secondary_law(sc, "DG2")
+    ref = AgentCore(sc, "DG2")
     got: queue.Queue = queue.Queue()
     alive: queue.Queue = queue.Queue()
     m = [Meas("DG2", k, k * 0.01, 0.998, 0.99, 0.6, 0.5, 0.98, 0.0, 1.02, 1.01, 0.03, 0.03) for k in range(3)]
@@ -159,7 +159,7 @@ def test_agent_process_realtime(router):
                     s.put(keys.link("DG1", "DG2"), encode(x))
                 time.sleep(0.1)
                 s.put(keys.meas("DG2"), encode(m[k]))
-                assert got.get(timeout=5) == agent_messages("DG2", m[k], ref.step(m[k], [x.msg for x in dels]))[1]
+                assert got.get(timeout=5) == ref.step(m[k], dels)[1]
             s.put(keys.control, encode(Control("stop")))
             assert agent.wait(timeout=5) == 0
         finally:

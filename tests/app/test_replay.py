@@ -103,7 +103,7 @@ def _write_mcap(path):
                 msg = None
                 if dg != "DG3" or rng.random() < 0.2:
                     msg = M.Consensus(dg, k, t, 1.0, 0.02, 0.01, 1.0)
-                put(keys.agent_out(dg), M.AgentOut(dg, k, t, msg), wall + 5)
+                put(keys.agent_out(dg), M.AgentOut(dg, k, t, [msg] if msg else []), wall + 5)
                 for src, dst in LINKS:
                     if msg and src == dg:
                         sent[src, dst] += 1

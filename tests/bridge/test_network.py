@@ -144,7 +144,7 @@ def test_lockstep_protocol(scenario, endpoint, session):
                 if dg == live[-1]:
                     time.sleep(0.1)
                     assert not col.match(lambda key, p: key == keys.tick("plant"), start), "plant Tick too early"
-                pub(keys.agent_out(dg), M.AgentOut(dg, k, k * 0.01, consensus(dg, k) if dg in senders else None))
+                pub(keys.agent_out(dg), M.AgentOut(dg, k, k * 0.01, [consensus(dg, k)] if dg in senders else []))
             (plant,) = col.wait(lambda key, p: key == keys.tick("plant"), start=start)
             ticks = [M.decode(M.Tick, p) for _, p in got]
             assert {t.seq for t in ticks} == {k}
@@ -263,7 +263,7 @@ def test_realtime_latency(scenario, endpoint, session):
         sent = {}
         for k in range(200):
             sent[k] = time.monotonic()
-            pub.put(M.encode(M.AgentOut("DG1", k, k * 0.01, consensus("DG1", k))))
+            pub.put(M.encode(M.AgentOut("DG1", k, k * 0.01, [consensus("DG1", k)])))
             time.sleep(0.005)
         time.sleep(0.1)
         lat = sorted((arrived[k] - sent[k]) * 1e3 for k in arrived)

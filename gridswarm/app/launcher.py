@@ -179,6 +179,7 @@ class Launcher:
         self.children: list[Child] = []
         self.seen = Observed()
         self.meas_raw: dict[str, bytes] = {}
+        self.dispatch_raw: list[bytes] = []
         self.alive: set[str] = set()
         self.done = False  # the plant's Clock said done
         self.delivered = 0
@@ -254,6 +255,9 @@ class Launcher:
     def on_meas(self, s: zenoh.Sample) -> None:  # the newest raw payload per converter, decoded at the end
         self.meas_raw[str(s.key_expr).rsplit("/", 1)[-1]] = s.payload.to_bytes()
 
+    def on_dispatch(self, s: zenoh.Sample) -> None:
+        self.dispatch_raw.append(s.payload.to_bytes())
+
     # -- the run -------------------------------------------------------------------------------
     def run(self) -> dict:
         ended_by, interrupted, cpu = "completed", False, {}
@@ -312,6 +316,7 @@ class Launcher:
                 z.declare_subscriber(k.clock, self.on_clock),
                 z.declare_subscriber(f"{k.root}/plant/meas/*", self.on_meas),
                 z.declare_subscriber(k.link_stats, self.on_stats),
+                z.declare_subscriber(f"{k.root}/agent/*/dispatch", self.on_dispatch),
             ]
             try:
                 self.start("recorder", "record", *common, "--out", self.folder / "run.mcap")
@@ -412,6 +417,11 @@ class Launcher:
         for dg, raw in self.meas_raw.items():
             try:
                 self.seen.meas[dg] = M.decode(M.Meas, raw)
+            except M.BadMessage:
+                pass
+        for raw in self.dispatch_raw:
+            try:
+                self.seen.dispatch.append(M.decode(M.DispatchStatus, raw))
             except M.BadMessage:
                 pass
         files = [str(self.folder / "run.mcap"), str(self.folder / "summary.json")]

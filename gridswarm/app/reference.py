@@ -121,7 +121,11 @@ def reference_summary(sc: Scenario, seed: int = 0, out: Path | None = None, dura
     t0 = time.monotonic()
     ref = run_reference(sc, duration, seed)
     seen = Observed(
-        t=duration, refused=sum(ref.refused.values()), meas={m.dg: m for m in ref.meas[-1]}, links=ref.links
+        t=duration,
+        refused=sum(ref.refused.values()),
+        meas={m.dg: m for m in ref.meas[-1]},
+        links=ref.links,
+        dispatch=ref.status,
     )
     files = [str(folder / "summary.json")] if folder else []
     result = summary(sc, seen, "reference", seed, time.monotonic() - t0, files)

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from gridswarm.agents.dispatch import centralised
 from gridswarm.bridge import messages as M
 from gridswarm.scenario import Scenario
 
@@ -27,6 +28,7 @@ class Observed:
     refused: int = 0
     meas: dict[str, M.Meas] = field(default_factory=dict)
     links: list[M.LinkState] = field(default_factory=list)
+    dispatch: list[M.DispatchStatus] = field(default_factory=list)  # the agents' dispatch progress, in order
 
 
 def summary(sc: Scenario, seen: Observed, mode: str, seed: int, wall_s: float, files: list[str]) -> dict:
@@ -53,6 +55,7 @@ def summary(sc: Scenario, seen: Observed, mode: str, seed: int, wall_s: float, f
         late_max_s=seen.late_max_s,
         refused_setpoints=seen.refused,
         files=files,
+        **({"dispatch": dispatch_summary(sc, seen)} if sc.dispatch is not None else {}),
     )
 
 
@@ -78,3 +81,31 @@ def settling(sc: Scenario, meas: list[list[M.Meas]]) -> dict:
             peak_pu=peak, settle_1pct_s=float(t[sel][above[-1]] - t_ev) if above.size else 0.0, final_pu=float(e[-1])
         )
     return out
+
+
+def dispatch_summary(sc: Scenario, seen: Observed) -> dict:
+    """The tertiary layer of a run: how many dispatch runs started; of the last one, its iterations,
+    the messages sent in all of them, e_bal = sum P* at the end of the run - sum P* at its start
+    [MW]; the cost of the final operating point (measured P, the costs then in force) against the
+    centralised re-dispatch of the same total ("optimal")."""
+    d = sc.dispatch
+    base_mw = sc.needs_system().bases.s_va / 1e6
+    runs = max((s.run for s in seen.dispatch), default=-1) + 1
+    last = [s for s in seen.dispatch if s.run == runs - 1]
+    first = {s.src: s for s in reversed(last)}  # each agent's first status of the last run
+    final = {s.src: s for s in last}
+    costs = d.costs_at(seen.t)
+    p = np.array([seen.meas[n].p_f * base_mw if n in seen.meas else np.nan for n in d.names])
+    ok = np.isfinite(p).all()
+    done = bool(final) and all(s.done for s in final.values()) and set(final) == set(d.names)
+    return dict(
+        runs=runs,
+        completed=done,
+        iterations=max((s.k for s in final.values()), default=0),
+        messages=sum(s.sent for s in final.values()),
+        e_bal_mw=float(sum(s.p_mw for s in final.values()) - sum(s.p_mw for s in first.values())) if done else None,
+        p_star_mw={n: s.p_mw for n, s in final.items()},
+        lambda_v={n: s.lam_v for n, s in final.items()},
+        final_cost_per_h=float(costs.total_cost(p)) if ok else None,
+        optimal_cost_per_h=float(centralised(costs, float(p.sum())).cost_per_h) if ok else None,
+    )

@@ -20,7 +20,7 @@ from gridswarm.plant.system import AcNetwork, Buck, DcNetwork, GFl, GFr, Loads, 
 from gridswarm.plant.units import Bases
 from gridswarm.scenario.source import ScenarioError, Source
 
-EVENT_KINDS = ("load_scale", "load_set", "breaker", "setpoint", "trip")
+EVENT_KINDS = ("load_scale", "load_set", "breaker", "setpoint", "trip", "load_profile")
 SOLVERS = ("auto", "emt", "reduced", "implicit", "adaptive")
 ELECTRICAL = ("bases", "network", "loads", "gfr", "gfl", "sg", "grid", "dc", "buck", "events")
 
@@ -204,7 +204,7 @@ _CHOICES = {
     ("pf",): ("share", "slack", "pq", "pv", "droop"),
     ("level",): ("full", "static_cc", "ideal"),
 }
-_TYPES = {"float": (int, float), "int": (int,), "bool": (bool,), "str": (str,), "table": (str, list)}
+_TYPES = {"float": (int, float), "int": (int,), "bool": (bool,), "str": (str,), "table": (str, list), "list": (list,)}
 
 
 def _check_type(src: Source, sec: str, key: str, val, typ: str):
@@ -553,6 +553,7 @@ _EVENT_KEYS = {  # kind -> (params: key -> (type, required), element kinds it ma
     "breaker": ({"closed": ("bool", True)}, ("line", "load", "gfr", "gfl", "grid")),
     "setpoint": ({"omega_star": ("float", False), "e_star": ("float", False)}, ("gfr",)),
     "trip": ({}, ("gfr", "gfl", "sg", "buck")),
+    "load_profile": ({"every_s": ("float", True), "points": ("list", True)}, ("load", "all")),
 }
 
 
@@ -579,7 +580,7 @@ def _events(src: Source, raw: dict, names: dict) -> list[Event]:
         if kind not in _EVENT_KEYS:
             raise err(f"unknown event kind {kind!r} (known: {', '.join(EVENT_KINDS)})", "kind")
         spec, allowed = _EVENT_KEYS[kind]
-        if names.get(target) not in allowed:
+        if names.get(target) not in allowed and not (target == "all" and "all" in allowed):
             what = f"is a {names[target]}" if target in names else "is not an element of the scenario"
             raise err(f"target {target!r} {what}; a {kind} event needs a {' or '.join(allowed)}", "target")
         params = {}
@@ -597,5 +598,39 @@ def _events(src: Source, raw: dict, names: dict) -> list[Event]:
             raise err(f"missing required key '{(missing or ['omega_star or e_star'])[0]}' for a {kind} event")
         if kind == "load_scale" and params["factor"] < 0:
             raise err("key 'factor' must be >= 0", "factor")
-        out.append(Event(float(t), kind, target, params, line))
+        if kind == "load_profile":
+            loads = [n for n, k in names.items() if k == "load"] if target == "all" else [target]
+            out += _load_profile(err, float(t), loads, params, line)
+        else:
+            out.append(Event(float(t), kind, target, params, line))
     return sorted(out, key=lambda ev: ev.t)
+
+
+def _load_profile(err, t0: float, loads: list[str], params: dict, line: int) -> list[Event]:
+    """A load profile as the load_scale steps it stands for: ``points`` = [[t, factor], ...] (t [s]
+    from the event's time t0, factors of the scenario's loads, interpolated linearly), sampled every
+    ``every_s`` from t0 + every_s to the last point (a staircase: the loads of Section 5.3.2 are
+    "changed linearly every 20 s")."""
+    pts = params["points"]
+    if not (
+        len(pts) >= 2
+        and all(
+            isinstance(q, list)
+            and len(q) == 2
+            and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in q)
+            for q in pts
+        )
+    ):
+        raise err("key 'points' must be a list of at least two [t, factor] pairs", "points")
+    ts, fs = np.array([q[0] for q in pts], float), np.array([q[1] for q in pts], float)
+    if ts[0] != 0 or np.any(np.diff(ts) <= 0) or np.any(fs < 0):
+        raise err("key 'points': times must start at 0 and increase, factors must be >= 0", "points")
+    every = params["every_s"]
+    if not every > 0:
+        raise err("key 'every_s' must be > 0", "every_s")
+    steps = np.arange(every, ts[-1] + 0.5 * every, every)
+    return [
+        Event(t0 + float(ts_k), "load_scale", name, {"factor": float(np.interp(ts_k, ts, fs))}, line)
+        for ts_k in steps
+        for name in loads
+    ]

@@ -262,3 +262,52 @@ def test_realtime_run_agrees_with_lockstep(tmp_path):
     exc = np.max(np.abs(ls - 1.0))
     assert np.max(np.abs(got - ls)) < 0.1 * exc  # measured: 2.4 % of the excursion on the default run
     assert res["deadline_misses"] <= 0.25 * len(ref.meas)  # measured about 5 % (short Zenoh stalls)
+
+
+DISPATCH = """
+[dispatch]
+costs = [
+  {name = "DG1", c_a = 0.5, c_b = 2.0, c_c = 0.0, p_min_mw = 0.0, p_max_mw = 2.0},
+  {name = "DG2", c_a = 0.6, c_b = 2.1, c_c = 0.0, p_min_mw = 0.0, p_max_mw = 2.0},
+  {name = "DG3", c_a = 0.8, c_b = 2.2, c_c = 0.0, p_min_mw = 0.0, p_max_mw = 2.0},
+  {name = "DG4", c_a = 0.7, c_b = 2.05, c_c = 0.0, p_min_mw = 0.0, p_max_mw = 2.0},
+  {name = "DG5", c_a = 1.0, c_b = 2.3, c_c = 0.0, p_min_mw = 0.0, p_max_mw = 2.0},
+  {name = "DG6", c_a = 0.9, c_b = 2.15, c_c = 0.0, p_min_mw = 0.0, p_max_mw = 2.0},
+  {name = "DG7", c_a = 0.55, c_b = 2.25, c_c = 0.0, p_min_mw = 0.0, p_max_mw = 2.0},
+]
+graph = "ring"
+gamma = 0.2
+period_s = 1.5
+retransmit_s = 0.02
+
+[links]
+delay_s = 0.01
+loss = 0.05
+
+[run]
+duration = 3.0
+step = 1e-4
+solver = "emt"
+"""
+
+
+def test_dispatch_over_zenoh_equals_the_reference_through_loss(tmp_path):
+    """The economic dispatch and the incremental secondary as agents over the bridge, with 5 %
+    loss on every link: lost dispatch messages are sent again, the runs complete, and lockstep
+    equals the in-process reference message for message."""
+    path = tmp_path / "ed.toml"
+    path.write_text(f'extends = "{SCENARIO_DIR / "default.toml"}"\n{DISPATCH}')
+    res = launch(str(path), seed=3, out=tmp_path / "run")
+    ref = run_reference(load_scenario(path), 3.0, seed=3)
+    rows = messages(tmp_path / "run" / "run.mcap")
+    assert _assert_equal_to_reference(rows, ref) == 7 * 300
+    status = [d for topic, _, _, d in read_messages(tmp_path / "run" / "run.mcap") if topic.endswith("/dispatch")]
+    assert sorted((s["src"], s["t"], s["run"], s["k"], s["p_mw"], s["lam_v"]) for s in status) == sorted(
+        (s.src, s.t, s.run, s.k, s.p_mw, s.lam_v) for s in ref.status
+    )
+    d = res["dispatch"]
+    assert d["runs"] == 2 and d["messages"] > 0
+    first = [s for s in ref.status if s.run == 0 and s.done]
+    assert len(first) == 7 and all(s.converged for s in first)
+    free = [s for s in first if s.sat == 0]
+    assert free and max(abs(s.lam_v - free[0].lam_v) for s in free) < 1e-4  # consensus on lambda

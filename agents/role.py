@@ -25,7 +25,8 @@ import math
 from gridswarm.agents.incremental import IncrementalAgent
 from gridswarm.agents.secondary import Broadcast, SecondaryAgent
 from gridswarm.bridge import messages as M
-from gridswarm.bridge.role import Item, Role
+from gridswarm.bridge.role import Role
+
 from gridswarm.scenario import Scenario
 
 _T_EPS = 1e-9  # [s] tolerance on t >= t_next for t = k T_s in floating point

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from gridswarm.plant.system import System
+from gridswarm.scenario.blackstart import BlackStartSettings, parse_blackstart
 from gridswarm.scenario.case import EVENT_KINDS, SOLVERS, Event, RunSettings, parse_case
 from gridswarm.scenario.dispatch import DispatchSettings, parse_dispatch
 from gridswarm.scenario.source import SCENARIO_DIR, ScenarioError, Source, extend, read_toml, resolve_scenario
@@ -56,6 +57,7 @@ SECTIONS = (
     "plant",
     "sync",
     "dispatch",
+    "blackstart",
 )
 
 
@@ -72,6 +74,7 @@ class Scenario:
     source: Source
     dispatch: DispatchSettings | None = None  # [dispatch]: the tertiary layer (Chapter 5)
     sync: SyncSettings | None = None  # [sync]: re-synchronisation with the main grid (Chapter 4)
+    blackstart: BlackStartSettings | None = None  # [blackstart]: distributed black start (Chapter 6)
 
     def needs_system(self) -> System:
         """The electrical system, or a ScenarioError for a file that has none."""
@@ -115,4 +118,5 @@ def load_scenario(path: str | Path) -> Scenario:
         src,
         sync=parse_sync(src, raw, agents),
         dispatch=parse_dispatch(src, raw, agents),
+        blackstart=parse_blackstart(src, raw, agents, case.system),
     )

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from gridswarm.agents.graph import CommGraph
 from gridswarm.bridge import messages as M
+
 from gridswarm.scenario import Scenario
 
 

@@ -22,8 +22,10 @@ from __future__ import annotations
 
 import math
 
+import msgspec
 from gridswarm.agents.incremental import IncrementalAgent
 from gridswarm.agents.secondary import Broadcast, SecondaryAgent
+from gridswarm.agents.sync import SyncLeader
 from gridswarm.bridge import messages as M
 from gridswarm.bridge.role import Role
 
@@ -73,8 +75,11 @@ class AgentCore:
         self.dg, self.period_s = dg, swarm.plant.period_s
         d = sc.dispatch
         self.dispatch = d if d is not None and dg in d.names else None
+        self.sync_leader = sc.sync is not None and sc.sync.leader == dg
         if self.dispatch is not None and self.dispatch.incremental is not None:
             self.law = self.dispatch.incremental_agent(dg, self.period_s)
+        elif self.sync_leader:
+            self.law = SyncLeader.from_scenario(sc)
         else:
             self.law = SecondaryAgent(
                 dg, swarm.graph.in_neighbours(dg), swarm.graph.pinning.get(dg, 0.0), swarm.secondary, self.period_s
@@ -90,6 +95,7 @@ class AgentCore:
         self.ed_sent = self.ed_resent = 0
         self.ed_applied = -1  # the run whose result the secondary has
         self.ed_reported: tuple = ()  # (run, k, done) of the last DispatchStatus
+        self.request_id = 0  # the sync leader's close requests so far
 
     # -- the secondary law's neighbours (liveness) -----------------------------------------------
     @property
@@ -117,18 +123,52 @@ class AgentCore:
     def step(self, meas: M.Meas, deliveries: list[M.Delivery]) -> tuple[M.AgentOut, M.SetPoint, list]:
         # one order whatever the arrival order across links (each link keeps its own order)
         deliveries = sorted(deliveries, key=lambda d: d.src)
-        reports = [d.msg for d in deliveries if not isinstance(d.msg, M.Dispatch)]
-        out = self.law.step(meas, reports)
+        reports = [d.msg for d in deliveries if isinstance(d.msg, (M.Consensus, M.Incremental))]
+        status: list = []
+        if self.sync_leader:
+            out = self.leader_step(meas, reports, deliveries, status)
+        else:
+            out = self.law.step(meas, reports)
         msgs: list = [] if out.broadcast is None else [payload(self.dg, out.broadcast)]
-        status = []
+        if self.sync_leader and out.request is not None:
+            q = out.request
+            self.request_id += 1
+            msgs.append(
+                M.CloseRequest(
+                    self.dg, self.request_id, q.t, q.kind, q.target, q.reason, q.theta_diff, q.dfreq_hz, q.dv, q.held_s
+                )
+            )
         if self.ed is not None:
             msgs += self.dispatch_step(meas, [d.msg for d in deliveries if isinstance(d.msg, M.Dispatch)])
-            status = self.dispatch_status(meas.t)
+            status += self.dispatch_status(meas.t)
         return (
             M.AgentOut(self.dg, meas.seq, meas.t, msgs),
             M.SetPoint(self.dg, meas.seq, meas.t, out.omega_star, out.e_star),
             status,
         )
+
+    def leader_step(self, meas: M.Meas, reports: list, deliveries: list[M.Delivery], status: list):
+        """The sync leader's period: the newest PCC measurement delivered (with the breaker state it
+        reports) and the DSO's answer to the newest close request go to the law; its mode and what
+        it saw go out as a SyncStatus."""
+        pcc = max((d.msg for d in deliveries if isinstance(d.msg, M.Pcc)), key=lambda p: p.t, default=None)
+        if pcc is not None and pcc.dfreq is None:  # the law takes NaN for "not measured"
+            pcc = msgspec.structs.replace(pcc, dfreq=math.nan)
+        replies = [d.msg for d in deliveries if isinstance(d.msg, M.CloseReply) and d.msg.id == self.request_id]
+        out = self.law.step(
+            meas,
+            reports,
+            pcc=pcc,
+            breaker_closed=None if pcc is None else pcc.closed,
+            reply=replies[-1] if replies else None,
+        )
+        held = self.law.pcc
+        status.append(
+            M.SyncStatus(
+                self.dg, meas.t, int(out.state), None if held is None else held.theta_diff, out.delta_omega, out.note
+            )
+        )
+        return out
 
     def dispatch_step(self, meas: M.Meas, received: list[M.Dispatch]) -> list[M.Dispatch]:
         d, ed, t = self.dispatch, self.ed, meas.t
@@ -185,12 +225,15 @@ class AgentRole(Role):
         self.last_seq = -1
         self.steps = self.stale = 0
         self.plant_seen = False
-        self.sources = sorted(set(self.core.a) | set(self.core.ed_graph))
+        self.sources = sorted(
+            set(self.core.a) | set(self.core.ed_graph) | ({"PCC", "dso"} if self.core.sync_leader else set())
+        )
 
     def declare(self) -> None:
         k = self.keys
         self.pub_out, self.pub_cmd = self.publisher(k.agent_out(self.dg)), self.publisher(k.cmd(self.dg))
         self.pub_status = self.publisher(k.dispatch_status(self.dg), express=False)
+        self.pub_sync = self.publisher(k.sync_status(self.dg), express=False)
         self.listen(k.meas(self.dg), "Meas")
         self.listen(k.tick(self.dg), "Tick")
         for src in self.sources:
@@ -283,6 +326,6 @@ class AgentRole(Role):
         self.pub_out.put(M.encode(out))
         self.pub_cmd.put(M.encode(sp))
         for s in status:
-            self.pub_status.put(M.encode(s))
+            (self.pub_sync if isinstance(s, M.SyncStatus) else self.pub_status).put(M.encode(s))
         self.steps += 1
         self.last_seq = meas.seq

@@ -28,6 +28,13 @@ class Keys:
     def dispatch_status(self, dg: str) -> str:
         return f"{self.root}/agent/{dg}/dispatch"
 
+    def sync_status(self, dg: str) -> str:
+        return f"{self.root}/agent/{dg}/sync"
+
+    @property
+    def dso_out(self) -> str:
+        return f"{self.root}/dso/out"
+
     def link(self, src: str, dst: str) -> str:
         return f"{self.root}/link/{src}/{dst}"
 
@@ -98,6 +105,8 @@ CHANNELS: dict[str, type] = {
     "plant/profile": M.Profile,
     "agent/*/out": M.AgentOut,
     "agent/*/dispatch": M.DispatchStatus,
+    "agent/*/sync": M.SyncStatus,
+    "dso/out": M.AgentOut,
     "link/*/*": M.Delivery,
     "bridge/tick/*": M.Tick,
     "bridge/stats": M.LinkStats,

@@ -93,7 +93,45 @@ class Dispatch(Struct, frozen=True, tag=True):
     done: bool = False  # j has stopped; its lam_v holds for the rest of the run
 
 
-Payload = Consensus | Incremental | Dispatch
+class Pcc(Struct, frozen=True, tag=True):
+    """The PCC measurement unit at the grid breaker -> the sync leader (Section 4.2.1), through its
+    own link: the two sides of the open (or closed) breaker at ``t``."""
+
+    t: float  # measurement time [s]
+    theta_diff: float  # theta_g - theta_mg wrapped to (-pi, pi] [rad] (4.11)
+    dfreq: float | None  # f_g - f_mg [pu of f_b] (the slip, from theta_diff over one period); None at first
+    dv: float  # |v_g| - |v_mg| [pu]
+    p_pcc: float  # active power the microgrid exports at the PCC [pu]
+    closed: bool  # the grid breaker is closed
+
+
+class CloseRequest(Struct, frozen=True, tag=True):
+    """The sync leader -> the DSO: close (or cancel the close of) the grid breaker, and why."""
+
+    src: str
+    id: int  # request number of the leader (a retry of the same request keeps it)
+    t: float  # [s]
+    kind: str  # "close" or "cancel_close"
+    target: str  # the breaker, "grid"
+    reason: str
+    theta_diff: float  # [rad] when the leader decided
+    dfreq_hz: float  # f_g - f_mg [Hz]
+    dv: float  # [pu]
+    held_s: float  # how long the closing conditions had held [s]
+
+
+class CloseReply(Struct, frozen=True, tag=True):
+    """The DSO -> the sync leader: what became of request ``id`` (the plant's answer when it was
+    carried out, or the DSO's refusal)."""
+
+    src: str
+    id: int
+    t: float
+    ok: bool
+    text: str
+
+
+Payload = Consensus | Incremental | Dispatch | Pcc | CloseRequest | CloseReply
 
 
 class AgentOut(Struct, frozen=True):
@@ -115,6 +153,17 @@ class Delivery(Struct, frozen=True):
     t_sent: float
     t_delivered: float
     msg: Payload
+
+
+class SyncStatus(Struct, frozen=True):
+    """The sync leader -> all (key agent/<dg>/sync), every period: its mode and what it sees."""
+
+    src: str
+    t: float  # [s]
+    state: int  # SyncState: 0 islanded primary ... 5 power tracking (docs/resync.md)
+    theta_diff: float | None  # the newest PCC measurement's angle difference [rad], None before one
+    delta_omega: float  # the leader's PI contribution omega*_1 - omega*_1,0 [pu]
+    note: str | None = None  # a mode change or a refusal
 
 
 class DispatchStatus(Struct, frozen=True):
@@ -156,6 +205,7 @@ class Clock(Struct, frozen=True):
     rejected: int  # set points refused so far
     late_max_s: float = 0.0  # realtime: the worst lateness of a period end against its deadline [wall s]
     done: bool = False  # the last Clock of a run that reached its end: the run is complete
+    pcc: Pcc | None = None  # the grid breaker's measurement of this period (cases with [sync])
 
 
 class Profile(Struct, frozen=True):
@@ -235,6 +285,10 @@ TYPES: dict[str, type] = {
         Dispatch,
         AgentOut,
         DispatchStatus,
+        SyncStatus,
+        Pcc,
+        CloseRequest,
+        CloseReply,
         Delivery,
         Tick,
         Clock,

@@ -25,7 +25,7 @@ from collections import Counter
 from gridswarm.bridge import messages as M
 from gridswarm.bridge.links import LinkEmulator
 from gridswarm.bridge.role import Item, Role
-from gridswarm.bridge.routes import Routes
+from gridswarm.bridge.routes import DSO, PCC, Routes
 
 from gridswarm.errors import InputError
 from gridswarm.scenario import Scenario
@@ -53,8 +53,8 @@ class BridgeRole(Role):
         swarm = scenario.needs_swarm()
         self.mode, self.scale = mode, scale
         self.routes = Routes(scenario)
-        self.emu = LinkEmulator(swarm.links, self.routes.edges(), seed)
-        self.agents = set(swarm.agents)
+        self.emu = LinkEmulator(self.routes.links, self.routes.edges(), seed)
+        self.agents = set(swarm.agents) | ({DSO} if self.routes.has_dso else set())  # who answers each period
         self.live: set[str] = set()
         self.pubs: dict[str, object] = {}
         self.period: tuple[int, set[str], int] | None = None  # lockstep: seq, agents still to answer, deliveries
@@ -64,8 +64,10 @@ class BridgeRole(Role):
 
     def declare(self) -> None:
         k = self.keys
-        self.listen(k.clock, "clock")
+        self.listen(k.clock, "clock", timed=True)
         self.listen(f"{k.root}/agent/*/out", "out", timed=True)
+        if self.routes.has_dso:
+            self.listen(k.dso_out, "out", timed=True)
         self.listen_alive()
         self.serve(k.admin_links, "query")
 
@@ -112,7 +114,7 @@ class BridgeRole(Role):
         if msg is None:
             return
         if item.tag == "clock":
-            return self.on_clock(msg)
+            return self.on_clock(msg, item.sent_at)
         if msg.src != item.key.split("/")[-2]:
             return self.bad(f"{item.key}: AgentOut from {msg.src!r} on another agent's key")
         self.on_out(msg, item.sent_at)
@@ -123,7 +125,9 @@ class BridgeRole(Role):
             self.plant_seen |= up
             self.ended = self.plant_seen and not up
             return
-        if role != "agent":
+        if role == DSO:
+            dg = DSO
+        elif role != "agent":
             return
         if dg not in self.agents:
             return self.event(f"liveliness of unknown agent {dg!r} ignored", "warn")
@@ -137,10 +141,12 @@ class BridgeRole(Role):
             self.period[1].discard(dg)
             self.finish_period()
 
-    def on_clock(self, c: M.Clock) -> None:
+    def on_clock(self, c: M.Clock, t_sent: float) -> None:
         self.t = c.t
         self.apply_scheduled(c.t)
         if self.mode != "lockstep":
+            if c.pcc is not None and self.routes.sync_leader is not None:
+                self.emu.send(PCC, t_sent * self.scale, (c.t, c.pcc), [self.routes.sync_leader])
             return
         if self.period is not None:
             self.event(
@@ -153,6 +159,8 @@ class BridgeRole(Role):
             if d.dst in self.live:
                 self.put(self.keys.link(d.src, d.dst), M.Delivery(d.src, d.dst, c.seq, d.t_sent, c.t, d.msg))
                 n[d.dst] += 1
+        if c.pcc is not None and self.routes.sync_leader is not None:  # queued after the release: >= 1 period
+            self.emu.send(PCC, c.t, c.pcc, [self.routes.sync_leader])
         dead = tuple(sorted(self.agents - self.live))
         for dg in sorted(self.live):
             self.put(self.keys.tick(dg), M.Tick(dg, c.seq, n[dg], dead))

@@ -39,6 +39,17 @@ class Readings(NamedTuple):
     in_service: np.ndarray  # bool: False once the converter has tripped
 
 
+class PccReading(NamedTuple):
+    """The two sides of the main grid's breaker at t (its PCC measurement unit, Section 4.2.1)."""
+
+    t: float  # [s]
+    theta_diff: float  # theta_g - theta_mg wrapped to (-pi, pi] [rad] (4.11)
+    dfreq: float  # f_g - f_mg [pu of f_b]: the slip, the change of theta_diff over one period (NaN at first)
+    dv: float  # |v_g| - |v_mg| [pu]
+    p_pcc: float  # active power the microgrid exports into the grid [pu]
+    closed: bool
+
+
 class Command(NamedTuple):
     """A set point as the plant checks it: for converter ``dg``, computed for period ``seq``."""
 
@@ -74,6 +85,7 @@ class PlantCore:
         self.events = sorted(events, key=lambda e: e.t)
         self.last_seq = {dg: -1 for dg in self.names}
         self.refused: Counter[str] = Counter()  # refused set points per converter
+        self.last_pcc: PccReading | None = None
 
     @property
     def t(self) -> float:
@@ -105,6 +117,31 @@ class PlantCore:
         bus = self.model.system.net.bus_ids
         return bus, np.abs(v[: bus.size])
 
+    def pcc(self) -> PccReading | None:
+        """The main grid's breaker now (None without a main grid); kept as ``last_pcc``. The grid
+        side is the source behind the breaker, the microgrid side the bus it connects to."""
+        grid = self.model.grid
+        if grid is None:
+            return None
+        v, i_br, _ = self.model.network_solution(self.t, self.solver.state())
+        v_g, v_mg = complex(grid.source(self.t)[0]), complex(v[grid.p.bus[0]])
+        branch = grid.branches[0]
+        theta = float(np.angle(v_g * np.conj(v_mg)))
+        prev = self.last_pcc
+        dfreq = math.nan
+        if prev is not None and self.t > prev.t:
+            slip = (theta - prev.theta_diff + math.pi) % (2 * math.pi) - math.pi
+            dfreq = slip / (self.model.omega_b * (self.t - prev.t))
+        self.last_pcc = PccReading(
+            self.t,
+            theta,
+            dfreq,
+            abs(v_g) - abs(v_mg),
+            -float((v_mg * np.conj(i_br[branch])).real),
+            bool(self.model.br.closed[branch]),
+        )
+        return self.last_pcc
+
     def check(self, key_dg: str, c: Command, lockstep: bool) -> str | None:
         """Why the set point ``c`` that arrived on ``key_dg``'s key must be refused, or None."""
         s = self.settings
@@ -121,6 +158,16 @@ class PlantCore:
         if c.seq <= self.last_seq[c.dg] or self.k - c.seq > s.stale_periods:
             return f"{c.dg}: stale set point (period {c.seq}, now {self.k})"
         return None
+
+    def breaker_closed(self, target: str) -> bool:
+        """Whether the breaker of ``target`` (a line "10-11", a load, a converter's PCC, "grid") is
+        closed; InputError naming the target when there is no such element."""
+        what, k = self.model.element(target)
+        blk = next((b for b in self.model.blocks if b.kind == what), None)
+        if blk is not None and what == "gfl":
+            return bool(blk.p.closed[k])
+        branches = [blk.branches[k]] if blk is not None else self.model.element_branches(target)
+        return bool(self.model.br.closed[branches[0]])
 
     def refuse(self, dg: str) -> None:
         self.refused[dg] += 1

@@ -18,12 +18,14 @@ other processes the run is complete.
 
 from __future__ import annotations
 
+import math
 import os
 import time
 
+from gridswarm.agents.sync import SyncParams, closing_conditions
 from gridswarm.bridge import messages as M
 from gridswarm.bridge.role import Item, Role
-from gridswarm.plant.core import Command, PlantCore, Readings
+from gridswarm.plant.core import Command, PccReading, PlantCore, Readings
 
 from gridswarm.errors import RunError
 from gridswarm.scenario import Scenario
@@ -55,8 +57,40 @@ def meas_messages(k: int, t: float, names: list[str], r: Readings) -> list[M.Mea
     ]
 
 
+def pcc_message(p: PccReading | None) -> M.Pcc | None:
+    """The wire form of the plant's PCC reading (a slip not measured yet goes as None)."""
+    if p is None:
+        return None
+    return M.Pcc(p.t, p.theta_diff, None if math.isnan(p.dfreq) else p.dfreq, p.dv, p.p_pcc, p.closed)
+
+
 def command(sp: M.SetPoint) -> Command:
     return Command(sp.dg, sp.seq, sp.omega_star, sp.e_star)
+
+
+def operate_breaker(core: PlantCore, sync: SyncParams | None, cmd: M.BreakerCommand) -> M.Reply:
+    """Carry out ``cmd`` on the plant, or refuse it with the reason: a breaker already in the asked
+    state is not operated again, and (cases with [sync]) the grid breaker is closed only while the
+    closing conditions hold at the plant's own PCC measurement of this period."""
+    t = core.t
+    try:
+        now = core.breaker_closed(cmd.target)
+    except ValueError as exc:
+        return M.Reply(False, str(exc), t)
+    if now == cmd.closed:
+        return M.Reply(False, f"{cmd.target} is {'closed' if now else 'open'} already: not operated", t)
+    if cmd.closed and cmd.target == "grid" and sync is not None:
+        pcc = core.last_pcc
+        if pcc is None:
+            return M.Reply(False, "grid close refused: no PCC measurement yet", t)
+        ok, why = closing_conditions(pcc.theta_diff, pcc.dfreq * core.model.system.bases.f_hz, pcc.dv, sync)
+        if not ok:
+            return M.Reply(False, f"grid close refused by the plant at t = {t:.4f} s: {why}", t)
+    try:
+        core.operate("breaker", cmd.target, {"closed": cmd.closed})
+    except ValueError as exc:
+        return M.Reply(False, str(exc), t)
+    return M.Reply(True, f"{cmd.target} {'closed' if cmd.closed else 'opened'} at t = {t:.4f} s", t)
 
 
 def realtime_priority() -> str | None:
@@ -88,6 +122,7 @@ class PlantRole(Role):
         self.core = PlantCore(
             scenario.needs_system(), scenario.events, scenario.run.step, scenario.run.solver, swarm.plant
         )
+        self.sync = scenario.sync.params if scenario.sync is not None else None
         self.mode, self.scale, self.lockstep = mode, scale, mode == "lockstep"
         self.n_periods = int(round(duration / swarm.plant.period_s))
         self.wait_for_peers = wait_for_peers
@@ -185,13 +220,10 @@ class PlantRole(Role):
     def on_breaker(self, query) -> None:
         try:
             cmd = M.decode(M.BreakerCommand, query.payload.to_bytes() if query.payload else b"")
-            self.core.operate("breaker", cmd.target, {"closed": cmd.closed})
-            reply = M.Reply(
-                True, f"{cmd.target} {'closed' if cmd.closed else 'opened'} at t = {self.core.t:.4f} s", self.core.t
-            )
-            self.event(reply.text)
-        except (M.BadMessage, KeyError, ValueError) as exc:
-            reply = M.Reply(False, str(exc).strip("'\""), self.core.t)
+        except M.BadMessage as exc:
+            return self.reply(query, self.keys.breaker, M.Reply(False, str(exc), self.core.t))
+        reply = operate_breaker(self.core, self.sync, cmd)
+        self.event(reply.text, "info" if reply.ok else "warn")
         self.reply(query, self.keys.breaker, reply)
 
     # -- the periods ---------------------------------------------------------------------------
@@ -208,17 +240,25 @@ class PlantRole(Role):
                     rejected=c.rejected,
                     late_max_s=self.late_max,
                     done=done,
+                    pcc=pcc_message(c.last_pcc),
                 )
             )
         )
 
     def publish(self) -> None:
         c = self.core
+        if self.sync is not None:
+            c.pcc()  # the grid breaker's measurement of this period: in the Clock, and for closing
         for dg, msg in zip(c.names, meas_messages(c.k, c.t, c.names, c.readings())):
             self.pub_meas[dg].put(M.encode(msg))
         if c.k % c.settings.profile_every == 0:
             bus, v = c.profile()
             self.pub_profile.put(M.encode(M.Profile(t=c.t, bus=bus.tolist(), v=v.tolist())))
+
+    def waiting_for(self) -> list[str]:
+        """Who has not answered for the current period (lockstep)."""
+        live = [dg for dg in self.core.names if f"agent/{dg}" in self.alive and dg not in self.answered]
+        return live + ([] if self.core.k in self.ticks else ["the bridge's Tick"])
 
     def period_closed(self) -> bool:
         live = {dg for dg in self.core.names if f"agent/{dg}" in self.alive}
@@ -240,8 +280,14 @@ class PlantRole(Role):
                 self.rtf, mark = (c.t - mark[1]) / (now - mark[0]), (now, c.t)
             self.clock()
             if self.lockstep:
+                waited = time.monotonic()
                 while not self.period_closed() and not self.stop.is_set():
                     self.handle(self.next(0.05))
+                    if time.monotonic() - waited > c.settings.stall_s:
+                        raise RunError(
+                            f"period {c.k} (t = {c.t:.3f} s) has waited {c.settings.stall_s:g} s for "
+                            f"{', '.join(self.waiting_for())}: lockstep cannot go on"
+                        )
             while (item := self.next(0)) is not None:
                 self.handle(item)
             if self.stop.is_set():

@@ -17,3 +17,4 @@ class PlantSettings:
     omega_star_range: tuple[float, float] = (0.95, 1.05)  # accepted set points [pu]
     e_star_range: tuple[float, float] = (0.8, 1.2)
     stale_periods: int = 50  # realtime: a set point older than this many periods is refused
+    stall_s: float = 30.0  # lockstep: a period still open after this long [wall s] ends the run

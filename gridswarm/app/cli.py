@@ -393,6 +393,18 @@ def _bridge(args) -> int:
     ).run()
 
 
+def _dso(args) -> int:
+    from gridswarm.dso.role import DsoRole
+
+    sc = load_scenario(args.scenario)
+    try:
+        role = DsoRole(sc, args.run, args.endpoint, args.mode or sc.needs_swarm().plant.mode)
+    except ValueError as exc:
+        raise InputError(str(exc)) from None
+    _role_logging()
+    return role.run()
+
+
 def _record(args) -> int:
     from gridswarm.bridge.recorder import RecorderRole
 
@@ -599,15 +611,16 @@ def parser() -> argparse.ArgumentParser:
         ("plant", _plant, "the plant process"),
         ("agent", _agent, "one agent process"),
         ("bridge", _bridge, "the communication network process"),
+        ("dso", _dso, "the DSO process (grid breaker and, in a black start, the line switches)"),
         ("record", _record, "record every message of a run to MCAP"),
         ("router", _router, "the run's Zenoh router (no zenohd binary needed)"),
     ):
-        q = verb(name, func, summary, roles, scenario=name in ("plant", "agent", "bridge"))
+        q = verb(name, func, summary, roles, scenario=name in ("plant", "agent", "bridge", "dso"))
         q.add_argument("--run", required=True, help="run name (key prefix gs/<run>/)")
         q.add_argument(
             "--endpoint", default="tcp/127.0.0.1:17447", help="Zenoh router endpoint (router: where it listens)"
         )
-        if name in ("plant", "agent", "bridge"):
+        if name in ("plant", "agent", "bridge", "dso"):
             q.add_argument("--mode", choices=("lockstep", "realtime"), help="clock mode (default: the scenario's)")
         if name in ("plant", "bridge"):
             q.add_argument("--scale", type=_positive("--scale"), help="realtime: sim seconds per wall second")

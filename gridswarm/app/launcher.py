@@ -180,6 +180,9 @@ class Launcher:
         self.seen = Observed()
         self.meas_raw: dict[str, bytes] = {}
         self.dispatch_raw: list[bytes] = []
+        self.sync_raw: list[bytes] = []
+        self.series_raw: list[bytes] = []
+        self.has_dso = sc.sync is not None
         self.alive: set[str] = set()
         self.done = False  # the plant's Clock said done
         self.delivered = 0
@@ -195,17 +198,18 @@ class Launcher:
         self.children.append(Child(name, proc, log))
 
     def check_children(self) -> None:
-        """Record every child that has ended; RunError when the run cannot go on."""
-        for c in self.children:
-            if c.exit_code is not None or c.proc.poll() is None:
-                continue
+        """Record every child that has ended; RunError when the run cannot go on. The plant is
+        looked at first (when it ends, the others follow it out)."""
+        ended = [c for c in self.children if c.exit_code is None and c.proc.poll() is not None]
+        for c in ended:
             c.exit_code = c.proc.returncode
-            if c.exit_code == 0 and c.name != "router":  # the plant's last Clock may still be on its way
-                deadline = time.monotonic() + 1.0
-                while not self.done and time.monotonic() < deadline:
-                    time.sleep(0.01)
-                if self.done:  # the run is complete: the roles end as the plant leaves
-                    continue
+        if any(c.name == "plant" and c.exit_code == 0 for c in ended):  # its last Clock may still be on its way
+            deadline = time.monotonic() + 1.0
+            while not self.done and time.monotonic() < deadline:
+                time.sleep(0.01)
+        for c in sorted(ended, key=lambda c: (c.name != "plant", c.role not in ESSENTIAL)):
+            if c.exit_code == 0 and self.done and c.name != "router":  # complete: the roles end with the plant
+                continue
             c.died_at_s, c.died_wall_s = self.seen.t, round(time.monotonic() - self.t0, 3)
             if c.role in ESSENTIAL:
                 raise RunError(
@@ -243,6 +247,8 @@ class Launcher:
         self.seen.t, self.seen.rtf, self.seen.deadline_misses = c.t, c.rtf, c.deadline_misses
         self.seen.refused, self.seen.late_max_s = c.rejected, c.late_max_s
         self.done = self.done or c.done
+        if c.pcc is not None:
+            self.seen.pcc.append(c.pcc)
 
     def on_stats(self, s: zenoh.Sample) -> None:
         try:
@@ -253,7 +259,20 @@ class Launcher:
         self.delivered = sum(ln.delivered for ln in st.links)
 
     def on_meas(self, s: zenoh.Sample) -> None:  # the newest raw payload per converter, decoded at the end
-        self.meas_raw[str(s.key_expr).rsplit("/", 1)[-1]] = s.payload.to_bytes()
+        raw = s.payload.to_bytes()
+        self.meas_raw[str(s.key_expr).rsplit("/", 1)[-1]] = raw
+        if self.has_dso:  # the synchronisation's transients need the series
+            self.series_raw.append(raw)
+
+    def on_sync(self, s: zenoh.Sample) -> None:
+        self.sync_raw.append(s.payload.to_bytes())
+
+    def on_dso(self, s: zenoh.Sample) -> None:
+        try:
+            out = M.decode(M.AgentOut, s.payload.to_bytes())
+        except M.BadMessage:
+            return
+        self.seen.refused_closes += sum(1 for m in out.msgs if isinstance(m, M.CloseReply) and not m.ok)
 
     def on_dispatch(self, s: zenoh.Sample) -> None:
         self.dispatch_raw.append(s.payload.to_bytes())
@@ -317,6 +336,8 @@ class Launcher:
                 z.declare_subscriber(f"{k.root}/plant/meas/*", self.on_meas),
                 z.declare_subscriber(k.link_stats, self.on_stats),
                 z.declare_subscriber(f"{k.root}/agent/*/dispatch", self.on_dispatch),
+                z.declare_subscriber(f"{k.root}/agent/*/sync", self.on_sync),
+                z.declare_subscriber(k.dso_out, self.on_dso),
             ]
             try:
                 self.start("recorder", "record", *common, "--out", self.folder / "run.mcap")
@@ -327,7 +348,10 @@ class Launcher:
                 for dg in self.swarm.agents:
                     self.start(dg, "agent", path, "--dg", dg, *common, "--mode", self.mode)
                 need = {"bridge/bridge"} | {f"agent/{dg}" for dg in self.swarm.agents}
-                self.wait(lambda: need <= self.alive, "the bridge and the agents")
+                if self.has_dso:
+                    self.start("dso", "dso", path, *common, "--mode", self.mode)
+                    need.add("dso/dso")
+                self.wait(lambda: need <= self.alive, "the bridge, the agents and the DSO")
                 self.start(
                     "plant",
                     "plant",
@@ -419,11 +443,21 @@ class Launcher:
                 self.seen.meas[dg] = M.decode(M.Meas, raw)
             except M.BadMessage:
                 pass
-        for raw in self.dispatch_raw:
+        for kind, raws, into in (
+            (M.DispatchStatus, self.dispatch_raw, self.seen.dispatch),
+            (M.SyncStatus, self.sync_raw, self.seen.sync),
+        ):
+            for raw in raws:
+                try:
+                    into.append(M.decode(kind, raw))
+                except M.BadMessage:
+                    pass
+        for raw in self.series_raw:
             try:
-                self.seen.dispatch.append(M.decode(M.DispatchStatus, raw))
+                m = M.decode(M.Meas, raw)
             except M.BadMessage:
-                pass
+                continue
+            self.seen.series.setdefault(m.dg, []).append((m.t, m.p_f, m.q_f, m.freq))
         files = [str(self.folder / "run.mcap"), str(self.folder / "summary.json")]
         result = summary(self.sc, self.seen, self.mode, self.seed, time.monotonic() - self.t0, files)
         result.update(
@@ -441,6 +475,8 @@ class Launcher:
 def _signal_group(proc: subprocess.Popen, sig: int) -> None:
     try:
         os.killpg(proc.pid, sig)
+        if sig == signal.SIGTERM:  # a stopped (frozen) process must run to see it
+            os.killpg(proc.pid, signal.SIGCONT)
     except ProcessLookupError:
         pass
 

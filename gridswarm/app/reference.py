@@ -23,10 +23,11 @@ from gridswarm.app.launcher import run_folder
 from gridswarm.app.summary import Observed, settling, summary
 from gridswarm.bridge import messages as M
 from gridswarm.bridge.links import LinkEmulator
-from gridswarm.bridge.routes import Routes
+from gridswarm.bridge.routes import DSO, PCC, Routes
+from gridswarm.dso.role import DsoCore
 from gridswarm.errors import InputError
 from gridswarm.plant.core import PlantCore
-from gridswarm.plant.role import command, meas_messages
+from gridswarm.plant.role import command, meas_messages, operate_breaker, pcc_message
 from gridswarm.scenario import Scenario
 
 
@@ -50,7 +51,9 @@ class ReferenceRun:
     links: list[M.LinkState] = field(default_factory=list)
     sent: dict[str, int] = field(default_factory=dict)
     refused: dict[str, int] = field(default_factory=dict)  # refused set points per converter
-    status: list[M.DispatchStatus] = field(default_factory=list)  # the agents' dispatch progress
+    status: list = field(default_factory=list)  # the agents' DispatchStatus and SyncStatus messages
+    pcc: list[M.Pcc] = field(default_factory=list)  # the grid breaker's measurement, every period
+    refused_closes: int = 0
 
 
 def run_reference(
@@ -68,15 +71,21 @@ def run_reference(
     core = PlantCore(sc.needs_system(), sc.events, sc.run.step, sc.run.solver, swarm.plant)
     agents = {dg: AgentCore(sc, dg) for dg in swarm.agents}
     routes = Routes(sc)
-    emu = LinkEmulator(swarm.links, routes.edges(), seed)
+    emu = LinkEmulator(routes.links, routes.edges(), seed)
+    dso = DsoCore(sc) if routes.has_dso else None
+    sync = sc.sync.params if sc.sync is not None else None
     out = ReferenceRun()
     scheduled = list(swarm.links.events)
     for _ in range(int(round(duration / swarm.plant.period_s))):
         while scheduled and scheduled[0].t <= core.t + 1e-12:  # the bridge applies them on Clock(k)
             emu.command(scheduled.pop(0))
+        pcc = core.pcc() if sync is not None else None  # as the plant role publishes them
         meas = meas_messages(core.k, core.t, core.names, core.readings())
-        listed = {dg for dg in swarm.agents if dg not in outages or core.k < outages[dg].noticed}
+        listed = {dg for dg in swarm.agents if dg not in outages or core.k < outages[dg].noticed} | {DSO}
         due = [M.Delivery(d.src, d.dst, core.k, d.t_sent, core.t, d.msg) for d in emu.due(core.t) if d.dst in listed]
+        if pcc is not None:  # the bridge queues it on Clock(k), after the release
+            out.pcc.append(pcc_message(pcc))
+            emu.send(PCC, core.t, out.pcc[-1], [routes.sync_leader])
         accepted = {}
         for m in meas:
             gone = outages.get(m.dg)
@@ -96,6 +105,12 @@ def run_reference(
                 accepted[m.dg] = sp
             else:
                 core.refuse(m.dg)
+        if dso is not None:
+            answers = dso.step(
+                core.k, core.t, [d for d in due if d.dst == DSO], lambda c: operate_breaker(core, sync, c)
+            )
+            for msg in answers.msgs:
+                emu.send(DSO, core.t, msg, routes.destinations(DSO, msg))
         for k, kind, target, params in operations:
             if k == core.k:
                 core.operate(kind, target, params)
@@ -107,6 +122,7 @@ def run_reference(
     out.links = emu.state()
     out.sent = {dg: a.law.sent for dg, a in agents.items()}
     out.refused = dict(core.refused)
+    out.refused_closes = dso.refused if dso is not None else 0
     return out
 
 
@@ -120,12 +136,17 @@ def reference_summary(sc: Scenario, seed: int = 0, out: Path | None = None, dura
     folder = run_folder(out, f"{sc.name}-reference-{time.strftime('%Y%m%d-%H%M%S')}", force=False) if out else None
     t0 = time.monotonic()
     ref = run_reference(sc, duration, seed)
+    names = sc.needs_swarm().agents
     seen = Observed(
         t=duration,
         refused=sum(ref.refused.values()),
         meas={m.dg: m for m in ref.meas[-1]},
         links=ref.links,
-        dispatch=ref.status,
+        dispatch=[s for s in ref.status if isinstance(s, M.DispatchStatus)],
+        sync=[s for s in ref.status if isinstance(s, M.SyncStatus)],
+        pcc=ref.pcc,
+        series={dg: [(ms[i].t, ms[i].p_f, ms[i].q_f, ms[i].freq) for ms in ref.meas] for i, dg in enumerate(names)},
+        refused_closes=ref.refused_closes,
     )
     files = [str(folder / "summary.json")] if folder else []
     result = summary(sc, seen, "reference", seed, time.monotonic() - t0, files)

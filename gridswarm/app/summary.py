@@ -7,11 +7,14 @@ refused set points.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from gridswarm.agents.dispatch import centralised
+from gridswarm.agents.sync import SyncState
+from gridswarm.agents.sync_design import close_transient, peak_deviation, sync_time
 from gridswarm.bridge import messages as M
 from gridswarm.scenario import Scenario
 
@@ -29,6 +32,10 @@ class Observed:
     meas: dict[str, M.Meas] = field(default_factory=dict)
     links: list[M.LinkState] = field(default_factory=list)
     dispatch: list[M.DispatchStatus] = field(default_factory=list)  # the agents' dispatch progress, in order
+    sync: list[M.SyncStatus] = field(default_factory=list)  # the sync leader's mode, every period
+    pcc: list[M.Pcc] = field(default_factory=list)  # the grid breaker's measurement, every period
+    series: dict[str, list[tuple[float, float, float, float]]] = field(default_factory=dict)  # dg: (t, P, Q, f)
+    refused_closes: int = 0  # close requests the DSO or the plant turned down
 
 
 def summary(sc: Scenario, seen: Observed, mode: str, seed: int, wall_s: float, files: list[str]) -> dict:
@@ -56,6 +63,7 @@ def summary(sc: Scenario, seen: Observed, mode: str, seed: int, wall_s: float, f
         refused_setpoints=seen.refused,
         files=files,
         **({"dispatch": dispatch_summary(sc, seen)} if sc.dispatch is not None else {}),
+        **({"sync": sync_summary(sc, seen)} if sc.sync is not None else {}),
     )
 
 
@@ -109,3 +117,38 @@ def dispatch_summary(sc: Scenario, seen: Observed) -> dict:
         final_cost_per_h=float(costs.total_cost(p)) if ok else None,
         optimal_cost_per_h=float(centralised(costs, float(p.sum())).cost_per_h) if ok else None,
     )
+
+
+def sync_summary(sc: Scenario, seen: Observed) -> dict:
+    """The re-synchronisation of a run (Chapter 4): when the leader began to synchronise and when
+    the grid breaker closed [s]; the synchronisation time (|theta_diff| below 2 deg for good,
+    Section 4.4.1) [s]; the peak deviation of the converters' P during the synchronisation [pu]
+    (the thesis's peak P_12 of the two-DG case); the largest P, Q [pu] and frequency [Hz] steps
+    within 1 s of the close; the close requests turned down."""
+    start = next((s.t for s in seen.sync if s.state >= SyncState.SYNCHRONISING), None)
+    close = next((p.t for p in seen.pcc if p.closed), None)
+    t = np.array([p.t for p in seen.pcc])
+    theta = np.array([p.theta_diff for p in seen.pcc])
+    out: dict = dict(
+        t_sync_start_s=start,
+        t_close_s=close,
+        sync_time_s=None,
+        peak_p12_pu=None,
+        close_dp_pu=None,
+        close_dq_pu=None,
+        close_df_hz=None,
+        refused_closes=seen.refused_closes,
+    )
+    if start is not None and t.size:
+        before = t <= (close if close is not None else t[-1])
+        st = sync_time(t[before], theta[before], 2.0, start)
+        out["sync_time_s"] = None if math.isinf(st) else st
+    names = [dg for dg in sc.needs_swarm().agents if seen.series.get(dg)]
+    if start is not None and names:
+        ts = np.array([r[0] for r in seen.series[names[0]]])
+        cols = [np.array([[r[k] for r in seen.series[dg]] for dg in names]).T for k in (1, 2, 3)]
+        out["peak_p12_pu"] = peak_deviation(ts, cols[0], start, close)
+        if close is not None and ts[0] < close:
+            ct = close_transient(ts, close, cols[0], cols[1], cols[2] * sc.needs_system().bases.f_hz)
+            out.update(close_dp_pu=ct.dp, close_dq_pu=ct.dq, close_df_hz=ct.df)
+    return out

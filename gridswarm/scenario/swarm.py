@@ -207,17 +207,18 @@ def _links(src: Source, raw: dict, agents: tuple[str, ...]) -> Links:
 
 
 def _plant(src: Source, raw: dict) -> PlantSettings:
-    sec = _Section(src, raw, "plant", {"period_s", "mode", "scale", "profile_every", "stale_periods"})
+    sec = _Section(src, raw, "plant", {"period_s", "mode", "scale", "profile_every", "stale_periods", "stall_s"})
     plant = PlantSettings(
         period_s=sec.get("period_s", 0.01, float),
         mode=sec.get("mode", "lockstep", str),
         scale=sec.get("scale", 1.0, float),
         profile_every=sec.get("profile_every", 10, int),
         stale_periods=sec.get("stale_periods", 50, int),
+        stall_s=sec.get("stall_s", 30.0, float),
     )
     if plant.mode not in MODES:
         raise sec.err(f"mode must be 'lockstep' or 'realtime', got {plant.mode!r}", "mode")
-    for key in ("period_s", "scale", "profile_every", "stale_periods"):
+    for key in ("period_s", "scale", "profile_every", "stale_periods", "stall_s"):
         if not getattr(plant, key) > 0:
             raise sec.err(f"{key} must be > 0, got {getattr(plant, key)!r}", key)
     return plant

@@ -13,6 +13,7 @@ import psutil
 import pytest
 
 from gridswarm.app.launcher import live_runs
+from gridswarm.scenario import SCENARIO_DIR
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
 ENDS_WITHIN = 2.5  # [s] from the kill to the launcher's exit (the run ends, children stopped)
@@ -129,3 +130,26 @@ def test_ctrl_c_during_start_up(tmp_path):
     run.proc.send_signal(signal.SIGINT)
     code, summary, _ = run.finish()
     assert code == 130 and summary["interrupted"] and summary["sim_s"] == 0.0
+
+
+def test_a_frozen_bridge_ends_a_lockstep_run(tmp_path):
+    """SIGSTOP: the bridge is alive (its liveliness lasts) but answers nothing. The plant gives the
+    period [plant] stall_s and ends the run naming what it waited for, instead of hanging."""
+    scenario = tmp_path / "stall.toml"
+    scenario.write_text(
+        'extends = "default.toml"\n[plant]\nstall_s = 3.0\n'.replace("default.toml", str(SCENARIO_DIR / "default.toml"))
+    )
+    run = Run(tmp_path, "lockstep", scenario=str(scenario))
+    run.wait_running()
+    bridge = run.role("bridge")
+    bridge.suspend()
+    t_stop = time.monotonic()
+    try:
+        code, summary, err = run.finish()
+    finally:
+        bridge.resume() if bridge.is_running() else None
+    took = time.monotonic() - t_stop
+    assert 3.0 < took < 3.0 + ENDS_WITHIN + 1.0
+    assert code == 1 and "the plant process ended (exit status 1)" in summary["ended_by"]
+    log = (run.out / "logs" / "plant.log").read_text()
+    assert "has waited 3 s for the bridge's Tick: lockstep cannot go on" in log

@@ -34,7 +34,7 @@ from pathlib import Path
 
 import zenoh
 
-from gridswarm.app.summary import Observed, summary
+from gridswarm.app.summary import Observed, change_periods, summary
 from gridswarm.bridge import messages as M
 from gridswarm.bridge.keys import Keys
 from gridswarm.bridge.session import open_session
@@ -183,6 +183,7 @@ class Launcher:
         self.sync_raw: list[bytes] = []
         self.series_raw: list[bytes] = []
         self.has_dso = sc.sync is not None
+        self.changes = set(change_periods(sc)) if sc.dispatch is not None else set()
         self.alive: set[str] = set()
         self.done = False  # the plant's Clock said done
         self.delivered = 0
@@ -263,6 +264,13 @@ class Launcher:
         self.meas_raw[str(s.key_expr).rsplit("/", 1)[-1]] = raw
         if self.has_dso:  # the synchronisation's transients need the series
             self.series_raw.append(raw)
+        if self.changes:  # a dispatch study is judged on the periods before its changes
+            try:
+                m = M.decode(M.Meas, raw)
+            except M.BadMessage:
+                return
+            if m.seq in self.changes:
+                self.seen.before_change.setdefault(m.seq, {})[m.dg] = m
 
     def on_sync(self, s: zenoh.Sample) -> None:
         self.sync_raw.append(s.payload.to_bytes())

@@ -20,7 +20,7 @@ from pathlib import Path
 
 from gridswarm.agents.role import AgentCore
 from gridswarm.app.launcher import run_folder
-from gridswarm.app.summary import Observed, settling, summary
+from gridswarm.app.summary import Observed, change_periods, settling, summary
 from gridswarm.bridge import messages as M
 from gridswarm.bridge.links import LinkEmulator
 from gridswarm.bridge.routes import DSO, PCC, Routes
@@ -147,6 +147,9 @@ def reference_summary(sc: Scenario, seed: int = 0, out: Path | None = None, dura
         pcc=ref.pcc,
         series={dg: [(ms[i].t, ms[i].p_f, ms[i].q_f, ms[i].freq) for ms in ref.meas] for i, dg in enumerate(names)},
         refused_closes=ref.refused_closes,
+        before_change={
+            k: {m.dg: m for m in ref.meas[k]} for k in (change_periods(sc) if sc.dispatch else ()) if k < len(ref.meas)
+        },
     )
     files = [str(folder / "summary.json")] if folder else []
     result = summary(sc, seen, "reference", seed, time.monotonic() - t0, files)

@@ -36,6 +36,7 @@ class Observed:
     pcc: list[M.Pcc] = field(default_factory=list)  # the grid breaker's measurement, every period
     series: dict[str, list[tuple[float, float, float, float]]] = field(default_factory=dict)  # dg: (t, P, Q, f)
     refused_closes: int = 0  # close requests the DSO or the plant turned down
+    before_change: dict[int, dict[str, M.Meas]] = field(default_factory=dict)  # seq: the period before a change
 
 
 def summary(sc: Scenario, seen: Observed, mode: str, seed: int, wall_s: float, files: list[str]) -> dict:
@@ -116,6 +117,50 @@ def dispatch_summary(sc: Scenario, seen: Observed) -> dict:
         lambda_v={n: s.lam_v for n, s in final.items()},
         final_cost_per_h=float(costs.total_cost(p)) if ok else None,
         optimal_cost_per_h=float(centralised(costs, float(p.sum())).cost_per_h) if ok else None,
+        **between_changes(sc, seen),
+    )
+
+
+def change_periods(sc: Scenario) -> dict[int, float]:
+    """The period just before each change a dispatch study makes (a load step, new costs, a dispatch
+    run), by period index: {seq: the change's time [s]}."""
+    d, ts = sc.dispatch, sc.needs_swarm().plant.period_s
+    times = {e.t for e in sc.events} | {t for t, _ in d.cost_changes}
+    n = 0
+    while d.start_s + n * d.period_s < sc.run.duration:
+        times.add(d.start_s + n * d.period_s)
+        n += 1
+    return {int(round(t / ts)) - 1: t for t in sorted(times) if t > 0}
+
+
+def between_changes(sc: Scenario, seen: Observed) -> dict:
+    """How well the hierarchy settles between changes (Section 5.3.2): just before each change, the
+    largest frequency error [pu] over the converters and the cost of the operating point against the
+    centralised re-dispatch of the same total at the costs then in force (the "Optimal Cost" curve
+    of Figs. 5.8 and 5.10). The worst of each, and the change after which it came."""
+    d, base_mw, omega_ref = sc.dispatch, sc.needs_system().bases.s_va / 1e6, sc.needs_swarm().secondary.omega_ref
+    worst_f, worst_c = (0.0, None), (0.0, None)
+    rows = 0
+    times = change_periods(sc)
+    for seq in sorted(seen.before_change):
+        meas = seen.before_change[seq]
+        if set(meas) != set(d.names):
+            continue
+        t = times.get(seq, (seq + 1) * sc.needs_swarm().plant.period_s)
+        err = max(abs(meas[n].freq - omega_ref) for n in d.names)
+        p = np.array([meas[n].p_f * base_mw for n in d.names])
+        costs = d.costs_at(t - 1e-6)
+        opt = centralised(costs, float(p.sum())).cost_per_h
+        gap = (costs.total_cost(p) - opt) / opt if opt > 0 else 0.0
+        worst_f = max(worst_f, (err, t), key=lambda x: x[0])
+        worst_c = max(worst_c, (gap, t), key=lambda x: x[0])
+        rows += 1
+    return dict(
+        changes_checked=rows,
+        worst_freq_error_before_change_pu=worst_f[0],
+        worst_freq_error_before_s=worst_f[1],
+        worst_cost_gap_before_change=worst_c[0],
+        worst_cost_gap_before_s=worst_c[1],
     )
 
 

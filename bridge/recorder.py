@@ -52,11 +52,13 @@ STOP_GRACE = 1.0  # [wall s] keep recording after Control("stop")
 class _Writer:
     """Owns the MCAP writer; called from the writer thread only."""
 
-    def __init__(self, f, keys: Keys):
+    def __init__(self, f, keys: Keys, scenario: str = ""):
         self.keys, self.f = keys, f
         self.w = Writer(f, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
         self.w.start(profile="", library="gridswarm recorder")
-        self.w.add_metadata("run", {"run": keys.run, "clock": "publish_time = sim time", "log_time": "wall time"})
+        self.w.add_metadata(
+            "run", {"run": keys.run, "clock": "publish_time = sim time", "log_time": "wall time", "scenario": scenario}
+        )
         self.schemas: dict[type, int] = {}
         self.channels: dict[str, int] = {}
         self.seq: dict[int, int] = {}
@@ -104,9 +106,9 @@ class RecorderRole(Role):
     role = "recorder"
     stop_grace = STOP_GRACE
 
-    def __init__(self, run: str, endpoint: str, path: Path, **kw):
+    def __init__(self, run: str, endpoint: str, path: Path, scenario: str = "", **kw):
         super().__init__(run, endpoint, "recorder", **kw)
-        self.path = Path(path)
+        self.path, self.scenario = Path(path), scenario
         self.writer: _Writer | None = None
 
     def declare(self) -> None:
@@ -122,7 +124,7 @@ class RecorderRole(Role):
         except OSError as exc:
             raise RunError(f"cannot write the recording {self.path}: {exc.strerror}") from None
         with f:
-            w = self.writer = _Writer(f, self.keys)
+            w = self.writer = _Writer(f, self.keys, self.scenario)
             last_flush = time.monotonic()
             try:
                 while True:

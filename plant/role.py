@@ -240,7 +240,7 @@ class PlantRole(Role):
                     rejected=c.rejected,
                     late_max_s=self.late_max,
                     done=done,
-                    pcc=pcc_message(c.last_pcc),
+                    pcc=None if done else pcc_message(c.last_pcc),  # the last Clock closes the run: no period
                 )
             )
         )

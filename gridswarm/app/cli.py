@@ -409,7 +409,7 @@ def _record(args) -> int:
     from gridswarm.bridge.recorder import RecorderRole
 
     _role_logging()
-    return RecorderRole(args.run, args.endpoint, args.out).run()
+    return RecorderRole(args.run, args.endpoint, args.out, str(args.scenario or "")).run()
 
 
 def _router(args) -> int:
@@ -632,6 +632,7 @@ def parser() -> argparse.ArgumentParser:
             q.add_argument("--duration", type=_positive("--duration"), help="simulated time [s]")
         if name == "record":
             q.add_argument("--out", type=Path, required=True, help="MCAP file to write (never overwritten)")
+            q.add_argument("--scenario", type=Path, help="the run's scenario file, named in the MCAP's metadata")
     return p
 
 

@@ -348,7 +348,7 @@ class Launcher:
                 z.declare_subscriber(k.dso_out, self.on_dso),
             ]
             try:
-                self.start("recorder", "record", *common, "--out", self.folder / "run.mcap")
+                self.start("recorder", "record", *common, "--out", self.folder / "run.mcap", "--scenario", path)
                 self.wait(lambda: "recorder/recorder" in self.alive, "the recorder")
                 self.start(
                     "bridge", "bridge", path, *common, "--mode", self.mode, "--scale", self.scale, "--seed", self.seed

@@ -31,6 +31,7 @@ A truncated MCAP (recorder killed) replays up to its last complete chunk.
 from __future__ import annotations
 
 import logging
+import math
 import os
 import signal
 import socket
@@ -44,8 +45,10 @@ from pathlib import Path
 import msgspec
 import numpy as np
 
+from gridswarm.agents.dispatch import centralised
 from gridswarm.bridge import messages as M
-from gridswarm.errors import InputError
+from gridswarm.errors import GridswarmError, InputError
+from gridswarm.scenario import load_scenario
 
 logger = logging.getLogger("gridswarm.replay")
 APP_ID = "gridswarm"
@@ -80,6 +83,7 @@ class _Run:
         self.rows: dict[tuple, list] = defaultdict(list)  # (kind, name...) -> [(pub, log, *values)]
         self.stats: list[tuple[int, int, list[M.LinkState]]] = []
         self.bad = 0
+        self.scenario = ""  # the scenario file the run was launched with (the MCAP's metadata)
 
     def add(self, topic: str, data: bytes, pub: int, log: int) -> None:
         parts = topic.split("/")
@@ -100,6 +104,14 @@ class _Run:
                 case ["plant", "clock"]:
                     m = M.decode(M.Clock, data)
                     self.rows["clock",].append((pub, log, *(getattr(m, f) for f in _CLOCK)))
+                    if m.pcc is not None:
+                        self.rows["pcc",].append((pub, log, math.degrees(m.pcc.theta_diff), float(m.pcc.closed)))
+                case ["agent", dg, "dispatch"]:
+                    m = M.decode(M.DispatchStatus, data)
+                    self.rows["dispatch", dg].append((pub, log, m.lam_v, m.p_mw))
+                case ["agent", dg, "sync"]:
+                    m = M.decode(M.SyncStatus, data)
+                    self.rows["sync",].append((pub, log, float(m.state)))
                 case ["plant", "profile"]:
                     m = M.decode(M.Profile, data)
                     self.rows["profile",].append((pub, log, m.bus, m.v))
@@ -127,6 +139,7 @@ class _Run:
 
     def add_metadata(self, metadata: dict) -> None:
         self.run = metadata.get("run") or self.run
+        self.scenario = metadata.get("scenario") or self.scenario
 
     def sim_time_of(self, log: list) -> np.ndarray:
         """Sim time [ns] at wall times ``log`` [ns], interpolated between Clock messages (for
@@ -232,8 +245,47 @@ class _Writer:
         self.rec.set_time("wall", timestamp=np.datetime64(log, "ns"))
 
 
+def _log_layers(w: _Writer, run: _Run) -> None:
+    """The tertiary layer (lambda_v and P* per agent, the cost of the operating point against the
+    centralised re-dispatch of the same total, Figs. 5.8, 5.10) and the re-synchronisation
+    (theta_diff, the leader's mode, the grid breaker, Fig. 4.8), when the run has them."""
+    for (dg,) in run.names("dispatch"):
+        pub, log, (lam, p) = _columns(run.rows["dispatch", dg])
+        w.scalars(f"dispatch/lambda_v/{dg}", pub, log, lam, dg, step=True)
+        w.scalars(f"dispatch/p_star/{dg}", pub, log, p, dg, step=True)
+    if run.names("dispatch") and run.scenario:
+        try:
+            sc = load_scenario(run.scenario)
+        except GridswarmError as exc:
+            logger.warning("no cost curves: the run's scenario %s does not load (%s)", run.scenario, exc)
+            sc = None
+        if sc is not None and sc.dispatch is not None:
+            d, base_mw = sc.dispatch, sc.needs_system().bases.s_va / 1e6
+            series = [_columns(run.rows["meas", n]) for n in d.names if run.rows.get(("meas", n))]
+            if len(series) == len(d.names):
+                pub, log = series[0][0], series[0][1]
+                every = max(1, len(pub) // 4000)  # a few thousand points are plenty for a curve
+                pub, log = pub[::every], log[::every]
+                p = np.array([s[2][2][::every] for s in series]) * base_mw  # P_f [MW], agents x samples
+                cost, best = [], []
+                for k, t in enumerate(pub / 1e9):
+                    c = d.costs_at(float(t))
+                    cost.append(c.total_cost(p[:, k]))
+                    best.append(centralised(c, float(p[:, k].sum())).cost_per_h)
+                w.scalars("dispatch/cost/operating_point", pub, log, cost, "cost [$/h]")
+                w.scalars("dispatch/cost/optimal", pub, log, best, "optimal cost [$/h]")
+    if run.rows.get(("pcc",)):
+        pub, log, (theta, closed) = _columns(run.rows["pcc",])
+        w.scalars("sync/theta_diff_deg", pub, log, theta, "θ_diff [deg]")
+        w.scalars("sync/breaker_closed", pub, log, closed, "grid breaker closed", step=True)
+    if run.rows.get(("sync",)):
+        pub, log, (state,) = _columns(run.rows["sync",])
+        w.scalars("sync/leader_state", pub, log, state, "leader mode S0-S5", step=True)
+
+
 def _log_all(w: _Writer, run: _Run) -> None:
     rr = w.rr
+    _log_layers(w, run)
     for (dg,) in run.names("meas"):
         pub, log, vals = _columns(run.rows["meas", dg])
         for entity, v in zip(_MEAS, vals):
@@ -301,6 +353,27 @@ def _log_graph(w: _Writer, run: _Run) -> None:
         )
 
 
+def _layer_views(run: _Run) -> list:
+    """A column for the upper layers the run has (dispatch, re-synchronisation), or none."""
+    import rerun.blueprint as rrb
+
+    views = []
+    if run.names("dispatch"):
+        views += [
+            rrb.TimeSeriesView(name="Dispatch: λ_v per agent [$/MWh]", origin="dispatch/lambda_v"),
+            rrb.TimeSeriesView(name="Dispatch: P* per DG [MW]", origin="dispatch/p_star"),
+            rrb.TimeSeriesView(name="Cost against the optimal cost [$/h]", origin="dispatch/cost"),
+        ]
+    if run.rows.get(("pcc",)) or run.rows.get(("sync",)):
+        views += [
+            rrb.TimeSeriesView(name="Re-synchronisation: θ_diff [deg]", origin="sync/theta_diff_deg"),
+            rrb.TimeSeriesView(
+                name="Leader mode and grid breaker", origin="/", contents=["sync/leader_state", "sync/breaker_closed"]
+            ),
+        ]
+    return [rrb.Vertical(*views, name="Upper layers")] if views else []
+
+
 def _blueprint(run: _Run):
     import rerun.blueprint as rrb
 
@@ -334,7 +407,8 @@ def _blueprint(run: _Run):
                 ),
                 name="Network and plant",
             ),
-            column_shares=[3, 2],
+            *_layer_views(run),
+            column_shares=[3, 2, 2][: 2 + bool(_layer_views(run))],
         ),
         rrb.TimePanel(timeline="sim_time"),
     )

@@ -118,3 +118,10 @@ def test_resync_over_zenoh_equals_the_reference(tmp_path):
             assert got[(m.dg, m.seq)] == (m.freq, m.p_f, m.q_f, m.v, m.w_star), (m.dg, m.seq)
     mine = reference_summary(sc, seed=2, duration=8.0)["sync"]
     assert res["completed"] and res["sync"] == mine and res["sync"]["t_close_s"] is not None
+    from gridswarm.app.replay import read_rrd_scalars, replay
+
+    rrd = replay(tmp_path / "run" / "run.mcap")
+    t, theta = read_rrd_scalars(rrd, "sync/theta_diff_deg")
+    _, closed = read_rrd_scalars(rrd, "sync/breaker_closed")
+    _, state = read_rrd_scalars(rrd, "sync/leader_state")
+    assert len(t) == len(ref.pcc) and set(np.unique(state)) >= {1.0, 2.0, 4.0} and closed[-1] == 1.0

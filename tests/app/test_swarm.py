@@ -311,3 +311,11 @@ def test_dispatch_over_zenoh_equals_the_reference_through_loss(tmp_path):
     assert len(first) == 7 and all(s.converged for s in first)
     free = [s for s in first if s.sat == 0]
     assert free and max(abs(s.lam_v - free[0].lam_v) for s in free) < 1e-4  # consensus on lambda
+    from gridswarm.app.replay import read_rrd_scalars, replay
+
+    rrd = replay(tmp_path / "run" / "run.mcap")
+    t, lam = read_rrd_scalars(rrd, "dispatch/lambda_v/DG3")
+    assert len(t) > 10 and abs(lam[-1] - first[0].lam_v) < 1e-3
+    _, cost = read_rrd_scalars(rrd, "dispatch/cost/operating_point")
+    _, best = read_rrd_scalars(rrd, "dispatch/cost/optimal")
+    assert len(cost) == len(best) > 10 and np.all(np.asarray(cost) >= np.asarray(best) - 1e-9)

@@ -8,6 +8,10 @@ receives from each in-neighbour j, through a link of delay T, the signals it bro
 Fig. 2.17 draws it; its own signals enter undelayed. The plant's secondary set-point states
 omega*_i, E*_i (zero rows in the open-loop plant) get the law's rates.
 
+A leader whose frequency set point follows a PI on a measured signal instead of its consensus row
+(Chapter 4: the synchronisation PI (4.10) on theta_diff, the power PI (4.12)) is added around the
+closed loop by ``drive_setpoint``, with a Pade block on that measurement's link.
+
 Units: pu, seconds, eigenvalues in rad/s.
 """
 
@@ -147,6 +151,62 @@ def closed_loop(
     if D is not None:
         Dcl[:, :nu] = D
     return LinearModel(Acl, Bcl, Ccl, Dcl, names, u_names, list(output_names))
+
+
+def drive_setpoint(
+    lin: LinearModel,
+    state: str,
+    law: tuple,
+    signal: np.ndarray,
+    signal_d: np.ndarray | None = None,
+    delay_s: float = 0.0,
+    order: int = 3,
+    label: str = "signal",
+) -> LinearModel:
+    """``lin`` with the set-point state ``state`` (e.g. a leader's "DG1/w*") driven by a PI on a
+    measured signal instead of its consensus row: the leader's synchronisation PI (4.10) on
+    theta_diff (thesis Section 4.2.4), or its power PI (4.12) on P*_1 - P_1.
+
+    ``law`` is the PI as (A_p, B_p, C_p, D_p), read off the law (``agents.sync.sync_pi_state_space``
+    or ``power_pi_state_space``): one integrator (A_p = 0), so that the set point is
+    x* = x*_0 + C_p xi + D_p y with dxi/dt = B_p y. ``signal`` is the row over ``lin``'s states that
+    gives the measured signal (``signal_d`` its row over the inputs, default none); it reaches the
+    agent through a Pade block of ``delay_s`` [s] and ``order`` (states "Delay-<label>(k)", appended).
+    The PI needs no state of its own: the set-point state is its integrator, in velocity form
+
+        dx*/dt = C_p B_p y + D_p dy/dt,   dy/dt = Y dX/dt  (y = Y X + Y_u u),
+
+    exact for the linear model between input steps (an input step would give D_p an impulse,
+    which the linear model leaves out). The state's former row (and its reference inputs, if it was
+    pinned) are replaced; the other laws, the outputs and the state names are kept."""
+    Ap, Bp, Cp, Dp = (np.atleast_2d(np.asarray(m, float)) for m in law)
+    if Ap.shape != (1, 1) or Ap[0, 0] != 0.0 or Cp[0, 0] == 0.0:
+        raise ValueError("drive_setpoint takes a PI: one integrator state (A_p = 0, C_p != 0)")
+    kp, ki = float(Dp[0, 0]), float(Cp[0, 0] * Bp[0, 0])
+    n, nu = lin.A.shape[0], lin.B.shape[1]
+    c = np.asarray(signal, float).reshape(n)
+    d = np.zeros(nu) if signal_d is None else np.asarray(signal_d, float).reshape(nu)
+    Ad, Bd, Cd, Dd = pade(delay_s, order)
+    nz = Ad.shape[0]
+    A = np.zeros((n + nz, n + nz))
+    A[:n, :n] = lin.A
+    A[n:, n:] = Ad
+    A[n:, :n] = np.outer(np.ravel(Bd), c)
+    B = np.zeros((n + nz, nu))
+    B[:n] = lin.B
+    B[n:] = np.outer(np.ravel(Bd), d)
+    dd = float(np.ravel(Dd)[0])
+    Y = np.concatenate([dd * c, np.ravel(Cd)])  # the received signal y = Y X + Y_u u
+    Yu = dd * d
+    k = lin.state_names.index(state)
+    A[k], B[k] = 0.0, 0.0
+    den = 1.0 - kp * Y[k]  # non-zero unless the signal feeds straight through the set point
+    A[k] = (ki * Y + kp * (Y @ A)) / den
+    B[k] = (ki * Yu + kp * (Y @ B)) / den
+    C = np.zeros((lin.C.shape[0], n + nz))
+    C[:, :n] = lin.C
+    names = list(lin.state_names) + [f"Delay-{label}({s + 1})" for s in range(nz)]
+    return LinearModel(A, B, C, lin.D.copy(), names, list(lin.input_names), list(lin.output_names))
 
 
 def structural(lam: np.ndarray, tol: float = 1e-7) -> np.ndarray:

@@ -112,7 +112,7 @@ def test_every_verb_says_what_it_does_and_what_json_prints():
         assert len(sub.description.split(".")[0]) > 10, name
         if any("--json" in a.option_strings for a in sub._actions):
             assert "--json prints" in text, name
-        if any(a.dest == "scenario" for a in sub._actions):
+        if any(a.dest == "scenario" and not a.option_strings for a in sub._actions):
             assert "shipped name" in text, name
 
 

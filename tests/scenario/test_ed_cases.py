@@ -151,4 +151,9 @@ def test_69bus_is_ieee69_with_the_section_5_4_swarm(ed69, ieee69):
     assert (sw.secondary.c_f, sw.secondary.c_v, sw.secondary.B, sw.secondary.beta) == (1.0, 1.0, 1.0, 0.0)
     assert sw.links.default.delay_s == 0.01 and sw.plant.period_s == 0.01
     assert ed69.run.duration == 3000.0 and ed69.run.solver == "emt"
-    assert ed69.dispatch is None  # the dispatch comes with its own section
+    d = ed69.dispatch  # Section 5.4: the undirected path, P_max = 0.8 MW, a dispatch every 100 s
+    assert {(s, t) for s, t, _ in d.graph.edges} == {(f"DG{i}", f"DG{i + 1}") for i in range(1, 7)} | {
+        (f"DG{i + 1}", f"DG{i}") for i in range(1, 7)
+    }
+    assert np.all(d.costs.p_max == 0.8) and d.period_s == 100.0 and d.incremental is not None
+    assert len(d.cost_changes) == 29 and {e.kind for e in ed69.events} == {"load_scale"}

@@ -150,20 +150,62 @@ def _simulate(args) -> int:
     return 0
 
 
-def _sweep(text: str) -> np.ndarray:
-    """'start:stop:step' [s] -> the delays of the sweep (stop included)."""
+def _sweep(text: str, option: str = "--delay-sweep") -> np.ndarray:
+    """'start:stop:step' -> the values of the sweep (stop included)."""
     try:
         a, b, c = (float(v) for v in text.split(":"))
     except ValueError:
-        raise InputError(f"--delay-sweep wants start:stop:step in s, e.g. 0:0.1:0.005, got {text!r}") from None
+        raise InputError(f"{option} wants start:stop:step, e.g. 0:0.1:0.005, got {text!r}") from None
     if not (0 <= a < b and c > 0):
-        raise InputError(f"--delay-sweep {text!r}: need 0 <= start < stop and step > 0")
+        raise InputError(f"{option} {text!r}: need 0 <= start < stop and step > 0")
     return np.arange(a, b + 0.5 * c, c)
+
+
+def _sync_analysis(args) -> int:
+    """``analyze --sync-sweeps`` / ``--md-sweep``: the re-synchronisation studies of Chapter 4."""
+    from gridswarm.app import sync_analysis as sa
+
+    out = {}
+    if args.sync_sweeps:
+        out["sync_sweeps"] = sa.sync_sweeps(args.scenario, plots=args.plots)
+    if args.md_sweep:
+        out["md_sweep"] = sa.md_sweep(args.scenario, list(_sweep(args.md_sweep, "--md-sweep")), plots=args.plots)
+    if args.json:
+        print(json.dumps(out, indent=1))
+        return 0
+    if "md_sweep" in out:
+        r = out["md_sweep"]
+        lim = r["limit_m_d"]
+        print(
+            f"{r['scenario']}: closed loop with the sync PI of {r['leader']} (Fig. 4.7); stability limit in m_D: "
+            + ("none in the sweep" if lim is None else f"{lim:.3g} rad/W")
+        )
+        for row in r["sweep"]:
+            print(
+                f"  m_D = {row['m_d']:9.3g} rad/W: max Re = {row['max_re']:+10.4f} 1/s  "
+                f"{'stable' if row['stable'] else 'UNSTABLE'}"
+            )
+    if "sync_sweeps" in out:
+        s = out["sync_sweeps"]
+        for key in ("fig4_5_phase_margin", "fig4_5_delay", "fig4_6_m_d"):
+            print(f"  {key}:")
+            for row in s.get(key, []):
+                print(
+                    "    "
+                    + ", ".join(
+                        f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}"
+                        for k, v in row.items()
+                        if v is not None and k != "reason"
+                    )
+                )
+    return 0
 
 
 def _analyze(args) -> int:
     from gridswarm.app.analyze import report
 
+    if args.sync_sweeps or args.md_sweep:
+        return _sync_analysis(args)
     eig = args.eig or not (args.participation or args.relevance or args.delay_sweep)
     rep = report(
         args.scenario,
@@ -518,6 +560,17 @@ def parser() -> argparse.ArgumentParser:
         metavar="LIST",
         help="relevance outputs: measurements (freq, p_f filtered P, p instantaneous p, theta_pcc, ...), "
         "names (DG3/p_f) or coi",
+    )
+    an.add_argument(
+        "--sync-sweeps",
+        action="store_true",
+        help="re-synchronisation (a [sync] scenario): sync time and peak power against omega_0, phi_m, T_d, m_D "
+        "on the reduced two-DG model (Figs. 4.5, 4.6)",
+    )
+    an.add_argument(
+        "--md-sweep",
+        metavar="START:STOP:STEP",
+        help="re-synchronisation: closed-loop eigenvalues against the derivative droop m_D [rad/W] (Fig. 4.7)",
     )
     an.add_argument("--json", action="store_true", help="print the report as JSON")
 

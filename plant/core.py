@@ -5,7 +5,9 @@ in-process reference (gridswarm/app/reference.py) drives the very same object.
 Set points for DG i are accepted only from agent i's key, when finite, inside the configured
 ranges, and current (lockstep: for this very period; realtime: newer than the last one accepted
 and at most ``stale_periods`` old). A refused set point is counted; the last good one stays in
-force, and so it does when an agent goes silent. Units: pu on the case bases, seconds.
+force, and so it does when an agent goes silent. For the black start of Chapter 6 the plant also
+operates each DG's own contactor on request (``contactor``: forced onto a dead bus, else only in
+synchronism) and says which PCCs are energised (``powered``). Units: pu on the case bases, seconds.
 """
 
 from __future__ import annotations
@@ -37,6 +39,8 @@ class Readings(NamedTuple):
     m_p: np.ndarray  # droop gains
     n_q: np.ndarray
     in_service: np.ndarray  # bool: False once the converter has tripped
+    theta_o: np.ndarray  # angle of the converter's own voltage v_o, same frame as theta_pcc [rad]
+    pcc_closed: np.ndarray  # bool: its PCC breaker (the DG's own contactor) is closed
 
 
 class PccReading(NamedTuple):
@@ -109,7 +113,62 @@ class PlantCore:
             self.m_p,
             self.n_q,
             self.model.gfr.in_service.copy(),
+            m["theta_o"],
+            m["pcc_closed"],
         )
+
+    def powered(self, threshold_pu: float) -> np.ndarray:
+        """Per converter (bool): |v_pcc| > ``threshold_pu`` [pu] now. The link-up rule of Section
+        6.3: a follower's communications are fed from the grid and work when its PCC is energised
+        (above 0.5 pu in the thesis)."""
+        return np.asarray(self.solver.measure()["v_pcc"]) > threshold_pu
+
+    def contactor(self, dg: str, close: bool, forced: bool = False) -> str | None:
+        """Operate converter ``dg``'s own contactor, its PCC breaker between the coupling inductor
+        L_c and the PCC bus (the DG's contactor of Section 6.3): None when done, else why it was
+        refused (then nothing was operated).
+
+        * ``forced`` close: only onto a dead PCC, |v_pcc| < ``contactor_dead_pu`` (the leader's black
+          start on a dead bus, where no synchronism check is possible, Section 6.1.1);
+        * normal close: only onto a live PCC, |v_pcc| > ``contactor_live_pu``, and in synchronism,
+          |v_o - v_pcc| < ``contactor_sync_pu`` with both phasors in the common frame (the plant's
+          own interlock behind the follower's check (6.6));
+        * closing a closed contactor or opening an open one is refused ("already closed", "already
+          open"), so a repeated request never operates twice; a tripped converter is not closed.
+
+        The switching is the breaker event of the model (flux-conserving opening, restarted solver
+        history), so the DAE state stays consistent."""
+        i = self.index.get(dg)
+        if i is None:
+            return f"no grid-forming converter named {dg!r}"
+        closed = self.breaker_closed(dg)
+        if close == closed:
+            return f"{dg}: contactor already {'closed' if closed else 'open'}"
+        if close:
+            s = self.settings
+            if not self.model.need_gfr().in_service[i]:
+                return f"{dg}: the converter has tripped"
+            m = self.solver.measure()
+            v_pcc = m["v_pcc"][i] * np.exp(1j * m["theta_pcc"][i])
+            if forced and abs(v_pcc) >= s.contactor_dead_pu:
+                return (
+                    f"{dg}: forced close refused: the PCC is live (|v_pcc| = {abs(v_pcc):.3f} pu); "
+                    f"a forced close needs a dead bus (< {s.contactor_dead_pu:g} pu)"
+                )
+            if not forced:
+                if abs(v_pcc) <= s.contactor_live_pu:
+                    return (
+                        f"{dg}: close refused: the PCC is not energised (|v_pcc| = {abs(v_pcc):.3f} pu, "
+                        f"needs > {s.contactor_live_pu:g} pu); a dead bus takes a forced close"
+                    )
+                dv = abs(m["v"][i] * np.exp(1j * m["theta_o"][i]) - v_pcc)
+                if dv >= s.contactor_sync_pu:
+                    return (
+                        f"{dg}: close refused: out of synchronism (|v_o - v_pcc| = {dv:.3f} pu, "
+                        f"needs < {s.contactor_sync_pu:g} pu)"
+                    )
+        self.operate("breaker", dg, {"closed": close})
+        return None
 
     def profile(self) -> tuple[np.ndarray, np.ndarray]:
         """(bus ids, |V| per bus [pu]) of the feeder now."""

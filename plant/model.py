@@ -6,7 +6,8 @@ exact-KCL solve of ``BusAlgebra`` (so every integrator, scipy's included, sees a
 vector is real: complex d-q quantities are stored as consecutive (d, q) pairs. Units: pu, seconds.
 
 The set-point interface of later issues acts through ``set_setpoints`` (omega*_i, E*_i) and
-``measurements`` (per converter: omega, |v_o|, P_f, Q_f, |v_pcc|, PCC phase).
+``measurements`` (per converter: omega, |v_o|, P_f, Q_f, |v_pcc|, PCC phase, own-voltage phase,
+PCC breaker).
 """
 
 from __future__ import annotations
@@ -451,9 +452,9 @@ class Model:
         dbus_injection: np.ndarray | None = None,
         dadm: np.ndarray | None = None,
     ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
-        """(measurements, tangents): the GFr's freq, v, p_f, q_f, p, q, v_pcc, theta_pcc, w_star, e_star
-        and their tangents (n_gfr, k) for seeds dx (n, k); other blocks' prefixed as in ``measurements``
-        where they provide ``measure_jvp``."""
+        """(measurements, tangents): the GFr's freq, v, p_f, q_f, p, q, v_pcc, theta_pcc, theta_o,
+        w_star, e_star (and pcc_closed, without a tangent) and their tangents (n_gfr, k) for seeds
+        dx (n, k); other blocks' prefixed as in ``measurements`` where they provide ``measure_jvp``."""
         ctx: dict = {}
         v, dv, i_br, di_br, _, _ = self.network_solution_jvp(
             t, x, np.asarray(dx, float), ctx, bus_injection, dbus_injection, dadm
@@ -491,7 +492,7 @@ class Model:
         P and Q at given voltage; names "<load>/scale"), "w_star"/"e_star" (the GFr
         set points, "<DG>/w*", "<DG>/E*": B holds the columns of A for those states, which stay in x
         with zero rows, as held set points). outputs: GFr measurement names ("freq", "v", "p_f", "q_f",
-        "p", "q", "v_pcc", "theta_pcc", "w_star", "e_star"), one per GFr, named "<DG>/<name>"; other
+        "p", "q", "v_pcc", "theta_pcc", "theta_o", "w_star", "e_star"), one per GFr, named "<DG>/<name>"; other
         blocks' outputs prefixed with their kind as in ``measurements`` ("sg.freq", "gfl.p",
         "grid.p", "dc.v"), named "<device>/<name>" (or "<kind>[i]/<name>").
         Returns (A, B, C, D, input_names, output_names)."""
@@ -647,9 +648,10 @@ class Model:
 
     def measurements(self, t: float, x: np.ndarray) -> dict[str, np.ndarray]:
         """Per GFr, in case order: frequency omega [pu], |v_o| [pu], filtered P, Q [pu],
-        instantaneous p, q [pu], |v_pcc| [pu], PCC voltage angle [rad] against a 1 pu reference
-        turning with the common frame, and the set points omega*, E* [pu]. Other blocks' outputs
-        come prefixed with their kind (e.g. "grid.p")."""
+        instantaneous p, q [pu], |v_pcc| [pu], PCC voltage angle ``theta_pcc`` [rad] against a 1 pu
+        reference turning with the common frame, the angle ``theta_o`` [rad] of the converter's own
+        voltage v_o in that same frame, ``pcc_closed`` (bool, its PCC breaker), and the set points
+        omega*, E* [pu]. Other blocks' outputs come prefixed with their kind (e.g. "grid.p")."""
         ctx: dict = {}
         v, i_br, _ = self.network_solution(t, x, ctx)
         out: dict[str, np.ndarray] = {}

@@ -178,6 +178,7 @@ _SCALARS = {
         "units": ("str", "ohm"),
         "tiny_shunt_c": ("float", 0.0),
         "dynamic": ("bool", True),
+        "open": ("list", None),
     },
     "loads": {
         "table": ("table", REQ),
@@ -451,6 +452,9 @@ def _network(src: Source, raw: dict, bases: Bases) -> tuple[AcNetwork, dict]:
         if name in names:
             raise ScenarioError(f"{w}: duplicate branch {name}")
         names[name] = "line"
+    closed = np.asarray(br["closed"], bool)
+    for k in _open_lines(src, s["open"], list(names)):
+        closed[k] = False
     nb = bus_ids.size
     g, bsh, c = np.zeros(nb), np.zeros(nb), np.full(nb, s["tiny_shunt_c"])
     for k, bus in enumerate(sh["bus"]):
@@ -466,7 +470,7 @@ def _network(src: Source, raw: dict, bases: Bases) -> tuple[AcNetwork, dict]:
         br_r=r,
         br_x=x,
         br_b=bb,
-        br_closed=np.asarray(br["closed"], bool),
+        br_closed=closed,
         br_dynamic=np.asarray(br["dynamic"], bool),
         bus_g=g,
         bus_b=bsh,
@@ -474,6 +478,25 @@ def _network(src: Source, raw: dict, bases: Bases) -> tuple[AcNetwork, dict]:
         br_names=list(names),
     )
     return net, names
+
+
+def _open_lines(src: Source, value: list | None, lines: list[str]) -> list[int]:
+    """[network] open: lines ("from-to", as named by the branches table) whose switch is open at
+    t = 0, e.g. the controllable switches of a black-start plan (Table 6.3), all open after the
+    blackout. Returns their branch indices."""
+    out: list[int] = []
+    for name in value or []:
+        if not isinstance(name, str):
+            raise src.err(f"key 'open' must list line names such as \"10-11\", got {name!r}", "network", "open")
+        if name not in lines:
+            a, _, b = name.partition("-")
+            hint = f" (the line is named {b}-{a})" if f"{b}-{a}" in lines else ""
+            raise src.err(f"key 'open': {name!r} is not a line of the network{hint}", "network", "open")
+        k = lines.index(name)
+        if k in out:
+            raise src.err(f"key 'open': line {name!r} is listed twice", "network", "open")
+        out.append(k)
+    return out
 
 
 _DEFAULT_LOADS = {k: d for k, (_, d) in _SCALARS["loads"].items()}

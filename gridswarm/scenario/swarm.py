@@ -10,6 +10,7 @@ naming the file line.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 from gridswarm.agents.graph import CommGraph, chain, parse_edges, ring
@@ -207,7 +208,26 @@ def _links(src: Source, raw: dict, agents: tuple[str, ...]) -> Links:
 
 
 def _plant(src: Source, raw: dict) -> PlantSettings:
-    sec = _Section(src, raw, "plant", {"period_s", "mode", "scale", "profile_every", "stale_periods", "stall_s"})
+    ranges = ("omega_star_range", "e_star_range")
+    limits = ("contactor_dead_pu", "contactor_live_pu", "contactor_sync_pu")
+    keys = {"period_s", "mode", "scale", "profile_every", "stale_periods", "stall_s", *ranges, *limits}
+    sec = _Section(src, raw, "plant", keys)
+    d = PlantSettings()
+    got: dict[str, tuple[float, float]] = {}
+    for key in ranges:  # [lo, hi] in pu: the set points the plant accepts
+        val = sec.raw.get(key, list(getattr(d, key)))
+        if not (
+            isinstance(val, list)
+            and len(val) == 2
+            and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in val)
+        ):
+            raise sec.err(f"{key} must be [lo, hi], two numbers in pu, got {val!r}", key)
+        lo, hi = float(val[0]), float(val[1])
+        if not lo < hi:
+            raise sec.err(f"{key} = {val!r}: lo must be below hi", key)
+        if lo < 0 or (key == "omega_star_range" and lo == 0):
+            raise sec.err(f"{key} = {val!r}: lo must be {'> 0' if key == 'omega_star_range' else '>= 0'} pu", key)
+        got[key] = (lo, hi)
     plant = PlantSettings(
         period_s=sec.get("period_s", 0.01, float),
         mode=sec.get("mode", "lockstep", str),
@@ -215,12 +235,23 @@ def _plant(src: Source, raw: dict) -> PlantSettings:
         profile_every=sec.get("profile_every", 10, int),
         stale_periods=sec.get("stale_periods", 50, int),
         stall_s=sec.get("stall_s", 30.0, float),
+        omega_star_range=got["omega_star_range"],
+        e_star_range=got["e_star_range"],
+        contactor_dead_pu=sec.get("contactor_dead_pu", d.contactor_dead_pu, float),
+        contactor_live_pu=sec.get("contactor_live_pu", d.contactor_live_pu, float),
+        contactor_sync_pu=sec.get("contactor_sync_pu", d.contactor_sync_pu, float),
     )
     if plant.mode not in MODES:
         raise sec.err(f"mode must be 'lockstep' or 'realtime', got {plant.mode!r}", "mode")
-    for key in ("period_s", "scale", "profile_every", "stale_periods", "stall_s"):
+    for key in ("period_s", "scale", "profile_every", "stale_periods", "stall_s", *limits):
         if not getattr(plant, key) > 0:
             raise sec.err(f"{key} must be > 0, got {getattr(plant, key)!r}", key)
+    if not plant.contactor_dead_pu < plant.contactor_live_pu:
+        raise sec.err(
+            f"contactor_dead_pu ({plant.contactor_dead_pu}) must be below contactor_live_pu "
+            f"({plant.contactor_live_pu})",
+            "contactor_dead_pu" if "contactor_dead_pu" in sec.raw else "contactor_live_pu",
+        )
     return plant
 
 

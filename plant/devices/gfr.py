@@ -348,7 +348,8 @@ class GFrBlock(RowBlock):
         return self.pack(d), dd[self.present]
 
     def measure_jvp(self, xb, dxb, v, dv, i_br, di_br, ctx):
-        """(measure, tangent of freq, v, p_f, q_f, p, q, v_pcc, theta_pcc, w_star, e_star)."""
+        """(measure, tangent of freq, v, p_f, q_f, p, q, v_pcc, theta_pcc, theta_o, w_star, e_star);
+        the breaker state ``pcc_closed`` has no tangent."""
         full, dfull = self.unpack(xb), self.unpack_jvp(dxb)
         b = self.branches
         a, da = self.algebraic_jvp(full, dfull, i_br[b], di_br[b])
@@ -364,6 +365,7 @@ class GFrBlock(RowBlock):
             q=da["q"],
             v_pcc=absv(v_pcc, dv_pcc),
             theta_pcc=(dv_pcc / v_pcc).imag,  # d angle(a) = Im(da / a)
+            theta_o=(dv[self.terminal_nodes] / _k(v[self.terminal_nodes])).imag,
             w_star=dfull[R["w*"]].copy(),
             e_star=dfull[R["E*"]].copy(),
         )
@@ -384,6 +386,9 @@ class GFrBlock(RowBlock):
         return np.exp(-1j * np.angle(pf.gfr_v_o[0] + z_vi * pf.gfr_i_o[0]))
 
     def measure(self, xb, v, i_br, ctx):
+        """Per converter: omega, |v_o|, P_f, Q_f, p, q, |v_pcc|, the angles of v_pcc and of the
+        converter's own voltage v_o (both in the common frame, so that a DG compares the two sides of
+        its open PCC breaker directly, (6.6)), the breaker state and the set points."""
         full = self.unpack(xb)
         a = self.algebraic(full, i_br[self.branches])
         v_pcc = v[self.p.bus]
@@ -396,6 +401,8 @@ class GFrBlock(RowBlock):
             q=a["q"],
             v_pcc=np.abs(v_pcc),
             theta_pcc=np.angle(v_pcc),
+            theta_o=np.angle(v[self.terminal_nodes]),  # v_o^c = v_o e^{j theta}, the terminal node
+            pcc_closed=self.p.pcc_closed.copy(),
             w_star=full[R["w*"]].copy(),
             e_star=full[R["E*"]].copy(),
         )

@@ -718,6 +718,7 @@ class EmtSolver:
         p = self.gfr.p
         sc = self.sc
         v_pcc = self.v_node[self.cv_bus]
+        v_o = self.v_node[self.node_of[self.gfr.terminal_nodes]]  # v_o^c, as the network saw it
         return dict(
             freq=sc[:, SC_W_STAR] - p.m_p * sc[:, SC_PF],
             v=np.abs(self.xc[:, XC_VO]),
@@ -727,6 +728,8 @@ class EmtSolver:
             q=sc[:, SC_Q].copy(),
             v_pcc=np.abs(v_pcc),
             theta_pcc=np.angle(v_pcc),
+            theta_o=np.angle(v_o),
+            pcc_closed=p.pcc_closed.copy(),
             w_star=sc[:, SC_W_STAR].copy(),
             e_star=sc[:, SC_E_STAR].copy(),
         )

@@ -52,6 +52,8 @@ from enum import IntEnum
 from typing import NamedTuple, Protocol
 
 from gridswarm.agents.sync import pi_law, wrap_angle
+from msgspec import Struct
+from msgspec.structs import replace
 
 _T_EPS = 1e-9  # [s] tolerance on time comparisons for t = k T_s in floating point
 BROADCAST = 0  # destination 0: every neighbour whose link is up (Section 6.3, footnote)
@@ -69,7 +71,7 @@ DSO_ID = -1  # the DSO as a message endpoint (harness logs, loss hooks)
 # ``MTYPE`` is the thesis's message type, ``LABEL`` the name used in the counters and logs.
 
 
-class Announce(NamedTuple):
+class Announce(Struct, frozen=True, tag=True):
     """Type 0 broadcast: "a new DG" (Section 6.3). Sent as soon as v_PCC > 0.5 pu and, in the
     hardened protocol, every T_rb while the sender is not attached (H2)."""
 
@@ -86,7 +88,7 @@ class Announce(NamedTuple):
     LABEL = "0b"
 
 
-class ControlData(NamedTuple):
+class ControlData(Struct, frozen=True, tag=True):
     """Type 0 unicast: secondary-control data from j to its follower i (a_ij = 1), Section 6.3 and
     (2.68)-(2.76). A DG that is not connected relays its in-neighbour's values unchanged (our
     reconstruction, so that a follower of an unconnected DG still sees data rooted at the leader);
@@ -108,7 +110,7 @@ class ControlData(NamedTuple):
     LABEL = "0u"
 
 
-class FollowMe(NamedTuple):
+class FollowMe(Struct, frozen=True, tag=True):
     """Type 1: "I want you to follow me" (an attached DG invites a newcomer)."""
 
     src: int
@@ -120,7 +122,7 @@ class FollowMe(NamedTuple):
     LABEL = "1"
 
 
-class IFollow(NamedTuple):
+class IFollow(Struct, frozen=True, tag=True):
     """Type 2: "I confirm I follow you" (the sender sets following = dst)."""
 
     src: int
@@ -132,7 +134,7 @@ class IFollow(NamedTuple):
     LABEL = "2"
 
 
-class LeaderFollowMe(NamedTuple):
+class LeaderFollowMe(Struct, frozen=True, tag=True):
     """Type 3: "follow me", and the sender confirms it is the leader."""
 
     src: int
@@ -144,7 +146,7 @@ class LeaderFollowMe(NamedTuple):
     LABEL = "3"
 
 
-class Unfollow(NamedTuple):
+class Unfollow(Struct, frozen=True, tag=True):
     """Type 4: "I no longer follow you"."""
 
     src: int
@@ -156,7 +158,7 @@ class Unfollow(NamedTuple):
     LABEL = "4"
 
 
-class Reject(NamedTuple):
+class Reject(Struct, frozen=True, tag=True):
     """Type 5: "stop following me" / "you cannot follow me" / "I cannot follow you"."""
 
     src: int
@@ -169,7 +171,7 @@ class Reject(NamedTuple):
     LABEL = "5"
 
 
-class StartupRequest(NamedTuple):
+class StartupRequest(Struct, frozen=True, tag=True):
     """Type 6: request for the start-up data (available capacity) of dst and its neighbours."""
 
     src: int
@@ -182,7 +184,7 @@ class StartupRequest(NamedTuple):
     LABEL = "6"
 
 
-class StartupData(NamedTuple):
+class StartupData(Struct, frozen=True, tag=True):
     """Type 7: start-up data: the best candidate the sender knows (itself or a neighbour).
 
     ``round_no`` 0 is an unsolicited update broadcast by a DG that stops being a candidate (it was
@@ -201,7 +203,7 @@ class StartupData(NamedTuple):
     LABEL = "7"
 
 
-class StartupOrder(NamedTuple):
+class StartupOrder(Struct, frozen=True, tag=True):
     """Type 8: start-up order for ``target``, forwarded hop by hop (direct when the target is a
     neighbour with an up link, else down the followers), duplicates suppressed by (origin, seq)."""
 
@@ -215,7 +217,7 @@ class StartupOrder(NamedTuple):
     LABEL = "8"
 
 
-class RoundResult(NamedTuple):
+class RoundResult(Struct, frozen=True, tag=True):
     """Type 9 (ours): the result of a selection round, sent up the ``following`` chain to the
     leader, which asks the DSO's permission (D2). Its arrival also tells the leader that the origin
     has connected (only a connected token holder runs rounds)."""
@@ -232,7 +234,7 @@ class RoundResult(NamedTuple):
     LABEL = "9"
 
 
-class GridActionDone(NamedTuple):
+class GridActionDone(Struct, frozen=True, tag=True):
     """Type 10 (ours): the leader tells the token holder that the DSO did a grid action (D6), so
     the newly energised DGs are looked for ("the last DG to connect asks its neighbours")."""
 
@@ -251,7 +253,7 @@ class GridActionDone(NamedTuple):
 # seq the sender's counter (a repeated message keeps its seq).
 
 
-class BlackStart(NamedTuple):
+class BlackStart(Struct, frozen=True, tag=True):
     """D1, DSO -> leader: the initial segment is configured; start the black start."""
 
     t: float
@@ -260,7 +262,7 @@ class BlackStart(NamedTuple):
     LABEL = "D1"
 
 
-class ConnectRequest(NamedTuple):
+class ConnectRequest(Struct, frozen=True, tag=True):
     """D2, leader -> DSO: permission to start and connect DG ``dg`` (or, with implicit permission,
     the notice that it was ordered)."""
 
@@ -271,7 +273,7 @@ class ConnectRequest(NamedTuple):
     LABEL = "D2"
 
 
-class ConnectGrant(NamedTuple):
+class ConnectGrant(Struct, frozen=True, tag=True):
     """D3, DSO -> leader: DG ``dg`` may connect."""
 
     t: float
@@ -281,7 +283,7 @@ class ConnectGrant(NamedTuple):
     LABEL = "D3"
 
 
-class ConnectDeny(NamedTuple):
+class ConnectDeny(Struct, frozen=True, tag=True):
     """D4, DSO -> leader: DG ``dg`` may not connect; ``reason`` starting with "busy" means "ask
     again later"."""
 
@@ -293,7 +295,7 @@ class ConnectDeny(NamedTuple):
     LABEL = "D4"
 
 
-class Ready(NamedTuple):
+class Ready(Struct, frozen=True, tag=True):
     """D5, leader -> DSO: steady state, and no energised DG waiting to connect."""
 
     t: float
@@ -303,7 +305,7 @@ class Ready(NamedTuple):
     LABEL = "D5"
 
 
-class StepDone(NamedTuple):
+class StepDone(Struct, frozen=True, tag=True):
     """D6, DSO -> leader: grid action (plan step ``step``) done. Repeated with the same step as a
     nudge when the DSO hears nothing for a while."""
 
@@ -858,11 +860,11 @@ class BlackStartAgent:
         """Type 8/10 toward ``m.target``: direct when it is a neighbour with an up link, else to every
         follower (our reconstruction of "forward to optimal DG")."""
         if m.target in self.up:
-            self._transmit(m._replace(src=self.id, dst=m.target), forwarded)
+            self._transmit(replace(m, src=self.id, dst=m.target), forwarded)
             return
         hops = [f for f in self.followers if f in self.up and f != m.src]
         for f in hops:
-            self._transmit(m._replace(src=self.id, dst=f), forwarded)
+            self._transmit(replace(m, src=self.id, dst=f), forwarded)
         if not hops:
             self.undeliverable[m.LABEL] += 1
             self._note(f"type {m.MTYPE} for DG{m.target}: no route")
@@ -870,7 +872,7 @@ class BlackStartAgent:
     def _route_up(self, m, forwarded: bool) -> None:
         """Type 9 up the ``following`` chain to the leader; held until attached (hardened)."""
         if self.following and self.following in self.up:
-            self._transmit(m._replace(src=self.id, dst=self.following), forwarded)
+            self._transmit(replace(m, src=self.id, dst=self.following), forwarded)
         elif self.hard:
             self.pending_up.append(m)
         else:
@@ -1007,7 +1009,7 @@ class BlackStartAgent:
         if self.phase != Phase.CONNECTED:  # relay (our reconstruction): a transparent repeater
             for f in self.followers:
                 if f in self.up:
-                    self._transmit(m._replace(src=self.id, dst=f, rooted=self.rooted), True)
+                    self._transmit(replace(m, src=self.id, dst=f, rooted=self.rooted), True)
 
     def _on_follow_me(self, m: FollowMe) -> None:
         if self.is_leader:
@@ -1512,26 +1514,8 @@ class BlackStartAgent:
             self._rounds()
             if self.is_leader:
                 self._leader_tick()
-            if secondary is not None and self.phase == Phase.CONNECTED:
-                self.own_data = secondary
-                for f in self.followers:
-                    if f in self.up:
-                        self._transmit(
-                            ControlData(
-                                self.id,
-                                f,
-                                self.id,
-                                secondary.seq,
-                                t,
-                                secondary.omega,
-                                secondary.mp_p,
-                                secondary.nq_q,
-                                secondary.v,
-                                True,
-                                self.rooted,
-                                True,
-                            )
-                        )
+            if secondary is not None:
+                self._data(secondary)
         a = Actions(
             self.converter_on,
             self.close_req,
@@ -1547,6 +1531,26 @@ class BlackStartAgent:
         return StepOutput(
             tuple(self._out), tuple(self._dso_out), a, tuple(self._reports), self.phase, self.graph_version
         )
+
+    def _data(self, b) -> None:
+        if self.phase != Phase.CONNECTED or not self.powered:
+            return
+        self.own_data = b
+        for f in self.followers:
+            if f in self.up:
+                self._transmit(
+                    ControlData(
+                        self.id, f, self.id, b.seq, self.t, b.omega, b.mp_p, b.nq_q, b.v, True, self.rooted, True
+                    )
+                )
+
+    def control_data(self, secondary) -> tuple:
+        """The type-0 unicasts of the secondary law's broadcast of this period (seq, omega, mp_p,
+        nq_q, v) to every follower with an up link, once connected. For a caller that steps the
+        secondary law with this period's reports (``StepOutput.reports``): call after :meth:`step`."""
+        self._out = []
+        self._data(secondary)
+        return tuple(self._out)
 
     def _timers(self) -> None:
         t, p = self.t, self.p

@@ -2,7 +2,8 @@
 
 ``AgentCore`` is the agent without I/O: its secondary law (the consensus secondary of Section 2.7,
 or the incremental secondary of Section 2.8 under a dispatch), its economic-dispatch runs (Chapter
-5) and the messages it publishes; the in-process reference drives the very same object.
+5), or, in a black start, its protocol agent and secondary together (Chapter 6, ``BlackStartDG``),
+and the messages it publishes; the in-process reference drives the very same object.
 ``AgentRole`` wraps it in a process: it listens to its measurements, its in-links (deliveries from
 the bridge), its lockstep tick and the run's liveliness, and every period publishes
 ``AgentOut(seq=k)`` (the messages of every layer it sends for period k) and then ``SetPoint(seq=k)``.
@@ -15,6 +16,9 @@ the bridge), its lockstep tick and the run's liveliness, and every period publis
   catches up instead of answering the past. A neighbour leaves the sums when its liveliness
   token goes.
 
+In a black start the tick also says which of the DG's links are up (both ends powered), in
+realtime too: the agent steps with the newest it has.
+
 The agent ends on a stop (signal or ``Control("stop")``) or when the plant leaves the run.
 """
 
@@ -23,6 +27,8 @@ from __future__ import annotations
 import math
 
 import msgspec
+from gridswarm.agents import blackstart as B
+from gridswarm.agents.blackstart_dg import BlackStartDG
 from gridswarm.agents.incremental import IncrementalAgent
 from gridswarm.agents.secondary import Broadcast, SecondaryAgent
 from gridswarm.agents.sync import SyncLeader
@@ -76,7 +82,11 @@ class AgentCore:
         d = sc.dispatch
         self.dispatch = d if d is not None and dg in d.names else None
         self.sync_leader = sc.sync is not None and sc.sync.leader == dg
-        if self.dispatch is not None and self.dispatch.incremental is not None:
+        bs = sc.blackstart
+        self.blackstart = BlackStartDG(bs.make_agent(dg), swarm.secondary, self.period_s) if bs is not None else None
+        if self.blackstart is not None:
+            self.law = self.blackstart.law
+        elif self.dispatch is not None and self.dispatch.incremental is not None:
             self.law = self.dispatch.incremental_agent(dg, self.period_s)
         elif self.sync_leader:
             self.law = SyncLeader.from_scenario(sc)
@@ -117,12 +127,20 @@ class AgentCore:
         out = dict(sent=law.sent, received=law.received, ignored=law.ignored)
         if self.ed is not None:
             out.update(dispatch_runs=self.run + 1, dispatch_sent=self.ed_sent, dispatch_resent=self.ed_resent)
+        if self.blackstart is not None:
+            bs = self.blackstart.agent
+            out.update(protocol_sent=dict(bs.sent), protocol_forwarded=dict(bs.forwarded), dso_sent=dict(bs.sent_dso))
         return out
 
     # -- one period ----------------------------------------------------------------------------
-    def step(self, meas: M.Meas, deliveries: list[M.Delivery]) -> tuple[M.AgentOut, M.SetPoint, list]:
+    def step(
+        self, meas: M.Meas, deliveries: list[M.Delivery], up: tuple[str, ...] | None = None
+    ) -> tuple[M.AgentOut, M.SetPoint, list]:
+        """Period ``meas.seq``; ``up``: in a black start, the neighbours whose link is up."""
         # one order whatever the arrival order across links (each link keeps its own order)
         deliveries = sorted(deliveries, key=lambda d: d.src)
+        if self.blackstart is not None:
+            return self.black_start_step(meas, deliveries, up)
         reports = [d.msg for d in deliveries if isinstance(d.msg, (M.Consensus, M.Incremental))]
         status: list = []
         if self.sync_leader:
@@ -144,6 +162,17 @@ class AgentCore:
         return (
             M.AgentOut(self.dg, meas.seq, meas.t, msgs),
             M.SetPoint(self.dg, meas.seq, meas.t, out.omega_star, out.e_star),
+            status,
+        )
+
+    def black_start_step(self, meas: M.Meas, deliveries: list[M.Delivery], up: tuple[str, ...] | None):
+        assert self.blackstart is not None
+        inbox = [d.msg for d in deliveries if isinstance(d.msg, B.DG_MESSAGES + B.DSO_MESSAGES)]
+        p = self.blackstart.step(meas, inbox, up)
+        status = [] if p.state is None else [M.BlackStartStatus(self.dg, meas.t, *p.state)]
+        return (
+            M.AgentOut(self.dg, meas.seq, meas.t, [*p.send, *p.to_dso]),
+            M.SetPoint(self.dg, meas.seq, meas.t, p.omega_star, p.e_star, p.contactor),
             status,
         )
 
@@ -211,6 +240,14 @@ class AgentCore:
         return [M.DispatchStatus(self.dg, t, r.run, r.k, r.p_mw, r.lam_v, r.sat, r.done, r.converged, self.ed_sent)]
 
 
+def black_start_sources(sc: Scenario, dg: str) -> set[str]:
+    """Whom ``dg`` hears from in a black start: its available neighbours, and the DSO for the leader."""
+    bs = sc.blackstart
+    if bs is None:
+        return set()
+    return {bs.agents[k - 1] for k in bs.neighbours(dg)} | ({"dso"} if bs.leader == dg else set())
+
+
 class AgentRole(Role):
     role = "agent"
 
@@ -225,8 +262,12 @@ class AgentRole(Role):
         self.last_seq = -1
         self.steps = self.stale = 0
         self.plant_seen = False
+        self.up: tuple[str, ...] | None = None  # realtime black start: the newest tick's up links
         self.sources = sorted(
-            set(self.core.a) | set(self.core.ed_graph) | ({"PCC", "dso"} if self.core.sync_leader else set())
+            set(self.core.a)
+            | set(self.core.ed_graph)
+            | ({"PCC", "dso"} if self.core.sync_leader else set())
+            | black_start_sources(scenario, dg)
         )
 
     def declare(self) -> None:
@@ -234,6 +275,7 @@ class AgentRole(Role):
         self.pub_out, self.pub_cmd = self.publisher(k.agent_out(self.dg)), self.publisher(k.cmd(self.dg))
         self.pub_status = self.publisher(k.dispatch_status(self.dg), express=False)
         self.pub_sync = self.publisher(k.sync_status(self.dg), express=False)
+        self.pub_blackstart = self.publisher(k.blackstart_status(self.dg), express=False)
         self.listen(k.meas(self.dg), "Meas")
         self.listen(k.tick(self.dg), "Tick")
         for src in self.sources:
@@ -261,8 +303,10 @@ class AgentRole(Role):
                 self.lockstep_item(item.key, msg)
             elif isinstance(msg, M.Delivery):
                 self.received.append(msg)
+            elif isinstance(msg, M.Tick):
+                self.up = msg.up
             elif msg.seq > self.last_seq:
-                self.step(self.newest(msg), self.received)
+                self.step(self.newest(msg), self.received, self.up)
                 self.received = []
         return 0
 
@@ -309,7 +353,7 @@ class AgentRole(Role):
             self.t = self.meas[k].t
             for j in self.core.a:
                 self.notice(j, j not in self.ticks[k].dead)
-            self.step(self.meas.pop(k), self.deliveries.pop(k, []))
+            self.step(self.meas.pop(k), self.deliveries.pop(k, []), self.ticks[k].up)
             for buf in (self.meas, self.ticks, self.deliveries):
                 for j in [j for j in buf if j <= k]:
                     del buf[j]
@@ -320,12 +364,13 @@ class AgentRole(Role):
             (self.core.restore_neighbour if alive else self.core.drop_neighbour)(j)
             self.event(f"in-neighbour {j} {'back in' if alive else 'left'} the consensus sums")
 
-    def step(self, meas: M.Meas, deliveries: list[M.Delivery]) -> None:
+    def step(self, meas: M.Meas, deliveries: list[M.Delivery], up: tuple[str, ...] | None = None) -> None:
         self.t = meas.t
-        out, sp, status = self.core.step(meas, deliveries)
+        out, sp, status = self.core.step(meas, deliveries, up)
         self.pub_out.put(M.encode(out))
         self.pub_cmd.put(M.encode(sp))
         for s in status:
-            (self.pub_sync if isinstance(s, M.SyncStatus) else self.pub_status).put(M.encode(s))
+            pub = {M.SyncStatus: self.pub_sync, M.BlackStartStatus: self.pub_blackstart}.get(type(s), self.pub_status)
+            pub.put(M.encode(s))
         self.steps += 1
         self.last_seq = meas.seq

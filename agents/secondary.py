@@ -189,6 +189,18 @@ class SecondaryAgent:
     def restore_neighbour(self, name: str) -> None:
         self.dropped.discard(name)
 
+    def rewire(self, in_neighbours: dict, g: float) -> None:
+        """New in-neighbours {j: a_ij} and pinning g_i (a black start builds the graph as it goes,
+        Section 6.3); the held value of a former in-neighbour is forgotten."""
+        self.a = dict(in_neighbours)
+        self.g = float(g)
+        self.held = {j: m for j, m in self.held.items() if j in self.a}
+
+    def activate(self, w_star: float, e_star: float) -> None:
+        """Switch the law on now from the set points omega*_i, E*_i [pu] (a black-start DG when it
+        connects, with the bumpless transfer of its synchronisation PIs)."""
+        self.w_star, self.e_star, self.active = float(w_star), float(e_star), True
+
     def step(self, r: Reading, reports: Iterable[Report] = ()) -> Output:
         self.receive(reports)
         if not r.in_service:  # a tripped converter: hold, and tell the out-neighbours to drop us

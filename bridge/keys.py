@@ -31,9 +31,16 @@ class Keys:
     def sync_status(self, dg: str) -> str:
         return f"{self.root}/agent/{dg}/sync"
 
+    def blackstart_status(self, dg: str) -> str:
+        return f"{self.root}/agent/{dg}/blackstart"
+
     @property
     def dso_out(self) -> str:
         return f"{self.root}/dso/out"
+
+    @property
+    def dso_status(self) -> str:
+        return f"{self.root}/dso/status"
 
     def link(self, src: str, dst: str) -> str:
         return f"{self.root}/link/{src}/{dst}"
@@ -106,7 +113,9 @@ CHANNELS: dict[str, type] = {
     "agent/*/out": M.AgentOut,
     "agent/*/dispatch": M.DispatchStatus,
     "agent/*/sync": M.SyncStatus,
+    "agent/*/blackstart": M.BlackStartStatus,
     "dso/out": M.AgentOut,
+    "dso/status": M.DsoStatus,
     "link/*/*": M.Delivery,
     "bridge/tick/*": M.Tick,
     "bridge/stats": M.LinkStats,

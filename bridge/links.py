@@ -16,14 +16,17 @@ Model, per directed edge (src, dst) of the communication graph:
   flight keep their due time and are delivered.
 
 ``due(t)`` releases messages in the order (t_due, edge index, send order), so the result is
-deterministic. In lockstep the bridge calls ``due(t_k)`` at each period start, so a message is used
-at the first period start t_m >= t_sent + delay (a zero-delay link still costs one period).
+deterministic. In lockstep the bridge calls ``due(t_k)`` at each period start, so a message is
+used at the first period start t_m >= t_sent + delay (a zero-delay link still costs one period).
+``due(t, up)`` also drops (and counts as dropped) the messages due on a link that ``up(src, dst)``
+says is down at delivery: a black start's link between two DGs works only while both ends are
+powered (Section 6.3).
 """
 
 from __future__ import annotations
 
 import heapq
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -107,12 +110,16 @@ class LinkEmulator:
             heapq.heappush(self._heap, (t_due, self._index[link.src, link.dst], self._count, t_sent, msg))
             self._count += 1
 
-    def due(self, t: float) -> list[Due]:
-        """Pop every queued message with t_due <= t (+1e-12), in (t_due, edge, send) order."""
+    def due(self, t: float, up: Callable[[str, str], bool] | None = None) -> list[Due]:
+        """Pop every queued message with t_due <= t (+1e-12), in (t_due, edge, send) order; with
+        ``up``, those on a link that is down now are dropped instead."""
         out = []
         while self._heap and self._heap[0][0] <= t + EPS:
             t_due, i, _, t_sent, msg = heapq.heappop(self._heap)
             link = self._order[i]
+            if up is not None and not up(link.src, link.dst):
+                link.dropped += 1
+                continue
             link.delivered += 1
             out.append(Due(link.src, link.dst, t_sent, t_due, msg))
         return out

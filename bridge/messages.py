@@ -4,11 +4,16 @@ Units: times in seconds of simulated time (``t``) unless named ``wall``; electri
 pu on the case bases; angles in rad. ``seq`` is the control-period index k (t = k T_s).
 ``decode(kind, payload)`` raises ``BadMessage`` naming the type and the field at fault; a process
 counts and logs those and never passes them on.
+
+The black start's DG-to-DG messages (types 0-10) and the DSO-leader messages D1-D6 are the very
+structs of ``gridswarm.agents.blackstart`` (agent IDs, not names, as in Section 6.3): the agent
+layer defines them, the wire carries them unchanged in ``Payload``.
 """
 
 from __future__ import annotations
 
 import msgspec
+from gridswarm.agents import blackstart as B
 from msgspec import Struct
 
 
@@ -33,6 +38,8 @@ class Meas(Struct, frozen=True):
     m_p: float  # droop gains, so agents need no plant data [pu]
     n_q: float
     in_service: bool = True  # False once the converter has tripped
+    theta_o: float = 0.0  # angle of the converter's own voltage v_o, same frame as theta_pcc [rad]
+    pcc_closed: bool = True  # the converter's PCC breaker (its own contactor, Chapter 6) is closed
 
 
 class SetPoint(Struct, frozen=True):
@@ -43,6 +50,7 @@ class SetPoint(Struct, frozen=True):
     t: float
     omega_star: float  # [pu]
     e_star: float  # [pu]
+    contactor: str | None = None  # black start: "close" (in synchronism) or "force" (onto a dead bus) its contactor
 
 
 # -- what agents tell each other, carried by the bridge over the links (tagged: "type" on the wire)
@@ -131,7 +139,32 @@ class CloseReply(Struct, frozen=True, tag=True):
     text: str
 
 
-Payload = Consensus | Incremental | Dispatch | Pcc | CloseRequest | CloseReply
+Payload = (
+    Consensus
+    | Incremental
+    | Dispatch
+    | Pcc
+    | CloseRequest
+    | CloseReply
+    | B.Announce
+    | B.ControlData
+    | B.FollowMe
+    | B.IFollow
+    | B.LeaderFollowMe
+    | B.Unfollow
+    | B.Reject
+    | B.StartupRequest
+    | B.StartupData
+    | B.StartupOrder
+    | B.RoundResult
+    | B.GridActionDone
+    | B.BlackStart
+    | B.ConnectRequest
+    | B.ConnectGrant
+    | B.ConnectDeny
+    | B.Ready
+    | B.StepDone
+)
 
 
 class AgentOut(Struct, frozen=True):
@@ -182,16 +215,54 @@ class DispatchStatus(Struct, frozen=True):
     sent: int  # dispatch messages sent in this run (retransmissions included)
 
 
+class BlackStartStatus(Struct, frozen=True):
+    """Agent -> all (key agent/<dg>/blackstart) during a black start, whenever its protocol state
+    changes or it notes something: where it stands in Algorithms 2-3 (docs/blackstart.md)."""
+
+    src: str
+    t: float  # [s]
+    phase: str  # UNPOWERED, IDLE, SELECTED, SYNCING, CONNECTED, BLACK_START
+    following: str | None  # the DG it follows (its in-neighbour, a_ij = 1), None for none
+    followers: list[str]  # the DGs that follow it
+    rooted: bool  # its chain of "following" ends at the leader
+    token: bool  # it runs the next selection round
+    powered: bool  # its communications work (v_PCC above the threshold; the leader always)
+    steady: bool  # its end-of-transient test (6.1) holds
+    notes: list[str] = []  # what it did this period, for the log
+
+
+class DsoStatus(Struct, frozen=True):
+    """The DSO -> all (key dso/status) during a black start, whenever its state changes or it notes
+    something."""
+
+    t: float  # [s]
+    state: str  # INIT, ACTING, WAITING, ENDED, BLOCKED
+    next_step: int  # the plan step it executes next
+    steps_done: list[float | None]  # [s] when each plan step was done
+    connected: list[int]  # agent IDs it knows to be connected
+    ended: bool
+    not_restored: list[int] = []  # energised DGs that never connected (at the end)
+    blocked: str = ""  # why the plan is blocked
+    notes: list[str] = []
+
+
 class Tick(Struct, frozen=True):
-    """Bridge -> agent dst (key bridge/tick/<dst>), lockstep only: all deliveries due by period
-    ``seq`` have been sent (``n`` of them); ``dead``: the agents whose liveliness the bridge has seen
-    end by then. A lockstep agent takes its neighbours' liveness from here, not from its own
-    liveliness events, so that every agent drops a dead neighbour in the same period."""
+    """Bridge -> agent dst (key bridge/tick/<dst>): all deliveries due by period ``seq`` have been
+    sent (``n`` of them); ``dead``: the agents whose liveliness the bridge has seen end by then. A
+    lockstep agent takes its neighbours' liveness from here, not from its own liveliness events, so
+    that every agent drops a dead neighbour in the same period. Lockstep only, except in a black
+    start, where every period's tick also says which links are up (realtime too, with ``n`` = 0).
+
+    Black start: ``up`` are the neighbours of dst whose link is up at t_k (both ends powered and
+    in the run, Section 6.3); ``switches`` (to the DSO) the plan's line switches as the plant
+    reports them at t_k (name -> closed)."""
 
     dst: str
     seq: int
     n: int
     dead: tuple[str, ...] = ()
+    up: tuple[str, ...] | None = None
+    switches: dict[str, bool] | None = None
 
 
 class Clock(Struct, frozen=True):
@@ -206,6 +277,8 @@ class Clock(Struct, frozen=True):
     late_max_s: float = 0.0  # realtime: the worst lateness of a period end against its deadline [wall s]
     done: bool = False  # the last Clock of a run that reached its end: the run is complete
     pcc: Pcc | None = None  # the grid breaker's measurement of this period (cases with [sync])
+    powered: tuple[str, ...] | None = None  # black start: converters whose PCC is above v_powered_pu now
+    switches: dict[str, bool] | None = None  # black start: the plan's line switches (name -> closed) now
 
 
 class Profile(Struct, frozen=True):
@@ -251,6 +324,7 @@ class BreakerCommand(Struct, frozen=True):
 
     target: str  # "DG4" (PCC switch), "10-11" (line), "grid" (main-grid PCC)
     closed: bool
+    op_id: int | None = None  # the DSO's operation: a repeat gets the first answer and operates nothing
 
 
 class Reply(Struct, frozen=True):
@@ -286,6 +360,8 @@ TYPES: dict[str, type] = {
         AgentOut,
         DispatchStatus,
         SyncStatus,
+        BlackStartStatus,
+        DsoStatus,
         Pcc,
         CloseRequest,
         CloseReply,

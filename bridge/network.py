@@ -143,10 +143,17 @@ class BridgeRole(Role):
 
     def on_clock(self, c: M.Clock, t_sent: float) -> None:
         self.t = c.t
+        if c.done:  # the run's last Clock closes it: no period follows, nothing to release or tick
+            return
         self.apply_scheduled(c.t)
+        self.routes.power(c.powered, self.live)
         if self.mode != "lockstep":
             if c.pcc is not None and self.routes.sync_leader is not None:
                 self.emu.send(PCC, t_sent * self.scale, (c.t, c.pcc), [self.routes.sync_leader])
+            ticked = ({DSO} if self.routes.has_dso else set()) | (self.agents if self.routes.blackstart else set())
+            dead = tuple(sorted(self.agents - self.live))
+            for dst in sorted(ticked & self.live):
+                self.put(self.keys.tick(dst), self.tick(dst, c, 0, dead))
             return
         if self.period is not None:
             self.event(
@@ -155,7 +162,7 @@ class BridgeRole(Role):
                 "warn",
             )
         n: Counter[str] = Counter()
-        for d in self.emu.due(c.t):
+        for d in self.emu.due(c.t, self.routes.link_up):
             if d.dst in self.live:
                 self.put(self.keys.link(d.src, d.dst), M.Delivery(d.src, d.dst, c.seq, d.t_sent, c.t, d.msg))
                 n[d.dst] += 1
@@ -163,9 +170,18 @@ class BridgeRole(Role):
             self.emu.send(PCC, c.t, c.pcc, [self.routes.sync_leader])
         dead = tuple(sorted(self.agents - self.live))
         for dg in sorted(self.live):
-            self.put(self.keys.tick(dg), M.Tick(dg, c.seq, n[dg], dead))
+            self.put(self.keys.tick(dg), self.tick(dg, c, n[dg], dead))
         self.period = (c.seq, set(self.live), sum(n.values()))
         self.finish_period()
+
+    def tick(self, dst: str, c: M.Clock, n: int, dead: tuple[str, ...]) -> M.Tick:
+        """The Tick of period ``c.seq`` to ``dst``; in a black start with its up links (an agent) or
+        the plant's switch states (the DSO)."""
+        if self.routes.blackstart is None:
+            return M.Tick(dst, c.seq, n, dead)
+        if dst == DSO:
+            return M.Tick(dst, c.seq, n, dead, switches=c.switches)
+        return M.Tick(dst, c.seq, n, dead, up=tuple(sorted(self.routes.up.get(dst, ()))))
 
     def on_out(self, out: M.AgentOut, t_sent: float) -> None:
         for msg in out.msgs:
@@ -187,7 +203,7 @@ class BridgeRole(Role):
 
     def release_realtime(self) -> None:
         now = time.monotonic() * self.scale
-        for d in self.emu.due(now):
+        for d in self.emu.due(now, self.routes.link_up):
             t_sent, msg = d.msg
             if d.dst in self.live:
                 self.put(

@@ -4,12 +4,23 @@ goes to the out-neighbours of its sender in the graph of its layer. The re-synch
 three links of its own: the PCC measurement unit to the sync leader (delay ``[sync] pcc_delay_s``),
 and the leader to the DSO and back (the [links] default). The bridge and the in-process reference
 route with this one table; the link emulator carries the union (a link shared by two layers is
-one link: one delay, one loss process, one cut)."""
+one link: one delay, one loss process, one cut).
+
+A black start (Chapter 6) routes its DG-to-DG messages over the available communication graph
+([blackstart] graph, both ways, [blackstart] delay_s unless [[links.edge]] says otherwise) by the
+agent IDs they carry: destination 0 is every neighbour whose link is up, any other the DG of that
+ID. A link between two DGs is up while both are in the run and powered (Section 6.3: the leader
+always, a follower while its PCC is above v_powered_pu); ``power`` sets that state from the plant's
+report every period, and a message due on a link that is down is lost. The leader and the DSO
+talk over a link of their own ([blackstart] dso_delay_s), always up.
+"""
 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Iterable
 
+from gridswarm.agents import blackstart as B
 from gridswarm.agents.graph import CommGraph
 from gridswarm.bridge import messages as M
 
@@ -33,26 +44,85 @@ class Routes:
         }
         self._extra: list[tuple[str, str]] = []
         self.links = swarm.links
+        extra_params: dict[tuple[str, str], LinkParams] = {}
         self.sync_leader = sc.sync.leader if sc.sync is not None else None
         if self.sync_leader is not None:
             lead = self.sync_leader
             self._dst.update({(M.Pcc, PCC): [lead], (M.CloseRequest, lead): [DSO], (M.CloseReply, DSO): [lead]})
             self._extra = [(PCC, lead), (lead, DSO), (DSO, lead)]
-            pcc = LinkParams(delay_s=sc.sync.pcc_delay_s)
-            self.links = dataclasses.replace(self.links, edges={**self.links.edges, (PCC, lead): pcc})
+            extra_params[PCC, lead] = LinkParams(delay_s=sc.sync.pcc_delay_s)
+        bs = sc.blackstart
+        self.blackstart = bs
+        self.available: dict[str, tuple[str, ...]] = {}  # black start: each DG's neighbours (both ways)
+        self.up: dict[str, frozenset[str]] = {}  # black start: each DG's neighbours whose link is up now
+        self.names: tuple[str, ...] = ()  # black start: agent ID k is names[k - 1]
+        if bs is not None:
+            self.names = bs.agents
+            nbrs: dict[str, set[str]] = {a: set() for a in bs.agents}
+            for a, b in bs.links:
+                nbrs[a].add(b)
+                nbrs[b].add(a)
+            self.available = {a: tuple(sorted(n)) for a, n in nbrs.items()}
+            hop = dataclasses.replace(self.links.default, delay_s=bs.delay_s)
+            for a, ns in self.available.items():
+                for b in ns:
+                    self._extra.append((a, b))
+                    extra_params[a, b] = self.links.edges.get((a, b), hop)
+            lead = bs.leader
+            self._dst.update({(kind, lead): [DSO] for kind in (B.ConnectRequest, B.Ready)})
+            self._dst.update(
+                {(kind, DSO): [lead] for kind in (B.BlackStart, B.ConnectGrant, B.ConnectDeny, B.StepDone)}
+            )
+            self._extra += [(lead, DSO), (DSO, lead)]
+            extra_params[lead, DSO] = extra_params[DSO, lead] = dataclasses.replace(
+                self.links.default, delay_s=bs.dso_delay_s
+            )
+            self.power(None, set(bs.agents))
+        if extra_params:
+            self.links = dataclasses.replace(self.links, edges={**self.links.edges, **extra_params})
 
     @property
     def has_dso(self) -> bool:
-        """The run has a DSO process (it answers the sync leader's close requests)."""
-        return self.sync_leader is not None
+        """The run has a DSO process (the sync leader's close requests, the black start's plan)."""
+        return self.sync_leader is not None or self.blackstart is not None
+
+    @property
+    def dso_peer(self) -> str | None:
+        """The agent that talks to the DSO (the sync leader or the black-start leader)."""
+        if self.blackstart is not None:
+            return self.blackstart.leader
+        return self.sync_leader
 
     def edges(self) -> list[tuple[str, str]]:
         """Every directed link of any layer, in a fixed order (the secondary's first)."""
         out: list[tuple[str, str]] = []
         for g in self.graphs.values():
             out += [(s, d) for s, d, _ in g.edges if (s, d) not in out]
-        return out + [e for e in self._extra if e not in out]
+        return out + [e for e in dict.fromkeys(self._extra) if e not in out]
+
+    def power(self, powered: Iterable[str] | None, live: Iterable[str]) -> None:
+        """Black start: the link-up state from the converters the plant reports powered (None: all)
+        and the agents in the run; the leader counts as powered (its own supply, Section 6.3)."""
+        bs = self.blackstart
+        if bs is None:
+            return
+        live = set(live)
+        on = (set(bs.agents) if powered is None else set(powered) | {bs.leader}) & live
+        self.up = {
+            a: frozenset(b for b in ns if b in on) if a in on else frozenset() for a, ns in self.available.items()
+        }
+
+    def link_up(self, src: str, dst: str) -> bool:
+        """Whether a message from ``src`` can reach ``dst`` now (only DG-DG links of a black start go down)."""
+        if dst not in self.available.get(src, ()):
+            return True
+        return dst in self.up[src]
 
     def destinations(self, src: str, msg) -> list[str]:
         """The out-neighbours of ``src`` that ``msg`` goes to."""
+        if isinstance(msg, B.DG_MESSAGES):
+            if msg.dst == B.BROADCAST:
+                return sorted(self.up.get(src, ()))
+            dst = self.names[msg.dst - 1] if 1 <= msg.dst <= len(self.names) else None
+            return [dst] if dst in self.available.get(src, ()) else []
         return self._dst.get((type(msg), src), [])

@@ -48,6 +48,7 @@ from gridswarm.agents.blackstart import (
     Ready,
     StepDone,
 )
+from msgspec.structs import replace
 
 _T_EPS = 1e-9
 MODES = ("scripted", "events")
@@ -384,7 +385,7 @@ class Dso:
     def _on_request(self, m: ConnectRequest) -> None:
         self.t_heard = self.t
         if m.seq in self.answers:  # the leader repeated it: same answer, no new decision
-            self._msgs.append(self.answers[m.seq]._replace(t=self.t))
+            self._msgs.append(replace(self.answers[m.seq], t=self.t))
             return
         if self.grant is not None and self.grant.dg != m.dg:
             self._release("its start is over (the leader asks for the next DG)")

@@ -1,24 +1,34 @@
 """The DSO role: the distribution system operator's process (docs/wire.md, "The DSO").
 
-``DsoCore`` is the DSO without I/O; the in-process reference drives the same object. With
-re-synchronisation (Chapter 4) it answers the sync leader's requests to close the grid breaker:
-it checks the request (the breaker is the one the [sync] section names, the conditions the leader
-reports hold, the request is not older than the leader's own time-out), has the plant operate the
-breaker, and tells the leader the outcome with the reason. A request it has answered already (a
-retry after a lost reply) gets the same answer again and is never carried out twice; the plant
-refuses to close a closed breaker anyway.
+``DsoCore`` is the DSO without I/O; the in-process reference drives the same object.
+
+* Re-synchronisation (Chapter 4): it answers the sync leader's requests to close the grid breaker:
+  it checks the request (the breaker is the one the [sync] section names, the conditions the leader
+  reports hold, the request is not older than the leader's own time-out), has the plant operate the
+  breaker, and tells the leader the outcome with the reason. A request it has answered already (a
+  retry after a lost reply) gets the same answer again and is never carried out twice; the plant
+  refuses to close a closed breaker anyway.
+* Black start (Chapter 6): it runs the restoration plan (``gridswarm.dso.plan.Dso``): every period
+  it reads the plan's switch states as the plant reports them (the bridge's Tick), the leader's
+  D2/D5 and the plant's answers to its last switch operations, and sends D1/D3/D4/D6 to the leader
+  and its switch operations to the plant (``BreakerCommand`` with the operation's ``op_id``, which
+  the plant answers once). It is the only role that operates line switches. A DSO started anew
+  (after a crash) resumes from the plant's switch states and never re-closes a closed switch.
 
 ``DsoRole`` is a participant of the run like an agent: it receives its requests through the
 bridge (link/<src>/dso, with the links' delay), and in lockstep steps period k once the bridge's
 Tick(k) and its n deliveries are in; it operates the plant by a query (plant/breaker) before it
 publishes its answers of period k (``AgentOut`` on dso/out), so that an operation lands in the
-period it was decided in. In realtime it answers each request as it arrives.
+period it was decided in. In realtime the bridge ticks it every period too (with no delivery
+count): it steps on every tick with what was delivered since.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import NamedTuple
 
+from gridswarm.agents import blackstart as B
 from gridswarm.agents.sync import closing_conditions
 from gridswarm.bridge import messages as M
 from gridswarm.bridge.role import Role
@@ -31,19 +41,40 @@ QUERY_TIMEOUT = 5.0  # [wall s] for the plant's answer to a breaker operation
 Operate = Callable[[M.BreakerCommand], M.Reply]
 
 
+class SwitchReply(NamedTuple):
+    """The plant's answer to a switch operation, as the plan reads it."""
+
+    op_id: int
+    switch: str
+    ok: bool
+    reason: str
+
+
 class DsoCore:
-    def __init__(self, sc: Scenario):
-        if sc.sync is None:
-            raise ValueError(f"{sc.name}: the DSO has nothing to do without [sync]")
-        self.sync = sc.sync.params
+    """The DSO of scenario ``sc``; ``session`` numbers this DSO instance (a restarted DSO gets a new
+    one, so that its switch operations never reuse an ``op_id``; default random)."""
+
+    def __init__(self, sc: Scenario, session: int | None = None):
+        if sc.sync is None and sc.blackstart is None:
+            raise ValueError(f"{sc.name}: the DSO has nothing to do without [sync] or [blackstart]")
+        self.sync = sc.sync.params if sc.sync is not None else None
+        bs = sc.blackstart
+        self.plan = bs.make_dso(sc.needs_system(), session) if bs is not None else None
+        self.replies: list[SwitchReply] = []  # the plant's answers to the last period's operations
+        self.status: M.DsoStatus | None = None  # the plan's state after the last step, when it changed
+        self.last_state: tuple | None = None
         self.answered: dict[tuple[str, int], M.CloseReply] = {}
         self.requests = self.closes = self.refused = self.repeats = 0
 
     def counters(self) -> dict:
-        return dict(requests=self.requests, closes=self.closes, refused=self.refused, repeats=self.repeats)
+        out = dict(requests=self.requests, closes=self.closes, refused=self.refused, repeats=self.repeats)
+        if self.plan is not None:
+            out.update(plan=self.plan.summary())
+        return out
 
     def refusal(self, t: float, req: M.CloseRequest) -> str | None:
         """Why the DSO itself turns ``req`` down, or None."""
+        assert self.sync is not None
         if req.target != self.sync.breaker:
             return f"{req.src} may close only {self.sync.breaker!r}, not {req.target!r}"
         if t - req.t > self.sync.close_timeout_s:
@@ -57,7 +88,9 @@ class DsoCore:
             self.repeats += 1
             return self.answered[key]
         self.requests += 1
-        if req.kind == "cancel_close":
+        if self.sync is None:
+            reply = M.CloseReply(NAME, req.id, t, False, "refused by the DSO: this run has no [sync] section")
+        elif req.kind == "cancel_close":
             reply = M.CloseReply(NAME, req.id, t, True, f"close request of {req.src} cancelled")
         elif (why := self.refusal(t, req)) is not None:
             reply = M.CloseReply(NAME, req.id, t, False, f"refused by the DSO: {why}")
@@ -71,15 +104,50 @@ class DsoCore:
         self.answered[key] = reply
         return reply
 
-    def step(self, seq: int, t: float, deliveries: list[M.Delivery], operate: Operate) -> M.AgentOut:
-        """Period ``seq`` (t [s]): answer every request delivered, in one order whatever the
-        arrival order; the answers go out in the returned AgentOut."""
-        msgs = [
-            self.answer(t, d.msg, operate)
-            for d in sorted(deliveries, key=lambda d: (d.src, d.t_sent))
-            if isinstance(d.msg, M.CloseRequest)
-        ]
+    def step(
+        self,
+        seq: int,
+        t: float,
+        deliveries: list[M.Delivery],
+        operate: Operate,
+        switches: dict[str, bool] | None = None,
+    ) -> M.AgentOut:
+        """Period ``seq`` (t [s]): answer every close request delivered, in one order whatever the
+        arrival order; step the black-start plan with the leader's messages and ``switches`` (the
+        plant's switch states at t, None if not known) and carry out its switch operations. The
+        messages go out in the returned AgentOut; ``status`` says what the plan did."""
+        ordered = sorted(deliveries, key=lambda d: (d.src, d.t_sent))
+        msgs: list = [self.answer(t, d.msg, operate) for d in ordered if isinstance(d.msg, M.CloseRequest)]
+        self.status = None
+        if self.plan is not None:
+            inbox = [d.msg for d in ordered if isinstance(d.msg, (B.ConnectRequest, B.Ready))]
+            out = self.plan.step(t, inbox, switches, self.replies)
+            msgs += out.to_leader
+            self.replies = []
+            for req in out.requests:
+                r = operate(M.BreakerCommand(req.switch, req.close, req.op_id))
+                self.replies.append(SwitchReply(req.op_id, req.switch, r.ok, r.text))
+            self.status = self.plan_status(t, list(out.notes))
         return M.AgentOut(NAME, seq, t, msgs)
+
+    def plan_status(self, t: float, notes: list[str]) -> M.DsoStatus | None:
+        d = self.plan
+        assert d is not None
+        key = (d.state, d.cur, tuple(d.done_at), tuple(sorted(d.connected)))
+        if key == self.last_state and not notes:
+            return None
+        self.last_state = key
+        return M.DsoStatus(
+            t,
+            d.state.name,
+            d.cur,
+            list(d.done_at),
+            sorted(d.connected),
+            d.ended,
+            list(d.not_restored),
+            d.blocked_reason,
+            notes,
+        )
 
 
 class DsoRole(Role):
@@ -97,6 +165,7 @@ class DsoRole(Role):
 
     def declare(self) -> None:
         self.pub_out = self.publisher(self.keys.dso_out)
+        self.pub_status = self.publisher(self.keys.dso_status, express=False)
         self.listen(self.keys.tick(NAME), "Tick")
         self.listen(f"{self.keys.root}/link/*/{NAME}", "Delivery")
         self.listen_alive()
@@ -141,14 +210,19 @@ class DsoRole(Role):
             if getattr(msg, "dst", NAME) != NAME:
                 self.bad(f"{item.key}: addressed to {msg.dst!r}")
             elif not self.lockstep:
-                if isinstance(msg, M.Delivery):
-                    self.t = msg.t_delivered
-                    self.publish(self.core.step(0, msg.t_delivered, [msg], self.operate))
+                self.realtime_item(msg)
             elif msg.seq <= self.last_seq:
                 self.bad(f"{item.key}: stale seq {msg.seq} (last stepped {self.last_seq})")
             else:
                 self.lockstep_item(msg)
         return 0
+
+    def realtime_item(self, msg) -> None:
+        """Realtime: deliveries wait for the next tick, which steps the DSO (at most a period later)."""
+        if isinstance(msg, M.Delivery):
+            self.deliveries.setdefault(0, []).append(msg)
+        elif msg.seq > self.last_seq:
+            self.step(msg, self.deliveries.pop(0, []))
 
     def lockstep_item(self, msg) -> None:
         k = msg.seq
@@ -157,12 +231,18 @@ class DsoRole(Role):
         else:
             self.deliveries.setdefault(k, []).append(msg)
         if k in self.ticks and len(self.deliveries.get(k, ())) >= self.ticks[k].n:
-            self.t = k * self.period_s
-            self.publish(self.core.step(k, self.t, self.deliveries.pop(k, []), self.operate))
-            self.last_seq = k
+            self.step(self.ticks[k], self.deliveries.pop(k, []))
             for buf in (self.ticks, self.deliveries):
                 for j in [j for j in buf if j <= k]:
                     del buf[j]
 
-    def publish(self, out: M.AgentOut) -> None:
+    def step(self, tick: M.Tick, deliveries: list[M.Delivery]) -> None:
+        """Period ``tick.seq``: the answers and switch operations, then AgentOut and the plan's status."""
+        self.t = tick.seq * self.period_s
+        out = self.core.step(tick.seq, self.t, deliveries, self.operate, tick.switches)
         self.pub_out.put(M.encode(out))
+        if self.core.status is not None:
+            self.pub_status.put(M.encode(self.core.status))
+            for note in self.core.status.notes:
+                self.event(note)
+        self.last_seq = tick.seq

@@ -61,6 +61,10 @@ class Command(NamedTuple):
     seq: int
     omega_star: float  # [pu]
     e_star: float  # [pu]
+    contactor: str | None = None  # "close" or "force": close the converter's own contactor (``contactor``)
+
+
+CONTACTOR_REQUESTS = (None, "close", "force")
 
 
 class PlantCore:
@@ -89,6 +93,7 @@ class PlantCore:
         self.events = sorted(events, key=lambda e: e.t)
         self.last_seq = {dg: -1 for dg in self.names}
         self.refused: Counter[str] = Counter()  # refused set points per converter
+        self.contactor_refused: Counter[str] = Counter()  # refused contactor requests per converter
         self.last_pcc: PccReading | None = None
 
     @property
@@ -212,6 +217,8 @@ class PlantCore:
             return f"{c.dg}: omega* = {c.omega_star} pu outside {s.omega_star_range}"
         if not s.e_star_range[0] <= c.e_star <= s.e_star_range[1]:
             return f"{c.dg}: E* = {c.e_star} pu outside {s.e_star_range}"
+        if c.contactor not in CONTACTOR_REQUESTS:
+            return f"{c.dg}: contactor request {c.contactor!r} is none of 'close', 'force'"
         if lockstep and c.seq != self.k:
             return f"{c.dg}: set point for period {c.seq} during period {self.k}"
         if c.seq <= self.last_seq[c.dg] or self.k - c.seq > s.stale_periods:
@@ -231,8 +238,18 @@ class PlantCore:
     def refuse(self, dg: str) -> None:
         self.refused[dg] += 1
 
-    def apply_setpoints(self, commands) -> None:
-        """Put accepted ``Command``s in force from now on (the others keep their last good one)."""
+    def apply_setpoints(self, commands) -> list[tuple[str, str]]:
+        """Put accepted ``Command``s in force from now on (the others keep their last good one).
+        A command's contactor request is carried out first, on the state at t_k, unless the
+        contactor is closed already; returns (dg, why) for the requests refused (counted in
+        ``contactor_refused``; the set points still apply)."""
+        refused = []
+        for c in commands:
+            if c.contactor is not None and not self.breaker_closed(c.dg):
+                why = self.contactor(c.dg, True, forced=c.contactor == "force")
+                if why is not None:
+                    self.contactor_refused[c.dg] += 1
+                    refused.append((c.dg, why))
         w = np.full(len(self.names), np.nan)
         e = w.copy()
         for c in commands:
@@ -241,6 +258,7 @@ class PlantCore:
             self.last_seq[c.dg] = c.seq
         if np.isfinite(w).any():
             self.solver.set_setpoints(w, e)
+        return refused
 
     def operate(self, kind: str, target: str, params: dict) -> None:
         """An operation during the run (a breaker, a load step); ValueError/KeyError if invalid."""

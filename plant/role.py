@@ -52,6 +52,8 @@ def meas_messages(k: int, t: float, names: list[str], r: Readings) -> list[M.Mea
             m_p=float(r.m_p[i]),
             n_q=float(r.n_q[i]),
             in_service=bool(r.in_service[i]),
+            theta_o=float(r.theta_o[i]),
+            pcc_closed=bool(r.pcc_closed[i]),
         )
         for i, dg in enumerate(names)
     ]
@@ -65,7 +67,39 @@ def pcc_message(p: PccReading | None) -> M.Pcc | None:
 
 
 def command(sp: M.SetPoint) -> Command:
-    return Command(sp.dg, sp.seq, sp.omega_star, sp.e_star)
+    return Command(sp.dg, sp.seq, sp.omega_star, sp.e_star, sp.contactor)
+
+
+def black_start_state(core: PlantCore, bs) -> dict:
+    """The Clock's black-start fields now: the converters whose PCC is powered (above the
+    protocol's v_powered_pu) and the plan's line switches (name -> closed)."""
+    if bs is None:
+        return {}
+    on = core.powered(bs.protocol.v_powered_pu)
+    return dict(
+        powered=tuple(dg for dg, p in zip(core.names, on) if p),
+        switches={s: core.breaker_closed(s) for s in bs.plan.switches},
+    )
+
+
+class BreakerService:
+    """The plant's switching service (the plant/breaker queryable; the reference calls it too).
+
+    A command with an ``op_id`` it has answered before gets the same answer again and operates
+    nothing (the DSO repeats a request whose reply it did not get)."""
+
+    def __init__(self, core: PlantCore, sync: SyncParams | None):
+        self.core, self.sync = core, sync
+        self.answered: dict[int, M.Reply] = {}
+
+    def __call__(self, cmd: M.BreakerCommand) -> M.Reply:
+        if cmd.op_id is not None and cmd.op_id in self.answered:
+            first = self.answered[cmd.op_id]
+            return M.Reply(first.ok, f"repeated operation {cmd.op_id}: {first.text}", self.core.t)
+        reply = operate_breaker(self.core, self.sync, cmd)
+        if cmd.op_id is not None:
+            self.answered[cmd.op_id] = reply
+        return reply
 
 
 def operate_breaker(core: PlantCore, sync: SyncParams | None, cmd: M.BreakerCommand) -> M.Reply:
@@ -123,6 +157,8 @@ class PlantRole(Role):
             scenario.needs_system(), scenario.events, scenario.run.step, scenario.run.solver, swarm.plant
         )
         self.sync = scenario.sync.params if scenario.sync is not None else None
+        self.blackstart = scenario.blackstart
+        self.breakers = BreakerService(self.core, self.sync)
         self.mode, self.scale, self.lockstep = mode, scale, mode == "lockstep"
         self.n_periods = int(round(duration / swarm.plant.period_s))
         self.wait_for_peers = wait_for_peers
@@ -144,7 +180,11 @@ class PlantRole(Role):
 
     def counters(self) -> dict:
         return dict(
-            periods=self.core.k, deadline_misses=self.misses, refused=dict(self.core.refused), malformed=self.malformed
+            periods=self.core.k,
+            deadline_misses=self.misses,
+            refused=dict(self.core.refused),
+            contactor_refused=dict(self.core.contactor_refused),
+            malformed=self.malformed,
         )
 
     # -- start-up ------------------------------------------------------------------------------
@@ -222,7 +262,7 @@ class PlantRole(Role):
             cmd = M.decode(M.BreakerCommand, query.payload.to_bytes() if query.payload else b"")
         except M.BadMessage as exc:
             return self.reply(query, self.keys.breaker, M.Reply(False, str(exc), self.core.t))
-        reply = operate_breaker(self.core, self.sync, cmd)
+        reply = self.breakers(cmd)
         self.event(reply.text, "info" if reply.ok else "warn")
         self.reply(query, self.keys.breaker, reply)
 
@@ -241,6 +281,7 @@ class PlantRole(Role):
                     late_max_s=self.late_max,
                     done=done,
                     pcc=None if done else pcc_message(c.last_pcc),  # the last Clock closes the run: no period
+                    **({} if done else black_start_state(c, self.blackstart)),
                 )
             )
         )
@@ -292,7 +333,10 @@ class PlantRole(Role):
                 self.handle(item)
             if self.stop.is_set():
                 break
-            self.core.apply_setpoints(self.pending.values())
+            for dg, why in self.core.apply_setpoints(self.pending.values()):
+                n = self.core.contactor_refused[dg]
+                if n == 1 or n % LOG_REFUSED_EVERY == 0:
+                    self.event(f"contactor request #{n} of {dg} refused (it may ask again): {why}", "warn")
             self.pending.clear()
             self.answered.clear()
             self.ticks.discard(c.k)

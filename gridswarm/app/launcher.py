@@ -182,7 +182,10 @@ class Launcher:
         self.dispatch_raw: list[bytes] = []
         self.sync_raw: list[bytes] = []
         self.series_raw: list[bytes] = []
-        self.has_dso = sc.sync is not None
+        self.blackstart_raw: list[bytes] = []
+        self.dso_raw: list[bytes] = []
+        self.out_raw: list[bytes] = []
+        self.has_dso = sc.sync is not None or sc.blackstart is not None
         self.changes = set(change_periods(sc)) if sc.dispatch is not None else set()
         self.alive: set[str] = set()
         self.done = False  # the plant's Clock said done
@@ -217,8 +220,8 @@ class Launcher:
                     f"the {c.name} process ended ({exit_text(c.exit_code)}) at t = {self.seen.t:.3f} s; see {c.log}"
                 )
             print(
-                f"gridswarm run: agent {c.name} ended ({exit_text(c.exit_code)}) at t = {self.seen.t:.3f} s; "
-                f"the run goes on without it",
+                f"gridswarm run: {'the DSO' if c.name == 'dso' else 'agent ' + c.name} ended "
+                f"({exit_text(c.exit_code)}) at t = {self.seen.t:.3f} s; the run goes on without it",
                 file=sys.stderr,
             )
 
@@ -250,6 +253,8 @@ class Launcher:
         self.done = self.done or c.done
         if c.pcc is not None:
             self.seen.pcc.append(c.pcc)
+        if c.switches is not None and (not self.seen.switches or self.seen.switches[-1][1] != c.switches):
+            self.seen.switches.append((c.t, c.switches))
 
     def on_stats(self, s: zenoh.Sample) -> None:
         try:
@@ -262,7 +267,7 @@ class Launcher:
     def on_meas(self, s: zenoh.Sample) -> None:  # the newest raw payload per converter, decoded at the end
         raw = s.payload.to_bytes()
         self.meas_raw[str(s.key_expr).rsplit("/", 1)[-1]] = raw
-        if self.has_dso:  # the synchronisation's transients need the series
+        if self.has_dso:  # the synchronisation's transients and the black start's stages need the series
             self.series_raw.append(raw)
         if self.changes:  # a dispatch study is judged on the periods before its changes
             try:
@@ -281,6 +286,15 @@ class Launcher:
         except M.BadMessage:
             return
         self.seen.refused_closes += sum(1 for m in out.msgs if isinstance(m, M.CloseReply) and not m.ok)
+
+    def on_blackstart(self, s: zenoh.Sample) -> None:
+        self.blackstart_raw.append(s.payload.to_bytes())
+
+    def on_dso_status(self, s: zenoh.Sample) -> None:
+        self.dso_raw.append(s.payload.to_bytes())
+
+    def on_out(self, s: zenoh.Sample) -> None:
+        self.out_raw.append(s.payload.to_bytes())
 
     def on_dispatch(self, s: zenoh.Sample) -> None:
         self.dispatch_raw.append(s.payload.to_bytes())
@@ -347,6 +361,12 @@ class Launcher:
                 z.declare_subscriber(f"{k.root}/agent/*/sync", self.on_sync),
                 z.declare_subscriber(k.dso_out, self.on_dso),
             ]
+            if self.sc.blackstart is not None:
+                subs += [
+                    z.declare_subscriber(f"{k.root}/agent/*/blackstart", self.on_blackstart),
+                    z.declare_subscriber(k.dso_status, self.on_dso_status),
+                    z.declare_subscriber(f"{k.root}/agent/*/out", self.on_out),
+                ]
             try:
                 self.start("recorder", "record", *common, "--out", self.folder / "run.mcap", "--scenario", path)
                 self.wait(lambda: "recorder/recorder" in self.alive, "the recorder")
@@ -454,6 +474,9 @@ class Launcher:
         for kind, raws, into in (
             (M.DispatchStatus, self.dispatch_raw, self.seen.dispatch),
             (M.SyncStatus, self.sync_raw, self.seen.sync),
+            (M.BlackStartStatus, self.blackstart_raw, self.seen.blackstart),
+            (M.DsoStatus, self.dso_raw, self.seen.dso),
+            (M.AgentOut, self.out_raw, self.seen.outs),
         ):
             for raw in raws:
                 try:
@@ -466,6 +489,8 @@ class Launcher:
             except M.BadMessage:
                 continue
             self.seen.series.setdefault(m.dg, []).append((m.t, m.p_f, m.q_f, m.freq))
+            if self.sc.blackstart is not None:
+                self.seen.trace.setdefault(m.dg, []).append(m)
         files = [str(self.folder / "run.mcap"), str(self.folder / "summary.json")]
         result = summary(self.sc, self.seen, self.mode, self.seed, time.monotonic() - self.t0, files)
         result.update(

@@ -27,7 +27,7 @@ from gridswarm.bridge.routes import DSO, PCC, Routes
 from gridswarm.dso.role import DsoCore
 from gridswarm.errors import InputError
 from gridswarm.plant.core import PlantCore
-from gridswarm.plant.role import command, meas_messages, operate_breaker, pcc_message
+from gridswarm.plant.role import BreakerService, black_start_state, command, meas_messages, pcc_message
 from gridswarm.scenario import Scenario
 
 
@@ -51,8 +51,10 @@ class ReferenceRun:
     links: list[M.LinkState] = field(default_factory=list)
     sent: dict[str, int] = field(default_factory=dict)
     refused: dict[str, int] = field(default_factory=dict)  # refused set points per converter
-    status: list = field(default_factory=list)  # the agents' DispatchStatus and SyncStatus messages
+    status: list = field(default_factory=list)  # the agents' Dispatch/Sync/BlackStartStatus, the DsoStatus
+    outs: list[list[M.AgentOut]] = field(default_factory=list)  # per period, what every agent and the DSO sent
     pcc: list[M.Pcc] = field(default_factory=list)  # the grid breaker's measurement, every period
+    switches: list[tuple[float, dict[str, bool]]] = field(default_factory=list)  # black start: (t, state) on change
     refused_closes: int = 0
 
 
@@ -72,8 +74,9 @@ def run_reference(
     agents = {dg: AgentCore(sc, dg) for dg in swarm.agents}
     routes = Routes(sc)
     emu = LinkEmulator(routes.links, routes.edges(), seed)
-    dso = DsoCore(sc) if routes.has_dso else None
+    dso = DsoCore(sc, session=0) if routes.has_dso else None
     sync = sc.sync.params if sc.sync is not None else None
+    breakers = BreakerService(core, sync)
     out = ReferenceRun()
     scheduled = list(swarm.links.events)
     for _ in range(int(round(duration / swarm.plant.period_s))):
@@ -82,11 +85,20 @@ def run_reference(
         pcc = core.pcc() if sync is not None else None  # as the plant role publishes them
         meas = meas_messages(core.k, core.t, core.names, core.readings())
         listed = {dg for dg in swarm.agents if dg not in outages or core.k < outages[dg].noticed} | {DSO}
-        due = [M.Delivery(d.src, d.dst, core.k, d.t_sent, core.t, d.msg) for d in emu.due(core.t) if d.dst in listed]
+        grid = black_start_state(core, sc.blackstart)  # as the plant puts it in Clock(k)
+        routes.power(grid.get("powered"), listed)
+        if "switches" in grid and (not out.switches or out.switches[-1][1] != grid["switches"]):
+            out.switches.append((core.t, grid["switches"]))
+        due = [
+            M.Delivery(d.src, d.dst, core.k, d.t_sent, core.t, d.msg)
+            for d in emu.due(core.t, routes.link_up)
+            if d.dst in listed
+        ]
         if pcc is not None:  # the bridge queues it on Clock(k), after the release
             out.pcc.append(pcc_message(pcc))
             emu.send(PCC, core.t, out.pcc[-1], [routes.sync_leader])
         accepted = {}
+        outs = []
         for m in meas:
             gone = outages.get(m.dg)
             if gone is not None and core.k > gone.last_step:
@@ -95,7 +107,9 @@ def run_reference(
             for j in agent.a:
                 if j in outages and core.k >= outages[j].noticed:
                     agent.drop_neighbour(j)
-            sent, sp, status = agent.step(m, [d for d in due if d.dst == m.dg])
+            up = tuple(sorted(routes.up.get(m.dg, ()))) if sc.blackstart is not None else None
+            sent, sp, status = agent.step(m, [d for d in due if d.dst == m.dg], up)
+            outs.append(sent)
             for msg in sent.msgs:
                 emu.send(m.dg, m.t, msg, routes.destinations(m.dg, msg))
             out.status += status
@@ -106,9 +120,10 @@ def run_reference(
             else:
                 core.refuse(m.dg)
         if dso is not None:
-            answers = dso.step(
-                core.k, core.t, [d for d in due if d.dst == DSO], lambda c: operate_breaker(core, sync, c)
-            )
+            answers = dso.step(core.k, core.t, [d for d in due if d.dst == DSO], breakers, grid.get("switches"))
+            outs.append(answers)
+            if dso.status is not None:
+                out.status.append(dso.status)
             for msg in answers.msgs:
                 emu.send(DSO, core.t, msg, routes.destinations(DSO, msg))
         for k, kind, target, params in operations:
@@ -117,6 +132,7 @@ def run_reference(
         out.meas.append(meas)
         out.setpoints.append(accepted)
         out.deliveries.append(due)
+        out.outs.append(outs)
         core.apply_setpoints([command(sp) for sp in accepted.values()])
         core.advance()
     out.links = emu.state()
@@ -144,6 +160,11 @@ def reference_summary(sc: Scenario, seed: int = 0, out: Path | None = None, dura
         links=ref.links,
         dispatch=[s for s in ref.status if isinstance(s, M.DispatchStatus)],
         sync=[s for s in ref.status if isinstance(s, M.SyncStatus)],
+        blackstart=[s for s in ref.status if isinstance(s, M.BlackStartStatus)],
+        dso=[s for s in ref.status if isinstance(s, M.DsoStatus)],
+        trace={dg: [ms[i] for ms in ref.meas] for i, dg in enumerate(names)} if sc.blackstart is not None else {},
+        outs=[o for outs in ref.outs for o in outs if o.msgs],
+        switches=ref.switches,
         pcc=ref.pcc,
         series={dg: [(ms[i].t, ms[i].p_f, ms[i].q_f, ms[i].freq) for ms in ref.meas] for i, dg in enumerate(names)},
         refused_closes=ref.refused_closes,

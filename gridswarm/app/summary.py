@@ -15,6 +15,7 @@ import numpy as np
 from gridswarm.agents.dispatch import centralised
 from gridswarm.agents.sync import SyncState
 from gridswarm.agents.sync_design import close_transient, peak_deviation, sync_time
+from gridswarm.app.blackstart_report import blackstart_summary
 from gridswarm.bridge import messages as M
 from gridswarm.scenario import Scenario
 
@@ -37,6 +38,11 @@ class Observed:
     series: dict[str, list[tuple[float, float, float, float]]] = field(default_factory=dict)  # dg: (t, P, Q, f)
     refused_closes: int = 0  # close requests the DSO or the plant turned down
     before_change: dict[int, dict[str, M.Meas]] = field(default_factory=dict)  # seq: the period before a change
+    blackstart: list[M.BlackStartStatus] = field(default_factory=list)  # the agents' protocol states, in order
+    dso: list[M.DsoStatus] = field(default_factory=list)  # the DSO's plan states, in order
+    trace: dict[str, list[M.Meas]] = field(default_factory=dict)  # black start: every period's measurements
+    outs: list[M.AgentOut] = field(default_factory=list)  # black start: what the agents sent (with messages)
+    switches: list[tuple[float, dict[str, bool]]] = field(default_factory=list)  # black start: (t, state) on change
 
 
 def summary(sc: Scenario, seen: Observed, mode: str, seed: int, wall_s: float, files: list[str]) -> dict:
@@ -65,6 +71,11 @@ def summary(sc: Scenario, seen: Observed, mode: str, seed: int, wall_s: float, f
         files=files,
         **({"dispatch": dispatch_summary(sc, seen)} if sc.dispatch is not None else {}),
         **({"sync": sync_summary(sc, seen)} if sc.sync is not None else {}),
+        **(
+            {"blackstart": blackstart_summary(sc, seen.blackstart, seen.dso, seen.trace, seen.outs, seen.switches)}
+            if sc.blackstart is not None
+            else {}
+        ),
     )
 
 

@@ -426,7 +426,8 @@ class GFrBlock(RowBlock):
         # Own d-axis on v_o + Z_VI i_o, so that v_o* has no q-component (Fig. 2.12: v*_oq = 0); a
         # washout virtual impedance has no drop in steady state.
         z_vi = np.where(self.wc > 0, 0.0, p.r_vi + 1j * omega * p.l_vi)
-        theta = np.angle(v_o_c + z_vi * i_o_c)
+        e = v_o_c + z_vi * i_o_c
+        theta = np.where(e == 0, p.theta_set, np.angle(e))  # a converter that is off keeps the angle it is given
         v_o, i_o = v_o_c * np.exp(-1j * theta), i_o_c * np.exp(-1j * theta)
         s = v_o * np.conj(i_o)
         i_l = i_o + v_o / p.r_cf + 1j * omega * p.c_f * v_o  # C_f at rest, (2.31)

@@ -5,28 +5,17 @@ import os
 import signal
 import subprocess
 import threading
-import time
 
 import numpy as np
 import pytest
 from gridswarm.bridge import messages as M
-from gridswarm.bridge.keys import Keys
 from gridswarm.bridge.recorder import read_messages
-from gridswarm.bridge.session import open_session
+from swarm_helpers import assert_equal_to_reference, launch, messages, when_running
 
-from gridswarm.app.launcher import Launcher, live_runs
 from gridswarm.app.reference import Outage, run_reference
-from gridswarm.errors import RunError
 from gridswarm.scenario import SCENARIO_DIR, load_scenario
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
-
-
-def launch(path, **kw):
-    return Launcher(load_scenario(path), progress=False, **kw).run()
-
-
-DETERMINISTIC = ("/plant/meas/", "/plant/cmd/", "/agent/", "/link/", "/bridge/tick/", "/plant/profile")
 
 
 def scenario(tmp_path, name="s", extra=""):
@@ -57,43 +46,6 @@ closed = true
     return path
 
 
-def messages(path):
-    """Deterministic channels of a run, by key relative to gs/<run>/."""
-    out = {}
-    for topic, _, _, d in read_messages(path):
-        if any(k in topic for k in DETERMINISTIC):
-            out.setdefault("/" + topic.split("/", 2)[2], []).append(d)
-    return out
-
-
-def _when_running(t_sim: float, action):
-    """Once the plant's clock passes t_sim [s], call action(session, keys, run info)."""
-    while not live_runs():
-        time.sleep(0.05)
-    cur = live_runs()[0]
-    keys = Keys(cur["run"])
-    seen = threading.Event()
-
-    def on_clock(s):
-        try:
-            if M.decode(M.Clock, s.payload.to_bytes()).t >= t_sim:
-                seen.set()
-        except M.BadMessage:
-            pass
-
-    for _ in range(200):  # the router may not be up yet
-        try:
-            z = open_session(cur["endpoint"])
-            break
-        except RunError:
-            time.sleep(0.1)
-    with z:
-        sub = z.declare_subscriber(keys.clock, on_clock)
-        if seen.wait(120):
-            action(z, keys, cur)
-        sub.undeclare()
-
-
 def _inject_garbage(z, keys, cur):
     """Malformed payloads on keys the processes listen to."""
     for key in (keys.cmd("DG1"), keys.agent_out("DG2"), keys.meas("DG3"), keys.clock):
@@ -104,7 +56,7 @@ def _inject_garbage(z, keys, cur):
 def lockstep_runs(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("swarm")
     path = scenario(tmp)
-    th = threading.Thread(target=_when_running, args=(0.2, _inject_garbage), daemon=True)
+    th = threading.Thread(target=when_running, args=(0.2, _inject_garbage), daemon=True)
     th.start()
     a = launch(str(path), seed=7, out=tmp / "a")
     th.join(10)
@@ -112,35 +64,11 @@ def lockstep_runs(tmp_path_factory):
     return path, a, b, tmp
 
 
-def _assert_equal_to_reference(rows: dict, ref) -> int:
-    """Every recorded measurement and applied set point equals the reference's, bit for bit;
-    returns how many measurements were compared."""
-    got = {(d["dg"], d["seq"]): d for topic, ds in rows.items() if "/plant/meas/" in topic for d in ds}
-    sp = {(d["dg"], d["seq"]): d for topic, ds in rows.items() if "/plant/cmd/" in topic for d in ds}
-    n = 0
-    for period, sps in zip(ref.meas, ref.setpoints):
-        for m in period:
-            d = got[(m.dg, m.seq)]
-            assert (d["freq"], d["p_f"], d["q_f"], d["v"], d["w_star"], d["e_star"]) == (
-                m.freq,
-                m.p_f,
-                m.q_f,
-                m.v,
-                m.w_star,
-                m.e_star,
-            ), (m.dg, m.seq)
-            if m.dg in sps:
-                s = sps[m.dg]
-                assert (sp[(m.dg, m.seq)]["omega_star"], sp[(m.dg, m.seq)]["e_star"]) == (s.omega_star, s.e_star)
-            n += 1
-    return n
-
-
 def test_lockstep_over_zenoh_equals_the_in_process_reference(lockstep_runs):
     path, a, _, tmp = lockstep_runs
     ref = run_reference(load_scenario(path), 0.6, seed=7)
     assert all(len(sps) == 7 for sps in ref.setpoints)
-    assert _assert_equal_to_reference(messages(tmp / "a" / "run.mcap"), ref) == 7 * 60
+    assert assert_equal_to_reference(messages(tmp / "a" / "run.mcap"), ref) == 7 * 60
     # the malformed payloads were counted and ignored, not applied
     events = [d for topic, _, _, d in read_messages(tmp / "a" / "run.mcap") if topic.endswith("/events")]
     ignored = {e["source"] for e in events if e["text"].startswith("ignored: ")}
@@ -212,7 +140,7 @@ def test_kill_9_of_an_agent_mid_run(tmp_path):
     faults: the reference, told the periods the run recorded them at, reproduces every measurement."""
     path = scenario(tmp_path, extra='[secondary]\ngraph = "ring"\n')
     box: dict = {}
-    th = threading.Thread(target=_when_running, args=(0.2, _kill_and_open_a_breaker("DG4", box)), daemon=True)
+    th = threading.Thread(target=when_running, args=(0.2, _kill_and_open_a_breaker("DG4", box)), daemon=True)
     th.start()
     res = launch(str(path), seed=1, out=tmp_path / "run", duration=1.5)
     th.join(30)
@@ -242,7 +170,7 @@ def test_kill_9_of_an_agent_mid_run(tmp_path):
         outages={"DG4": outage},
         operations=[(round(opened[0] / ts), "breaker", "60-61", {"closed": False})],
     )
-    assert _assert_equal_to_reference(rows, ref) == 7 * 150
+    assert assert_equal_to_reference(rows, ref) == 7 * 150
 
 
 def test_realtime_run_agrees_with_lockstep(tmp_path):
@@ -300,7 +228,7 @@ def test_dispatch_over_zenoh_equals_the_reference_through_loss(tmp_path):
     res = launch(str(path), seed=3, out=tmp_path / "run")
     ref = run_reference(load_scenario(path), 3.0, seed=3)
     rows = messages(tmp_path / "run" / "run.mcap")
-    assert _assert_equal_to_reference(rows, ref) == 7 * 300
+    assert assert_equal_to_reference(rows, ref) == 7 * 300
     status = [d for topic, _, _, d in read_messages(tmp_path / "run" / "run.mcap") if topic.endswith("/dispatch")]
     assert sorted((s["src"], s["t"], s["run"], s["k"], s["p_mw"], s["lam_v"]) for s in status) == sorted(
         (s.src, s.t, s.run, s.k, s.p_mw, s.lam_v) for s in ref.status

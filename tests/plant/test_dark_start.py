@@ -87,9 +87,12 @@ def test_the_dark_case_starts_at_rest_and_stays_dark(bs):
     m = Model(s)
     assert m.pf.converged and np.all(m.pf.v_bus == 0) and np.all(m.pf.gfr_v_o == 0)
     x = m.initial_state()
-    held = [k for k, nm in enumerate(m.state_names()) if nm.endswith("/w*")]
-    np.testing.assert_array_equal(x[held], 1.0)  # omega* = 1 pu, every other state zero
-    assert np.all(np.delete(x, held) == 0.0)
+    names = m.state_names()
+    held = [k for k, nm in enumerate(names) if nm.endswith("/w*")]
+    angle = [k for k, nm in enumerate(names) if nm.endswith("/theta")]
+    np.testing.assert_array_equal(x[held], 1.0)  # omega* = 1 pu
+    np.testing.assert_array_equal(x[angle], s.gfr.theta_set)  # an off converter keeps the angle it is given
+    assert np.all(np.delete(x, held + angle) == 0.0)  # every other state zero
     assert np.max(np.abs(m.rhs(0.0, x))) == 0.0
     v, i_br, _ = m.network_solution(0.0, x)
     assert np.all(v == 0) and np.all(i_br == 0)

@@ -1,0 +1,81 @@
+"""Helpers of the end-to-end tests that start a real swarm: launching a run, reading its MCAP by
+key, acting on a running swarm at a sim time, comparing a run with the in-process reference."""
+
+import threading
+import time
+
+from gridswarm.bridge import messages as M
+from gridswarm.bridge.keys import Keys
+from gridswarm.bridge.recorder import read_messages
+from gridswarm.bridge.session import open_session
+
+from gridswarm.app.launcher import Launcher, live_runs
+from gridswarm.errors import RunError
+from gridswarm.scenario import load_scenario
+
+DETERMINISTIC = ("/plant/meas/", "/plant/cmd/", "/agent/", "/link/", "/bridge/tick/", "/plant/profile")
+
+
+def launch(path, **kw):
+    return Launcher(load_scenario(path), progress=False, **kw).run()
+
+
+def messages(path):
+    """Deterministic channels of a run, by key relative to gs/<run>/."""
+    out = {}
+    for topic, _, _, d in read_messages(path):
+        if any(k in topic for k in DETERMINISTIC):
+            out.setdefault("/" + topic.split("/", 2)[2], []).append(d)
+    return out
+
+
+def when_running(t_sim: float, action):
+    """Once the plant's clock passes t_sim [s], call action(session, keys, run info)."""
+    while not live_runs():
+        time.sleep(0.05)
+    cur = live_runs()[0]
+    keys = Keys(cur["run"])
+    seen = threading.Event()
+
+    def on_clock(s):
+        try:
+            if M.decode(M.Clock, s.payload.to_bytes()).t >= t_sim:
+                seen.set()
+        except M.BadMessage:
+            pass
+
+    for _ in range(200):  # the router may not be up yet
+        try:
+            z = open_session(cur["endpoint"])
+            break
+        except RunError:
+            time.sleep(0.1)
+    with z:
+        sub = z.declare_subscriber(keys.clock, on_clock)
+        if seen.wait(120):
+            action(z, keys, cur)
+        sub.undeclare()
+
+
+def assert_equal_to_reference(rows: dict, ref) -> int:
+    """Every recorded measurement and applied set point equals the reference's, bit for bit;
+    returns how many measurements were compared."""
+    got = {(d["dg"], d["seq"]): d for topic, ds in rows.items() if "/plant/meas/" in topic for d in ds}
+    sp = {(d["dg"], d["seq"]): d for topic, ds in rows.items() if "/plant/cmd/" in topic for d in ds}
+    n = 0
+    for period, sps in zip(ref.meas, ref.setpoints):
+        for m in period:
+            d = got[(m.dg, m.seq)]
+            assert (d["freq"], d["p_f"], d["q_f"], d["v"], d["w_star"], d["e_star"]) == (
+                m.freq,
+                m.p_f,
+                m.q_f,
+                m.v,
+                m.w_star,
+                m.e_star,
+            ), (m.dg, m.seq)
+            if m.dg in sps:
+                s = sps[m.dg]
+                assert (sp[(m.dg, m.seq)]["omega_star"], sp[(m.dg, m.seq)]["e_star"]) == (s.omega_star, s.e_star)
+            n += 1
+    return n

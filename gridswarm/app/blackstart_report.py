@@ -71,11 +71,13 @@ def blackstart_summary(
     trace: dict[str, list[M.Meas]],
     outs: Iterable[M.AgentOut],
     switches: list[tuple[float, dict[str, bool]]],
+    lost: list[str] = (),
 ) -> dict:
     """``statuses``, ``dso``: every agent's and the DSO's status messages in order; ``trace``: every
     converter's measurements of every period; ``outs``: what every agent sent; ``switches``: the
     plan's switch states as the plant reported them at the start of a period, (t, state) on every
-    change (a switch first reported closed at t_k was operated at t_k - T_s, in the period before)."""
+    change (a switch first reported closed at t_k was operated at t_k - T_s, in the period before);
+    ``lost``: the agents (and "dso") whose process died during the run."""
     bs = sc.blackstart
     assert bs is not None
     base = sc.needs_system().bases
@@ -164,7 +166,8 @@ def blackstart_summary(
         totals.update(c)
     secondary = {dg: by_dg[dg]["0u"] for dg in names}
     n_sec = sum(secondary.values())
-    graph = [[s.following, dg] for dg, s in last.items() if s.following]
+    alive = {dg: s for dg, s in last.items() if dg not in lost}
+    graph = [[s.following, dg] for dg, s in alive.items() if s.following and s.following not in lost]
     connected = sorted(dg for dg, s in last.items() if s.phase == "CONNECTED")
     return dict(
         switch_times_s={s: closed_at.get(s) for s in bs.plan.switches},
@@ -174,9 +177,10 @@ def blackstart_summary(
         connected=connected,
         connection_order=[r["dg_connected"] for _, r in events if r.get("dg_connected")],
         not_restored=[names[k - 1] for k in final.not_restored] if final is not None else [],
+        processes_lost=sorted(lost),
         stages=stages,
         final_graph=sorted(graph, key=lambda e: names.index(e[1])),
-        orphans=orphans(bs.leader, last),
+        orphans=orphans(bs.leader, alive),
         messages_by_type=dict(sorted(totals.items(), key=lambda kv: _label_order(kv[0]))),
         messages_by_dg={dg: dict(sorted(c.items(), key=lambda kv: _label_order(kv[0]))) for dg, c in by_dg.items()},
         forwarded_by_dg={dg: dict(c) for dg, c in forwarded.items() if c},
@@ -190,7 +194,8 @@ def _label_order(label: str) -> tuple:
 
 
 def orphans(leader: str, last: dict[str, M.BlackStartStatus]) -> list[str]:
-    """Powered followers whose chain of "following" does not end at the leader (in the final states)."""
+    """Powered followers whose chain of "following" does not end at the leader (in the final states
+    ``last`` of the agents still in the run)."""
     out = []
     for dg, s in last.items():
         if dg == leader or not s.powered:

@@ -492,6 +492,7 @@ class Launcher:
             if self.sc.blackstart is not None:
                 self.seen.trace.setdefault(m.dg, []).append(m)
         files = [str(self.folder / "run.mcap"), str(self.folder / "summary.json")]
+        self.seen.lost = [c.name for c in self.children if c.role == "agent" and c.died_at_s is not None]
         result = summary(self.sc, self.seen, self.mode, self.seed, time.monotonic() - self.t0, files)
         result.update(
             run=self.run_name,

@@ -43,6 +43,7 @@ class Observed:
     trace: dict[str, list[M.Meas]] = field(default_factory=dict)  # black start: every period's measurements
     outs: list[M.AgentOut] = field(default_factory=list)  # black start: what the agents sent (with messages)
     switches: list[tuple[float, dict[str, bool]]] = field(default_factory=list)  # black start: (t, state) on change
+    lost: list[str] = field(default_factory=list)  # the agents (and "dso") whose process died during the run
 
 
 def summary(sc: Scenario, seen: Observed, mode: str, seed: int, wall_s: float, files: list[str]) -> dict:
@@ -71,12 +72,12 @@ def summary(sc: Scenario, seen: Observed, mode: str, seed: int, wall_s: float, f
         files=files,
         **({"dispatch": dispatch_summary(sc, seen)} if sc.dispatch is not None else {}),
         **({"sync": sync_summary(sc, seen)} if sc.sync is not None else {}),
-        **(
-            {"blackstart": blackstart_summary(sc, seen.blackstart, seen.dso, seen.trace, seen.outs, seen.switches)}
-            if sc.blackstart is not None
-            else {}
-        ),
+        **({"blackstart": black_start(sc, seen)} if sc.blackstart is not None else {}),
     )
+
+
+def black_start(sc: Scenario, seen: Observed) -> dict:
+    return blackstart_summary(sc, seen.blackstart, seen.dso, seen.trace, seen.outs, seen.switches, seen.lost)
 
 
 def settling(sc: Scenario, meas: list[list[M.Meas]]) -> dict:

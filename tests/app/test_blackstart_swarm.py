@@ -153,3 +153,30 @@ def test_a_killed_dso_leaves_the_feeder_and_a_new_one_resumes(tmp_path):
     # at its time, or as soon as the new DSO runs if that is later
     assert b["switch_times_s"]["30-31"] == pytest.approx(max(8.0, t_resumed), abs=0.015)
     assert b["connection_order"][:2] == ["DG1", "DG2"]
+
+
+@pytest.mark.zenoh
+@pytest.mark.slow
+def test_an_agent_killed_mid_restoration_is_left_behind(tmp_path):
+    """kill -9 of DG3 while it waits to be started: its links go down with it, DG2's round finds
+    nobody, the restoration goes on without it, and DG4 (whose only neighbours are DG3 and the dark
+    DG5) is left an orphan; the summary says all of it."""
+    import psutil
+
+    path = tmp_path / "bs.toml"
+    fast(tmp_path)
+
+    def kill_dg3(z, keys, cur):
+        me = psutil.Process()
+        agent = next(c for c in me.children() if "agent" in c.cmdline() and "DG3" in c.cmdline())
+        agent.kill()
+
+    th = threading.Thread(target=when_running, args=(2.5, kill_dg3), daemon=True)
+    th.start()
+    res = launch(str(path), out=tmp_path / "run", duration=11.0)
+    th.join(5)
+    b = res["blackstart"]
+    assert res["completed"] and res["roles"]["DG3"]["exit_code"] == -9
+    assert b["processes_lost"] == ["DG3"] and b["connection_order"] == ["DG1", "DG2"]
+    assert b["orphans"] == ["DG4"] and b["switch_times_s"]["30-31"] == 6.0
+    assert ["DG2", "DG3"] not in b["final_graph"]

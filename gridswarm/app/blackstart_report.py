@@ -181,15 +181,15 @@ def blackstart_summary(
         stages=stages,
         final_graph=sorted(graph, key=lambda e: names.index(e[1])),
         orphans=orphans(bs.leader, alive),
-        messages_by_type=dict(sorted(totals.items(), key=lambda kv: _label_order(kv[0]))),
-        messages_by_dg={dg: dict(sorted(c.items(), key=lambda kv: _label_order(kv[0]))) for dg, c in by_dg.items()},
+        messages_by_type=dict(sorted(totals.items(), key=lambda kv: label_order(kv[0]))),
+        messages_by_dg={dg: dict(sorted(c.items(), key=lambda kv: label_order(kv[0]))) for dg, c in by_dg.items()},
         forwarded_by_dg={dg: dict(c) for dg, c in forwarded.items() if c},
         secondary_messages=secondary,
         secondary_share_pct={dg: (100.0 * n / n_sec if n_sec else 0.0) for dg, n in secondary.items()},
     )
 
 
-def _label_order(label: str) -> tuple:
+def label_order(label: str) -> tuple:
     return (B.LABELS.index(label), "") if label in B.LABELS else (len(B.LABELS), label)
 
 

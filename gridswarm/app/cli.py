@@ -384,6 +384,36 @@ def _dispatch(args) -> int:
     return 0
 
 
+def _blackstart(args) -> int:
+    from gridswarm.app import blackstart_offline as bo
+
+    sc = load_scenario(args.scenario)
+    if args.orderings is not None:
+        r = bo.orphan_race(sc, args.orderings, args.protocol, args.horizon or 8.0)
+        if args.json:
+            print(json.dumps(r, indent=1))
+            return 0
+        print(
+            f"{sc.name}, {r['protocol']} protocol: {r['with_orphans']}/{r['orderings']} seeded orderings end with "
+            f"an orphan within {r['horizon_s']:g} s ({', '.join(r['energised_together'])} energised together)"
+        )
+        for row in r["runs"]:
+            if row["orphans"]:
+                print(f"  seed {row['seed']}: orphans {', '.join(row['orphans'])}")
+        return 0
+    r = bo.harness_run(sc, args.protocol, args.horizon)
+    if args.json:
+        print(json.dumps(r, indent=1))
+        return 0
+    print(f"{sc.name}, {r['protocol']} protocol, offline harness (ideal converters, no plant):")
+    print(f"  connection order: {' '.join(r['connection_order'])}")
+    print(f"  used graph: {', '.join(f'{a}->{b}' for a, b in r['used_graph'])}; orphans: {r['orphans'] or 'none'}")
+    print(f"  switches: {', '.join(f'{s} at {t:g} s' for s, t in r['switch_times_s'].items())}")
+    end = "did not end" if r["dso_ended_s"] is None else f"ended at {r['dso_ended_s']:.2f} s"
+    print(f"  DSO {end}; messages by type: {', '.join(f'{k} {n}' for k, n in r['messages_by_type'].items())}")
+    return 0
+
+
 def _replay(args) -> int:
     from gridswarm.app.replay import replay
 
@@ -641,6 +671,25 @@ def parser() -> argparse.ArgumentParser:
     dp.add_argument("--plot", type=Path, metavar="DIR", help="folder for PNG plots")
     dp.add_argument("--bench", action="store_true", help="time the consensus on 100 agents (no SCENARIO)")
     dp.add_argument("--json", action="store_true", help="print the result as JSON")
+
+    bk = verb(
+        "blackstart",
+        _blackstart,
+        "the black-start protocol offline (Chapter 6): one run, or the orphan race over seeded orderings",
+        "Runs the DG agents and the DSO of a [blackstart] scenario on the offline harness: ideal\n"
+        "converters, the feeder's switch topology, the per-hop delays; no plant, no processes (for the\n"
+        "plant-coupled black start use `gridswarm run`). With --orderings N, N runs with seeded orders of\n"
+        "same-instant deliveries and random power-up offsets count how often the first grid action's\n"
+        'simultaneous energisation leaves an orphan. --json prints {"protocol", "connection_order",\n'
+        '"used_graph", "orphans", "switch_times_s", "dso_ended_s", "messages_by_type"} or, with --orderings,\n'
+        '{"protocol", "orderings", "horizon_s", "energised_together", "with_orphans", "runs": [{"seed", "orphans"}]}.',
+    )
+    bk.add_argument("--protocol", choices=("hardened", "literal"), help="override [blackstart] protocol")
+    bk.add_argument("--orderings", type=int, metavar="N", help="the orphan race over N seeded orderings")
+    bk.add_argument(
+        "--horizon", type=float, metavar="S", help="simulated time [s] (default: [run] duration; 8 with --orderings)"
+    )
+    bk.add_argument("--json", action="store_true", help="print the result as JSON")
 
     rp = verb(
         "replay",

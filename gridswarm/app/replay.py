@@ -18,6 +18,23 @@ Entities:
   run has no LinkStats;
 * ``events`` (Event, TextLog) and ``events/alive`` (liveliness puts and deletes).
 
+A black start (the run has BlackStartStatus messages or Clock.switches; Chapter 6, Figs. 6.4-6.6)
+adds, in a column "Black start" of the blueprint:
+
+* ``blackstart/switches/<switch>`` (each plan switch, 0 open / 1 closed, from Clock.switches);
+* ``blackstart/energised_buses`` (buses with |V| > 0.5 pu, Profile) and ``blackstart/p_served_kw``
+  (the P_f of the converters whose PCC is closed, Meas, times S_base of the run's scenario; left
+  out if the scenario does not load);
+* ``blackstart/phase/<dg>`` (0 UNPOWERED, 1 IDLE, 2 SELECTED, 3 SYNCING, 4 CONNECTED, 5
+  BLACK_START) and ``blackstart/graph`` (the used graph, following -> dg, a node coloured by its
+  phase: grey unpowered, blue idle, orange selected or synchronising, green connected), at every
+  change of BlackStartStatus;
+* ``blackstart/notes`` (TextLog of the notes of BlackStartStatus and DsoStatus);
+* ``blackstart/sequence/...`` (static, the message sequence chart of Fig. 6.5: ``messages``, one
+  arrow per Delivery of a type 1, 2, 3 or 8 message from (t_sent, src) to (t_delivered, dst),
+  labelled and coloured by type; ``lifelines`` and ``dgs``, one row per DG, DG1 at the top;
+  ``time``, tick labels [s]) and ``blackstart/messages`` (TextLog of the same deliveries).
+
 The .rrd is always written (default: next to the MCAP) and carries the blueprint. ``--spawn``
 opens it in the native viewer, which needs a display (DISPLAY or WAYLAND_DISPLAY on Linux).
 ``--web`` serves it to a browser on 127.0.0.1 only: ``rr.serve_web_viewer`` binds 0.0.0.0, so the
@@ -39,12 +56,13 @@ import struct
 import subprocess
 import sys
 from collections import defaultdict
-from itertools import chain
+from itertools import chain, groupby
 from pathlib import Path
 
 import msgspec
 import numpy as np
 
+from gridswarm.agents import blackstart as B
 from gridswarm.agents.dispatch import centralised
 from gridswarm.bridge import messages as M
 from gridswarm.errors import GridswarmError, InputError
@@ -73,6 +91,22 @@ _LEVELS = {
     "critical": "CRITICAL",
 }
 _LIVE, _CUT = (80, 140, 220), (220, 50, 50)
+_ENERGISED_PU = 0.5  # a bus is energised above this |V| (the DGs' v_powered_pu, Section 6.3)
+_PHASE_COLOURS = {
+    B.Phase.UNPOWERED: (90, 90, 90),
+    B.Phase.IDLE: (60, 120, 220),
+    B.Phase.SELECTED: (240, 150, 30),
+    B.Phase.SYNCING: (240, 150, 30),
+    B.Phase.CONNECTED: (40, 170, 70),
+    B.Phase.BLACK_START: (40, 170, 70),
+}
+# The types of the sequence chart (Fig. 6.5), each with its colour.
+_CHART = {
+    B.FollowMe: (70, 130, 230),
+    B.IFollow: (40, 170, 70),
+    B.LeaderFollowMe: (160, 80, 210),
+    B.StartupOrder: (220, 60, 50),
+}
 
 
 class _Run:
@@ -97,7 +131,8 @@ class _Run:
             match parts:
                 case ["plant", "meas", dg]:
                     m = M.decode(M.Meas, data)
-                    self.rows["meas", dg].append((pub, log, *(getattr(m, f) for f in _MEAS.values())))
+                    # pcc_closed after the _MEAS columns: a black start's P served counts closed PCCs only
+                    self.rows["meas", dg].append((pub, log, *(getattr(m, f) for f in _MEAS.values()), m.pcc_closed))
                 case ["plant", "cmd", dg]:
                     m = M.decode(M.SetPoint, data)
                     self.rows["cmd", dg].append((pub, log, m.omega_star, m.e_star))
@@ -106,9 +141,16 @@ class _Run:
                     self.rows["clock",].append((pub, log, *(getattr(m, f) for f in _CLOCK)))
                     if m.pcc is not None:
                         self.rows["pcc",].append((pub, log, math.degrees(m.pcc.theta_diff), float(m.pcc.closed)))
+                    if m.switches is not None:
+                        self.rows["switches",].append((pub, log, m.switches))
                 case ["agent", dg, "dispatch"]:
                     m = M.decode(M.DispatchStatus, data)
                     self.rows["dispatch", dg].append((pub, log, m.lam_v, m.p_mw))
+                case ["agent", dg, "blackstart"]:
+                    m = M.decode(M.BlackStartStatus, data)
+                    self.rows["blackstart",].append((pub, log, m, B.Phase[m.phase]))  # KeyError: not a phase
+                case ["dso", "status"]:
+                    self.rows["dso",].append((pub, log, M.decode(M.DsoStatus, data)))
                 case ["agent", dg, "sync"]:
                     m = M.decode(M.SyncStatus, data)
                     self.rows["sync",].append((pub, log, float(m.state)))
@@ -120,6 +162,8 @@ class _Run:
                 case ["link", src, dst]:
                     m = M.decode(M.Delivery, data)
                     self.rows["delivered", src, dst].append((round(m.t_delivered * 1e9), log))
+                    if type(m.msg) in _CHART:
+                        self.rows["chart",].append((round(m.t_delivered * 1e9), log, m))
                 case ["bridge", "stats"]:
                     self.stats.append((pub, log, M.decode(M.LinkStats, data).links))
                 case ["events"]:
@@ -134,7 +178,7 @@ class _Run:
                     self.rows["alive",].append(
                         (None, log, f"{who} {'gone' if gone else 'up'}", "WARN" if gone else "INFO")
                     )
-        except (M.BadMessage, msgspec.DecodeError, AttributeError):
+        except (M.BadMessage, msgspec.DecodeError, AttributeError, KeyError):
             self.bad += 1
 
     def add_metadata(self, metadata: dict) -> None:
@@ -149,6 +193,9 @@ class _Run:
             return np.full(len(log), self.t0()[0], np.int64)
         wall, sim = np.array(clock, np.int64).T
         return np.interp(np.asarray(log, np.int64), wall, sim).round().astype(np.int64)
+
+    def black_start(self) -> bool:
+        return bool(self.rows.get(("blackstart",)) or self.rows.get(("switches",)))
 
     def names(self, kind: str) -> list[tuple]:
         return sorted(k[1:] for k in self.rows if k[0] == kind)
@@ -245,6 +292,17 @@ class _Writer:
         self.rec.set_time("wall", timestamp=np.datetime64(log, "ns"))
 
 
+def _scenario(run: _Run, what: str):
+    """The run's scenario, or None (with a warning that ``what`` is left out) if it does not load."""
+    if not run.scenario:
+        return None
+    try:
+        return load_scenario(run.scenario)
+    except GridswarmError as exc:
+        logger.warning("no %s: the run's scenario %s does not load (%s)", what, run.scenario, exc)
+        return None
+
+
 def _log_layers(w: _Writer, run: _Run) -> None:
     """The tertiary layer (lambda_v and P* per agent, the cost of the operating point against the
     centralised re-dispatch of the same total, Figs. 5.8, 5.10) and the re-synchronisation
@@ -253,27 +311,22 @@ def _log_layers(w: _Writer, run: _Run) -> None:
         pub, log, (lam, p) = _columns(run.rows["dispatch", dg])
         w.scalars(f"dispatch/lambda_v/{dg}", pub, log, lam, dg, step=True)
         w.scalars(f"dispatch/p_star/{dg}", pub, log, p, dg, step=True)
-    if run.names("dispatch") and run.scenario:
-        try:
-            sc = load_scenario(run.scenario)
-        except GridswarmError as exc:
-            logger.warning("no cost curves: the run's scenario %s does not load (%s)", run.scenario, exc)
-            sc = None
-        if sc is not None and sc.dispatch is not None:
-            d, base_mw = sc.dispatch, sc.needs_system().bases.s_va / 1e6
-            series = [_columns(run.rows["meas", n]) for n in d.names if run.rows.get(("meas", n))]
-            if len(series) == len(d.names):
-                pub, log = series[0][0], series[0][1]
-                every = max(1, len(pub) // 4000)  # a few thousand points are plenty for a curve
-                pub, log = pub[::every], log[::every]
-                p = np.array([s[2][2][::every] for s in series]) * base_mw  # P_f [MW], agents x samples
-                cost, best = [], []
-                for k, t in enumerate(pub / 1e9):
-                    c = d.costs_at(float(t))
-                    cost.append(c.total_cost(p[:, k]))
-                    best.append(centralised(c, float(p[:, k].sum())).cost_per_h)
-                w.scalars("dispatch/cost/operating_point", pub, log, cost, "cost [$/h]")
-                w.scalars("dispatch/cost/optimal", pub, log, best, "optimal cost [$/h]")
+    sc = _scenario(run, "cost curves") if run.names("dispatch") else None
+    if sc is not None and sc.dispatch is not None:
+        d, base_mw = sc.dispatch, sc.needs_system().bases.s_va / 1e6
+        series = [_columns(run.rows["meas", n]) for n in d.names if run.rows.get(("meas", n))]
+        if len(series) == len(d.names):
+            pub, log = series[0][0], series[0][1]
+            every = max(1, len(pub) // 4000)  # a few thousand points are plenty for a curve
+            pub, log = pub[::every], log[::every]
+            p = np.array([s[2][2][::every] for s in series]) * base_mw  # P_f [MW], agents x samples
+            cost, best = [], []
+            for k, t in enumerate(pub / 1e9):
+                c = d.costs_at(float(t))
+                cost.append(c.total_cost(p[:, k]))
+                best.append(centralised(c, float(p[:, k].sum())).cost_per_h)
+            w.scalars("dispatch/cost/operating_point", pub, log, cost, "cost [$/h]")
+            w.scalars("dispatch/cost/optimal", pub, log, best, "optimal cost [$/h]")
     if run.rows.get(("pcc",)):
         pub, log, (theta, closed) = _columns(run.rows["pcc",])
         w.scalars("sync/theta_diff_deg", pub, log, theta, "θ_diff [deg]")
@@ -283,9 +336,122 @@ def _log_layers(w: _Writer, run: _Run) -> None:
         w.scalars("sync/leader_state", pub, log, state, "leader mode S0-S5", step=True)
 
 
+def _log_black_start(w: _Writer, run: _Run) -> None:
+    """The black start (Figs. 6.4-6.6): the plan's switches, the energised buses and the P served,
+    each DG's phase and the used graph as it grows, the protocol's notes, the sequence chart."""
+    rr = w.rr
+    if rows := run.rows.get(("switches",)):
+        pub, log, (states,) = _columns(rows)
+        for name in dict.fromkeys(n for s in states for n in s):  # the plan's order
+            w.scalars(f"blackstart/switches/{name}", pub, log, [float(s.get(name, 0)) for s in states], name, step=True)
+    if rows := run.rows.get(("profile",)):
+        pub, log, (n,) = _columns([(p, lg, np.count_nonzero(np.asarray(v) > _ENERGISED_PU)) for p, lg, _, v in rows])
+        w.scalars("blackstart/energised_buses", pub, log, n, "energised buses", step=True)
+    meas = [_columns(run.rows["meas", dg]) for (dg,) in run.names("meas")]
+    if meas and (sc := _scenario(run, "P served")) is not None:
+        pub, log = np.concatenate([m[0] for m in meas]), np.concatenate([m[1] for m in meas])
+        p = np.concatenate([m[2][2] * m[2][len(_MEAS)] for m in meas])  # P_f where the PCC is closed
+        t, first, at = np.unique(pub, return_index=True, return_inverse=True)
+        served = np.bincount(at, p, len(t)) * sc.needs_system().bases.s_va / 1e3
+        w.scalars("blackstart/p_served_kw", t, log[first], served, "P served [kW]")
+    statuses = sorted(run.rows.get(("blackstart",), []), key=lambda r: r[0])
+    for dg in sorted({s.src for _, _, s, _ in statuses}):
+        pub, log, (phase,) = _columns([(p, lg, int(ph)) for p, lg, s, ph in statuses if s.src == dg])
+        w.scalars(f"blackstart/phase/{dg}", pub, log, phase, dg, step=True)
+    state: dict[str, tuple] = {}
+    shown = None
+    for pub, group in groupby(statuses, key=lambda r: r[0]):  # one graph per instant, after all its statuses
+        group = list(group)
+        state.update({s.src: (phase, s.following) for _, _, s, phase in group})
+        if state == shown:
+            continue
+        shown = dict(state)
+        nodes = sorted(state)
+        w.at(pub, group[-1][1])
+        w.rec.log(
+            "blackstart/graph",
+            rr.GraphNodes(
+                nodes,
+                labels=[f"{dg} {state[dg][0].name}" for dg in nodes],
+                colors=[_PHASE_COLOURS[state[dg][0]] for dg in nodes],
+            ),
+            rr.GraphEdges([(state[dg][1], dg) for dg in nodes if state[dg][1]], graph_type="directed"),
+        )
+    notes = [(p, lg, f"{s.src}: {note}", "INFO") for p, lg, s, _ in statuses for note in s.notes]
+    notes += [
+        (p, lg, f"dso ({s.state}): {note}", "WARN" if s.state == "BLOCKED" else "INFO")
+        for p, lg, s in run.rows.get(("dso",), [])
+        for note in s.notes
+    ]
+    if notes:
+        w.text("blackstart/notes", notes)
+    if chart := run.rows.get(("chart",)):
+        _log_sequence(w, chart)
+
+
+def _ticks(t0: float, t1: float) -> np.ndarray:
+    """Round times in [t0, t1], at most about six: steps of 1, 2 or 5 times a power of ten [s]."""
+    step = 10.0 ** math.floor(math.log10((t1 - t0) / 6 or 1.0))
+    step *= next(m for m in (1, 2, 5, 10) if t1 - t0 <= 6 * m * step)
+    return np.arange(math.ceil(t0 / step), math.floor(t1 / step) + 1) * step
+
+
+def _log_sequence(w: _Writer, chart: list) -> None:
+    """The message sequence chart (Fig. 6.5), static so that it is whole at any time: x = time [s],
+    y = the DG's row (DG k is k rows down). A Spatial2DView keeps the aspect ratio, so a row is sized
+    to make the chart about twice as wide as high whatever the run's length (zoom in on a burst;
+    the TextLog has the exact times)."""
+    rr = w.rr
+    chart = sorted(chart, key=lambda r: r[0])
+    ds = [d for _, _, d in chart]
+    names = {d.msg.src: d.src for d in ds} | {d.msg.dst: d.dst for d in ds}  # agent ID -> name
+    ids = sorted(names)
+    t0, t1 = min(d.t_sent for d in ds), max(d.t_delivered for d in ds)
+    row = (t1 - t0) / (2 * ids[-1]) or 1.0
+    w.rec.log(
+        "blackstart/sequence/messages",
+        rr.Arrows2D(
+            origins=[(d.t_sent, d.msg.src * row) for d in ds],
+            vectors=[(d.t_delivered - d.t_sent, (d.msg.dst - d.msg.src) * row) for d in ds],
+            labels=[d.msg.LABEL for d in ds],
+            colors=[_CHART[type(d.msg)] for d in ds],
+        ),
+        static=True,
+    )
+    w.rec.log(
+        "blackstart/sequence/lifelines",
+        rr.LineStrips2D(
+            [[(t0, k * row), (t1, k * row)] for k in ids],
+            colors=[(150, 150, 150)],
+            radii=rr.components.Radius.ui_points(0.5),
+        ),
+        static=True,
+    )
+    w.rec.log(
+        "blackstart/sequence/dgs",
+        rr.Points2D([(t0 - row, k * row) for k in ids], labels=[names[k] for k in ids]),
+        static=True,
+    )
+    ticks = _ticks(t0, t1)
+    w.rec.log(
+        "blackstart/sequence/time",
+        rr.Points2D([(t, (ids[-1] + 1) * row) for t in ticks], labels=[f"{round(t, 9):g} s" for t in ticks]),
+        static=True,
+    )
+    w.text(
+        "blackstart/messages",
+        [
+            (p, lg, f"{d.t_delivered:8.2f} s  {d.msg.LABEL:>2} {type(d.msg).__name__}  {d.src} -> {d.dst}", "INFO")
+            for p, lg, d in chart
+        ],
+    )
+
+
 def _log_all(w: _Writer, run: _Run) -> None:
     rr = w.rr
     _log_layers(w, run)
+    if run.black_start():
+        _log_black_start(w, run)
     for (dg,) in run.names("meas"):
         pub, log, vals = _columns(run.rows["meas", dg])
         for entity, v in zip(_MEAS, vals):
@@ -374,10 +540,39 @@ def _layer_views(run: _Run) -> list:
     return [rrb.Vertical(*views, name="Upper layers")] if views else []
 
 
+def _black_start_views(run: _Run) -> list:
+    """A column for the black start (Figs. 6.4-6.6), or none."""
+    import rerun.blueprint as rrb
+
+    if not run.black_start():
+        return []
+    return [
+        rrb.Vertical(
+            rrb.Horizontal(
+                rrb.GraphView(name="Used communication graph (phase)", origin="blackstart/graph"),
+                rrb.TimeSeriesView(
+                    name="Phase: 0 unpowered, 1 idle, 2 selected, 3 syncing, 4 connected, 5 black start",
+                    origin="blackstart/phase",
+                ),
+            ),
+            rrb.Spatial2DView(name="Message sequence: types 1, 2, 3, 8 (x: t [s])", origin="blackstart/sequence"),
+            rrb.TimeSeriesView(name="Plan switches closed", origin="blackstart/switches"),
+            rrb.Horizontal(
+                rrb.TimeSeriesView(name="Energised buses (|V| > 0.5 pu)", origin="blackstart/energised_buses"),
+                rrb.TimeSeriesView(name="P served [kW]", origin="blackstart/p_served_kw"),
+            ),
+            rrb.TextLogView(name="Protocol", origin="/", contents=["blackstart/notes", "blackstart/messages"]),
+            row_shares=[3, 3, 2, 2, 3],
+            name="Black start",
+        )
+    ]
+
+
 def _blueprint(run: _Run):
     import rerun.blueprint as rrb
 
     dgs = sorted({dg for (dg,) in run.names("meas")} | {dg for (dg,) in run.names("cmd")})
+    columns = _layer_views(run) + _black_start_views(run)
 
     def per_dg(name: str, quantity: str):
         return rrb.TimeSeriesView(name=name, origin="/", contents=[f"dg/{dg}/{quantity}" for dg in dgs])
@@ -407,8 +602,8 @@ def _blueprint(run: _Run):
                 ),
                 name="Network and plant",
             ),
-            *_layer_views(run),
-            column_shares=[3, 2, 2][: 2 + bool(_layer_views(run))],
+            *columns,
+            column_shares=[3, 2] + [2] * len(columns),
         ),
         rrb.TimePanel(timeline="sim_time"),
     )

@@ -18,14 +18,17 @@ import psutil
 import pytest
 from gridswarm.bridge import messages as M
 from gridswarm.bridge.keys import Keys
+from gridswarm.bridge.recorder import read_messages
 from mcap.reader import make_reader
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 from rerun.chunk import RrdReader
 
 from gridswarm.app.cli import main
+from gridswarm.app.launcher import Launcher
 from gridswarm.app.replay import _stop, _viewer_binary, read_rrd_scalars, replay, serve_web
 from gridswarm.errors import InputError
+from gridswarm.scenario import SCENARIO_DIR, load_scenario
 
 RUN, DGS, PERIODS, TS = "t1", ("DG1", "DG2", "DG3"), 400, 0.01
 LINKS = [("DG1", "DG2"), ("DG2", "DG1"), ("DG2", "DG3"), ("DG3", "DG2")]
@@ -270,3 +273,135 @@ def test_replay_of_what_is_not_a_recording_is_refused(tmp_path, capsys, content)
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("gridswarm replay: error: ") and str(bad) in err[0]
     assert not bad.with_suffix(".rrd").exists()
+
+
+def _blueprint_names(rrd):
+    """{display name: (view class, origin)} of the .rrd's blueprint; containers have no class."""
+    reader = RrdReader(rrd)
+    out = {}
+    for chunk in reader.stream(store=reader.blueprints()[0]):
+        for row in chunk.to_record_batch().to_pylist():
+            for kind in ("ViewBlueprint", "ContainerBlueprint"):
+                if name := row.get(f"{kind}:display_name"):
+                    out[name[0]] = (
+                        (row.get(f"{kind}:class_identifier") or [None])[0],
+                        (row.get(f"{kind}:space_origin") or [None])[0],
+                    )
+    return out
+
+
+def test_no_black_start_panels_without_a_black_start(replayed):
+    _, rrd = replayed
+    assert not [c.entity_path for c in RrdReader(rrd).stream() if c.entity_path.startswith("/blackstart")]
+    assert "Black start" not in _blueprint_names(rrd)
+
+
+# The black start of tests/app/test_blackstart_swarm.py (FAST): the initial segment and DG2's
+# connection within 7 s, 30-31 closed at 6 s.
+BLACK_START = f"""extends = "{SCENARIO_DIR / "blackstart_ieee69.toml"}"
+[run]
+duration = 11.0
+[blackstart]
+t_ramp_s = 1.0
+t_join_s = 0.5
+t_reply_s = 0.5
+dgs = ["DG1", "DG2", "DG3", "DG4"]
+[blackstart.steady]
+a_v = 1e3
+a_w = 1e5
+tau_s = 0.3
+hold_s = 0.3
+after_event_s = 0.3
+[blackstart.sync]
+k_p_w = 4.0
+k_i_w = 4.0
+tau_sync_s = 0.2
+t_start_ramp_s = 0.2
+[[blackstart.step]]
+label = "initial segment"
+switches = ["10-11", "20-21"]
+t = 0.0
+[[blackstart.step]]
+switches = ["30-31"]
+t = 6.0
+"""
+_LABELS = {"FollowMe": "1", "IFollow": "2", "LeaderFollowMe": "3", "StartupOrder": "8"}
+
+
+def _changes(v):
+    return v[np.r_[True, v[1:] != v[:-1]]].tolist()
+
+
+def _sequence_chart(rrd):
+    """The static arrows of the sequence chart as {(label, src, dst, t_sent, t_delivered)}, each end's
+    DG the one whose row (the label at the start of its lifeline) is nearest."""
+
+    def static(entity):
+        (batch,) = [c.to_record_batch() for c in RrdReader(rrd).stream().filter(content=entity)]
+        assert "sim_time" not in batch.schema.names  # static: the whole chart at any time
+        return lambda field: batch[field][0].as_py()
+
+    dgs, arrows = static("/blackstart/sequence/dgs"), static("/blackstart/sequence/messages")
+    rows = {y: name for (_, y), name in zip(dgs("Points2D:positions"), dgs("Points2D:labels"))}
+
+    def dg(y):
+        return rows[min(rows, key=lambda r: abs(r - y))]
+
+    out = set()
+    for (x, y), (dx, dy), label in zip(
+        arrows("Arrows2D:origins"), arrows("Arrows2D:vectors"), arrows("Arrows2D:labels")
+    ):
+        out.add((label, dg(y), dg(y + dy), round(x, 4), round(x + dx, 4)))
+    return out
+
+
+@pytest.mark.zenoh
+@pytest.mark.slow
+def test_black_start_panels(tmp_path):
+    """A real black start, replayed: the plan's switches, the energised buses, the P served, DG2's
+    phases, the graph as built and the sequence chart of Fig. 6.5, in a column of their own."""
+    path = tmp_path / "bs.toml"
+    path.write_text(BLACK_START)
+    res = Launcher(load_scenario(path), progress=False, out=tmp_path / "run", duration=7.0).run()
+    mcap = tmp_path / "run" / "run.mcap"
+    rrd = replay(mcap)
+    t, closed = read_rrd_scalars(rrd, "blackstart/switches/10-11")
+    assert _changes(closed) == [0, 1] and t[np.argmax(closed)] == pytest.approx(0.01)  # first reported closed
+    _, closed = read_rrd_scalars(rrd, "blackstart/switches/30-31")
+    assert _changes(closed) == [0, 1]
+    _, n = read_rrd_scalars(rrd, "blackstart/energised_buses")
+    assert _changes(n) == [0, 51, 56]  # sections A, B, C (the initial segment), then D (30-31)
+    _, phase = read_rrd_scalars(rrd, "blackstart/phase/DG2")
+    assert _changes(phase) == [0, 1, 2, 3, 4]  # UNPOWERED, IDLE, SELECTED, SYNCING, CONNECTED
+    t, served = read_rrd_scalars(rrd, "blackstart/p_served_kw")
+    ends = [s["end"] for s in res["blackstart"]["stages"] if "end" in s]
+    assert ends and served[0] == 0
+    for end in ends:  # the report's P served at the end of each stage
+        assert served[np.searchsorted(t, end["t_s"] - 1e-9)] == pytest.approx(end["p_served_kw"], rel=1e-12)
+    graph = [c.to_record_batch() for c in RrdReader(rrd).stream().filter(content="/blackstart/graph")]
+    edges = sorted(
+        (ts, [[e["first"], e["second"]] for e in es])
+        for b in graph
+        for ts, es in zip(b.column("sim_time").cast("int64").to_pylist(), b.column("GraphEdges:edges").to_pylist())
+    )
+    assert edges[0] == (0, []) and edges[-1][1] == res["blackstart"]["final_graph"]
+    assert all(all(e in b for e in a) for (_, a), (_, b) in zip(edges, edges[1:]))  # it only grew
+    (notes,) = [c.to_record_batch() for c in RrdReader(rrd).stream().filter(content="/blackstart/notes")]
+    notes = [n for ns in notes.column("TextLog:text").to_pylist() for n in ns]
+    assert "DG1: DG2 follows me" in notes and "dso (WAITING): step 0 done" in notes
+    chart = _sequence_chart(rrd)
+    recorded = {
+        (_LABELS[d["msg"]["type"]], d["src"], d["dst"], round(d["t_sent"], 4), round(d["t_delivered"], 4))
+        for topic, _, _, d in read_messages(mcap)
+        if "/link/" in topic and d["msg"]["type"] in _LABELS
+    }
+    assert chart == recorded
+    first: dict[tuple, tuple] = {}
+    for arrow in sorted(chart, key=lambda a: a[3]):
+        first.setdefault(arrow[:3], arrow)
+    invite, answer, order = first["3", "DG1", "DG2"], first["2", "DG2", "DG1"], first["8", "DG1", "DG2"]
+    assert invite[4] <= answer[3] and answer[4] <= order[3]  # the invitation, its answer, then the order
+    views = _blueprint_names(rrd)
+    assert views["Black start"] == (None, None)
+    assert views["Message sequence: types 1, 2, 3, 8 (x: t [s])"] == ("2D", "blackstart/sequence")
+    assert views["Used communication graph (phase)"] == ("Graph", "blackstart/graph")

@@ -1006,10 +1006,10 @@ class BlackStartAgent:
             return
         self.held_data = m
         self._reports.append(ConsensusReport(self.names[m.src - 1], m.seq, m.omega, m.mp_p, m.nq_q, m.v))
-        if self.phase != Phase.CONNECTED:  # relay (our reconstruction): a transparent repeater
-            for f in self.followers:
+        if self.phase != Phase.CONNECTED:  # relay (our reconstruction): a transparent repeater of the values;
+            for f in self.followers:  # what the header says of the sender (connected, rooted) is the relay's own
                 if f in self.up:
-                    self._transmit(replace(m, src=self.id, dst=f, rooted=self.rooted), True)
+                    self._transmit(replace(m, src=self.id, dst=f, connected=False, rooted=self.rooted), True)
 
     def _on_follow_me(self, m: FollowMe) -> None:
         if self.is_leader:

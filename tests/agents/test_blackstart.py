@@ -314,6 +314,9 @@ def test_an_unconnected_dg_relays_its_in_neighbours_data_and_reports_it_for_the_
     assert (rep.src, rep.seq, rep.omega, rep.v) == ("DG2", 42, 1.001, 0.99)
     (relay,) = out.send
     assert (relay.dst, relay.origin, relay.omega) == (4, 2, 1.001) and a3.forwarded["0u"] == 1
+    # the header speaks for the relay: DG4 must not take the unconnected DG3 for a connected one
+    # (it would drop DG3 as a start-up candidate, stranding it)
+    assert not relay.connected and relay.rooted == a3.rooted
 
 
 def test_the_leader_black_start_forced_close_and_ramp():

@@ -262,7 +262,8 @@ def _run(args) -> int:
     else:
         from gridswarm.app.launcher import Launcher
 
-        _operating_point(sc.needs_system())
+        if sc.blackstart is None:  # a black start begins dark on purpose: every load unserved
+            _operating_point(sc.needs_system())
         res = Launcher(
             sc, args.mode, args.scale, args.seed, args.out, args.duration, progress=not args.json, force=args.force
         ).run()

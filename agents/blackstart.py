@@ -71,15 +71,21 @@ DSO_ID = -1  # the DSO as a message endpoint (harness logs, loss hooks)
 # ``MTYPE`` is the thesis's message type, ``LABEL`` the name used in the counters and logs.
 
 
-class Announce(Struct, frozen=True, tag=True):
-    """Type 0 broadcast: "a new DG" (Section 6.3). Sent as soon as v_PCC > 0.5 pu and, in the
-    hardened protocol, every T_rb while the sender is not attached (H2)."""
+class Hop(Struct, frozen=True, tag=True):
+    """The header every DG-to-DG message starts with (above); each type adds its payload. Tagged by
+    the type's class name on the wire."""
 
     src: int
     dst: int
     origin: int
     seq: int
     t: float
+
+
+class Announce(Hop):
+    """Type 0 broadcast: "a new DG" (Section 6.3). Sent as soon as v_PCC > 0.5 pu and, in the
+    hardened protocol, every T_rb while the sender is not attached (H2)."""
+
     capacity_pu: float  # available active-power capacity C_i [pu of S_base]
     candidate: bool  # powered, not started, not connected, C_i > 0 (a start-up candidate once attached)
     rooted: bool  # the sender's chain of "following" ends at the leader
@@ -88,17 +94,13 @@ class Announce(Struct, frozen=True, tag=True):
     LABEL = "0b"
 
 
-class ControlData(Struct, frozen=True, tag=True):
+class ControlData(Hop):
     """Type 0 unicast: secondary-control data from j to its follower i (a_ij = 1), Section 6.3 and
     (2.68)-(2.76). A DG that is not connected relays its in-neighbour's values unchanged (our
     reconstruction, so that a follower of an unconnected DG still sees data rooted at the leader);
-    the first one after an acceptance tells the new follower that it is rooted (H7)."""
+    the first one after an acceptance tells the new follower that it is rooted (H7). Its ``seq`` is
+    the origin's control-period index (``SecondaryAgent``'s ``Broadcast.seq``)."""
 
-    src: int
-    dst: int
-    origin: int
-    seq: int  # for data: the origin's control-period index (SecondaryAgent's Broadcast.seq)
-    t: float
     omega: float  # omega_j [pu]
     mp_p: float  # m_Pj P_j [pu]
     nq_q: float  # n_Qj Q_j [pu]
@@ -110,91 +112,56 @@ class ControlData(Struct, frozen=True, tag=True):
     LABEL = "0u"
 
 
-class FollowMe(Struct, frozen=True, tag=True):
+class FollowMe(Hop):
     """Type 1: "I want you to follow me" (an attached DG invites a newcomer)."""
 
-    src: int
-    dst: int
-    origin: int
-    seq: int
-    t: float
     MTYPE = 1
     LABEL = "1"
 
 
-class IFollow(Struct, frozen=True, tag=True):
+class IFollow(Hop):
     """Type 2: "I confirm I follow you" (the sender sets following = dst)."""
 
-    src: int
-    dst: int
-    origin: int
-    seq: int
-    t: float
     MTYPE = 2
     LABEL = "2"
 
 
-class LeaderFollowMe(Struct, frozen=True, tag=True):
+class LeaderFollowMe(Hop):
     """Type 3: "follow me", and the sender confirms it is the leader."""
 
-    src: int
-    dst: int
-    origin: int
-    seq: int
-    t: float
     MTYPE = 3
     LABEL = "3"
 
 
-class Unfollow(Struct, frozen=True, tag=True):
+class Unfollow(Hop):
     """Type 4: "I no longer follow you"."""
 
-    src: int
-    dst: int
-    origin: int
-    seq: int
-    t: float
     MTYPE = 4
     LABEL = "4"
 
 
-class Reject(Struct, frozen=True, tag=True):
+class Reject(Hop):
     """Type 5: "stop following me" / "you cannot follow me" / "I cannot follow you"."""
 
-    src: int
-    dst: int
-    origin: int
-    seq: int
-    t: float
     reason: str  # short text for the logs ("occupied", "upstream detached", ...)
     MTYPE = 5
     LABEL = "5"
 
 
-class StartupRequest(Struct, frozen=True, tag=True):
+class StartupRequest(Hop):
     """Type 6: request for the start-up data (available capacity) of dst and its neighbours."""
 
-    src: int
-    dst: int
-    origin: int
-    seq: int
-    t: float
     round_no: int  # the requester's round counter (origin = requester)
     MTYPE = 6
     LABEL = "6"
 
 
-class StartupData(Struct, frozen=True, tag=True):
+class StartupData(Hop):
     """Type 7: start-up data: the best candidate the sender knows (itself or a neighbour).
 
     ``round_no`` 0 is an unsolicited update broadcast by a DG that stops being a candidate (it was
     ordered to start), so that its neighbours' caches do not name it again (our reconstruction)."""
 
-    src: int
-    dst: int
-    origin: int
-    seq: int
-    t: float
     round_no: int
     best_id: int  # 0 = no candidate known
     best_capacity_pu: float  # its C [pu of S_base]
@@ -203,30 +170,20 @@ class StartupData(Struct, frozen=True, tag=True):
     LABEL = "7"
 
 
-class StartupOrder(Struct, frozen=True, tag=True):
+class StartupOrder(Hop):
     """Type 8: start-up order for ``target``, forwarded hop by hop (direct when the target is a
     neighbour with an up link, else down the followers), duplicates suppressed by (origin, seq)."""
 
-    src: int
-    dst: int
-    origin: int
-    seq: int
-    t: float
     target: int
     MTYPE = 8
     LABEL = "8"
 
 
-class RoundResult(Struct, frozen=True, tag=True):
+class RoundResult(Hop):
     """Type 9 (ours): the result of a selection round, sent up the ``following`` chain to the
     leader, which asks the DSO's permission (D2). Its arrival also tells the leader that the origin
     has connected (only a connected token holder runs rounds)."""
 
-    src: int
-    dst: int
-    origin: int
-    seq: int
-    t: float
     round_no: int
     best_id: int  # 0 = no candidate
     best_capacity_pu: float
@@ -234,15 +191,10 @@ class RoundResult(Struct, frozen=True, tag=True):
     LABEL = "9"
 
 
-class GridActionDone(Struct, frozen=True, tag=True):
+class GridActionDone(Hop):
     """Type 10 (ours): the leader tells the token holder that the DSO did a grid action (D6), so
     the newly energised DGs are looked for ("the last DG to connect asks its neighbours")."""
 
-    src: int
-    dst: int
-    origin: int
-    seq: int
-    t: float
     step: int  # the plan step the DSO executed
     target: int  # the token holder as the leader knows it
     MTYPE = 10
@@ -253,64 +205,59 @@ class GridActionDone(Struct, frozen=True, tag=True):
 # seq the sender's counter (a repeated message keeps its seq).
 
 
-class BlackStart(Struct, frozen=True, tag=True):
-    """D1, DSO -> leader: the initial segment is configured; start the black start."""
+class DsoMessage(Struct, frozen=True, tag=True):
+    """The header of the DSO-leader messages: ``t`` [s] at the sender, ``seq`` its counter."""
 
     t: float
     seq: int
+
+
+class BlackStart(DsoMessage):
+    """D1, DSO -> leader: the initial segment is configured; start the black start."""
+
     step: int  # the plan step just executed (0)
     LABEL = "D1"
 
 
-class ConnectRequest(Struct, frozen=True, tag=True):
+class ConnectRequest(DsoMessage):
     """D2, leader -> DSO: permission to start and connect DG ``dg`` (or, with implicit permission,
     the notice that it was ordered)."""
 
-    t: float
-    seq: int
     dg: int
     capacity_pu: float
     LABEL = "D2"
 
 
-class ConnectGrant(Struct, frozen=True, tag=True):
+class ConnectGrant(DsoMessage):
     """D3, DSO -> leader: DG ``dg`` may connect."""
 
-    t: float
-    seq: int
     dg: int
     request_seq: int  # the D2 answered
     LABEL = "D3"
 
 
-class ConnectDeny(Struct, frozen=True, tag=True):
+class ConnectDeny(DsoMessage):
     """D4, DSO -> leader: DG ``dg`` may not connect; ``reason`` starting with "busy" means "ask
     again later"."""
 
-    t: float
-    seq: int
     dg: int
     request_seq: int
     reason: str
     LABEL = "D4"
 
 
-class Ready(Struct, frozen=True, tag=True):
+class Ready(DsoMessage):
     """D5, leader -> DSO: steady state, and no energised DG waiting to connect."""
 
-    t: float
-    seq: int
     step: int  # the last plan step the leader has heard of (D1/D6), so a stale D5 is recognised
     connected: tuple[int, ...]  # the DGs the leader knows to be connected (itself included)
     LABEL = "D5"
 
 
-class StepDone(Struct, frozen=True, tag=True):
+class StepDone(DsoMessage):
     """D6, DSO -> leader: grid action (plan step ``step``) done. Repeated with the same step as a
     nudge when the DSO hears nothing for a while."""
 
-    t: float
-    seq: int
     step: int
     LABEL = "D6"
 

@@ -51,7 +51,7 @@ from gridswarm.agents.blackstart import (
 )
 from gridswarm.agents.graph import parse_edges
 from gridswarm.dso.plan import Dso, DsoParams, Plan, PlanStep
-from gridswarm.scenario.source import ScenarioError, Source
+from gridswarm.scenario.source import Source, Table
 
 SEC = "blackstart"
 _KEYS = {
@@ -150,60 +150,7 @@ class BlackStartSettings:
         )
 
 
-class _Table:
-    """Typed access to one table, errors at its file line (``parent`` for an inline table)."""
-
-    def __init__(
-        self,
-        src: Source,
-        raw: dict,
-        section: str,
-        allowed: set[str],
-        index: int = 0,
-        parent: tuple[str, str] | None = None,
-    ):
-        self.src, self.raw, self.section, self.index, self.parent = src, raw, section, index, parent
-        if not isinstance(raw, dict):
-            raise self.err(f"[{section}] must be a table")
-        for key in raw:
-            if key not in allowed:
-                raise self.err(f"unknown key '{key}' (known: {', '.join(sorted(allowed))})", key)
-
-    def err(self, msg: str, key: str | None = None) -> ScenarioError:
-        if self.parent is not None and not any(t[0] == self.section for t in self.src.tables):
-            return self.src.err(f"{self.parent[1]}: {msg}", self.parent[0], self.parent[1])
-        return self.src.err(msg, self.section, key, self.index)
-
-    def num(self, key: str, default, lo: float | None = None, lo_open: bool = False, hi: float | None = None):
-        if key not in self.raw:
-            return default
-        val = self.raw[key]
-        if isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val):
-            raise self.err(f"key '{key}' must be a number, got {val!r}", key)
-        val = float(val)
-        if lo is not None and (val < lo or (lo_open and val == lo)):
-            raise self.err(f"key '{key}' must be {'>' if lo_open else '>='} {lo:g}, got {val:g}", key)
-        if hi is not None and val > hi:
-            raise self.err(f"key '{key}' must be <= {hi:g}, got {val:g}", key)
-        return val
-
-    def pos(self, key: str, default):
-        return self.num(key, default, lo=0, lo_open=True)
-
-    def choice(self, key: str, default, options: tuple):
-        val = self.raw.get(key, default)
-        if val not in options or isinstance(val, bool):
-            raise self.err(f"key '{key}' must be one of {', '.join(map(repr, options))}, got {val!r}", key)
-        return val
-
-    def flag(self, key: str, default: bool) -> bool:
-        val = self.raw.get(key, default)
-        if not isinstance(val, bool):
-            raise self.err(f"key '{key}' must be true or false, got {val!r}", key)
-        return val
-
-
-def _links(sec: _Table, agents: tuple[str, ...]) -> tuple[tuple[str, str], ...]:
+def _links(sec: Table, agents: tuple[str, ...]) -> tuple[tuple[str, str], ...]:
     graph = sec.raw.get("graph", "ring")
     n = len(agents)
     if graph == "ring":
@@ -248,7 +195,7 @@ def _steps(src: Source, raw, mode: str) -> tuple[PlanStep, ...]:
         )
     out, last_t, seen = [], -math.inf, {}
     for i, s in enumerate(raw):
-        sec = _Table(src, s, "blackstart.step", _STEP, i)
+        sec = Table(src, s, "blackstart.step", _STEP, i)
         sw = s.get("switches", [])
         if not isinstance(sw, list) or not all(isinstance(x, str) for x in sw):
             raise sec.err(f'switches must be a list of line names such as "10-11", got {sw!r}', "switches")
@@ -279,7 +226,7 @@ def parse_blackstart(src: Source, raw: dict, agents: tuple[str, ...], system=Non
     bs = raw[SEC]
     if not agents:
         raise src.err("the black start needs grid-forming converters ([gfr])", SEC)
-    sec = _Table(src, bs, SEC, _KEYS)
+    sec = Table(src, bs, SEC, _KEYS)
     leader = bs.get("leader", agents[0])
     if leader not in agents:
         raise sec.err(f"leader {leader!r} is not a converter of the case (known: {', '.join(agents)})", "leader")
@@ -318,7 +265,7 @@ def parse_blackstart(src: Source, raw: dict, agents: tuple[str, ...], system=Non
         raise sec.err("t_branch_s must be a time [s] or false (never adopt a second follower)", "t_branch_s")
     else:
         t_branch = sec.num("t_branch_s", 5.0, lo=0)
-    st = _Table(src, bs.get("steady", {}), "blackstart.steady", _STEADY, parent=(SEC, "steady"))
+    st = Table(src, bs.get("steady", {}), "blackstart.steady", _STEADY, parent=(SEC, "steady"))
     steady = SteadyParams(
         a_v=st.pos("a_v", SteadyParams.a_v),
         a_w=st.pos("a_w", SteadyParams.a_w),
@@ -327,7 +274,7 @@ def parse_blackstart(src: Source, raw: dict, agents: tuple[str, ...], system=Non
         after_event_s=st.num("after_event_s", SteadyParams.after_event_s, lo=0),
         spread=st.flag("spread", True),
     )
-    sy = _Table(src, bs.get("sync", {}), "blackstart.sync", _SYNC, parent=(SEC, "sync"))
+    sy = Table(src, bs.get("sync", {}), "blackstart.sync", _SYNC, parent=(SEC, "sync"))
     d = SyncCheckParams()
     sync = SyncCheckParams(
         k_p_w=sy.num("k_p_w", d.k_p_w, lo=0),
@@ -341,7 +288,7 @@ def parse_blackstart(src: Source, raw: dict, agents: tuple[str, ...], system=Non
     )
     if sync.k_p_w == 0 and sync.k_i_w == 0:
         raise sy.err("k_p_w and k_i_w are both 0: the angle would never be synchronised", "k_p_w")
-    ds = _Table(src, bs.get("dso", {}), "blackstart.dso", _DSO, parent=(SEC, "dso"))
+    ds = Table(src, bs.get("dso", {}), "blackstart.dso", _DSO, parent=(SEC, "dso"))
     attempts = ds.raw.get("max_attempts", 3)
     if isinstance(attempts, bool) or not isinstance(attempts, int) or attempts < 1:
         raise ds.err(f"key 'max_attempts' must be an integer >= 1, got {attempts!r}", "max_attempts")

@@ -4,6 +4,7 @@ line and what is wrong."""
 
 from __future__ import annotations
 
+import math
 import re
 import tomllib
 from pathlib import Path
@@ -96,3 +97,69 @@ def extend(src: Source, path: Path, raw: dict, depth: int = 0) -> dict:
             continue
         merged[sec] = {**merged[sec], **val} if isinstance(val, dict) and isinstance(merged.get(sec), dict) else val
     return merged
+
+
+class Table:
+    """Typed access to one table, errors at its file line (``parent`` for an inline table)."""
+
+    def __init__(
+        self,
+        src: Source,
+        raw: dict,
+        section: str,
+        allowed: set[str],
+        index: int = 0,
+        parent: tuple[str, str] | None = None,
+    ):
+        self.src, self.raw, self.section, self.index, self.parent = src, raw, section, index, parent
+        if not isinstance(raw, dict):
+            raise self.err(f"[{section}] must be a table")
+        for key in raw:
+            if key not in allowed:
+                raise self.err(f"unknown key '{key}' (known: {', '.join(sorted(allowed))})", key)
+
+    def err(self, msg: str, key: str | None = None) -> ScenarioError:
+        if self.parent is not None and not any(t[0] == self.section for t in self.src.tables):
+            return self.src.err(f"{self.parent[1]}: {msg}", self.parent[0], self.parent[1])
+        return self.src.err(msg, self.section, key, self.index)
+
+    def num(
+        self,
+        key: str,
+        default=None,
+        *,
+        lo: float | None = None,
+        hi: float | None = None,
+        lo_open: bool = False,
+        required: bool = False,
+    ):
+        """The number at ``key`` (float), within [lo, hi] (lo excluded with ``lo_open``); ``default``
+        when absent, an error when absent and ``required``."""
+        if key not in self.raw:
+            if required:
+                raise self.err(f"missing key '{key}'")
+            return default
+        val = self.raw[key]
+        if isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val):
+            raise self.err(f"key '{key}' must be a number, got {val!r}", key)
+        val = float(val)
+        if lo is not None and (val < lo or (lo_open and val == lo)):
+            raise self.err(f"key '{key}' must be {'>' if lo_open else '>='} {lo:g}, got {val:g}", key)
+        if hi is not None and val > hi:
+            raise self.err(f"key '{key}' must be <= {hi:g}, got {val:g}", key)
+        return val
+
+    def pos(self, key: str, default):
+        return self.num(key, default, lo=0, lo_open=True)
+
+    def choice(self, key: str, default, options: tuple):
+        val = self.raw.get(key, default)
+        if val not in options or isinstance(val, bool):
+            raise self.err(f"key '{key}' must be one of {', '.join(map(repr, options))}, got {val!r}", key)
+        return val
+
+    def flag(self, key: str, default: bool) -> bool:
+        val = self.raw.get(key, default)
+        if not isinstance(val, bool):
+            raise self.err(f"key '{key}' must be true or false, got {val!r}", key)
+        return val

@@ -42,7 +42,7 @@ from dataclasses import dataclass
 
 from gridswarm.agents.sync import PowerStep, SyncParams, leader_reaches_all
 from gridswarm.agents.sync_design import InfeasibleDesign, PIDesign, TwoDGPlant, design_pi
-from gridswarm.scenario.source import ScenarioError, Source
+from gridswarm.scenario.source import Source, Table
 from gridswarm.scenario.swarm import parse_swarm
 
 _KEYS = {
@@ -93,42 +93,8 @@ class SyncSettings:
     design: SyncDesign | None = None
 
 
-class _Table:
-    def __init__(self, src: Source, raw: dict, section: str, allowed: set[str], index: int = 0):
-        self.src, self.raw, self.section, self.index = src, raw, section, index
-        for key in raw:
-            if key not in allowed:
-                raise self.err(f"unknown key '{key}' (known: {', '.join(sorted(allowed))})", key)
-
-    def err(self, msg: str, key: str | None = None) -> ScenarioError:
-        return self.src.err(msg, self.section, key, self.index)
-
-    def num(
-        self, key: str, default=None, lo: float | None = None, hi: float | None = None, lo_open=False, required=False
-    ):
-        if key not in self.raw:
-            if required:
-                raise self.err(f"missing key '{key}'")
-            return default
-        val = self.raw[key]
-        if isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val):
-            raise self.err(f"key '{key}' must be a number, got {val!r}", key)
-        val = float(val)
-        if lo is not None and (val < lo or (lo_open and val == lo)):
-            raise self.err(f"key '{key}' must be {'>' if lo_open else '>='} {lo:g}, got {val:g}", key)
-        if hi is not None and val > hi:
-            raise self.err(f"key '{key}' must be <= {hi:g}, got {val:g}", key)
-        return val
-
-    def choice(self, key: str, default: str, options: tuple[str, ...]) -> str:
-        val = self.raw.get(key, default)
-        if val not in options:
-            raise self.err(f"key '{key}' must be one of {', '.join(map(repr, options))}, got {val!r}", key)
-        return val
-
-
 def _design(src: Source, raw: dict, d: dict, angle_unit: str) -> SyncDesign:
-    sec = _Table(src, d, "sync.design", _DESIGN_KEYS)
+    sec = Table(src, d, "sync.design", _DESIGN_KEYS)
     v_default = raw.get("bases", {}).get("v_v")
     v = sec.num("v_v", v_default, lo=0, lo_open=True, required=v_default is None)
     plant = TwoDGPlant.from_line(
@@ -155,7 +121,7 @@ def _setpoints(src: Source, steps) -> tuple[PowerStep, ...]:
         raise src.err("setpoint must be an array of tables [[sync.setpoint]]", "sync", "setpoint")
     out = []
     for i, s in enumerate(steps):
-        sec = _Table(src, s, "sync.setpoint", _STEP_KEYS, i)
+        sec = Table(src, s, "sync.setpoint", _STEP_KEYS, i)
         after = sec.num("after_close_s", lo=0, required=True)
         if ("p_g_kw" in s) == ("dp_g_kw" in s):
             raise sec.err("a set-point step needs exactly one of p_g_kw (absolute) and dp_g_kw (change)")
@@ -173,7 +139,7 @@ def parse_sync(src: Source, raw: dict, agents: tuple[str, ...]) -> SyncSettings 
         raise src.err("re-synchronisation needs grid-forming converters ([gfr])", "sync")
     if "grid" not in raw:
         raise src.err("re-synchronisation needs a main grid behind a breaker ([grid])", "sync")
-    sec = _Table(src, sync, "sync", _KEYS)
+    sec = Table(src, sync, "sync", _KEYS)
     leader = sync.get("leader", agents[0])
     if leader not in agents:
         raise sec.err(f"leader {leader!r} is not a converter of the case (known: {', '.join(agents)})", "leader")

@@ -11,7 +11,7 @@ from gridswarm.bridge.session import open_session
 
 from gridswarm.app.launcher import Launcher, live_runs
 from gridswarm.errors import RunError
-from gridswarm.scenario import load_scenario
+from gridswarm.scenario import SCENARIO_DIR, load_scenario
 
 DETERMINISTIC = ("/plant/meas/", "/plant/cmd/", "/agent/", "/link/", "/bridge/tick/", "/plant/profile")
 
@@ -79,3 +79,40 @@ def assert_equal_to_reference(rows: dict, ref) -> int:
                 assert (sp[(m.dg, m.seq)]["omega_star"], sp[(m.dg, m.seq)]["e_star"]) == (s.omega_star, s.e_star)
             n += 1
     return n
+
+
+# The case study's first two steps, with faster timings (ramp, hold windows, synchronisation) so
+# that two followers connect within 11 s.
+FAST = f"""extends = "{SCENARIO_DIR / "blackstart_ieee69.toml"}"
+[run]
+duration = 11.0
+[blackstart]
+t_ramp_s = 1.0
+t_join_s = 0.5
+t_reply_s = 0.5
+dgs = ["DG1", "DG2", "DG3", "DG4"]
+[blackstart.steady]
+a_v = 1e3
+a_w = 1e5
+tau_s = 0.3
+hold_s = 0.3
+after_event_s = 0.3
+[blackstart.sync]
+k_p_w = 4.0
+k_i_w = 4.0
+tau_sync_s = 0.2
+t_start_ramp_s = 0.2
+[[blackstart.step]]
+label = "initial segment"
+switches = ["10-11", "20-21"]
+t = 0.0
+[[blackstart.step]]
+switches = ["30-31"]
+t = {{step1}}
+"""
+
+
+def fast(tmp_path, step1=6.0, extra=""):
+    path = tmp_path / "bs.toml"
+    path.write_text(FAST.format(step1=step1) + extra)
+    return load_scenario(path)

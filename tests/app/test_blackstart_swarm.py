@@ -15,46 +15,9 @@ from gridswarm.agents.blackstart import Announce
 from gridswarm.bridge.links import LinkEmulator
 from gridswarm.bridge.recorder import read_messages
 from gridswarm.bridge.routes import Routes
-from swarm_helpers import assert_equal_to_reference, launch, messages, when_running
+from swarm_helpers import assert_equal_to_reference, fast, launch, messages, when_running
 
 from gridswarm.app.reference import reference_summary, run_reference
-from gridswarm.scenario import SCENARIO_DIR, load_scenario
-
-# The case study's first two steps, with faster timings (ramp, hold windows, synchronisation) so
-# that two followers connect within 11 s.
-FAST = f"""extends = "{SCENARIO_DIR / "blackstart_ieee69.toml"}"
-[run]
-duration = 11.0
-[blackstart]
-t_ramp_s = 1.0
-t_join_s = 0.5
-t_reply_s = 0.5
-dgs = ["DG1", "DG2", "DG3", "DG4"]
-[blackstart.steady]
-a_v = 1e3
-a_w = 1e5
-tau_s = 0.3
-hold_s = 0.3
-after_event_s = 0.3
-[blackstart.sync]
-k_p_w = 4.0
-k_i_w = 4.0
-tau_sync_s = 0.2
-t_start_ramp_s = 0.2
-[[blackstart.step]]
-label = "initial segment"
-switches = ["10-11", "20-21"]
-t = 0.0
-[[blackstart.step]]
-switches = ["30-31"]
-t = {{step1}}
-"""
-
-
-def fast(tmp_path, step1=6.0, extra=""):
-    path = tmp_path / "bs.toml"
-    path.write_text(FAST.format(step1=step1) + extra)
-    return load_scenario(path)
 
 
 def test_the_first_segment_restores_in_the_reference(tmp_path):

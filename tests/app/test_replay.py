@@ -23,12 +23,12 @@ from mcap.reader import make_reader
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 from rerun.chunk import RrdReader
+from swarm_helpers import fast
 
 from gridswarm.app.cli import main
 from gridswarm.app.launcher import Launcher
 from gridswarm.app.replay import _stop, _viewer_binary, read_rrd_scalars, replay, serve_web
 from gridswarm.errors import InputError
-from gridswarm.scenario import SCENARIO_DIR, load_scenario
 
 RUN, DGS, PERIODS, TS = "t1", ("DG1", "DG2", "DG3"), 400, 0.01
 LINKS = [("DG1", "DG2"), ("DG2", "DG1"), ("DG2", "DG3"), ("DG3", "DG2")]
@@ -296,35 +296,6 @@ def test_no_black_start_panels_without_a_black_start(replayed):
     assert "Black start" not in _blueprint_names(rrd)
 
 
-# The black start of tests/app/test_blackstart_swarm.py (FAST): the initial segment and DG2's
-# connection within 7 s, 30-31 closed at 6 s.
-BLACK_START = f"""extends = "{SCENARIO_DIR / "blackstart_ieee69.toml"}"
-[run]
-duration = 11.0
-[blackstart]
-t_ramp_s = 1.0
-t_join_s = 0.5
-t_reply_s = 0.5
-dgs = ["DG1", "DG2", "DG3", "DG4"]
-[blackstart.steady]
-a_v = 1e3
-a_w = 1e5
-tau_s = 0.3
-hold_s = 0.3
-after_event_s = 0.3
-[blackstart.sync]
-k_p_w = 4.0
-k_i_w = 4.0
-tau_sync_s = 0.2
-t_start_ramp_s = 0.2
-[[blackstart.step]]
-label = "initial segment"
-switches = ["10-11", "20-21"]
-t = 0.0
-[[blackstart.step]]
-switches = ["30-31"]
-t = 6.0
-"""
 _LABELS = {"FollowMe": "1", "IFollow": "2", "LeaderFollowMe": "3", "StartupOrder": "8"}
 
 
@@ -360,9 +331,7 @@ def _sequence_chart(rrd):
 def test_black_start_panels(tmp_path):
     """A real black start, replayed: the plan's switches, the energised buses, the P served, DG2's
     phases, the graph as built and the sequence chart of Fig. 6.5, in a column of their own."""
-    path = tmp_path / "bs.toml"
-    path.write_text(BLACK_START)
-    res = Launcher(load_scenario(path), progress=False, out=tmp_path / "run", duration=7.0).run()
+    res = Launcher(fast(tmp_path), progress=False, out=tmp_path / "run", duration=7.0).run()
     mcap = tmp_path / "run" / "run.mcap"
     rrd = replay(mcap)
     t, closed = read_rrd_scalars(rrd, "blackstart/switches/10-11")

@@ -31,7 +31,7 @@ Our reconstructions where the thesis is silent (all parameters):
 * exit from saturation: (5.22) has no exit rule; we use the KKT conditions (5.5): a unit at P_max
   stays there while the weighted mean of its neighbours' virtual costs is >= its own marginal
   cost at P_max (at P_min: <=), and otherwise takes its increments and advertises its own
-  marginal cost again;
+  marginal cost again (for at least one iteration, whatever the sign of its next step);
 * adjacent saturated agents make (5.22) an implicit equation; we solve it by a few relay
   sub-rounds (Jacobi) inside an iteration, warm-started from the previous iteration, so that a
   saturated agent's own increment is (almost) zero and the total sum P* is kept (5.21);
@@ -40,8 +40,11 @@ Our reconstructions where the thesis is silent (all parameters):
   MW at 5 % load with the default gamma on Table 5.1, tens of MW on 100 units). The thesis states
   that the feed-forward (5.22) keeps the balance; that holds in continuous time, where a unit
   reaches its limit without overshoot. Our default "carry" keeps it in the discrete form too: the
-  unit hands what it could not take back to its neighbours through the value it advertises next
-  (same one-scalar message). e_bal is logged in both cases;
+  unit keeps what it could not take and hands it to the free units through a second scalar of
+  the message (:attr:`EdMsg.carry`), solved for in the same relay sub-rounds; e_bal is logged in
+  both cases;
+* a stopped agent takes no increment any more: its in-neighbours leave it out of (5.24) (its held
+  value would otherwise inject power for ever);
 * stopping rule: the thesis states none (see :class:`EdParams`).
 """
 
@@ -323,6 +326,30 @@ def iteration_eigs(costs: Costs, A) -> np.ndarray:
     return np.sort(np.linalg.eigvals(2.0 * np.diag(costs.c_a) @ L).real)
 
 
+def active_set_iterations(costs: Costs, A, gamma: float, demand_mw: float, contraction: float = 1e-5) -> float:
+    """Iterations the triggered law (5.24) needs to shrink its slowest mode by ``contraction``
+    near the optimum for ``demand_mw``, with the units at a limit there relaying exactly (5.22):
+    the free units U then see the Kron-reduced graph L_UU - L_US L_SS^-1 L_SU, and the iteration
+    matrix is I - gamma 2 C_A,U of it. 0 with fewer than two free units, inf if that iteration is
+    not stable. It depends on gamma and the instance only, not on the treatment of the limits: no
+    treatment finishes sooner (flat marginal costs with free units far apart on a path need
+    thousands of iterations at the default gamma)."""
+    c = costs
+    A = np.asarray(A, float)
+    p = centralised(c, demand_mw).p_mw
+    free = (p > c.p_min + 1e-9) & (p < c.p_max - 1e-9)
+    u, s = np.flatnonzero(free), np.flatnonzero(~free)
+    if len(u) < 2:
+        return 0.0
+    L = laplacian(A)
+    red = L[np.ix_(u, u)]
+    if len(s):
+        red = red - L[np.ix_(u, s)] @ np.linalg.solve(L[np.ix_(s, s)], L[np.ix_(s, u)])
+    x = np.sort(np.linalg.eigvals(2.0 * np.diag(c.c_a[u]) @ red).real)
+    rho = max(abs(1.0 - gamma * x[1]), abs(1.0 - gamma * x[-1]))
+    return math.log(contraction) / math.log(rho) if rho < 1 else math.inf
+
+
 class GammaBounds(NamedTuple):
     """Upper bounds on the common gain gamma [MW per $/MWh per iteration]."""
 
@@ -393,7 +420,8 @@ def _limit_state(unit: UnitCost, p: float) -> int:
 
 
 class EdMsg(NamedTuple):
-    """Proposed ED message of agent ``src`` to its out-neighbours (one scalar of payload, lam_v).
+    """Proposed ED message of agent ``src`` to its out-neighbours: the price lam_v, plus (limits
+    "carry", saturated agents only) the carry potential.
 
     * ``run``: dispatch run id; messages of another run are never mixed (a newer run is buffered).
     * ``k``: iteration index (triggered) or update period index (non-triggered).
@@ -404,7 +432,11 @@ class EdMsg(NamedTuple):
     * ``last``: no further sub-round of iteration k follows from src (this value is final for k).
     * ``sat``: src's limit state for iteration k: 0 free, +1 at P_max, -1 at P_min.
     * ``quiet``: src's local convergence test held at iteration k - 1.
-    * ``done``: src has stopped; its lam_v holds for every later iteration of this run.
+    * ``done``: src has stopped (it takes no increment any more: its in-neighbours leave it out).
+    * ``carry``: src's carry potential psi_src for (k, sub) [MW per unit link weight], limits
+      "carry" only (0 from a free agent and with "clip"): out-neighbour j takes a_j,src (carry -
+      psi_j) of power, psi_j its own potential, from src's final message of k; a saturated j also
+      uses it in its own Jacobi sub-rounds. See :class:`IcostAgent`.
     """
 
     src: str
@@ -416,6 +448,7 @@ class EdMsg(NamedTuple):
     sat: int = 0
     quiet: bool = False
     done: bool = False
+    carry: float = 0.0
 
 
 class RefMsg(NamedTuple):
@@ -442,18 +475,24 @@ class RefMsg(NamedTuple):
 
 
 LIMITS = ("clip", "carry")
-_RELAY_SETTLED = 0.1  # a relay sub-round has settled when it moves lambda_v,i and Gamma_i this far below tolerance
+_RELAY_SETTLED = 0.1  # a relay sub-round has settled when it moves Gamma_i (and the carry) this far below eps_p
+_CARRY_QUIET = 0.01  # limits "carry": quiet only while the carry held or taken is this far below eps_p
 
 
 @dataclass(frozen=True)
 class EdParams:
     """Stopping rule and relay settings of the dispatch agents (our reconstruction: the thesis
-    states no stopping rule). An agent stops when |Gamma_i| < eps_p, max_j |lambda_v,j -
-    lambda_v,i| < eps_lam (over the in-neighbours still running) and all its in-neighbours reported
-    ``quiet``, ``m_quiet`` iterations in a row, or at ``k_max``. ``relay_rounds``: the most
-    sub-rounds of a saturated agent that has a saturated in-neighbour (one is exact when none of
-    its in-neighbours is saturated); 0 is the lagged variant (the relay value of the previous
-    iteration; it breaks (5.21), kept for ablation).
+    states no stopping rule). An agent stops when its local test holds and all its in-neighbours
+    reported ``quiet``, ``m_quiet`` iterations in a row, at ``k_max``, or once all its
+    in-neighbours have stopped (nothing is left to exchange). The local test: |Gamma_i| < eps_p,
+    max_j |lambda_v,j - lambda_v,i| < eps_lam over the in-neighbours still running,
+    |lambda_v,i(k) - lambda_v,i(k-1)| < eps_lam (a saturated agent's increment and spread are ~0 by
+    construction of (5.22): without this it would stop while the free agents it relays still
+    move), and with limits "carry" the carry it holds and takes below 1 % of eps_p (a unit at a
+    limit may also stop holding a carry that no free agent can take and that moves no more).
+    ``relay_rounds``: the most sub-rounds of a saturated agent that has a saturated in-neighbour
+    (one is exact when none of its in-neighbours is saturated); 0 is the lagged variant (the relay
+    value of the previous iteration; kept for ablation).
     ``limits``: what happens to the part of an increment a unit at its limit cannot take, see
     :class:`IcostAgent`."""
 
@@ -474,10 +513,6 @@ class EdParams:
             and self.limits in LIMITS
         ):
             raise ValueError(f"bad dispatch agent parameters {self}")
-        if self.limits == "carry" and self.relay_rounds < 1:
-            raise ValueError(
-                "limits 'carry' needs relay_rounds >= 1 (fed back through the carry, the lagged relay oscillates)"
-            )
 
 
 class EdResult(NamedTuple):
@@ -491,7 +526,7 @@ class EdResult(NamedTuple):
     done: bool
     converged: bool  # stopped by the local rule (False: k_max reached or still running)
     clipped_mw: float  # sum of the parts of Gamma_i lost at the limits (limits "clip"; e_bal = -sum)
-    carry_mw: float  # power still carried (limits "carry") [MW]
+    carry_mw: float  # power held at the last iteration (limits "carry"; once done, handed on in the last message) [MW]
 
 
 class IcostAgent:
@@ -504,29 +539,52 @@ class IcostAgent:
       starts saturated), k = 0; sends lambda_v,i(0).
     * iteration k: once the final iteration-k value of every in-neighbour is in (messages of other
       iterations are buffered, never mixed), Gamma_i(k) = gamma sum_j a_ij (lambda_v,j(k) -
-      lambda_v,i(k)) (5.24). A free agent sets P*_i(k+1) = P*_i(k) + Gamma_i(k) (5.25), clipped to
-      [P_min, P_max] (for the clipped part see ``limits`` below); crossing a limit makes it saturated. A
-      saturated agent stays at its limit and advertises the relay value (5.22); when the exit rule
-      :func:`stays_saturated` releases it, it takes its increment like a free agent and advertises
-      its own marginal cost again.
+      lambda_v,i(k)) (5.24) over the in-neighbours still running. A free agent sets P*_i(k+1) =
+      P*_i(k) + Gamma_i(k) (5.25), clipped to [P_min, P_max] (for the clipped part see ``limits``
+      below); crossing a limit makes it saturated. A saturated agent stays at its limit and
+      advertises the relay value (5.22); when the exit rule :func:`stays_saturated` releases it, it
+      takes its increment like a free agent and advertises its own marginal cost again, for at least
+      one iteration (re-entering at once on a step that points outwards, it would relay for ever a
+      value that should release it).
     * relay sub-rounds: a saturated agent sends a provisional value (sub 0: the relay value of the
       previous iteration), then sub 1 = the weighted mean of its in-neighbours' sub-0 values; if one
       of them is saturated too it goes on (Jacobi on the implicit (5.22)) until its value has
-      settled (it moves lambda_v,i and Gamma_i a tenth of the tolerances or less) or to sub
-      ``relay_rounds``. A free agent sends one message per iteration.
-    * stop: the local rule of :class:`EdParams`; the last message has ``done`` set and the
-      receivers hold its value. ``result()`` is then the set point P^ref,T_i = P*_i(K).
+      settled (it moves Gamma_i a tenth of eps_p or less) or to sub ``relay_rounds``. A free agent
+      sends one message per iteration.
+    * stop: the local rule of :class:`EdParams`; the last message has ``done`` set. A stopped agent
+      takes no increment any more, so its in-neighbours leave it out of (5.24) and (5.22) from then
+      on (a held value still counted would inject gamma a_ij (lambda_v,j - lambda_v,i) every
+      iteration: (5.21) would fail, and a saturated agent stopped early would pin the price of the
+      others). ``result()`` is then the set point P^ref,T_i = P*_i(K).
     * limits "clip" (the equations as printed): the part of Gamma_i beyond the limit, and the small
       increment a saturated agent has when its relay value is not exact, are lost
-      (``clipped_mw``; sum P* ends off by e_bal = -sum clipped_mw). "carry" (default, our
-      reconstruction): the agent keeps every part of its increments it cannot take (the overshoot
-      when it runs into its limit, then the relay residuals) as ``carry_mw`` and advertises
-      lambda_bar_i + carry_mw / (gamma d_i) instead of the relay value lambda_bar_i. Since the
-      pairwise terms of (5.24) cancel, its neighbours then take the carried power over (its own
-      Gamma_i is -carry_mw); sum (P* + carry) is kept exactly and carry -> 0 at the fixed point,
-      which is the same as with (5.22). Its relay sub-rounds are damped (v <- (v + relay) / 2): the
-      plain Jacobi step has negative modes on clusters of saturated agents, and fed back through
-      the carry they oscillate. Same message; e_bal ~ 1e-7 relative instead of up to several %.
+      (``clipped_mw``; sum P* ends off by e_bal = -sum clipped_mw).
+    * limits "carry" (default, our reconstruction): the agent keeps every part of its increments it
+      cannot take (the overshoot when it runs into its limit, then the relay residuals) as
+      ``carry_mw`` and hands it on until a free agent takes it into P*. The carry travels in its
+      own field of the message (:attr:`EdMsg.carry`), never in lambda_v: lambda_v,i stays the
+      relay value (5.22), so that the exit rule and the free agents' consensus see marginal costs
+      only. Transport: the saturated agents solve L_SS psi = c_S (psi = 0 at the free agents) by
+      Jacobi in the relay sub-rounds, started afresh every iteration from psi_i = c_i / d_i (one
+      sub-round is the plain hand-over c_i a_ji / d_i; the exact solution would deliver every
+      carry to the free agents in one iteration), and agent j takes sum_i a_ji (psi_i - psi_j).
+      Whatever the psi, the pairwise terms cancel (symmetric graph, one gamma): sum (P* + carry) is
+      kept exactly, and what the last sub-round leaves is carried on. Both Jacobi iterations
+      (psi and the relay) are damped from sub 2 on. The local test asks for a negligible carry, so
+      that what is still in transit when the agents stop (e_bal) stays far below eps_p. A cluster
+      of saturated agents with no free agent (the last free one ran into its limit) has no price:
+      a unit there holding a carry that points inwards (power to take at P_min, to shed at P_max)
+      that has stopped moving takes it and is free again.
+
+    Why not the carry in lambda_v (our earlier reconstruction: advertise lambda_bar_i +
+    carry_mw / (gamma d_i), one scalar)? The price relay is warm-started from the previous
+    iteration, which is right for prices but wrong for a carry that has just been delivered; with
+    a few sub-rounds on a cluster of three or more saturated agents the carry then comes back
+    amplified (in a one-mode model the residual obeys r(k+1) ~ rho^K (r(k-1) - r(k)) with rho the
+    Jacobi contraction over the cluster and K the sub-rounds: unstable for rho^K > 1/2), the
+    offsets c/(gamma d) (large with a small gamma) trip the exit rule of the neighbours, and the
+    stopped agents' held values injected power: on the 69-bus instances the run then ended at
+    k_max with sum P* 0.2 MW off.
     """
 
     def __init__(
@@ -535,26 +593,29 @@ class IcostAgent:
         if not gamma > 0:
             raise ValueError(f"{name}: gamma must be > 0, got {gamma!r}")
         self.name, self.unit, self.gamma, self.params = name, unit, float(gamma), params
+        self._carry = params.limits == "carry"
         self.set_neighbours(in_neighbours)
         self.run: int | None = None
         self.k = 0
         self.p = self.lam_v = math.nan
+        self.psi = 0.0  # carry potential of the current sub-round [MW per unit link weight]
         self.sat = 0
         self.done = True
         self.converged = False
         self.clipped_mw = 0.0
         self.carry_mw = 0.0
         self.entries = 0  # times the unit ran into a limit during the run
-        self._carry = params.limits == "carry"
         self.sent = 0  # broadcasts
         self.history: list[tuple[int, float, float]] | None = None  # (k, P*, lambda_v) if enabled
         self._sub = 0  # last sub-round sent in iteration k
         self._last_sub = 0  # sub-round that will be final for this agent in iteration k
         self._quiet = False  # local test held at the last completed iteration
         self._streak = 0
+        self._lam_prev = math.nan  # final lambda_v,i of the previous iteration
+        self._run_w = 0.0  # weight of the in-neighbours that ran the last iteration
         self._held: dict[str, EdMsg] = {}  # in-neighbours that are done (their last message)
         self._fin: dict[str, EdMsg] = {}  # final messages of iteration k, by in-neighbour
-        self._vals: dict[str, dict[int, float]] = {}  # values of iteration k by in-neighbour and sub-round
+        self._vals: dict[str, dict[int, EdMsg]] = {}  # messages of iteration k by in-neighbour and sub-round
         self._count: dict[int, int] = {}  # messages of iteration k per sub-round
         self._nbr_sat = False  # an in-neighbour is saturated in iteration k
         self._ahead: dict[int, list[EdMsg]] = {}  # messages of later iterations
@@ -566,12 +627,13 @@ class IcostAgent:
         """Begin run ``run`` from the measured output ``p_mw`` [MW]; returns the first message."""
         self.run, self.k = int(run), 0
         self.p = self.unit.clip(float(p_mw))
-        self.clipped_mw = self.carry_mw = 0.0
+        self.clipped_mw = self.carry_mw = self.psi = 0.0
         self.entries = 0
         self.sat = _limit_state(self.unit, self.p) if self.a else 0
         self.lam_v = self.unit.marginal(self.p)
         self.done = self.converged = False
-        self._quiet, self._streak = False, 0
+        self._quiet, self._streak, self._lam_prev = False, 0, math.nan
+        self._run_w = sum(self.a.values())
         self._held, self._ahead = {}, {}
         self.history = [] if self.history is not None else None
         out = self._open_iteration()
@@ -600,12 +662,12 @@ class IcostAgent:
     def set_neighbours(self, in_neighbours: Mapping[str, float]) -> None:
         """The in-neighbours a_ij of the next run (between runs only: e.g. without one that left)."""
         self.a = {j: float(w) for j, w in in_neighbours.items() if w > 0}
-        self._d = sum(self.a.values())
-        # a relay sub-round has settled when its change moves Gamma_i and lambda_v,i well below the
-        # stopping tolerances
-        self._settled = _RELAY_SETTLED * min(
-            self.params.eps_p / (self.gamma * self._d) if self._d else math.inf, self.params.eps_lam
-        )
+        d = sum(self.a.values())
+        # a relay sub-round has settled when its change moves Gamma_i (and, limits "carry", the carry
+        # handed over) well below the stopping tolerance
+        eps = self.params.eps_p * (_CARRY_QUIET if self._carry else 1.0)
+        self._settled = _RELAY_SETTLED * min(eps / (self.gamma * d) if d else math.inf, self.params.eps_lam)
+        self._settled_psi = _RELAY_SETTLED * eps / d if d else math.inf
 
     @property
     def progress(self) -> tuple:
@@ -634,7 +696,7 @@ class IcostAgent:
 
     def _msg(self, sub: int, last: bool) -> EdMsg:
         self.sent += 1
-        return EdMsg(self.name, self.run, self.k, sub, self.lam_v, last, self.sat, self._quiet, self.done)
+        return EdMsg(self.name, self.run, self.k, sub, self.lam_v, last, self.sat, self._quiet, self.done, self.psi)
 
     def _add(self, m: EdMsg) -> None:
         if m.sub == 0 and m.sat:
@@ -642,7 +704,7 @@ class IcostAgent:
         vals = self._vals.setdefault(m.src, {})
         if m.sub in vals:  # a duplicate delivery
             return
-        vals[m.sub] = m.lam_v
+        vals[m.sub] = m
         self._count[m.sub] = self._count.get(m.sub, 0) + 1
         if m.last:
             self._fin[m.src] = m
@@ -653,19 +715,23 @@ class IcostAgent:
         self._sub = 0
         relay = bool(self.sat) and self.params.relay_rounds > 0 and not self.done
         self._last_sub = 1 if relay else 0
-        out = [self._msg(0, not relay)]
         self._fin = {j: h for j, h in self._held.items() if h.k <= self.k}
+        # sub 0 of the carry transport: the plain hand-over c_i / d_i over the in-neighbours that ran
+        # the last iteration (those known to have stopped by now depend on the delays)
+        d = self._run_w
+        self.psi = self.carry_mw / d if self.sat and self.carry_mw and d else 0.0
+        out = [self._msg(0, not relay)]
         self._vals, self._count, self._nbr_sat = {}, {}, False
         for m in self._ahead.pop(self.k, ()):
             self._add(m)
         return out
 
-    def _value(self, j: str, sub: int) -> float | None:
-        """In-neighbour j's value for (k, sub): its message of that sub-round, its final value if it
-        sends no sub-round that far, or its held value once done."""
+    def _message(self, j: str, sub: int) -> EdMsg | None:
+        """In-neighbour j's message for (k, sub): that of the sub-round, its final one if it sends no
+        sub-round that far, or its last one once done."""
         f = self._fin.get(j)
         if f is not None and (f.sub <= sub or f.done):
-            return f.lam_v
+            return f
         v = self._vals.get(j)
         return v.get(sub) if v else None
 
@@ -674,20 +740,29 @@ class IcostAgent:
         while not self.done:
             if self._sub < self._last_sub:  # saturated: the next relay sub-round
                 s = self._sub
-                have = self._count.get(s, 0) + sum(1 for m in self._fin.values() if m.sub < s or m.done)
-                if have < len(self.a):
+                n, need = self._count.get(s, 0), len(self.a)
+                if n + len(self._fin) < need or n + sum(1 for m in self._fin.values() if m.sub < s or m.done) < need:
                     return out
-                vals = [(a, self._value(j, s)) for j, a in self.a.items()]
+                ms = [(a, self._message(j, s)) for j, a in self.a.items()]
+                ms = [(a, m) for a, m in ms if not m.done]  # stopped in-neighbours take no part
                 if s == 0 and self.params.relay_rounds > 1 and self._nbr_sat:
                     self._last_sub = self.params.relay_rounds
                 self._sub = s + 1
-                v = self._sat_value(vals)
-                if self._carry and self._last_sub > 1 and s > 0:  # damped Jacobi, see the class docstring
-                    v = 0.5 * (v + self.lam_v)
-                # settled (its effect on the increment below eps_p): end the relay early
-                if s > 0 and abs(v - self.lam_v) <= self._settled:
+                v = relay_value([(a, m.lam_v) for a, m in ms]) if ms else self.lam_v
+                psi = self.psi
+                if self._carry and ms:
+                    # Jacobi on L_SS psi = c_S (the free agents send psi = 0); both it and the relay are
+                    # damped from sub 2 on: their plain Jacobi steps have negative modes on clusters
+                    # of saturated agents, which never die out on a cluster with no free agent left
+                    psi = (self.carry_mw + sum(a * m.carry for a, m in ms)) / sum(a for a, _ in ms)
+                    if s > 0:
+                        psi = 0.5 * (psi + self.psi)
+                        if self._last_sub > 1:
+                            v = 0.5 * (v + self.lam_v)
+                # settled (its effect on the increment and the carry below tolerance): end the relay early
+                if s > 0 and abs(v - self.lam_v) <= self._settled and abs(psi - self.psi) <= self._settled_psi:
                     self._last_sub = self._sub
-                self.lam_v = v
+                self.lam_v, self.psi = v, psi
                 out.append(self._msg(self._sub, self._sub == self._last_sub))
                 continue
             if len(self._fin) < len(self.a):
@@ -696,51 +771,71 @@ class IcostAgent:
         return out
 
     def _iterate(self, finals: dict[str, EdMsg]) -> list[EdMsg]:
-        u, prm = self.unit, self.params
-        vals = [(self.a[j], m.lam_v) for j, m in finals.items()]
+        u, prm, k = self.unit, self.params, self.k
+        # in-neighbour order, not arrival order: the same sums to the last bit whatever the delays
+        finals = {j: finals[j] for j in self.a}
+        # only the in-neighbours still running take part: a stopped one takes nothing any more
+        run = {j: m for j, m in finals.items() if not m.done}
+        self._run_w = sum(self.a[j] for j in run)
+        vals = [(self.a[j], m.lam_v) for j, m in run.items()]
         gam = ed_increment(self.lam_v, vals, self.gamma)
-        # stopped neighbours are left out of the spread test: they cannot move any more, and an agent
-        # between two of them that stopped at slightly different values would never stop
-        spread = max((abs(m.lam_v - self.lam_v) for m in finals.values() if not m.done), default=0.0)
-        test = abs(gam) < prm.eps_p and spread < prm.eps_lam
-        carry = self._carry
-        if self.sat and stays_saturated(self.sat, relay_value(vals), u):
-            # at its limit: the own increment is ~0 by (5.22) (the carried power was advertised in this
-            # iteration, so Gamma_i = -carry + the relay residual); "carry" keeps it, "clip" loses it
-            if carry:
-                self.carry_mw += gam
+        lam_bar = relay_value(vals) if vals else self.lam_v
+        spread = max((abs(m.lam_v - self.lam_v) for m in run.values()), default=0.0)
+        moved = abs(self.lam_v - self._lam_prev) if k else 0.0
+        self._lam_prev = self.lam_v
+        take = 0.0  # carry handed to this agent, net of what it hands on
+        if self._carry:
+            # sum_j a_ij (psi_j - psi_i) over the running in-neighbours, plus the hand-over of those
+            # that stopped at this iteration (their last psi); minus nothing to those (left out)
+            take = sum(self.a[j] * m.carry for j, m in finals.items() if m.k == k) - self.psi * self._run_w
+        stay = bool(self.sat) and stays_saturated(self.sat, lam_bar, u)
+        tiny = _CARRY_QUIET * prm.eps_p
+        settled = abs(take) < tiny  # no carry moves through this agent any more
+        cut_off = all(m.sat for m in run.values())  # no free in-neighbour left to take its carry
+        if stay and self._carry and cut_off and settled and (gam + take + self.carry_mw) * self.sat < -prm.eps_p:
+            # a carry that points inwards and that no free agent can take (all units of the cluster at
+            # a limit, their relay values then no price at all): the unit takes it and is free again
+            stay = False
+        if stay:  # at its limit: Gamma_i ~ 0 by (5.22); "carry" keeps the rest, "clip" loses it
+            if self._carry:
+                self.carry_mw += gam + take
             else:
                 self.clipped_mw += gam
         else:  # free, or leaving its limit by the exit rule: it takes its increment (5.25)
-            if self.sat:
-                gam += self.carry_mw
-                self.carry_mw, self.sat = 0.0, 0
-            p = self.p + gam
-            if p > u.p_max or p < u.p_min:
-                lim = u.p_max if p > u.p_max else u.p_min
-                if carry:
+            p = self.p + gam + take + self.carry_mw
+            side = 1 if p > u.p_max else (-1 if p < u.p_min else 0)
+            released, self.carry_mw, self.sat = self.sat, 0.0, 0
+            if side:
+                lim = u.p_max if side > 0 else u.p_min
+                if self._carry:
                     self.carry_mw = p - lim
                 else:
                     self.clipped_mw += p - lim
-                p, self.sat = lim, (1 if p > u.p_max else -1)
-                self.entries += 1
+                # a unit just released stays free (at its limit) for one iteration whatever the sign of
+                # its step, so that it advertises its own marginal cost: re-entering at once on a residual
+                # pointing outwards, it would relay for ever a value that should release it
+                if side != released:
+                    self.sat = side
+                    self.entries += 1
+                p = lim
             self.p = p
+        test = abs(gam) < prm.eps_p and spread < prm.eps_lam and moved < prm.eps_lam
+        if self._carry:
+            # the carry negligible, or (at a limit) held where nothing can take it and moving nowhere
+            held = abs(self.carry_mw) < tiny
+            test = test and ((held or (cut_off and settled)) if stay else (held and settled))
         self._streak = self._streak + 1 if test and all(m.quiet or m.done for m in finals.values()) else 0
         self._quiet = test
         self.k += 1
-        if self._streak >= prm.m_quiet or self.k >= prm.k_max:
-            self.done, self.converged = True, self._streak >= prm.m_quiet
+        alone = bool(self.a) and not run  # every in-neighbour has stopped: nothing left to exchange
+        if self._streak >= prm.m_quiet or self.k >= prm.k_max or alone:
+            self.done = True
+            self.converged = self._streak >= prm.m_quiet or (alone and self.k < prm.k_max)
         # the next value: own marginal cost, or (saturated) the relay of this iteration's values, which
         # is the provisional sub-0 value of the relay sub-rounds (and the whole value if relay_rounds = 0,
         # the lagged variant kept for ablation)
-        self.lam_v = self._sat_value(vals) if self.sat else u.marginal(self.p)
+        self.lam_v = lam_bar if self.sat else u.marginal(self.p)
         return self._open_iteration()
-
-    def _sat_value(self, vals) -> float:
-        """What a saturated agent advertises: the relay value (5.22), plus (limits "carry") the
-        offset that hands its carried power to its neighbours."""
-        v = relay_value(vals)
-        return v + self.carry_mw / (self.gamma * self._d) if self.carry_mw else v
 
 
 class IcostPeriodicAgent:
@@ -1015,6 +1110,7 @@ __all__ = [
     "RefMsg",
     "RefPeriodicAgent",
     "UnitCost",
+    "active_set_iterations",
     "auto_gamma",
     "centralised",
     "check_balance",

@@ -98,7 +98,8 @@ class Dispatch(Struct, frozen=True, tag=True):
     last: bool = True  # no further sub-round of iteration k follows from j
     sat: int = 0  # 0 free, +1 at P_max, -1 at P_min
     quiet: bool = False  # j's local convergence test held at iteration k - 1
-    done: bool = False  # j has stopped; its lam_v holds for the rest of the run
+    done: bool = False  # j has stopped: its receivers leave it out of (5.22), (5.24) from now on
+    carry: float = 0.0  # limits = "carry": j's carry potential psi for (k, sub) [MW per unit link weight]
 
 
 class Pcc(Struct, frozen=True, tag=True):

@@ -474,17 +474,24 @@ def random_instance(
     gamma: float | None = None,
     params: EdParams | None = None,
     uneven: bool = False,
+    graph: str = "random",
+    span_mw: tuple[float, float] = (10.0, 80.0),
 ) -> DispatchSettings:
     """A random dispatch problem (seeded): n units with c_b ~ U[2, 4] $/MWh, c_a ~ U[0.02, 0.04]
-    $/MW^2h (the ranges of Section 5.3.2), P_min ~ U[0, 10] MW, P_max = P_min + U[10, 80] MW; the
-    operating point has every unit at the fraction ``load`` of its range (default U[0.15, 0.85]),
-    or with ``uneven`` a random split of the same total; a connected symmetric graph (a ring plus
-    random chords, about ``extra_degree`` more links per agent); gamma default as "auto"."""
+    $/MW^2h (the ranges of Section 5.3.2), P_min ~ U[0, span_max / 8] and P_max = P_min +
+    U[``span_mw``] (default: P_min ~ U[0, 10] MW, P_max - P_min ~ U[10, 80] MW; a narrow span such
+    as the 0.8 MW of the 69-bus case makes the marginal costs flat over the range, so that most
+    units end at a limit); the operating point has every unit at the fraction ``load`` of its range
+    (default U[0.15, 0.85]), or with ``uneven`` a random split of the same total; a connected
+    symmetric ``graph``: "random" (a ring plus random chords, about ``extra_degree`` more links per
+    agent), "ring" or "path" (G1 - G2 - ... - Gn, both directions); gamma default as "auto"."""
+    if graph not in ("random", "ring", "path"):
+        raise ValueError(f"graph must be 'random', 'ring' or 'path', got {graph!r}")
     rng = np.random.default_rng(seed)
     names = tuple(f"G{i + 1}" for i in range(n))
     c_b, c_a = rng.uniform(2, 4, n), rng.uniform(0.02, 0.04, n)
-    p_min = rng.uniform(0, 10, n)
-    p_max = p_min + rng.uniform(10, 80, n)
+    p_min = rng.uniform(0, 10, n) * (span_mw[1] / 80.0)
+    p_max = p_min + rng.uniform(span_mw[0], span_mw[1], n)
     costs = Costs(names, c_a, c_b, np.zeros(n), p_min, p_max)
     f = rng.uniform(0.15, 0.85) if load is None else load
     if uneven:  # a random operating point with the same total (a harder start)
@@ -499,15 +506,19 @@ def random_instance(
             p0 += over.sum() * room / room.sum()
     else:  # every unit at the same fraction of its range, as equal per-unit droops share
         p0 = p_min + f * (p_max - p_min)
-    edges = set(ring(names)) if n > 2 else {(names[0], names[1], 1.0), (names[1], names[0], 1.0)}
-    for _ in range(int(round(extra_degree * n / 2))):
-        i, j = rng.choice(n, 2, replace=False)
-        edges |= {(names[i], names[j], 1.0), (names[j], names[i], 1.0)}
-    graph = CommGraph(names, tuple(sorted(edges)))
-    A = graph.adjacency()
+    if graph == "path" or n == 2:
+        edges = {e for i in range(n - 1) for e in ((names[i], names[i + 1], 1.0), (names[i + 1], names[i], 1.0))}
+    else:
+        edges = set(ring(names))
+    if graph == "random":
+        for _ in range(int(round(extra_degree * n / 2))):
+            i, j = rng.choice(n, 2, replace=False)
+            edges |= {(names[i], names[j], 1.0), (names[j], names[i], 1.0)}
+    comm = CommGraph(names, tuple(sorted(edges)))
+    A = comm.adjacency()
     return DispatchSettings(
         costs=costs,
-        graph=graph,
+        graph=comm,
         gamma=auto_gamma(costs, A) if gamma is None else gamma,
         epsilon=0.008,
         params=params or EdParams(),

@@ -186,7 +186,7 @@ def test_saturation_ends_at_a_kkt_point(demand, limits):
     own = ed.centralised(T51, p.sum())
     assert T51.total_cost(p) == pytest.approx(own.cost_per_h, rel=1e-6)
     e_bal = p.sum() - demand
-    assert abs(e_bal) <= (0.15 if limits == "clip" else 0.01)
+    assert abs(e_bal) <= (0.15 if limits == "clip" else 1e-6 * demand)
     assert sum(a.entries for a in agents.values()) >= 1
     if limits == "clip":  # e_bal is what was clipped away
         assert e_bal == pytest.approx(-sum(a.clipped_mw for a in agents.values()), abs=1e-6)
@@ -204,7 +204,7 @@ def test_clip_imbalance_grows_with_gamma_and_carry_removes_it():
             e[limits, gamma] = p.sum() - 10.145
     assert 0 < e["clip", 0.155] < e["clip", 1.0] < e["clip", 2.0]
     assert e["clip", 1.0] > 1.0  # MW
-    assert all(abs(e["carry", g]) < 0.05 for g in (0.155, 1.0, 2.0))
+    assert all(abs(e["carry", g]) < 1e-6 * 10.145 for g in (0.155, 1.0, 2.0))
 
 
 def test_relay_sub_rounds_for_adjacent_saturated_agents():
@@ -217,6 +217,62 @@ def test_relay_sub_rounds_for_adjacent_saturated_agents():
         seen.append(abs(p.sum() - 10.145))
     assert seen[0] > seen[1] > seen[2] >= seen[3] - 1e-3
     assert seen[3] == pytest.approx(0.125, abs=0.01)  # the exact relay: about +0.12 MW at gamma = 0.155
+
+
+def test_carry_travels_beside_the_price():
+    """5 % load (DG2-DG4 run into P_min, DG3 between two saturated neighbours): what a unit could not
+    take rides in the carry field, never in lambda_v. Free agents send no carry, the saturated ones
+    end on the relay value (5.22) of their in-neighbours, and the total is kept to round-off."""
+    names = T51.names
+    ins = {n: {s: a for s, d, a in RING if d == n} for n in names}
+    agents = {n: ed.IcostAgent(n, T51.unit(n), ins[n], 1.0) for n in names}
+    sent, q = [], deque()
+    for n in names:
+        q.extend(agents[n].start(1, 10.145 / 4))
+    while q:
+        m = q.popleft()
+        sent.append(m)
+        for dst in (d for s, d, _ in RING if s == m.src):
+            q.extend(agents[dst].receive(m))
+    assert all(m.carry == 0.0 for m in sent if not m.sat)
+    assert max(abs(m.carry) for m in sent if m.sat) > 0.1  # the overshoot at the entry into P_min [MW]
+    p, k = final(agents)
+    assert ed.is_kkt(T51, p) and abs(p.sum() - 10.145) < 1e-8 and k < 100
+    lam = {n: a.lam_v for n, a in agents.items()}
+    for n in ("DG2", "DG3", "DG4"):
+        assert agents[n].sat == -1
+        assert lam[n] == pytest.approx(ed.relay_value([(1.0, lam[j]) for j in ins[n]]), abs=1e-6)
+
+
+def test_stopped_in_neighbour_is_left_out():
+    """A stopped in-neighbour takes no increment any more, so the edge to it carries none (its held
+    value would inject gamma a_ij (lambda_v,j - lambda_v,i) every iteration, (5.21)); once every
+    in-neighbour has stopped, the agent stops too."""
+    u = T51.unit("DG1")
+    a = ed.IcostAgent("DG1", u, {"DG2": 1.0, "DG4": 1.0}, 1.0)
+    a.start(1, 50.0)
+    a.receive(ed.EdMsg("DG2", 1, 0, 0, 9.0, done=True))
+    a.receive(ed.EdMsg("DG4", 1, 0, 0, 6.0))
+    assert a.k == 1 and a.p == pytest.approx(50.0 + (6.0 - u.marginal(50.0)), rel=1e-15)
+    assert not a.done
+    a.receive(ed.EdMsg("DG4", 1, 1, 0, 6.0, done=True))
+    assert a.done and a.converged and a.k == 2
+
+
+def test_released_unit_advertises_its_own_cost():
+    """The exit rule releases a unit at P_min (its in-neighbours' mean is above its marginal cost
+    there) while its step still points outwards (here the residual of its relay sub-rounds): it
+    stays free at P_min for that iteration, keeps the rest as carry and advertises its own marginal
+    cost, so that its neighbours can pull it up (re-entering at once, it would relay for ever a
+    value that should release it)."""
+    u = ed.UnitCost(0.05, 4.0, 0.0, 10.0, 50.0)  # marginal cost 5 at P_min
+    a = ed.IcostAgent("A", u, {"B": 1.0}, 0.5)
+    a.start(1, 10.0)
+    assert a.sat == -1
+    a.receive(ed.EdMsg("B", 1, 0, 0, 5.2, last=False, sat=1))  # B saturated too: relay sub-rounds
+    a.receive(ed.EdMsg("B", 1, 0, 1, 5.1, sat=1))
+    assert a.k == 1 and a.sat == 0 and a.p == 10.0 and a.carry_mw < 0
+    assert a.lam_v == pytest.approx(5.0)
 
 
 @pytest.mark.parametrize("kind", ["icost", "ref"])

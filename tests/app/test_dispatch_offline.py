@@ -167,6 +167,149 @@ def test_bench_100_agents_under_a_second():
 
 
 # ---------------------------------------------------------------------------------------------
+# binding limits: the 69-bus cost draws and a seeded sweep (limits "carry" keeps the balance)
+
+JITTER = Links(default=LinkParams(delay_s=0.005, jitter_s=0.02), edges={("G1", "G2"): LinkParams(delay_s=0.2)})
+
+
+@pytest.fixture(scope="module")
+def ed69():
+    return load_scenario("ed_69bus").dispatch
+
+
+def _kkt_and_balanced(costs, o, demand):
+    """Converged, the optimum for the true demand (KKT: one lambda over the free units within the
+    accumulated stopping tolerance, (5.5) for the others) and |e_bal| <= 1e-6 relative."""
+    return (
+        o.converged
+        and ed.is_kkt(costs, o.p, tol_lam=1e-4)
+        and abs(o.p.sum() - demand) <= 1e-6 * demand
+        and costs.total_cost(o.p) == pytest.approx(ed.centralised(costs, demand).cost_per_h, rel=1e-6)
+    )
+
+
+def test_ed_69bus_cost_draws_keep_the_balance(ed69):
+    """The first cost draws of ed_69bus at 3.71 MW from 0.53 MW each: seven units on a path with
+    marginal costs flat over 0-0.8 MW, so that most units saturate and clusters of saturated units
+    separate the free ones. With limits "carry" every run is the optimum for the true demand
+    (|e_bal| <= 1e-6 relative) in the same iterations at 10 ms and 50 ms; "clip" loses 0.03-0.11 MW.
+    (The first draw, t = 100 s, has two free units three links apart: at this gamma (5.24) needs
+    about 4150 iterations whatever the limits do, see the slow test below.)"""
+    demand, p0 = 3.71, np.full(7, 0.53)
+    A = ed69.graph.adjacency()
+    for t, c in ed69.cost_changes[1:8]:
+        assert ed.active_set_iterations(c, A, ed69.gamma, demand) == 0  # one free unit at the optimum
+        s = dataclasses.replace(ed69, costs=c)
+        o = app.run_triggered(s, "triggered_icost", 0.01, p0, record=False)
+        assert _kkt_and_balanced(c, o, demand), t
+        assert o.iterations < 600, t
+        slow = app.run_triggered(s, "triggered_icost", 0.05, p0, record=False)
+        assert slow.iterations == o.iterations and np.array_equal(slow.p, o.p), t
+        clip = app.run_triggered(
+            dataclasses.replace(s, params=dataclasses.replace(s.params, limits="clip")), "triggered_icost", 0.01, p0
+        )
+        assert abs(clip.p.sum() - demand) > 0.02, t
+
+
+@pytest.mark.slow
+def test_ed_69bus_two_free_units_far_apart(ed69):
+    """t = 100 s: the optimum has DG2 and DG5 free with DG3, DG4 saturated between them; the free
+    units see each other through a Kron-reduced link of weight 1/3, and (5.24) at gamma = 0.053 needs
+    about 4150 iterations: beyond the default k_max, done (KKT, balance kept) with k_max 8000."""
+    t, c = ed69.cost_changes[0]
+    assert t == 100.0 and ed.active_set_iterations(c, ed69.graph.adjacency(), ed69.gamma, 3.71) > 2000
+    s = dataclasses.replace(ed69, costs=c, params=dataclasses.replace(ed69.params, k_max=8000))
+    o = app.run_triggered(s, "triggered_icost", 0.01, np.full(7, 0.53), record=False)
+    assert _kkt_and_balanced(c, o, 3.71) and 2000 < o.iterations < 8000
+
+
+def sweep_instance(seed: int, span_mw=(10.0, 80.0)):
+    """A seeded instance of the sweep: 3-12 units (random_instance, the Section 5.3.2 ranges by
+    default), a path, a ring or a ring with chords by seed, a load of 3-97 % of the range, half of
+    them from a random split, gamma 0.5-3 times "auto" (to 1.5 times the bound (5.27))."""
+    rng = np.random.default_rng(10_000 + seed)
+    n = int(rng.integers(3, 13))
+    s = app.random_instance(
+        n,
+        seed,
+        extra_degree=float(rng.uniform(0.5, 2)),
+        load=float(rng.uniform(0.03, 0.97)),
+        uneven=bool(rng.random() < 0.5),
+        graph=("path", "ring", "random")[seed % 3],
+        span_mw=span_mw,
+    )
+    return dataclasses.replace(s, gamma=s.gamma * float(rng.uniform(0.5, 3.0)))
+
+
+def _binding(s, demand):
+    p = ed.centralised(s.costs, demand).p_mw
+    return bool(np.any(np.isclose(p, s.costs.p_min, atol=1e-9) | np.isclose(p, s.costs.p_max, atol=1e-9)))
+
+
+def _sweep(seeds, span_mw=(10.0, 80.0), every=10):
+    """(done, too slow for k_max, failures): the instances with binding limits that (5.24) can finish
+    in k_max (active_set_iterations); every ``every``-th also through jittered links."""
+    done, slow, bad = 0, 0, []
+    for seed in seeds:
+        s = sweep_instance(seed, span_mw)
+        p0 = s.initial_mw()
+        demand = float(p0.sum())
+        if not _binding(s, demand):
+            continue
+        if ed.active_set_iterations(s.costs, s.graph.adjacency(), s.gamma, demand) > s.params.k_max:
+            slow += 1
+            continue
+        o = app.run_triggered(s, "triggered_icost", 0.01, p0, record=False)
+        if not _kkt_and_balanced(s.costs, o, demand):
+            bad.append(seed)
+        elif done % every == 0:
+            j = app.run_triggered(s, "triggered_icost", JITTER, p0, seed=seed, record=False)
+            if j.iterations != o.iterations or not np.array_equal(j.p, o.p):
+                bad.append(seed)
+        done += 1
+    return done, slow, bad
+
+
+@pytest.mark.parametrize("seed", [138, 315])
+def test_saturated_tail_outlives_its_free_unit(seed):
+    """Paths of 11 units with a tail of five or six saturated ones beyond the free unit next to it:
+    that unit stops while the tail still holds a little carry, and the tail, left with nobody to
+    take it and relaying on a closed cluster, used to run to k_max (its Jacobi relay oscillating).
+    Now the tail settles and stops, and the balance is kept."""
+    s = sweep_instance(seed)
+    p0 = s.initial_mw()
+    o = app.run_triggered(s, "triggered_icost", 0.01, p0, record=False)
+    assert _kkt_and_balanced(s.costs, o, float(p0.sum())) and o.iterations < 500
+
+
+def test_sweep_with_binding_limits_short():
+    """A few sweep instances, among them paths whose free units are cut off by saturated clusters."""
+    done, _, bad = _sweep(range(20), every=4)
+    assert done >= 12 and not bad
+
+
+@pytest.mark.slow
+def test_sweep_with_binding_limits():
+    """500 seeded instances with binding limits (paths, rings, random graphs): converged within
+    k_max, the optimum for the true demand with |e_bal| <= 1e-6 relative, and (one in ten) the same
+    iterates through jittered links. Instances that (5.24) itself cannot finish in k_max at their
+    gamma (active_set_iterations; about 1 %) are counted, not run."""
+    done, slow, bad = _sweep(range(5000, 5700))
+    assert done >= 500 and slow <= 0.03 * done and not bad, bad
+
+
+@pytest.mark.slow
+def test_sweep_with_flat_marginal_costs():
+    """The 69-bus kind: spans of 0.2-2 MW, so that most units end at a limit, some clusters with no
+    free unit left (their carry has no price: the unit it points into takes it). About 15 % are
+    too slow for k_max at their gamma (two free units far apart), and of the rest 3 in 256 (1 %)
+    end off: two slow transients with two free units far apart that active_set_iterations (which
+    looks at the optimum only) does not flag, and one e_bal of 1.4e-6 relative."""
+    done, slow, bad = _sweep(range(300), span_mw=(0.2, 2.0), every=20)
+    assert done >= 200 and len(bad) <= 0.02 * done, bad
+
+
+# ---------------------------------------------------------------------------------------------
 # [dispatch] in a scenario file
 
 

@@ -71,9 +71,13 @@ class Keys:
     def admin_links(self) -> str:
         return f"{self.root}/admin/links"
 
+    def events(self, role: str, ident: str) -> str:
+        """Where one process publishes its events: only that process may write it."""
+        return f"{self.root}/events/{role}/{ident}"
+
     @property
-    def events(self) -> str:
-        return f"{self.root}/events"
+    def all_events(self) -> str:
+        return f"{self.root}/events/**"
 
     @property
     def control(self) -> str:
@@ -100,8 +104,8 @@ def _pattern(parts: list[str]) -> str:
         return "/".join(parts[:2]) + "/*"
     if parts[0] == "agent" and len(parts) == 3:
         return f"agent/*/{parts[2]}"
-    if parts[0] == "link" and len(parts) == 3:
-        return "link/*/*"
+    if parts[0] in ("link", "events") and len(parts) == 3:
+        return f"{parts[0]}/*/*"
     return "/".join(parts)
 
 
@@ -119,6 +123,6 @@ CHANNELS: dict[str, type] = {
     "link/*/*": M.Delivery,
     "bridge/tick/*": M.Tick,
     "bridge/stats": M.LinkStats,
-    "events": M.Event,
+    "events/*/*": M.Event,
     "control": M.Control,
 }

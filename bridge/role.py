@@ -11,8 +11,8 @@ The skeleton owns the rest, once for all roles:
 * one inbox: Zenoh callbacks only enqueue (a callback holds the GIL, so it must be short), and
   ``main`` takes items with ``next``; ``decode`` turns a payload into its message type or counts,
   logs and drops it (a malformed message never reaches a law and never ends a process);
-* health events on the events key: started, stopped (with the role's counters), every malformed
-  message, every warning the role raises through ``event``;
+* health events on its own events key ``events/<role>/<ident>``: started, stopped (with the
+  role's counters), every malformed message (rate-limited), every warning raised through ``event``;
 * a clean end: every declared entity is undeclared in reverse order (a live callback subscriber
   would keep the process from exiting).
 
@@ -39,6 +39,7 @@ from gridswarm.bridge.session import DEFAULT_ENDPOINT, open_session
 from gridswarm.errors import RunError
 
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
+BAD_EVENTS, BAD_EVENT_EVERY = 10, 1000
 
 
 class Item(NamedTuple):
@@ -162,9 +163,11 @@ class Role:
             return None
 
     def bad(self, text: str) -> None:
-        """A malformed or unexpected message: counted, logged, dropped."""
+        """A malformed or unexpected message: counted, logged, dropped. The first ``BAD_EVENTS``
+        and then every ``BAD_EVENT_EVERY``-th become an event: a flood cannot flood the event log."""
         self.malformed += 1
-        self.event(f"ignored: {text}", "warn")
+        if self.malformed <= BAD_EVENTS or self.malformed % BAD_EVENT_EVERY == 0:
+            self.event(f"ignored: {text} (#{self.malformed})", "warn")
 
     def event(self, text: str, level: str = "info") -> None:
         getattr(self.log, "warning" if level in ("warn", "error") else "info")("%s: %s", self.name, text)
@@ -179,7 +182,7 @@ class Role:
                 signal.signal(sig, lambda *_: self.stop.set())
         with self.open() as session:
             self.session = session
-            self._events = self.publisher(self.keys.events, express=False)
+            self._events = self.publisher(self.keys.events(self.role, self.ident), express=False)
             self._declared.append(session.declare_subscriber(self.keys.control, self._on_control))
             status = 1
             try:

@@ -2,9 +2,10 @@
 
 Default: every process is a client of one router (a Python session in router mode: no zenohd
 binary is needed) at ``tcp/127.0.0.1:<port>``; multicast scouting off; nothing listens beyond
-127.0.0.1. ``GS_ZENOH_CONFIG`` (a json5 file) replaces these defaults for multi-machine
-deployments (routers, TLS, access control); an endpoint given explicitly still wins over the
-file's connect endpoints. Always close sessions (``with open_session(...)``): a live callback
+127.0.0.1. ``GS_ZENOH_CONFIG`` (a json5 file: ``gridswarm deploy`` writes one per role, and
+``gridswarm run`` one per child with the run's credentials) replaces these defaults: TLS,
+user/password authentication, access control. The mode and the endpoint a process is given always
+win over the file's. Always close sessions (``with open_session(...)``): a live callback
 subscriber keeps a process from exiting.
 """
 
@@ -19,28 +20,44 @@ import zenoh
 from gridswarm.errors import RunError
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:17447"
+CONFIG_ENV = "GS_ZENOH_CONFIG"
 
 
-def config(mode: str = "client", connect=(DEFAULT_ENDPOINT,), listen=()) -> zenoh.Config:
-    path = os.environ.get("GS_ZENOH_CONFIG")
+def config(mode: str = "client", connect=(DEFAULT_ENDPOINT,), listen=(), path: str | None = None) -> zenoh.Config:
+    """The session configuration: the file ``path`` (default: ``$GS_ZENOH_CONFIG``) or the
+    project's defaults, with ``mode`` and the endpoints given here."""
+    path = path or os.environ.get(CONFIG_ENV)
     if path:
-        c = zenoh.Config.from_file(path)
-        if connect:
-            c.insert_json5("connect/endpoints", json.dumps(list(connect)))
-        if listen:
-            c.insert_json5("listen/endpoints", json.dumps(list(listen)))
-        return c
-    c = zenoh.Config()
+        try:
+            c = zenoh.Config.from_file(path)
+        except (zenoh.ZError, OSError) as exc:
+            raise RunError(f"{CONFIG_ENV}={path}: not a Zenoh configuration: {zenoh_error(exc)}") from None
+    else:
+        c = defaults()
     c.insert_json5("mode", json.dumps(mode))
-    c.insert_json5("scouting/multicast/enabled", "false")
+    if connect or not path:
+        c.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if listen or not path:
+        c.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    return c
+
+
+def defaults() -> zenoh.Config:
+    """The project's session settings; ``gridswarm deploy`` writes the same ones into its files."""
+    c = zenoh.Config()
+    for key, value in DEFAULTS.items():
+        c.insert_json5(key, json.dumps(value))
+    return c
+
+
+DEFAULTS = {
+    "scouting/multicast/enabled": False,
     # Shared memory (on by default above 3 kB) stalled the plant's larger profile messages by ~0.1 s
     # every few seconds in realtime runs; loopback TCP is fast enough for this traffic.
-    c.insert_json5("transport/shared_memory/enabled", "false")
+    "transport/shared_memory/enabled": False,
     # Publishers stamp their samples (HLC time): the bridge times link delays from the sender's put.
-    c.insert_json5("timestamping/enabled", '{"router": true, "peer": true, "client": true}')
-    c.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    c.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    return c
+    "timestamping/enabled": {"router": True, "peer": True, "client": True},
+}
 
 
 def zenoh_error(exc: Exception) -> str:
@@ -48,10 +65,11 @@ def zenoh_error(exc: Exception) -> str:
     return re.sub(r"\s+at \S+\.rs:\d+(:\d+)?\.?", "", str(exc)).strip()
 
 
-def open_session(endpoint: str = DEFAULT_ENDPOINT, mode: str = "client") -> zenoh.Session:
-    """A client (or peer) session connected to ``endpoint``; RunError if it cannot connect."""
+def open_session(endpoint: str = DEFAULT_ENDPOINT, mode: str = "client", path=None) -> zenoh.Session:
+    """A client (or peer) session connected to ``endpoint`` (with the configuration file ``path``,
+    default ``$GS_ZENOH_CONFIG``); RunError if it cannot connect: unreachable, or refused."""
     try:
-        return zenoh.open(config(mode, connect=[endpoint]))
+        return zenoh.open(config(mode, connect=[endpoint], path=str(path) if path else None))
     except zenoh.ZError as exc:
         raise RunError(f"cannot reach the Zenoh router at {endpoint}: {zenoh_error(exc)}") from None
 

@@ -265,7 +265,15 @@ def _run(args) -> int:
         if sc.blackstart is None:  # a black start begins dark on purpose: every load unserved
             _operating_point(sc.needs_system())
         res = Launcher(
-            sc, args.mode, args.scale, args.seed, args.out, args.duration, progress=not args.json, force=args.force
+            sc,
+            args.mode,
+            args.scale,
+            args.seed,
+            args.out,
+            args.duration,
+            progress=not args.json,
+            force=args.force,
+            deployment=args.deployment,
         ).run()
     if args.json:
         print(json.dumps(res, indent=1))
@@ -299,21 +307,35 @@ def _run(args) -> int:
     return 0
 
 
+def _deploy(args) -> int:
+    from gridswarm.app.deploy import write
+
+    sc = load_scenario(args.scenario)
+    dep = write(sc, args.out, args.run, args.endpoint, "tls", args.listen, args.cert_root, args.certs, compose=True)
+    print(f"wrote {dep.folder} ({len(dep.principals)} principals: {', '.join(dep.principals)})")
+    print(f"run {dep.run!r}: router listens on {dep.listen}, processes connect to {dep.endpoint}")
+    return 0
+
+
 def _links(args) -> int:
     from gridswarm.agents.graph import parse_edges
     from gridswarm.app.launcher import find_run
     from gridswarm.app.links import links_command, parse_duration
 
     if args.endpoint and args.run:
-        run, endpoint, agents = args.run, args.endpoint, None
+        run, endpoint, agents, config = args.run, args.endpoint, None, None  # the operator's: $GS_ZENOH_CONFIG
     else:
         info = find_run(args.run)
         run, endpoint, agents = info["run"], args.endpoint or info["endpoint"], info["agents"]
+        config = info.get("zenoh_config")
     if args.op == "show":
         edges = []
-    elif agents is None:
-        raise InputError("with --endpoint, name links in full ('DG3->DG4'): the run's converters are unknown")
     else:
+        if agents is None:  # no state file: the bridge knows the run's converters
+            shown = links_command(endpoint, run, "show", config=config)
+            if not shown.ok:
+                raise InputError(f"links {args.op}: {shown.text}")
+            agents = sorted({n for ln in shown.links for n in (ln.src, ln.dst)})
         try:
             edges = parse_edges(args.edges, agents) if args.edges else []
         except ValueError as exc:
@@ -328,6 +350,7 @@ def _links(args) -> int:
         parse_duration(args.delay) if args.delay else None,
         parse_duration(args.jitter) if args.jitter else None,
         args.loss,
+        config=config,
     )
     if args.json:
         print(
@@ -630,7 +653,37 @@ def parser() -> argparse.ArgumentParser:
         action="store_true",
         help="run the in-process reference instead of processes (same result as lockstep, no MCAP)",
     )
+    rn.add_argument(
+        "--deployment",
+        type=Path,
+        metavar="DIR",
+        help="use the Zenoh configuration `gridswarm deploy` wrote in DIR (TLS, its run name and endpoint) "
+        "instead of the run's own loopback one",
+    )
     rn.add_argument("--json", action="store_true", help="print summary.json")
+
+    de = verb(
+        "deploy",
+        _deploy,
+        "write a run's deployment: Zenoh router and client configurations, access control, compose file",
+        "Writes DIR/deploy/router.json5 (listener, authentication, access control: deny by default, each\n"
+        "process only its own keys), DIR/deploy/clients/<principal>.json5 (one per process, given to it\n"
+        "as GS_ZENOH_CONFIG), DIR/deploy/deployment.json and DIR/docker-compose.yml (one service per\n"
+        "process, each mounting only its own key); with --certs, DIR/certs/ (a new CA and one key and\n"
+        "certificate per principal, keys 0600). See docs/deployment.md and docs/security.md.",
+    )
+    de.add_argument("--out", type=Path, required=True, help="folder to write into")
+    de.add_argument("--run", default="demo", help="run name: the key prefix gs/<run>/ (default: demo)")
+    de.add_argument(
+        "--endpoint", default="tls/router:7447", help="where the processes reach the router (default: tls/router:7447)"
+    )
+    de.add_argument("--listen", help="where the router listens (default: the endpoint's port on every interface)")
+    de.add_argument(
+        "--cert-root",
+        default="/certs",
+        help="where the processes find the certificates (default: /certs, where the compose services mount them)",
+    )
+    de.add_argument("--certs", action="store_true", help="also create a CA and the per-principal certificates")
 
     ln = verb(
         "links",

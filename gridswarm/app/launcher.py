@@ -34,10 +34,13 @@ from pathlib import Path
 
 import zenoh
 
+from gridswarm.app import deploy
+from gridswarm.app.deploy import Deployment
 from gridswarm.app.summary import Observed, change_periods, summary
 from gridswarm.bridge import messages as M
+from gridswarm.bridge.access import agent_principal
 from gridswarm.bridge.keys import Keys
-from gridswarm.bridge.session import open_session
+from gridswarm.bridge.session import CONFIG_ENV, open_session
 from gridswarm.errors import InputError, RunError
 from gridswarm.scenario import Scenario
 
@@ -95,6 +98,16 @@ def find_run(name: str | None) -> dict:
     return runs[0]
 
 
+def local_deployment(sc: Scenario, folder: Path, run: str) -> Deployment:
+    """The Zenoh configuration of a run on this machine: a router on a free loopback port, one
+    random password per process (in ``<run folder>/.zenoh``, readable by this user only) and the
+    access control of a deployment, so no other local process can join or act for a role."""
+    private = folder / ".zenoh"
+    private.mkdir(mode=0o700, exist_ok=True)
+    private.chmod(0o700)
+    return deploy.write(sc, private, run, f"tcp/127.0.0.1:{free_port()}", "usrpwd")
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -109,7 +122,7 @@ def run_folder(out: Path | None, run: str, force: bool) -> Path:
     if folder.is_dir() and any(folder.iterdir()):
         if not force:
             raise InputError(f"--out {folder}: holds an earlier run; choose a new folder or pass --force to replace it")
-        for name in ("run.mcap", "summary.json", "logs"):
+        for name in ("run.mcap", "summary.json", "logs", ".zenoh"):
             p = folder / name
             shutil.rmtree(p) if p.is_dir() else p.unlink(missing_ok=True)
     try:
@@ -161,6 +174,7 @@ class Launcher:
         duration: float | None = None,
         progress: bool = True,
         force: bool = False,
+        deployment: Path | None = None,
     ):
         self.sc, self.swarm = sc, sc.needs_swarm()
         self.mode = mode or self.swarm.plant.mode
@@ -171,11 +185,13 @@ class Launcher:
         if not self.scale > 0:
             raise InputError(f"--scale must be > 0 (sim seconds per wall second), got {self.scale!r}")
         self.seed, self.progress = seed, progress
-        self.run_name = f"{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
+        given = Deployment.load(deployment) if deployment is not None else None
+        self.run_name = given.run if given else f"{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
         self.folder = run_folder(out, self.run_name, force)
         (self.folder / "logs").mkdir(exist_ok=True)
         self.keys = Keys(self.run_name)
-        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.dep = given or local_deployment(sc, self.folder, self.run_name)
+        self.endpoint = self.dep.endpoint
         self.children: list[Child] = []
         self.seen = Observed()
         self.meas_raw: dict[str, bytes] = {}
@@ -195,10 +211,15 @@ class Launcher:
 
     # -- children ------------------------------------------------------------------------------
     def start(self, name: str, *args) -> None:
+        """Start child ``name`` (a role, or a converter's agent) as ``gridswarm *args``, with its
+        own Zenoh configuration: its credentials, and nothing else's."""
         log = self.folder / "logs" / f"{name}.log"
         cmd = [sys.executable, "-m", "gridswarm", *map(str, args)]
+        principal = agent_principal(name) if name in self.swarm.agents else name
+        cfg = self.dep.router_config if name == "router" else self.dep.client_config(principal)
+        env = dict(os.environ, **{CONFIG_ENV: str(cfg)})
         with open(log, "wb") as f:
-            proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, start_new_session=True)
+            proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, start_new_session=True, env=env)
         self.children.append(Child(name, proc, log))
 
     def check_children(self) -> None:
@@ -331,26 +352,30 @@ class Launcher:
         return old
 
     def write_state(self) -> None:
-        self.state_file.parent.mkdir(parents=True, exist_ok=True)
-        self.state_file.write_text(
+        """The run's state file (this user's only): how `gridswarm links` reaches the run, as the
+        run's operator."""
+        self.state_file.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+        deploy.write_private(
+            self.state_file,
             json.dumps(
                 dict(
                     run=self.run_name,
                     endpoint=self.endpoint,
+                    zenoh_config=str(self.dep.client_config("operator").resolve()),
                     agents=list(self.swarm.agents),
                     out=str(self.folder),
                     pid=os.getpid(),
                     started=time.time(),
                 )
-            )
+            ),
         )
 
     def launch(self) -> dict:
         common = ["--run", self.run_name, "--endpoint", self.endpoint]
         path = self.sc.path
-        self.start("router", "router", *common)
+        self.start("router", "router", "--run", self.run_name, "--endpoint", self.dep.listen)
         self.wait(self.port_open, "the Zenoh router", 10.0)
-        with open_session(self.endpoint) as z:
+        with open_session(self.endpoint, path=self.dep.client_config("launcher")) as z:
             k = self.keys
             subs = [
                 z.liveliness().declare_subscriber(k.all_alive, self.on_alive, history=True),

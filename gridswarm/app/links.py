@@ -30,13 +30,15 @@ def links_command(
     jitter_s: float | None = None,
     loss: float | None = None,
     timeout: float = 2.0,
+    config: str | None = None,
 ) -> M.Reply:
-    """Send a LinkCommand to the bridge of ``run``; its Reply, or ok=False if none came in ``timeout`` s."""
+    """Send a LinkCommand to the bridge of ``run`` as its operator (Zenoh configuration ``config``,
+    default ``$GS_ZENOH_CONFIG``); its Reply, or ok=False if none came in ``timeout`` s."""
     if loss is not None and not 0 <= loss <= 1:
         raise InputError(f"--loss must be a probability in [0, 1], got {loss!r}")
     cmd = M.LinkCommand(op, [list(e) for e in edges], delay_s, jitter_s, loss)
     key = Keys(run).admin_links
-    with open_session(endpoint) as s:
+    with open_session(endpoint, path=config) as s:
         replies = list(s.get(key, payload=M.encode(cmd), timeout=timeout))
     for r in replies:
         if r.ok is not None:

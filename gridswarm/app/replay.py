@@ -166,10 +166,10 @@ class _Run:
                         self.rows["chart",].append((round(m.t_delivered * 1e9), log, m))
                 case ["bridge", "stats"]:
                     self.stats.append((pub, log, M.decode(M.LinkStats, data).links))
-                case ["events"]:
+                case ["events", role, ident]:  # the key names the source: only it may write there
                     m = M.decode(M.Event, data)
                     self.rows["events",].append(
-                        (pub, log, f"{m.source}: {m.text}", _LEVELS.get(m.level.lower(), "INFO"))
+                        (pub, log, f"{role}/{ident}: {m.text}", _LEVELS.get(m.level.lower(), "INFO"))
                     )
                 case ["alive"]:
                     a = msgspec.json.decode(data)

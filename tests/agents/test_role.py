@@ -73,7 +73,7 @@ def test_agent_process_lockstep(router):
         return Delivery("DG1", "DG2", k, (k - 1) * ts, k * ts, msg)
 
     with open_session(router) as s:
-        watched = (keys.agent_out("DG2"), keys.cmd("DG2"), keys.events)
+        watched = (keys.agent_out("DG2"), keys.cmd("DG2"), keys.events("agent", "DG2"))
 
         def on_sample(x):  # one subscriber (one callback thread), so arrival order is kept
             key = str(x.key_expr)

@@ -3,6 +3,7 @@ key, acting on a running swarm at a sim time, comparing a run with the in-proces
 
 import threading
 import time
+from pathlib import Path
 
 from gridswarm.bridge import messages as M
 from gridswarm.bridge.keys import Keys
@@ -24,7 +25,7 @@ def messages(path):
     """Deterministic channels of a run, by key relative to gs/<run>/."""
     out = {}
     for topic, _, _, d in read_messages(path):
-        if any(k in topic for k in DETERMINISTIC):
+        if any(k in topic for k in DETERMINISTIC) and "/events/" not in topic:
             out.setdefault("/" + topic.split("/", 2)[2], []).append(d)
     return out
 
@@ -44,17 +45,23 @@ def when_running(t_sim: float, action):
         except M.BadMessage:
             pass
 
-    for _ in range(200):  # the router may not be up yet
-        try:
-            z = open_session(cur["endpoint"])
-            break
-        except RunError:
-            time.sleep(0.1)
+    z = open_as(cur, "operator")
     with z:
         sub = z.declare_subscriber(keys.clock, on_clock)
         if seen.wait(120):
             action(z, keys, cur)
         sub.undeclare()
+
+
+def open_as(cur: dict, principal: str):
+    """A session with the credentials of ``principal`` in the run ``cur`` (a live_runs() entry)."""
+    path = Path(cur["out"]) / ".zenoh" / "deploy" / "clients" / f"{principal}.json5"
+    for _ in range(200):  # the router may not be up yet
+        try:
+            return open_session(cur["endpoint"], path=path)
+        except RunError:
+            time.sleep(0.1)
+    raise RunError(f"cannot reach run {cur['run']} as {principal}")
 
 
 def assert_equal_to_reference(rows: dict, ref) -> int:

@@ -4,6 +4,7 @@ starts it). Outcomes are checked in seconds: the run ends, says why, writes summ
 leaves no process behind."""
 
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -152,4 +153,5 @@ def test_a_frozen_bridge_ends_a_lockstep_run(tmp_path):
     assert 3.0 < took < 3.0 + ENDS_WITHIN + 1.0
     assert code == 1 and "the plant process ended (exit status 1)" in summary["ended_by"]
     log = (run.out / "logs" / "plant.log").read_text()
-    assert "has waited 3 s for the bridge's Tick: lockstep cannot go on" in log
+    # the bridge froze mid-period or between periods: the agents' set points may be missing too
+    assert re.search(r"has waited 3 s for (DG\d, )*the bridge's Tick: lockstep cannot go on", log), log

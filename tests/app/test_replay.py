@@ -140,7 +140,7 @@ def _write_mcap(path):
                     wall + 8,
                 )
             if k == CUT_AT:
-                put(keys.events, M.Event(t, "bridge", "cut DG2<->DG3", "warn"), wall + 9)
+                put(keys.events("bridge", "bridge"), M.Event(t, "bridge", "cut DG2<->DG3", "warn"), wall + 9)
                 alive(keys.alive("agent", "DG3"), "delete", wall + 9)
         w.finish()
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from gridswarm.bridge import messages as M
 from gridswarm.bridge.recorder import read_messages
-from swarm_helpers import assert_equal_to_reference, launch, messages, when_running
+from swarm_helpers import assert_equal_to_reference, launch, messages, open_as, when_running
 
 from gridswarm.app.reference import Outage, run_reference
 from gridswarm.scenario import SCENARIO_DIR, load_scenario
@@ -47,9 +47,15 @@ closed = true
 
 
 def _inject_garbage(z, keys, cur):
-    """Malformed payloads on keys the processes listen to."""
-    for key in (keys.cmd("DG1"), keys.agent_out("DG2"), keys.meas("DG3"), keys.clock):
-        z.put(key, b'{"not": "a valid message"')
+    """Malformed payloads on keys the processes listen to, each from the principal that may write it."""
+    for principal, key in (
+        ("agent-DG1", keys.cmd("DG1")),
+        ("agent-DG2", keys.agent_out("DG2")),
+        ("plant", keys.meas("DG3")),
+        ("plant", keys.clock),
+    ):
+        with open_as(cur, principal) as s:
+            s.put(key, b'{"not": "a valid message"')
 
 
 @pytest.fixture(scope="module")
@@ -70,7 +76,7 @@ def test_lockstep_over_zenoh_equals_the_in_process_reference(lockstep_runs):
     assert all(len(sps) == 7 for sps in ref.setpoints)
     assert assert_equal_to_reference(messages(tmp / "a" / "run.mcap"), ref) == 7 * 60
     # the malformed payloads were counted and ignored, not applied
-    events = [d for topic, _, _, d in read_messages(tmp / "a" / "run.mcap") if topic.endswith("/events")]
+    events = [d for topic, _, _, d in read_messages(tmp / "a" / "run.mcap") if "/events/" in topic]
     ignored = {e["source"] for e in events if e["text"].startswith("ignored: ")}
     assert {"plant/plant", "bridge/bridge", "agent/DG3"} <= ignored
     assert a["completed"] and a["refused_setpoints"] == 0
@@ -148,7 +154,7 @@ def test_kill_9_of_an_agent_mid_run(tmp_path):
     assert box["breaker"].ok and "60-61 opened" in box["breaker"].text
     assert res["sim_s"] == pytest.approx(1.5)
     rows = messages(tmp_path / "run" / "run.mcap")
-    events = [d for topic, _, _, d in read_messages(tmp_path / "run" / "run.mcap") if topic.endswith("/events")]
+    events = [d for topic, _, _, d in read_messages(tmp_path / "run" / "run.mcap") if "/events/" in topic]
     assert any(e["text"] == "agent DG4 left" for e in events)
     # the periods at which the run recorded the faults (the kill lands a few periods after 0.2 s)
     seqs = lambda suffix: [d["seq"] for topic, ds in rows.items() if topic.endswith(suffix) for d in ds]

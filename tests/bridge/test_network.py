@@ -130,7 +130,7 @@ def test_lockstep_protocol(scenario, endpoint, session):
     tokens = {dg: session.liveliness().declare_token(keys.alive("agent", dg)) for dg in agents}
     proc = start_bridge(scenario, endpoint, run, session)
     try:
-        col.wait(lambda k, p: k == keys.events and b"joined" in p, n=3)
+        col.wait(lambda k, p: k == keys.events("bridge", "bridge") and b"joined" in p, n=3)
         pub = lambda key, msg: session.put(key, M.encode(msg), congestion_control=zenoh.CongestionControl.BLOCK)
 
         def period(k, senders, live=agents):
@@ -163,7 +163,7 @@ def test_lockstep_protocol(scenario, endpoint, session):
         # a malformed payload and a message on another agent's key: counted, logged, ignored
         session.put(keys.agent_out("DG1"), b"not json")
         session.put(keys.agent_out("DG2"), M.encode(M.AgentOut("DG1", 2, 0.02)))
-        bad = col.wait(lambda k, p: k == keys.events and b"ignored: " in p, n=2)
+        bad = col.wait(lambda k, p: k == keys.events("bridge", "bridge") and b"ignored: " in p, n=2)
         assert b"agent/DG1/out" in bad[0][1] and b"agent/DG2/out" in bad[1][1] and b"another agent" in bad[1][1]
         n, dels, plant = period(2, [])
         assert n == {"DG1": 1, "DG2": 0, "DG3": 0} and [(d.src, d.dst, d.seq) for d in dels] == [("DG2", "DG1", 2)]

@@ -53,7 +53,8 @@ def test_sigterm_gives_finished_file(endpoint, session, tmp_path):
                 session.put(keys.meas(dg), M.encode(meas(dg, k)), congestion_control=BLOCK)
             session.put(keys.clock, M.encode(M.Clock(k, k * 0.01, time.time(), 1.0, 0, 0)), congestion_control=BLOCK)
         for k in range(20):
-            session.put(keys.events, M.encode(M.Event(0.5, "test", f"event {k}")), congestion_control=BLOCK)
+            event = M.encode(M.Event(0.5, "test", f"event {k}"))
+            session.put(keys.events("agent", "DG1"), event, congestion_control=BLOCK)
             session.put(f"{keys.root}/custom/thing", json.dumps({"a": k}), congestion_control=BLOCK)
         session.put(keys.clock, b"garbage", congestion_control=BLOCK)
         tok.undeclare()
@@ -71,7 +72,8 @@ def test_sigterm_gives_finished_file(endpoint, session, tmp_path):
         metadata = {m.name: m.metadata for m in r.iter_metadata()}
     short = {t.removeprefix(keys.root + "/"): n for t, n in counts.items()}
     assert short.pop("alive") >= 2  # DG1 put and delete (and the recorder's own token)
-    assert short.pop("events") == 21  # the test's 20 and the recorder's own "started"
+    assert short.pop("events/agent/DG1") == 20
+    assert short.pop("events/recorder/recorder") == 1  # its own "started"
     assert short == {"plant/meas/DG1": 100, "plant/meas/DG2": 100, "plant/clock": 100, "custom/thing": 20, "bad": 1}
     meas_schema = summary.schemas[topics[keys.meas("DG1")].schema_id]
     assert meas_schema.name == "Meas" and meas_schema.encoding == "jsonschema"

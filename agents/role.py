@@ -25,19 +25,24 @@ The agent ends on a stop (signal or ``Control("stop")``) or when the plant leave
 from __future__ import annotations
 
 import math
+import time
+from collections import Counter
 
 import msgspec
 from gridswarm.agents import blackstart as B
+from gridswarm.agents import plausible
 from gridswarm.agents.blackstart_dg import BlackStartDG
 from gridswarm.agents.incremental import IncrementalAgent
 from gridswarm.agents.secondary import Broadcast, SecondaryAgent
 from gridswarm.agents.sync import SyncLeader
 from gridswarm.bridge import messages as M
+from gridswarm.bridge.lag import Lag
 from gridswarm.bridge.role import Role
 
 from gridswarm.scenario import Scenario
 
 _T_EPS = 1e-9  # [s] tolerance on t >= t_next for t = k T_s in floating point
+PERIOD_SEQ = (M.Consensus, M.Incremental, B.ControlData)  # payloads whose seq is the sender's period k
 
 
 def payload(dg: str, b) -> M.Consensus | M.Incremental:
@@ -72,7 +77,13 @@ class AgentCore:
     last two iterations every ``retransmit_s`` without progress (a lost message is sent again; a
     neighbour is never more than one iteration ahead, and the receivers drop duplicates), until it
     and all its neighbours are done. In-neighbours that have left the run are left out of the next
-    run (they leave every neighbour's graph together, which keeps it balanced)."""
+    run (they leave every neighbour's graph together, which keeps it balanced).
+
+    Every delivery is checked first (``agents/plausible.py``): one with a non-finite or
+    out-of-range value, a period index from the future or a dispatch run that has not begun is
+    counted per sender (``implausible``), noted for the log (``notes``: the first and every
+    ``plausible.LOG_EVERY``-th per sender) and dropped, as if the sender had been silent: the laws
+    keep its last good value, and its next genuine message is taken again."""
 
     def __init__(self, sc: Scenario, dg: str):
         swarm = sc.needs_swarm()
@@ -106,6 +117,9 @@ class AgentCore:
         self.ed_applied = -1  # the run whose result the secondary has
         self.ed_reported: tuple = ()  # (run, k, done) of the last DispatchStatus
         self.request_id = 0  # the sync leader's close requests so far
+        self.bounds = plausible.bounds_of(sc)
+        self.implausible: Counter[str] = Counter()  # deliveries dropped as implausible, per sender
+        self.notes: list[str] = []  # what the role should log (implausible deliveries, rate-limited)
 
     # -- the secondary law's neighbours (liveness) -----------------------------------------------
     @property
@@ -124,7 +138,7 @@ class AgentCore:
 
     def counters(self) -> dict:
         law = self.law
-        out = dict(sent=law.sent, received=law.received, ignored=law.ignored)
+        out = dict(sent=law.sent, received=law.received, ignored=law.ignored, implausible=dict(self.implausible))
         if self.ed is not None:
             out.update(dispatch_runs=self.run + 1, dispatch_sent=self.ed_sent, dispatch_resent=self.ed_resent)
         if self.blackstart is not None:
@@ -138,7 +152,7 @@ class AgentCore:
     ) -> tuple[M.AgentOut, M.SetPoint, list]:
         """Period ``meas.seq``; ``up``: in a black start, the neighbours whose link is up."""
         # one order whatever the arrival order across links (each link keeps its own order)
-        deliveries = sorted(deliveries, key=lambda d: d.src)
+        deliveries = sorted((d for d in deliveries if self.plausible(d, meas.seq)), key=lambda d: d.src)
         if self.blackstart is not None:
             return self.black_start_step(meas, deliveries, up)
         reports = [d.msg for d in deliveries if isinstance(d.msg, (M.Consensus, M.Incremental))]
@@ -164,6 +178,24 @@ class AgentCore:
             M.SetPoint(self.dg, meas.seq, meas.t, out.omega_star, out.e_star),
             status,
         )
+
+    def plausible(self, d: M.Delivery, k: int) -> bool:
+        """Whether delivery ``d`` may reach the laws at period k; if not, it is counted and noted."""
+        msg = d.msg
+        why = plausible.implausible(msg, self.bounds)
+        if why is None and isinstance(msg, PERIOD_SEQ):
+            why = plausible.future(msg.seq, k, self.bounds)
+        if why is None and isinstance(msg, M.Dispatch) and not 0 <= msg.run <= self.run + 1:
+            why = f"dispatch run {msg.run} while run {self.run} is the newest begun"
+        if why is None:
+            return True
+        self.implausible[d.src] += 1
+        n = self.implausible[d.src]
+        if n == 1 or n % plausible.LOG_EVERY == 0:
+            self.notes.append(
+                f"implausible {type(msg).__name__} #{n} from {d.src} dropped (its last good value is kept): {why}"
+            )
+        return False
 
     def black_start_step(self, meas: M.Meas, deliveries: list[M.Delivery], up: tuple[str, ...] | None):
         assert self.blackstart is not None
@@ -256,9 +288,12 @@ class AgentRole(Role):
         self.core = AgentCore(scenario, dg)
         self.dg, self.lockstep = dg, mode == "lockstep"
         self.meas: dict[int, M.Meas] = {}  # lockstep buffers by period
+        self.meas_sent: dict[int, float] = {}  # when the plant put each [s, monotonic]
         self.ticks: dict[int, M.Tick] = {}
         self.deliveries: dict[int, list[M.Delivery]] = {}
         self.received: list[M.Delivery] = []  # realtime: deliveries since the last step
+        self.pending: tuple[M.Meas, float] | None = None  # realtime: the newest measurement not stepped yet
+        self.meas_age = Lag()  # [wall s] from the plant's put of a measurement to the step on it
         self.last_seq = -1
         self.steps = self.stale = 0
         self.plant_seen = False
@@ -276,39 +311,50 @@ class AgentRole(Role):
         self.pub_status = self.publisher(k.dispatch_status(self.dg), express=False)
         self.pub_sync = self.publisher(k.sync_status(self.dg), express=False)
         self.pub_blackstart = self.publisher(k.blackstart_status(self.dg), express=False)
-        self.listen(k.meas(self.dg), "Meas")
+        self.listen(k.meas(self.dg), "Meas", timed=True)
         self.listen(k.tick(self.dg), "Tick")
         for src in self.sources:
             self.listen(k.link(src, self.dg), "Delivery")
         self.listen_alive()
 
     def counters(self) -> dict:
-        return dict(steps=self.steps, stale=self.stale, malformed=self.malformed, **self.core.counters())
+        return dict(
+            steps=self.steps,
+            stale=self.stale,
+            malformed=self.malformed,
+            meas_age_s=self.meas_age.report(),
+            **self.core.counters(),
+        )
 
     def main(self) -> int:
         while not self.stop.is_set():
             item = self.next(0.1)
-            if item is None:
-                continue
-            if item.tag == "alive":
-                if self.on_alive(item.key, item.data):
-                    return 0
-                continue
-            msg = self.decode(item, {"Meas": M.Meas, "Tick": M.Tick, "Delivery": M.Delivery}[item.tag])
-            if msg is None:
-                continue
-            if getattr(msg, "dg", self.dg) != self.dg or getattr(msg, "dst", self.dg) != self.dg:
-                self.bad(f"{item.key}: {item.tag} addressed to another DG: {msg}")
-            elif self.lockstep:
-                self.lockstep_item(item.key, msg)
-            elif isinstance(msg, M.Delivery):
-                self.received.append(msg)
-            elif isinstance(msg, M.Tick):
-                self.up = msg.up
-            elif msg.seq > self.last_seq:
-                self.step(self.newest(msg), self.received, self.up)
+            if item is not None and self.take(item):
+                return 0
+            if self.pending is not None and self.inbox.empty():  # realtime: nothing newer queued
+                (meas, sent_at), self.pending = self.pending, None
+                self.step(meas, self.received, self.up, sent_at)
                 self.received = []
         return 0
+
+    def take(self, item) -> bool:
+        """Handle one inbox item; True when the plant has left the run."""
+        if item.tag == "alive":
+            return self.on_alive(item.key, item.data)
+        msg = self.decode(item, {"Meas": M.Meas, "Tick": M.Tick, "Delivery": M.Delivery}[item.tag])
+        if msg is None:
+            return False
+        if getattr(msg, "dg", self.dg) != self.dg or getattr(msg, "dst", self.dg) != self.dg:
+            self.bad(f"{item.key}: {item.tag} addressed to another DG: {msg}")
+        elif self.lockstep:
+            self.lockstep_item(item.key, msg, item.sent_at)
+        elif isinstance(msg, M.Delivery):
+            self.received.append(msg)
+        elif isinstance(msg, M.Tick):
+            self.up = msg.up
+        else:
+            self.newest(msg, item.sent_at)
+        return False
 
     def on_alive(self, who: str, up: bool) -> bool:
         """Track the plant and (realtime) the in-neighbours; True when the plant has left."""
@@ -322,29 +368,25 @@ class AgentRole(Role):
             self.notice(ident, up)
         return False
 
-    def newest(self, meas: M.Meas) -> M.Meas:
-        """Realtime: the newest measurement among ``meas`` and those already queued (the older are
-        dropped and counted); the deliveries queued meanwhile are kept for this step."""
-        later = []
-        while (item := self.next(0)) is not None:
-            if item.tag == "Meas" and (m := self.decode(item, M.Meas)) is not None and m.dg == self.dg:
-                if m.seq > meas.seq:
-                    meas = m
-                self.stale += 1
-            elif item.tag == "Delivery" and (d := self.decode(item, M.Delivery)) is not None and d.dst == self.dg:
-                self.received.append(d)
-            else:
-                later.append(item)
-        for item in later:
-            self.inbox.put(item)
-        return meas
+    def newest(self, meas: M.Meas, sent_at: float) -> None:
+        """Realtime: keep ``meas`` for the next step if it is the newest measurement; an older one,
+        or the one it replaces, is dropped and counted as ``stale`` (the step waits until nothing
+        is queued, so a measurement that arrives while a step is computed replaces its
+        predecessor too, and a late agent catches up instead of answering the past)."""
+        newest = self.pending[0].seq if self.pending is not None else self.last_seq
+        if meas.seq <= newest:
+            self.stale += 1
+            return
+        if self.pending is not None:
+            self.stale += 1
+        self.pending = (meas, sent_at)
 
-    def lockstep_item(self, key: str, msg) -> None:
+    def lockstep_item(self, key: str, msg, sent_at: float) -> None:
         if msg.seq <= self.last_seq:
             return self.bad(f"{key}: stale {type(msg).__name__} seq {msg.seq} (last stepped {self.last_seq})")
         k = msg.seq
         if isinstance(msg, M.Meas):
-            self.meas[k] = msg
+            self.meas[k], self.meas_sent[k] = msg, sent_at
         elif isinstance(msg, M.Tick):
             self.ticks[k] = msg
         else:
@@ -353,8 +395,8 @@ class AgentRole(Role):
             self.t = self.meas[k].t
             for j in self.core.a:
                 self.notice(j, j not in self.ticks[k].dead)
-            self.step(self.meas.pop(k), self.deliveries.pop(k, []), self.ticks[k].up)
-            for buf in (self.meas, self.ticks, self.deliveries):
+            self.step(self.meas.pop(k), self.deliveries.pop(k, []), self.ticks[k].up, self.meas_sent.pop(k))
+            for buf in (self.meas, self.meas_sent, self.ticks, self.deliveries):
                 for j in [j for j in buf if j <= k]:
                     del buf[j]
 
@@ -364,9 +406,14 @@ class AgentRole(Role):
             (self.core.restore_neighbour if alive else self.core.drop_neighbour)(j)
             self.event(f"in-neighbour {j} {'back in' if alive else 'left'} the consensus sums")
 
-    def step(self, meas: M.Meas, deliveries: list[M.Delivery], up: tuple[str, ...] | None = None) -> None:
+    def step(self, meas: M.Meas, deliveries: list[M.Delivery], up: tuple[str, ...] | None, sent_at: float) -> None:
+        """Period ``meas.seq``; ``sent_at``: when the plant put ``meas`` [s, monotonic], for its age."""
         self.t = meas.t
+        self.meas_age.add(time.monotonic() - sent_at)
         out, sp, status = self.core.step(meas, deliveries, up)
+        for note in self.core.notes:
+            self.event(note, "warn")
+        self.core.notes.clear()
         self.pub_out.put(M.encode(out))
         self.pub_cmd.put(M.encode(sp))
         for s in status:

@@ -12,9 +12,15 @@ enqueue, so there is no shared state and no lock.
   timestamp); ``Delivery.seq = 0`` and ``t_delivered = t_sent + elapsed wall time * scale``.
   The loop sleeps until the next due message.
 
-Messages to an agent that has left are dropped at delivery. ``LinkStats`` go out about once a wall
-second and at the end; every change of a link (a scheduled [[links.event]] or an ``admin/links``
-query) is an ``Event``. The bridge ends on a stop or when the plant leaves the run.
+What an agent sends is checked before it is queued (``agents/plausible.py``): an ``AgentOut`` with
+a non-finite or out-of-range value, or a period from the future, is not forwarded at all (counted
+per sender as ``implausible``, one event for the first and every ``LOG_EVERY``-th). Messages to an
+agent that has left (its liveliness token is gone) are dropped at delivery and counted as
+``to_dead``, in both modes. The achieved link delay (put by the sender to release here, sim s) is
+kept as a streaming histogram and reported in the counters beside the configured one.
+``LinkStats`` go out about once a wall second and at the end; every change of a link (a scheduled
+[[links.event]] or an ``admin/links`` query) is an ``Event``. The bridge ends on a stop or when
+the plant leaves the run.
 """
 
 from __future__ import annotations
@@ -22,7 +28,10 @@ from __future__ import annotations
 import time
 from collections import Counter
 
+from gridswarm.agents import blackstart as B
+from gridswarm.agents import plausible
 from gridswarm.bridge import messages as M
+from gridswarm.bridge.lag import Lag
 from gridswarm.bridge.links import LinkEmulator
 from gridswarm.bridge.role import Item, Role
 from gridswarm.bridge.routes import DSO, PCC, Routes
@@ -61,6 +70,11 @@ class BridgeRole(Role):
         self.scheduled = list(swarm.links.events)  # [[links.event]], by time
         self.plant_seen = False
         self.ended = False
+        self.bounds = plausible.bounds_of(scenario)
+        self.k: int | None = None  # the newest period the plant has announced (None: no Clock yet)
+        self.implausible: Counter[str] = Counter()  # AgentOuts not forwarded, per sender
+        self.to_dead = 0  # deliveries dropped because their receiver has left
+        self.delay = Lag()  # achieved link delay [sim s]
 
     def declare(self) -> None:
         k = self.keys
@@ -72,9 +86,17 @@ class BridgeRole(Role):
         self.serve(k.admin_links, "query")
 
     def counters(self) -> dict:
+        links = self.emu.state()
         return dict(
             malformed=self.malformed,
-            links={f"{s.src}->{s.dst}": (s.sent, s.delivered, s.dropped) for s in self.emu.state()},
+            links={f"{s.src}->{s.dst}": (s.sent, s.delivered, s.dropped) for s in links},
+            implausible=dict(self.implausible),
+            to_dead=self.to_dead,
+            link_delay_s=dict(  # configured: the mean expected delay and the largest possible one
+                configured=round(sum(s.delay_s + s.jitter_s / 2 for s in links) / len(links), 6) if links else None,
+                configured_max=max((s.delay_s + s.jitter_s for s in links), default=None),
+                achieved=self.delay.report(),
+            ),
         )
 
     def put(self, key: str, msg) -> None:
@@ -117,7 +139,24 @@ class BridgeRole(Role):
             return self.on_clock(msg, item.sent_at)
         if msg.src != item.key.split("/")[-2]:
             return self.bad(f"{item.key}: AgentOut from {msg.src!r} on another agent's key")
+        why = self.implausible_out(msg)
+        if why is not None:
+            self.implausible[msg.src] += 1
+            n = self.implausible[msg.src]
+            if n == 1 or n % plausible.LOG_EVERY == 0:
+                self.event(f"implausible AgentOut #{n} of {msg.src} not forwarded: {why}", "warn")
+            return self.answered(msg)
         self.on_out(msg, item.sent_at)
+
+    def implausible_out(self, out: M.AgentOut) -> str | None:
+        """Why ``out`` must not be forwarded: a period from the future, or a message of it with an
+        implausible value or period (``agents/plausible.py``); None when it may go. Periods are
+        judged once the plant's first Clock is in."""
+        seqs = [out.seq] + [m.seq for m in out.msgs if isinstance(m, (M.Consensus, M.Incremental, B.ControlData))]
+        for seq in seqs if self.k is not None else ():
+            if (why := plausible.future(seq, self.k, self.bounds)) is not None:
+                return why
+        return next((w for m in out.msgs if (w := plausible.implausible(m, self.bounds)) is not None), None)
 
     def on_alive(self, who: str, up: bool) -> None:
         role, _, dg = who.partition("/")
@@ -142,7 +181,7 @@ class BridgeRole(Role):
             self.finish_period()
 
     def on_clock(self, c: M.Clock, t_sent: float) -> None:
-        self.t = c.t
+        self.t, self.k = c.t, max(self.k or 0, c.seq)
         if c.done:  # the run's last Clock closes it: no period follows, nothing to release or tick
             return
         self.apply_scheduled(c.t)
@@ -163,7 +202,8 @@ class BridgeRole(Role):
             )
         n: Counter[str] = Counter()
         for d in self.emu.due(c.t, self.routes.link_up):
-            if d.dst in self.live:
+            if self.deliverable(d.dst):
+                self.delay.add(c.t - d.t_sent)
                 self.put(self.keys.link(d.src, d.dst), M.Delivery(d.src, d.dst, c.seq, d.t_sent, c.t, d.msg))
                 n[d.dst] += 1
         if c.pcc is not None and self.routes.sync_leader is not None:  # queued after the release: >= 1 period
@@ -190,6 +230,10 @@ class BridgeRole(Role):
                 self.emu.send(out.src, out.t, msg, dsts)
             else:
                 self.emu.send(out.src, t_sent * self.scale, (out.t, msg), dsts)
+        self.answered(out)
+
+    def answered(self, out: M.AgentOut) -> None:
+        """Lockstep: ``out.src`` has answered for its period (forwarded or not)."""
         if self.period is not None and out.seq == self.period[0]:
             self.period[1].discard(out.src)
             self.finish_period()
@@ -205,10 +249,18 @@ class BridgeRole(Role):
         now = time.monotonic() * self.scale
         for d in self.emu.due(now, self.routes.link_up):
             t_sent, msg = d.msg
-            if d.dst in self.live:
+            if self.deliverable(d.dst):
+                self.delay.add(now - d.t_sent)
                 self.put(
                     self.keys.link(d.src, d.dst), M.Delivery(d.src, d.dst, 0, t_sent, t_sent + now - d.t_sent, msg)
                 )
+
+    def deliverable(self, dst: str) -> bool:
+        """Whether ``dst`` is still in the run; a delivery to one that has left is counted and dropped."""
+        if dst in self.live:
+            return True
+        self.to_dead += 1
+        return False
 
     # -- link changes --------------------------------------------------------------------------
     def on_query(self, query) -> None:

@@ -3,8 +3,8 @@ checks, operations, readings. The plant role (plant/role.py) wraps it in a proce
 in-process reference (gridswarm/app/reference.py) drives the very same object.
 
 Set points for DG i are accepted only from agent i's key, when finite, inside the configured
-ranges, and current (lockstep: for this very period; realtime: newer than the last one accepted
-and at most ``stale_periods`` old). A refused set point is counted; the last good one stays in
+ranges, and current (lockstep: for this very period; realtime: in [k - stale_periods, k] and
+newer than the last one accepted). A refused set point is counted; the last good one stays in
 force, and so it does when an agent goes silent. For the black start of Chapter 6 the plant also
 operates each DG's own contactor on request (``contactor``: forced onto a dead bus, else only in
 synchronism) and says which PCCs are energised (``powered``). Units: pu on the case bases, seconds.
@@ -221,7 +221,15 @@ class PlantCore:
             return f"{c.dg}: contactor request {c.contactor!r} is none of 'close', 'force'"
         if lockstep and c.seq != self.k:
             return f"{c.dg}: set point for period {c.seq} during period {self.k}"
-        if c.seq <= self.last_seq[c.dg] or self.k - c.seq > s.stale_periods:
+        return self.check_age(c)
+
+    def check_age(self, c: Command) -> str | None:
+        """Why ``c`` is not current in realtime, or None: its period must lie in [k - W, k] with W =
+        ``stale_periods`` (a set point for a period the plant has not published is forged: taken,
+        it would make every genuine one look stale) and be newer than the last one applied."""
+        if c.seq > self.k:
+            return f"{c.dg}: set point for period {c.seq} from the future (now {self.k})"
+        if c.seq <= self.last_seq[c.dg] or self.k - c.seq > self.settings.stale_periods:
             return f"{c.dg}: stale set point (period {c.seq}, now {self.k})"
         return None
 

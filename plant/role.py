@@ -24,6 +24,7 @@ import time
 
 from gridswarm.agents.sync import SyncParams, closing_conditions
 from gridswarm.bridge import messages as M
+from gridswarm.bridge.lag import Lag
 from gridswarm.bridge.role import Item, Role
 from gridswarm.plant.core import Command, PccReading, PlantCore, Readings
 
@@ -167,6 +168,9 @@ class PlantRole(Role):
         self.answered: set[str] = set()  # lockstep: agents that answered for the current period
         self.ticks: set[int] = set()  # lockstep: periods the bridge has closed
         self.misses, self.late_max, self.rtf = 0, 0.0, 0.0
+        self.published: dict[int, int] = {}  # period -> when its measurements went out [ns since the epoch]
+        self.setpoint_age = Lag()  # [wall s] from the measurements of period k to a set point for k
+        self.refused_late = 0  # set points refused for being older than stale_periods
 
     def declare(self) -> None:
         k = self.keys
@@ -183,6 +187,8 @@ class PlantRole(Role):
             periods=self.core.k,
             deadline_misses=self.misses,
             refused=dict(self.core.refused),
+            refused_late=self.refused_late,
+            setpoint_age_s=self.setpoint_age.report(),
             contactor_refused=dict(self.core.contactor_refused),
             malformed=self.malformed,
         )
@@ -223,7 +229,7 @@ class PlantRole(Role):
         elif item.tag == "cmd":
             sp = self.decode(item, M.SetPoint)
             if sp is not None:
-                self.on_setpoint(item.key.rsplit("/", 1)[-1], sp)
+                self.on_setpoint(item.key.rsplit("/", 1)[-1], sp, item.received_ns)
         elif item.tag == "tick":
             tick = self.decode(item, M.Tick)
             if tick is not None:
@@ -241,12 +247,16 @@ class PlantRole(Role):
         if who.startswith("agent/") and self.core.k > 0:
             self.event(f"{who} left at t = {self.core.t:.3f} s: its converter holds its last set point", "warn")
 
-    def on_setpoint(self, key_dg: str, sp: M.SetPoint) -> None:
+    def on_setpoint(self, key_dg: str, sp: M.SetPoint, received_ns: int) -> None:
         c = command(sp)
+        if c.dg == key_dg and c.seq in self.published:
+            self.setpoint_age.add((received_ns - self.published[c.seq]) * 1e-9)
         why = self.core.check(key_dg, c, self.lockstep)
         held = self.pending.get(c.dg)
         if why is None and held is not None and held.seq >= c.seq:
             why = f"{c.dg}: stale set point (period {c.seq}, period {held.seq} already taken)"
+        if why is not None and c.dg == key_dg and c.seq < self.core.k - self.core.settings.stale_periods:
+            self.refused_late += 1
         if self.lockstep and c.dg == key_dg and c.seq == self.core.k:
             self.answered.add(key_dg)
         if why is None:
@@ -290,7 +300,10 @@ class PlantRole(Role):
         c = self.core
         if self.sync is not None:
             c.pcc()  # the grid breaker's measurement of this period: in the Clock, and for closing
-        for dg, msg in zip(c.names, meas_messages(c.k, c.t, c.names, c.readings())):
+        msgs = meas_messages(c.k, c.t, c.names, c.readings())
+        self.published[c.k] = time.time_ns()
+        self.published.pop(c.k - c.settings.stale_periods - 1, None)
+        for dg, msg in zip(c.names, msgs):
             self.pub_meas[dg].put(M.encode(msg))
         if c.k % c.settings.profile_every == 0:
             bus, v = c.profile()

@@ -21,6 +21,7 @@ WIRE = {
     "gridswarm.bridge.session",
     "gridswarm.bridge.links",
     "gridswarm.bridge.routes",
+    "gridswarm.bridge.lag",
 }
 SKELETON = "gridswarm.bridge.role"
 MIDDLEWARE = {"zenoh", "mcap", "rerun"}  # what layer 1 must not import

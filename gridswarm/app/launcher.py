@@ -21,6 +21,7 @@ run, endpoint, agents, folder, launcher pid) lets ``gridswarm links`` find it.
 
 from __future__ import annotations
 
+import ast
 import json
 import os
 import shutil
@@ -41,6 +42,7 @@ from gridswarm.bridge.session import open_session
 from gridswarm.errors import InputError, RunError
 from gridswarm.scenario import Scenario
 
+STOPPED = "stopped: "  # the skeleton's last event of a role, with its counters (bridge/role.py)
 ESSENTIAL = ("plant", "bridge", "recorder", "router")  # the run cannot go on without these
 POLL = 0.1  # [wall s] how often the launcher looks at its children
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
@@ -185,6 +187,7 @@ class Launcher:
         self.blackstart_raw: list[bytes] = []
         self.dso_raw: list[bytes] = []
         self.out_raw: list[bytes] = []
+        self.stopped: dict[str, str] = {}  # source: the text of its "stopped" event (its counters)
         self.has_dso = sc.sync is not None or sc.blackstart is not None
         self.changes = set(change_periods(sc)) if sc.dispatch is not None else set()
         self.alive: set[str] = set()
@@ -299,6 +302,14 @@ class Launcher:
     def on_dispatch(self, s: zenoh.Sample) -> None:
         self.dispatch_raw.append(s.payload.to_bytes())
 
+    def on_event(self, s: zenoh.Sample) -> None:
+        try:
+            e = M.decode(M.Event, s.payload.to_bytes())
+        except M.BadMessage:
+            return
+        if e.text.startswith(STOPPED):
+            self.stopped[e.source] = e.text[len(STOPPED) :]
+
     # -- the run -------------------------------------------------------------------------------
     def run(self) -> dict:
         ended_by, interrupted, cpu = "completed", False, {}
@@ -360,6 +371,7 @@ class Launcher:
                 z.declare_subscriber(f"{k.root}/agent/*/dispatch", self.on_dispatch),
                 z.declare_subscriber(f"{k.root}/agent/*/sync", self.on_sync),
                 z.declare_subscriber(k.dso_out, self.on_dso),
+                z.declare_subscriber(k.events, self.on_event),
             ]
             if self.sc.blackstart is not None:
                 subs += [
@@ -491,6 +503,12 @@ class Launcher:
             self.seen.series.setdefault(m.dg, []).append((m.t, m.p_f, m.q_f, m.freq))
             if self.sc.blackstart is not None:
                 self.seen.trace.setdefault(m.dg, []).append(m)
+        for source, text in self.stopped.items():
+            try:
+                self.seen.counters[source] = ast.literal_eval(text)
+            except (ValueError, SyntaxError):
+                pass  # not a role's counters (the skeleton writes them as a Python literal)
+        self.seen.scale = self.scale
         files = [str(self.folder / "run.mcap"), str(self.folder / "summary.json")]
         self.seen.lost = [c.name for c in self.children if c.role == "agent" and c.died_at_s is not None]
         result = summary(self.sc, self.seen, self.mode, self.seed, time.monotonic() - self.t0, files)

@@ -2,7 +2,8 @@
 
 Errors at the end of the run, in pu: the frequency against omega_ref, the spread of m_P P and of
 n_Q Q (the sharing rules of Section 2.7), the |v| spread; messages per link; deadline misses and
-refused set points.
+refused set points; the end-to-end lag the roles measured (wall clock, never an input of a law)
+and, in realtime, whether the run was degraded by it.
 """
 
 from __future__ import annotations
@@ -44,6 +45,8 @@ class Observed:
     outs: list[M.AgentOut] = field(default_factory=list)  # black start: what the agents sent (with messages)
     switches: list[tuple[float, dict[str, bool]]] = field(default_factory=list)  # black start: (t, state) on change
     lost: list[str] = field(default_factory=list)  # the agents (and "dso") whose process died during the run
+    counters: dict[str, dict] = field(default_factory=dict)  # "plant/plant", "agent/DG1", ...: the role's counters
+    scale: float = 1.0  # realtime: sim seconds per wall second
 
 
 def summary(sc: Scenario, seen: Observed, mode: str, seed: int, wall_s: float, files: list[str]) -> dict:
@@ -69,11 +72,70 @@ def summary(sc: Scenario, seen: Observed, mode: str, seed: int, wall_s: float, f
         deadline_misses=seen.deadline_misses,
         late_max_s=seen.late_max_s,
         refused_setpoints=seen.refused,
+        **lag_summary(sc, seen, mode),
         files=files,
         **({"dispatch": dispatch_summary(sc, seen)} if sc.dispatch is not None else {}),
         **({"sync": sync_summary(sc, seen)} if sc.sync is not None else {}),
         **({"blackstart": black_start(sc, seen)} if sc.blackstart is not None else {}),
     )
+
+
+def lag_summary(sc: Scenario, seen: Observed, mode: str) -> dict:
+    """``lag``: the measurement age at the agents (the worst agent's p50, p99 and max, and each
+    agent's), the set-point age at the plant [wall s] and the link delay, configured and achieved
+    [sim s], from the roles' "stopped" counters (None where a role did not report); ``rejected``:
+    what the receivers dropped as implausible (agents per sender, the bridge per sender) or sent to
+    an agent that had left. ``degraded`` (realtime only; ``degraded_why`` says why): an age's p99
+    above one control period of wall time (T_s / scale), the link delay's p99 above the largest
+    configured delay plus one period, deadline misses, or set points refused for their age."""
+    agents = {dg: seen.counters[f"agent/{dg}"] for dg in sc.needs_swarm().agents if f"agent/{dg}" in seen.counters}
+    ages = {dg: c.get("meas_age_s") or {} for dg, c in agents.items()}
+    worst = lambda key: max((a[key] for a in ages.values() if a.get(key) is not None), default=None)
+    plant, bridge = seen.counters.get("plant/plant", {}), seen.counters.get("bridge/bridge", {})
+    sp = plant.get("setpoint_age_s") or {}
+    link = bridge.get("link_delay_s") or {}
+    achieved = link.get("achieved") or {}
+    lag = dict(
+        meas_age_at_agent_s=dict(p50=worst("p50"), p99=worst("p99"), max=worst("max"), per_agent=ages),
+        setpoint_age_at_plant_s={k: sp.get(k) for k in ("p50", "p99", "max")},
+        link_delay_s=dict(
+            configured=link.get("configured"),
+            configured_max=link.get("configured_max"),
+            achieved_p50=achieved.get("p50"),
+            achieved_p99=achieved.get("p99"),
+            achieved_max=achieved.get("max"),
+        ),
+    )
+    rejected = dict(
+        by_agents={dg: c.get("implausible", {}) for dg, c in agents.items()},
+        by_bridge=bridge.get("implausible", {}),
+        to_dead=bridge.get("to_dead"),
+        stale_meas={dg: c.get("stale") for dg, c in agents.items()},
+        refused_late=plant.get("refused_late"),
+    )
+    why = degraded_why(sc, seen, lag, plant) if mode == "realtime" else []
+    return dict(lag=lag, rejected=rejected, degraded=bool(why), degraded_why=why)
+
+
+def degraded_why(sc: Scenario, seen: Observed, lag: dict, plant: dict) -> list[str]:
+    swarm = sc.needs_swarm()
+    period_wall = swarm.plant.period_s / seen.scale
+    why = []
+    for name in ("meas_age_at_agent_s", "setpoint_age_at_plant_s"):
+        p99 = lag[name]["p99"]
+        if p99 is not None and p99 > period_wall:
+            why.append(f"{name} p99 = {p99:g} s > one control period ({period_wall:g} s)")
+    link = lag["link_delay_s"]
+    if link["achieved_p99"] is not None and link["achieved_p99"] > link["configured_max"] + swarm.plant.period_s:
+        why.append(
+            f"link delay p99 = {link['achieved_p99']:g} s > the largest configured one + one period "
+            f"({link['configured_max']:g} + {swarm.plant.period_s:g} s)"
+        )
+    if seen.deadline_misses:
+        why.append(f"{seen.deadline_misses} deadline misses")
+    if plant.get("refused_late"):
+        why.append(f"{plant['refused_late']} set points refused for their age")
+    return why
 
 
 def black_start(sc: Scenario, seen: Observed) -> dict:

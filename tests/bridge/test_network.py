@@ -118,7 +118,7 @@ def stop_proc(proc):
 
 
 def consensus(src, k):
-    return M.Consensus(src, k, k * 0.01, 1.0, 0.1 * k, 0.0, 1.0)
+    return M.Consensus(src, k, k * 0.01, 1.0, 1e-4 * k, 0.0, 1.0)
 
 
 @pytest.mark.zenoh

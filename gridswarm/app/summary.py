@@ -85,7 +85,8 @@ def lag_summary(sc: Scenario, seen: Observed, mode: str) -> dict:
     agent's), the set-point age at the plant [wall s] and the link delay, configured and achieved
     [sim s], from the roles' "stopped" counters (None where a role did not report); ``rejected``:
     what the receivers dropped as implausible (agents per sender, the bridge per sender) or sent to
-    an agent that had left. ``degraded`` (realtime only; ``degraded_why`` says why): an age's p99
+    an agent that had left, the measurements the agents dropped as stale, the set points the plant
+    refused (per converter; for their age). ``degraded`` (realtime only; ``degraded_why`` says why): an age's p99
     above one control period of wall time (T_s / scale), the link delay's p99 above the largest
     configured delay plus one period, deadline misses, or set points refused for their age."""
     agents = {dg: seen.counters[f"agent/{dg}"] for dg in sc.needs_swarm().agents if f"agent/{dg}" in seen.counters}
@@ -111,6 +112,7 @@ def lag_summary(sc: Scenario, seen: Observed, mode: str) -> dict:
         by_bridge=bridge.get("implausible", {}),
         to_dead=bridge.get("to_dead"),
         stale_meas={dg: c.get("stale") for dg, c in agents.items()},
+        setpoints_by_dg=plant.get("refused"),
         refused_late=plant.get("refused_late"),
     )
     why = degraded_why(sc, seen, lag, plant) if mode == "realtime" else []

@@ -1,0 +1,70 @@
+"""Forged traffic in a real realtime run: every receiver rejects what it must not use.
+
+A separate Zenoh session joins the run (same run, same router) and puts an ``AgentOut`` of DG1
+whose consensus value is 1e308 (for the bridge), two deliveries to DG2 that did not come through
+the bridge, one with omega = 1e308 and one from period 2**70 (for DG2), and a valid set point of
+DG1 for period 2**70 (for the plant). Each is counted once, no non-finite set point is sent, DG1's
+genuine set points are still applied, and the frequency follows the lockstep reference as closely
+as a realtime run does without faults.
+"""
+
+import math
+import threading
+
+import numpy as np
+import pytest
+from gridswarm.bridge import messages as M
+from swarm_helpers import launch, messages, when_running
+
+from gridswarm.app.reference import run_reference
+from gridswarm.scenario import SCENARIO_DIR, load_scenario
+
+pytestmark = [pytest.mark.zenoh, pytest.mark.slow, pytest.mark.realtime]
+
+SCENARIO = f'''extends = "{SCENARIO_DIR / "default.toml"}"
+[run]
+duration = 2.0
+step = 1e-4
+solver = "emt"
+[[events]]
+t = 0.3
+kind = "breaker"
+target = "L1"
+closed = true
+'''
+
+
+def _forge(z, keys, cur):
+    t = 0.8
+    huge = M.Consensus("DG1", 80, t, 1e308, 0.01, 0.01, 1.0)
+    z.put(keys.agent_out("DG1"), M.encode(M.AgentOut("DG1", 80, t, [huge])))
+    z.put(keys.link("DG1", "DG2"), M.encode(M.Delivery("DG1", "DG2", 0, t, t + 0.01, huge)))
+    future = M.Consensus("DG1", 2**70, t, 1.0, 0.01, 0.01, 1.0)
+    z.put(keys.link("DG1", "DG2"), M.encode(M.Delivery("DG1", "DG2", 0, t, t + 0.01, future)))
+    z.put(keys.cmd("DG1"), M.encode(M.SetPoint("DG1", 2**70, t, 1.0, 1.0)))
+
+
+def test_forged_values_and_periods_are_rejected_where_they_arrive(tmp_path):
+    path = tmp_path / "s.toml"
+    path.write_text(SCENARIO)
+    th = threading.Thread(target=when_running, args=(0.8, _forge), daemon=True)
+    th.start()
+    res = launch(str(path), mode="realtime", scale=1.0, seed=7, out=tmp_path / "rt")
+    th.join(10)
+    rej = res["rejected"]
+    assert rej["by_bridge"] == {"DG1": 1}
+    assert rej["by_agents"]["DG2"] == {"DG1": 2}
+    assert all(not r for dg, r in rej["by_agents"].items() if dg != "DG2")
+    assert rej["setpoints_by_dg"] == {"DG1": 1}  # the forged one only: DG1's genuine ones still go in
+    rows = messages(tmp_path / "rt" / "run.mcap")
+    cmds = [d for topic, ds in rows.items() if "/plant/cmd/" in topic for d in ds]
+    assert cmds and all(d["omega_star"] is not None and math.isfinite(d["omega_star"]) for d in cmds)
+    applied = [d["w_star"] for d in rows["/plant/meas/DG1"] if d["t"] > 1.0]
+    assert len(set(applied)) > 10  # DG1's set point keeps moving after the forgery
+    ref = run_reference(load_scenario(path), 2.0, seed=7)
+    rt = {(d["dg"], d["seq"]): d["freq"] for topic, ds in rows.items() if "/plant/meas/" in topic for d in ds}
+    ls = np.array([[m.freq for m in ms] for ms in ref.meas])
+    got = np.array([[rt[(m.dg, m.seq)] for m in ms] for ms in ref.meas])
+    assert np.max(np.abs(got - ls)) < 0.1 * np.max(np.abs(ls - 1.0))
+    assert res["lag"]["meas_age_at_agent_s"]["p50"] is not None
+    print(res["lag"], rej)

@@ -70,3 +70,20 @@ def test_agent_ignores_an_implausible_delivery_and_takes_the_next_genuine_one(ch
     _, sp, _ = core.step(meas(4, ts), [delivery(4, ts, omega=0.998)])
     assert core.law.held["DG1"].seq == 3 and core.law.held["DG1"].omega == 0.998  # taken again
     assert sp == twin.step(meas(4, ts), [delivery(4, ts, omega=0.998)])[1]
+
+
+def test_realtime_agent_steps_on_the_newest_measurement_and_counts_the_stale(ch3):
+    """Measurements queued behind each other, or arriving while a step is computed, are replaced by
+    the newest (counted stale); an older one after a step is dropped too."""
+    from gridswarm.agents.role import AgentRole
+    from gridswarm.bridge.messages import encode
+    from gridswarm.bridge.role import Item
+
+    ts = ch3.swarm.plant.period_s
+    role = AgentRole(ch3, "DG2", "t", "tcp/127.0.0.1:1", "realtime")
+    for k in (1, 2, 3):
+        role.take(Item("Meas", "gs/t/plant/meas/DG2", encode(meas(k, ts)), 0.0))
+    assert role.pending[0].seq == 3 and role.stale == 2
+    role.last_seq, role.pending = 3, None  # stepped on 3
+    role.take(Item("Meas", "gs/t/plant/meas/DG2", encode(meas(2, ts)), 0.0))
+    assert role.pending is None and role.stale == 3

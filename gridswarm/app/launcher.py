@@ -211,6 +211,7 @@ class Launcher:
         self.delivered = 0
         self.t0 = time.monotonic()
         self.state_file = state_dir() / f"{self.run_name}.json"
+        self.z: zenoh.Session | None = None  # the launcher's session while the run goes on
 
     # -- children ------------------------------------------------------------------------------
     def start(self, name: str, *args) -> None:
@@ -239,6 +240,7 @@ class Launcher:
             if c.exit_code == 0 and self.done and c.name != "router":  # complete: the roles end with the plant
                 continue
             c.died_at_s, c.died_wall_s = self.seen.t, round(time.monotonic() - self.t0, 3)
+            self.event(f"the {c.name} process ended ({exit_text(c.exit_code)}) at t = {self.seen.t:.3f} s", "error")
             if c.role in ESSENTIAL:
                 raise RunError(
                     f"the {c.name} process ended ({exit_text(c.exit_code)}) at t = {self.seen.t:.3f} s; see {c.log}"
@@ -248,6 +250,12 @@ class Launcher:
                 f"({exit_text(c.exit_code)}) at t = {self.seen.t:.3f} s; the run goes on without it",
                 file=sys.stderr,
             )
+
+    def event(self, text: str, level: str = "info") -> None:
+        """An event of the launcher's (on its own key), recorded with the run's."""
+        if self.z is not None:
+            event = M.Event(self.seen.t, "launcher/launcher", text, level)
+            self.z.put(self.keys.events("launcher", "launcher"), M.encode(event))
 
     def wait(self, ready, what: str, timeout: float = 60.0) -> None:
         deadline = time.monotonic() + timeout
@@ -328,8 +336,8 @@ class Launcher:
             e = M.decode(M.Event, s.payload.to_bytes())
         except M.BadMessage:
             return
-        if e.text.startswith(STOPPED):
-            self.stopped[e.source] = e.text[len(STOPPED) :]
+        if e.text.startswith(STOPPED):  # the source is the key's: only that process may write it
+            self.stopped[str(s.key_expr).split("/events/", 1)[-1]] = e.text[len(STOPPED) :]
 
     # -- the run -------------------------------------------------------------------------------
     def run(self) -> dict:
@@ -387,6 +395,7 @@ class Launcher:
         self.start("router", "router", "--run", self.run_name, "--endpoint", self.dep.listen)
         self.wait(self.port_open, "the Zenoh router", 10.0)
         with open_session(self.endpoint, path=self.dep.client_config("launcher")) as z:
+            self.z = z
             k = self.keys
             subs = [
                 z.liveliness().declare_subscriber(k.all_alive, self.on_alive, history=True),
@@ -396,7 +405,7 @@ class Launcher:
                 z.declare_subscriber(f"{k.root}/agent/*/dispatch", self.on_dispatch),
                 z.declare_subscriber(f"{k.root}/agent/*/sync", self.on_sync),
                 z.declare_subscriber(k.dso_out, self.on_dso),
-                z.declare_subscriber(k.events, self.on_event),
+                z.declare_subscriber(k.all_events, self.on_event),
             ]
             if self.sc.blackstart is not None:
                 subs += [
@@ -438,6 +447,7 @@ class Launcher:
             finally:
                 for s in subs:
                     s.undeclare()
+                self.z = None
         return cpu
 
     def watch(self) -> dict:

@@ -14,7 +14,7 @@ import threading
 import numpy as np
 import pytest
 from gridswarm.bridge import messages as M
-from swarm_helpers import launch, messages, when_running
+from swarm_helpers import launch, messages, open_as, when_running
 
 from gridswarm.app.reference import run_reference
 from gridswarm.scenario import SCENARIO_DIR, load_scenario
@@ -35,13 +35,16 @@ closed = true
 
 
 def _forge(z, keys, cur):
+    """Each forgery from the principal allowed to write its key (access control stops the rest):
+    a faulty agent DG1, and a faulty bridge."""
     t = 0.8
     huge = M.Consensus("DG1", 80, t, 1e308, 0.01, 0.01, 1.0)
-    z.put(keys.agent_out("DG1"), M.encode(M.AgentOut("DG1", 80, t, [huge])))
-    z.put(keys.link("DG1", "DG2"), M.encode(M.Delivery("DG1", "DG2", 0, t, t + 0.01, huge)))
     future = M.Consensus("DG1", 2**70, t, 1.0, 0.01, 0.01, 1.0)
-    z.put(keys.link("DG1", "DG2"), M.encode(M.Delivery("DG1", "DG2", 0, t, t + 0.01, future)))
-    z.put(keys.cmd("DG1"), M.encode(M.SetPoint("DG1", 2**70, t, 1.0, 1.0)))
+    with open_as(cur, "agent-DG1") as dg1, open_as(cur, "bridge") as bridge:
+        dg1.put(keys.agent_out("DG1"), M.encode(M.AgentOut("DG1", 80, t, [huge])))
+        bridge.put(keys.link("DG1", "DG2"), M.encode(M.Delivery("DG1", "DG2", 0, t, t + 0.01, huge)))
+        bridge.put(keys.link("DG1", "DG2"), M.encode(M.Delivery("DG1", "DG2", 0, t, t + 0.01, future)))
+        dg1.put(keys.cmd("DG1"), M.encode(M.SetPoint("DG1", 2**70, t, 1.0, 1.0)))
 
 
 def test_forged_values_and_periods_are_rejected_where_they_arrive(tmp_path):

@@ -36,7 +36,9 @@ from functools import cached_property
 import msgspec
 
 COST_MARGIN = 10.0  # headroom of the cost-scaled quantities (k^cost Delta P, lambda_v)
-AHEAD_S = 0.1  # [s] of sim time a neighbour's period may be ahead of the receiver's
+# [s] of sim time a neighbour's period may be ahead of the receiver's: a receiver working off a
+# backlog (a flood, an overloaded host) sees its own period late by up to this much.
+AHEAD_S = 2.0
 LOG_EVERY = 100  # after the first implausible message of a neighbour, log every n-th
 
 

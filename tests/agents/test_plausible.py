@@ -23,7 +23,7 @@ def test_bounds_follow_the_set_point_ranges(ch3):
     assert b.omega == pytest.approx((0.85, 1.15)) and b.v == pytest.approx((0.0, 1.6))
     assert b.f_dev == pytest.approx(0.2) and b.v_dev == pytest.approx(1.2)
     assert b.power == pytest.approx(max(0.2 / 0.029985, 1.2 / 0.030))
-    assert b.ahead == round(0.1 / ch3.swarm.plant.period_s)
+    assert b.ahead == round(2.0 / ch3.swarm.plant.period_s)
     assert math.isinf(b.lam_v)  # no [dispatch]: finite is all that is asked
 
 

@@ -108,7 +108,8 @@ def attack(dep, tmp, obs: Observer) -> dict:
     """The attack table, as agent DG2 and as outsiders; what each attempt got."""
     k, got = obs.keys, {}
     put = lambda z, key, data: z.put(key, data, congestion_control=zenoh.CongestionControl.BLOCK)
-    with open_session(dep.endpoint, path=dep.client_config("agent-DG2")) as z:
+    dg2 = dep.client_config("agent-DG2")
+    with open_session(dep.endpoint, path=dg2) as z, open_session(dep.endpoint, path=dg2) as z2:
         seq = obs.newest(k.meas("DG2"), M.Meas).seq
         put(z, k.cmd("DG1"), M.encode(M.SetPoint("DG1", seq, obs.t, MARK, 1.0)))  # cross-role set point
         put(z, k.meas("DG1"), M.encode(msgspec.structs.replace(obs.newest(k.meas("DG1"), M.Meas), freq=MARK)))
@@ -117,8 +118,8 @@ def attack(dep, tmp, obs: Observer) -> dict:
         put(z, k.events("plant", "plant"), M.encode(M.Event(obs.t, "plant/plant", "SPOOFED plant done")))
         put(z, k.clock, M.encode(M.Clock(seq, obs.t, time.time(), 1.0, 0, 0, done=True)))
         token = z.liveliness().declare_token(k.alive("agent", "DG9"))
-        fake = [
-            z.declare_queryable(key, lambda q: q.reply(q.key_expr, M.encode(M.Reply(True, "SPOOFED by agent-DG2"))))
+        fake = [  # in a session of their own: a session's queries reach its own queryables locally
+            z2.declare_queryable(key, lambda q: q.reply(q.key_expr, M.encode(M.Reply(True, "SPOOFED by agent-DG2"))))
             for key in (k.breaker, k.admin_links)
         ]
         got["breaker"] = get(z, k.breaker, M.BreakerCommand("L61", closed=False))
@@ -134,10 +135,11 @@ def attack(dep, tmp, obs: Observer) -> dict:
         for q in fake:
             q.undeclare()
         token.undeclare()
-    with open_session(dep.endpoint, path=tmp / "intruder.json5") as z:  # a valid certificate, no grant
+    intruder = tmp / "intruder.json5"  # a valid certificate, no grant
+    with open_session(dep.endpoint, path=intruder) as z, open_session(dep.endpoint, path=intruder) as z2:
         seen: list = []
         sub = z.declare_subscriber(k.everything, seen.append)
-        put(z, k.cmd("DG1"), M.encode(M.SetPoint("DG1", seq, obs.t, MARK, 1.0)))
+        put(z2, k.cmd("DG1"), M.encode(M.SetPoint("DG1", seq, obs.t, MARK, 1.0)))
         time.sleep(0.5)
         sub.undeclare()
         got["intruder_heard"] = len(seen)
@@ -194,11 +196,10 @@ def test_attacks_fail_and_regulation_holds(tls, tmp_path):
     assert "cannot reach" in box["foreign_ca"] and "cannot reach" in box["plain_tcp"]
     # the run went to its end, links intact, DG2 not frozen, no extreme value delivered
     assert res["completed"] and res["sim_s"] == pytest.approx(DURATION), res["ended_by"]
-    assert not any(ln["cut"] for ln in res["links"])
-    counters = plant_counters(tmp_path / "attacked" / "run.mcap")
-    assert counters["malformed"] >= FLOOD // 2
-    assert counters["refused"].get("DG1", 0) <= clean_refused(tmp_path / "clean", "DG1") + 2
-    assert counters["refused"].get("DG2", 0) < 50  # the 2**70 seq is refused, later set points are not
+    assert all(ln["delivered"] > 0 and ln["dropped"] == 0 for ln in res["links"])  # none cut
+    assert plant_counters(tmp_path / "attacked" / "run.mcap")["malformed"] >= FLOOD // 2
+    assert res["rejected"]["by_bridge"] == {"DG2": 1}  # the 1e308 message, not forwarded
+    assert res["rejected"]["setpoints_by_dg"] == {"DG2": 1}  # the 2**70 seq only: DG2 is not frozen
     deliveries = [d for t, _, _, d in read_messages(tmp_path / "attacked" / "run.mcap") if "/link/" in t]
     assert deliveries and all(abs(d["msg"].get("omega", 1.0)) < 2.0 for d in deliveries)
     assert res["freq_error_pu"] <= 2 * clean["freq_error_pu"] + 1e-5, (res["freq_error_pu"], clean["freq_error_pu"])
@@ -206,7 +207,3 @@ def test_attacks_fail_and_regulation_holds(tls, tmp_path):
 
 def k_alive(role, ident):
     return Keys(RUN).alive(role, ident)
-
-
-def clean_refused(folder, dg) -> int:
-    return plant_counters(folder / "run.mcap")["refused"].get(dg, 0)

@@ -68,6 +68,10 @@ class Keys:
         return f"{self.root}/bridge/stats"
 
     @property
+    def link_table(self) -> str:
+        return f"{self.root}/bridge/links"
+
+    @property
     def admin_links(self) -> str:
         return f"{self.root}/admin/links"
 
@@ -119,6 +123,7 @@ CHANNELS: dict[str, type] = {
     "link/*/*": M.Delivery,
     "bridge/tick/*": M.Tick,
     "bridge/stats": M.LinkStats,
+    "bridge/links": M.LinkTable,
     "events": M.Event,
     "control": M.Control,
 }

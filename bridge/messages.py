@@ -309,6 +309,15 @@ class LinkStats(Struct, frozen=True):
     links: list[LinkState]
 
 
+class LinkTable(Struct, frozen=True):
+    """Bridge -> all (key bridge/links): every link right after a change (a scheduled
+    [[links.event]] or an admin/links query), stamped with the sim time the bridge applied it at."""
+
+    t: float
+    change: str  # the change as its Event words it, e.g. "DG2->DG3, DG3->DG2: delay_s = 0.05"
+    links: list[LinkState]
+
+
 class LinkCommand(Struct, frozen=True):
     """Request to the bridge's queryable admin/links: op "set", "cut", "restore" or "show".
     ``edges`` are [src, dst] pairs (both directions listed for an undirected cut)."""
@@ -372,6 +381,7 @@ TYPES: dict[str, type] = {
         Profile,
         LinkState,
         LinkStats,
+        LinkTable,
         LinkCommand,
         BreakerCommand,
         Reply,

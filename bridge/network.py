@@ -14,7 +14,8 @@ enqueue, so there is no shared state and no lock.
 
 Messages to an agent that has left are dropped at delivery. ``LinkStats`` go out about once a wall
 second and at the end; every change of a link (a scheduled [[links.event]] or an ``admin/links``
-query) is an ``Event``. The bridge ends on a stop or when the plant leaves the run.
+query) is an ``Event`` and a ``LinkTable`` with every link as it is now. The bridge ends on a stop
+or when the plant leaves the run.
 """
 
 from __future__ import annotations
@@ -224,6 +225,7 @@ class BridgeRole(Role):
         text = self.emu.command(cmd)
         if cmd.op != "show":
             self.event(f"links {text}")
+            self.put(self.keys.link_table, M.LinkTable(self.t, text, self.emu.state()))
         return text
 
     def apply_scheduled(self, t: float) -> None:

@@ -198,6 +198,7 @@ def test_lockstep_protocol(scenario, endpoint, session):
 @pytest.mark.zenoh
 def test_links_command(scenario, endpoint, session):
     run = "admin"
+    tables = Collector(session, Keys(run).link_table)
     proc = start_bridge(scenario, endpoint, run, session)
     try:
         agents = ["DG1", "DG2", "DG3"]
@@ -211,6 +212,10 @@ def test_links_command(scenario, endpoint, session):
         assert r.ok and [(s.src, s.dst) for s in r.links if s.cut] == [("DG2", "DG3")]
         r = links_command(endpoint, run, "restore", [["DG2", "DG3"]])
         assert r.ok and not any(s.cut for s in r.links)
+        # one LinkTable per change (none for "show"), each with every link as the reply had it
+        changes = [M.decode(M.LinkTable, p) for _, p in tables.wait(lambda k, p: True, n=3)]
+        assert [c.change.split(": ")[1].split(" ")[0] for c in changes] == ["delay_s", "cut", "restore"]
+        assert changes[-1].links == r.links
         for op, edges, kw, word in [
             ("bogus", [], {}, "op"),
             ("set", [], {"jitter_s": -1.0}, "jitter_s"),

@@ -5,17 +5,19 @@
 The recording (application id "gridswarm", recording id = the run) has two timelines: ``sim_time``
 (duration: the MCAP ``publish_time``, i.e. the message's ``t``; ``t_delivered`` for a Delivery;
 interpolated from the Clock messages for liveliness changes) and ``wall`` (timestamp: ``log_time``).
-Entities:
+The per-message logging and the blueprint are gridswarm/app/dashboard.py's. Entities:
 
 * ``dg/<dg>/frequency``, ``voltage``, ``P``, ``Q`` (Meas), ``dg/<dg>/omega_star``, ``E_star`` (the
   agent's SetPoint), ``dg/<dg>/applied/omega_star``, ``applied/E_star`` (set points in force, Meas);
-* ``links/<src>-><dst>/delivered`` (cumulative Delivery count), ``links/<src>-><dst>/dropped``
-  (LinkStats); ``messages/sent_per_agent/<dg>`` (cumulative AgentOut carrying a message);
-* ``plant/rtf``, ``plant/deadline_misses``, ``plant/rejected`` (Clock);
-* ``feeder/voltage`` (Profile, bar chart over bus numbers);
-* ``comm/graph`` (GraphNodes + directed GraphEdges of the links not cut; a node touching a cut link
-  is red and its label counts the cut links), from LinkStats, or from the Delivery topics if the
-  run has no LinkStats;
+* ``links/delivered/<src>-><dst>`` (cumulative Delivery count), ``links/dropped/<src>-><dst>``
+  (LinkStats), coloured by the sender; ``messages/sent_per_agent/<dg>`` (cumulative AgentOut
+  carrying a message);
+* ``plant/rtf``, ``plant/deadline_misses``, ``plant/refused_setpoints``, ``plant/late_max_ms``
+  (Clock), one panel each;
+* ``feeder/profile/...`` (Profile: |V| over bus number with the 0.95 and 1.05 pu limits);
+* ``comm/...`` (the communication graph on the feeder's layout, gridswarm/app/dashboard.py): the
+  links as started (the scenario's; else the first LinkStats), then at each LinkTable, the moment
+  the bridge changed a link (runs recorded before LinkTable existed: at the LinkStats);
 * ``events`` (Event, TextLog) and ``events/alive`` (liveliness puts and deletes).
 
 A black start (the run has BlackStartStatus messages or Clock.switches; Chapter 6, Figs. 6.4-6.6)
@@ -64,6 +66,7 @@ import numpy as np
 
 from gridswarm.agents import blackstart as B
 from gridswarm.agents.dispatch import centralised
+from gridswarm.app.dashboard import CLOCK, MEAS, SETPOINT, Dashboard, Layers, natural, scenario_links
 from gridswarm.bridge import messages as M
 from gridswarm.errors import GridswarmError, InputError
 from gridswarm.scenario import load_scenario
@@ -71,16 +74,6 @@ from gridswarm.scenario import load_scenario
 logger = logging.getLogger("gridswarm.replay")
 APP_ID = "gridswarm"
 MCAP_MAGIC = b"\x89MCAP0\r\n"
-_MEAS = {
-    "frequency": "freq",
-    "voltage": "v",
-    "P": "p_f",
-    "Q": "q_f",
-    "applied/omega_star": "w_star",
-    "applied/E_star": "e_star",
-}
-_CMD = {"omega_star": "omega_star", "E_star": "e_star"}
-_CLOCK = ("rtf", "deadline_misses", "rejected")
 _LEVELS = {
     "trace": "TRACE",
     "debug": "DEBUG",
@@ -90,7 +83,6 @@ _LEVELS = {
     "error": "ERROR",
     "critical": "CRITICAL",
 }
-_LIVE, _CUT = (80, 140, 220), (220, 50, 50)
 _ENERGISED_PU = 0.5  # a bus is energised above this |V| (the DGs' v_powered_pu, Section 6.3)
 _PHASE_COLOURS = {
     B.Phase.UNPOWERED: (90, 90, 90),
@@ -132,13 +124,13 @@ class _Run:
                 case ["plant", "meas", dg]:
                     m = M.decode(M.Meas, data)
                     # pcc_closed after the _MEAS columns: a black start's P served counts closed PCCs only
-                    self.rows["meas", dg].append((pub, log, *(getattr(m, f) for f in _MEAS.values()), m.pcc_closed))
+                    self.rows["meas", dg].append((pub, log, *_fields(m, MEAS), m.pcc_closed))
                 case ["plant", "cmd", dg]:
                     m = M.decode(M.SetPoint, data)
-                    self.rows["cmd", dg].append((pub, log, m.omega_star, m.e_star))
+                    self.rows["cmd", dg].append((pub, log, *_fields(m, SETPOINT)))
                 case ["plant", "clock"]:
                     m = M.decode(M.Clock, data)
-                    self.rows["clock",].append((pub, log, *(getattr(m, f) for f in _CLOCK)))
+                    self.rows["clock",].append((pub, log, *_fields(m, CLOCK)))
                     if m.pcc is not None:
                         self.rows["pcc",].append((pub, log, math.degrees(m.pcc.theta_diff), float(m.pcc.closed)))
                     if m.switches is not None:
@@ -166,6 +158,8 @@ class _Run:
                         self.rows["chart",].append((round(m.t_delivered * 1e9), log, m))
                 case ["bridge", "stats"]:
                     self.stats.append((pub, log, M.decode(M.LinkStats, data).links))
+                case ["bridge", "links"]:
+                    self.rows["links",].append((pub, log, M.decode(M.LinkTable, data).links))
                 case ["events"]:
                     m = M.decode(M.Event, data)
                     self.rows["events",].append(
@@ -194,8 +188,19 @@ class _Run:
         wall, sim = np.array(clock, np.int64).T
         return np.interp(np.asarray(log, np.int64), wall, sim).round().astype(np.int64)
 
-    def black_start(self) -> bool:
-        return bool(self.rows.get(("blackstart",)) or self.rows.get(("switches",)))
+    def layers(self) -> Layers:
+        """The upper layers the run's messages show."""
+        return Layers(
+            dispatch=bool(self.names("dispatch")),
+            sync=bool(self.rows.get(("pcc",)) or self.rows.get(("sync",))),
+            blackstart=bool(self.rows.get(("blackstart",)) or self.rows.get(("switches",))),
+        )
+
+    def dgs(self, scenario) -> list[str]:
+        """The converters, in the scenario's order (then any others the run has)."""
+        agents = list(scenario.swarm.agents) if scenario is not None and scenario.swarm is not None else []
+        seen = {dg for kind in ("meas", "cmd") for (dg,) in self.names(kind)}
+        return agents + sorted(seen - set(agents), key=natural)
 
     def names(self, kind: str) -> list[tuple]:
         return sorted(k[1:] for k in self.rows if k[0] == kind)
@@ -246,6 +251,11 @@ def _read(mcap_path: Path) -> _Run:
     return run
 
 
+def _fields(msg, table: dict) -> tuple:
+    """The values of ``msg`` for the series of ``table`` (entity -> (field, factor))."""
+    return tuple(getattr(msg, f) * k for f, k in table.values())
+
+
 def _link(src: str, dst: str) -> str:
     return f"{src}->{dst}"
 
@@ -261,10 +271,8 @@ def _columns(rows: list, collapse: bool = False):
 
 
 class _Writer:
-    def __init__(self, rec):
-        import rerun as rr
-
-        self.rr, self.rec = rr, rec
+    def __init__(self, rec, dash: Dashboard):
+        self.rr, self.rec, self.dash = dash.rr, rec, dash
 
     def indexes(self, pub, log):
         return [
@@ -272,11 +280,17 @@ class _Writer:
             self.rr.TimeColumn("wall", timestamp=log.astype("datetime64[ns]")),
         ]
 
-    def scalars(self, entity: str, pub, log, values, name: str, step: bool = False) -> None:
-        rr = self.rr
-        self.rec.log(entity, rr.SeriesLines(names=name, interpolation_mode="StepAfter" if step else None), static=True)
+    def scalars(self, entity: str, pub, log, values, name: str, step: bool = False, colour=None) -> None:
+        """A series with its style (name, colour, steps); ``colour`` defaults to the DG ``name``'s."""
+        self.dash.style(self.rec, entity, name, colour or self.dash.colour(name), step)
+        self.columns(entity, pub, log, values)
+
+    def columns(self, entity: str, pub, log, values) -> None:
+        """The values of a series whose style is logged already (Dashboard.start)."""
         self.rec.send_columns(
-            entity, indexes=self.indexes(pub, log), columns=rr.Scalars.columns(scalars=np.asarray(values, np.float64))
+            entity,
+            indexes=self.indexes(pub, log),
+            columns=self.rr.Scalars.columns(scalars=np.asarray(values, np.float64)),
         )
 
     def text(self, entity: str, rows: list) -> None:
@@ -292,14 +306,16 @@ class _Writer:
         self.rec.set_time("wall", timestamp=np.datetime64(log, "ns"))
 
 
-def _scenario(run: _Run, what: str):
-    """The run's scenario, or None (with a warning that ``what`` is left out) if it does not load."""
+def _scenario(run: _Run):
+    """The run's scenario, or None (with a warning of what is left out) if it does not load."""
     if not run.scenario:
         return None
     try:
         return load_scenario(run.scenario)
     except GridswarmError as exc:
-        logger.warning("no %s: the run's scenario %s does not load (%s)", what, run.scenario, exc)
+        logger.warning(
+            "the run's scenario %s does not load (%s): no feeder layout, cost curves or P served", run.scenario, exc
+        )
         return None
 
 
@@ -311,8 +327,8 @@ def _log_layers(w: _Writer, run: _Run) -> None:
         pub, log, (lam, p) = _columns(run.rows["dispatch", dg])
         w.scalars(f"dispatch/lambda_v/{dg}", pub, log, lam, dg, step=True)
         w.scalars(f"dispatch/p_star/{dg}", pub, log, p, dg, step=True)
-    sc = _scenario(run, "cost curves") if run.names("dispatch") else None
-    if sc is not None and sc.dispatch is not None:
+    sc = w.dash.scenario
+    if run.names("dispatch") and sc is not None and sc.dispatch is not None:
         d, base_mw = sc.dispatch, sc.needs_system().bases.s_va / 1e6
         series = [_columns(run.rows["meas", n]) for n in d.names if run.rows.get(("meas", n))]
         if len(series) == len(d.names):
@@ -325,8 +341,8 @@ def _log_layers(w: _Writer, run: _Run) -> None:
                 c = d.costs_at(float(t))
                 cost.append(c.total_cost(p[:, k]))
                 best.append(centralised(c, float(p[:, k].sum())).cost_per_h)
-            w.scalars("dispatch/cost/operating_point", pub, log, cost, "cost [$/h]")
-            w.scalars("dispatch/cost/optimal", pub, log, best, "optimal cost [$/h]")
+            w.scalars("dispatch/cost/operating_point", pub, log, cost, "cost [$/h]", colour=(31, 119, 180))
+            w.scalars("dispatch/cost/optimal", pub, log, best, "optimal cost [$/h]", colour=(255, 127, 14))
     if run.rows.get(("pcc",)):
         pub, log, (theta, closed) = _columns(run.rows["pcc",])
         w.scalars("sync/theta_diff_deg", pub, log, theta, "θ_diff [deg]")
@@ -348,9 +364,9 @@ def _log_black_start(w: _Writer, run: _Run) -> None:
         pub, log, (n,) = _columns([(p, lg, np.count_nonzero(np.asarray(v) > _ENERGISED_PU)) for p, lg, _, v in rows])
         w.scalars("blackstart/energised_buses", pub, log, n, "energised buses", step=True)
     meas = [_columns(run.rows["meas", dg]) for (dg,) in run.names("meas")]
-    if meas and (sc := _scenario(run, "P served")) is not None:
+    if meas and (sc := w.dash.scenario) is not None:
         pub, log = np.concatenate([m[0] for m in meas]), np.concatenate([m[1] for m in meas])
-        p = np.concatenate([m[2][2] * m[2][len(_MEAS)] for m in meas])  # P_f where the PCC is closed
+        p = np.concatenate([m[2][2] * m[2][len(MEAS)] for m in meas])  # P_f where the PCC is closed
         t, first, at = np.unique(pub, return_index=True, return_inverse=True)
         served = np.bincount(at, p, len(t)) * sc.needs_system().bases.s_va / 1e3
         w.scalars("blackstart/p_served_kw", t, log[first], served, "P served [kW]")
@@ -448,18 +464,18 @@ def _log_sequence(w: _Writer, chart: list) -> None:
 
 
 def _log_all(w: _Writer, run: _Run) -> None:
-    rr = w.rr
+    w.dash.start(w.rec)
     _log_layers(w, run)
-    if run.black_start():
+    if run.layers().blackstart:
         _log_black_start(w, run)
     for (dg,) in run.names("meas"):
         pub, log, vals = _columns(run.rows["meas", dg])
-        for entity, v in zip(_MEAS, vals):
-            w.scalars(f"dg/{dg}/{entity}", pub, log, v, dg)
+        for entity, v in zip(MEAS, vals):
+            w.columns(f"dg/{dg}/{entity}", pub, log, v)
     for (dg,) in run.names("cmd"):
         pub, log, vals = _columns(run.rows["cmd", dg])
-        for entity, v in zip(_CMD, vals):
-            w.scalars(f"dg/{dg}/{entity}", pub, log, v, dg)
+        for entity, v in zip(SETPOINT, vals):
+            w.columns(f"dg/{dg}/{entity}", pub, log, v)
     for (dg,) in run.names("sent"):
         rows = sorted(run.rows["sent", dg], key=lambda r: r[0])
         counts = np.cumsum([sent for _, _, sent in rows])
@@ -468,21 +484,23 @@ def _log_all(w: _Writer, run: _Run) -> None:
     for src, dst in run.names("delivered"):
         rows = sorted(run.rows["delivered", src, dst], key=lambda r: r[0])
         pub, log, (count,) = _columns([(*r, n) for n, r in enumerate(rows, 1)], collapse=True)
-        w.scalars(f"links/{_link(src, dst)}/delivered", pub, log, count, _link(src, dst), step=True)
+        w.scalars(f"links/delivered/{_link(src, dst)}", pub, log, count, _link(src, dst), True, w.dash.colour(src))
     dropped = defaultdict(list)
     for pub, log, links in run.stats:
         for ls in links:
             dropped[ls.src, ls.dst].append((pub, log, ls.dropped))
     for (src, dst), rows in sorted(dropped.items()):
         pub, log, (n,) = _columns(rows, collapse=True)
-        w.scalars(f"links/{_link(src, dst)}/dropped", pub, log, n, f"{_link(src, dst)} dropped", step=True)
+        w.scalars(
+            f"links/dropped/{_link(src, dst)}", pub, log, n, f"{_link(src, dst)} dropped", True, w.dash.colour(src)
+        )
     if run.rows["clock",]:
         pub, log, vals = _columns(run.rows["clock",])
-        for name, v in zip(_CLOCK, vals):
-            w.scalars(f"plant/{name}", pub, log, v, name)
+        for entity, v in zip(CLOCK, vals):
+            w.columns(f"plant/{entity}", pub, log, v)
     for pub, log, bus, v in sorted(run.rows["profile",], key=lambda r: r[0]):
         w.at(pub, log)
-        w.rec.log("feeder/voltage", rr.BarChart(np.asarray(v, np.float64), abscissa=np.asarray(bus, np.float64)))
+        w.dash.profile(w.rec, M.Profile(pub / 1e9, bus, v))
     _log_graph(w, run)
     if run.rows["events",]:
         w.text("events", run.rows["events",])
@@ -492,121 +510,31 @@ def _log_all(w: _Writer, run: _Run) -> None:
 
 
 def _log_graph(w: _Writer, run: _Run) -> None:
-    """The communication graph: one state at the run's start (the first LinkStats' cut flags, all
-    live without LinkStats), then one at each LinkStats that changes the set of cut links."""
-    rr = w.rr
-    links = set(run.names("delivered")) | {(ls.src, ls.dst) for _, _, lss in run.stats for ls in lss}
-    nodes = sorted({n for link in links for n in link} | {dg for (dg,) in run.names("meas")})
-    if not nodes:
+    """The communication graph: the links as the run started them (the scenario's, else the first
+    table the run has), then at each LinkTable, the moment the bridge changed a link. A run without
+    LinkTables (older recordings) changes the graph at the LinkStats, up to a wall second late;
+    without either, the links are those that delivered, of unknown state."""
+    tables = sorted(run.rows.get(("links",)) or _state_changes(run.stats), key=lambda r: r[0])
+    start = scenario_links(w.dash.scenario) if w.dash.scenario is not None else None
+    if start is None:
+        first = min(tables + sorted(run.stats, key=lambda r: r[0]), key=lambda r: r[0], default=None)
+        start = first[2] if first else run.names("delivered")
+    if not start and not run.names("meas"):
         return
-    states = [(p, w, {(ls.src, ls.dst) for ls in lss if ls.cut}) for p, w, lss in sorted(run.stats, key=lambda s: s[0])]
-    states.insert(0, (*run.t0(), states[0][2] if states else set()))
-    shown = None
-    for pub, log, cut in states:
-        if cut == shown:
-            continue
-        shown = cut
-        n_cut = {n: sum(n in link for link in cut) for n in nodes}
+    for pub, log, links in [(*run.t0(), start), *tables]:
         w.at(pub, log)
-        w.rec.log(
-            "comm/graph",
-            rr.GraphNodes(
-                nodes,
-                labels=[f"{n} ({n_cut[n]} cut)" if n_cut[n] else n for n in nodes],
-                colors=[_CUT if n_cut[n] else _LIVE for n in nodes],
-            ),
-            rr.GraphEdges(sorted(links - cut), graph_type="directed"),
-        )
+        w.dash.link_table(w.rec, links)
 
 
-def _layer_views(run: _Run) -> list:
-    """A column for the upper layers the run has (dispatch, re-synchronisation), or none."""
-    import rerun.blueprint as rrb
-
-    views = []
-    if run.names("dispatch"):
-        views += [
-            rrb.TimeSeriesView(name="Dispatch: λ_v per agent [$/MWh]", origin="dispatch/lambda_v"),
-            rrb.TimeSeriesView(name="Dispatch: P* per DG [MW]", origin="dispatch/p_star"),
-            rrb.TimeSeriesView(name="Cost against the optimal cost [$/h]", origin="dispatch/cost"),
-        ]
-    if run.rows.get(("pcc",)) or run.rows.get(("sync",)):
-        views += [
-            rrb.TimeSeriesView(name="Re-synchronisation: θ_diff [deg]", origin="sync/theta_diff_deg"),
-            rrb.TimeSeriesView(
-                name="Leader mode and grid breaker", origin="/", contents=["sync/leader_state", "sync/breaker_closed"]
-            ),
-        ]
-    return [rrb.Vertical(*views, name="Upper layers")] if views else []
-
-
-def _black_start_views(run: _Run) -> list:
-    """A column for the black start (Figs. 6.4-6.6), or none."""
-    import rerun.blueprint as rrb
-
-    if not run.black_start():
-        return []
-    return [
-        rrb.Vertical(
-            rrb.Horizontal(
-                rrb.GraphView(name="Used communication graph (phase)", origin="blackstart/graph"),
-                rrb.TimeSeriesView(
-                    name="Phase: 0 unpowered, 1 idle, 2 selected, 3 syncing, 4 connected, 5 black start",
-                    origin="blackstart/phase",
-                ),
-            ),
-            rrb.Spatial2DView(name="Message sequence: types 1, 2, 3, 8 (x: t [s])", origin="blackstart/sequence"),
-            rrb.TimeSeriesView(name="Plan switches closed", origin="blackstart/switches"),
-            rrb.Horizontal(
-                rrb.TimeSeriesView(name="Energised buses (|V| > 0.5 pu)", origin="blackstart/energised_buses"),
-                rrb.TimeSeriesView(name="P served [kW]", origin="blackstart/p_served_kw"),
-            ),
-            rrb.TextLogView(name="Protocol", origin="/", contents=["blackstart/notes", "blackstart/messages"]),
-            row_shares=[3, 3, 2, 2, 3],
-            name="Black start",
-        )
-    ]
-
-
-def _blueprint(run: _Run):
-    import rerun.blueprint as rrb
-
-    dgs = sorted({dg for (dg,) in run.names("meas")} | {dg for (dg,) in run.names("cmd")})
-    columns = _layer_views(run) + _black_start_views(run)
-
-    def per_dg(name: str, quantity: str):
-        return rrb.TimeSeriesView(name=name, origin="/", contents=[f"dg/{dg}/{quantity}" for dg in dgs])
-
-    return rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Grid(
-                per_dg("Frequency ω [pu]", "frequency"),
-                per_dg("Voltage |v| [pu]", "voltage"),
-                per_dg("Active power P [pu]", "P"),
-                per_dg("Reactive power Q [pu]", "Q"),
-                per_dg("Set point ω* [pu]", "omega_star"),
-                per_dg("Set point E* [pu]", "E_star"),
-                grid_columns=2,
-                name="Converters",
-            ),
-            rrb.Vertical(
-                rrb.Horizontal(
-                    rrb.GraphView(name="Communication graph", origin="comm"),
-                    rrb.BarChartView(name="Feeder voltage profile [pu]", origin="feeder/voltage"),
-                ),
-                rrb.TimeSeriesView(name="Messages per link (delivered, dropped)", origin="links"),
-                rrb.TimeSeriesView(name="Messages sent per agent", origin="messages/sent_per_agent"),
-                rrb.Horizontal(
-                    rrb.TextLogView(name="Events", origin="events"),
-                    rrb.TimeSeriesView(name="Plant clock", origin="plant"),
-                ),
-                name="Network and plant",
-            ),
-            *columns,
-            column_shares=[3, 2] + [2] * len(columns),
-        ),
-        rrb.TimePanel(timeline="sim_time"),
-    )
+def _state_changes(stats: list) -> list:
+    """The LinkStats at which a link's delay, jitter, loss or cut differs from the one before."""
+    out, shown = [], None
+    for row in sorted(stats, key=lambda r: r[0]):
+        state = [(s.src, s.dst, s.delay_s, s.jitter_s, s.loss, s.cut) for s in row[2]]
+        if state != shown:
+            out.append(row)
+            shown = state
+    return out
 
 
 def _viewer_binary() -> str:
@@ -686,8 +614,10 @@ def replay(
         logger.warning("%s: skipped %d messages that do not decode to their key's type", mcap_path, run.bad)
     rec = rr.RecordingStream(APP_ID, recording_id=run.run or mcap_path.stem)
     rec.save(rrd_path)
-    rec.send_blueprint(_blueprint(run))
-    _log_all(_Writer(rec), run)
+    sc = _scenario(run)
+    dash = Dashboard(run.dgs(sc), sc)
+    rec.send_blueprint(dash.blueprint(Layers.of(sc) | run.layers()))
+    _log_all(_Writer(rec, dash), run)
     rec.flush()
     rec.disconnect()
     if spawn:

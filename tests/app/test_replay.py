@@ -6,6 +6,7 @@ the wall time otherwise (Delivery, Tick, liveliness), liveliness on channel "ali
 XDG directories point at a temp dir (tests/conftest.py), so the Rerun CLI writes no analytics.
 """
 
+import io
 import json
 import subprocess
 import sys
@@ -16,6 +17,7 @@ from collections import Counter
 import numpy as np
 import psutil
 import pytest
+from browser import Browser, find_chromium
 from gridswarm.bridge import messages as M
 from gridswarm.bridge.keys import Keys
 from gridswarm.bridge.recorder import read_messages
@@ -23,22 +25,35 @@ from mcap.reader import make_reader
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 from rerun.chunk import RrdReader
-from swarm_helpers import fast
+from swarm_helpers import fast, launch
 
 from gridswarm.app.cli import main
+from gridswarm.app.dashboard import (
+    AS_STARTED,
+    CHANGED,
+    CUT,
+    PALETTE,
+    Dashboard,
+    Layers,
+    feeder_layout,
+    node_positions,
+)
 from gridswarm.app.launcher import Launcher
 from gridswarm.app.replay import _stop, _viewer_binary, read_rrd_scalars, replay, serve_web
 from gridswarm.errors import InputError
+from gridswarm.scenario import SCENARIO_DIR, load_scenario
 
 RUN, DGS, PERIODS, TS = "t1", ("DG1", "DG2", "DG3"), 400, 0.01
 LINKS = [("DG1", "DG2"), ("DG2", "DG1"), ("DG2", "DG3"), ("DG3", "DG2")]
 CUT_AT = 250  # DG2->DG3 and DG3->DG2 cut from this period on
+SLOW_AT = 150  # DG1->DG2 and DG2->DG1 at 50 ms, 20 % loss from this period on (in the link tables only)
 WALL0 = 1_700_000_000_000_000_000
 
 
 def _write_mcap(path):
     """A 4 s run of three converters: Meas, SetPoint, AgentOut (DG1/DG2 periodic, DG3 event
-    triggered), Delivery one period later, Tick, Clock, Profile, LinkStats, Event, liveliness."""
+    triggered), Delivery one period later, Tick, Clock, Profile, LinkStats, LinkTable at each link
+    change, Event, liveliness."""
     keys, rng = Keys(RUN), np.random.default_rng(1)
     with open(path, "wb") as f:
         w = Writer(f, chunk_size=16 * 1024, compression=CompressionType.ZSTD)
@@ -117,28 +132,24 @@ def _write_mcap(path):
                 put(keys.cmd(dg), M.SetPoint(dg, k, t, 1 + 1e-4 * k, 1 + 1e-5 * k), wall + 6)
             if k % 50 == 0:
                 put(keys.profile, M.Profile(t, list(range(1, 14)), (1 - 0.002 * np.arange(13)).tolist()), wall + 7)
-            if k % 100 == 99 or k == CUT_AT:
-                put(
-                    keys.link_stats,
-                    M.LinkStats(
-                        t,
-                        [
-                            M.LinkState(
-                                s,
-                                d,
-                                0.01,
-                                0,
-                                0,
-                                k >= CUT_AT and "DG3" in (s, d),
-                                sent[s, d],
-                                delivered[s, d],
-                                dropped[s, d],
-                            )
-                            for s, d in LINKS
-                        ],
-                    ),
-                    wall + 8,
+            table = [
+                M.LinkState(
+                    s,
+                    d,
+                    0.05 if k >= SLOW_AT and "DG1" in (s, d) else 0.01,
+                    0,
+                    0.2 if k >= SLOW_AT and "DG1" in (s, d) else 0,
+                    k >= CUT_AT and "DG3" in (s, d),
+                    sent[s, d],
+                    delivered[s, d],
+                    dropped[s, d],
                 )
+                for s, d in LINKS
+            ]
+            if k % 100 == 99 or k == CUT_AT:
+                put(keys.link_stats, M.LinkStats(t, table), wall + 8)
+            if k in (SLOW_AT, CUT_AT):
+                put(keys.link_table, M.LinkTable(t, "a change", table), wall + 8)
             if k == CUT_AT:
                 put(keys.events, M.Event(t, "bridge", "cut DG2<->DG3", "warn"), wall + 9)
                 alive(keys.alive("agent", "DG3"), "delete", wall + 9)
@@ -187,10 +198,10 @@ def test_link_counters(replayed):
     mcap, rrd = replayed
     for src, dst in LINKS:
         _, t_ref = _mcap_series(mcap, f"gs/{RUN}/link/{src}/{dst}", "t_delivered")
-        t, count = read_rrd_scalars(rrd, f"links/{src}->{dst}/delivered")
+        t, count = read_rrd_scalars(rrd, f"links/delivered/{src}->{dst}")
         np.testing.assert_allclose(t, t_ref, rtol=0, atol=1e-9)  # sim time, not the wall publish_time
         np.testing.assert_array_equal(count, np.arange(1, len(t_ref) + 1))
-    _, dropped = read_rrd_scalars(rrd, "links/DG3->DG2/dropped")
+    _, dropped = read_rrd_scalars(rrd, "links/dropped/DG3->DG2")
     assert dropped[0] == 0 and dropped[-1] > 0
     _, sent = read_rrd_scalars(rrd, "messages/sent_per_agent/DG1")
     assert sent[-1] == PERIODS
@@ -205,21 +216,134 @@ def test_recording_contents(replayed):
     assert reader.blueprints()
     entities = {c.entity_path for c in reader.stream()}
     assert {
-        "/feeder/voltage",
-        "/comm/graph",
+        "/feeder/profile/v",
+        "/feeder/profile/limits",
+        "/comm/nodes",
+        "/comm/links",
+        "/comm/labels",
         "/events",
         "/events/alive",
+        "/plant/rtf",
         "/plant/deadline_misses",
+        "/plant/refused_setpoints",
+        "/plant/late_max_ms",
         "/dg/DG2/applied/E_star",
     } <= entities
-    graph = [c.to_record_batch() for c in RrdReader(rrd).stream().filter(content="/comm/graph")]
-    edges = [e for b in graph for e in b.column("GraphEdges:edges").to_pylist() if e is not None]
-    assert [len(e) for e in edges] == [4, 2]  # all links live, then DG2<->DG3 cut
     (alive,) = [c.to_record_batch() for c in RrdReader(rrd).stream().filter(content="/events/alive")]
     t_alive = alive.column("sim_time").cast("int64").to_numpy() / 1e9
     np.testing.assert_allclose(t_alive, [0, 0, 0, CUT_AT * TS], atol=TS)  # wall time mapped to sim time
     verify = subprocess.run([_viewer_binary(), "rrd", "verify", str(rrd)], capture_output=True, text=True, check=False)
     assert verify.returncode == 0, verify.stderr
+
+
+def _rgb(packed: int) -> tuple:
+    return packed >> 24, (packed >> 16) & 255, (packed >> 8) & 255
+
+
+def _graph_states(rrd):
+    """[(sim time [s], edge labels, link colours)] of the communication graph, one per state logged."""
+
+    def by_time(entity, field):
+        out = {}
+        for chunk in RrdReader(rrd).stream().filter(content=entity):
+            batch = chunk.to_record_batch()
+            out.update(zip(batch.column("sim_time").cast("int64").to_pylist(), batch.column(field).to_pylist()))
+        return out
+
+    labels, colours = by_time("/comm/labels", "Points2D:labels"), by_time("/comm/links", "Arrows2D:colors")
+    return [(t / 1e9, sorted(labels[t]), [_rgb(c) for c in colours[t]]) for t in sorted(colours)]
+
+
+def test_link_changes_on_the_graph(replayed):
+    """The graph changes at each LinkTable's sim time, not at the next LinkStats: the links as they
+    started, DG1<->DG2 slowed (orange, one label for both directions), then DG2<->DG3 cut (red)."""
+    _, rrd = replayed
+    states = _graph_states(rrd)
+    assert [t for t, _, _ in states] == pytest.approx([0, SLOW_AT * TS, CUT_AT * TS], abs=1e-9)
+    (_, labels0, colours0), (_, labels1, colours1), (_, labels2, colours2) = states
+    assert labels0 == ["10 ms", "10 ms"] and set(colours0) == {AS_STARTED}
+    assert labels1 == ["10 ms", "50 ms, 20 % loss"] and sorted(colours1) == sorted([AS_STARTED] * 2 + [CHANGED] * 2)
+    assert labels2 == ["50 ms, 20 % loss", "cut"] and sorted(colours2) == sorted([CHANGED] * 2 + [CUT] * 2)
+
+
+def test_feeder_layout_of_the_69_bus_case():
+    """The converters sit at their buses of the feeder's one-line layout: the main feeder (buses 1 to
+    27) is the top row, every bus has a place of its own, no two converters are closer than one
+    branch, and the layout depends on the network only (not on the order of its branches)."""
+    sc = load_scenario("default")
+    net = sc.system.net
+    layout = feeder_layout(net.bus_ids, net.br_from, net.br_to)
+    assert layout == feeder_layout(net.bus_ids, net.br_from[::-1], net.br_to[::-1])
+    assert len(set(layout.values())) == len(net.bus_ids) == 69
+    assert sorted(b for b, (_, y) in layout.items() if y == 0) == list(range(1, 28))
+    pos = node_positions(sc.swarm.agents, sc)
+    assert pos == node_positions(reversed(sc.swarm.agents), load_scenario("default"))
+    assert [pos[dg] for dg in ("DG1", "DG2", "DG3")] == [layout[1], layout[11], layout[21]]
+    xy = np.array([pos[dg] for dg in sc.swarm.agents])
+    gaps = np.linalg.norm(xy[:, None] - xy[None], axis=-1)[np.triu_indices(len(xy), 1)]
+    assert gaps.min() >= 1.0
+
+
+def test_layout_without_a_network_is_a_circle():
+    pos = node_positions(["DG3", "DG1", "DG2", "DG10"])
+    assert list(pos) == ["DG1", "DG2", "DG3", "DG10"]
+    xy = np.array(list(pos.values()))
+    np.testing.assert_allclose(np.linalg.norm(xy, axis=1), np.linalg.norm(xy[0]))
+    assert min(np.linalg.norm(a - b) for i, a in enumerate(xy) for b in xy[i + 1 :]) > 1.5
+
+
+def test_dashboard_panels(replayed):
+    """The panels of a run without upper layers, each with its origin; no time series carries a
+    legend over its curves."""
+    _, rrd = replayed
+    views = _blueprint_names(rrd)
+    assert {
+        "DG colours": ("2D", "legend"),
+        "Frequency ω [pu]": ("TimeSeries", "/"),
+        "Set point E* [pu]": ("TimeSeries", "/"),
+        "Communication graph on the feeder (link: delay, loss)": ("2D", "comm"),
+        "Feeder voltage profile |V| over bus number": ("2D", "feeder/profile"),
+        "Delivered per link": ("TimeSeries", "links/delivered"),
+        "Dropped per link": ("TimeSeries", "links/dropped"),
+        "Real-time factor": ("TimeSeries", "plant/rtf"),
+        "Deadline misses": ("TimeSeries", "plant/deadline_misses"),
+        "Refused set points": ("TimeSeries", "plant/refused_setpoints"),
+        "Worst lateness [ms]": ("TimeSeries", "plant/late_max_ms"),
+        "Events": ("TextLog", "events"),
+    }.items() <= views.items()
+    assert "Upper layers" not in views
+    reader = RrdReader(rrd)
+    legends = [
+        row["PlotLegend:visible"]
+        for chunk in reader.stream(store=reader.blueprints()[0])
+        for row in chunk.to_record_batch().to_pylist()
+        if "PlotLegend:visible" in row
+    ]
+    assert len(legends) == sum(kind == "TimeSeries" for kind, _ in views.values()) and not any(v[0] for v in legends)
+
+
+def test_upper_layer_panels(tmp_path):
+    """A scenario's upper layers each have their panels from the start (a live view fills them as
+    the messages come); the layers are read off the scenario."""
+    import rerun as rr
+
+    assert Layers.of(load_scenario("ed_69bus")) == Layers(dispatch=True)
+    assert Layers.of(load_scenario("ieee69_sync")).sync and Layers.of(load_scenario("blackstart_ieee69")).blackstart
+    rec = rr.RecordingStream("gridswarm")
+    rec.save(tmp_path / "bp.rrd")
+    rec.send_blueprint(Dashboard(["DG1", "DG2"]).blueprint(Layers(True, True, True)))
+    rec.flush()
+    rec.disconnect()
+    views = _blueprint_names(tmp_path / "bp.rrd")
+    assert views["Upper layers"] == views["Black start"] == (None, None)
+    assert {
+        "Dispatch: λ_v per agent [$/MWh]": ("TimeSeries", "dispatch/lambda_v"),
+        "Cost (blue) against the optimal cost (orange) [$/h]": ("TimeSeries", "dispatch/cost"),
+        "Re-synchronisation: θ_diff [deg]": ("TimeSeries", "sync/theta_diff_deg"),
+        "Grid breaker closed": ("TimeSeries", "sync/breaker_closed"),
+        "Energised buses (|V| > 0.5 pu)": ("TimeSeries", "blackstart/energised_buses"),
+        "Message sequence: types 1, 2, 3, 8 (x: t [s])": ("2D", "blackstart/sequence"),
+    }.items() <= views.items()
 
 
 def test_truncated_mcap_replays(replayed, tmp_path):
@@ -235,19 +359,22 @@ def test_truncated_mcap_replays(replayed, tmp_path):
     np.testing.assert_array_equal(v, v_ref[: len(t)])
 
 
+def _wait_for(url: str) -> None:
+    for _ in range(100):
+        try:
+            with urllib.request.urlopen(url, timeout=1) as r:
+                assert r.status == 200
+            return
+        except OSError:
+            time.sleep(0.1)
+    pytest.fail(f"web viewer at {url} did not answer")
+
+
 def test_web_viewer_loopback_only(replayed):
     _, rrd = replayed
     proc, url = serve_web(rrd)
     try:
-        for _ in range(100):
-            try:
-                with urllib.request.urlopen(url, timeout=1) as r:
-                    assert r.status == 200
-                break
-            except OSError:
-                time.sleep(0.1)
-        else:
-            pytest.fail(f"web viewer at {url} did not answer")
+        _wait_for(url)
         listening = [c.laddr for c in psutil.Process(proc.pid).net_connections("tcp") if c.status == "LISTEN"]
         assert len(listening) == 2 and all(a.ip == "127.0.0.1" for a in listening)
     finally:
@@ -374,3 +501,138 @@ def test_black_start_panels(tmp_path):
     assert views["Black start"] == (None, None)
     assert views["Message sequence: types 1, 2, 3, 8 (x: t [s])"] == ("2D", "blackstart/sequence")
     assert views["Used communication graph (phase)"] == ("Graph", "blackstart/graph")
+
+
+LINK_EVENTS = """
+[[links.event]]
+t = 0.2
+op = "set"
+edges = "DG2->DG3"
+delay_s = 0.05
+loss = 0.2
+[[links.event]]
+t = 0.4
+op = "cut"
+edges = "DG4->DG5"
+[run]
+duration = 0.6
+[[events]]
+t = 0.1
+kind = "breaker"
+target = "L1"
+closed = true
+"""
+PERIOD = 0.01  # [s] the default case's control period
+
+
+@pytest.fixture(scope="module")
+def links_run(tmp_path_factory):
+    """A short lockstep run of the default case, a load step at 0.1 s, a `links set` at 0.2 s and a
+    `links cut` at 0.4 s; its .rrd."""
+    tmp = tmp_path_factory.mktemp("links")
+    path = tmp / "links.toml"
+    path.write_text(f'extends = "{SCENARIO_DIR / "default.toml"}"\n{LINK_EVENTS}')
+    launch(str(path), out=tmp / "run")
+    return replay(tmp / "run" / "run.mcap")
+
+
+@pytest.mark.zenoh
+@pytest.mark.slow
+def test_link_set_and_cut_of_a_run_on_the_graph(links_run):
+    """The replayed graph shows the set and the cut of a real run within one period of their sim
+    times: DG2->DG3 orange and labelled, then DG4->DG5 red."""
+    (t0, _, colours0), (t1, labels1, colours1), (t2, labels2, colours2) = _graph_states(links_run)
+    assert t0 == 0 and set(colours0) == {AS_STARTED}
+    assert abs(t1 - 0.2) <= PERIOD and colours1.count(CHANGED) == 1 and "50 ms, 20 % loss" in labels1
+    assert abs(t2 - 0.4) <= PERIOD and colours2.count(CUT) == 1 and colours2.count(CHANGED) == 1
+    assert "cut" in labels2
+
+
+# Where each panel of a run without upper layers sits, as fractions (x0, y0, x1, y1) of the area
+# between the viewer's top bar and its time bar: the blueprint's column and row shares.
+_CONVERTER_ROWS = [(1 + 4 * k) / 13 for k in range(4)]
+_PANELS = {
+    **{
+        name: (0.25 * col, _CONVERTER_ROWS[row], 0.25 * (col + 1), _CONVERTER_ROWS[row + 1])
+        for row, pair in enumerate([("frequency", "voltage"), ("P", "Q"), ("omega_star", "E_star")])
+        for col, name in enumerate(pair)
+    },
+    "graph": (0.5, 0, 1, 5 / 15),
+    "profile": (0.5, 5 / 15, 1, 8 / 15),
+    "delivered": (0.5, 8 / 15, 4 / 6, 10 / 15),
+    "dropped": (4 / 6, 8 / 15, 5 / 6, 10 / 15),
+    "sent": (5 / 6, 8 / 15, 1, 10 / 15),
+    "rtf": (0.5, 10 / 15, 0.75, 11.5 / 15),
+    "deadline_misses": (0.75, 10 / 15, 1, 11.5 / 15),
+    "refused_setpoints": (0.5, 11.5 / 15, 0.75, 13 / 15),
+    "late_max_ms": (0.75, 11.5 / 15, 1, 13 / 15),
+    "events": (0.5, 13 / 15, 1, 1),
+}
+_LINE = (31, 119, 180)  # the profile's and the plant panels' line (and DG1's)
+_RED = (220, 40, 40)  # the profile's limits
+
+
+def _panel_pixels(image: np.ndarray, panel: str) -> np.ndarray:
+    """The inside of one panel of a screenshot (its title bar, its sides and its axis labels left
+    out), H x W x 3."""
+    top, bottom = 40, image.shape[0] - 40  # the viewer's top bar and collapsed time panel
+    x0, y0, x1, y1 = _PANELS[panel]
+    w = image.shape[1]
+    (x0, x1), (y0, y1) = (x0 * w, x1 * w), (top + y0 * (bottom - top), top + y1 * (bottom - top))
+    dx, dy = 0.15 * (x1 - x0), 0.05 * (y1 - y0)
+    return image[int(y0 + 30) : int(y1 - dy), int(x0 + dx) : int(x1 - dx)]
+
+
+def _pixels_near(region: np.ndarray, colour, tol: int = 40) -> int:
+    return int(np.all(np.abs(region.astype(int) - colour) <= tol, axis=-1).sum())
+
+
+def _empty_panels(image: np.ndarray) -> list[str]:
+    """The panels that do not show what they should: (some of) the DG colours in the per-DG panels
+    and the message counters, the link colours in the graph, the line and its limits in the
+    profile, the line of each plant figure, lines of text in the event log."""
+    dgs = PALETTE[:7]
+    want = {name: (dgs, 3) for name in ("frequency", "voltage", "P", "Q", "E_star", "delivered")}
+    want |= {name: (dgs, 1) for name in ("omega_star", "dropped", "sent")}  # curves on top of each other
+    want |= {"graph": ([CHANGED, CUT, *dgs], 9), "profile": ([_LINE, _RED], 2)}
+    want |= {name: ([_LINE], 1) for name in ("rtf", "deadline_misses", "refused_setpoints", "late_max_ms")}
+    empty = []
+    for panel, (colours, n) in want.items():
+        region = _panel_pixels(image, panel)
+        shown = sum(_pixels_near(region, c) >= 10 for c in colours)
+        if shown < n:
+            empty.append(f"{panel} ({shown} of {n} colours)")
+    if (_panel_pixels(image, "events").max(axis=-1) < 110).sum() < 200:  # dark text on the light theme
+        empty.append("events (no text)")
+    return empty
+
+
+@pytest.mark.zenoh
+@pytest.mark.slow
+@pytest.mark.skipif(
+    find_chromium() is None, reason="no chromium binary (chromium, chromium-browser, google-chrome) on PATH"
+)
+def test_dashboard_in_a_real_browser(links_run, tmp_path):
+    """The replay's web viewer, opened in headless Chromium over the DevTools protocol, shows every
+    panel with its data (not the loading screen). The screenshot is kept as dashboard.png."""
+    from PIL import Image  # matplotlib's dependency
+
+    server, url = serve_web(links_run)
+    t0 = time.monotonic()
+    browser = Browser(find_chromium(), tmp_path / "chromium")
+    try:
+        _wait_for(url)
+        browser.open(url)
+        while True:
+            png = browser.screenshot()
+            image = np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
+            empty = _empty_panels(image)
+            if not empty or time.monotonic() - t0 > 180:
+                break
+            time.sleep(2)
+    finally:
+        browser.close()
+        _stop(server)
+    (tmp_path / "dashboard.png").write_bytes(png)
+    print(f"\ndashboard loaded in {time.monotonic() - t0:.0f} s: {tmp_path / 'dashboard.png'}")
+    assert not empty, f"empty panels: {empty}; see {tmp_path / 'dashboard.png'}"

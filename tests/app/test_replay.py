@@ -382,6 +382,15 @@ def test_web_viewer_loopback_only(replayed):
     assert proc.poll() is not None and not psutil.pid_exists(proc.pid)
 
 
+def test_cli_passes_the_web_port(monkeypatch, tmp_path):
+    import gridswarm.app.replay as replay_module
+
+    seen = {}
+    monkeypatch.setattr(replay_module, "replay", lambda *a, **kw: seen.update(kw) or tmp_path / "run.rrd")
+    assert main(["replay", str(tmp_path / "run.mcap"), "--web", "--web-port", "8123"]) == 0
+    assert seen["web"] and seen["web_port"] == 8123
+
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the display check is for Linux")
 def test_spawn_needs_display(replayed, monkeypatch):
     mcap, _ = replayed

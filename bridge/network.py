@@ -19,8 +19,8 @@ agent that has left (its liveliness token is gone) are dropped at delivery and c
 ``to_dead``, in both modes. The achieved link delay (put by the sender to release here, sim s) is
 kept as a streaming histogram and reported in the counters beside the configured one.
 ``LinkStats`` go out about once a wall second and at the end; every change of a link (a scheduled
-[[links.event]] or an ``admin/links`` query) is an ``Event``. The bridge ends on a stop or when
-the plant leaves the run.
+[[links.event]] or an ``admin/links`` query) is an ``Event`` and a ``LinkTable`` with every link as
+it is now. The bridge ends on a stop or when the plant leaves the run.
 """
 
 from __future__ import annotations
@@ -276,6 +276,7 @@ class BridgeRole(Role):
         text = self.emu.command(cmd)
         if cmd.op != "show":
             self.event(f"links {text}")
+            self.put(self.keys.link_table, M.LinkTable(self.t, text, self.emu.state()))
         return text
 
     def apply_scheduled(self, t: float) -> None:

@@ -36,6 +36,7 @@ from gridswarm.agents.incremental import IncrementalAgent
 from gridswarm.agents.secondary import Broadcast, SecondaryAgent
 from gridswarm.agents.sync import SyncLeader
 from gridswarm.bridge import messages as M
+from gridswarm.bridge.access import agent_principal
 from gridswarm.bridge.lag import Lag
 from gridswarm.bridge.role import Role
 
@@ -304,6 +305,10 @@ class AgentRole(Role):
             | ({"PCC", "dso"} if self.core.sync_leader else set())
             | black_start_sources(scenario, dg)
         )
+
+    @property
+    def principal(self) -> str:
+        return agent_principal(self.dg)
 
     def declare(self) -> None:
         k = self.keys

@@ -49,6 +49,16 @@ FLUSH_EVERY = 1.0  # [wall s] close the open chunk at least this often
 STOP_GRACE = 1.0  # [wall s] keep recording after Control("stop")
 
 
+class _Stamp(msgspec.Struct):
+    """The sim time of any recorded message [s]: ``t``, or a delivery's ``t_delivered``."""
+
+    t: float | None = None
+    t_delivered: float | None = None
+
+
+_STAMP = msgspec.json.Decoder(_Stamp)
+
+
 class _Writer:
     """Owns the MCAP writer; called from the writer thread only."""
 
@@ -86,14 +96,13 @@ class _Writer:
 
     def sample(self, key: str, payload: bytes, wall_ns: int) -> None:
         typ = self.keys.message_type(key)
-        try:
-            obj = M.decode(typ, payload) if typ else msgspec.json.decode(payload)
-        except (M.BadMessage, msgspec.DecodeError) as exc:
+        try:  # only the sim time is read here: the roles that use a message validate all of it
+            stamp = _STAMP.decode(payload)
+        except msgspec.DecodeError as exc:
             bad = {"key": key, "error": str(exc), "payload": payload.decode("utf-8", "replace")}
             return self.add("bad", None, json.dumps(bad).encode(), wall_ns, wall_ns)
-        t = obj.get("t") if isinstance(obj, dict) else getattr(obj, "t", getattr(obj, "t_delivered", None))
-        pub_ns = round(t * 1e9) if isinstance(t, (int, float)) and not isinstance(t, bool) else wall_ns
-        self.add(key, typ, payload, wall_ns, pub_ns)
+        t = stamp.t if stamp.t is not None else stamp.t_delivered
+        self.add(key, typ, payload, wall_ns, wall_ns if t is None else round(t * 1e9))
 
     def alive(self, key: str, kind: str, wall_ns: int) -> None:
         self.add("alive", None, json.dumps({"key": key, "kind": kind}).encode(), wall_ns, wall_ns)

@@ -34,7 +34,7 @@ from typing import Any, ClassVar, NamedTuple
 import zenoh
 from gridswarm.bridge import messages as M
 from gridswarm.bridge.keys import Keys
-from gridswarm.bridge.session import DEFAULT_ENDPOINT, open_session
+from gridswarm.bridge.session import DEFAULT_ENDPOINT, config_file, open_session
 
 from gridswarm.errors import RunError
 
@@ -95,9 +95,14 @@ class Role:
         """The role's loop; returns the exit status. Must return soon after ``self.stop`` is set."""
         raise NotImplementedError
 
+    @property
+    def principal(self) -> str:
+        """Its identity in the run's access control (``gridswarm.bridge.access``)."""
+        return self.role
+
     def open(self) -> zenoh.Session:
-        """The role's session: a client of the run's router."""
-        return open_session(self.endpoint)
+        """The role's session: a client of the run's router, with its principal's configuration."""
+        return open_session(self.endpoint, path=config_file(self.principal))
 
     def counters(self) -> dict:
         """The role's counters, reported in its "stopped" event."""
@@ -218,3 +223,23 @@ class Role:
                 self.stop.set()
         else:
             self.inbox.put(Item("bad", str(sample.key_expr), f"unknown control op {op!r}"))
+
+
+def run_together(roles: list[Role]) -> int:
+    """Run several roles in one process (e.g. many agents on few cores), each in its own thread
+    with its own session, identity and liveliness, so the wire does not change. A stop signal
+    stops all of them; the exit status is the worst of theirs."""
+    stop = threading.Event()
+    for r in roles:
+        r.stop = stop
+    if threading.current_thread() is threading.main_thread():
+        for sig in STOP_SIGNALS:
+            signal.signal(sig, lambda *_: stop.set())
+    status: dict[str, int] = {}
+    threads = [threading.Thread(target=lambda r=r: status.update({r.name: r.run()}), name=r.name) for r in roles]
+    for t in threads:
+        t.start()
+    for t in threads:
+        while t.is_alive():  # a timed join keeps the main thread responsive to signals
+            t.join(0.2)
+    return max(status.values(), default=1)

@@ -42,6 +42,13 @@ def config(mode: str = "client", connect=(DEFAULT_ENDPOINT,), listen=(), path: s
     return c
 
 
+def config_file(principal: str) -> str | None:
+    """``$GS_ZENOH_CONFIG`` for ``principal``: a path, or a template with ``{principal}`` in it
+    (one process hosting several agents gives each agent session its own file)."""
+    path = os.environ.get(CONFIG_ENV)
+    return path.replace("{principal}", principal) if path else None
+
+
 def defaults() -> zenoh.Config:
     """The project's session settings; ``gridswarm deploy`` writes the same ones into its files."""
     c = zenoh.Config()

@@ -246,6 +246,12 @@ def _analyze(args) -> int:
 
 
 def _bench(args) -> int:
+    if args.swarm:
+        from gridswarm.app import bench_swarm
+
+        res = bench_swarm.run(duration_s=args.duration or (1.0 if args.quick else 5.0))
+        print(json.dumps(res, indent=1) if args.json else bench_swarm.format_table(res))
+        return 0
     from gridswarm.app import bench
 
     result = bench.run(quick=args.quick, repeats=args.repeats)
@@ -274,6 +280,7 @@ def _run(args) -> int:
             progress=not args.json,
             force=args.force,
             deployment=args.deployment,
+            agents_per_process=args.agents_per_process,
         ).run()
     if args.json:
         print(json.dumps(res, indent=1))
@@ -468,14 +475,16 @@ def _plant(args) -> int:
 
 def _agent(args) -> int:
     from gridswarm.agents.role import AgentRole
+    from gridswarm.bridge.role import run_together
 
     sc = load_scenario(args.scenario)
+    mode = args.mode or sc.needs_swarm().plant.mode
     try:
-        role = AgentRole(sc, args.dg, args.run, args.endpoint, args.mode or sc.needs_swarm().plant.mode)
+        roles = [AgentRole(sc, dg.strip(), args.run, args.endpoint, mode) for dg in args.dg.split(",")]
     except ValueError as exc:
         raise InputError(f"--dg: {exc}") from None
     _role_logging()
-    return role.run()
+    return roles[0].run() if len(roles) == 1 else run_together(roles)
 
 
 def _bridge(args) -> int:
@@ -580,6 +589,14 @@ def parser() -> argparse.ArgumentParser:
     )
     bn.add_argument("--quick", action="store_true", help="short runs (seconds), same report shape")
     bn.add_argument("--repeats", type=int, default=3, help="best of this many runs (default 3)")
+    bn.add_argument(
+        "--swarm",
+        action="store_true",
+        help="the whole swarm as processes instead: lockstep and realtime cases, ms per period, RTF, messages/s, "
+        'CPU per role, misses, lag; --json prints {"cases": [{"name", "agents", "mode", "period_s", '
+        '"ms_per_period", "rtf", "messages_per_s", "deadline_misses", "lag_p99_s", "cpu_share"}]}',
+    )
+    bn.add_argument("--duration", type=_positive("--duration"), help="--swarm: simulated seconds per case (default 5)")
     bn.add_argument("--json", action="store_true", help="print the result as JSON")
 
     an = verb(
@@ -659,6 +676,13 @@ def parser() -> argparse.ArgumentParser:
         metavar="DIR",
         help="use the Zenoh configuration `gridswarm deploy` wrote in DIR (TLS, its run name and endpoint) "
         "instead of the run's own loopback one",
+    )
+    rn.add_argument(
+        "--agents-per-process",
+        type=int,
+        metavar="N",
+        help="agents hosted by one process, each still its own Zenoh session and identity (default: 1 while "
+        "agents <= 4 per core, else about two agent processes per core)",
     )
     rn.add_argument("--json", action="store_true", help="print summary.json")
 
@@ -781,7 +805,12 @@ def parser() -> argparse.ArgumentParser:
         if name in ("plant", "bridge"):
             q.add_argument("--scale", type=_positive("--scale"), help="realtime: sim seconds per wall second")
         if name == "agent":
-            q.add_argument("--dg", required=True, help="converter name, e.g. DG3")
+            q.add_argument(
+                "--dg",
+                required=True,
+                help="converter name, e.g. DG3; several (DG1,DG2,...) run in one process, each its own "
+                "session (GS_ZENOH_CONFIG may name the file as .../{principal}.json5)",
+            )
         if name == "bridge":
             q.add_argument("--seed", type=int, default=0, help="seed of loss and jitter")
         if name == "plant":

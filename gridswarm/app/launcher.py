@@ -47,7 +47,9 @@ from gridswarm.scenario import Scenario
 
 STOPPED = "stopped: "  # the skeleton's last event of a role, with its counters (bridge/role.py)
 ESSENTIAL = ("plant", "bridge", "recorder", "router")  # the run cannot go on without these
+AGENT_HOST = "agents-"  # child name prefix of a process hosting several agents
 POLL = 0.1  # [wall s] how often the launcher looks at its children
+CPU_EVERY = 1.0  # [wall s] how often it reads their CPU times
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
 
 
@@ -98,6 +100,20 @@ def find_run(name: str | None) -> dict:
     if len(runs) > 1:
         raise InputError(f"{len(runs)} runs in progress: choose one with --run ({', '.join(r['run'] for r in runs)})")
     return runs[0]
+
+
+def agent_processes(agents: list[str], per_process: int | None) -> dict[str, list[str]]:
+    """Which agents each agent process hosts, by child name. ``per_process`` None: one each while
+    the agents are few for the cores (at most 4 per core), else about two processes per core."""
+    if per_process is None:
+        cores = os.cpu_count() or 1
+        per_process = 1 if len(agents) <= 4 * cores else -(-len(agents) // (2 * cores))
+    if per_process < 1:
+        raise InputError(f"--agents-per-process must be >= 1, got {per_process}")
+    if per_process == 1:
+        return {dg: [dg] for dg in agents}
+    groups = [agents[i : i + per_process] for i in range(0, len(agents), per_process)]
+    return {f"{AGENT_HOST}{g[0]}-{g[-1]}": g for g in groups}
 
 
 def local_deployment(sc: Scenario, folder: Path, run: str) -> Deployment:
@@ -177,6 +193,7 @@ class Launcher:
         progress: bool = True,
         force: bool = False,
         deployment: Path | None = None,
+        agents_per_process: int | None = None,
     ):
         self.sc, self.swarm = sc, sc.needs_swarm()
         self.mode = mode or self.swarm.plant.mode
@@ -187,6 +204,7 @@ class Launcher:
         if not self.scale > 0:
             raise InputError(f"--scale must be > 0 (sim seconds per wall second), got {self.scale!r}")
         self.seed, self.progress = seed, progress
+        self.agents_per_process = agents_per_process
         given = Deployment.load(deployment) if deployment is not None else None
         self.run_name = given.run if given else f"{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
         self.folder = run_folder(out, self.run_name, force)
@@ -215,12 +233,19 @@ class Launcher:
 
     # -- children ------------------------------------------------------------------------------
     def start(self, name: str, *args) -> None:
-        """Start child ``name`` (a role, or a converter's agent) as ``gridswarm *args``, with its
-        own Zenoh configuration: its credentials, and nothing else's."""
+        """Start child ``name`` (a role, a converter's agent, or a host of several agents) as
+        ``gridswarm *args``, with its own Zenoh configuration: its credentials, and nothing else's
+        (a host of agents gets the template ``clients/{principal}.json5``)."""
         log = self.folder / "logs" / f"{name}.log"
         cmd = [sys.executable, "-m", "gridswarm", *map(str, args)]
-        principal = agent_principal(name) if name in self.swarm.agents else name
-        cfg = self.dep.router_config if name == "router" else self.dep.client_config(principal)
+        if name == "router":
+            cfg = self.dep.router_config
+        elif name in self.swarm.agents:
+            cfg = self.dep.client_config(agent_principal(name))
+        elif name.startswith(AGENT_HOST):
+            cfg = self.dep.client_config("launcher").with_name("{principal}.json5")
+        else:
+            cfg = self.dep.client_config(name)
         env = dict(os.environ, **{CONFIG_ENV: str(cfg)})
         with open(log, "wb") as f:
             proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, start_new_session=True, env=env)
@@ -419,8 +444,8 @@ class Launcher:
                 self.start(
                     "bridge", "bridge", path, *common, "--mode", self.mode, "--scale", self.scale, "--seed", self.seed
                 )
-                for dg in self.swarm.agents:
-                    self.start(dg, "agent", path, "--dg", dg, *common, "--mode", self.mode)
+                for name, dgs in agent_processes(list(self.swarm.agents), self.agents_per_process).items():
+                    self.start(name, "agent", path, "--dg", ",".join(dgs), *common, "--mode", self.mode)
                 need = {"bridge/bridge"} | {f"agent/{dg}" for dg in self.swarm.agents}
                 if self.has_dso:
                     self.start("dso", "dso", path, *common, "--mode", self.mode)
@@ -454,12 +479,16 @@ class Launcher:
         """Until the plant is done and gone; returns each child's CPU share while the plant ran."""
         bar = self.bar()
         cpu0, wall0 = cpu_seconds(self.children), time.monotonic()
+        cpu, sampled = dict(cpu0), wall0
         last = (wall0, 0)
         plant = next(c for c in self.children if c.name == "plant")
         try:
             while not (self.done and plant.exit_code is not None):
                 self.check_children()
                 time.sleep(POLL)
+                if time.monotonic() - sampled >= CPU_EVERY:  # the roles exit with the plant: sample now
+                    cpu.update(cpu_seconds(self.children))
+                    sampled = time.monotonic()
                 if bar is not None:
                     now = time.monotonic()
                     rate = (self.delivered - last[1]) / max(now - last[0], 1e-9)
@@ -472,8 +501,8 @@ class Launcher:
         finally:
             if bar is not None:
                 bar.close()
-        wall = max(time.monotonic() - wall0, 1e-9)
-        return {n: round((c - cpu0.get(n, 0.0)) / wall, 4) for n, c in cpu_seconds(self.children).items()}
+        wall = max(sampled - wall0, 1e-9)  # every share up to the last sample
+        return {n: round((c - cpu0.get(n, 0.0)) / wall, 4) for n, c in cpu.items()}
 
     def bar(self):
         if not self.progress:

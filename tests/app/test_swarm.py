@@ -253,3 +253,13 @@ def test_dispatch_over_zenoh_equals_the_reference_through_loss(tmp_path):
     _, cost = read_rrd_scalars(rrd, "dispatch/cost/operating_point")
     _, best = read_rrd_scalars(rrd, "dispatch/cost/optimal")
     assert len(cost) == len(best) > 10 and np.all(np.asarray(cost) >= np.asarray(best) - 1e-9)
+
+
+def test_agents_hosted_together_equal_the_reference(tmp_path):
+    """Seven agents in one process, each its own session and identity: the wire is unchanged, so
+    lockstep still equals the in-process reference bit for bit."""
+    path = scenario(tmp_path)
+    res = launch(str(path), seed=3, out=tmp_path / "run", agents_per_process=7)
+    assert res["completed"] and set(res["roles"]) >= {"agents-DG1-DG7"}
+    ref = run_reference(load_scenario(path), 0.6, seed=3)
+    assert assert_equal_to_reference(messages(tmp_path / "run" / "run.mcap"), ref) == 7 * 60

@@ -22,6 +22,7 @@ WIRE = {
     "gridswarm.bridge.links",
     "gridswarm.bridge.routes",
     "gridswarm.bridge.lag",
+    "gridswarm.bridge.access",
 }
 SKELETON = "gridswarm.bridge.role"
 MIDDLEWARE = {"zenoh", "mcap", "rerun"}  # what layer 1 must not import

@@ -34,7 +34,7 @@ from gridswarm.bridge import messages as M
 from gridswarm.bridge.lag import Lag
 from gridswarm.bridge.links import LinkEmulator
 from gridswarm.bridge.role import Item, Role
-from gridswarm.bridge.routes import DSO, PCC, Routes
+from gridswarm.bridge.routes import DSO, PCC, Routes, ticks_ahead
 
 from gridswarm.errors import InputError
 from gridswarm.scenario import Scenario
@@ -62,6 +62,8 @@ class BridgeRole(Role):
         swarm = scenario.needs_swarm()
         self.mode, self.scale = mode, scale
         self.routes = Routes(scenario)
+        self.ahead = mode == "lockstep" and ticks_ahead(scenario)
+        self.period_s = swarm.plant.period_s
         self.emu = LinkEmulator(self.routes.links, self.routes.edges(), seed)
         self.agents = set(swarm.agents) | ({DSO} if self.routes.has_dso else set())  # who answers each period
         self.live: set[str] = set()
@@ -192,7 +194,9 @@ class BridgeRole(Role):
             ticked = ({DSO} if self.routes.has_dso else set()) | (self.agents if self.routes.blackstart else set())
             dead = tuple(sorted(self.agents - self.live))
             for dst in sorted(ticked & self.live):
-                self.put(self.keys.tick(dst), self.tick(dst, c, 0, dead))
+                self.put(self.keys.tick(dst), self.tick(dst, c.seq, 0, dead, c.switches))
+            return
+        if self.ahead and c.seq > 0:  # released when the previous period closed
             return
         if self.period is not None:
             self.event(
@@ -200,28 +204,32 @@ class BridgeRole(Role):
                 f"{sorted(self.period[1])}, period abandoned",
                 "warn",
             )
-        n: Counter[str] = Counter()
-        for d in self.emu.due(c.t, self.routes.link_up):
-            if self.deliverable(d.dst):
-                self.delay.add(c.t - d.t_sent)
-                self.put(self.keys.link(d.src, d.dst), M.Delivery(d.src, d.dst, c.seq, d.t_sent, c.t, d.msg))
-                n[d.dst] += 1
+        self.release(c.seq, c.t, c.switches)
         if c.pcc is not None and self.routes.sync_leader is not None:  # queued after the release: >= 1 period
             self.emu.send(PCC, c.t, c.pcc, [self.routes.sync_leader])
-        dead = tuple(sorted(self.agents - self.live))
-        for dg in sorted(self.live):
-            self.put(self.keys.tick(dg), self.tick(dg, c, n[dg], dead))
-        self.period = (c.seq, set(self.live), sum(n.values()))
         self.finish_period()
 
-    def tick(self, dst: str, c: M.Clock, n: int, dead: tuple[str, ...]) -> M.Tick:
-        """The Tick of period ``c.seq`` to ``dst``; in a black start with its up links (an agent) or
+    def release(self, seq: int, t: float, switches: dict | None = None) -> None:
+        """Lockstep: deliver what is due at period ``seq`` (sim time t) and tick every live agent."""
+        n: Counter[str] = Counter()
+        for d in self.emu.due(t, self.routes.link_up):
+            if self.deliverable(d.dst):
+                self.delay.add(t - d.t_sent)
+                self.put(self.keys.link(d.src, d.dst), M.Delivery(d.src, d.dst, seq, d.t_sent, t, d.msg))
+                n[d.dst] += 1
+        dead = tuple(sorted(self.agents - self.live))
+        for dg in sorted(self.live):
+            self.put(self.keys.tick(dg), self.tick(dg, seq, n[dg], dead, switches))
+        self.period = (seq, set(self.live), sum(n.values()))
+
+    def tick(self, dst: str, seq: int, n: int, dead: tuple[str, ...], switches: dict | None = None) -> M.Tick:
+        """The Tick of period ``seq`` to ``dst``; in a black start with its up links (an agent) or
         the plant's switch states (the DSO)."""
         if self.routes.blackstart is None:
-            return M.Tick(dst, c.seq, n, dead)
+            return M.Tick(dst, seq, n, dead)
         if dst == DSO:
-            return M.Tick(dst, c.seq, n, dead, switches=c.switches)
-        return M.Tick(dst, c.seq, n, dead, up=tuple(sorted(self.routes.up.get(dst, ()))))
+            return M.Tick(dst, seq, n, dead, switches=switches)
+        return M.Tick(dst, seq, n, dead, up=tuple(sorted(self.routes.up.get(dst, ()))))
 
     def on_out(self, out: M.AgentOut, t_sent: float) -> None:
         for msg in out.msgs:
@@ -244,6 +252,10 @@ class BridgeRole(Role):
         if not waiting:
             self.put(self.keys.tick("plant"), M.Tick("plant", seq, total))
             self.period = None
+            if self.ahead:
+                nxt = seq + 1
+                self.apply_scheduled(nxt * self.period_s)
+                self.release(nxt, nxt * self.period_s)
 
     def release_realtime(self) -> None:
         now = time.monotonic() * self.scale

@@ -126,3 +126,12 @@ class Routes:
             dst = self.names[msg.dst - 1] if 1 <= msg.dst <= len(self.names) else None
             return [dst] if dst in self.available.get(src, ()) else []
         return self._dst.get((type(msg), src), [])
+
+
+def ticks_ahead(sc) -> bool:
+    """Lockstep: whether the bridge ticks period k + 1 as soon as every AgentOut of period k is in,
+    without waiting for the plant's Clock(k + 1). It may whenever a Tick carries nothing of the
+    plant's state: its deliveries are those sent up to period k, its time is (k + 1) T_s. Not with a
+    DSO (a synchronisation's PCC reading, a black start's powered converters and switches are in
+    the Clock of the period). The plant then lets the bridge close a period one period late."""
+    return sc.sync is None and sc.blackstart is None

@@ -26,6 +26,7 @@ from gridswarm.agents.sync import SyncParams, closing_conditions
 from gridswarm.bridge import messages as M
 from gridswarm.bridge.lag import Lag
 from gridswarm.bridge.role import Item, Role
+from gridswarm.bridge.routes import ticks_ahead
 from gridswarm.plant.core import Command, PccReading, PlantCore, Readings
 
 from gridswarm.errors import RunError
@@ -167,6 +168,7 @@ class PlantRole(Role):
         self.pending: dict[str, Command] = {}  # newest accepted set point per converter, not yet applied
         self.answered: set[str] = set()  # lockstep: agents that answered for the current period
         self.ticks: set[int] = set()  # lockstep: periods the bridge has closed
+        self.bridge_lag = 1 if self.lockstep and ticks_ahead(scenario) else 0  # periods it may close late
         self.misses, self.late_max, self.rtf = 0, 0.0, 0.0
         self.published: dict[int, int] = {}  # period -> when its measurements went out [ns since the epoch]
         self.setpoint_age = Lag()  # [wall s] from the measurements of period k to a set point for k
@@ -312,11 +314,17 @@ class PlantRole(Role):
     def waiting_for(self) -> list[str]:
         """Who has not answered for the current period (lockstep)."""
         live = [dg for dg in self.core.names if f"agent/{dg}" in self.alive and dg not in self.answered]
-        return live + ([] if self.core.k in self.ticks else ["the bridge's Tick"])
+        return live + ([] if self.bridge_closed() else ["the bridge's Tick"])
+
+    def bridge_closed(self) -> bool:
+        """The bridge has closed the period it must have closed before this one ends: this one, or
+        the one before when it ticks ahead (``bridge.routes.ticks_ahead``)."""
+        k = self.core.k - self.bridge_lag
+        return k < 0 or k in self.ticks
 
     def period_closed(self) -> bool:
         live = {dg for dg in self.core.names if f"agent/{dg}" in self.alive}
-        return live <= self.answered and self.core.k in self.ticks
+        return live <= self.answered and self.bridge_closed()
 
     def main(self) -> int:
         self.start_up()
@@ -352,7 +360,7 @@ class PlantRole(Role):
                     self.event(f"contactor request #{n} of {dg} refused (it may ask again): {why}", "warn")
             self.pending.clear()
             self.answered.clear()
-            self.ticks.discard(c.k)
+            self.ticks.discard(c.k - self.bridge_lag)
             self.t = c.t
             for ev in c.advance():
                 self.event(f"event {ev.kind} {ev.target} {ev.params}")

@@ -5,10 +5,12 @@ built so far. The in-process reference first; over Zenoh in lockstep it equals t
 DSO killed mid-restoration leaves the feeder as it was while a new one resumes the plan."""
 
 import json
+import os
 import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import pytest
 from gridswarm.agents.blackstart import Announce
@@ -88,6 +90,7 @@ def test_a_killed_dso_leaves_the_feeder_and_a_new_one_resumes(tmp_path):
         dso = next(c for c in psutil.Process(run.pid).children() if c.cmdline()[3] == "dso")
         dso.kill()
         time.sleep(1.0)  # the run goes on without it
+        own = Path(cur["out"]) / ".zenoh" / "deploy" / "clients" / "dso.json5"  # the run's DSO credentials
         restarted.append(
             subprocess.Popen(
                 [sys.executable, "-m", "gridswarm", "dso", str(path)]
@@ -95,6 +98,7 @@ def test_a_killed_dso_leaves_the_feeder_and_a_new_one_resumes(tmp_path):
                 stdout=subprocess.PIPE,
                 stderr=subprocess.STDOUT,
                 text=True,
+                env=dict(os.environ, GS_ZENOH_CONFIG=str(own)),
             )
         )
 

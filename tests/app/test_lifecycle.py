@@ -153,5 +153,5 @@ def test_a_frozen_bridge_ends_a_lockstep_run(tmp_path):
     assert 3.0 < took < 3.0 + ENDS_WITHIN + 1.0
     assert code == 1 and "the plant process ended (exit status 1)" in summary["ended_by"]
     log = (run.out / "logs" / "plant.log").read_text()
-    # the bridge froze mid-period or between periods: the agents' set points may be missing too
-    assert re.search(r"has waited 3 s for (DG\d, )*the bridge's Tick: lockstep cannot go on", log), log
+    # without the bridge's Ticks the agents cannot answer; the bridge may be a period behind
+    assert re.search(r"has waited 3 s for DG1, .*: lockstep cannot go on", log), log

@@ -133,19 +133,22 @@ def test_lockstep_protocol(scenario, endpoint, session):
         col.wait(lambda k, p: k == keys.events("bridge", "bridge") and b"joined" in p, n=3)
         pub = lambda key, msg: session.put(key, M.encode(msg), congestion_control=zenoh.CongestionControl.BLOCK)
 
+        of = lambda k, kind, part: lambda key, p: part in key and M.decode(kind, p).seq == k
+
         def period(k, senders, live=agents):
-            """Clock(k); the agents' Ticks and deliveries; AgentOut(k) of every live agent, the last one
+            """Clock(k); the agents' Ticks and deliveries of period k (the bridge ticks ahead: they go
+            out when period k - 1 closes, Clock(0) aside); AgentOut(k) of every live agent, the last one
             after a pause in which no plant Tick may come; returns ({dst: n}, deliveries, plant Tick)."""
-            start = len(col.items)
             pub(keys.clock, M.Clock(k, k * 0.01, time.time(), 1.0, 0, 0))
-            got = col.wait(lambda key, p: "/bridge/tick/DG" in key, n=len(live), start=start)
-            dels = [M.decode(M.Delivery, p) for _, p in col.match(lambda key, p: "/link/" in key, start)]
+            got = col.wait(of(k, M.Tick, "/bridge/tick/DG"), n=len(live))
+            dels = [M.decode(M.Delivery, p) for _, p in col.match(of(k, M.Delivery, "/link/"))]
+            plant_tick = lambda key, p: key == keys.tick("plant") and M.decode(M.Tick, p).seq == k
             for dg in live:
                 if dg == live[-1]:
                     time.sleep(0.1)
-                    assert not col.match(lambda key, p: key == keys.tick("plant"), start), "plant Tick too early"
+                    assert not col.match(plant_tick), "plant Tick too early"
                 pub(keys.agent_out(dg), M.AgentOut(dg, k, k * 0.01, [consensus(dg, k)] if dg in senders else []))
-            (plant,) = col.wait(lambda key, p: key == keys.tick("plant"), start=start)
+            (plant,) = col.wait(plant_tick)
             ticks = [M.decode(M.Tick, p) for _, p in got]
             assert {t.seq for t in ticks} == {k}
             return {t.dst: t.n for t in ticks}, dels, M.decode(M.Tick, plant[1])

@@ -562,8 +562,12 @@ def solve(system: System, *, tol: float = 1e-11, max_iter: int = 30) -> PowerFlo
     """Joint AC/DC Newton-Raphson (one Newton over all unknowns, sparse LU per step).
 
     Stops when max |F| < ``tol`` (pu power, voltage or frequency), or when the Newton step has
-    reached round-off (|dx| <= 1e-13 (1 + |x|)) with max |F| < 1e-8: very short lines or stiff
-    sources (admittances ~1e6 pu) put the round-off floor of F above ``tol``. Returns
+    reached round-off with max |F| < 1e-8: |dx| <= 1e-13 (1 + |x|), or three steps in a row
+    |dx| <= 1e-10 (1 + |x|) and no longer shrinking (each more than a tenth of the one before:
+    Newton near a solution shrinks it quadratically, round-off does not). Very short lines or stiff
+    sources (admittances ~1e6 pu) put the round-off floor of F above ``tol``, and it grows with the
+    size of the network (the 690-bus ieee69x10 wanders at 2e-11..1e-10 pu with steps ~5e-13, where
+    the 69-bus case happens to meet the first test). Returns
     ``converged=False`` after ``max_iter`` steps or a singular Jacobian. Raises :class:`PowerFlowError`
     if the problem is not
     square (an energised island without a voltage reference, two voltage sources on one node, ...).
@@ -571,7 +575,7 @@ def solve(system: System, *, tol: float = 1e-11, max_iter: int = 30) -> PowerFlo
     prob = _Problem(system)
     x = prob.x0()
     F, J = prob.residual(x)
-    it, at_roundoff = 0, False
+    it, at_roundoff, step, stalled = 0, False, np.inf, 0
     while np.max(np.abs(F), initial=0.0) >= tol and it < max_iter and not at_roundoff:
         dx = spla.spsolve(J, -F)
         if not np.all(np.isfinite(dx)):
@@ -579,7 +583,10 @@ def solve(system: System, *, tol: float = 1e-11, max_iter: int = 30) -> PowerFlo
         x = x + dx
         it += 1
         F, J = prob.residual(x)
-        at_roundoff = np.max(np.abs(dx)) <= 1e-13 * (1.0 + np.max(np.abs(x)))
+        scale = 1.0 + np.max(np.abs(x))
+        last, step = step, np.max(np.abs(dx))
+        stalled = stalled + 1 if step <= 1e-10 * scale and step > 0.1 * last else 0
+        at_roundoff = step <= 1e-13 * scale or stalled >= 3
     mis = float(np.max(np.abs(F), initial=0.0))
     return prob.result(x, it, bool(mis < tol or (at_roundoff and mis < 1e-8)), mis)
 

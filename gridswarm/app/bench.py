@@ -73,6 +73,11 @@ BDF solver ("adaptive", rtol 1e-6): ``wall_s`` (integration only, best of ``repe
 ``vflexp_s``: VFlexP's published time for the same run (Table A.5, an i7 at 2.8 GHz: not measured
 here, so ``x_vflexp`` compares machines too). Quick mode runs case 3 only.
 
+Plant scaling (``scaling()``, ``gridswarm bench --scaling``): the EMT plant alone on 1, 2, 5 and 10
+copies of the 69-bus feeder joined at a common bus (69 to 690 buses, ``gridswarm.scenario.feeders``),
+its wall time per simulated second, the nodal LU's fill-in and the exponent a of wall ~ buses^a; see
+``scaling``'s docstring. ``--quick`` measures 1 and 2 feeders over 0.05 s.
+
 Timing hygiene: the process is pinned to CPU 1 (``os.sched_setaffinity``) for the whole run when
 that CPU exists, and the previous affinity restored afterwards. BLAS/OpenMP thread counts come from
 the caller's environment (set ``OMP_NUM_THREADS=OPENBLAS_NUM_THREADS=1``); ``machine`` records them
@@ -501,6 +506,113 @@ def _run_case(case: Case, quick: bool, repeats: int, refs: dict) -> dict:
         res["model_freq_error_rel"] = res["model_freq_error_pu"] / float(np.max(np.abs(f_full - 1.0)))
     res["case_wall_s"] = time.perf_counter() - tic_case
     return res
+
+
+# ---------------------------------------------------------------------------- plant scaling
+SCALING_FEEDERS = (1, 2, 5, 10)  # 69, 138, 345, 690 buses
+
+
+def scaling(
+    feeders: tuple[int, ...] = SCALING_FEEDERS, duration: float = 0.5, repeats: int = 3, h: float = 1e-4
+) -> dict:
+    """The plant's cost against its size: n copies of the 69-bus feeder at a common bus
+    (``gridswarm.scenario.feeders``; n = 10 is the shipped ``ieee69x10``), the EMT solver at step
+    ``h``, the plant alone (no middleware), at its power-flow steady state without events.
+
+    Per size: ``wall_per_sim_s`` is the wall time of ``advance`` over ``duration`` simulated seconds
+    (state recorded on the 1 ms grid, as in the cases above) / ``duration``, best of ``repeats``
+    after one untimed warm-up run; model set-up, the initial state (the power flow, without the
+    least-squares polish of ``Model.initial_state``: it does not change the cost of a step) and the
+    solver's construction are outside the timer. ``lu_nnz``, ``y_nnz`` and ``fill_in`` =
+    lu_nnz - (y_nnz + nodes) describe the kernel's nodal LU (0: no fill-in). ``exponent`` is the
+    least-squares slope a of log(wall_per_sim_s) = a log(buses) + b."""
+    import tempfile
+    from pathlib import Path
+
+    from gridswarm.scenario import feeders as fd
+
+    machine = _machine()
+    old_aff = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+    pinned = None
+    if old_aff is not None and 1 in old_aff:
+        os.sched_setaffinity(0, {1})
+        pinned = 1
+    machine["pinned_cpu"] = pinned
+    rows = []
+    n_steps = int(round(duration / h))
+    rec = max(1, int(round(DT_OUT / h)))
+    try:
+        with tempfile.TemporaryDirectory(prefix="gs-scaling-") as tmp:
+            for n in feeders:
+                sc = load_scenario(fd.write(n, Path(tmp)))
+                tic = time.perf_counter()
+                model = Model(sc.system)
+                x0 = model.initial_state(polish=False)
+                sol = make_solver(model, "emt", h)
+                setup = time.perf_counter() - tic
+                walls = []
+                for _ in range(1 + max(1, int(repeats))):
+                    sol.load_state(0.0, x0)
+                    tic = time.perf_counter()
+                    sol.advance(n_steps, rec)
+                    walls.append(time.perf_counter() - tic)
+                wall = min(walls[1:])
+                freq = np.asarray(sol.measure()["freq"])
+                rows.append(
+                    dict(
+                        feeders=n,
+                        buses=sc.system.net.n_bus,
+                        gfr=len(sc.system.gfr.names),
+                        states=model.n,
+                        nodes=sol.k_nbus,
+                        lu_nnz=int(sol.nnz),
+                        y_nnz=int(sol.y_nnz),
+                        fill_in=int(sol.nnz - sol.y_nnz - sol.k_nbus),
+                        steps=n_steps,
+                        wall_s=wall,
+                        wall_s_all=walls[1:],
+                        wall_per_sim_s=wall / duration,
+                        us_per_step=wall / n_steps * 1e6,
+                        rtf=duration / wall,
+                        setup_s=setup,
+                        max_freq_dev_pu=float(np.max(np.abs(freq - 1.0))),
+                    )
+                )
+    finally:
+        if old_aff is not None:
+            os.sched_setaffinity(0, old_aff)
+    x = np.log([r["buses"] for r in rows])
+    y = np.log([r["wall_per_sim_s"] for r in rows])
+    a, b = np.polyfit(x, y, 1) if len(rows) > 1 else (float("nan"), float("nan"))
+    return dict(
+        machine=machine,
+        solver="emt",
+        step_s=h,
+        duration_s=duration,
+        repeats=max(1, int(repeats)),
+        sizes=rows,
+        exponent=float(a),
+        fit="wall_per_sim_s = exp(intercept) * buses ** exponent (least squares in log-log)",
+        intercept=float(b),
+    )
+
+
+def format_scaling(result: dict) -> str:
+    m = result["machine"]
+    lines = [
+        f"plant scaling: EMT, h = {result['step_s'] * 1e6:g} us, {result['duration_s']:g} s steady state, "
+        f"best of {result['repeats']}; {m['cpu']}, pinned to {m['pinned_cpu']}, load at start "
+        f"{m['loadavg_at_start']}",
+        f"{'feeders':>7} {'buses':>6} {'GFr':>4} {'states':>6} {'LU nnz':>7} {'fill-in':>7} {'us/step':>8} "
+        f"{'ms/sim s':>9} {'rtf':>7} {'set-up s':>8}",
+    ]
+    for r in result["sizes"]:
+        lines.append(
+            f"{r['feeders']:>7} {r['buses']:>6} {r['gfr']:>4} {r['states']:>6} {r['lu_nnz']:>7} {r['fill_in']:>7} "
+            f"{r['us_per_step']:>8.2f} {r['wall_per_sim_s'] * 1e3:>9.2f} {r['rtf']:>7.1f} {r['setup_s']:>8.2f}"
+        )
+    lines.append(f"wall per simulated second ~ buses^{result['exponent']:.3f} (least-squares fit in log-log)")
+    return "\n".join(lines)
 
 
 # ---------------------------------------------------------------------------- report

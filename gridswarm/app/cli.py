@@ -248,6 +248,11 @@ def _analyze(args) -> int:
 def _bench(args) -> int:
     from gridswarm.app import bench
 
+    if args.scaling:
+        kw = dict(feeders=(1, 2), duration=0.05, repeats=1) if args.quick else dict(repeats=args.repeats)
+        result = bench.scaling(**kw)
+        print(json.dumps(result, indent=1) if args.json else bench.format_scaling(result))
+        return 0
     result = bench.run(quick=args.quick, repeats=args.repeats)
     print(json.dumps(result, indent=1) if args.json else bench.format_table(result))
     return 0
@@ -581,6 +586,12 @@ def parser() -> argparse.ArgumentParser:
     bn.add_argument("--quick", action="store_true", help="short runs (seconds), same report shape")
     bn.add_argument("--repeats", type=int, default=3, help="best of this many runs (default 3)")
     bn.add_argument("--json", action="store_true", help="print the result as JSON")
+    bn.add_argument(
+        "--scaling",
+        action="store_true",
+        help="the plant's EMT cost per simulated second on 1, 2, 5, 10 copies of the 69-bus feeder "
+        "(69..690 buses) and the exponent of its fit",
+    )
 
     an = verb(
         "analyze",

@@ -527,6 +527,7 @@ class EmtSolver:
             lu.perm_c.astype(np.int64),
         )
         self.nnz = L.nnz + U.nnz
+        self.y_nnz = Y.nnz  # the LU adds fill-in when nnz > y_nnz + k_nbus (L's unit diagonal)
         if m.grid is not None:
             self.sources = KernelSources(
                 self.node_of[np.asarray(m.grid_node, np.int64)],

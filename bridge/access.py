@@ -135,3 +135,29 @@ def json5_text(obj: dict, comment: str) -> str:
     """``obj`` as a json5 file with a ``//`` comment header (JSON is valid json5)."""
     head = "".join(f"// {line}\n".replace("// \n", "//\n") for line in comment.splitlines())
     return head + json.dumps(obj, indent=2) + "\n"
+
+
+ROUTER_PREFIX = "router-"
+ALL_MESSAGES = (
+    "put",
+    "delete",
+    "declare_subscriber",
+    "declare_queryable",
+    "query",
+    "reply",
+    "liveliness_token",
+    "declare_liveliness_subscriber",
+    "liveliness_query",
+)
+
+
+def router_rules(run: str, name: str) -> list[dict]:
+    """The rules of a neighbour router (principal ``router-<host>`` of a deployment on several
+    hosts): every message, both ways, on the run's keys. A router forwards what its own clients
+    may send, and its own router enforces their grants; so between routers everything of the run
+    passes (docs/security.md, "Several hosts")."""
+    keys = [f"{Keys(run).root}/**"]
+    return [
+        _rule(f"{name}-in", "ingress", list(ALL_MESSAGES), keys),
+        _rule(f"{name}-out", "egress", list(ALL_MESSAGES), keys),
+    ]

@@ -25,7 +25,7 @@ import secrets
 from dataclasses import dataclass
 from pathlib import Path
 
-from gridswarm.bridge.access import access_control, grants, json5_text
+from gridswarm.bridge.access import ROUTER_PREFIX, access_control, grants, json5_text, router_rules
 from gridswarm.bridge.session import DEFAULTS
 from gridswarm.errors import InputError
 from gridswarm.scenario import Scenario
@@ -275,3 +275,126 @@ def compose_text(sc: Scenario, dep: Deployment, has_dso: bool, cert_root: str) -
 
 def _cert_mounts(name: str) -> list[str]:
     return [f"      - ./certs/{f}:{CONTAINER_CERTS}/{f}:ro" for f in ("ca.crt", f"{name}.crt", f"{name}.key")]
+
+
+# ---------------------------------------------------------------------------- several hosts
+@dataclass(frozen=True)
+class Host:
+    """One host of a deployment on several hosts: its name, the address the other hosts reach it
+    at, and the principals (``plant``, ``agent-DG3``, ...) whose processes run on it."""
+
+    name: str
+    address: str
+    principals: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class HostsDeployment:
+    """A written deployment on several hosts (``write_hosts``)."""
+
+    folder: Path  # deploy/hosts/
+    run: str
+    hosts: tuple[Host, ...]
+    port: int
+
+    @property
+    def hub(self) -> Host:
+        return self.hosts[0]
+
+    def host_of(self, principal: str) -> Host:
+        return next(h for h in self.hosts if principal in h.principals)
+
+    def router_config(self, host: str) -> Path:
+        return self.folder / host / "router.json5"
+
+    def router_listen(self, host: str) -> str:
+        """The ``--endpoint`` of the host's router: every interface on the hub, loopback elsewhere."""
+        return f"tcp/0.0.0.0:{self.port}" if host == self.hub.name else f"tcp/127.0.0.1:{self.port}"
+
+    def client_config(self, principal: str) -> Path:
+        return self.folder / self.host_of(principal).name / "clients" / f"{principal}.json5"
+
+    @property
+    def endpoint(self) -> str:
+        """Where every process connects: the router of its own host, on loopback."""
+        return f"tcp/127.0.0.1:{self.port}"
+
+
+def write_hosts(sc: Scenario, out: Path, run: str, hosts: list[Host], port: int = 7447) -> HostsDeployment:
+    """A deployment of ``sc`` on several hosts, one Zenoh router per host (user/password), under
+    ``out/deploy/hosts/<host>/``: ``router.json5``, ``users.txt`` and ``clients/<principal>.json5``
+    for the principals of that host only, and ``out/deploy/hosts/hosts.json`` (the manifest).
+
+    The first host is the hub: its router listens on every interface, and every other host's
+    router connects to it (a star; the routers route between them). Each process connects to the
+    router of its own host on loopback. Access control: every router enforces the grants of its
+    own host's principals (``gridswarm.bridge.access``), deny by default. A spoke's router
+    authenticates to the hub as principal ``router-<host>`` (the hub's dictionary holds its
+    password) and the hub grants it every message on the run's keys; on the spoke, the hub's
+    router (which does not authenticate to the connecting side) is told apart by its Zenoh id,
+    fixed in its configuration, and granted the same. A principal runs on at most one host; one
+    left out (the launcher, the operator) gets no credentials."""
+    g = grants(list(sc.needs_swarm().agents), sc.sync is not None or sc.blackstart is not None)
+    placed = [p for h in hosts for p in h.principals]
+    unknown = sorted(set(placed) - set(g))
+    twice = sorted({p for p in placed if placed.count(p) > 1})
+    if unknown or twice or len({h.name for h in hosts}) != len(hosts) or not hosts:
+        raise InputError(f"hosts: unknown principals {unknown}, placed twice {twice}, or duplicate host names")
+    folder = Path(out) / "deploy" / "hosts"
+    folder.mkdir(parents=True, exist_ok=True)
+    dep = HostsDeployment(folder, run, tuple(hosts), port)
+    zid = {h.name: secrets.token_hex(16) for h in hosts}
+    words = {ROUTER_PREFIX + h.name: secrets.token_urlsafe(24) for h in hosts[1:]}
+    for i, h in enumerate(hosts):
+        hf = folder / h.name
+        (hf / "clients").mkdir(parents=True, exist_ok=True)
+        own = {p: g[p] for p in h.principals}
+        mine = {p: secrets.token_urlsafe(24) for p in own}
+        users = dict(mine, **(words if i == 0 else {}))
+        write_private(hf / "users.txt", "".join(f"{u}:{w}\n" for u, w in users.items()))
+        acl = access_control(run, own, {p: p for p in own}, "usernames")
+        peers = [(ROUTER_PREFIX + o.name, {"usernames": [ROUTER_PREFIX + o.name]}) for o in hosts[1:]] if i == 0 else []
+        if i:
+            peers = [(ROUTER_PREFIX + hosts[0].name, {"zids": [zid[hosts[0].name]]})]
+        for name, match in peers:
+            rules = router_rules(run, name)
+            acl["rules"] += rules
+            acl["subjects"].append({"id": name, **match})
+            acl["policies"].append({"rules": [r["id"] for r in rules], "subjects": [name]})
+        usrpwd: dict = {"dictionary_file": str((hf / "users.txt").resolve())}
+        if i:
+            usrpwd.update(user=ROUTER_PREFIX + h.name, password=words[ROUTER_PREFIX + h.name])
+        router = {
+            "id": zid[h.name],
+            "mode": "router",
+            "listen": {"endpoints": [dep.router_listen(h.name)]},
+            "connect": {"endpoints": [] if i == 0 else [f"tcp/{hosts[0].address}:{port}"]},
+            "transport": {"auth": {"usrpwd": usrpwd}},
+            "access_control": acl,
+        }
+        text = json5_text(
+            _with_defaults(router),
+            f"Zenoh router of host {h.name!r} in run {run!r} ({sc.name}), written by `gridswarm deploy`:\n"
+            + ("the hub; the other hosts' routers connect here." if i == 0 else f"it connects to {hosts[0].name!r}.")
+            + "\nDeny by default; this host's principals their grants, the neighbour router everything.",
+        )
+        write_private(hf / "router.json5", text)  # holds this router's password to the hub
+        for p in own:
+            client = {
+                "mode": "client",
+                "connect": {"endpoints": [dep.endpoint]},
+                "transport": {"auth": {"usrpwd": {"user": p, "password": mine[p]}}},
+            }
+            write_private(
+                hf / "clients" / f"{p}.json5",
+                json5_text(_with_defaults(client), f"Zenoh client of {p} on host {h.name!r} in run {run!r}."),
+            )
+    manifest = dict(
+        run=run,
+        scenario=sc.name,
+        port=port,
+        hub=hosts[0].name,
+        hosts=[dict(name=h.name, address=h.address, principals=list(h.principals)) for h in hosts],
+    )
+    (folder / "hosts.json").write_text(json.dumps(manifest, indent=2) + "\n")
+    return dep

@@ -1,8 +1,8 @@
 """Who may do what on a run's keys: one grant per principal, and the Zenoh access-control rules that
 enforce them in the router (docs/security.md).
 
-A principal is a process identity: ``plant``, ``bridge``, ``recorder``, ``dso``, ``launcher``,
-``operator`` and ``agent-<DG>`` for every converter. Its grant lists the keys (relative to
+A principal is a process identity: ``plant``, ``bridge``, ``recorder``, ``viewer``, ``dso``,
+``launcher``, ``operator`` and ``agent-<DG>`` for every converter. Its grant lists the keys (relative to
 ``gs/<run>/``) it may put, subscribe to, query and serve. On top of its grant every principal may
 put its own events (``events/<role>/<ident>``), declare its own liveliness token
 (``alive/<role>/<ident>``), watch the run's liveliness and hear the run's ``control`` key.
@@ -56,6 +56,8 @@ def grants(agents: list[str] | tuple[str, ...], has_dso: bool) -> dict[str, Gran
             serve=("admin/links",),
         ),
         "recorder": Grant("recorder", "recorder", subscribe=("**",)),
+        # The live view (`gridswarm run --view`): it watches, and puts nothing but its own events.
+        "viewer": Grant("viewer", "viewer", subscribe=("**",)),
         # The launcher of a local run watches it and ends it; it operates nothing.
         "launcher": Grant("launcher", "launcher", publish=("control",), subscribe=("**",)),
         # A person at the controls: links (`gridswarm links`), manual breaker operations, stop.

@@ -86,6 +86,9 @@ def test_least_privilege():
     puts = {p: allowed(acl, p, "ingress", "put") for p in g}
     assert puts["agent-DG2"] == {"gs/r/plant/cmd/DG2", "gs/r/agent/DG2/*", "gs/r/events/agent/DG2"}
     assert puts["plant"] >= {"gs/r/plant/meas/*", "gs/r/plant/clock"}
+    assert puts["viewer"] == {"gs/r/events/viewer/viewer"}  # the live view only watches
+    assert allowed(acl, "viewer", "ingress", "declare_subscriber") == {"gs/r/**", "gs/r/control"}
+    assert not allowed(acl, "viewer", "ingress", "query") and not allowed(acl, "viewer", "ingress", "declare_queryable")
     writers = lambda key: {p for p, keys in puts.items() if key in keys}
     assert writers("gs/r/control") == {"launcher", "operator"}
     assert writers("gs/r/link/*/*") == {"bridge"}

@@ -255,6 +255,8 @@ def _bench(args) -> int:
 
 def _run(args) -> int:
     sc = load_scenario(args.scenario or "default")
+    if args.reference and args.view:
+        raise InputError("--view watches the processes of a run; --reference has none")
     if args.reference:
         from gridswarm.app.reference import reference_summary
 
@@ -264,7 +266,8 @@ def _run(args) -> int:
 
         if sc.blackstart is None:  # a black start begins dark on purpose: every load unserved
             _operating_point(sc.needs_system())
-        res = Launcher(
+        hold = args.view_hold if args.view_hold is not None else sys.stdin.isatty()
+        launcher = Launcher(
             sc,
             args.mode,
             args.scale,
@@ -274,8 +277,22 @@ def _run(args) -> int:
             progress=not args.json,
             force=args.force,
             deployment=args.deployment,
-        ).run()
-    if args.json:
+            view=args.view,
+            web_port=args.web_port,
+            view_hold=hold,
+        )
+        try:
+            res = launcher.run()
+            _print_run(res, args.json)
+        finally:
+            launcher.hold_view()
+        return _run_status(res)
+    _print_run(res, args.json)
+    return _run_status(res)
+
+
+def _print_run(res: dict, as_json: bool) -> None:
+    if as_json:
         print(json.dumps(res, indent=1))
     else:
         print(
@@ -299,6 +316,9 @@ def _run(args) -> int:
                 print(f"  {name} ended early at t = {r['died_at_s']:.3f} s (exit status {r['exit_code']})")
         for f in res["files"]:
             print(f"  wrote {f}")
+
+
+def _run_status(res: dict) -> int:
     if res.get("interrupted"):
         return 130
     if not res.get("completed"):
@@ -508,6 +528,14 @@ def _record(args) -> int:
     return RecorderRole(args.run, args.endpoint, args.out, str(args.scenario or "")).run()
 
 
+def _view(args) -> int:
+    from gridswarm.app.live import view
+
+    sc = load_scenario(args.scenario)
+    _role_logging()
+    return view(sc, args.run, args.endpoint, args.connect)
+
+
 def _router(args) -> int:
     from gridswarm.bridge.router import RouterRole
 
@@ -660,6 +688,20 @@ def parser() -> argparse.ArgumentParser:
         help="use the Zenoh configuration `gridswarm deploy` wrote in DIR (TLS, its run name and endpoint) "
         "instead of the run's own loopback one",
     )
+    rn.add_argument(
+        "--view",
+        nargs="?",
+        const="native",
+        choices=("native", "web"),
+        help="live view while the run goes on: the replay's dashboard in the native Rerun viewer (--view) or "
+        "the web viewer on 127.0.0.1 (--view web; the URL is printed)",
+    )
+    rn.add_argument("--web-port", type=int, default=0, help="--view web: HTTP port (default: a free one)")
+    rn.add_argument(
+        "--view-hold",
+        action=argparse.BooleanOptionalAction,
+        help="--view web: keep the viewer up after the run until Ctrl-C (default: when stdin is a terminal)",
+    )
     rn.add_argument("--json", action="store_true", help="print summary.json")
 
     de = verb(
@@ -770,8 +812,9 @@ def parser() -> argparse.ArgumentParser:
         ("dso", _dso, "the DSO process (grid breaker and, in a black start, the line switches)"),
         ("record", _record, "record every message of a run to MCAP"),
         ("router", _router, "the run's Zenoh router (no zenohd binary needed)"),
+        ("view", _view, "the live view's process: the run's messages into a Rerun viewer (gridswarm run --view)"),
     ):
-        q = verb(name, func, summary, roles, scenario=name in ("plant", "agent", "bridge", "dso"))
+        q = verb(name, func, summary, roles, scenario=name in ("plant", "agent", "bridge", "dso", "view"))
         q.add_argument("--run", required=True, help="run name (key prefix gs/<run>/)")
         q.add_argument(
             "--endpoint", default="tcp/127.0.0.1:17447", help="Zenoh router endpoint (router: where it listens)"
@@ -789,6 +832,8 @@ def parser() -> argparse.ArgumentParser:
         if name == "record":
             q.add_argument("--out", type=Path, required=True, help="MCAP file to write (never overwritten)")
             q.add_argument("--scenario", type=Path, help="the run's scenario file, named in the MCAP's metadata")
+        if name == "view":
+            q.add_argument("--connect", required=True, help="the Rerun viewer's gRPC URL (rerun+http://.../proxy)")
     return p
 
 

@@ -7,6 +7,7 @@ messages per second), and watches every child:
 
 * the run is complete when the plant's last ``Clock`` says ``done`` and the plant has exited;
 * an agent that dies is recorded (exit status, sim and wall time) and the run goes on without it;
+  so does the live view's viewer (``view``: gridswarm/app/live.py), started before the plant;
 * the plant, the bridge, the recorder or the router dying ends the run at once with an error
   naming it (the run cannot go on without them);
 * SIGTERM, SIGINT (Ctrl-C) and SIGHUP to the launcher stop every child, at any stage.
@@ -47,6 +48,7 @@ from gridswarm.scenario import Scenario
 
 STOPPED = "stopped: "  # the skeleton's last event of a role, with its counters (bridge/role.py)
 ESSENTIAL = ("plant", "bridge", "recorder", "router")  # the run cannot go on without these
+VIEWER = "viewer"  # the live view's process: watched, never essential
 POLL = 0.1  # [wall s] how often the launcher looks at its children
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
 
@@ -157,7 +159,7 @@ class Child:
 
     @property
     def role(self) -> str:
-        return self.name if self.name in ESSENTIAL else "agent"
+        return self.name if self.name in ESSENTIAL or self.name == VIEWER else "agent"
 
     def report(self) -> dict:
         return dict(exit_code=self.exit_code, died_at_s=self.died_at_s, died_wall_s=self.died_wall_s)
@@ -177,6 +179,9 @@ class Launcher:
         progress: bool = True,
         force: bool = False,
         deployment: Path | None = None,
+        view: str | None = None,
+        web_port: int = 0,
+        view_hold: bool = False,
     ):
         self.sc, self.swarm = sc, sc.needs_swarm()
         self.mode = mode or self.swarm.plant.mode
@@ -212,6 +217,8 @@ class Launcher:
         self.t0 = time.monotonic()
         self.state_file = state_dir() / f"{self.run_name}.json"
         self.z: zenoh.Session | None = None  # the launcher's session while the run goes on
+        self.view, self.web_port, self.view_hold = view, web_port, view_hold
+        self.view_server = None  # the live view's Rerun viewer (live.ViewerServer), outside the children
 
     # -- children ------------------------------------------------------------------------------
     def start(self, name: str, *args) -> None:
@@ -245,8 +252,9 @@ class Launcher:
                 raise RunError(
                     f"the {c.name} process ended ({exit_text(c.exit_code)}) at t = {self.seen.t:.3f} s; see {c.log}"
                 )
+            who = {"dso": "the DSO", VIEWER: "the live viewer"}.get(c.name, f"agent {c.name}")
             print(
-                f"gridswarm run: {'the DSO' if c.name == 'dso' else 'agent ' + c.name} ended "
+                f"gridswarm run: {who} ended "
                 f"({exit_text(c.exit_code)}) at t = {self.seen.t:.3f} s; the run goes on without it",
                 file=sys.stderr,
             )
@@ -356,6 +364,8 @@ class Launcher:
             for sig in STOP_SIGNALS:  # a second signal must not cut the clean-up short
                 signal.signal(sig, signal.SIG_IGN)
             self.stop_all(clean=ended_by == "completed")
+            if self.view_server is not None and (interrupted or not self.view_hold):
+                self.view_server.stop()
             self.state_file.unlink(missing_ok=True)
             for sig, h in handlers.items():
                 signal.signal(sig, h)
@@ -416,12 +426,15 @@ class Launcher:
             try:
                 self.start("recorder", "record", *common, "--out", self.folder / "run.mcap", "--scenario", path)
                 self.wait(lambda: "recorder/recorder" in self.alive, "the recorder")
+                if self.view:
+                    self.start_view(common)
                 self.start(
                     "bridge", "bridge", path, *common, "--mode", self.mode, "--scale", self.scale, "--seed", self.seed
                 )
                 for dg in self.swarm.agents:
                     self.start(dg, "agent", path, "--dg", dg, *common, "--mode", self.mode)
                 need = {"bridge/bridge"} | {f"agent/{dg}" for dg in self.swarm.agents}
+                need |= {f"{VIEWER}/{VIEWER}"} if self.view else set()
                 if self.has_dso:
                     self.start("dso", "dso", path, *common, "--mode", self.mode)
                     need.add("dso/dso")
@@ -450,10 +463,37 @@ class Launcher:
                 self.z = None
         return cpu
 
+    # -- the live view -------------------------------------------------------------------------
+    def start_view(self, common: list) -> None:
+        """The live view: its Rerun viewer (printed URL), then the viewer process."""
+        from gridswarm.app.live import ViewerServer
+
+        self.view_server = ViewerServer(self.view, self.web_port, self.folder / "logs" / "viewer-server.log")
+        print(f"gridswarm run: live view ({self.view}, 127.0.0.1 only): {self.view_server.url}", file=sys.stderr)
+        self.wait(self.view_server.up, "the live view's Rerun viewer", 30.0)
+        self.start(VIEWER, "view", self.sc.path, *common, "--connect", self.view_server.grpc)
+
+    def servers(self) -> list[Child]:
+        """The live view's Rerun viewer as a Child, for its CPU share only."""
+        s = self.view_server
+        return [Child("viewer-server", s.proc, self.folder / "logs" / "viewer-server.log")] if s else []
+
+    def hold_view(self) -> None:
+        """After the run: keep the web viewer up until Ctrl-C (or until it is closed), then stop it."""
+        s = self.view_server
+        if s is None or s.kind != "web" or not s.alive():
+            return
+        sys.stdout.flush()
+        print(f"gridswarm run: run finished; the viewer is still at {s.url}  - Ctrl-C to close", file=sys.stderr)
+        try:
+            s.hold()
+        finally:
+            s.stop()
+
     def watch(self) -> dict:
         """Until the plant is done and gone; returns each child's CPU share while the plant ran."""
         bar = self.bar()
-        cpu0, wall0 = cpu_seconds(self.children), time.monotonic()
+        cpu0, wall0 = cpu_seconds(self.children + self.servers()), time.monotonic()
         last = (wall0, 0)
         plant = next(c for c in self.children if c.name == "plant")
         try:
@@ -473,7 +513,8 @@ class Launcher:
             if bar is not None:
                 bar.close()
         wall = max(time.monotonic() - wall0, 1e-9)
-        return {n: round((c - cpu0.get(n, 0.0)) / wall, 4) for n, c in cpu_seconds(self.children).items()}
+        cpu = cpu_seconds(self.children + self.servers())
+        return {n: round((c - cpu0.get(n, 0.0)) / wall, 4) for n, c in cpu.items()}
 
     def bar(self):
         if not self.progress:

@@ -11,9 +11,12 @@
   it listens to the keys the dashboard shows and streams them to the viewer server as they arrive.
 
 The entities, the ``sim_time`` and ``wall`` timelines and the blueprint are the replay's
-(gridswarm/app/dashboard.py), with these differences, all for cost: the delivered count per link
-comes from the bridge's LinkStats (once a wall second) instead of every Delivery, and the black
-start's message sequence chart and the dispatch's cost curves are left to the replay.
+(gridswarm/app/dashboard.py), with these differences, all for cost (the viewer's and the
+browser's): the periodic series (Meas, SetPoint, AgentOut, Clock) have one point every ``EVERY_S``
+of sim time (the replay has every period); the delivered count per link comes from the bridge's
+LinkStats (once a wall second) instead of every Delivery; the black start's message sequence chart
+and the dispatch's cost curves are left to the replay. Everything else (profiles, link changes,
+events, liveliness, the upper layers' status messages) is logged as it comes.
 
 It must not slow the plant, so:
 
@@ -25,7 +28,7 @@ It must not slow the plant, so:
   viewer. The measurements the buffers dropped are counted (``lost``, from gaps in each
   converter's ``seq``);
 * when a buffer was full since the last flush (the viewer is behind), the periodic series (Meas,
-  SetPoint, AgentOut, Clock) are thinned: only every ``every``-th message of each key is logged,
+  SetPoint, Clock) are thinned before they are decoded: only every ``every``-th message of each key is logged,
   ``every`` doubling while it stays behind and halving back to 1 once it keeps up. What is thinned
   out is counted (``skipped``). Both counters are in the viewer's stopped event;
 * the viewer process and the viewer server run at a lower CPU priority (``NICE``).
@@ -57,12 +60,13 @@ from gridswarm.errors import InputError
 
 log = logging.getLogger("gridswarm.view")
 APP_ID = "gridswarm"
+EVERY_S = 0.05  # [sim s] the live view's resolution of the periodic series (20 points a second)
 FLUSH_EVERY = 0.5  # [wall s] how often the buffered scalar series go to the viewer
 RING = 1000  # messages each subscription buffers for the viewer (1.4 s of the default case's measurements)
 POLL = 0.02  # [wall s] the viewer's loop sleeps this long when nothing is waiting
 MAX_EVERY = 64  # the thinnest: one message in 64 per key
 NICE = 10  # the viewer's and the viewer server's niceness: the run's roles go first
-_THINNED = ("meas", "cmd", "out", "clock")
+_THINNED = ("meas", "cmd", "clock")  # not AgentOut: each one counts in "sent per agent"
 # What the viewer listens to (relative to gs/<run>/), each with its tag; not the deliveries and ticks.
 SUBSCRIPTIONS = (
     ("plant/meas/*", "meas"),
@@ -99,8 +103,9 @@ class LiveLog:
     message as it arrives (its key relative to ``gs/<run>/``, its payload, its arrival [ns since the
     epoch]), ``flush`` now and then. ``start`` logs what the dashboard logs once."""
 
-    def __init__(self, rec, scenario):
-        self.rec, self.scenario = rec, scenario
+    def __init__(self, rec, scenario, every_s: float = EVERY_S):
+        self.rec, self.scenario, self.every_s = rec, scenario, every_s
+        self.last_t: dict[str, float] = {}
         agents = list(scenario.swarm.agents) if scenario is not None and scenario.swarm is not None else []
         self.dash = Dashboard(agents, scenario)
         self.rr = self.dash.rr
@@ -137,11 +142,15 @@ class LiveLog:
         match parts:
             case ["plant", "meas", dg]:
                 m = M.decode(M.Meas, data)
+                if not self._due(parts, m.t):
+                    return
                 self._values(f"dg/{dg}", MEAS, m, m.t, wall)
                 if self.layers.blackstart:
                     self.p_served[dg] = m.p_f if m.pcc_closed else 0.0
             case ["plant", "cmd", dg]:
                 m = M.decode(M.SetPoint, data)
+                if not self._due(parts, m.t):
+                    return
                 self._values(f"dg/{dg}", SETPOINT, m, m.t, wall)
             case ["plant", "clock"]:
                 self._clock(M.decode(M.Clock, data), wall)
@@ -154,8 +163,8 @@ class LiveLog:
                     self._scalar("blackstart/energised_buses", m.t, wall, n, "energised buses", step=True)
             case ["agent", dg, "out"]:
                 m = M.decode(M.AgentOut, data)
-                if m.msgs:
-                    self.sent[dg] += len(m.msgs)
+                self.sent[dg] += len(m.msgs)
+                if m.msgs and self._due(parts, m.t):
                     self._scalar(f"messages/sent_per_agent/{dg}", m.t, wall, self.sent[dg], dg, step=True)
             case ["bridge", "stats"]:
                 m = M.decode(M.LinkStats, data)
@@ -189,8 +198,10 @@ class LiveLog:
 
     def _clock(self, c: M.Clock, wall: int) -> None:
         self.t = max(self.t, c.t)
-        self._values("plant", CLOCK, c, c.t, wall)
-        if c.pcc is not None:
+        due = self._due(["plant", "clock"], c.t)
+        if due:
+            self._values("plant", CLOCK, c, c.t, wall)
+        if c.pcc is not None and due:
             self._scalar("sync/theta_diff_deg", c.t, wall, np.degrees(c.pcc.theta_diff), "θ_diff [deg]")
             self._scalar("sync/breaker_closed", c.t, wall, float(c.pcc.closed), "grid breaker closed", step=True)
         if c.switches is not None:
@@ -198,7 +209,7 @@ class LiveLog:
                 if self.switches is None or self.switches.get(name) != closed:
                     self._scalar(f"blackstart/switches/{name}", c.t, wall, float(closed), name, step=True)
             self.switches = dict(c.switches)
-        if self.layers.blackstart and self.p_served and self.scenario is not None:
+        if due and self.layers.blackstart and self.p_served and self.scenario is not None:
             kw = sum(self.p_served.values()) * self.scenario.needs_system().bases.s_va / 1e3
             self._scalar("blackstart/p_served_kw", c.t, wall, kw, "P served [kW]")
 
@@ -223,6 +234,16 @@ class LiveLog:
         )
 
     # -- buffers ---------------------------------------------------------------------------------
+    def _due(self, parts: list[str], t: float) -> bool:
+        """Whether the periodic series of this key are due at sim time ``t``: one point every
+        ``every_s`` at most (the run's period sets the replay's resolution, not the live view's)."""
+        key = "/".join(parts)
+        last = self.last_t.get(key)
+        if last is not None and last <= t < last + self.every_s - 1e-6:
+            return False
+        self.last_t[key] = t
+        return True
+
     def _values(self, prefix: str, table: dict, msg, t: float, wall: int) -> None:
         """The series of ``table`` (entity -> (field, factor)) of ``msg``; their styles are the
         dashboard's (``Dashboard.start``)."""
@@ -274,7 +295,9 @@ class ViewerRole(Role):
 
     role = "viewer"
 
-    def __init__(self, scenario, run: str, endpoint: str, connect: str | None = None, rec=None, **kw):
+    def __init__(
+        self, scenario, run: str, endpoint: str, connect: str | None = None, rec=None, every_s: float = EVERY_S, **kw
+    ):
         super().__init__(run, endpoint, "viewer", **kw)
         import rerun as rr
 
@@ -284,7 +307,7 @@ class ViewerRole(Role):
             if connect:
                 rec.connect_grpc(connect)
         self.rec = rec
-        self.live = LiveLog(rec, scenario)
+        self.live = LiveLog(rec, scenario, every_s)
         self.subs: list[tuple[str, object]] = []
         self.every = 1
         self.skipped = 0  # thinned out while behind

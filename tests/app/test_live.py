@@ -78,15 +78,17 @@ def test_messages_become_the_replays_entities(default, tmp_path):
     rec.disconnect()
     rrd = tmp_path / "live.rrd"
 
+    shown = np.arange(0, PERIODS, round(live.EVERY_S / TS))  # the periods the live view shows
     t, v = read_rrd_scalars(rrd, "dg/DG3/frequency")
-    np.testing.assert_allclose(t, np.arange(PERIODS) * TS)
-    np.testing.assert_array_equal(v, [1.0 - 2e-4 * k for k in range(PERIODS)])
+    np.testing.assert_allclose(t, shown * TS)
+    np.testing.assert_array_equal(v, [1.0 - 2e-4 * k for k in shown])
     t, v = read_rrd_scalars(rrd, "dg/DG1/omega_star")
-    np.testing.assert_array_equal(v, [1.0 + 1e-5 * k for k in range(PERIODS)])
+    np.testing.assert_array_equal(v, [1.0 + 1e-5 * k for k in shown])
     _, v = read_rrd_scalars(rrd, "plant/deadline_misses")
-    assert v[-1] == (PERIODS - 1) // 10
-    _, v = read_rrd_scalars(rrd, "messages/sent_per_agent/DG2")
-    assert v[-1] == PERIODS // 2  # cumulative, empty AgentOuts not counted
+    np.testing.assert_array_equal(v, shown // 10)
+    t, v = read_rrd_scalars(rrd, "messages/sent_per_agent/DG2")
+    assert len(t) >= PERIODS * TS / live.EVERY_S - 1
+    np.testing.assert_array_equal(v, np.round(t / TS) // 2 + 1)  # cumulative: every AgentOut counts
     t, v = read_rrd_scalars(rrd, "links/delivered/DG1->DG2")
     assert list(t) == [0.3] and list(v) == [PERIODS - 1]
     entities = {c.entity_path for c in RrdReader(rrd).stream()}
@@ -120,14 +122,14 @@ def test_a_viewer_behind_thins_the_periodic_series_only(default, tmp_path):
 
     rec = rr.RecordingStream("gridswarm", recording_id=RUN)
     rec.save(tmp_path / "behind.rrd")
-    role = ViewerRole(default, RUN, "tcp/127.0.0.1:1", rec=rec)
+    role = ViewerRole(default, RUN, "tcp/127.0.0.1:1", rec=rec, every_s=0.0)  # every period shown
     role.pace(behind=True)
     role.pace(behind=True)
     assert role.every == 4
     items = list(_items(role))
     for item in items:
         role.handle(item)
-    periodic = [i.key for i in items if i.tag in ("meas", "cmd", "out", "clock")]
+    periodic = [i.key for i in items if i.tag in ("meas", "cmd", "clock")]
     assert role.skipped == len(periodic) - len(set(periodic)) * (PERIODS // 4)  # PERIODS of each key
     role.live.flush()
     rec.flush()
@@ -213,11 +215,12 @@ def _frequency_pixels(png: bytes) -> np.ndarray:
 def test_live_view_in_a_real_browser(tmp_path):
     """`gridswarm run --view web` while the run goes on, opened in headless Chromium: the
     frequency panel shows the DG curves, and two screenshots some seconds apart differ there (the
-    curves move). Lockstep, so that the browser's software rendering on a small machine slows the
-    run but cannot fail it; the browser at the lowest priority. Screenshots kept in tmp_path."""
+    curves move). Lockstep, so that the browser's software rendering (SwiftShader) on a small
+    machine slows the run but cannot fail it; the run is stopped after the second screenshot.
+    Screenshots kept in tmp_path."""
     port = free_port()
     run = subprocess.Popen(
-        [sys.executable, "-m", "gridswarm", "run", "default", "--duration", "30", "--mode", "lockstep"]
+        [sys.executable, "-m", "gridswarm", "run", "default", "--duration", "120", "--mode", "lockstep"]
         + ["--view", "web", "--web-port", str(port), "--no-view-hold", "--out", str(tmp_path / "run")],
         stdin=subprocess.DEVNULL,
         stdout=subprocess.DEVNULL,
@@ -231,15 +234,15 @@ def test_live_view_in_a_real_browser(tmp_path):
         threading.Thread(target=run.stderr.read, daemon=True).start()  # keep the pipe drained
         _wait_for(url)
         browser = Browser(find_chromium(), tmp_path / "chromium")
-        for p in [psutil.Process(browser.proc.pid), *psutil.Process(browser.proc.pid).children(recursive=True)]:
-            p.nice(19)
         browser.open(url)
         t0 = time.monotonic()
         while run.poll() is None and time.monotonic() - t0 < 240:
             png = browser.screenshot()
+            print(f"{time.monotonic() - t0:.0f} s: screenshot", flush=True)
             running = run.poll() is None  # the run went on until the screenshot was taken
+            (tmp_path / "last.png").write_bytes(png)
             px = _frequency_pixels(png)
-            if (px.sum(axis=(1, 2)) >= 10).sum() >= 3:  # curves of (some of) the DGs are drawn
+            if (px.sum(axis=(1, 2)) >= 10).any():  # DG curves are drawn (on top of each other before the step)
                 shots.append((time.monotonic() - t0, running, px))
                 (tmp_path / f"live-{len(shots)}.png").write_bytes(png)
                 if len(shots) == 2:

@@ -191,6 +191,10 @@ class Launcher:
             raise InputError(f"--duration must be > 0 s, got {self.duration!r}")
         if not self.scale > 0:
             raise InputError(f"--scale must be > 0 (sim seconds per wall second), got {self.scale!r}")
+        if view:
+            from gridswarm.app.live import check_view
+
+            check_view(view)  # before anything starts
         self.seed, self.progress = seed, progress
         given = Deployment.load(deployment) if deployment is not None else None
         self.run_name = given.run if given else f"{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"

@@ -410,6 +410,18 @@ def _lower_priority() -> None:
         pass
 
 
+def check_view(kind: str) -> None:
+    """InputError unless the live view ``kind`` can be shown here."""
+    if kind not in ("web", "native"):
+        raise InputError(f"--view {kind!r} must be native or web")
+    if (
+        kind == "native"
+        and sys.platform.startswith("linux")
+        and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+    ):
+        raise InputError("--view native needs a display (DISPLAY or WAYLAND_DISPLAY); use --view web instead")
+
+
 class ViewerServer:
     """The Rerun viewer the live view streams to: ``kind`` "web" (web viewer on ``web_port``, 0 = a
     free one) or "native" (a window; needs a display), bound to 127.0.0.1, a child in its own process
@@ -418,14 +430,7 @@ class ViewerServer:
     def __init__(self, kind: str, web_port: int = 0, log_path=None):
         from gridswarm.app.replay import _free_port, _viewer_binary
 
-        if kind not in ("web", "native"):
-            raise InputError(f"--view {kind!r} must be native or web")
-        if (
-            kind == "native"
-            and sys.platform.startswith("linux")
-            and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
-        ):
-            raise InputError("--view native needs a display (DISPLAY or WAYLAND_DISPLAY); use --view web instead")
+        check_view(kind)
         self.kind = kind
         grpc_port = _free_port()
         self.grpc = f"rerun+http://127.0.0.1:{grpc_port}/proxy"

@@ -7,6 +7,7 @@ messages per second), and watches every child:
 
 * the run is complete when the plant's last ``Clock`` says ``done`` and the plant has exited;
 * an agent that dies is recorded (exit status, sim and wall time) and the run goes on without it;
+  so does the live view's viewer (``view``: gridswarm/app/live.py), started before the plant;
 * the plant, the bridge, the recorder or the router dying ends the run at once with an error
   naming it (the run cannot go on without them);
 * SIGTERM, SIGINT (Ctrl-C) and SIGHUP to the launcher stop every child, at any stage.
@@ -48,6 +49,7 @@ from gridswarm.scenario import Scenario
 STOPPED = "stopped: "  # the skeleton's last event of a role, with its counters (bridge/role.py)
 ESSENTIAL = ("plant", "bridge", "recorder", "router")  # the run cannot go on without these
 AGENT_HOST = "agents-"  # child name prefix of a process hosting several agents
+VIEWER = "viewer"  # the live view's process: watched, never essential
 POLL = 0.1  # [wall s] how often the launcher looks at its children
 CPU_EVERY = 1.0  # [wall s] how often it reads their CPU times
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
@@ -173,7 +175,7 @@ class Child:
 
     @property
     def role(self) -> str:
-        return self.name if self.name in ESSENTIAL else "agent"
+        return self.name if self.name in ESSENTIAL or self.name == VIEWER else "agent"
 
     def report(self) -> dict:
         return dict(exit_code=self.exit_code, died_at_s=self.died_at_s, died_wall_s=self.died_wall_s)
@@ -194,6 +196,9 @@ class Launcher:
         force: bool = False,
         deployment: Path | None = None,
         agents_per_process: int | None = None,
+        view: str | None = None,
+        web_port: int = 0,
+        view_hold: bool = False,
     ):
         self.sc, self.swarm = sc, sc.needs_swarm()
         self.mode = mode or self.swarm.plant.mode
@@ -203,6 +208,10 @@ class Launcher:
             raise InputError(f"--duration must be > 0 s, got {self.duration!r}")
         if not self.scale > 0:
             raise InputError(f"--scale must be > 0 (sim seconds per wall second), got {self.scale!r}")
+        if view:
+            from gridswarm.app.live import check_view
+
+            check_view(view)  # before anything starts
         self.seed, self.progress = seed, progress
         self.agents_per_process = agents_per_process
         given = Deployment.load(deployment) if deployment is not None else None
@@ -230,6 +239,8 @@ class Launcher:
         self.t0 = time.monotonic()
         self.state_file = state_dir() / f"{self.run_name}.json"
         self.z: zenoh.Session | None = None  # the launcher's session while the run goes on
+        self.view, self.web_port, self.view_hold = view, web_port, view_hold
+        self.view_server = None  # the live view's Rerun viewer (live.ViewerServer), outside the children
 
     # -- children ------------------------------------------------------------------------------
     def start(self, name: str, *args) -> None:
@@ -270,8 +281,9 @@ class Launcher:
                 raise RunError(
                     f"the {c.name} process ended ({exit_text(c.exit_code)}) at t = {self.seen.t:.3f} s; see {c.log}"
                 )
+            who = {"dso": "the DSO", VIEWER: "the live viewer"}.get(c.name, f"agent {c.name}")
             print(
-                f"gridswarm run: {'the DSO' if c.name == 'dso' else 'agent ' + c.name} ended "
+                f"gridswarm run: {who} ended "
                 f"({exit_text(c.exit_code)}) at t = {self.seen.t:.3f} s; the run goes on without it",
                 file=sys.stderr,
             )
@@ -381,6 +393,8 @@ class Launcher:
             for sig in STOP_SIGNALS:  # a second signal must not cut the clean-up short
                 signal.signal(sig, signal.SIG_IGN)
             self.stop_all(clean=ended_by == "completed")
+            if self.view_server is not None and (interrupted or not self.view_hold):
+                self.view_server.stop()
             self.state_file.unlink(missing_ok=True)
             for sig, h in handlers.items():
                 signal.signal(sig, h)
@@ -441,12 +455,15 @@ class Launcher:
             try:
                 self.start("recorder", "record", *common, "--out", self.folder / "run.mcap", "--scenario", path)
                 self.wait(lambda: "recorder/recorder" in self.alive, "the recorder")
+                if self.view:
+                    self.start_view(common)
                 self.start(
                     "bridge", "bridge", path, *common, "--mode", self.mode, "--scale", self.scale, "--seed", self.seed
                 )
                 for name, dgs in agent_processes(list(self.swarm.agents), self.agents_per_process).items():
                     self.start(name, "agent", path, "--dg", ",".join(dgs), *common, "--mode", self.mode)
                 need = {"bridge/bridge"} | {f"agent/{dg}" for dg in self.swarm.agents}
+                need |= {f"{VIEWER}/{VIEWER}"} if self.view else set()
                 if self.has_dso:
                     self.start("dso", "dso", path, *common, "--mode", self.mode)
                     need.add("dso/dso")
@@ -475,10 +492,37 @@ class Launcher:
                 self.z = None
         return cpu
 
+    # -- the live view -------------------------------------------------------------------------
+    def start_view(self, common: list) -> None:
+        """The live view: its Rerun viewer (printed URL), then the viewer process."""
+        from gridswarm.app.live import ViewerServer
+
+        self.view_server = ViewerServer(self.view, self.web_port, self.folder / "logs" / "viewer-server.log")
+        print(f"gridswarm run: live view ({self.view}, 127.0.0.1 only): {self.view_server.url}", file=sys.stderr)
+        self.wait(self.view_server.up, "the live view's Rerun viewer", 30.0)
+        self.start(VIEWER, "view", self.sc.path, *common, "--connect", self.view_server.grpc)
+
+    def servers(self) -> list[Child]:
+        """The live view's Rerun viewer as a Child, for its CPU share only."""
+        s = self.view_server
+        return [Child("viewer-server", s.proc, self.folder / "logs" / "viewer-server.log")] if s else []
+
+    def hold_view(self) -> None:
+        """After the run: keep the web viewer up until Ctrl-C (or until it is closed), then stop it."""
+        s = self.view_server
+        if s is None or s.kind != "web" or not s.alive():
+            return
+        sys.stdout.flush()
+        print(f"gridswarm run: run finished; the viewer is still at {s.url}  - Ctrl-C to close", file=sys.stderr)
+        try:
+            s.hold()
+        finally:
+            s.stop()
+
     def watch(self) -> dict:
         """Until the plant is done and gone; returns each child's CPU share while the plant ran."""
         bar = self.bar()
-        cpu0, wall0 = cpu_seconds(self.children), time.monotonic()
+        cpu0, wall0 = cpu_seconds(self.children + self.servers()), time.monotonic()
         cpu, sampled = dict(cpu0), wall0
         last = (wall0, 0)
         plant = next(c for c in self.children if c.name == "plant")
@@ -487,7 +531,7 @@ class Launcher:
                 self.check_children()
                 time.sleep(POLL)
                 if time.monotonic() - sampled >= CPU_EVERY:  # the roles exit with the plant: sample now
-                    cpu.update(cpu_seconds(self.children))
+                    cpu.update(cpu_seconds(self.children + self.servers()))
                     sampled = time.monotonic()
                 if bar is not None:
                     now = time.monotonic()

@@ -18,23 +18,27 @@ from pathlib import Path
 
 from gridswarm.app.launcher import Launcher
 from gridswarm.bridge.recorder import read_messages
-from gridswarm.scenario import SCENARIO_DIR, Scenario, load_scenario
+from gridswarm.scenario import SCENARIO_DIR, Scenario, feeders, load_scenario
 
 
 @dataclasses.dataclass(frozen=True)
 class Case:
     name: str
-    scenario: str  # a shipped name, or TOML text (the processes read it from a file)
+    scenario: str  # a shipped name, TOML text (the processes read it from a file), or "ring:<n feeders>"
     mode: str
     duration_s: float
     scale: float = 1.0
     agents_per_process: int | None = None
 
     def load(self, folder: Path) -> Scenario:
-        if "\n" not in self.scenario:
-            return load_scenario(self.scenario)
+        text = self.scenario
+        if text.startswith("ring:"):  # n copies of the 69-bus feeder, one ring over all 7 n agents
+            base = feeders.write(int(text[5:]), folder.parent / f"feeders{text[5:]}", str(SCENARIO_DIR / "ieee69.toml"))
+            text = f'extends = "{base}"\n[secondary]\ngraph = "ring"\n'
+        elif "\n" not in text:
+            return load_scenario(text)
         path = folder.with_suffix(".toml")
-        path.write_text(self.scenario)
+        path.write_text(text)
         return load_scenario(path)
 
 
@@ -48,6 +52,9 @@ def default_cases(duration_s: float) -> list[Case]:
         Case("default", "default", "realtime", duration_s),
         Case("default, scale 2", "default", "realtime", duration_s, scale=2.0),
         Case("ring 7", RING, "lockstep", duration_s),
+        Case("ring 14", "ring:2", "lockstep", duration_s),
+        Case("ring 28", "ring:4", "lockstep", duration_s),
+        Case("ring 70", "ring:10", "lockstep", duration_s),
     ]
 
 

@@ -369,17 +369,23 @@ def appendix_a(quick: bool = False, repeats: int = 3) -> list[dict]:
     return out
 
 
+def pin_to_cpu1(machine: dict) -> set[int] | None:
+    """Pin this process to CPU 1 when it may run there (noted in ``machine``); the affinity to
+    restore afterwards (None where affinity is not available)."""
+    old = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+    machine["pinned_cpu"] = None
+    if old is not None and 1 in old:
+        os.sched_setaffinity(0, {1})
+        machine["pinned_cpu"] = 1
+    return old
+
+
 def run(quick: bool = False, repeats: int = 3, names: list[str] | None = None) -> dict:
     """Measure every case (or only ``names``); see the module docstring for the contract."""
     repeats = 1 if quick else max(1, int(repeats))
     tic_all = time.perf_counter()
     machine = _machine()
-    old_aff = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
-    pinned = None
-    if old_aff is not None and 1 in old_aff:
-        os.sched_setaffinity(0, {1})
-        pinned = 1
-    machine["pinned_cpu"] = pinned
+    old_aff = pin_to_cpu1(machine)
     refs: dict = {}
     out = []
     try:
@@ -532,12 +538,7 @@ def scaling(
     from gridswarm.scenario import feeders as fd
 
     machine = _machine()
-    old_aff = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
-    pinned = None
-    if old_aff is not None and 1 in old_aff:
-        os.sched_setaffinity(0, {1})
-        pinned = 1
-    machine["pinned_cpu"] = pinned
+    old_aff = pin_to_cpu1(machine)
     rows = []
     n_steps = int(round(duration / h))
     rec = max(1, int(round(DT_OUT / h)))

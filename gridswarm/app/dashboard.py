@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gridswarm.agents import blackstart as B
 from gridswarm.bridge import messages as M
 from gridswarm.errors import GridswarmError
 
@@ -56,6 +57,25 @@ PALETTE = [
 ]
 AS_STARTED, CHANGED, CUT = (60, 90, 150), (240, 150, 30), (220, 40, 40)  # a link's colour on the graph
 _FEEDER, _TEXT = (175, 175, 175), (90, 90, 90)
+# Shared by the replay and the live view:
+LEVELS = {  # an Event's level as a Rerun TextLog level
+    "trace": "TRACE",
+    "debug": "DEBUG",
+    "info": "INFO",
+    "warn": "WARN",
+    "warning": "WARN",
+    "error": "ERROR",
+    "critical": "CRITICAL",
+}
+ENERGISED_PU = 0.5  # a bus is energised above this |V| (the DGs' v_powered_pu, Section 6.3)
+PHASE_COLOURS = {
+    B.Phase.UNPOWERED: (90, 90, 90),
+    B.Phase.IDLE: (60, 120, 220),
+    B.Phase.SELECTED: (240, 150, 30),
+    B.Phase.SYNCING: (240, 150, 30),
+    B.Phase.CONNECTED: (40, 170, 70),
+    B.Phase.BLACK_START: (40, 170, 70),
+}
 V_LIMITS = (0.95, 1.05)  # [pu] the feeder's voltage band, drawn on the profile
 _V_SHOWN = (0.9, 1.1)  # [pu] the profile's fixed axis; a value outside sits on its edge
 _ROW = 1.0  # [layout units] between two rows of the feeder layout; a branch is 1 long

@@ -53,7 +53,17 @@ import msgspec
 import numpy as np
 
 from gridswarm.agents import blackstart as B
-from gridswarm.app.dashboard import CLOCK, MEAS, SETPOINT, Dashboard, Layers, scenario_links
+from gridswarm.app.dashboard import (
+    CLOCK,
+    ENERGISED_PU,
+    LEVELS,
+    MEAS,
+    PHASE_COLOURS,
+    SETPOINT,
+    Dashboard,
+    Layers,
+    scenario_links,
+)
 from gridswarm.bridge import messages as M
 from gridswarm.bridge.role import Item, Role
 from gridswarm.errors import InputError
@@ -82,16 +92,6 @@ SUBSCRIPTIONS = (
     ("bridge/links", "other"),
     ("events/*/*", "other"),
 )
-_ENERGISED_PU = 0.5  # as the replay's (a bus with |V| above it is energised)
-_LEVELS = {"warning": "WARN", "warn": "WARN", "error": "ERROR", "critical": "CRITICAL", "debug": "DEBUG"}
-_PHASE_COLOURS = {
-    B.Phase.UNPOWERED: (90, 90, 90),
-    B.Phase.IDLE: (60, 120, 220),
-    B.Phase.SELECTED: (240, 150, 30),
-    B.Phase.SYNCING: (240, 150, 30),
-    B.Phase.CONNECTED: (40, 170, 70),
-    B.Phase.BLACK_START: (40, 170, 70),
-}
 
 
 def _ns(t: float) -> int:
@@ -159,7 +159,7 @@ class LiveLog:
                 self._at(m.t, wall)
                 self.dash.profile(self.rec, m)
                 if self.layers.blackstart:
-                    n = int(np.count_nonzero(np.asarray(m.v) > _ENERGISED_PU))
+                    n = int(np.count_nonzero(np.asarray(m.v) > ENERGISED_PU))
                     self._scalar("blackstart/energised_buses", m.t, wall, n, "energised buses", step=True)
             case ["agent", dg, "out"]:
                 m = M.decode(M.AgentOut, data)
@@ -228,7 +228,7 @@ class LiveLog:
             self.rr.GraphNodes(
                 nodes,
                 labels=[f"{dg} {self.phases[dg][0].name}" for dg in nodes],
-                colors=[_PHASE_COLOURS[self.phases[dg][0]] for dg in nodes],
+                colors=[PHASE_COLOURS[self.phases[dg][0]] for dg in nodes],
             ),
             self.rr.GraphEdges([(self.phases[dg][1], dg) for dg in nodes if self.phases[dg][1]], graph_type="directed"),
         )
@@ -265,7 +265,7 @@ class LiveLog:
 
     def _text(self, entity: str, t: float, wall: int, text: str, level: str) -> None:
         self._at(t, wall)
-        self.rec.log(entity, self.rr.TextLog(text, level=_LEVELS.get(level.lower(), "INFO")))
+        self.rec.log(entity, self.rr.TextLog(text, level=LEVELS.get(level.lower(), "INFO")))
 
     def _at(self, t: float, wall: int) -> None:
         self.rec.set_time("sim_time", duration=np.timedelta64(_ns(t), "ns"))

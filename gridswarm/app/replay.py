@@ -66,7 +66,18 @@ import numpy as np
 
 from gridswarm.agents import blackstart as B
 from gridswarm.agents.dispatch import centralised
-from gridswarm.app.dashboard import CLOCK, MEAS, SETPOINT, Dashboard, Layers, natural, scenario_links
+from gridswarm.app.dashboard import (
+    CLOCK,
+    ENERGISED_PU,
+    LEVELS,
+    MEAS,
+    PHASE_COLOURS,
+    SETPOINT,
+    Dashboard,
+    Layers,
+    natural,
+    scenario_links,
+)
 from gridswarm.bridge import messages as M
 from gridswarm.errors import GridswarmError, InputError
 from gridswarm.scenario import load_scenario
@@ -74,24 +85,6 @@ from gridswarm.scenario import load_scenario
 logger = logging.getLogger("gridswarm.replay")
 APP_ID = "gridswarm"
 MCAP_MAGIC = b"\x89MCAP0\r\n"
-_LEVELS = {
-    "trace": "TRACE",
-    "debug": "DEBUG",
-    "info": "INFO",
-    "warn": "WARN",
-    "warning": "WARN",
-    "error": "ERROR",
-    "critical": "CRITICAL",
-}
-_ENERGISED_PU = 0.5  # a bus is energised above this |V| (the DGs' v_powered_pu, Section 6.3)
-_PHASE_COLOURS = {
-    B.Phase.UNPOWERED: (90, 90, 90),
-    B.Phase.IDLE: (60, 120, 220),
-    B.Phase.SELECTED: (240, 150, 30),
-    B.Phase.SYNCING: (240, 150, 30),
-    B.Phase.CONNECTED: (40, 170, 70),
-    B.Phase.BLACK_START: (40, 170, 70),
-}
 # The types of the sequence chart (Fig. 6.5), each with its colour.
 _CHART = {
     B.FollowMe: (70, 130, 230),
@@ -163,7 +156,7 @@ class _Run:
                 case ["events", role, ident]:  # the key names the source: only it may write there
                     m = M.decode(M.Event, data)
                     self.rows["events",].append(
-                        (pub, log, f"{role}/{ident}: {m.text}", _LEVELS.get(m.level.lower(), "INFO"))
+                        (pub, log, f"{role}/{ident}: {m.text}", LEVELS.get(m.level.lower(), "INFO"))
                     )
                 case ["alive"]:
                     a = msgspec.json.decode(data)
@@ -361,7 +354,7 @@ def _log_black_start(w: _Writer, run: _Run) -> None:
         for name in dict.fromkeys(n for s in states for n in s):  # the plan's order
             w.scalars(f"blackstart/switches/{name}", pub, log, [float(s.get(name, 0)) for s in states], name, step=True)
     if rows := run.rows.get(("profile",)):
-        pub, log, (n,) = _columns([(p, lg, np.count_nonzero(np.asarray(v) > _ENERGISED_PU)) for p, lg, _, v in rows])
+        pub, log, (n,) = _columns([(p, lg, np.count_nonzero(np.asarray(v) > ENERGISED_PU)) for p, lg, _, v in rows])
         w.scalars("blackstart/energised_buses", pub, log, n, "energised buses", step=True)
     meas = [_columns(run.rows["meas", dg]) for (dg,) in run.names("meas")]
     if meas and (sc := w.dash.scenario) is not None:
@@ -389,7 +382,7 @@ def _log_black_start(w: _Writer, run: _Run) -> None:
             rr.GraphNodes(
                 nodes,
                 labels=[f"{dg} {state[dg][0].name}" for dg in nodes],
-                colors=[_PHASE_COLOURS[state[dg][0]] for dg in nodes],
+                colors=[PHASE_COLOURS[state[dg][0]] for dg in nodes],
             ),
             rr.GraphEdges([(state[dg][1], dg) for dg in nodes if state[dg][1]], graph_type="directed"),
         )

@@ -183,7 +183,7 @@ class BridgeRole(Role):
             self.finish_period()
 
     def on_clock(self, c: M.Clock, t_sent: float) -> None:
-        self.t, self.k = c.t, max(self.k or 0, c.seq)
+        self.t, self.k = max(self.t, c.t), max(self.k or 0, c.seq)  # ticking ahead, it may be there already
         if c.done:  # the run's last Clock closes it: no period follows, nothing to release or tick
             return
         self.apply_scheduled(c.t)
@@ -252,10 +252,11 @@ class BridgeRole(Role):
         if not waiting:
             self.put(self.keys.tick("plant"), M.Tick("plant", seq, total))
             self.period = None
-            if self.ahead:
+            if self.ahead:  # period seq + 1 begins here for the bridge: link changes are stamped with it
                 nxt = seq + 1
-                self.apply_scheduled(nxt * self.period_s)
-                self.release(nxt, nxt * self.period_s)
+                self.t = nxt * self.period_s
+                self.apply_scheduled(self.t)
+                self.release(nxt, self.t)
 
     def release_realtime(self) -> None:
         now = time.monotonic() * self.scale

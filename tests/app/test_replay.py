@@ -553,8 +553,8 @@ def test_link_set_and_cut_of_a_run_on_the_graph(links_run):
     times: DG2->DG3 orange and labelled, then DG4->DG5 red."""
     (t0, _, colours0), (t1, labels1, colours1), (t2, labels2, colours2) = _graph_states(links_run)
     assert t0 == 0 and set(colours0) == {AS_STARTED}
-    assert abs(t1 - 0.2) <= PERIOD and colours1.count(CHANGED) == 1 and "50 ms, 20 % loss" in labels1
-    assert abs(t2 - 0.4) <= PERIOD and colours2.count(CUT) == 1 and colours2.count(CHANGED) == 1
+    assert abs(t1 - 0.2) <= PERIOD + 1e-12 and colours1.count(CHANGED) == 1 and "50 ms, 20 % loss" in labels1
+    assert abs(t2 - 0.4) <= PERIOD + 1e-12 and colours2.count(CUT) == 1 and colours2.count(CHANGED) == 1
     assert "cut" in labels2
 
 

@@ -153,5 +153,7 @@ def test_a_frozen_bridge_ends_a_lockstep_run(tmp_path):
     assert 3.0 < took < 3.0 + ENDS_WITHIN + 1.0
     assert code == 1 and "the plant process ended (exit status 1)" in summary["ended_by"]
     log = (run.out / "logs" / "plant.log").read_text()
-    # without the bridge's Ticks the agents cannot answer; the bridge may be a period behind
-    assert re.search(r"has waited 3 s for DG1, .*: lockstep cannot go on", log), log
+    # without the bridge's Ticks the agents cannot answer (those it ticked before it froze may have);
+    # the bridge itself may be a period behind
+    who = r"(DG\d+|the bridge's Tick)"
+    assert re.search(rf"has waited 3 s for {who}(, {who})*: lockstep cannot go on", log), log

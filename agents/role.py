@@ -8,8 +8,8 @@ and the messages it publishes; the in-process reference drives the very same obj
 the bridge), its lockstep tick and the run's liveliness, and every period publishes
 ``AgentOut(seq=k)`` (the messages of every layer it sends for period k) and then ``SetPoint(seq=k)``.
 
-* lockstep: period k is stepped once ``Meas(k)``, ``Tick(k)`` and the tick's n deliveries of
-  period k are all in (any arrival order). An in-neighbour leaves the consensus sums from the
+* lockstep: period k is stepped once ``Meas(k)`` and ``Tick(k)``, which carries the period's
+  deliveries, are both in (either order). An in-neighbour leaves the consensus sums from the
   period whose ``Tick.dead`` lists it, so that every agent drops it in the same period.
 * realtime: the newest ``Meas`` is stepped at once with the deliveries received since the last
   step; older measurements still queued are dropped (counted as ``stale``), so a late agent
@@ -291,7 +291,6 @@ class AgentRole(Role):
         self.meas: dict[int, M.Meas] = {}  # lockstep buffers by period
         self.meas_sent: dict[int, float] = {}  # when the plant put each [s, monotonic]
         self.ticks: dict[int, M.Tick] = {}
-        self.deliveries: dict[int, list[M.Delivery]] = {}
         self.received: list[M.Delivery] = []  # realtime: deliveries since the last step
         self.pending: tuple[M.Meas, float] | None = None  # realtime: the newest measurement not stepped yet
         self.meas_age = Lag()  # [wall s] from the plant's put of a measurement to the step on it
@@ -313,12 +312,12 @@ class AgentRole(Role):
     def declare(self) -> None:
         k = self.keys
         self.pub_out, self.pub_cmd = self.publisher(k.agent_out(self.dg)), self.publisher(k.cmd(self.dg))
-        self.pub_status = self.publisher(k.dispatch_status(self.dg), express=False)
-        self.pub_sync = self.publisher(k.sync_status(self.dg), express=False)
-        self.pub_blackstart = self.publisher(k.blackstart_status(self.dg), express=False)
+        self.pub_status = self.publisher(k.dispatch_status(self.dg))
+        self.pub_sync = self.publisher(k.sync_status(self.dg))
+        self.pub_blackstart = self.publisher(k.blackstart_status(self.dg))
         self.listen(k.meas(self.dg), "Meas", timed=True)
         self.listen(k.tick(self.dg), "Tick")
-        for src in self.sources:
+        for src in self.sources if not self.lockstep else ():  # lockstep: in the Tick
             self.listen(k.link(src, self.dg), "Delivery")
         self.listen_alive()
 
@@ -393,15 +392,16 @@ class AgentRole(Role):
         if isinstance(msg, M.Meas):
             self.meas[k], self.meas_sent[k] = msg, sent_at
         elif isinstance(msg, M.Tick):
+            if any(d.dst != self.dg for d in msg.deliveries):
+                return self.bad(f"{key}: Tick {k} carries deliveries to another DG")
             self.ticks[k] = msg
-        else:
-            self.deliveries.setdefault(k, []).append(msg)
-        if k in self.meas and k in self.ticks and len(self.deliveries.get(k, ())) >= self.ticks[k].n:
+        if k in self.meas and k in self.ticks:
+            tick = self.ticks[k]
             self.t = self.meas[k].t
             for j in self.core.a:
-                self.notice(j, j not in self.ticks[k].dead)
-            self.step(self.meas.pop(k), self.deliveries.pop(k, []), self.ticks[k].up, self.meas_sent.pop(k))
-            for buf in (self.meas, self.meas_sent, self.ticks, self.deliveries):
+                self.notice(j, j not in tick.dead)
+            self.step(self.meas.pop(k), tick.deliveries, tick.up, self.meas_sent.pop(k))
+            for buf in (self.meas, self.meas_sent, self.ticks):
                 for j in [j for j in buf if j <= k]:
                     del buf[j]
 

@@ -179,7 +179,8 @@ class AgentOut(Struct, frozen=True):
 
 
 class Delivery(Struct, frozen=True):
-    """Bridge -> agent dst (key link/<src>/<dst>): a message after the link's delay."""
+    """A message after the link's delay, bridge -> agent dst: realtime on key link/<src>/<dst>,
+    lockstep in the dst's Tick of period ``seq``."""
 
     src: str
     dst: str
@@ -248,11 +249,14 @@ class DsoStatus(Struct, frozen=True):
 
 
 class Tick(Struct, frozen=True):
-    """Bridge -> agent dst (key bridge/tick/<dst>): all deliveries due by period ``seq`` have been
-    sent (``n`` of them); ``dead``: the agents whose liveliness the bridge has seen end by then. A
-    lockstep agent takes its neighbours' liveness from here, not from its own liveliness events, so
-    that every agent drops a dead neighbour in the same period. Lockstep only, except in a black
-    start, where every period's tick also says which links are up (realtime too, with ``n`` = 0).
+    """Bridge -> agent dst (key bridge/tick/<dst>): period ``seq`` may begin. In lockstep it
+    carries the ``n`` deliveries due to dst by period ``seq`` (one message a period instead of one
+    per link and message; to the plant, ``n`` is their total and ``deliveries`` is empty);
+    ``dead``: the agents whose liveliness the bridge has seen end by then. A lockstep agent takes
+    its neighbours' liveness from here, not from its own liveliness events, so that every agent
+    drops a dead neighbour in the same period. Lockstep only, except in a black start, where every
+    period's tick also says which links are up (realtime too, with ``n`` = 0: realtime deliveries
+    go on link/<src>/<dst>).
 
     Black start: ``up`` are the neighbours of dst whose link is up at t_k (both ends powered and
     in the run, Section 6.3); ``switches`` (to the DSO) the plan's line switches as the plant
@@ -264,6 +268,7 @@ class Tick(Struct, frozen=True):
     dead: tuple[str, ...] = ()
     up: tuple[str, ...] | None = None
     switches: dict[str, bool] | None = None
+    deliveries: list[Delivery] = []
 
 
 class Clock(Struct, frozen=True):

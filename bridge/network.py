@@ -3,8 +3,8 @@
 One loop owns the link emulator (bridge/links.py) and does all the work; Zenoh callbacks only
 enqueue, so there is no shared state and no lock.
 
-* lockstep: on ``Clock(k)`` release the deliveries due by t_k on ``link/<src>/<dst>``
-  (``Delivery.seq = k``, ``t_delivered = t_k``), then ``Tick(dst, k, n, dead)`` to every live agent;
+* lockstep: on ``Clock(k)`` release the deliveries due by t_k (``Delivery.seq = k``,
+  ``t_delivered = t_k``) in ``Tick(dst, k, n, dead, deliveries)``, one to every live agent;
   queue the message of each ``AgentOut(k)`` at its sim time t; once every live agent has answered
   (or left: liveliness DELETE), ``Tick("plant", k, total)`` with total = deliveries of period k.
 * realtime: the emulator runs on scaled wall time ``time.monotonic() * scale`` [sim s], so a sim
@@ -194,7 +194,7 @@ class BridgeRole(Role):
             ticked = ({DSO} if self.routes.has_dso else set()) | (self.agents if self.routes.blackstart else set())
             dead = tuple(sorted(self.agents - self.live))
             for dst in sorted(ticked & self.live):
-                self.put(self.keys.tick(dst), self.tick(dst, c.seq, 0, dead, c.switches))
+                self.put(self.keys.tick(dst), self.tick(dst, c.seq, [], dead, c.switches))
             return
         if self.ahead and c.seq > 0:  # released when the previous period closed
             return
@@ -210,26 +210,28 @@ class BridgeRole(Role):
         self.finish_period()
 
     def release(self, seq: int, t: float, switches: dict | None = None) -> None:
-        """Lockstep: deliver what is due at period ``seq`` (sim time t) and tick every live agent."""
-        n: Counter[str] = Counter()
+        """Lockstep: tick every live agent for period ``seq`` (sim time t) with what is due to it."""
+        due: dict[str, list[M.Delivery]] = {dg: [] for dg in self.live}
         for d in self.emu.due(t, self.routes.link_up):
             if self.deliverable(d.dst):
                 self.delay.add(t - d.t_sent)
-                self.put(self.keys.link(d.src, d.dst), M.Delivery(d.src, d.dst, seq, d.t_sent, t, d.msg))
-                n[d.dst] += 1
+                due[d.dst].append(M.Delivery(d.src, d.dst, seq, d.t_sent, t, d.msg))
         dead = tuple(sorted(self.agents - self.live))
         for dg in sorted(self.live):
-            self.put(self.keys.tick(dg), self.tick(dg, seq, n[dg], dead, switches))
-        self.period = (seq, set(self.live), sum(n.values()))
+            self.put(self.keys.tick(dg), self.tick(dg, seq, due[dg], dead, switches))
+        self.period = (seq, set(self.live), sum(map(len, due.values())))
 
-    def tick(self, dst: str, seq: int, n: int, dead: tuple[str, ...], switches: dict | None = None) -> M.Tick:
+    def tick(
+        self, dst: str, seq: int, deliveries: list[M.Delivery], dead: tuple[str, ...], switches: dict | None = None
+    ) -> M.Tick:
         """The Tick of period ``seq`` to ``dst``; in a black start with its up links (an agent) or
         the plant's switch states (the DSO)."""
+        n = len(deliveries)
         if self.routes.blackstart is None:
-            return M.Tick(dst, seq, n, dead)
+            return M.Tick(dst, seq, n, dead, deliveries=deliveries)
         if dst == DSO:
-            return M.Tick(dst, seq, n, dead, switches=switches)
-        return M.Tick(dst, seq, n, dead, up=tuple(sorted(self.routes.up.get(dst, ()))))
+            return M.Tick(dst, seq, n, dead, switches=switches, deliveries=deliveries)
+        return M.Tick(dst, seq, n, dead, up=tuple(sorted(self.routes.up.get(dst, ()))), deliveries=deliveries)
 
     def on_out(self, out: M.AgentOut, t_sent: float) -> None:
         for msg in out.msgs:

@@ -8,28 +8,32 @@ MCAP layout:
 * channel ``alive``: liveliness changes as JSON ``{"key": ..., "kind": "put" | "delete"}``;
 * channel ``bad``: payloads that do not decode to their key's type, as JSON
   ``{"key", "error", "payload"}`` (payload as UTF-8 text, undecodable bytes replaced);
-* times: ``log_time`` = wall time of receipt [ns since the epoch]; ``publish_time`` = sim time
-  [ns] from the message's ``t`` (a Delivery's ``t_delivered``) when it has one, else the wall
-  time (Tick, Control, liveliness). Metadata record ``run``:
+* times: ``log_time`` = wall time of receipt [ns since the epoch, to within ``DRAIN_EVERY``];
+  ``publish_time`` = sim time [ns] from the message's ``t`` (a Delivery's ``t_delivered``) when it
+  has one, else the wall time (Tick, Control, liveliness). Metadata record ``run``:
   ``{"run", "clock": "publish_time = sim time", "log_time": "wall time"}``.
 
 zstd chunks of at most 256 KiB, also closed after 1 s of wall time, each handed to the OS at once:
 after a SIGKILL every complete chunk is readable with :func:`read_messages`. SIGTERM, SIGINT, ``stop`` or
 ``Control("stop")`` (after a 1 s grace for the last messages) finish the file (summary, footer).
-Zenoh callbacks only enqueue; the role's loop does the decoding and writing.
+
+The recorder is never on a run's critical path, so it does not take its samples one callback at a
+time as the other roles do (a thread wake-up and a GIL hand-over per message, the largest cost per
+message on a small machine): its loop drains a FIFO subscription every ``DRAIN_EVERY`` s of wall
+time, all that came in since at once.
 """
 
 from __future__ import annotations
 
 import json
 import logging
-import queue
 import struct
 import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import msgspec
+import zenoh
 import zstandard
 from gridswarm.bridge import messages as M
 from gridswarm.bridge.keys import Keys
@@ -47,6 +51,8 @@ log = logging.getLogger("gridswarm.recorder")
 CHUNK_BYTES = 256 * 1024  # uncompressed chunk size limit
 FLUSH_EVERY = 1.0  # [wall s] close the open chunk at least this often
 STOP_GRACE = 1.0  # [wall s] keep recording after Control("stop")
+DRAIN_EVERY = 0.005  # [wall s] how often the loop takes what has come in
+BACKLOG = 1 << 20  # samples the subscription holds between two drains before it holds the senders back
 
 
 class _Stamp(msgspec.Struct):
@@ -121,7 +127,9 @@ class RecorderRole(Role):
         self.writer: _Writer | None = None
 
     def declare(self) -> None:
-        self.listen(self.keys.everything, "sample")
+        assert self.session is not None
+        self.samples = self.session.declare_subscriber(self.keys.everything, zenoh.handlers.FifoChannel(BACKLOG))
+        self._declared.append(self.samples)
         self.listen_alive()
 
     def counters(self) -> dict:
@@ -137,18 +145,14 @@ class RecorderRole(Role):
             last_flush = time.monotonic()
             try:
                 while True:
-                    try:  # after a stop: only what is queued already
-                        item = self.inbox.get_nowait() if self.stop.is_set() else self.inbox.get(timeout=0.1)
-                    except queue.Empty:
-                        if self.stop.is_set():
-                            break
-                        item = None
-                    if item is not None and item.tag == "sample":
-                        w.sample(item.key, item.data, item.received_ns)
-                    elif item is not None and item.tag == "alive":
-                        w.alive(
-                            f"{self.keys.root}/alive/{item.key}", "put" if item.data else "delete", item.received_ns
-                        )
+                    stopping = self.stop.is_set()  # after a stop: only what has come in already
+                    if not self.drain(w) and not stopping:
+                        time.sleep(DRAIN_EVERY)
+                    while (item := self.next(0)) is not None:  # liveliness changes
+                        kind = "put" if item.data else "delete"
+                        w.alive(f"{self.keys.root}/alive/{item.key}", kind, item.received_ns)
+                    if stopping:
+                        break
                     if time.monotonic() - last_flush >= FLUSH_EVERY:
                         w.w.flush()
                         last_flush = time.monotonic()
@@ -156,6 +160,14 @@ class RecorderRole(Role):
                 w.w.finish()
         self.log.info("recorder wrote %d messages to %s", w.count, self.path)
         return 0
+
+    def drain(self, w: _Writer) -> int:
+        """Write every sample that has come in; how many there were (stamped with this drain's wall time)."""
+        now, n = time.time_ns(), 0
+        while (s := self.samples.try_recv()) is not None:
+            w.sample(str(s.key_expr), s.payload.to_bytes(), now)
+            n += 1
+        return n
 
 
 def read_messages(path: Path) -> Iterator[tuple[str, int, int, dict]]:

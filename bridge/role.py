@@ -109,10 +109,14 @@ class Role:
         return {"malformed": self.malformed}
 
     # -- wiring helpers ------------------------------------------------------------------------
-    def publisher(self, key: str, express: bool = True) -> zenoh.Publisher:
-        """A publisher that blocks rather than drops (Zenoh's default drops bursts silently)."""
+    def publisher(self, key: str) -> zenoh.Publisher:
+        """A publisher that blocks rather than drops (Zenoh's default drops bursts silently). Not
+        express: Zenoh batches what a role puts in a burst (the plant's measurements and clock, the
+        bridge's ticks) into one write per link, where express costs a write and a wake-up per
+        message (a third more CPU and 1.3 ms more per lockstep period of the default case, with no
+        lower latency at these rates: docs/benchmarks.md)."""
         assert self.session is not None
-        pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK, express=express)
+        pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
         self._declared.append(pub)
         return pub
 
@@ -187,7 +191,7 @@ class Role:
                 signal.signal(sig, lambda *_: self.stop.set())
         with self.open() as session:
             self.session = session
-            self._events = self.publisher(self.keys.events(self.role, self.ident), express=False)
+            self._events = self.publisher(self.keys.events(self.role, self.ident))
             self._declared.append(session.declare_subscriber(self.keys.control, self._on_control))
             status = 1
             try:

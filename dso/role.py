@@ -16,11 +16,11 @@
   (after a crash) resumes from the plant's switch states and never re-closes a closed switch.
 
 ``DsoRole`` is a participant of the run like an agent: it receives its requests through the
-bridge (link/<src>/dso, with the links' delay), and in lockstep steps period k once the bridge's
-Tick(k) and its n deliveries are in; it operates the plant by a query (plant/breaker) before it
+bridge, with the links' delay: in lockstep it steps period k on the bridge's Tick(k), which
+carries the period's deliveries; it operates the plant by a query (plant/breaker) before it
 publishes its answers of period k (``AgentOut`` on dso/out), so that an operation lands in the
-period it was decided in. In realtime the bridge ticks it every period too (with no delivery
-count): it steps on every tick with what was delivered since.
+period it was decided in. In realtime the bridge ticks it every period too (with no deliveries:
+those come on link/<src>/dso): it steps on every tick with what was delivered since.
 """
 
 from __future__ import annotations
@@ -158,16 +158,16 @@ class DsoRole(Role):
         self.core = DsoCore(scenario)
         self.period_s = scenario.needs_swarm().plant.period_s
         self.lockstep = mode == "lockstep"
-        self.ticks: dict[int, M.Tick] = {}
-        self.deliveries: dict[int, list[M.Delivery]] = {}
+        self.received: list[M.Delivery] = []  # realtime: deliveries since the last tick
         self.last_seq = -1
         self.plant_seen = False
 
     def declare(self) -> None:
         self.pub_out = self.publisher(self.keys.dso_out)
-        self.pub_status = self.publisher(self.keys.dso_status, express=False)
+        self.pub_status = self.publisher(self.keys.dso_status)
         self.listen(self.keys.tick(NAME), "Tick")
-        self.listen(f"{self.keys.root}/link/*/{NAME}", "Delivery")
+        if not self.lockstep:  # lockstep: in the Tick
+            self.listen(f"{self.keys.root}/link/*/{NAME}", "Delivery")
         self.listen_alive()
 
     def counters(self) -> dict:
@@ -213,28 +213,19 @@ class DsoRole(Role):
                 self.realtime_item(msg)
             elif msg.seq <= self.last_seq:
                 self.bad(f"{item.key}: stale seq {msg.seq} (last stepped {self.last_seq})")
+            elif any(d.dst != NAME for d in msg.deliveries):
+                self.bad(f"{item.key}: Tick {msg.seq} carries deliveries to another agent")
             else:
-                self.lockstep_item(msg)
+                self.step(msg, msg.deliveries)
         return 0
 
     def realtime_item(self, msg) -> None:
         """Realtime: deliveries wait for the next tick, which steps the DSO (at most a period later)."""
         if isinstance(msg, M.Delivery):
-            self.deliveries.setdefault(0, []).append(msg)
+            self.received.append(msg)
         elif msg.seq > self.last_seq:
-            self.step(msg, self.deliveries.pop(0, []))
-
-    def lockstep_item(self, msg) -> None:
-        k = msg.seq
-        if isinstance(msg, M.Tick):
-            self.ticks[k] = msg
-        else:
-            self.deliveries.setdefault(k, []).append(msg)
-        if k in self.ticks and len(self.deliveries.get(k, ())) >= self.ticks[k].n:
-            self.step(self.ticks[k], self.deliveries.pop(k, []))
-            for buf in (self.ticks, self.deliveries):
-                for j in [j for j in buf if j <= k]:
-                    del buf[j]
+            self.step(msg, self.received)
+            self.received = []
 
     def step(self, tick: M.Tick, deliveries: list[M.Delivery]) -> None:
         """Period ``tick.seq``: the answers and switch operations, then AgentOut and the plan's status."""

@@ -178,7 +178,7 @@ class PlantRole(Role):
         k = self.keys
         self.pub_meas = {dg: self.publisher(k.meas(dg)) for dg in self.core.names}
         self.pub_clock = self.publisher(k.clock)
-        self.pub_profile = self.publisher(k.profile, express=False)
+        self.pub_profile = self.publisher(k.profile)
         self.listen(f"{k.root}/plant/cmd/*", "cmd")
         self.listen(k.tick("plant"), "tick")
         self.listen_alive()

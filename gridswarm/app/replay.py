@@ -144,11 +144,11 @@ class _Run:
                     self.rows["profile",].append((pub, log, m.bus, m.v))
                 case ["agent", dg, "out"]:
                     self.rows["sent", dg].append((pub, log, len(M.decode(M.AgentOut, data).msgs)))
-                case ["link", src, dst]:
-                    m = M.decode(M.Delivery, data)
-                    self.rows["delivered", src, dst].append((round(m.t_delivered * 1e9), log))
-                    if type(m.msg) in _CHART:
-                        self.rows["chart",].append((round(m.t_delivered * 1e9), log, m))
+                case ["link", _, _]:  # realtime
+                    self.delivered(M.decode(M.Delivery, data), log)
+                case ["bridge", "tick", _]:  # lockstep: the period's deliveries are in the tick
+                    for d in M.decode(M.Tick, data).deliveries:
+                        self.delivered(d, log)
                 case ["bridge", "stats"]:
                     self.stats.append((pub, log, M.decode(M.LinkStats, data).links))
                 case ["bridge", "links"]:
@@ -167,6 +167,11 @@ class _Run:
                     )
         except (M.BadMessage, msgspec.DecodeError, AttributeError, KeyError):
             self.bad += 1
+
+    def delivered(self, d: M.Delivery, log: int) -> None:
+        self.rows["delivered", d.src, d.dst].append((round(d.t_delivered * 1e9), log))
+        if type(d.msg) in _CHART:
+            self.rows["chart",].append((round(d.t_delivered * 1e9), log, d))
 
     def add_metadata(self, metadata: dict) -> None:
         self.run = metadata.get("run") or self.run

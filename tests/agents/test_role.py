@@ -10,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+import msgspec
 import pytest
 import zenoh
 from gridswarm.agents.role import AgentCore
@@ -101,18 +102,25 @@ def test_agent_process_lockstep(router):
             M, T, L = keys.meas("DG2"), keys.tick("DG2"), keys.link("DG1", "DG2")
             send((M, meas(0)), (T, Tick("DG2", 0, 0)))  # no delivery yet: holds
             answer(meas(0), [])
-            send((T, Tick("DG2", 1, 1)), (M, meas(1)))  # tick and meas first: must wait for the delivery
+            send((T, Tick("DG2", 1, 1, deliveries=[delivery(1)])))  # the tick first: waits for the meas
             time.sleep(0.3)
             assert got.empty()
-            send((L, delivery(1)))
+            send((M, meas(1)))
             answer(meas(1), [delivery(1)])
-            send((L, delivery(2, 0.9995)), (M, meas(2, freq=0.9990)), (T, Tick("DG2", 2, 1)))
+            # lockstep deliveries come in the tick only: one on the link key is not listened to
+            send(
+                (L, delivery(2, 0.5)),
+                (M, meas(2, freq=0.9990)),
+                (T, Tick("DG2", 2, 1, deliveries=[delivery(2, 0.9995)])),
+            )
             answer(meas(2, freq=0.9990), [delivery(2, 0.9995)])
-            # malformed payloads are counted, logged as an Event and ignored
-            send((M, b"{not json"), (M, b'{"dg": "DG2", "seq": "x"}'))
-            for _ in range(2):
-                ev = got.get(timeout=5)
-                assert isinstance(ev, Event) and ev.level == "warn" and "Meas" in ev.text
+            # malformed payloads, and a tick carrying another DG's delivery, are counted, logged and ignored
+            other = msgspec.structs.replace(delivery(3), dst="DG3")
+            send((M, b"{not json"), (M, b'{"dg": "DG2", "seq": "x"}'), (T, Tick("DG2", 3, 1, deliveries=[other])))
+            evs = [got.get(timeout=5) for _ in range(3)]  # two keys, two subscribers: any order
+            assert all(isinstance(ev, Event) and ev.level == "warn" for ev in evs)
+            assert sorted("another DG" in ev.text for ev in evs) == [False, False, True]
+            assert sum("Meas" in ev.text for ev in evs) == 2
             send((T, Tick("DG2", 3, 0)), (M, meas(3)))
             answer(meas(3), [])
             # DG1's liveliness token goes: in lockstep DG1 stays in DG2's sums until a tick lists it
@@ -130,7 +138,7 @@ def test_agent_process_lockstep(router):
             send((keys.control, Control("stop")))
             assert agent.wait(timeout=5) == 0
             ev = got.get(timeout=5)
-            assert isinstance(ev, Event) and "stopped" in ev.text and "'malformed': 2" in ev.text
+            assert isinstance(ev, Event) and "stopped" in ev.text and "'malformed': 3" in ev.text
         finally:
             if agent.poll() is None:
                 agent.kill()

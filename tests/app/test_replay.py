@@ -496,10 +496,13 @@ def test_black_start_panels(tmp_path):
     notes = [n for ns in notes.column("TextLog:text").to_pylist() for n in ns]
     assert "DG1: DG2 follows me" in notes and "dso (WAITING): step 0 done" in notes
     chart = _sequence_chart(rrd)
+    ticks = [d for topic, _, _, d in read_messages(mcap) if "/bridge/tick/" in topic]
+    assert not any("/link/" in topic for topic, _, _, _ in read_messages(mcap))  # lockstep: in the ticks
     recorded = {
         (_LABELS[d["msg"]["type"]], d["src"], d["dst"], round(d["t_sent"], 4), round(d["t_delivered"], 4))
-        for topic, _, _, d in read_messages(mcap)
-        if "/link/" in topic and d["msg"]["type"] in _LABELS
+        for tick in ticks
+        for d in tick["deliveries"]
+        if d["msg"]["type"] in _LABELS
     }
     assert chart == recorded
     first: dict[tuple, tuple] = {}

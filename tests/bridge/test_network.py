@@ -136,12 +136,16 @@ def test_lockstep_protocol(scenario, endpoint, session):
         of = lambda k, kind, part: lambda key, p: part in key and M.decode(kind, p).seq == k
 
         def period(k, senders, live=agents):
-            """Clock(k); the agents' Ticks and deliveries of period k (the bridge ticks ahead: they go
-            out when period k - 1 closes, Clock(0) aside); AgentOut(k) of every live agent, the last one
-            after a pause in which no plant Tick may come; returns ({dst: n}, deliveries, plant Tick)."""
+            """Clock(k); the agents' Ticks of period k with their deliveries (the bridge ticks ahead:
+            they go out when period k - 1 closes, Clock(0) aside); AgentOut(k) of every live agent, the
+            last one after a pause in which no plant Tick may come; returns ({dst: n}, deliveries,
+            plant Tick)."""
             pub(keys.clock, M.Clock(k, k * 0.01, time.time(), 1.0, 0, 0))
             got = col.wait(of(k, M.Tick, "/bridge/tick/DG"), n=len(live))
-            dels = [M.decode(M.Delivery, p) for _, p in col.match(of(k, M.Delivery, "/link/"))]
+            ticks = [M.decode(M.Tick, p) for _, p in got]
+            dels = [d for t in ticks for d in t.deliveries]
+            assert all(d.dst == t.dst for t in ticks for d in t.deliveries) and len(dels) == sum(t.n for t in ticks)
+            assert not col.match(lambda key, p: "/link/" in key), "lockstep deliveries go in the ticks only"
             plant_tick = lambda key, p: key == keys.tick("plant") and M.decode(M.Tick, p).seq == k
             for dg in live:
                 if dg == live[-1]:
@@ -149,7 +153,6 @@ def test_lockstep_protocol(scenario, endpoint, session):
                     assert not col.match(plant_tick), "plant Tick too early"
                 pub(keys.agent_out(dg), M.AgentOut(dg, k, k * 0.01, [consensus(dg, k)] if dg in senders else []))
             (plant,) = col.wait(plant_tick)
-            ticks = [M.decode(M.Tick, p) for _, p in got]
             assert {t.seq for t in ticks} == {k}
             return {t.dst: t.n for t in ticks}, dels, M.decode(M.Tick, plant[1])
 

@@ -11,8 +11,14 @@ Construction (n feeders, 69 n buses, 7 n grid-forming converters):
 * Feeder f (1..n) keeps the data of Table C.2; its bus b becomes bus ``(f - 1) * 69 + b``, so
   feeder 1 is the shipped feeder, bus numbers unchanged, and ``n = 1`` is ``ieee69`` itself.
 * The common bus is bus 1 (feeder 1's bus 1). Every other feeder's bus 1 (70, 139, ...) is tied to
-  it through a short line, the impedance of the feeder's first line 1-2 (0.0005 + j0.0012 ohm). The
-  network stays radial: one tree of 69 n buses, 69 n - 1 lines.
+  it through a line with the impedance of the feeder's own trunk from its first converter to its
+  second (lines 1-2 ... 10-11 in series, 1.9224 + j0.8206 ohm): the feeders' first converters are
+  as far apart electrically as two neighbours in a feeder. The network stays radial: one tree of
+  69 n buses, 69 n - 1 lines. A tie as short as line 1-2 (0.0005 + j0.0012 ohm) put the first
+  converters of the feeders practically in parallel, and their reactive-power loops then
+  oscillate: the linearised plant with its secondary control had a mode at +10.6 +- j195 1/s
+  (31 Hz, DG1/Q_f and DG8/Q_f) with two feeders, +11.4 with ten, and the 690-bus run left the
+  voltage range after about 3 s.
 * Loads are copied with their feeder (loads ``L<bus>`` at the new bus numbers), and so are the
   converters: feeder f's k-th converter is ``DG<7 (f - 1) + k>`` at bus ``(f - 1) * 69 + b_k``
   (b_k = 1, 11, ..., 61), all with the Table C.1 parameters of ``ieee69``. The power flow is the
@@ -35,7 +41,6 @@ from pathlib import Path
 from gridswarm.scenario.source import SCENARIO_DIR
 
 BASE = SCENARIO_DIR / "ieee69.toml"
-TIE_OHM = (0.0005, 0.0012)  # the tie of each feeder to the common bus: ieee69's line 1-2
 
 
 def name(n: int) -> str:
@@ -50,6 +55,19 @@ def _base() -> tuple[list[dict], list[dict], list[int], int]:
     if buses != set(range(1, len(buses) + 1)):
         raise ValueError(f"{BASE}: the feeder's buses must be numbered 1..n")
     return branches, loads, list(raw["gfr"]["bus"]), len(buses)
+
+
+def tie_ohm(branches: list[dict], gfr_bus: list[int]) -> tuple[float, float]:
+    """(R, X) [ohm] of the feeder's path from its first converter's bus to its second's, in series."""
+    parent = {int(r["to"]): (int(r["from"]), float(r["r_ohm"]), float(r["x_ohm"])) for r in branches}
+    r = x = 0.0
+    bus = gfr_bus[1]
+    while bus != gfr_bus[0]:
+        if bus not in parent:
+            raise ValueError(f"{BASE}: bus {gfr_bus[0]} is not upstream of bus {gfr_bus[1]}")
+        bus, dr, dx = parent[bus]
+        r, x = r + dr, x + dx
+    return round(r, 10), round(x, 10)
 
 
 def _nocomment(text: str) -> io.StringIO:
@@ -86,10 +104,11 @@ def scenario_files(n: int, extends: str = "ieee69.toml", data: str | None = None
     nm = name(n) if n > 1 else "ieee69x1"
     data = data or f"data/{nm}"
     br_rows, ld_rows = [], []
+    tie = tie_ohm(branches, gfr_bus)
     for f in range(n):
         off = f * nb
         if f:
-            br_rows.append([1, off + 1, *TIE_OHM])
+            br_rows.append([1, off + 1, *tie])
         br_rows += [[int(r["from"]) + off, int(r["to"]) + off, r["r_ohm"], r["x_ohm"]] for r in branches]
         ld_rows += [[int(r["bus"]) + off, r["p_kw"], r["q_kvar"]] for r in loads]
     k = len(gfr_bus)

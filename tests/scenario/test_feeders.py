@@ -29,7 +29,7 @@ def test_ieee69x10_loads(x10):
     assert s.gfr.names == [f"DG{i}" for i in range(1, 71)]
     assert list(s.net.bus_ids[s.gfr.bus][:8]) == [1, 11, 21, 31, 41, 51, 61, 70]
     assert s.loads.p.sum() == pytest.approx(10 * one.loads.p.sum(), rel=1e-12)
-    assert s.net.br_r.sum() * b.z_ohm == pytest.approx(10 * 23.6252 + 9 * fd.TIE_OHM[0], abs=1e-9)
+    assert s.net.br_r.sum() * b.z_ohm == pytest.approx(10 * 23.6252 + 9 * 1.9224, abs=1e-9)  # ties: lines 1-11
     np.testing.assert_array_equal(s.gfr.m_p, np.full(70, one.gfr.m_p[0]))
     g = x10.swarm.graph
     assert x10.swarm.agents == tuple(s.gfr.names) and g.pinning == {"DG1": 1.0}
@@ -37,6 +37,22 @@ def test_ieee69x10_loads(x10):
     assert tracks_reference(g.adjacency(), [g.pinning.get(a, 0.0) for a in g.agents])
     (ev,) = x10.events  # ieee69's step of L61, in feeder 1
     assert (ev.t, ev.target) == (0.5, "L61")
+
+
+def test_feeder_tie_is_the_trunk_to_the_second_converter():
+    branches, _, gfr_bus, _ = fd._base()
+    assert fd.tie_ohm(branches, gfr_bus) == (1.9224, 0.8206)  # lines 1-2 ... 10-11 of Table C.2
+
+
+def test_two_feeders_with_their_secondary_are_small_signal_stable(tmp_path):
+    """The linearised plant of two feeders closed with every agent's secondary law and the Pade
+    link delays: every mode decays (with a tie as short as line 1-2 the feeders' first converters
+    had a 31 Hz mode at +10.6 1/s)."""
+    from gridswarm.app.analyze import report
+
+    r = report(str(fd.write(2, tmp_path)), participation=False, rel=False)
+    worst = max(r["eigenvalues"], key=lambda e: e["re"])
+    assert worst["re"] < -0.01, worst
 
 
 def test_ieee69x10_power_flow_converges_to_ten_copies(x10):

@@ -226,12 +226,9 @@ class BridgeRole(Role):
     ) -> M.Tick:
         """The Tick of period ``seq`` to ``dst``; in a black start with its up links (an agent) or
         the plant's switch states (the DSO)."""
-        n = len(deliveries)
-        if self.routes.blackstart is None:
-            return M.Tick(dst, seq, n, dead, deliveries=deliveries)
-        if dst == DSO:
-            return M.Tick(dst, seq, n, dead, switches=switches, deliveries=deliveries)
-        return M.Tick(dst, seq, n, dead, up=tuple(sorted(self.routes.up.get(dst, ()))), deliveries=deliveries)
+        black_start = self.routes.blackstart is not None
+        up = tuple(sorted(self.routes.up.get(dst, ()))) if black_start and dst != DSO else None
+        return M.Tick(dst, seq, len(deliveries), dead, up, switches if black_start and dst == DSO else None, deliveries)
 
     def on_out(self, out: M.AgentOut, t_sent: float) -> None:
         for msg in out.msgs:

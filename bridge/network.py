@@ -41,6 +41,7 @@ from gridswarm.scenario import Scenario
 
 STATS_EVERY = 1.0  # [wall s] LinkStats period
 POLL = 0.1  # [wall s] longest sleep of the loop, bounds the reaction to a stop
+LAST_WORDS = 0.2  # [wall s] after the plant has left, what is still on its way is handled until this quiet
 
 
 class BridgeRole(Role):
@@ -124,6 +125,10 @@ class BridgeRole(Role):
             if time.monotonic() >= next_stats:
                 self.stats()
                 next_stats = time.monotonic() + STATS_EVERY
+        # The plant's leaving can overtake the last period's AgentOuts (liveliness and data travel
+        # apart): close that period all the same, so that every run of a seed ends on the same ticks.
+        while self.ended and not self.stop.is_set() and (item := self.next(LAST_WORDS)) is not None:
+            self.handle(item)
         self.stats()
         return 0
 

@@ -320,6 +320,12 @@ class HostsDeployment:
         return f"tcp/127.0.0.1:{self.port}"
 
 
+def zenoh_id() -> str:
+    """A random Zenoh id (128 bits, hex). Zenoh refuses one written with a leading 0, so the first
+    digit is drawn from 1-f."""
+    return f"{1 + secrets.randbelow(15):x}{secrets.token_hex(16)[1:]}"
+
+
 def write_hosts(sc: Scenario, out: Path, run: str, hosts: list[Host], port: int = 7447) -> HostsDeployment:
     """A deployment of ``sc`` on several hosts, one Zenoh router per host (user/password), under
     ``out/deploy/hosts/<host>/``: ``router.json5``, ``users.txt`` and ``clients/<principal>.json5``
@@ -343,7 +349,7 @@ def write_hosts(sc: Scenario, out: Path, run: str, hosts: list[Host], port: int 
     folder = Path(out) / "deploy" / "hosts"
     folder.mkdir(parents=True, exist_ok=True)
     dep = HostsDeployment(folder, run, tuple(hosts), port)
-    zid = {h.name: secrets.token_hex(16) for h in hosts}
+    zid = {h.name: zenoh_id() for h in hosts}
     words = {ROUTER_PREFIX + h.name: secrets.token_urlsafe(24) for h in hosts[1:]}
     for i, h in enumerate(hosts):
         hf = folder / h.name

@@ -6,6 +6,7 @@ import json
 import stat
 
 import pytest
+import zenoh
 
 from gridswarm.app import deploy
 from gridswarm.errors import InputError
@@ -58,3 +59,10 @@ def test_every_principal_on_one_host(tmp_path):
         deploy.write_hosts(sc, tmp_path, "R", [*HOSTS, deploy.Host("d", "10.0.0.4", ("plant",))])
     with pytest.raises(InputError, match="unknown"):
         deploy.write_hosts(sc, tmp_path, "R", [deploy.Host("a", "10.0.0.1", ("agent-DG9",))])
+
+
+def test_router_ids_are_ones_zenoh_accepts():
+    # Zenoh refuses an id written with a leading 0 (a 16th of random 128-bit ids): the router
+    # of that host would not start
+    for _ in range(400):
+        zenoh.Config.from_json5(json.dumps({"id": deploy.zenoh_id(), "mode": "router"}))

@@ -90,9 +90,10 @@ class Lan:
         return subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
 
 
-def _wait_listening(lan: Lan, host: str, port: int, timeout: float = 30.0) -> None:
+def _wait_listening(lan: Lan, host: str, port: int, router: subprocess.Popen, log, timeout: float = 30.0) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
+        assert router.poll() is None, f"the router of host {host} exited:\n{log.read_text()[-2000:]}"
         r = subprocess.run(["ip", "netns", "exec", lan.ns[host], "ss", "-ltn"], capture_output=True, text=True)
         if f":{port} " in r.stdout:
             return
@@ -129,7 +130,7 @@ def test_lockstep_across_three_hosts_equals_the_reference(lan, tmp_path):
         for h in hosts:  # the hub first: the spokes connect to it
             args = ["router", "--run", run, "--endpoint", dep.router_listen(h.name)]
             procs[f"router-{h.name}"] = lan.start(h.name, dep.router_config(h.name), args, log)
-            _wait_listening(lan, h.name, port)
+            _wait_listening(lan, h.name, port, procs[f"router-{h.name}"], tmp_path / "roles.log")
         procs["recorder"] = lan.start(
             "a", dep.client_config("recorder"), ["record", *common, "--out", str(tmp_path / "run.mcap")], log
         )

@@ -419,8 +419,8 @@ class AgentRole(Role):
         for note in self.core.notes:
             self.event(note, "warn")
         self.core.notes.clear()
+        self.pub_cmd.put(M.encode(sp))  # first: the plant's period waits for it
         self.pub_out.put(M.encode(out))
-        self.pub_cmd.put(M.encode(sp))
         for s in status:
             pub = {M.SyncStatus: self.pub_sync, M.BlackStartStatus: self.pub_blackstart}.get(type(s), self.pub_status)
             pub.put(M.encode(s))

@@ -81,6 +81,7 @@ class _Writer:
         self.count = 0
 
     def channel(self, topic: str, typ: type | None) -> int:
+        """The channel of ``topic``, registered (with the schema of ``typ``) the first time."""
         ch = self.channels.get(topic)
         if ch is None:
             sid = 0
@@ -93,25 +94,26 @@ class _Writer:
             ch = self.channels[topic] = self.w.register_channel(topic, MessageEncoding.JSON, sid)
         return ch
 
-    def add(self, topic: str, typ: type | None, data: bytes, log_ns: int, pub_ns: int) -> None:
-        ch = self.channel(topic, typ)
+    def add(self, ch: int, data: bytes, log_ns: int, pub_ns: int) -> None:
         seq = self.seq[ch] = self.seq.get(ch, -1) + 1
         self.w.add_message(ch, log_time=log_ns, publish_time=pub_ns, data=data, sequence=seq)
         self.f.flush()  # a chunk the writer just closed goes to the OS now (no syscall otherwise)
         self.count += 1
 
     def sample(self, key: str, payload: bytes, wall_ns: int) -> None:
-        typ = self.keys.message_type(key)
+        ch = self.channels.get(key)  # per message: the key's channel, its type looked up once
+        if ch is None:
+            ch = self.channel(key, self.keys.message_type(key))
         try:  # only the sim time is read here: the roles that use a message validate all of it
             stamp = _STAMP.decode(payload)
         except msgspec.DecodeError as exc:
             bad = {"key": key, "error": str(exc), "payload": payload.decode("utf-8", "replace")}
-            return self.add("bad", None, json.dumps(bad).encode(), wall_ns, wall_ns)
+            return self.add(self.channel("bad", None), json.dumps(bad).encode(), wall_ns, wall_ns)
         t = stamp.t if stamp.t is not None else stamp.t_delivered
-        self.add(key, typ, payload, wall_ns, wall_ns if t is None else round(t * 1e9))
+        self.add(ch, payload, wall_ns, wall_ns if t is None else round(t * 1e9))
 
     def alive(self, key: str, kind: str, wall_ns: int) -> None:
-        self.add("alive", None, json.dumps({"key": key, "kind": kind}).encode(), wall_ns, wall_ns)
+        self.add(self.channel("alive", None), json.dumps({"key": key, "kind": kind}).encode(), wall_ns, wall_ns)
 
 
 class RecorderRole(Role):

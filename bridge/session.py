@@ -67,6 +67,20 @@ DEFAULTS = {
 }
 
 
+# Zenoh's async runtimes (app, acc, tx, rx, net) on one worker thread, unless ZENOH_RUNTIME says
+# otherwise. With the default pools a message crosses threads inside each process it passes; on a
+# small machine running a dozen sessions those hand-overs cost more than the work
+# (docs/benchmarks.md: lockstep 4.5 -> 3.2 ms per period on 2 cores).
+ONE_THREAD_RUNTIME = (
+    "(app: (worker_threads: 1), acc: (handover: app), tx: (handover: app), rx: (handover: app), net: (handover: app))"
+)
+
+
+def one_thread_runtime() -> None:
+    """Ask for ``ONE_THREAD_RUNTIME``; it holds from the process's first session on."""
+    os.environ.setdefault("ZENOH_RUNTIME", ONE_THREAD_RUNTIME)
+
+
 def zenoh_error(exc: Exception) -> str:
     """Zenoh's error text without the Rust source location it appends ("... at /root/.cargo/...")."""
     return re.sub(r"\s+at \S+\.rs:\d+(:\d+)?\.?", "", str(exc)).strip()
@@ -75,6 +89,7 @@ def zenoh_error(exc: Exception) -> str:
 def open_session(endpoint: str = DEFAULT_ENDPOINT, mode: str = "client", path=None) -> zenoh.Session:
     """A client (or peer) session connected to ``endpoint`` (with the configuration file ``path``,
     default ``$GS_ZENOH_CONFIG``); RunError if it cannot connect: unreachable, or refused."""
+    one_thread_runtime()
     try:
         return zenoh.open(config(mode, connect=[endpoint], path=str(path) if path else None))
     except zenoh.ZError as exc:
@@ -83,6 +98,7 @@ def open_session(endpoint: str = DEFAULT_ENDPOINT, mode: str = "client", path=No
 
 def open_router(endpoint: str) -> zenoh.Session:
     """A session in router mode listening on ``endpoint`` (and connecting nowhere)."""
+    one_thread_runtime()
     try:
         return zenoh.open(config("router", connect=[], listen=[endpoint]))
     except zenoh.ZError as exc:

@@ -52,6 +52,7 @@ AGENT_HOST = "agents-"  # child name prefix of a process hosting several agents
 VIEWER = "viewer"  # the live view's process: watched, never essential
 POLL = 0.1  # [wall s] how often the launcher looks at its children
 CPU_EVERY = 1.0  # [wall s] how often it reads their CPU times
+BACKLOG = 1 << 16  # samples of a drained subscription between two looks (6 s of the default case in lockstep)
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
 
 
@@ -239,6 +240,7 @@ class Launcher:
         self.t0 = time.monotonic()
         self.state_file = state_dir() / f"{self.run_name}.json"
         self.z: zenoh.Session | None = None  # the launcher's session while the run goes on
+        self.drained: list[tuple[zenoh.Subscriber, object]] = []  # FIFO subscriptions and their handlers
         self.view, self.web_port, self.view_hold = view, web_port, view_hold
         self.view_server = None  # the live view's Rerun viewer (live.ViewerServer), outside the children
 
@@ -272,6 +274,7 @@ class Launcher:
             deadline = time.monotonic() + 1.0
             while not self.done and time.monotonic() < deadline:
                 time.sleep(0.01)
+                self.drain()
         for c in sorted(ended, key=lambda c: (c.name != "plant", c.role not in ESSENTIAL)):
             if c.exit_code == 0 and self.done and c.name != "router":  # complete: the roles end with the plant
                 continue
@@ -297,6 +300,7 @@ class Launcher:
     def wait(self, ready, what: str, timeout: float = 60.0) -> None:
         deadline = time.monotonic() + timeout
         while not ready():
+            self.drain()
             self.check_children()
             if time.monotonic() > deadline:
                 raise RunError(f"{what} not up after {timeout:g} s; see {self.folder / 'logs'}")
@@ -307,7 +311,12 @@ class Launcher:
         with socket.socket() as s:
             return s.connect_ex((host, int(port))) == 0
 
-    # -- traffic (Zenoh callbacks: assignments only) -------------------------------------------
+    # -- traffic (Zenoh callbacks and drained subscriptions: assignments only) -----------------
+    def drain(self) -> None:
+        for s, on_sample in self.drained:
+            while (sample := s.try_recv()) is not None:
+                on_sample(sample)
+
     def on_alive(self, s: zenoh.Sample) -> None:
         who = str(s.key_expr).split("/alive/", 1)[-1]
         (self.alive.add if s.kind == zenoh.SampleKind.PUT else self.alive.discard)(who)
@@ -436,10 +445,16 @@ class Launcher:
         with open_session(self.endpoint, path=self.dep.client_config("launcher")) as z:
             self.z = z
             k = self.keys
+            # Every period's traffic is taken in batches at each look (a callback per message costs
+            # each process a thread wake-up); the Clock before the Meas, so that none of the
+            # measurements a Clock follows is left behind when it ends the run.
+            self.drained = [
+                (z.declare_subscriber(k.clock, zenoh.handlers.FifoChannel(BACKLOG)), self.on_clock),
+                (z.declare_subscriber(f"{k.root}/plant/meas/*", zenoh.handlers.FifoChannel(BACKLOG)), self.on_meas),
+            ]
             subs = [
                 z.liveliness().declare_subscriber(k.all_alive, self.on_alive, history=True),
-                z.declare_subscriber(k.clock, self.on_clock),
-                z.declare_subscriber(f"{k.root}/plant/meas/*", self.on_meas),
+                *(s for s, _ in self.drained),
                 z.declare_subscriber(k.link_stats, self.on_stats),
                 z.declare_subscriber(f"{k.root}/agent/*/dispatch", self.on_dispatch),
                 z.declare_subscriber(f"{k.root}/agent/*/sync", self.on_sync),
@@ -489,7 +504,7 @@ class Launcher:
             finally:
                 for s in subs:
                     s.undeclare()
-                self.z = None
+                self.z, self.drained = None, []
         return cpu
 
     # -- the live view -------------------------------------------------------------------------
@@ -520,18 +535,20 @@ class Launcher:
             s.stop()
 
     def watch(self) -> dict:
-        """Until the plant is done and gone; returns each child's CPU share while the plant ran."""
+        """Until the plant is done and gone; returns the CPU share of each child and of the launcher
+        while the plant ran."""
         bar = self.bar()
-        cpu0, wall0 = cpu_seconds(self.children + self.servers()), time.monotonic()
+        cpu0, wall0 = self.cpu_seconds(), time.monotonic()
         cpu, sampled = dict(cpu0), wall0
         last = (wall0, 0)
         plant = next(c for c in self.children if c.name == "plant")
         try:
             while not (self.done and plant.exit_code is not None):
+                self.drain()
                 self.check_children()
                 time.sleep(POLL)
                 if time.monotonic() - sampled >= CPU_EVERY:  # the roles exit with the plant: sample now
-                    cpu.update(cpu_seconds(self.children + self.servers()))
+                    cpu.update(self.cpu_seconds())
                     sampled = time.monotonic()
                 if bar is not None:
                     now = time.monotonic()
@@ -547,6 +564,10 @@ class Launcher:
                 bar.close()
         wall = max(sampled - wall0, 1e-9)  # every share up to the last sample
         return {n: round((c - cpu0.get(n, 0.0)) / wall, 4) for n, c in cpu.items()}
+
+    def cpu_seconds(self) -> dict[str, float]:
+        t = os.times()
+        return dict(cpu_seconds(self.children + self.servers()), launcher=t.user + t.system)
 
     def bar(self):
         if not self.progress:

@@ -94,7 +94,7 @@ def test_agent_process_lockstep(router):
                     s.put(key, m if isinstance(m, bytes) else encode(m), **block)
 
             def answer(m, deliveries):
-                out, sp = got.get(timeout=5), got.get(timeout=5)
+                sp, out = got.get(timeout=5), got.get(timeout=5)  # the set point first: the plant waits for it
                 exp_out, exp_sp, _ = ref.step(m, deliveries)
                 assert isinstance(out, AgentOut) and out == exp_out
                 assert isinstance(sp, SetPoint) and sp == exp_sp  # bit-identical through JSON

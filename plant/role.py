@@ -165,6 +165,8 @@ class PlantRole(Role):
         self.n_periods = int(round(duration / swarm.plant.period_s))
         self.wait_for_peers = wait_for_peers
         self.alive: set[str] = set()
+        self.agent_of = {f"agent/{dg}": dg for dg in self.core.names}
+        self.live_agents: set[str] = set()  # the converters whose agent is in the run
         self.pending: dict[str, Command] = {}  # newest accepted set point per converter, not yet applied
         self.answered: set[str] = set()  # lockstep: agents that answered for the current period
         self.ticks: set[int] = set()  # lockstep: periods the bridge has closed
@@ -204,7 +206,7 @@ class PlantRole(Role):
         return ready()
 
     def start_up(self) -> None:
-        agents = {f"agent/{dg}" for dg in self.core.names}
+        agents = set(self.agent_of)
         self.wait_for(lambda: agents | {BRIDGE} <= self.alive, self.wait_for_peers)
         if self.stop.is_set():
             return
@@ -213,7 +215,7 @@ class PlantRole(Role):
         missing = sorted(agents - self.alive)
         if missing:
             self.event(f"starting without {', '.join(missing)} (their converters hold their set points)", "warn")
-        consumed = [self.pub_meas[dg] for dg in self.core.names if f"agent/{dg}" in self.alive]
+        consumed = [self.pub_meas[dg] for dg in self.core.names if dg in self.live_agents]
         if "recorder/recorder" in self.alive:  # it records every key from period 0 on
             consumed += [*self.pub_meas.values(), self.pub_clock, self.pub_profile]
         # A live peer's subscription reaches this session through the router some time after its
@@ -240,10 +242,14 @@ class PlantRole(Role):
             self.on_breaker(item.data)
 
     def on_alive(self, who: str, up: bool) -> None:
+        dg = self.agent_of.get(who)
         if up:
             self.alive.add(who)
+            if dg is not None:
+                self.live_agents.add(dg)
             return
         self.alive.discard(who)
+        self.live_agents.discard(dg)
         if who == BRIDGE and self.core.k > 0:
             raise RunError(f"the bridge left at t = {self.core.t:.3f} s: the agents can no longer talk")
         if who.startswith("agent/") and self.core.k > 0:
@@ -313,7 +319,7 @@ class PlantRole(Role):
 
     def waiting_for(self) -> list[str]:
         """Who has not answered for the current period (lockstep)."""
-        live = [dg for dg in self.core.names if f"agent/{dg}" in self.alive and dg not in self.answered]
+        live = [dg for dg in self.core.names if dg in self.live_agents and dg not in self.answered]
         return live + ([] if self.bridge_closed() else ["the bridge's Tick"])
 
     def bridge_closed(self) -> bool:
@@ -323,8 +329,7 @@ class PlantRole(Role):
         return k < 0 or k in self.ticks
 
     def period_closed(self) -> bool:
-        live = {dg for dg in self.core.names if f"agent/{dg}" in self.alive}
-        return live <= self.answered and self.bridge_closed()
+        return self.live_agents <= self.answered and self.bridge_closed()
 
     def main(self) -> int:
         self.start_up()

@@ -56,7 +56,7 @@ def default_cases(duration_s: float) -> list[Case]:
         Case("ring 28", "ring:4", "lockstep", duration_s),
         Case("ring 70", "ring:10", "lockstep", duration_s),
         Case("ieee69x10", "ieee69x10", "lockstep", duration_s),
-        Case("ieee69x10, scale 0.25", "ieee69x10", "realtime", duration_s, scale=0.25),
+        Case("ieee69x10, scale 0.3", "ieee69x10", "realtime", duration_s, scale=0.3),
     ]
 
 

@@ -67,18 +67,29 @@ DEFAULTS = {
 }
 
 
-# Zenoh's async runtimes (app, acc, tx, rx, net) on one worker thread, unless ZENOH_RUNTIME says
+# A client's Zenoh runtimes (app, acc, tx, rx, net) on one worker thread, unless ZENOH_RUNTIME says
 # otherwise. With the default pools a message crosses threads inside each process it passes; on a
 # small machine running a dozen sessions those hand-overs cost more than the work
-# (docs/benchmarks.md: lockstep 4.5 -> 3.2 ms per period on 2 cores).
+# (docs/benchmarks.md: lockstep 4.5 -> 3.2 ms per period on 2 cores). Not the router's: there a
+# put that blocks (BLOCK, a full queue towards a slow subscriber) would hold the one thread that
+# drains the queue, and a burst is lost.
+RUNTIME_ENV = "ZENOH_RUNTIME"
 ONE_THREAD_RUNTIME = (
     "(app: (worker_threads: 1), acc: (handover: app), tx: (handover: app), rx: (handover: app), net: (handover: app))"
 )
 
 
-def one_thread_runtime() -> None:
-    """Ask for ``ONE_THREAD_RUNTIME``; it holds from the process's first session on."""
-    os.environ.setdefault("ZENOH_RUNTIME", ONE_THREAD_RUNTIME)
+def _open_one_thread(c: zenoh.Config) -> zenoh.Session:
+    """``zenoh.open`` with ``ONE_THREAD_RUNTIME`` unless the user chose a runtime. Zenoh reads the
+    variable once, when the process's first session opens; it is not left in the environment, so
+    the processes this one starts (a router among them) choose for themselves."""
+    if RUNTIME_ENV in os.environ:
+        return zenoh.open(c)
+    os.environ[RUNTIME_ENV] = ONE_THREAD_RUNTIME
+    try:
+        return zenoh.open(c)
+    finally:
+        del os.environ[RUNTIME_ENV]
 
 
 def zenoh_error(exc: Exception) -> str:
@@ -89,16 +100,14 @@ def zenoh_error(exc: Exception) -> str:
 def open_session(endpoint: str = DEFAULT_ENDPOINT, mode: str = "client", path=None) -> zenoh.Session:
     """A client (or peer) session connected to ``endpoint`` (with the configuration file ``path``,
     default ``$GS_ZENOH_CONFIG``); RunError if it cannot connect: unreachable, or refused."""
-    one_thread_runtime()
     try:
-        return zenoh.open(config(mode, connect=[endpoint], path=str(path) if path else None))
+        return _open_one_thread(config(mode, connect=[endpoint], path=str(path) if path else None))
     except zenoh.ZError as exc:
         raise RunError(f"cannot reach the Zenoh router at {endpoint}: {zenoh_error(exc)}") from None
 
 
 def open_router(endpoint: str) -> zenoh.Session:
     """A session in router mode listening on ``endpoint`` (and connecting nowhere)."""
-    one_thread_runtime()
     try:
         return zenoh.open(config("router", connect=[], listen=[endpoint]))
     except zenoh.ZError as exc:

@@ -236,6 +236,7 @@ class Launcher:
         self.changes = set(change_periods(sc)) if sc.dispatch is not None else set()
         self.alive: set[str] = set()
         self.done = False  # the plant's Clock said done
+        self.clocked = False  # a Clock has come: the plant's periods have begun
         self.delivered = 0
         self.t0 = time.monotonic()
         self.state_file = state_dir() / f"{self.run_name}.json"
@@ -328,7 +329,7 @@ class Launcher:
             return  # malformed traffic is for the processes to count
         self.seen.t, self.seen.rtf, self.seen.deadline_misses = c.t, c.rtf, c.deadline_misses
         self.seen.refused, self.seen.late_max_s = c.rejected, c.late_max_s
-        self.done = self.done or c.done
+        self.done, self.clocked = self.done or c.done, True
         if c.pcc is not None:
             self.seen.pcc.append(c.pcc)
         if c.switches is not None and (not self.seen.switches or self.seen.switches[-1][1] != c.switches):
@@ -536,20 +537,27 @@ class Launcher:
 
     def watch(self) -> dict:
         """Until the plant is done and gone; returns the CPU share of each child and of the launcher
-        while the plant ran."""
+        over the plant's periods (from its first Clock; from its start when the run is too short
+        for a sample after that)."""
         bar = self.bar()
-        cpu0, wall0 = self.cpu_seconds(), time.monotonic()
-        cpu, sampled = dict(cpu0), wall0
-        last = (wall0, 0)
+        samples = [(time.monotonic(), self.cpu_seconds())]  # (wall, CPU seconds so far per process)
+        first = None  # the sample taken at the first Clock
+        last = (samples[0][0], 0)
         plant = next(c for c in self.children if c.name == "plant")
+
+        def sample() -> None:  # a process that has exited keeps its last CPU time
+            samples.append((time.monotonic(), dict(samples[-1][1], **self.cpu_seconds())))
+
         try:
             while not (self.done and plant.exit_code is not None):
                 self.drain()
+                if first is None and self.clocked:
+                    sample()
+                    first = len(samples) - 1
                 self.check_children()
                 time.sleep(POLL)
-                if time.monotonic() - sampled >= CPU_EVERY:  # the roles exit with the plant: sample now
-                    cpu.update(self.cpu_seconds())
-                    sampled = time.monotonic()
+                if time.monotonic() - samples[-1][0] >= CPU_EVERY:  # the roles exit with the plant: sample now
+                    sample()
                 if bar is not None:
                     now = time.monotonic()
                     rate = (self.delivered - last[1]) / max(now - last[0], 1e-9)
@@ -562,8 +570,8 @@ class Launcher:
         finally:
             if bar is not None:
                 bar.close()
-        wall = max(sampled - wall0, 1e-9)  # every share up to the last sample
-        return {n: round((c - cpu0.get(n, 0.0)) / wall, 4) for n, c in cpu.items()}
+        (w0, c0), (w1, c1) = samples[first if first is not None and first < len(samples) - 1 else 0], samples[-1]
+        return {n: round((c - c0.get(n, 0.0)) / max(w1 - w0, 1e-9), 4) for n, c in c1.items()}
 
     def cpu_seconds(self) -> dict[str, float]:
         t = os.times()

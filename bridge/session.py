@@ -67,25 +67,27 @@ DEFAULTS = {
 }
 
 
-# A client's Zenoh runtimes (app, acc, tx, rx, net) on one worker thread, unless ZENOH_RUNTIME says
+# Zenoh's runtimes (app, acc, tx, rx, net) on one worker thread, unless ZENOH_RUNTIME says
 # otherwise. With the default pools a message crosses threads inside each process it passes; on a
 # small machine running a dozen sessions those hand-overs cost more than the work
-# (docs/benchmarks.md: lockstep 4.5 -> 3.2 ms per period on 2 cores). Not the router's: there a
-# put that blocks (BLOCK, a full queue towards a slow subscriber) would hold the one thread that
-# drains the queue, and a burst is lost.
+# (docs/benchmarks.md: lockstep 4.5 -> 3.2 ms per period on 2 cores). A router keeps its receive
+# pool: there a put that blocks (BLOCK, a full queue towards a slow subscriber) waits on the receive
+# thread for the queue to drain, and on one thread for everything nothing would drain it (a burst
+# was lost).
 RUNTIME_ENV = "ZENOH_RUNTIME"
 ONE_THREAD_RUNTIME = (
     "(app: (worker_threads: 1), acc: (handover: app), tx: (handover: app), rx: (handover: app), net: (handover: app))"
 )
+ROUTER_RUNTIME = "(app: (worker_threads: 1), acc: (handover: app), tx: (handover: app), net: (handover: app))"
 
 
-def _open_one_thread(c: zenoh.Config) -> zenoh.Session:
-    """``zenoh.open`` with ``ONE_THREAD_RUNTIME`` unless the user chose a runtime. Zenoh reads the
+def _open(c: zenoh.Config, runtime: str) -> zenoh.Session:
+    """``zenoh.open`` with the runtime ``runtime`` unless the user chose one. Zenoh reads the
     variable once, when the process's first session opens; it is not left in the environment, so
-    the processes this one starts (a router among them) choose for themselves."""
+    the processes this one starts choose for themselves."""
     if RUNTIME_ENV in os.environ:
         return zenoh.open(c)
-    os.environ[RUNTIME_ENV] = ONE_THREAD_RUNTIME
+    os.environ[RUNTIME_ENV] = runtime
     try:
         return zenoh.open(c)
     finally:
@@ -101,7 +103,7 @@ def open_session(endpoint: str = DEFAULT_ENDPOINT, mode: str = "client", path=No
     """A client (or peer) session connected to ``endpoint`` (with the configuration file ``path``,
     default ``$GS_ZENOH_CONFIG``); RunError if it cannot connect: unreachable, or refused."""
     try:
-        return _open_one_thread(config(mode, connect=[endpoint], path=str(path) if path else None))
+        return _open(config(mode, connect=[endpoint], path=str(path) if path else None), ONE_THREAD_RUNTIME)
     except zenoh.ZError as exc:
         raise RunError(f"cannot reach the Zenoh router at {endpoint}: {zenoh_error(exc)}") from None
 
@@ -109,6 +111,6 @@ def open_session(endpoint: str = DEFAULT_ENDPOINT, mode: str = "client", path=No
 def open_router(endpoint: str) -> zenoh.Session:
     """A session in router mode listening on ``endpoint`` (and connecting nowhere)."""
     try:
-        return zenoh.open(config("router", connect=[], listen=[endpoint]))
+        return _open(config("router", connect=[], listen=[endpoint]), ROUTER_RUNTIME)
     except zenoh.ZError as exc:
         raise RunError(f"cannot listen on {endpoint}: {zenoh_error(exc)}") from None

@@ -1,6 +1,6 @@
 """A client session runs Zenoh's runtimes on one thread unless the user's ZENOH_RUNTIME says
-otherwise, without leaving that choice to the processes it starts; a router keeps Zenoh's pools
-(bridge/session.py)."""
+otherwise, without leaving that choice to the processes it starts; a router keeps a receive pool
+of its own (bridge/session.py)."""
 
 import os
 import subprocess
@@ -32,9 +32,11 @@ with open_session(sys.argv[1]) as s:
 ROUTER = (
     THREADS
     + """
-import sys
-from gridswarm.bridge.session import open_router
-with open_router(sys.argv[1]):
+import sys, time
+from gridswarm.bridge.session import open_router, open_session
+with open_router(sys.argv[1]), open_session(sys.argv[1]) as s:  # a link: the router's pools start
+    s.put("gs/probe", b"x")
+    time.sleep(0.2)
     print(*threads())
 """
 )
@@ -60,6 +62,6 @@ def test_a_client_on_one_runtime_thread_unless_the_user_chose(endpoint):
     assert child == mine and _pools(threads) >= {"app", "rx", "tx", "net"}, threads
 
 
-def test_a_router_keeps_zenohs_pools():
+def test_a_router_keeps_its_receive_pool():
     (threads,) = _run(ROUTER, f"tcp/127.0.0.1:{free_port()}")
-    assert _pools(threads) - {"app"}, threads  # its own accept and network pools
+    assert _pools(threads) == {"app", "rx"}, threads

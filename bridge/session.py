@@ -70,7 +70,7 @@ DEFAULTS = {
 # Zenoh's runtimes (app, acc, tx, rx, net) on one worker thread, unless ZENOH_RUNTIME says
 # otherwise. With the default pools a message crosses threads inside each process it passes; on a
 # small machine running a dozen sessions those hand-overs cost more than the work
-# (docs/benchmarks.md: lockstep 4.5 -> 3.2 ms per period on 2 cores). A router keeps its receive
+# (docs/benchmarks.md: lockstep 4.4 -> 3.5 ms per period on 2 cores). A router keeps its receive
 # pool: there a put that blocks (BLOCK, a full queue towards a slow subscriber) waits on the receive
 # thread for the queue to drain, and on one thread for everything nothing would drain it (a burst
 # was lost).

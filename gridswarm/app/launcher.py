@@ -52,7 +52,7 @@ AGENT_HOST = "agents-"  # child name prefix of a process hosting several agents
 VIEWER = "viewer"  # the live view's process: watched, never essential
 POLL = 0.1  # [wall s] how often the launcher looks at its children
 CPU_EVERY = 1.0  # [wall s] how often it reads their CPU times
-BACKLOG = 1 << 16  # samples of a drained subscription between two looks (6 s of the default case in lockstep)
+BACKLOG = 1 << 16  # samples of a drained subscription between two looks (30 s of the default case's Meas in lockstep)
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
 
 

@@ -206,6 +206,22 @@ def _frequency_pixels(png: bytes) -> np.ndarray:
     return np.stack([np.all(np.abs(region.astype(int) - c) <= 40, axis=-1) for c in PALETTE[:7]])
 
 
+def _curve_drawn(px: np.ndarray) -> bool:
+    """Some DG colour runs across a quarter of the panel's width: a curve (they lie on top of each
+    other before the step, so one may hide the others). A count of pixels is not enough: the empty
+    viewer that the browser shows before the first data has DG-coloured patches there (the blue of
+    a selected recording)."""
+    return bool((px.any(axis=1).mean(axis=1) >= 0.25).any())
+
+
+def test_a_curve_is_told_from_a_coloured_patch():
+    px = np.zeros((7, 200, 280), bool)
+    px[5, 40:60, 10:60] = True  # a filled patch, as in the empty viewer
+    assert not _curve_drawn(px)
+    px[2, 100 + (np.arange(280) // 40), np.arange(280)] = True  # a thin line across the panel
+    assert _curve_drawn(px)
+
+
 @pytest.mark.zenoh
 @pytest.mark.slow
 @pytest.mark.skipif(  # CI installs chromium and sets GS_REQUIRE_BROWSER: there it must run
@@ -244,7 +260,7 @@ def test_live_view_in_a_real_browser(tmp_path):
             running = run.poll() is None  # the run went on until the screenshot was taken
             (tmp_path / "last.png").write_bytes(png)
             px = _frequency_pixels(png)
-            if (px.sum(axis=(1, 2)) >= 10).any():  # DG curves are drawn (on top of each other before the step)
+            if _curve_drawn(px):
                 shots.append((time.monotonic() - t0, running, px))
                 (tmp_path / f"live-{len(shots)}.png").write_bytes(png)
                 if len(shots) == 2:

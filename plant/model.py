@@ -32,6 +32,10 @@ from .devices.sg import SgBlock
 from .network import GROUND, Branches, BusAlgebra, incidence
 from .system import System
 
+# Largest model whose initial state gets the least-squares polish (``Model.initial_state``): a step
+# costs 0.03 s at 337 states (the 69-bus case) and 0.7 s at 1015; the 690-bus case has 3388.
+POLISH_MAX_STATES = 2000
+
 
 @dataclass
 class Layout:
@@ -564,11 +568,15 @@ class Model:
 
         The power flow is exact only to its round-off floor (~1e-11 pu with the 1e5-pu admittances of
         the shortest lines), which the fastest branch modes (omega_b / L ~ 1e5 1/s) amplify; with
-        ``polish`` two least-squares Newton steps on the model's own equations remove that."""
+        ``polish`` up to two least-squares Newton steps on the model's own equations lower the
+        residual (on the 69-bus case from 1.9e-9 to 1.2e-9 per state), each kept only if it does.
+        A step is a dense Jacobian and a dense least-squares solve, O(n^3): above
+        ``POLISH_MAX_STATES`` states it is skipped (3388 states, the 690-bus case: about 65 s for a
+        step that raised the residual)."""
         x = self._initial_from_pf()
         R, c = self._rest_operator()
         scale = None
-        for _ in range(2 if polish else 0):
+        for _ in range(2 if polish and self.n <= POLISH_MAX_STATES else 0):
             g = self.rhs(0.0, x) - (R @ x + c)
             if np.max(np.abs(g)) < 1e-12:
                 break

@@ -104,7 +104,7 @@ def test_ieee69x10_emt_is_stable_through_a_load_step(x10):
 
     model = Model(x10.system)
     ev = [e.__class__(**{**e.__dict__, "t": 0.01}) for e in x10.events]
-    x0 = model.initial_state(polish=False)  # the least-squares polish is O(n^3): ~30 s at 690 buses
+    x0 = model.initial_state()
     tr = simulate(model, 0.05, 1e-4, make_solver(model, "emt", 1e-4), ev, 10, x0)
     f = tr.outputs["freq"]
     assert f.shape[1] == 70 and np.all(np.isfinite(tr.x))

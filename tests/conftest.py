@@ -17,13 +17,14 @@ from gridswarm.scenario import load_scenario
 
 
 @contextmanager
-def zenoh_router():
-    """A real Zenoh router process (``gridswarm router``) on a free loopback port; yields its endpoint."""
+def zenoh_router(proto: str = "tcp", config=None, run: str = "test"):
+    """A real Zenoh router process (``gridswarm router``, with the configuration file ``config``
+    if given) on a free loopback port; yields its endpoint."""
     port = free_port()
-    ep = f"tcp/127.0.0.1:{port}"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "gridswarm", "router", "--run", "test", "--endpoint", ep], stderr=subprocess.DEVNULL
-    )
+    ep = f"{proto}/127.0.0.1:{port}"
+    env = dict(os.environ, **({"GS_ZENOH_CONFIG": str(config)} if config else {}))
+    cmd = [sys.executable, "-m", "gridswarm", "router", "--run", run, "--endpoint", ep]
+    proc = subprocess.Popen(cmd, stderr=subprocess.DEVNULL, env=env)
     try:
         end = time.monotonic() + 10
         while True:

@@ -296,6 +296,7 @@ class HostsDeployment:
     run: str
     hosts: tuple[Host, ...]
     port: int
+    tls: bool = False  # the hub's listener speaks TLS (``write_hosts(tls=True)``)
 
     @property
     def hub(self) -> Host:
@@ -307,17 +308,25 @@ class HostsDeployment:
     def router_config(self, host: str) -> Path:
         return self.folder / host / "router.json5"
 
+    def _proto(self, host: str) -> str:
+        return "tls" if self.tls and host == self.hub.name else "tcp"
+
     def router_listen(self, host: str) -> str:
         """The ``--endpoint`` of the host's router: every interface on the hub, loopback elsewhere."""
-        return f"tcp/0.0.0.0:{self.port}" if host == self.hub.name else f"tcp/127.0.0.1:{self.port}"
+        return f"{self._proto(host)}/{'0.0.0.0' if host == self.hub.name else '127.0.0.1'}:{self.port}"
 
     def client_config(self, principal: str) -> Path:
         return self.folder / self.host_of(principal).name / "clients" / f"{principal}.json5"
 
     @property
-    def endpoint(self) -> str:
-        """Where every process connects: the router of its own host, on loopback."""
-        return f"tcp/127.0.0.1:{self.port}"
+    def hub_endpoint(self) -> str:
+        """Where the spokes' routers connect: the hub's address on the network."""
+        return f"{self._proto(self.hub.name)}/{self.hub.address}:{self.port}"
+
+    def endpoint(self, principal: str) -> str:
+        """Where ``principal``'s process connects: the router of its own host, on loopback (over
+        TLS on the hub when the hub's listener is TLS)."""
+        return f"{self._proto(self.host_of(principal).name)}/127.0.0.1:{self.port}"
 
 
 def zenoh_id() -> str:
@@ -326,10 +335,20 @@ def zenoh_id() -> str:
     return f"{1 + secrets.randbelow(15):x}{secrets.token_hex(16)[1:]}"
 
 
-def write_hosts(sc: Scenario, out: Path, run: str, hosts: list[Host], port: int = 7447) -> HostsDeployment:
+def write_hosts(
+    sc: Scenario, out: Path, run: str, hosts: list[Host], port: int = 7447, tls: bool = False
+) -> HostsDeployment:
     """A deployment of ``sc`` on several hosts, one Zenoh router per host (user/password), under
     ``out/deploy/hosts/<host>/``: ``router.json5``, ``users.txt`` and ``clients/<principal>.json5``
     for the principals of that host only, and ``out/deploy/hosts/hosts.json`` (the manifest).
+
+    ``tls``: the hub's listener speaks TLS, so what crosses the network between the hosts is
+    encrypted and the spokes know the hub by its certificate. A new CA signs one server
+    certificate for the hub (valid for its address and loopback; ``<hub>/certs/``: ``ca.crt``,
+    ``router.crt``, ``router.key``); every host gets ``certs/ca.crt``, and the spokes' routers and
+    the hub's own processes verify the hub against it. Clients still authenticate with their
+    passwords, now inside TLS. The spokes' routers keep plain TCP on loopback for their own
+    processes.
 
     The first host is the hub: its router listens on every interface, and every other host's
     router connects to it (a star; the routers route between them). Each process connects to the
@@ -348,12 +367,19 @@ def write_hosts(sc: Scenario, out: Path, run: str, hosts: list[Host], port: int 
         raise InputError(f"hosts: unknown principals {unknown}, placed twice {twice}, or duplicate host names")
     folder = Path(out) / "deploy" / "hosts"
     folder.mkdir(parents=True, exist_ok=True)
-    dep = HostsDeployment(folder, run, tuple(hosts), port)
+    dep = HostsDeployment(folder, run, tuple(hosts), port, tls)
     zid = {h.name: zenoh_id() for h in hosts}
     words = {ROUTER_PREFIX + h.name: secrets.token_urlsafe(24) for h in hosts[1:]}
+    hub_certs = folder / hosts[0].name / "certs"
+    if tls:
+        write_certs(hub_certs, ["router"], [hosts[0].address, "127.0.0.1", "localhost"])
+    ca = lambda hf: {"root_ca_certificate": str((hf / "certs" / "ca.crt").resolve())}
     for i, h in enumerate(hosts):
         hf = folder / h.name
         (hf / "clients").mkdir(parents=True, exist_ok=True)
+        if tls and i:
+            (hf / "certs").mkdir(exist_ok=True)
+            (hf / "certs" / "ca.crt").write_bytes((hub_certs / "ca.crt").read_bytes())
         own = {p: g[p] for p in h.principals}
         mine = {p: secrets.token_urlsafe(24) for p in own}
         users = dict(mine, **(words if i == 0 else {}))
@@ -370,12 +396,19 @@ def write_hosts(sc: Scenario, out: Path, run: str, hosts: list[Host], port: int 
         usrpwd: dict = {"dictionary_file": str((hf / "users.txt").resolve())}
         if i:
             usrpwd.update(user=ROUTER_PREFIX + h.name, password=words[ROUTER_PREFIX + h.name])
+        transport: dict = {"auth": {"usrpwd": usrpwd}}
+        if tls:
+            hub_side = {
+                "listen_private_key": str((hub_certs / "router.key").resolve()),
+                "listen_certificate": str((hub_certs / "router.crt").resolve()),
+            }
+            transport["link"] = {"tls": hub_side if i == 0 else ca(hf)}
         router = {
             "id": zid[h.name],
             "mode": "router",
             "listen": {"endpoints": [dep.router_listen(h.name)]},
-            "connect": {"endpoints": [] if i == 0 else [f"tcp/{hosts[0].address}:{port}"]},
-            "transport": {"auth": {"usrpwd": usrpwd}},
+            "connect": {"endpoints": [] if i == 0 else [dep.hub_endpoint]},
+            "transport": transport,
             "access_control": acl,
         }
         text = json5_text(
@@ -388,9 +421,11 @@ def write_hosts(sc: Scenario, out: Path, run: str, hosts: list[Host], port: int 
         for p in own:
             client = {
                 "mode": "client",
-                "connect": {"endpoints": [dep.endpoint]},
+                "connect": {"endpoints": [dep.endpoint(p)]},
                 "transport": {"auth": {"usrpwd": {"user": p, "password": mine[p]}}},
             }
+            if tls and i == 0:
+                client["transport"]["link"] = {"tls": ca(hf)}
             write_private(
                 hf / "clients" / f"{p}.json5",
                 json5_text(_with_defaults(client), f"Zenoh client of {p} on host {h.name!r} in run {run!r}."),
@@ -399,6 +434,7 @@ def write_hosts(sc: Scenario, out: Path, run: str, hosts: list[Host], port: int 
         run=run,
         scenario=sc.name,
         port=port,
+        tls=tls,
         hub=hosts[0].name,
         hosts=[dict(name=h.name, address=h.address, principals=list(h.principals)) for h in hosts],
     )

@@ -7,9 +7,10 @@ import stat
 
 import pytest
 import zenoh
+from gridswarm.bridge.session import open_session
 
 from gridswarm.app import deploy
-from gridswarm.errors import InputError
+from gridswarm.errors import InputError, RunError
 from gridswarm.scenario import load_scenario
 
 HOSTS = [
@@ -43,14 +44,67 @@ def test_routers_clients_and_grants(tmp_path):
     # every process connects to its own host's router, with its own credentials
     c = _json5(dep.client_config("agent-DG6"))
     assert dep.client_config("agent-DG6").parent.parent.name == "c"
-    assert c["connect"]["endpoints"] == ["tcp/127.0.0.1:7450"]
+    assert c["connect"]["endpoints"] == ["tcp/127.0.0.1:7450"] == [dep.endpoint("agent-DG6")]
     assert c["transport"]["auth"]["usrpwd"]["user"] == "agent-DG6"
     assert c["timestamping"]["enabled"]["client"] is True  # link delays are timed from the put
     for f in dep.folder.rglob("*"):
-        if f.is_file() and f.name != "hosts.json":
+        if f.is_file() and f.name != "hosts.json" and f.suffix != ".crt":  # certificates are public
             assert stat.S_IMODE(f.stat().st_mode) == 0o600, f
     m = json.loads((dep.folder / "hosts.json").read_text())
     assert m["hub"] == "a" and [h["name"] for h in m["hosts"]] == ["a", "b", "c"]
+
+
+def test_the_hub_link_over_tls(tmp_path):
+    """tls=True: the hub listens with a server certificate for its address and loopback, the
+    spokes' routers and the hub's processes verify it against the deployment's CA, passwords stay
+    the clients' credentials; the spokes' own processes stay on plain loopback."""
+    from cryptography import x509
+
+    dep = deploy.write_hosts(load_scenario("default"), tmp_path, "R", HOSTS, 7450, tls=True)
+    hub, b = _json5(dep.router_config("a")), _json5(dep.router_config("b"))
+    assert hub["listen"]["endpoints"] == ["tls/0.0.0.0:7450"] == [dep.router_listen("a")]
+    assert b["connect"]["endpoints"] == ["tls/10.0.0.1:7450"] and b["listen"]["endpoints"] == ["tcp/127.0.0.1:7450"]
+    certs = dep.folder / "a" / "certs"
+    assert hub["transport"]["link"]["tls"]["listen_certificate"] == str((certs / "router.crt").resolve())
+    assert stat.S_IMODE((certs / "router.key").stat().st_mode) == 0o600
+    spoke_ca = dep.folder / "b" / "certs" / "ca.crt"
+    assert b["transport"]["link"]["tls"]["root_ca_certificate"] == str(spoke_ca.resolve())
+    assert spoke_ca.read_bytes() == (certs / "ca.crt").read_bytes()
+    assert not (spoke_ca.parent / "router.key").exists()  # the hub's key stays on the hub
+    cert = x509.load_pem_x509_certificate((certs / "router.crt").read_bytes())
+    names = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert {str(ip) for ip in names.get_values_for_type(x509.IPAddress)} == {"10.0.0.1", "127.0.0.1"}
+    plant, dg6 = _json5(dep.client_config("plant")), _json5(dep.client_config("agent-DG6"))
+    assert plant["connect"]["endpoints"] == ["tls/127.0.0.1:7450"] == [dep.endpoint("plant")]
+    assert plant["transport"]["link"]["tls"]["root_ca_certificate"] == str((certs / "ca.crt").resolve())
+    assert plant["transport"]["auth"]["usrpwd"]["user"] == "plant"
+    assert dg6["connect"]["endpoints"] == ["tcp/127.0.0.1:7450"] and "link" not in dg6["transport"]
+    assert json.loads((dep.folder / "hosts.json").read_text())["tls"] is True
+    for cfg in (hub, b, plant):  # Zenoh takes the files as they are
+        zenoh.Config.from_json5(json.dumps(cfg))
+
+
+@pytest.mark.zenoh
+@pytest.mark.slow
+def test_the_hub_speaks_only_tls_with_its_own_certificate(tmp_path):
+    """A real hub router from write_hosts(tls=True): its own process connects over TLS with the
+    deployment's CA; not over plain TCP to the same port, nor with the CA of another deployment
+    (the same password: the certificate is what fails)."""
+    from conftest import zenoh_router
+
+    hosts = [deploy.Host("a", "127.0.0.1", ("plant",)), deploy.Host("b", "127.0.0.2", ("bridge",))]
+    dep = deploy.write_hosts(load_scenario("default"), tmp_path / "one", "R", hosts, tls=True)
+    other = deploy.write_hosts(load_scenario("default"), tmp_path / "other", "R", hosts, tls=True)
+    wrong_ca = _json5(dep.client_config("plant"))
+    wrong_ca["transport"]["link"]["tls"]["root_ca_certificate"] = str(other.folder / "a" / "certs" / "ca.crt")
+    (tmp_path / "wrong_ca.json5").write_text(json.dumps(wrong_ca))
+    with zenoh_router("tls", dep.router_config("a"), "R") as ep:
+        with open_session(ep, path=dep.client_config("plant")) as s:
+            assert s.info.routers_zid()
+        with pytest.raises(RunError, match="cannot reach"):
+            open_session(ep.replace("tls/", "tcp/"), path=dep.client_config("plant"))
+        with pytest.raises(RunError, match="cannot reach"):
+            open_session(ep, path=tmp_path / "wrong_ca.json5")
 
 
 def test_every_principal_on_one_host(tmp_path):

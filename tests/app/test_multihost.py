@@ -3,7 +3,8 @@ veth links on one bridge (a LAN), one Zenoh router per namespace with the access
 ``deploy.write_hosts``, the spokes' routers connected to the hub's. The plant, the bridge and the
 recorder run on host a, agents DG1-DG4 on b, DG5-DG7 on c, each started as its compose service
 would be (``ip netns exec NS python -m gridswarm <verb> ...`` with its own GS_ZENOH_CONFIG); no
-launcher. Lockstep must equal the in-process reference bit for bit, across the hosts."""
+launcher. Lockstep must equal the in-process reference bit for bit, across the hosts, with the
+routers' links over plain TCP and over TLS (``write_hosts(tls=True)``)."""
 
 import os
 import shutil
@@ -110,7 +111,8 @@ def lan():
         yield net
 
 
-def test_lockstep_across_three_hosts_equals_the_reference(lan, tmp_path):
+@pytest.mark.parametrize("tls", [False, True], ids=["tcp", "tls"])
+def test_lockstep_across_three_hosts_equals_the_reference(lan, tmp_path, tls):
     sc_path = tmp_path / "s.toml"
     sc_path.write_text(f'extends = "{SCENARIO_DIR / "default.toml"}"\n[run]\nduration = {DURATION}\n')
     sc = load_scenario(sc_path)
@@ -120,9 +122,9 @@ def test_lockstep_across_three_hosts_equals_the_reference(lan, tmp_path):
         deploy.Host("b", lan.addr["b"], tuple(f"agent-DG{i}" for i in range(1, 5))),
         deploy.Host("c", lan.addr["c"], tuple(f"agent-DG{i}" for i in range(5, 8))),
     ]
-    dep = deploy.write_hosts(sc, tmp_path, run, hosts, port)
-    ep, scen = dep.endpoint, str(sc_path)
-    common = ["--run", run, "--endpoint", ep]
+    dep = deploy.write_hosts(sc, tmp_path, run, hosts, port, tls=tls)
+    scen = str(sc_path)
+    common = lambda p: ["--run", run, "--endpoint", dep.endpoint(p)]
     procs: dict[str, subprocess.Popen] = {}
     log = open(tmp_path / "roles.log", "w")
     tic = time.monotonic()
@@ -131,21 +133,19 @@ def test_lockstep_across_three_hosts_equals_the_reference(lan, tmp_path):
             args = ["router", "--run", run, "--endpoint", dep.router_listen(h.name)]
             procs[f"router-{h.name}"] = lan.start(h.name, dep.router_config(h.name), args, log)
             _wait_listening(lan, h.name, port, procs[f"router-{h.name}"], tmp_path / "roles.log")
-        procs["recorder"] = lan.start(
-            "a", dep.client_config("recorder"), ["record", *common, "--out", str(tmp_path / "run.mcap")], log
-        )
-        procs["bridge"] = lan.start(
-            "a", dep.client_config("bridge"), ["bridge", scen, *common, "--mode", "lockstep", "--seed", "0"], log
-        )
+        args = ["record", *common("recorder"), "--out", str(tmp_path / "run.mcap")]
+        procs["recorder"] = lan.start("a", dep.client_config("recorder"), args, log)
+        args = ["bridge", scen, *common("bridge"), "--mode", "lockstep", "--seed", "0"]
+        procs["bridge"] = lan.start("a", dep.client_config("bridge"), args, log)
         for i in range(1, 8):
             p = f"agent-DG{i}"
             procs[p] = lan.start(
                 dep.host_of(p).name,
                 dep.client_config(p),
-                ["agent", scen, "--dg", f"DG{i}", *common, "--mode", "lockstep"],
+                ["agent", scen, "--dg", f"DG{i}", *common(p), "--mode", "lockstep"],
                 log,
             )
-        args = ["plant", scen, *common, "--mode", "lockstep", "--duration", str(DURATION)]
+        args = ["plant", scen, *common("plant"), "--mode", "lockstep", "--duration", str(DURATION)]
         procs["plant"] = lan.start("a", dep.client_config("plant"), args, log)
         assert procs["plant"].wait(timeout=240) == 0, (tmp_path / "roles.log").read_text()[-4000:]
         wall = time.monotonic() - tic
@@ -168,4 +168,5 @@ def test_lockstep_across_three_hosts_equals_the_reference(lan, tmp_path):
     ref = run_reference(sc, DURATION, seed=0)
     n = assert_equal_to_reference(messages(tmp_path / "run.mcap"), ref)
     assert n == 7 * int(round(DURATION / 0.01))
-    print(f"three hosts, lockstep {DURATION} s: {n} measurements equal to the reference; wall {wall:.1f} s")
+    link = "tls" if tls else "tcp"
+    print(f"three hosts ({link}), lockstep {DURATION} s: {n} measurements equal to the reference; wall {wall:.1f} s")

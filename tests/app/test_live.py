@@ -232,8 +232,8 @@ def test_live_view_in_a_real_browser(tmp_path):
     """`gridswarm run --view web` while the run goes on, opened in headless Chromium: the
     frequency panel shows the DG curves, and two screenshots some seconds apart differ there (the
     curves move). Lockstep, so that the browser's software rendering (SwiftShader) on a small
-    machine slows the run but cannot fail it. 1200 s simulated outlast the screenshots whatever the
-    speed (at 3x real time a 120 s run once ended before the viewer, slowed by the browser, drew its
+    machine slows the run but cannot fail it. 1200 s simulated outlast the 240 s of screenshots up to
+    5x real time (at 3x a 120 s run once ended before the viewer, slowed by the browser, drew its
     second frame); the run is stopped after the second screenshot.
     Screenshots kept in tmp_path."""
     port = free_port()

@@ -571,7 +571,7 @@ class Model:
         ``polish`` up to two least-squares Newton steps on the model's own equations lower the
         residual (on the 69-bus case from 1.9e-9 to 1.2e-9 per state), each kept only if it does.
         A step is a dense Jacobian and a dense least-squares solve, O(n^3): above
-        ``POLISH_MAX_STATES`` states it is skipped (3388 states, the 690-bus case: about 65 s for a
+        ``POLISH_MAX_STATES`` states it is skipped (3388 states, the 690-bus case: about 13 s for a
         step that raised the residual)."""
         x = self._initial_from_pf()
         R, c = self._rest_operator()

@@ -66,7 +66,7 @@ def test_every_shipped_scenario_starts_at_rest(path):
 def test_the_polish_is_kept_only_where_it_lowers_the_residual_and_is_affordable(ieee69, monkeypatch):
     """On the 69-bus case the Newton polish lowers the largest state residual; above
     POLISH_MAX_STATES it is skipped: the power-flow state as it is, no dense Jacobian (whose step
-    at 690 buses cost about 65 s)."""
+    at 690 buses cost about 13 s)."""
     from gridswarm.plant import model as model_module
 
     m = Model(ieee69.system)

@@ -51,9 +51,10 @@ from dataclasses import dataclass, field
 from enum import IntEnum
 from typing import NamedTuple, Protocol
 
-from gridswarm.agents.sync import pi_law, wrap_angle
 from msgspec import Struct
 from msgspec.structs import replace
+
+from gridswarm.agents.sync import pi_law, wrap_angle
 
 _T_EPS = 1e-9  # [s] tolerance on time comparisons for t = k T_s in floating point
 BROADCAST = 0  # destination 0: every neighbour whose link is up (Section 6.3, footnote)
@@ -1259,7 +1260,7 @@ class BlackStartAgent:
             self.proposals[k] = c
         self.ready_due = True
 
-    def _leader_tick(self) -> None:
+    def _leader_tick(self) -> None:  # noqa: C901
         t, p = self.t, self.p
         if self.phase == Phase.BLACK_START:
             if t - self.t_start >= p.t_ramp_s - _T_EPS:
@@ -1521,21 +1522,6 @@ class BlackStartAgent:
         if not self.is_leader and not self.following and t >= self.t_next_rb - _T_EPS:
             self._announce()  # H2
 
-    def snapshot(self) -> dict:
-        """The agent's state for logs and tests."""
-        return dict(
-            id=self.id,
-            phase=self.phase.name,
-            following=self.following,
-            followers=tuple(self.followers),
-            rooted=self.rooted,
-            token=self.token,
-            powered=self.powered,
-            steady=self.steady,
-            sent=dict(self.sent),
-            forwarded=dict(self.forwarded),
-        )
-
 
 # ----------------------------------------------------------------------------------------------
 # Offline harness: switch topology, energisation, per-link delays
@@ -1772,7 +1758,7 @@ class Harness:
             self.nbrs[b].add(a)
         self.switches = tuple(switches)
 
-    def run(self) -> HarnessResult:
+    def run(self) -> HarnessResult:  # noqa: C901
         cfg, ag, feeder = self.cfg, self.agents, self.feeder
         dt = cfg.dt
         n_end = int(round(cfg.t_end / dt))

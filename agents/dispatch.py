@@ -45,7 +45,15 @@ Our reconstructions where the thesis is silent (all parameters):
   both cases;
 * a stopped agent takes no increment any more: its in-neighbours leave it out of (5.24) (its held
   value would otherwise inject power for ever);
-* stopping rule: the thesis states none (see :class:`EdParams`).
+* the start: a measured P_i can lie outside [P_min, P_max], and no part of it may be lost (the
+  sum (5.21) keeps is the demand). The proposed ED starts from P*_i(0) = P_i as it is (5.20):
+  its first step brings the unit within its limits like any step that crosses one (carried on
+  with limits "carry", lost and counted with "clip" and in the non-triggered "icost"). The
+  reference algorithm starts within the limits with the excess in its mismatch y_i(0). Clipping
+  at the start, as we did, lost it silently. Offline runs with a demand but no start use
+  :func:`balanced_start`;
+* stopping rule: the thesis states none (see :class:`EdParams`); a run balances when |e_bal| is
+  within :func:`balance_tolerance`.
 """
 
 from __future__ import annotations
@@ -57,6 +65,7 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
+
 from gridswarm.agents.graph import adjacency, laplacian
 
 # ----------------------------------------------------------------------------------------------
@@ -246,6 +255,42 @@ def is_kkt(costs: Costs, p, tol_lam: float = 1e-5, tol_p: float = 1e-7) -> bool:
     return bool(np.all(lam_i[at_max] <= lam + tol_lam) and np.all(lam_i[at_min & ~at_max] >= lam - tol_lam))
 
 
+def balanced_start(costs: Costs, demand_mw: float) -> np.ndarray:
+    """The equal share of ``demand_mw`` [MW] projected onto {sum P = P_L, P_min <= P <= P_max}: every
+    unit at one common output c, clipped to its limits, with c such that the outputs sum to P_L
+    (the Euclidean projection of the equal share, what equal droops give when the units have
+    limits). It is the balanced feasible start the invariance of sum P* (5.21) needs: with the plain
+    equal share a unit outside its limits would start the run off balance. Raises ValueError when
+    P_L is outside [sum P_min, sum P_max] (no start, and no dispatch, can serve it)."""
+    lo, hi = costs.p_min, costs.p_max
+    if not lo.sum() - 1e-9 <= demand_mw <= hi.sum() + 1e-9:
+        raise ValueError(
+            f"a demand of {demand_mw:g} MW is outside what the units can give together "
+            f"({lo.sum():g} to {hi.sum():g} MW)"
+        )
+    # sum_i clip(c, lo_i, hi_i) is piecewise linear in c with its breaks at the limits: find the
+    # segment holding P_L and solve the linear piece (no bisection residue in the sum)
+    breaks = np.unique(np.concatenate([lo, hi]))
+    total = np.array([np.clip(c, lo, hi).sum() for c in breaks])
+    j = int(np.searchsorted(total, demand_mw))
+    if j == 0:
+        c = breaks[0]
+    elif j == len(breaks):
+        c = breaks[-1]
+    else:
+        c0, c1, g0, g1 = breaks[j - 1], breaks[j], total[j - 1], total[j]
+        c = c0 + (demand_mw - g0) * (c1 - c0) / (g1 - g0)
+    return np.clip(np.full(costs.n, c), lo, hi)
+
+
+def balance_tolerance(n_units: int, eps_p: float) -> float:
+    """The |e_bal| [MW] within which a dispatch run balances: n eps_p. The local stopping rule lets
+    every agent stop with up to eps_p MW of its balance unsettled (its step |Gamma_i|, the carry in
+    transit, or the reference's mismatch |y_i|), so n eps_p bounds what a correct run can leave;
+    anything beyond is power the run lost or made up."""
+    return n_units * eps_p
+
+
 # ----------------------------------------------------------------------------------------------
 # Graph conditions and analysis
 
@@ -294,6 +339,19 @@ def check_balance(names: Sequence[str], edges: Iterable, gamma, tol: float = 1e-
                     stacklevel=2,
                 )
                 return
+
+
+def diameter(A) -> int:
+    """The most hops information needs from one agent to another over the graph A (a_ij > 0: j -> i),
+    the longest shortest path; n - 1 if some agent cannot reach another (no finite bound)."""
+    A = np.asarray(A, float) > 0
+    n = len(A)
+    reach = np.eye(n, dtype=bool)
+    for hops in range(n):
+        if reach.all():
+            return hops
+        reach = reach | (A.astype(int) @ reach.astype(int) > 0)
+    return max(n - 1, 0)
 
 
 def lyapunov_w(A, lam) -> float:
@@ -415,6 +473,12 @@ def _limit_state(unit: UnitCost, p: float) -> int:
     return 1 if p >= unit.p_max else (-1 if p <= unit.p_min else 0)
 
 
+def _start_state(unit: UnitCost, p: float) -> int:
+    """The limit state at the start: saturated when P_i(0) is at a limit, free otherwise, and also
+    free beyond a limit, so that the first step (5.25) takes it across like any other step."""
+    return _limit_state(unit, p) if unit.p_min <= p <= unit.p_max else 0
+
+
 # ----------------------------------------------------------------------------------------------
 # Messages
 
@@ -454,7 +518,10 @@ class EdMsg(NamedTuple):
 class RefMsg(NamedTuple):
     """Reference-algorithm message (Yang et al. 2013) of agent ``src``: two scalars per iteration.
 
-    * ``run``, ``k``, ``quiet``, ``done``: as in :class:`EdMsg`.
+    * ``run``, ``k``, ``done``: as in :class:`EdMsg`.
+    * ``quiet``: src's quiet level after iteration k - 1: 0 if its local test failed, else 1 + the
+      lowest level of its running in-neighbours (level q says that every agent within q - 1 hops
+      passed its test in the last iterations; see :class:`RefAgent`).
     * ``lam``: lambda_src[k], its incremental-cost estimate [$/MWh].
     * ``y_share``: p_ij y_src[k] [MW], the share of its demand-generation mismatch estimate that
       src passes to each out-neighbour (column-stochastic weight p_ij = 1/(1 + |N_src^out|),
@@ -466,7 +533,7 @@ class RefMsg(NamedTuple):
     k: int
     lam: float
     y_share: float
-    quiet: bool = False
+    quiet: int = 0
     done: bool = False
 
 
@@ -535,8 +602,11 @@ class IcostAgent:
     Protocol of run ``r`` (message-driven; ``start`` and ``receive`` return the messages to send
     to every out-neighbour):
 
-    * ``start(r, p_mw)``: P*_i(0) = the measured P_i (clipped to the limits; a unit at a limit
-      starts saturated), k = 0; sends lambda_v,i(0).
+    * ``start(r, p_mw)``: P*_i(0) = the measured P_i (5.20), k = 0; sends lambda_v,i(0). A unit at
+      a limit starts saturated; a unit outside its limits (a measured output can be) starts free,
+      and its first step (5.25) takes it across its limit like any other step, so that with
+      "carry" sum (P* + carry) = sum_i P_i(0) from the start (with "clip" the part beyond the
+      limit is lost and counted in ``clipped_mw``).
     * iteration k: once the final iteration-k value of every in-neighbour is in (messages of other
       iterations are buffered, never mixed), Gamma_i(k) = gamma sum_j a_ij (lambda_v,j(k) -
       lambda_v,i(k)) (5.24) over the in-neighbours still running. A free agent sets P*_i(k+1) =
@@ -626,10 +696,10 @@ class IcostAgent:
     def start(self, run: int, p_mw: float) -> list[EdMsg]:
         """Begin run ``run`` from the measured output ``p_mw`` [MW]; returns the first message."""
         self.run, self.k = int(run), 0
-        self.p = self.unit.clip(float(p_mw))
+        self.p = float(p_mw)
         self.clipped_mw = self.carry_mw = self.psi = 0.0
         self.entries = 0
-        self.sat = _limit_state(self.unit, self.p) if self.a else 0
+        self.sat = _start_state(self.unit, self.p) if self.a else 0
         self.lam_v = self.unit.marginal(self.p)
         self.done = self.converged = False
         self._quiet, self._streak, self._lam_prev = False, 0, math.nan
@@ -867,9 +937,11 @@ class IcostPeriodicAgent:
         self._held_k: dict[str, int] = {}
 
     def start(self, run: int, p_mw: float) -> None:
+        """P*_i(0) = ``p_mw`` [MW] as :meth:`IcostAgent.start`: outside the limits, the first step
+        clips it (and ``clipped_mw`` counts what is lost)."""
         self.run = int(run)
-        self.p = self.unit.clip(float(p_mw))
-        self.sat = _limit_state(self.unit, self.p) if self.a else 0
+        self.p = float(p_mw)
+        self.sat = _start_state(self.unit, self.p) if self.a else 0
         self.lam_v = self.unit.marginal(self.p)
         self.clipped_mw = 0.0
         self.held = {j: 0.0 for j in self.a}
@@ -922,43 +994,73 @@ class _RefState:
     y: float = 0.0
 
 
+def _ref_start(unit: UnitCost, p_demand_mw: float) -> _RefState:
+    """Yang et al.'s initial state for the local demand P_D,i [MW]: P_i[0] = P_D,i within the
+    limits, lambda_i[0] = its marginal cost, y_i[0] = P_D,i - P_i[0]."""
+    p = unit.clip(float(p_demand_mw))
+    return _RefState(p, unit.marginal(p), float(p_demand_mw) - p)
+
+
 class RefAgent:
     """Agent i of the reference algorithm, triggered ("T. ref."): the (lambda, y) iteration of Yang et
     al. (2013) with the wait-for-all-in-neighbours rule of :class:`IcostAgent`.
 
-    ``start(r, p_mw)``: P_i[0] = measured P_i, lambda_i[0] = its marginal cost, y_i[0] = 0 (the
-    demand is the present generation, our reading for the thesis setting), so that
-    sum y + sum P = sum P[0] is kept. Iteration k (all iteration-k messages in):
+    ``start(r, p_mw)``: the initialisation of Yang et al. with the local demand P_D,i = the measured
+    P_i (the demand is the present generation, our reading for the thesis setting): P_i[0] = P_i
+    clipped to the limits, lambda_i[0] = its marginal cost, y_i[0] = P_D,i - P_i[0] (0 unless the
+    measured P_i is outside the limits), so that sum y + sum P = sum_i P_D,i is kept. Iteration k
+    (all iteration-k messages in):
 
         lambda_i[k+1] = ref_lambda(...);  P_i[k+1] = P_i(lambda_i[k+1]) (clip of the inverse
         marginal cost);  y_i[k+1] = ref_mismatch(...)
 
-    Stop: |P_i[k+1] - P_i[k]| < eps_p, |y_i| < eps_p and max_j |lambda_j - lambda_i| < eps_lam with
-    quiet in-neighbours, ``m_quiet`` times in a row (as :class:`EdParams`)."""
+    Stop: the local test |P_i[k+1] - P_i[k]| < eps_p, |y_i| < eps_p and max_j |lambda_j - lambda_i|
+    < eps_lam gives the quiet level q_i = 0 if it fails, else 1 + min_j q_j of the running
+    in-neighbours (their levels of the iteration before); the agent stops once q_i >= m_quiet +
+    ``hops``, ``hops`` a bound on the hops between any two agents (the graph's diameter), or when
+    every in-neighbour has stopped. So it stops only when every agent's test has held for about
+    m_quiet iterations: the mismatch y left in a part of the graph where no unit can take it (a
+    tail of units at their limits) must reach a free unit first, and a local rule (own test and
+    quiet in-neighbours, as :class:`IcostAgent`) stopped the free units before it had.
+
+    The stop keeps sum y + sum P (our reconstruction: Yang et al. run a fixed number of
+    iterations). An agent j that stops at iteration K_j holds its y_j whole (the share in its last
+    message is not used) and takes into it the shares its in-neighbours sent it for iteration K_j;
+    from iteration K_j + 1 on, an agent that has heard j stop (the graph is symmetric) splits its
+    y among its running out-neighbours only, p = 1/(1 + their number). The rule depends on the
+    iteration indices only, not on when the messages arrive. Before, the agents that ran on after
+    a cluster had stopped handed shares into it every iteration, and a run could end 200 eps_p
+    MW off; now |e_bal| = |the sum of the y the stopped agents hold| < n eps_p. On a directed
+    graph an agent does not hear every out-neighbour, and what it sends one that has stopped is
+    still lost."""
 
     def __init__(
         self,
         name: str,
         unit: UnitCost,
         in_neighbours: Iterable[str],
-        out_degree: int,
+        out_neighbours: Iterable[str],
         eps: float,
         params: EdParams = EdParams(),
+        hops: int = 1,
     ):
         if not eps > 0:
             raise ValueError(f"{name}: the learning gain epsilon must be > 0, got {eps!r}")
         self.name, self.unit, self.eps, self.params = name, unit, float(eps), params
+        self.hops = int(hops)
         self.nbrs = tuple(in_neighbours)
-        self.share = 1.0 / (1 + int(out_degree))  # p_ji for every out-neighbour j, and p_ii
+        self.outs = frozenset(out_neighbours)
+        self.share = 1.0 / (1 + len(self.outs))  # p_ji for every running out-neighbour j, and p_ii
         self.s = _RefState()
         self.run: int | None = None
         self.k = 0
         self.done, self.converged = True, False
         self.sent = 0
         self.history: list[tuple[int, float, float]] | None = None
-        self._quiet, self._streak = False, 0
+        self._quiet = 0  # quiet level after the last iteration
         self._inbox: dict[int, dict[str, RefMsg]] = {}
         self._held: dict[str, RefMsg] = {}
+        self._taken: set[str] = set()  # once stopped: the in-neighbours whose last share it took
         self._future: list[RefMsg] = []
 
     @property
@@ -971,11 +1073,11 @@ class RefAgent:
 
     def start(self, run: int, p_mw: float) -> list[RefMsg]:
         self.run, self.k = int(run), 0
-        p = self.unit.clip(float(p_mw))
-        self.s = _RefState(p, self.unit.marginal(p), 0.0)
+        self.s = _ref_start(self.unit, p_mw)
+        self.share = 1.0 / (1 + len(self.outs))
         self.done = self.converged = False
-        self._quiet, self._streak = False, 0
-        self._inbox, self._held = {}, {}
+        self._quiet = 0
+        self._inbox, self._held, self._taken = {}, {}, set()
         self.history = [] if self.history is not None else None
         out = [self._msg()]
         pending, self._future = [m for m in self._future if m.run == run], [m for m in self._future if m.run > run]
@@ -987,7 +1089,10 @@ class RefAgent:
         if self.run is None or msg.run > self.run:
             self._future.append(msg)
             return []
-        if msg.run != self.run or msg.src not in self.nbrs or self.done:
+        if msg.run != self.run or msg.src not in self.nbrs:
+            return []
+        if self.done:
+            self._take(msg)
             return []
         if msg.done:
             self._held[msg.src] = msg
@@ -1025,22 +1130,35 @@ class RefAgent:
         self.sent += 1
         return RefMsg(self.name, self.run, self.k, self.s.lam, self.share * self.s.y, self._quiet, self.done)
 
+    def _take(self, msg: RefMsg) -> None:
+        """Stopped at iteration k: take the share an in-neighbour sent for k (once; a later one, or
+        one from a stopped sender, is not meant for it)."""
+        if msg.k == self.k and not msg.done and msg.src not in self._taken:
+            self._taken.add(msg.src)
+            self.s = _RefState(self.s.p, self.s.lam, self.s.y + msg.y_share)
+
     def _iterate(self, ms: dict[str, RefMsg]) -> RefMsg:
         s, prm = self.s, self.params
         lams = [m.lam for m in ms.values()]
         lam = ref_lambda(s.lam, lams, self.eps, s.y)
         p = self.unit.power_at(lam)
-        # a done neighbour's mismatch share is not replayed (it would add mass every iteration)
+        # a done neighbour's mismatch share is not used: it keeps its y whole
         y = ref_mismatch(self.share * s.y, [0.0 if m.done else m.y_share for m in ms.values()], p - s.p)
-        spread = max((abs(m.lam - s.lam) for m in ms.values() if not m.done), default=0.0)
+        running = [m for m in ms.values() if not m.done]
+        spread = max((abs(m.lam - s.lam) for m in running), default=0.0)
         test = abs(p - s.p) < prm.eps_p and abs(y) < prm.eps_p and spread < prm.eps_lam
-        self._streak = self._streak + 1 if test and all(m.quiet or m.done for m in ms.values()) else 0
-        self._quiet = test
+        self._quiet = 1 + min((m.quiet for m in running), default=prm.m_quiet + self.hops) if test else 0
         self.s = _RefState(p, lam, y)
         self._inbox.pop(self.k, None)
         self.k += 1
-        if self._streak >= prm.m_quiet or self.k >= prm.k_max:
-            self.done, self.converged = True, self._streak >= prm.m_quiet
+        stop = self._quiet >= prm.m_quiet + self.hops or (bool(self.nbrs) and not running)
+        if stop or self.k >= prm.k_max:
+            self.done, self.converged = True, stop
+            for m in self._inbox.get(self.k, {}).values():  # shares for k that came in early
+                self._take(m)
+        else:  # split y among the out-neighbours still running: those not stopped before iteration k
+            gone = sum(1 for j in self.outs if j in self._held and self._held[j].k < self.k)
+            self.share = 1.0 / (1 + len(self.outs) - gone)
         return self._msg()
 
 
@@ -1070,9 +1188,9 @@ class RefPeriodicAgent:
         return self.s.lam
 
     def start(self, run: int, p_mw: float) -> None:
+        """The initialisation of :meth:`RefAgent.start`."""
         self.run = int(run)
-        p = self.unit.clip(float(p_mw))
-        self.s = _RefState(p, self.unit.marginal(p), 0.0)
+        self.s = _ref_start(self.unit, p_mw)
         self.held = {j: 0.0 for j in self.nbrs}
         self._held_k = {j: -1 for j in self.nbrs}
         self._y_in = 0.0
@@ -1112,8 +1230,11 @@ __all__ = [
     "UnitCost",
     "active_set_iterations",
     "auto_gamma",
+    "balance_tolerance",
+    "balanced_start",
     "centralised",
     "check_balance",
+    "diameter",
     "ed_increment",
     "gamma_bounds",
     "is_kkt",

@@ -8,21 +8,39 @@ state (the increment of the set point). The laws, each with its own graph A^x an
 
     dDw^ref_i/dt = c_w [ sum_j a^w_ij (Dw^ref_j - Dw^ref_i) - g^w_i Dw^ref_i ]                      (2.80)
     dDP^ref_i/dt = c_P [ sum_j a^P_ij ((Dw_j - Dw_i)/m_Pi + k_j DP_j - k_i DP_i) - g^P_i DP_i
-                         - g^w_i Dw_i ]                                                            (2.81)
+                         - g^w_i Dw_i ]                                         (2.81), as printed
     dDv^ref_i/dt = c_v [ sum_j a^v_ij (Dv_j - Dv_i) - g^v_i Dv_i ]                                  (2.82)
     dDQ^ref_i/dt = c_Q [ sum_j a^Q_ij (DQ_j - DQ_i) - g^Q_i DQ_i ]                                  (2.83)
 
 The thesis writes them with unit gains; c_x (default 1 /s) are ours, since it says the secondary
-was slowed down for delay robustness without a value. Pinning: one leader k with g^w_k = g^v_k =
-1 (2.91) and no power pinning, g^P = g^Q = 0 (2.92). The primary receives x^ref,T_i + Dx^ref_i
-(thesis footnote 8) in the set-point droop form (2.65); for the plant's omega* / E* interface:
+was slowed down for delay robustness without a value.
+
+Units of (2.81), our reconstruction. As printed, the bracket adds a power, (Dw_j - Dw_i)/m_Pi, to
+frequencies, k_j DP_j - k_i DP_i with k_i = m_Pi, and the pinning -g^w_i Dw_i is a frequency too.
+Read literally in pu, the frequency is restored with the time constant sum_i (1/m_Pi) / c_P: 80 s on
+the 4-DG system (m_P = 0.05 pu) and about two hours on the 69-bus one (m_P = 9.5e-4 pu), and the
+deviations are shared at the rate c_P m_P: no result of Chapter 5 (frequency "recovered after each
+disturbance", consensus "in a few seconds", Section 5.3.3) could come out of it. We read the 1/m_Pi
+as converting the whole bracket into power:
+
+    dDP^ref_i/dt = (c_P / m_Pi) [ sum_j a^P_ij ((Dw_j - Dw_i) + k_j DP_j - k_i DP_i) - g^w_i Dw_i ]   (2.81)
+
+Multiplied by m_Pi this is, on the increments, the law (2.68) of Section 2.7 (d omega*_i/dt =
+m_Pi dDP^ref_i/dt, with the same pinning and the same k_i = m_Pi sharing term), so the incremental
+secondary settles like the consensus secondary: the frequency with the time constant
+m_Pk sum_i (1/m_Pi) / c_P (N / c_P for equal droops: 4 s and 7 s on the two systems), whatever
+the droop's magnitude. The steady state is the thesis's: Dw = 0, k_i DP_i equal.
+
+Pinning: one leader k with g^w_k = g^v_k = 1 (2.91) and no power pinning, g^P = g^Q = 0 (2.92).
+The primary receives x^ref,T_i + Dx^ref_i (thesis footnote 8) in the set-point droop form (2.65);
+for the plant's omega* / E* interface:
 
     omega*_i = omega^ref,T + Dw^ref_i + m_Pi (P^ref,T_i + DP^ref_i)
     E*_i     = v^ref,T     + Dv^ref_i + n_Qi (Q^ref,T_i + DQ^ref_i)
 
 Every law is the pinned first-order consensus of Section 2.7.1, so the right-hand sides are
 computed by :func:`gridswarm.agents.secondary.consensus_rates` (its frequency channel for
-(2.80)-(2.83); for (2.81) with omega := Dw/m_Pi and m_P P := k DP).
+(2.80)-(2.83); for (2.81) with omega := Dw and m_P P := k DP, divided by m_Pi).
 
 Cost-based sharing (2.93)-(2.96): k_i is replaced by k^cost_i = k_i dc_i / dc_ref with dc_i = 2 c_a
 P_i + c_b when DP_i > 0 and 1/(2 c_a P_i + c_b) when DP_i < 0 (2.96), P_i the measured power in MW.
@@ -47,6 +65,7 @@ from dataclasses import dataclass
 from typing import NamedTuple, Protocol
 
 import numpy as np
+
 from gridswarm.agents.dispatch import UnitCost
 from gridswarm.agents.graph import pinned_laplacian
 from gridswarm.agents.secondary import LocalMeas, NeighbourValue, Reading, SecondaryParams, consensus_rates
@@ -314,10 +333,9 @@ class IncrementalAgent:
 
         a_p = self.a_p
         nb_p = {j: m for j, m in nb.items() if j in a_p and not (prm.saturated == "exclude" and m.sat)}
-        own = LocalMeas(dw / r.m_p, 0.0, y, 0.0, 1.0, 0.0)
-        r_p = consensus_rates(
-            own, {j: NeighbourValue(m.dw / r.m_p, m.k_dp, 0.0, 0.0) for j, m in nb_p.items()}, a_p, g * r.m_p, self._pp
-        )[0]  # (2.81)
+        own = LocalMeas(dw, 0.0, y, 0.0, 1.0, 0.0)
+        nb_vals = {j: NeighbourValue(m.dw, m.k_dp, 0.0, 0.0) for j, m in nb_p.items()}
+        r_p = consensus_rates(own, nb_vals, a_p, g, self._pp)[0] / r.m_p  # (2.81), the bracket over m_Pi
         r_w = _pinned(self.dw_ref, {j: m.dw_ref for j, m in nb.items() if j in self.a_w}, self.a_w, g, self._pw)
         r_v = _pinned(dv, {j: m.dv for j, m in nb.items() if j in self.a_v}, self.a_v, g, self._pv)
         r_q = _pinned(dq, {j: m.dq for j, m in nb.items() if j in self.a_q}, self.a_q, 0.0, self._pq)

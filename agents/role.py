@@ -29,6 +29,7 @@ import time
 from collections import Counter
 
 import msgspec
+
 from gridswarm.agents import blackstart as B
 from gridswarm.agents import plausible
 from gridswarm.agents.blackstart_dg import BlackStartDG
@@ -39,7 +40,6 @@ from gridswarm.bridge import messages as M
 from gridswarm.bridge.access import agent_principal
 from gridswarm.bridge.lag import Lag
 from gridswarm.bridge.role import Role
-
 from gridswarm.scenario import Scenario
 
 _T_EPS = 1e-9  # [s] tolerance on t >= t_next for t = k T_s in floating point

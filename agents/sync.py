@@ -44,6 +44,7 @@ from enum import IntEnum
 from typing import NamedTuple, Protocol
 
 import numpy as np
+
 from gridswarm.agents.secondary import Broadcast, Reading, Report, SecondaryAgent, SecondaryParams
 
 _T_EPS = 1e-9  # [s] tolerance on time comparisons for t = k T_s in floating point
@@ -505,7 +506,7 @@ class SyncLeader:
             self._note(t, f"P*_g step: {'P*_g' if pcc else 'P*_1'} = {self.p_set:.4g} pu", notes)
 
     # ---------------------------------------------------------------- the period
-    def step(
+    def step(  # noqa: C901
         self,
         r: Reading,
         reports: Iterable[Report] = (),

@@ -34,6 +34,7 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
+
 from gridswarm.agents.sync import DEG, pi_law, wrap_angle
 from gridswarm.plant.linear.pade import pade
 

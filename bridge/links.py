@@ -31,8 +31,8 @@ from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import numpy as np
-from gridswarm.bridge.messages import LinkCommand, LinkState
 
+from gridswarm.bridge.messages import LinkCommand, LinkState
 from gridswarm.scenario import Links
 
 EPS = 1e-12  # [s] tolerance on t_due <= t, absorbs round-off of k * T_s + delay
@@ -62,11 +62,14 @@ class _Link:
     dropped: int = 0
 
 
+MAX_DELAY_S = 60.0  # [s] the longest delay or jitter a link command may set (the laws' periods are ms)
+
+
 def _check(delay_s, jitter_s, loss):
-    if delay_s is not None and not delay_s >= 0:
-        raise ValueError(f"delay_s must be >= 0 s, got {delay_s!r}")
-    if jitter_s is not None and not jitter_s >= 0:
-        raise ValueError(f"jitter_s must be >= 0 s, got {jitter_s!r}")
+    if delay_s is not None and not 0 <= delay_s <= MAX_DELAY_S:
+        raise ValueError(f"delay_s must be in [0, {MAX_DELAY_S:g}] s, got {delay_s!r}")
+    if jitter_s is not None and not 0 <= jitter_s <= MAX_DELAY_S:
+        raise ValueError(f"jitter_s must be in [0, {MAX_DELAY_S:g}] s, got {jitter_s!r}")
     if loss is not None and not 0 <= loss <= 1:
         raise ValueError(f"loss must be a probability in [0, 1], got {loss!r}")
 

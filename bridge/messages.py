@@ -1,4 +1,5 @@
-"""Every message of a run, defined once: wire format (JSON), validation, and MCAP JSON Schema.
+"""Every message of a run, defined once: wire format (JSON), validation, and MCAP JSON Schema
+(``bridge/schema.py`` adds each field's description and unit).
 
 Units: times in seconds of simulated time (``t``) unless named ``wall``; electrical quantities in
 pu on the case bases; angles in rad. ``seq`` is the control-period index k (t = k T_s).
@@ -13,8 +14,9 @@ layer defines them, the wire carries them unchanged in ``Payload``.
 from __future__ import annotations
 
 import msgspec
-from gridswarm.agents import blackstart as B
 from msgspec import Struct
+
+from gridswarm.agents import blackstart as B
 
 
 class BadMessage(ValueError):
@@ -408,8 +410,3 @@ def decode(kind: type | str, payload: bytes):
         return _DEC[name].decode(payload)
     except (msgspec.ValidationError, msgspec.DecodeError) as exc:
         raise BadMessage(f"bad {name} message: {exc}") from None
-
-
-def json_schema(kind: type) -> dict:
-    """JSON Schema of a message type, for the MCAP channel."""
-    return msgspec.json.schema(kind)

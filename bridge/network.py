@@ -7,11 +7,16 @@ enqueue, so there is no shared state and no lock.
   ``t_delivered = t_k``) in ``Tick(dst, k, n, dead, deliveries)``, one to every live agent;
   queue the message of each ``AgentOut(k)`` at its sim time t; once every live agent has answered
   (or left: liveliness DELETE), ``Tick("plant", k, total)`` with total = deliveries of period k.
+  One that has not answered ``[plant] answer_s`` wall seconds after its Tick is dropped as a dead
+  one is (an event says so; it is not taken back), and the plant's Tick names it in ``dead``.
 * realtime: the emulator runs on scaled wall time ``time.monotonic() * scale`` [sim s], so a sim
   delay d costs d / scale wall seconds, counted from the sender's put (the sample's Zenoh
   timestamp); ``Delivery.seq = 0`` and ``t_delivered = t_sent + elapsed wall time * scale``.
   The loop sleeps until the next due message.
 
+An ``AgentOut`` carries at most ``Routes.max_msgs(src)`` messages (a few per kind and destination its
+graphs allow): the first are taken, the rest counted per sender as ``excess`` (an event for the
+sender's first such ``AgentOut``), so one valid but huge ``AgentOut`` cannot swamp the links.
 What an agent sends is checked before it is queued (``agents/plausible.py``): an ``AgentOut`` with
 a non-finite or out-of-range value, or a period from the future, is not forwarded at all (counted
 per sender as ``implausible``, one event for the first and every ``LOG_EVERY``-th). Messages to an
@@ -28,6 +33,8 @@ from __future__ import annotations
 import time
 from collections import Counter
 
+import msgspec
+
 from gridswarm.agents import blackstart as B
 from gridswarm.agents import plausible
 from gridswarm.bridge import messages as M
@@ -35,7 +42,6 @@ from gridswarm.bridge.lag import Lag
 from gridswarm.bridge.links import LinkEmulator
 from gridswarm.bridge.role import Item, Role
 from gridswarm.bridge.routes import DSO, PCC, Routes, ticks_ahead
-
 from gridswarm.errors import InputError
 from gridswarm.scenario import Scenario
 
@@ -60,6 +66,8 @@ class BridgeRole(Role):
         super().__init__(run, endpoint, "bridge", **kw)
         if not scale > 0:
             raise InputError(f"scale must be > 0 (sim seconds per wall second), got {scale!r}")
+        if not 0 <= seed < 2**63:
+            raise InputError(f"--seed must be an integer in [0, 2**63), got {seed!r}")
         swarm = scenario.needs_swarm()
         self.mode, self.scale = mode, scale
         self.routes = Routes(scenario)
@@ -68,6 +76,9 @@ class BridgeRole(Role):
         self.emu = LinkEmulator(self.routes.links, self.routes.edges(), seed)
         self.agents = set(swarm.agents) | ({DSO} if self.routes.has_dso else set())  # who answers each period
         self.live: set[str] = set()
+        self.answer_s = swarm.plant.answer_s
+        self.unanswering: set[str] = set()  # lockstep: dropped for not answering, for good
+        self.released_at = 0.0  # [monotonic s] when the open period's Ticks went out
         self.pubs: dict[str, object] = {}
         self.period: tuple[int, set[str], int] | None = None  # lockstep: seq, agents still to answer, deliveries
         self.scheduled = list(swarm.links.events)  # [[links.event]], by time
@@ -76,6 +87,8 @@ class BridgeRole(Role):
         self.bounds = plausible.bounds_of(scenario)
         self.k: int | None = None  # the newest period the plant has announced (None: no Clock yet)
         self.implausible: Counter[str] = Counter()  # AgentOuts not forwarded, per sender
+        self.excess: Counter[str] = Counter()  # messages beyond an AgentOut's cap, per sender
+        self.cap = {src: self.routes.max_msgs(src) for src in self.agents}
         self.to_dead = 0  # deliveries dropped because their receiver has left
         self.delay = Lag()  # achieved link delay [sim s]
 
@@ -94,6 +107,7 @@ class BridgeRole(Role):
             malformed=self.malformed,
             links={f"{s.src}->{s.dst}": (s.sent, s.delivered, s.dropped) for s in links},
             implausible=dict(self.implausible),
+            excess=dict(self.excess),
             to_dead=self.to_dead,
             link_delay_s=dict(  # configured: the mean expected delay and the largest possible one
                 configured=round(sum(s.delay_s + s.jitter_s / 2 for s in links) / len(links), 6) if links else None,
@@ -122,6 +136,8 @@ class BridgeRole(Role):
             self.handle(self.next(max(timeout, 1e-4)))
             if self.mode == "realtime":
                 self.release_realtime()
+            elif self.period is not None and time.monotonic() - self.released_at > self.answer_s:
+                self.drop_silent()
             if time.monotonic() >= next_stats:
                 self.stats()
                 next_stats = time.monotonic() + STATS_EVERY
@@ -146,6 +162,12 @@ class BridgeRole(Role):
             return self.on_clock(msg, item.sent_at)
         if msg.src != item.key.split("/")[-2]:
             return self.bad(f"{item.key}: AgentOut from {msg.src!r} on another agent's key")
+        cap = self.cap.get(msg.src, 0)
+        if len(msg.msgs) > cap:
+            if not self.excess[msg.src]:
+                self.event(f"AgentOut of {msg.src} with {len(msg.msgs)} messages: only the first {cap} taken", "warn")
+            self.excess[msg.src] += len(msg.msgs) - cap
+            msg = msgspec.structs.replace(msg, msgs=msg.msgs[:cap])
         why = self.implausible_out(msg)
         if why is not None:
             self.implausible[msg.src] += 1
@@ -178,8 +200,9 @@ class BridgeRole(Role):
         if dg not in self.agents:
             return self.event(f"liveliness of unknown agent {dg!r} ignored", "warn")
         if up:
-            self.live.add(dg)
-            self.event(f"agent {dg} joined")
+            if dg not in self.unanswering:
+                self.live.add(dg)
+                self.event(f"agent {dg} joined")
             return
         self.live.discard(dg)
         self.event(f"agent {dg} left", "warn")
@@ -195,13 +218,15 @@ class BridgeRole(Role):
         self.routes.power(c.powered, self.live)
         if self.mode != "lockstep":
             if c.pcc is not None and self.routes.sync_leader is not None:
-                self.emu.send(PCC, t_sent * self.scale, (c.t, c.pcc), [self.routes.sync_leader])
+                self.emu.send(PCC, t_sent * self.scale, (c.t, c.pcc), self.routes.destinations(PCC, c.pcc))
             ticked = ({DSO} if self.routes.has_dso else set()) | (self.agents if self.routes.blackstart else set())
             dead = tuple(sorted(self.agents - self.live))
             for dst in sorted(ticked & self.live):
                 self.put(self.keys.tick(dst), self.tick(dst, c.seq, [], dead, c.switches))
             return
         if self.ahead and c.seq > 0:  # released when the previous period closed
+            if self.period is not None and self.period[0] == c.seq:  # the agents can answer it from now
+                self.released_at = time.monotonic()  # (its Meas go out with this Clock)
             return
         if self.period is not None:
             self.event(
@@ -211,7 +236,7 @@ class BridgeRole(Role):
             )
         self.release(c.seq, c.t, c.switches)
         if c.pcc is not None and self.routes.sync_leader is not None:  # queued after the release: >= 1 period
-            self.emu.send(PCC, c.t, c.pcc, [self.routes.sync_leader])
+            self.emu.send(PCC, c.t, c.pcc, self.routes.destinations(PCC, c.pcc))
         self.finish_period()
 
     def release(self, seq: int, t: float, switches: dict | None = None) -> None:
@@ -225,6 +250,18 @@ class BridgeRole(Role):
         for dg in sorted(self.live):
             self.put(self.keys.tick(dg), self.tick(dg, seq, due[dg], dead, switches))
         self.period = (seq, set(self.live), sum(map(len, due.values())))
+        self.released_at = time.monotonic()
+
+    def drop_silent(self) -> None:
+        """Lockstep: who has not answered the open period within ``answer_s`` leaves the run."""
+        assert self.period is not None
+        seq, waiting, _ = self.period
+        for dg in sorted(waiting):
+            self.live.discard(dg)
+            self.unanswering.add(dg)
+            self.dropped(dg, f"no AgentOut for period {seq} within {self.answer_s:g} s")
+        waiting.clear()
+        self.finish_period()
 
     def tick(
         self, dst: str, seq: int, deliveries: list[M.Delivery], dead: tuple[str, ...], switches: dict | None = None
@@ -254,7 +291,7 @@ class BridgeRole(Role):
         assert self.period is not None
         seq, waiting, total = self.period
         if not waiting:
-            self.put(self.keys.tick("plant"), M.Tick("plant", seq, total))
+            self.put(self.keys.tick("plant"), M.Tick("plant", seq, total, tuple(sorted(self.unanswering))))
             self.period = None
             if self.ahead:  # period seq + 1 begins here for the bridge: link changes are stamped with it
                 nxt = seq + 1

@@ -3,18 +3,27 @@
 MCAP layout:
 
 * one channel per Zenoh key (topic = the full key, e.g. ``gs/<run>/plant/meas/DG1``), JSON message
-  encoding, with the JSON Schema of the key's type (``Keys.message_type``, ``messages.json_schema``;
-  schema name = type name); keys without a type get a schemaless JSON channel;
-* channel ``alive``: liveliness changes as JSON ``{"key": ..., "kind": "put" | "delete"}``;
-* channel ``bad``: payloads that do not decode to their key's type, as JSON
-  ``{"key", "error", "payload"}`` (payload as UTF-8 text, undecodable bytes replaced);
-* times: ``log_time`` = wall time of receipt [ns since the epoch, to within ``DRAIN_EVERY``];
-  ``publish_time`` = sim time [ns] from the message's ``t`` (a Delivery's ``t_delivered``) when it
-  has one, else the wall time (Tick, Control, liveliness). Metadata record ``run``:
-  ``{"run", "clock": "publish_time = sim time", "log_time": "wall time"}``.
+  encoding, with the JSON Schema of the key's type (``Keys.message_type``, ``schema.json_schema``:
+  an object schema, every field described with its unit; schema name = type name); keys without a
+  type get a schemaless JSON channel;
+* channel ``alive``: liveliness changes as :class:`Alive`;
+* channel ``bad``: payloads whose sim time cannot be read or indexed (not JSON, a ``t`` that is
+  not a number, or one outside ``[0, MAX_T]``: a sim time in ns must fit an unsigned 64-bit
+  integer, as older recordings' ``publish_time`` holds it), as :class:`Bad`, counted as
+  malformed: no payload can end the recorder;
+* times: ``log_time`` = ``publish_time`` = the wall time the publisher put the message [ns since
+  the Unix epoch] (its Zenoh timestamp; the time of receipt, to within ``DRAIN_EVERY``, for
+  liveliness changes and a sample without one). The sim time is the message's own ``t`` (a
+  Delivery's ``t_delivered``). Metadata record ``run``: ``{"run", "clock": CLOCK, "scenario"}``
+  (the scenario as named at the start). Older recordings have ``publish_time`` = sim time and
+  ``clock`` = ``"publish_time = sim time"``; :func:`sim_time` reads the sim time of both;
+* attachment ``scenario.toml`` (media type ``application/toml``): the scenario the run ran, as one
+  self-contained TOML text (``extends`` and ``--set`` resolved, CSV tables written in), so that a
+  replay needs no other file (``mcap get attachment run.mcap --name scenario.toml`` prints it).
 
 zstd chunks of at most 256 KiB, also closed after 1 s of wall time, each handed to the OS at once:
-after a SIGKILL every complete chunk is readable with :func:`read_messages`. SIGTERM, SIGINT, ``stop`` or
+after a SIGKILL every complete chunk is readable with :func:`read_messages`, and :func:`repair`
+writes a finished copy that any MCAP reader opens (``gridswarm replay --repair``). SIGTERM, SIGINT, ``stop`` or
 ``Control("stop")`` (after a 1 s grace for the last messages) finish the file (summary, footer).
 
 The recorder is never on a run's critical path, so it does not take its samples one callback at a
@@ -35,15 +44,15 @@ from pathlib import Path
 import msgspec
 import zenoh
 import zstandard
-from gridswarm.bridge import messages as M
-from gridswarm.bridge.keys import Keys
-from gridswarm.bridge.role import Role
 from mcap.exceptions import McapError
-from mcap.records import Channel, Message
+from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
+from gridswarm.bridge.keys import Keys
+from gridswarm.bridge.role import Role
+from gridswarm.bridge.schema import json_schema
 from gridswarm.errors import RunError
 
 log = logging.getLogger("gridswarm.recorder")
@@ -53,6 +62,24 @@ FLUSH_EVERY = 1.0  # [wall s] close the open chunk at least this often
 STOP_GRACE = 1.0  # [wall s] keep recording after Control("stop")
 DRAIN_EVERY = 0.005  # [wall s] how often the loop takes what has come in
 BACKLOG = 1 << 20  # samples the subscription holds between two drains before it holds the senders back
+SCENARIO_ATTACHMENT = "scenario.toml"
+MAX_T = (2**64 - 1) / 1e9  # [s] the latest sim time kept: as ns, an unsigned 64-bit count (the MCAP times' type)
+CLOCK = "log_time = publish_time = wall time of the put; sim time = the message's t"
+
+
+class Alive(msgspec.Struct, frozen=True):
+    """Channel ``alive``: a liveliness token appeared or vanished."""
+
+    key: str
+    kind: str
+
+
+class Bad(msgspec.Struct, frozen=True):
+    """Channel ``bad``: a payload the recorder could not index by its sim time."""
+
+    key: str
+    error: str
+    payload: str
 
 
 class _Stamp(msgspec.Struct):
@@ -65,16 +92,24 @@ class _Stamp(msgspec.Struct):
 _STAMP = msgspec.json.Decoder(_Stamp)
 
 
+def sim_time(payload: bytes) -> float | None:
+    """The sim time [s] of a recorded payload (its ``t``, a Delivery's ``t_delivered``), None for
+    a message without one (Tick, Control, liveliness); msgspec.DecodeError if it is not JSON."""
+    stamp = _STAMP.decode(payload)
+    return stamp.t if stamp.t is not None else stamp.t_delivered
+
+
 class _Writer:
     """Owns the MCAP writer; called from the writer thread only."""
 
-    def __init__(self, f, keys: Keys, scenario: str = ""):
+    def __init__(self, f, keys: Keys, scenario: str = "", scenario_toml: str = ""):
         self.keys, self.f = keys, f
         self.w = Writer(f, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
         self.w.start(profile="", library="gridswarm recorder")
-        self.w.add_metadata(
-            "run", {"run": keys.run, "clock": "publish_time = sim time", "log_time": "wall time", "scenario": scenario}
-        )
+        self.w.add_metadata("run", {"run": keys.run, "clock": CLOCK, "scenario": scenario})
+        if scenario_toml:  # before the first chunk: a file cut short by SIGKILL keeps it
+            now = time.time_ns()
+            self.w.add_attachment(now, now, SCENARIO_ATTACHMENT, "application/toml", scenario_toml.encode())
         self.schemas: dict[type, int] = {}
         self.channels: dict[str, int] = {}
         self.seq: dict[int, int] = {}
@@ -89,43 +124,52 @@ class _Writer:
                 sid = self.schemas.get(typ)
                 if sid is None:
                     sid = self.schemas[typ] = self.w.register_schema(
-                        typ.__name__, SchemaEncoding.JSONSchema, json.dumps(M.json_schema(typ)).encode()
+                        typ.__name__, SchemaEncoding.JSONSchema, json.dumps(json_schema(typ)).encode()
                     )
             ch = self.channels[topic] = self.w.register_channel(topic, MessageEncoding.JSON, sid)
         return ch
 
-    def add(self, ch: int, data: bytes, log_ns: int, pub_ns: int) -> None:
+    def add(self, ch: int, data: bytes, put_ns: int) -> None:
         seq = self.seq[ch] = self.seq.get(ch, -1) + 1
-        self.w.add_message(ch, log_time=log_ns, publish_time=pub_ns, data=data, sequence=seq)
+        self.w.add_message(ch, log_time=put_ns, publish_time=put_ns, data=data, sequence=seq)
         self.f.flush()  # a chunk the writer just closed goes to the OS now (no syscall otherwise)
         self.count += 1
 
-    def sample(self, key: str, payload: bytes, wall_ns: int) -> None:
+    def sample(self, key: str, payload: bytes, put_ns: int) -> str | None:
+        """Record one payload put at wall time ``put_ns``; why it went to the ``bad`` channel
+        instead, or None."""
         ch = self.channels.get(key)  # per message: the key's channel, its type looked up once
         if ch is None:
             ch = self.channel(key, self.keys.message_type(key))
         try:  # only the sim time is read here: the roles that use a message validate all of it
-            stamp = _STAMP.decode(payload)
+            t = sim_time(payload)
         except msgspec.DecodeError as exc:
-            bad = {"key": key, "error": str(exc), "payload": payload.decode("utf-8", "replace")}
-            return self.add(self.channel("bad", None), json.dumps(bad).encode(), wall_ns, wall_ns)
-        t = stamp.t if stamp.t is not None else stamp.t_delivered
-        self.add(ch, payload, wall_ns, wall_ns if t is None else round(t * 1e9))
+            return self.bad(key, str(exc), payload, put_ns)
+        if t is not None and not 0.0 <= t <= MAX_T:  # also NaN; a sender may put any number
+            return self.bad(key, f"sim time {t!r} s outside [0, {MAX_T:.4g}]", payload, put_ns)
+        self.add(ch, payload, put_ns)
+        return None
+
+    def bad(self, key: str, error: str, payload: bytes, wall_ns: int) -> str:
+        bad = Bad(key, error, payload.decode("utf-8", "replace"))
+        self.add(self.channel("bad", Bad), msgspec.json.encode(bad), wall_ns)
+        return error
 
     def alive(self, key: str, kind: str, wall_ns: int) -> None:
-        self.add(self.channel("alive", None), json.dumps({"key": key, "kind": kind}).encode(), wall_ns, wall_ns)
+        self.add(self.channel("alive", Alive), msgspec.json.encode(Alive(key, kind)), wall_ns)
 
 
 class RecorderRole(Role):
     """Records run ``run`` into the MCAP file ``path`` until a stop (Control("stop") after a grace
-    of STOP_GRACE s for the last messages; a signal at once); the file is finished on every way out."""
+    of STOP_GRACE s for the last messages; a signal at once); the file is finished on every way out.
+    ``scenario`` names the run's scenario, ``scenario_toml`` is its resolved text (both optional)."""
 
     role = "recorder"
     stop_grace = STOP_GRACE
 
-    def __init__(self, run: str, endpoint: str, path: Path, scenario: str = "", **kw):
+    def __init__(self, run: str, endpoint: str, path: Path, scenario: str = "", scenario_toml: str = "", **kw):
         super().__init__(run, endpoint, "recorder", **kw)
-        self.path, self.scenario = Path(path), scenario
+        self.path, self.scenario, self.scenario_toml = Path(path), scenario, scenario_toml
         self.writer: _Writer | None = None
 
     def declare(self) -> None:
@@ -143,7 +187,7 @@ class RecorderRole(Role):
         except OSError as exc:
             raise RunError(f"cannot write the recording {self.path}: {exc.strerror}") from None
         with f:
-            w = self.writer = _Writer(f, self.keys, self.scenario)
+            w = self.writer = _Writer(f, self.keys, self.scenario, self.scenario_toml)
             last_flush = time.monotonic()
             try:
                 while True:
@@ -164,12 +208,30 @@ class RecorderRole(Role):
         return 0
 
     def drain(self, w: _Writer) -> int:
-        """Write every sample that has come in; how many there were (stamped with this drain's wall time)."""
+        """Write every sample that has come in, stamped with its publisher's wall time (this
+        drain's for one without a timestamp); how many there were."""
         now, n = time.time_ns(), 0
         while (s := self.samples.try_recv()) is not None:
-            w.sample(str(s.key_expr), s.payload.to_bytes(), now)
+            key = str(s.key_expr)
+            put_ns = now if s.timestamp is None else s.timestamp.get_time_as_ntp64().as_nanos()
+            if (error := w.sample(key, s.payload.to_bytes(), put_ns)) is not None:
+                self.bad(f"{key}: {error}")
             n += 1
         return n
+
+
+def complete_records(f, path: Path) -> Iterator:
+    """The records of the open MCAP file ``f`` in file order, up to the first incomplete one (a
+    file cut short by SIGKILL: no summary, no footer, a partial last chunk), where it stops quietly."""
+    records = StreamReader(f, validate_crcs=False).records
+    while True:
+        try:
+            yield next(records)
+        except StopIteration:
+            return
+        except (McapError, zstandard.ZstdError, struct.error, EOFError) as exc:
+            log.info("%s ends in an incomplete record (%s): stopped there", path, exc)
+            return
 
 
 def read_messages(path: Path) -> Iterator[tuple[str, int, int, dict]]:
@@ -179,16 +241,38 @@ def read_messages(path: Path) -> Iterator[tuple[str, int, int, dict]]:
     summary, no footer, a partial last chunk): it stops quietly at the first incomplete record."""
     topics: dict[int, str] = {}
     with open(path, "rb") as f:
-        records = StreamReader(f, validate_crcs=False).records
-        while True:
-            try:
-                rec = next(records)
-            except StopIteration:
-                return
-            except (McapError, zstandard.ZstdError, struct.error, EOFError) as exc:
-                log.info("%s ends in an incomplete record (%s): stopped there", path, exc)
-                return
+        for rec in complete_records(f, path):
             if isinstance(rec, Channel):
                 topics[rec.id] = rec.topic
             elif isinstance(rec, Message):
                 yield topics[rec.channel_id], rec.log_time, rec.publish_time, json.loads(rec.data)
+
+
+def repair(path: Path, out: Path | None = None) -> tuple[Path, int]:
+    """A finished copy of the recording ``path`` cut short (recorder killed: no summary, no footer,
+    which the seeking readers need): every complete record up to the cut, with a summary and a
+    footer, in ``out`` (default ``<stem>.repaired.mcap`` beside it; never overwritten). Returns the
+    copy's path and how many messages it holds."""
+    out = Path(out) if out else path.with_name(f"{path.stem}.repaired.mcap")
+    try:
+        f = open(out, "xb")
+    except OSError as exc:
+        raise RunError(f"cannot write the repaired recording {out}: {exc.strerror}") from None
+    schemas, channels, n = {0: 0}, {}, 0
+    with open(path, "rb") as src, f:
+        w = Writer(f, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
+        w.start(profile="", library="gridswarm recorder (repaired)")
+        for rec in complete_records(src, path):
+            if isinstance(rec, Schema):
+                schemas[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
+            elif isinstance(rec, Channel):
+                channels[rec.id] = w.register_channel(
+                    rec.topic, rec.message_encoding, schemas.get(rec.schema_id, 0), rec.metadata
+                )
+            elif isinstance(rec, Message) and rec.channel_id in channels:
+                w.add_message(channels[rec.channel_id], rec.log_time, rec.data, rec.publish_time, rec.sequence)
+                n += 1
+            elif isinstance(rec, Metadata):
+                w.add_metadata(rec.name, rec.metadata)
+        w.finish()
+    return out, n

@@ -8,13 +8,20 @@ The skeleton owns the rest, once for all roles:
   the token finds the role's subscriptions in place) and undeclared before the session closes;
 * SIGTERM, SIGINT and SIGHUP (in the main thread) and ``Control("stop")`` on the run's control
   key all set ``self.stop``; ``main`` returns when it sees it;
+* a child of ``gridswarm run`` (``$GS_LAUNCHER_PID`` set) watches its launcher: when the launcher
+  is gone, even killed by SIGKILL, the role stops as on SIGTERM (Linux: ``PR_SET_PDEATHSIG``;
+  elsewhere: a look at the parent pid every second), so nothing is left running and the recorder
+  finishes its file;
 * one inbox: Zenoh callbacks only enqueue (a callback holds the GIL, so it must be short), and
   ``main`` takes items with ``next``; ``decode`` turns a payload into its message type or counts,
   logs and drops it (a malformed message never reaches a law and never ends a process);
 * health events on its own events key ``events/<role>/<ident>``: started, stopped (with the
   role's counters), every malformed message (rate-limited), every warning raised through ``event``;
-* a clean end: every declared entity is undeclared in reverse order (a live callback subscriber
-  would keep the process from exiting).
+* a clean end: the "stopped" event goes out express (not batched: a batch still open when the
+  session closes is lost, and with it the role's counters); from then on the stop signals are
+  ignored (the process is on its way out: a late SIGTERM would only turn its exit status into
+  "killed by SIGTERM"); every declared entity is undeclared in reverse order (a live callback
+  subscriber would keep the process from exiting).
 
 ``run`` returns the process exit status: 0 after a stop or a normal end, 1 when the role ended
 because the run cannot go on (``RunError``: its message is the last event and goes to stderr).
@@ -22,6 +29,7 @@ because the run cannot go on (``RunError``: its message is the last event and go
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import os
 import queue
@@ -32,14 +40,45 @@ import time
 from typing import Any, ClassVar, NamedTuple
 
 import zenoh
+
 from gridswarm.bridge import messages as M
 from gridswarm.bridge.keys import Keys
 from gridswarm.bridge.session import DEFAULT_ENDPOINT, config_file, open_session
-
 from gridswarm.errors import RunError
 
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
 BAD_EVENTS, BAD_EVENT_EVERY = 10, 1000
+DROPPED = "dropped "  # event text of a lockstep peer dropped for not answering: "dropped <DG | dso>: why"
+LAUNCHER_ENV = "GS_LAUNCHER_PID"  # set by `gridswarm run` for its children
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def die_with_parent(sig: int = signal.SIGTERM) -> bool:
+    """Linux: have the kernel send this process ``sig`` when its parent dies (PR_SET_PDEATHSIG;
+    also usable as a ``preexec_fn``, it survives exec). False elsewhere."""
+    if not sys.platform.startswith("linux"):
+        return False
+    ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, sig)
+    return True
+
+
+def watch_launcher(stop: threading.Event) -> None:
+    """Set ``stop`` when the launcher that started this process is gone (see the module docstring).
+    Called in the main thread, after the stop signals are trapped (the death signal is SIGTERM)."""
+    pid = os.environ.get(LAUNCHER_ENV)
+    if not pid:
+        return
+    launcher = int(pid)
+    if not die_with_parent():
+
+        def watch() -> None:
+            while not stop.wait(1.0):
+                if os.getppid() != launcher:
+                    stop.set()
+
+        threading.Thread(target=watch, name="launcher-watch", daemon=True).start()
+    if os.getppid() != launcher:  # it was gone before the watch began
+        stop.set()
 
 
 class Item(NamedTuple):
@@ -178,10 +217,21 @@ class Role:
         if self.malformed <= BAD_EVENTS or self.malformed % BAD_EVENT_EVERY == 0:
             self.event(f"ignored: {text} (#{self.malformed})", "warn")
 
-    def event(self, text: str, level: str = "info") -> None:
+    def dropped(self, who: str, why: str) -> None:
+        """The event that says lockstep has dropped agent ``who`` (or the DSO) for not answering;
+        the launcher stops its process and reports it as ended."""
+        self.event(f"{DROPPED}{who}: {why}; the run goes on without it", "warn")
+
+    def event(self, text: str, level: str = "info", express: bool = False) -> None:
         getattr(self.log, "warning" if level in ("warn", "error") else "info")("%s: %s", self.name, text)
-        if self._events is not None:
-            self._events.put(M.encode(M.Event(self.t, self.name, text, level)))
+        if self._events is None:
+            return
+        payload = M.encode(M.Event(self.t, self.name, text, level))
+        if express and self.session is not None:
+            key = self.keys.events(self.role, self.ident)
+            self.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+        else:
+            self._events.put(payload)
 
     # -- lifecycle -----------------------------------------------------------------------------
     def run(self) -> int:
@@ -189,6 +239,7 @@ class Role:
         if threading.current_thread() is threading.main_thread():
             for sig in STOP_SIGNALS:
                 signal.signal(sig, lambda *_: self.stop.set())
+            watch_launcher(self.stop)
         with self.open() as session:
             self.session = session
             self._events = self.publisher(self.keys.events(self.role, self.ident))
@@ -204,7 +255,12 @@ class Role:
                 self.event(f"cannot go on: {exc}", "error")
                 print(f"gridswarm {self.role}: error: {exc}", file=sys.stderr)
             finally:
-                self.event(f"stopped: {self.counters()}")
+                self.event(f"stopped: {self.counters()}", express=True)
+                if threading.current_thread() is threading.main_thread():
+                    for sig in STOP_SIGNALS:
+                        signal.signal(sig, signal.SIG_IGN)
+                    if os.environ.get(LAUNCHER_ENV):  # a launcher that dies now still ends a hung exit
+                        die_with_parent(signal.SIGKILL)
                 for entity in reversed(self._declared):
                     entity.undeclare()
                 self._declared.clear()
@@ -239,6 +295,7 @@ def run_together(roles: list[Role]) -> int:
     if threading.current_thread() is threading.main_thread():
         for sig in STOP_SIGNALS:
             signal.signal(sig, lambda *_: stop.set())
+        watch_launcher(stop)
     status: dict[str, int] = {}
     threads = [threading.Thread(target=lambda r=r: status.update({r.name: r.run()}), name=r.name) for r in roles]
     for t in threads:
@@ -246,4 +303,7 @@ def run_together(roles: list[Role]) -> int:
     for t in threads:
         while t.is_alive():  # a timed join keeps the main thread responsive to signals
             t.join(0.2)
+    if threading.current_thread() is threading.main_thread():
+        for sig in STOP_SIGNALS:  # every role has stopped: the process is on its way out
+            signal.signal(sig, signal.SIG_IGN)
     return max(status.values(), default=1)

@@ -4,6 +4,7 @@ needed), listening on one endpoint (loopback by default) until stopped."""
 from __future__ import annotations
 
 import zenoh
+
 from gridswarm.bridge.role import Role
 from gridswarm.bridge.session import open_router
 

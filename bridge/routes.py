@@ -1,8 +1,9 @@
 """Which links each message travels: every layer has its own communication graph (the secondary's
 [secondary] graph, the dispatch's [dispatch] graph, the incremental secondary's), and a message
 goes to the out-neighbours of its sender in the graph of its layer. The re-synchronisation adds
-three links of its own: the PCC measurement unit to the sync leader (delay ``[sync] pcc_delay_s``),
-and the leader to the DSO and back (the [links] default). The bridge and the in-process reference
+four links of its own: the PCC measurement unit to the sync leader and to the DSO (delay ``[sync]
+pcc_delay_s``; the DSO judges a close request on its own reading, not on the leader's), and the
+leader to the DSO and back (the [links] default). The bridge and the in-process reference
 route with this one table; the link emulator carries the union (a link shared by two layers is
 one link: one delay, one loss process, one cut).
 
@@ -23,11 +24,11 @@ from collections.abc import Iterable
 from gridswarm.agents import blackstart as B
 from gridswarm.agents.graph import CommGraph
 from gridswarm.bridge import messages as M
-
 from gridswarm.scenario import LinkParams, Scenario
 
 PCC = "PCC"  # the PCC measurement unit at the grid breaker, a link endpoint
 DSO = "dso"
+PER_KIND = 4  # messages of one kind to one destination an AgentOut may carry (the laws send one)
 
 
 class Routes:
@@ -48,9 +49,9 @@ class Routes:
         self.sync_leader = sc.sync.leader if sc.sync is not None else None
         if self.sync_leader is not None:
             lead = self.sync_leader
-            self._dst.update({(M.Pcc, PCC): [lead], (M.CloseRequest, lead): [DSO], (M.CloseReply, DSO): [lead]})
-            self._extra = [(PCC, lead), (lead, DSO), (DSO, lead)]
-            extra_params[PCC, lead] = LinkParams(delay_s=sc.sync.pcc_delay_s)
+            self._dst.update({(M.Pcc, PCC): [lead, DSO], (M.CloseRequest, lead): [DSO], (M.CloseReply, DSO): [lead]})
+            self._extra = [(PCC, lead), (PCC, DSO), (lead, DSO), (DSO, lead)]
+            extra_params[PCC, lead] = extra_params[PCC, DSO] = LinkParams(delay_s=sc.sync.pcc_delay_s)
         bs = sc.blackstart
         self.blackstart = bs
         self.available: dict[str, tuple[str, ...]] = {}  # black start: each DG's neighbours (both ways)
@@ -86,13 +87,6 @@ class Routes:
         """The run has a DSO process (the sync leader's close requests, the black start's plan)."""
         return self.sync_leader is not None or self.blackstart is not None
 
-    @property
-    def dso_peer(self) -> str | None:
-        """The agent that talks to the DSO (the sync leader or the black-start leader)."""
-        if self.blackstart is not None:
-            return self.blackstart.leader
-        return self.sync_leader
-
     def edges(self) -> list[tuple[str, str]]:
         """Every directed link of any layer, in a fixed order (the secondary's first)."""
         out: list[tuple[str, str]] = []
@@ -111,6 +105,15 @@ class Routes:
         self.up = {
             a: frozenset(b for b in ns if b in on) if a in on else frozenset() for a, ns in self.available.items()
         }
+
+    def max_msgs(self, src: str) -> int:
+        """The most messages one ``AgentOut`` of ``src`` may carry, from its graphs: ``PER_KIND`` for
+        each message kind it sends (each goes to all its out-neighbours of that layer at once) and,
+        in a black start, for each DG message kind to each available neighbour and to all."""
+        kinds = sum(1 for _, s in self._dst if s == src)
+        if src in self.available:
+            kinds += len(B.DG_MESSAGES) * (len(self.available[src]) + 1)
+        return PER_KIND * max(kinds, 1)
 
     def link_up(self, src: str, dst: str) -> bool:
         """Whether a message from ``src`` can reach ``dst`` now (only DG-DG links of a black start go down)."""

@@ -39,6 +39,8 @@ from dataclasses import dataclass
 from enum import IntEnum
 from typing import NamedTuple, Protocol
 
+from msgspec.structs import replace
+
 from gridswarm.agents.blackstart import (
     BlackStart,
     ConnectDeny,
@@ -48,7 +50,6 @@ from gridswarm.agents.blackstart import (
     Ready,
     StepDone,
 )
-from msgspec.structs import replace
 
 _T_EPS = 1e-9
 MODES = ("scripted", "events")

@@ -2,12 +2,15 @@
 
 ``DsoCore`` is the DSO without I/O; the in-process reference drives the same object.
 
-* Re-synchronisation (Chapter 4): it answers the sync leader's requests to close the grid breaker:
-  it checks the request (the breaker is the one the [sync] section names, the conditions the leader
-  reports hold, the request is not older than the leader's own time-out), has the plant operate the
-  breaker, and tells the leader the outcome with the reason. A request it has answered already (a
-  retry after a lost reply) gets the same answer again and is never carried out twice; the plant
-  refuses to close a closed breaker anyway.
+* Re-synchronisation (Chapter 4): it answers the sync leader's requests to close the grid breaker.
+  It receives the PCC measurement unit's readings itself (over their own link, as the leader does)
+  and judges synchronism on them, not on the values the leader reports: the breaker must be the one
+  the [sync] section names, the request not older than the leader's own time-out, and its own
+  newest reading fresh (``pcc_stale_s``) with the closing conditions held on its readings for
+  ``hold_s``. Only then does it have the plant operate the breaker (which checks once more, on its
+  measurement of the period), and it tells the leader the outcome with the reason. A request it has
+  answered already (a retry after a lost reply) gets the same answer again and is never carried out
+  twice; the plant refuses to close a closed breaker anyway.
 * Black start (Chapter 6): it runs the restoration plan (``gridswarm.dso.plan.Dso``): every period
   it reads the plan's switch states as the plant reports them (the bridge's Tick), the leader's
   D2/D5 and the plant's answers to its last switch operations, and sends D1/D3/D4/D6 to the leader
@@ -25,14 +28,14 @@ those come on link/<src>/dso): it steps on every tick with what was delivered si
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import NamedTuple
 
 from gridswarm.agents import blackstart as B
-from gridswarm.agents.sync import closing_conditions
+from gridswarm.agents.sync import ClosingCheck, ClosingStatus
 from gridswarm.bridge import messages as M
 from gridswarm.bridge.role import Role
-
 from gridswarm.scenario import Scenario
 
 NAME = "dso"
@@ -58,6 +61,10 @@ class DsoCore:
         if sc.sync is None and sc.blackstart is None:
             raise ValueError(f"{sc.name}: the DSO has nothing to do without [sync] or [blackstart]")
         self.sync = sc.sync.params if sc.sync is not None else None
+        self.f_b = sc.needs_system().bases.f_hz if sc.sync is not None else math.nan  # [Hz]
+        self.pcc: M.Pcc | None = None  # the newest PCC reading delivered to the DSO (by measurement time)
+        self.pcc_check = ClosingCheck(self.sync) if self.sync is not None else None
+        self.pcc_status: ClosingStatus | None = None  # the closing conditions on that reading
         bs = sc.blackstart
         self.plan = bs.make_dso(sc.needs_system(), session) if bs is not None else None
         self.replies: list[SwitchReply] = []  # the plant's answers to the last period's operations
@@ -79,8 +86,27 @@ class DsoCore:
             return f"{req.src} may close only {self.sync.breaker!r}, not {req.target!r}"
         if t - req.t > self.sync.close_timeout_s:
             return f"request {req.id} of t = {req.t:.3f} s is older than the leader's {self.sync.close_timeout_s:g} s"
-        ok, why = closing_conditions(req.theta_diff, req.dfreq_hz, req.dv, self.sync)
-        return None if ok else f"the conditions reported do not hold: {why}"
+        pcc, status = self.pcc, self.pcc_status
+        if pcc is None or status is None:
+            return "no PCC measurement has reached the DSO"
+        if t - pcc.t > self.sync.pcc_stale_s:
+            return f"its newest PCC measurement, of t = {pcc.t:.3f} s, is older than {self.sync.pcc_stale_s:g} s"
+        if not status.ready:
+            return (
+                f"the PCC it measures is not in synchronism: {status.reason}, held {status.held_s:.3g} s "
+                f"(needs {self.sync.hold_s:g} s)"
+            )
+        return None
+
+    def measure(self, pcc: M.Pcc) -> None:
+        """Take a PCC reading delivered to the DSO (an older one than the newest is ignored) and
+        follow the closing conditions on it (4.11) with their hold time."""
+        assert self.pcc_check is not None
+        if self.pcc is not None and pcc.t <= self.pcc.t:
+            return
+        self.pcc = pcc
+        dfreq_hz = pcc.dfreq * self.f_b if pcc.dfreq is not None else math.nan
+        self.pcc_status = self.pcc_check.update(pcc.t, pcc.theta_diff, dfreq_hz, pcc.dv)
 
     def answer(self, t: float, req: M.CloseRequest, operate: Operate) -> M.CloseReply:
         key = (req.src, req.id)
@@ -112,11 +138,15 @@ class DsoCore:
         operate: Operate,
         switches: dict[str, bool] | None = None,
     ) -> M.AgentOut:
-        """Period ``seq`` (t [s]): answer every close request delivered, in one order whatever the
-        arrival order; step the black-start plan with the leader's messages and ``switches`` (the
-        plant's switch states at t, None if not known) and carry out its switch operations. The
-        messages go out in the returned AgentOut; ``status`` says what the plan did."""
+        """Period ``seq`` (t [s]): take the PCC readings delivered, then answer every close request
+        delivered, in one order whatever the arrival order; step the black-start plan with the
+        leader's messages and ``switches`` (the plant's switch states at t, None if not known) and
+        carry out its switch operations. The messages go out in the returned AgentOut; ``status``
+        says what the plan did."""
         ordered = sorted(deliveries, key=lambda d: (d.src, d.t_sent))
+        if self.pcc_check is not None:
+            for pcc in sorted((d.msg for d in ordered if isinstance(d.msg, M.Pcc)), key=lambda m: m.t):
+                self.measure(pcc)
         msgs: list = [self.answer(t, d.msg, operate) for d in ordered if isinstance(d.msg, M.CloseRequest)]
         self.status = None
         if self.plan is not None:

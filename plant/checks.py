@@ -4,6 +4,7 @@ usual band and loads that no source serves. Returned as one line each; the calle
 from __future__ import annotations
 
 import numpy as np
+
 from gridswarm.plant.powerflow import PowerFlowResult
 from gridswarm.plant.system import System
 

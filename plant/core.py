@@ -17,12 +17,12 @@ from collections import Counter
 from typing import NamedTuple
 
 import numpy as np
+
+from gridswarm.errors import ModelError
 from gridswarm.plant.model import Model
 from gridswarm.plant.settings import PlantSettings
 from gridswarm.plant.simulate import make_solver
 from gridswarm.plant.system import System
-
-from gridswarm.errors import ModelError
 
 
 class Readings(NamedTuple):

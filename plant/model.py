@@ -13,6 +13,7 @@ PCC breaker).
 from __future__ import annotations
 
 import copy
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -35,6 +36,16 @@ from .system import System
 # Largest model whose initial state gets the least-squares polish (``Model.initial_state``): a step
 # costs 0.03 s at 337 states (the 69-bus case) and 0.7 s at 1015; the 690-bus case has 3388.
 POLISH_MAX_STATES = 2000
+
+
+def load_scale_error(factor: float) -> str | None:
+    """Why a load_scale ``factor`` cannot apply, or None: the one rule for the scenario loader and
+    for events that arrive during a run. A load is an impedance scaled by 1/factor (factor 1
+    restores it as given), so the factor is finite and > 0; a load is opened by load_set with
+    p = q = 0."""
+    if math.isfinite(factor) and factor > 0:
+        return None
+    return "must be a finite number > 0 (a load is opened by a load_set event with p = 0, q = 0)"
 
 
 @dataclass
@@ -247,14 +258,6 @@ class Model:
         if self.gfr is None:
             raise ModelError(f"{self.system.name}: the case has no grid-forming converter")
         return self.gfr
-
-    @property
-    def gfr_br(self) -> np.ndarray:
-        return self.need_gfr().branches
-
-    @property
-    def gfr_node(self) -> np.ndarray:
-        return self.need_gfr().terminal_nodes
 
     @property
     def grid_node(self) -> np.ndarray:
@@ -481,7 +484,7 @@ class Model:
         ok = np.union1d(self.layout.buscap_nodes, alg.rows1)
         return ok[ok < self.n_bus]
 
-    def linearize(
+    def linearize(  # noqa: C901
         self,
         t: float,
         x: np.ndarray,
@@ -684,7 +687,7 @@ class Model:
         """Branch indices of a line or load (a parallel load's L branch and its "/R" branch)."""
         return [i for i, n in enumerate(self.br.name) if n in (name, name + "/R")]
 
-    def apply_event(self, kind: str, target: str, params: dict, x: np.ndarray) -> tuple[np.ndarray, bool]:
+    def apply_event(self, kind: str, target: str, params: dict, x: np.ndarray) -> tuple[np.ndarray, bool]:  # noqa: C901
         """Apply one event to the plant; returns the new state and whether the network changed
         (a structural event, after which fixed-step solvers restart their history)."""
         what, k = self.element(target)
@@ -703,8 +706,8 @@ class Model:
             ks = self.element_branches(target)
             if kind == "load_scale":  # relative to the load as given: factor 1 restores it
                 f = float(params["factor"])
-                if f <= 0:
-                    raise InputError(f"load_scale factor must be positive, got {f}")
+                if why := load_scale_error(f):
+                    raise InputError(f"load_scale event: 'factor' {why}, got {f}")
                 self.br.r[ks] = self._z0[0][ks] / f
                 self.br.l[ks] = self._z0[1][ks] / f
             else:

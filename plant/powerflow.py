@@ -198,7 +198,7 @@ class _Problem:
         self.C, self.Cp, self.rhs = self._equations()
 
     # ----------------------------------------------------------------------------------- roles
-    def _assign_roles(self):
+    def _assign_roles(self):  # noqa: C901
         s, N = self.s, self.N
         kind = np.array(["pq"] * N, dtype=object)
         kind[~self.live[self.isl]] = "dead"

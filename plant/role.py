@@ -7,7 +7,10 @@ key, breaker operations as queries (``BreakerCommand`` -> ``Reply``), and integr
 * lockstep: period k ends when every live agent has answered for k (a refused set point is an
   answer: the plant keeps the previous one and logs the refusal) and the bridge's ``Tick(k)``
   says every delivery of period k is out. A lockstep run needs its bridge: one that is missing at
-  the start or leaves during the run ends the run with an error (``RunError``).
+  the start or leaves during the run ends the run with an error (``RunError``). An agent is
+  dropped, as if it had left, when the bridge's Tick names it in ``dead`` (it did not answer the
+  bridge) or when its set point is still missing ``answer_s`` wall seconds after the bridge
+  closed the period; its converter holds its last set point.
 * realtime: period k starts at wall time t_k / scale; whatever arrived by then is used; late
   periods are counted as deadline misses. The bridge leaving ends the run too (the agents would
   go deaf).
@@ -27,9 +30,8 @@ from gridswarm.bridge import messages as M
 from gridswarm.bridge.lag import Lag
 from gridswarm.bridge.role import Item, Role
 from gridswarm.bridge.routes import ticks_ahead
-from gridswarm.plant.core import Command, PccReading, PlantCore, Readings
-
 from gridswarm.errors import RunError
+from gridswarm.plant.core import Command, PccReading, PlantCore, Readings
 from gridswarm.scenario import Scenario
 
 BRIDGE = "bridge/bridge"
@@ -167,6 +169,7 @@ class PlantRole(Role):
         self.alive: set[str] = set()
         self.agent_of = {f"agent/{dg}": dg for dg in self.core.names}
         self.live_agents: set[str] = set()  # the converters whose agent is in the run
+        self.unanswering: set[str] = set()  # lockstep: agents dropped for not answering, for good
         self.pending: dict[str, Command] = {}  # newest accepted set point per converter, not yet applied
         self.answered: set[str] = set()  # lockstep: agents that answered for the current period
         self.ticks: set[int] = set()  # lockstep: periods the bridge has closed
@@ -238,6 +241,8 @@ class PlantRole(Role):
             tick = self.decode(item, M.Tick)
             if tick is not None:
                 self.ticks.add(tick.seq)
+                for dg in set(tick.dead) & self.live_agents:
+                    self.drop(dg, f"the bridge dropped it in period {tick.seq}")
         elif item.tag == "breaker":
             self.on_breaker(item.data)
 
@@ -245,7 +250,7 @@ class PlantRole(Role):
         dg = self.agent_of.get(who)
         if up:
             self.alive.add(who)
-            if dg is not None:
+            if dg is not None and dg not in self.unanswering:
                 self.live_agents.add(dg)
             return
         self.alive.discard(who)
@@ -255,7 +260,15 @@ class PlantRole(Role):
         if who.startswith("agent/") and self.core.k > 0:
             self.event(f"{who} left at t = {self.core.t:.3f} s: its converter holds its last set point", "warn")
 
+    def drop(self, dg: str, why: str) -> None:
+        """Lockstep: agent ``dg`` no longer answers; the run goes on without it, for good."""
+        self.live_agents.discard(dg)
+        self.unanswering.add(dg)
+        self.dropped(dg, f"{why} (t = {self.core.t:.3f} s); its converter holds its last set point")
+
     def on_setpoint(self, key_dg: str, sp: M.SetPoint, received_ns: int) -> None:
+        if key_dg in self.unanswering:
+            return
         c = command(sp)
         if c.dg == key_dg and c.seq in self.published:
             self.setpoint_age.add((received_ns - self.published[c.seq]) * 1e-9)
@@ -331,7 +344,7 @@ class PlantRole(Role):
     def period_closed(self) -> bool:
         return self.live_agents <= self.answered and self.bridge_closed()
 
-    def main(self) -> int:
+    def main(self) -> int:  # noqa: C901
         self.start_up()
         c = self.core
         wall0 = time.monotonic()
@@ -347,10 +360,15 @@ class PlantRole(Role):
                 self.rtf, mark = (c.t - mark[1]) / (now - mark[0]), (now, c.t)
             self.clock()
             if self.lockstep:
-                waited = time.monotonic()
+                waited, ticked = time.monotonic(), None
                 while not self.period_closed() and not self.stop.is_set():
                     self.handle(self.next(0.05))
-                    if time.monotonic() - waited > c.settings.stall_s:
+                    now = time.monotonic()
+                    ticked = ticked or (now if self.bridge_closed() else None)
+                    if ticked is not None and now - ticked > c.settings.answer_s:
+                        for dg in sorted(self.live_agents - self.answered):
+                            self.drop(dg, f"no set point for period {c.k} within {c.settings.answer_s:g} s")
+                    if now - waited > c.settings.stall_s:
                         raise RunError(
                             f"period {c.k} (t = {c.t:.3f} s) has waited {c.settings.stall_s:g} s for "
                             f"{', '.join(self.waiting_for())}: lockstep cannot go on"

@@ -25,3 +25,6 @@ class PlantSettings:
     contactor_sync_pu: float = 0.05
     stale_periods: int = 50  # realtime: a set point older than this many periods is refused
     stall_s: float = 30.0  # lockstep: a period still open after this long [wall s] ends the run
+    # lockstep: an agent (or the DSO) that has not answered a period after this long [wall s] is
+    # dropped from the run as a dead one is (a frozen or hung process must not end the run)
+    answer_s: float = 15.0

@@ -25,10 +25,6 @@ class Bases:
         return 2.0 * math.pi * self.f_hz
 
     @property
-    def i_a(self) -> float:  # (2.25) I_b = S_b / V_b
-        return self.s_va / self.v_v
-
-    @property
     def z_ohm(self) -> float:  # (2.27) Z_b = V_b^2 / S_b
         return self.v_v**2 / self.s_va
 

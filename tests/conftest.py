@@ -10,9 +10,9 @@ import time
 from contextlib import contextmanager
 
 import pytest
-from gridswarm.plant.model import Model
 
 from gridswarm.app.launcher import free_port
+from gridswarm.plant.model import Model
 from gridswarm.scenario import load_scenario
 
 

@@ -1,6 +1,8 @@
 """The layers of gridswarm import only downward (gridswarm/__init__.py): read every module's
 imports from its source and check each against the layer table. Fails naming the module, the
-line and the import at fault."""
+line and the import at fault. One exception, named here: the root package's facade may load the
+Python API (layer 4) inside a function, on first use of one of its names (``gs.run``), never when
+the package is imported."""
 
 import ast
 from pathlib import Path
@@ -25,6 +27,7 @@ WIRE = {
     "gridswarm.bridge.access",
 }
 SKELETON = "gridswarm.bridge.role"
+FACADE = {("gridswarm", "gridswarm.app.api")}  # (module, what it may import lazily, inside a function)
 MIDDLEWARE = {"zenoh", "mcap", "rerun"}  # what layer 1 must not import
 
 
@@ -57,13 +60,19 @@ def modules():
 
 
 def imports(module: str, path: Path):
-    """(line, imported module) of every import in the file, relative ones resolved."""
+    """(line, imported module, inside a function) of every import in the file, relative ones resolved."""
     tree = ast.parse(path.read_text())
     package = module if path.name == "__init__.py" else module.rsplit(".", 1)[0]
+    body = {
+        n
+        for f in ast.walk(tree)
+        if isinstance(f, (ast.FunctionDef, ast.AsyncFunctionDef))
+        for n in range(f.lineno, (f.end_lineno or f.lineno) + 1)
+    }
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             for a in node.names:
-                yield node.lineno, a.name
+                yield node.lineno, a.name, node.lineno in body
         elif isinstance(node, ast.ImportFrom):
             base = node.module or ""
             if node.level:
@@ -71,9 +80,9 @@ def imports(module: str, path: Path):
                 base = ".".join(up + ([base] if base else []))
             subs = [f"{base}.{a.name}" for a in node.names if f"{base}.{a.name}" in ALL]
             if len(subs) < len(node.names):  # "from gridswarm.bridge import messages" imports only the module
-                yield node.lineno, base
+                yield node.lineno, base, node.lineno in body
             for sub in subs:
-                yield node.lineno, sub
+                yield node.lineno, sub, node.lineno in body
 
 
 ALL = {m for m, _ in modules()}
@@ -82,7 +91,7 @@ ALL = {m for m, _ in modules()}
 def violations():
     for module, path in modules():
         mine = layer(module)
-        for line, target in imports(module, path):
+        for line, target, lazy in imports(module, path):
             shown = path.relative_to(ROOT) if path.is_relative_to(ROOT) else path
             where = f"{shown}:{line}: {module} (layer {mine}) imports {target}"
             top = target.split(".")[0]
@@ -91,6 +100,8 @@ def violations():
             if not target.startswith("gridswarm"):
                 continue
             theirs = layer(target)
+            if (module, target) in FACADE and lazy:
+                continue
             if theirs > mine:
                 yield f"{where} (layer {theirs}): layers import only downward"
             elif mine == theirs == 1 and sublayer(target) > sublayer(module):
@@ -136,3 +147,18 @@ def test_the_checker_catches_each_kind(tmp_path, monkeypatch, module, target, wo
     monkeypatch.setattr(f"{__name__}.modules", lambda: iter([(module, fake)]))
     bad = list(violations())
     assert len(bad) == 1 and word in bad[0]
+
+
+def test_the_facade_loads_the_api_only_on_first_use(tmp_path, monkeypatch):
+    """gridswarm/__init__.py may import gridswarm.app.api inside a function, nothing else of layer 4
+    and nothing of it at import time."""
+    fake = tmp_path / "fake.py"
+    fake.write_text(
+        "def __getattr__(name):\n"
+        "    from gridswarm.app import api\n"
+        "    from gridswarm.app import cli\n"
+        "\n\n"
+        "from gridswarm.app import api\n"
+    )
+    monkeypatch.setattr(f"{__name__}.modules", lambda: iter([("gridswarm", fake)]))
+    assert sorted(b.split(":")[1] for b in violations()) == ["3", "6"]

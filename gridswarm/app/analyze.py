@@ -24,7 +24,7 @@ from gridswarm.errors import InputError
 from gridswarm.plant.linear.modal import ModalResult, modes, participation, phase_magnitude
 from gridswarm.plant.linear.relevance import relevance_on_subspace
 from gridswarm.plant.model import Model
-from gridswarm.scenario import load_scenario, resolve_scenario
+from gridswarm.scenario import Scenario, load_scenario
 
 GROUPS = {
     "theta": "frame",
@@ -86,11 +86,11 @@ def restricted_modes(A: np.ndarray, N: np.ndarray, names: list[str]) -> ModalRes
 LAW_OUTPUTS = ("freq", "v", "p_f", "q_f")  # what the consensus laws read; always linearised
 
 
-def linear_model(scenario: str, order: int = 3, inputs=("injection",), outputs=()):
+def linear_model(scenario: str | Scenario, order: int = 3, inputs=("injection",), outputs=()):
     """(build, model): build(T) is the closed-loop LinearModel with link delay T [s] (None: the
     scenario's links), from one exact linearisation of the plant with the plant ``inputs`` of
     ``Model.linearize`` (plus the references) and outputs LAW_OUTPUTS + ``outputs``."""
-    sc = load_scenario(resolve_scenario(scenario))
+    sc = load_scenario(scenario)
     swarm = sc.needs_swarm()
     model = Model(dataclasses.replace(sc.system, frame="device"))
     x0 = model.initial_state()
@@ -118,9 +118,9 @@ def linear_model(scenario: str, order: int = 3, inputs=("injection",), outputs=(
     return build, model
 
 
-def validate_reduction(scenario: str, levels: dict, duration: float | None = None) -> dict:
+def validate_reduction(scenario: str | Scenario, levels: dict, duration: float | None = None) -> dict:
     """``compare_levels`` on a scenario over its events (at most its first 3 s)."""
-    sc = load_scenario(resolve_scenario(scenario))
+    sc = load_scenario(scenario)
     duration = duration if duration is not None else min(sc.run.duration, 3.0)
     return compare_levels(sc.system, levels, [e for e in sc.events if e.t < duration], duration, sc.run.step)
 
@@ -213,7 +213,7 @@ def io_selection(lin: LinearModel, inputs, outputs) -> tuple[np.ndarray, np.ndar
 
 
 def report(
-    scenario: str,
+    scenario: str | Scenario,
     eig: bool = True,
     participation: bool = True,
     rel: bool = True,
@@ -241,7 +241,7 @@ def report(
     N = kcl_basis(model, lin.A.shape[0])
     # The contract's keys are always there: empty lists for what was not asked.
     out: dict = {
-        "scenario": scenario,
+        "scenario": scenario.name if isinstance(scenario, Scenario) else scenario,
         "states": lin.A.shape[0],
         "kcl_invariants": lin.A.shape[0] - N.shape[1],
         "eigenvalues": [],

@@ -64,7 +64,7 @@ def _spread_pct(x: np.ndarray) -> float | None:
     return float(np.ptp(x) / abs(x.mean()) * 100) if x.size > 1 and x.mean() != 0 else None
 
 
-def blackstart_summary(
+def blackstart_summary(  # noqa: C901
     sc: Scenario,
     statuses: list[M.BlackStartStatus],
     dso: list[M.DsoStatus],

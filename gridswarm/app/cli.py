@@ -1,9 +1,12 @@
 """The ``gridswarm`` command: one verb per job, the only command-line front-end of the project.
 
 SCENARIO is a scenario file (TOML) or the name of a shipped one (``default``, ``ieee69``,
-``ch3_case1``, ...; ``gridswarm run --help`` lists them). Every verb that produces numbers has
-``--json``. Exit status: 0 done, 1 the job ran but failed (a role died, no convergence), 2 bad
-input (the message names the file, line or option at fault), 130 interrupted.
+``ch3_case1``, ...; ``gridswarm scenarios`` lists them); ``--set SECTION.KEY=VALUE`` (repeatable)
+overrides a value of it. Every verb that produces numbers has ``--json``. Exit status: 0 done, 1
+the job ran but failed (a role died, no convergence), 2 bad input (the message names the file,
+line or option at fault), 130 interrupted, 141 the reader of stdout went away; ``run`` also 3
+when the run's health verdict is "degraded" and 4 when it is "unstable" (docs/wire.md). The verbs
+call the Python API (gridswarm/app/api.py).
 """
 
 from __future__ import annotations
@@ -11,16 +14,25 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
 
+from gridswarm import __version__
 from gridswarm.errors import GridswarmError, InputError
-from gridswarm.scenario import SCENARIO_DIR, SOLVERS, load_scenario
+from gridswarm.scenario import SCENARIO_DIR, SOLVERS, Scenario, load_scenario
+from gridswarm.scenario.source import parse_set, parse_value
 
 SHIPPED = ", ".join(sorted(p.stem for p in SCENARIO_DIR.glob("*.toml")))
 SCENARIO_HELP = f"a scenario file (.toml) or a shipped name: {SHIPPED}"
+SET_HELP = (
+    "override a value of the scenario, after its extends, validated like the file (repeatable): "
+    "--set links.delay_s=0.05, --set 'secondary.graph=\"ring\"', --set 'gfr.m_p=[1e-7, 2e-7]' "
+    "(TOML values; a bare word is a string)"
+)
 
 
 def _positive(name: str):
@@ -36,45 +48,34 @@ def _positive(name: str):
     return parse
 
 
-def _warn(lines: list[str]) -> None:
-    for line in lines:
-        print(f"gridswarm: warning: {line}", file=sys.stderr)
+def _show_warning(message, category, filename, lineno, file=None, line=None, _default=warnings.showwarning):
+    """The API's warnings about an operating point as one line each; any other as Python shows it."""
+    from gridswarm.app.api import OperatingPointWarning
+
+    if issubclass(category, OperatingPointWarning):
+        print(f"gridswarm: warning: {message}", file=sys.stderr)
+    else:
+        _default(message, category, filename, lineno, file, line)
 
 
-def _operating_point(system) -> None:
-    """Warn about a legal but suspect power-flow operating point (low voltages, unserved loads)."""
-    from gridswarm.plant import powerflow
-    from gridswarm.plant.checks import operating_point_warnings
-
-    result = powerflow.solve(system)
-    if result.converged:
-        _warn(operating_point_warnings(system, result))
-
-
-# -- verbs -------------------------------------------------------------------------------------
+def _scenario(args, default: str | None = None) -> Scenario:
+    """SCENARIO (or ``default``) with its ``--set`` overrides."""
+    overrides = {}
+    for text in getattr(args, "set", None) or []:
+        path, value = parse_set(text)
+        overrides[path] = parse_value(value)
+    return load_scenario(args.scenario or default, overrides)
 
 
 def _powerflow(args) -> int:
-    from gridswarm.plant import powerflow
-    from gridswarm.plant.checks import operating_point_warnings
+    from gridswarm.app import api
 
-    system = load_scenario(args.scenario).needs_system()
-    if args.slack_only:
-        system = powerflow.slack_only(system)
-    result = powerflow.solve(system)
-    if not result.converged:
-        print(
-            f"gridswarm powerflow: error: {system.name}: the power flow did not converge in {result.iterations} "
-            f"iterations (largest mismatch {result.mismatch:.3g} pu)",
-            file=sys.stderr,
-        )
-        return 1
-    _warn(operating_point_warnings(system, result))
-    rep = powerflow.report(system, result)
+    sc = _scenario(args)
+    rep = api.powerflow(sc, slack_only=args.slack_only)
     if args.json:
         print(json.dumps(rep, indent=1))
         return 0
-    print(f"{system.name}: converged in {rep['iterations']} iterations")
+    print(f"{sc.needs_system().name}: converged in {rep['iterations']} iterations")
     print(f"losses {rep['losses_kw']:.3f} kW, {rep['losses_kvar']:.3f} kvar")
     for src in rep["sources"]:
         print(f"  {src.get('name', ''):>8} bus {src['bus']:>3}: {src['p_kw']:10.3f} kW {src['q_kvar']:10.3f} kvar")
@@ -85,67 +86,26 @@ def _powerflow(args) -> int:
 
 
 def _simulate(args) -> int:
-    from gridswarm.plant.model import Model
-    from gridswarm.plant.simulate import simulate
+    from gridswarm.app import api
 
-    sc = load_scenario(args.scenario)
-    system = sc.needs_system()
-    duration = args.duration if args.duration is not None else sc.run.duration
-    step = args.step if args.step is not None else sc.run.step
-    solver = args.solver or sc.run.solver
-    _operating_point(system)
-    model = Model(system)
-    x0 = model.initial_state()
-    # deviation from the power flow's steady state (a rigid rotation if it runs below 1 pu)
-    f0 = float(np.max(np.abs(model.rhs(0.0, x0) - model.rest_derivative(x0))))
-    events = [e for e in sc.events if e.t <= duration]
-    traj = simulate(model, duration, step, solver, events, record_every=sc.run.record_every, x0=x0)
-    files = []
-    try:
-        if args.out:
-            files.append(str(traj.save(args.out)))
-        if args.plot:
-            files.append(str(traj.plot(args.plot)))
-    except OSError as exc:
-        raise InputError(f"cannot write {exc.filename}: {exc.strerror}") from None
-    final = {
-        label: dict(traj.series(g, sfx))
-        for label, g, sfx in (
-            ("freq_pu", "freq", "freq"),
-            ("p_pu", "p_f", "p"),
-            ("q_pu", "q_f", "q"),
-            ("v_pu", "v", "v"),
-        )
-    }
-    final = {label: {name: float(y[-1]) for name, y in series.items()} for label, series in final.items()}
-    summary = dict(
-        states=model.n,
-        duration_s=duration,
-        wall_s=traj.meta["wall_s"],
-        rtf=traj.meta["rtf"],
-        solver=traj.meta["solver"],
-        step_s=step,
-        max_abs_initial_derivative=f0,
-        final=final,
-        files=files,
-    )
-    if "dc.v" in traj.outputs:
-        summary["final"]["dc_v_pu"] = traj.outputs["dc.v"][-1].tolist()
+    summary = api.simulate(_scenario(args), args.duration, args.step, args.solver, args.out, args.plot)
     if args.json:
         print(json.dumps(summary, indent=1))
         return 0
+    final = summary["final"]
     print(
-        f"{sc.name}: {model.n} states, {duration} s with {summary['solver']} at h = {step:g} s: "
-        f"wall {summary['wall_s']:.3f} s, RTF {summary['rtf']:.1f}, max |dx/dt(0)| = {f0:.2e}"
+        f"{summary['scenario']}: {summary['states']} states, {summary['duration_s']} s with {summary['solver']} at "
+        f"h = {summary['step_s']:g} s: wall {summary['wall_s']:.3f} s, RTF {summary['rtf']:.1f}, "
+        f"max |dx/dt(0)| = {summary['max_abs_initial_derivative']:.2e}"
     )
     for name in final["freq_pu"]:
         print(
             f"  {name:>6}: f = {final['freq_pu'][name]:.8f} pu  P = {final['p_pu'][name]:.5f}  "
             f"Q = {final['q_pu'][name]:.5f}  |v| = {final['v_pu'][name]:.5f}"
         )
-    if "dc_v_pu" in summary["final"]:
-        print("  DC buses: v = " + ", ".join(f"{v:.5f}" for v in summary["final"]["dc_v_pu"]) + " pu")
-    for f in files:
+    if "dc_v_pu" in final:
+        print("  DC buses: v = " + ", ".join(f"{v:.5f}" for v in final["dc_v_pu"]) + " pu")
+    for f in summary["files"]:
         print(f"  wrote {f}")
     return 0
 
@@ -166,10 +126,11 @@ def _sync_analysis(args) -> int:
     from gridswarm.app import sync_analysis as sa
 
     out = {}
+    sc = _scenario(args)
     if args.sync_sweeps:
-        out["sync_sweeps"] = sa.sync_sweeps(args.scenario, plots=args.plots)
+        out["sync_sweeps"] = sa.sync_sweeps(sc, plots=args.plots)
     if args.md_sweep:
-        out["md_sweep"] = sa.md_sweep(args.scenario, list(_sweep(args.md_sweep, "--md-sweep")), plots=args.plots)
+        out["md_sweep"] = sa.md_sweep(sc, list(_sweep(args.md_sweep, "--md-sweep")), plots=args.plots)
     if args.json:
         print(json.dumps(out, indent=1))
         return 0
@@ -208,7 +169,7 @@ def _analyze(args) -> int:
         return _sync_analysis(args)
     eig = args.eig or not (args.participation or args.relevance or args.delay_sweep)
     rep = report(
-        args.scenario,
+        _scenario(args),
         eig=eig or args.participation,
         participation=args.participation,
         rel=args.relevance or args.reduce is not None,
@@ -265,42 +226,31 @@ def _bench(args) -> int:
 
 
 def _run(args) -> int:
-    sc = load_scenario(args.scenario or "default")
+    from gridswarm.app import api
+
+    sc = _scenario(args, "default")
     if args.reference and args.view:
         raise InputError("--view watches the processes of a run; --reference has none")
-    if args.reference:
-        from gridswarm.app.reference import reference_summary
-
-        res = reference_summary(sc, args.seed, args.out, args.duration)
-    else:
-        from gridswarm.app.launcher import Launcher
-
-        if sc.blackstart is None:  # a black start begins dark on purpose: every load unserved
-            _operating_point(sc.needs_system())
-        hold = args.view_hold if args.view_hold is not None else sys.stdin.isatty()
-        launcher = Launcher(
-            sc,
-            args.mode,
-            args.scale,
-            args.seed,
-            args.out,
-            args.duration,
-            progress=not args.json,
-            force=args.force,
-            deployment=args.deployment,
-            agents_per_process=args.agents_per_process,
-            view=args.view,
-            web_port=args.web_port,
-            view_hold=hold,
-        )
-        try:
-            res = launcher.run()
-            _print_run(res, args.json)
-        finally:
-            launcher.hold_view()
-        return _run_status(res)
-    _print_run(res, args.json)
-    return _run_status(res)
+    res = api.run(
+        sc,
+        "reference" if args.reference else args.mode,
+        args.duration,
+        args.out,
+        seed=args.seed,
+        scale=args.scale,
+        force=args.force,
+        progress=not args.json,
+        deployment=args.deployment,
+        agents_per_process=args.agents_per_process,
+        view=args.view,
+        web_port=args.web_port,
+        view_hold=args.view_hold if args.view_hold is not None else sys.stdin.isatty(),
+    )
+    try:
+        _print_run(res.summary, args.json)
+    finally:
+        res.hold_view()
+    return _run_status(res.summary)
 
 
 def _print_run(res: dict, as_json: bool) -> None:
@@ -310,7 +260,7 @@ def _print_run(res: dict, as_json: bool) -> None:
         print(
             f"{res['scenario']} ({res['mode']}, seed {res['seed']}): {res['sim_s']:.2f} s simulated in "
             f"{res['wall_s']:.1f} s wall, {res['deadline_misses']} deadline misses, "
-            f"{res['refused_setpoints']} set points refused; {res['ended_by']}"
+            f"{res['refused_setpoints']} set points refused; {res['ended_by']}, status {res['status']}"
         )
         if res["freq_error_pu"] is not None:
             print(
@@ -326,15 +276,71 @@ def _print_run(res: dict, as_json: bool) -> None:
         for name, r in res.get("roles", {}).items():
             if r["died_at_s"] is not None:
                 print(f"  {name} ended early at t = {r['died_at_s']:.3f} s (exit status {r['exit_code']})")
+        print(f"  health: {res['health']['verdict']}")
+        for why in res["health"]["reasons"]:
+            print(f"    {why}")
+        if res["degraded"]:
+            print(f"  realtime lag: {'; '.join(res['degraded_why'])}")
         for f in res["files"]:
             print(f"  wrote {f}")
 
 
+RUN_EXIT = {"ok": 0, "error": 1, "degraded": 3, "unstable": 4, "interrupted": 130}  # by summary.json "status"
+
+
 def _run_status(res: dict) -> int:
-    if res.get("interrupted"):
-        return 130
-    if not res.get("completed"):
+    status = res["status"]
+    if status == "error":
         print(f"gridswarm run: {res['ended_by']}", file=sys.stderr)
+    elif status in ("degraded", "unstable"):
+        print(f"gridswarm run: {status}: {'; '.join(res['health']['reasons'])}", file=sys.stderr)
+    return RUN_EXIT[status]
+
+
+def _scenarios(args) -> int:
+    from gridswarm.app import api
+
+    rows = api.list_scenarios()
+    if args.json:
+        print(json.dumps(rows, indent=1))
+        return 0
+    width = max(len(r["name"]) for r in rows)
+    for r in rows:
+        print(f"{r['name']:<{width}}  {r['description']}")
+    return 0
+
+
+def _sweep_verb(args) -> int:
+    from gridswarm.app import api
+    from gridswarm.app import sweep as sw
+
+    result = api.sweep(
+        args.scenario,  # its --set are the sweep's lists
+        sw.parse_sets(args.set),
+        seeds=args.seeds,
+        mode="reference" if args.reference else args.mode,
+        duration=args.duration,
+        workers=args.workers,
+        scheduler=args.scheduler,
+        out=args.out,
+        resume=args.resume,
+        progress=not args.json,
+    )
+    plotted = sw.plot(result, args.plot) if args.plot else None
+    if args.json:
+        print(json.dumps(result.to_json(), indent=1))
+    else:
+        print(f"{len(result.rows)} runs on dask ({result.scheduler or 'nothing left to run'}), in {result.folder}")
+        for r in result.rows:
+            params = ", ".join(f"{k} = {v}" for k, v in r["params"].items())
+            s = r["summary"] or {}
+            got = r["error"] if r["status"] != "done" else f"frequency error {s.get('freq_error_pu')} pu"
+            print(f"  {r['id']}  {params}: {r['status']}; {got}")
+        print(f"  wrote {result.folder / 'results.parquet'}, {result.folder / 'results.csv'}")
+        if plotted:
+            print(f"  wrote {plotted}")
+    if result.failed:
+        print(f"gridswarm sweep: {len(result.failed)} of {len(result.rows)} runs failed", file=sys.stderr)
         return 1
     return 0
 
@@ -342,7 +348,7 @@ def _run_status(res: dict) -> int:
 def _deploy(args) -> int:
     from gridswarm.app.deploy import write
 
-    sc = load_scenario(args.scenario)
+    sc = _scenario(args)
     dep = write(sc, args.out, args.run, args.endpoint, "tls", args.listen, args.cert_root, args.certs, compose=True)
     print(f"wrote {dep.folder} ({len(dep.principals)} principals: {', '.join(dep.principals)})")
     print(f"run {dep.run!r}: router listens on {dep.listen}, processes connect to {dep.endpoint}")
@@ -409,11 +415,11 @@ def _links(args) -> int:
             )
         )
     else:
-        print(rep.text)
+        print(rep.text, file=sys.stdout if rep.ok else sys.stderr)
         for ln in rep.links:
             state = "CUT" if ln.cut else f"{ln.delay_s * 1e3:.1f} ms +{ln.jitter_s * 1e3:.1f} ms, loss {ln.loss:.0%}"
             print(f"  {ln.src}->{ln.dst}: {state}; sent {ln.sent}, delivered {ln.delivered}, dropped {ln.dropped}")
-    return 0 if rep.ok else 1
+    return 0 if rep.ok else 2  # refused by the bridge: bad input (no answer at all raises RunError)
 
 
 def _delays(text: str) -> list[float]:
@@ -427,7 +433,7 @@ def _delays(text: str) -> list[float]:
 
 
 def _dispatch(args) -> int:
-    from gridswarm.app import dispatch
+    from gridswarm.app import api, dispatch
 
     if args.bench:
         result = dispatch.bench()
@@ -435,15 +441,15 @@ def _dispatch(args) -> int:
         return 0
     if args.scenario is None:
         raise InputError("give a SCENARIO with a [dispatch] section (or --bench)")
-    result = dispatch.run(args.scenario, _delays(args.delays) if args.delays else None, plot_dir=args.plot)
+    result = api.dispatch(_scenario(args), _delays(args.delays) if args.delays else None, plot=args.plot)
     print(json.dumps(result, indent=1) if args.json else dispatch.format_table(result))
-    return 0
+    return dispatch.exit_code(result)
 
 
 def _blackstart(args) -> int:
     from gridswarm.app import blackstart_offline as bo
 
-    sc = load_scenario(args.scenario)
+    sc = _scenario(args)
     if args.orderings is not None:
         r = bo.orphan_race(sc, args.orderings, args.protocol, args.horizon or 8.0)
         if args.json:
@@ -473,7 +479,13 @@ def _blackstart(args) -> int:
 def _replay(args) -> int:
     from gridswarm.app.replay import replay
 
-    out = replay(args.mcap, args.rrd, spawn=args.spawn, web=args.web, web_port=args.web_port)
+    mcap = args.mcap
+    if args.repair:
+        from gridswarm.bridge.recorder import repair
+
+        mcap, n = repair(args.mcap)
+        print(f"wrote {mcap}: a finished copy of {args.mcap} ({n} messages)")
+    out = replay(mcap, args.rrd, spawn=args.spawn, web=args.web, web_port=args.web_port)
     print(out)
     return 0
 
@@ -485,7 +497,7 @@ def _role_logging() -> None:
 def _plant(args) -> int:
     from gridswarm.plant.role import PlantRole
 
-    sc = load_scenario(args.scenario)
+    sc = _scenario(args)
     swarm = sc.needs_swarm()
     _role_logging()
     return PlantRole(
@@ -502,7 +514,7 @@ def _agent(args) -> int:
     from gridswarm.agents.role import AgentRole
     from gridswarm.bridge.role import run_together
 
-    sc = load_scenario(args.scenario)
+    sc = _scenario(args)
     mode = args.mode or sc.needs_swarm().plant.mode
     try:
         roles = [AgentRole(sc, dg.strip(), args.run, args.endpoint, mode) for dg in args.dg.split(",")]
@@ -515,7 +527,7 @@ def _agent(args) -> int:
 def _bridge(args) -> int:
     from gridswarm.bridge.network import BridgeRole
 
-    sc = load_scenario(args.scenario)
+    sc = _scenario(args)
     swarm = sc.needs_swarm()
     _role_logging()
     return BridgeRole(
@@ -526,7 +538,7 @@ def _bridge(args) -> int:
 def _dso(args) -> int:
     from gridswarm.dso.role import DsoRole
 
-    sc = load_scenario(args.scenario)
+    sc = _scenario(args)
     try:
         role = DsoRole(sc, args.run, args.endpoint, args.mode or sc.needs_swarm().plant.mode)
     except ValueError as exc:
@@ -538,14 +550,15 @@ def _dso(args) -> int:
 def _record(args) -> int:
     from gridswarm.bridge.recorder import RecorderRole
 
+    text = _scenario(args).to_toml() if args.scenario else ""
     _role_logging()
-    return RecorderRole(args.run, args.endpoint, args.out, str(args.scenario or "")).run()
+    return RecorderRole(args.run, args.endpoint, args.out, str(args.scenario or ""), text).run()
 
 
 def _view(args) -> int:
     from gridswarm.app.live import view
 
-    sc = load_scenario(args.scenario)
+    sc = _scenario(args)
     _role_logging()
     return view(sc, args.run, args.endpoint, args.connect)
 
@@ -567,19 +580,31 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
-def parser() -> argparse.ArgumentParser:
+def parser() -> argparse.ArgumentParser:  # noqa: C901
     fmt = argparse.RawDescriptionHelpFormatter
     p = _Parser(prog="gridswarm", description=__doc__, formatter_class=fmt)
+    p.add_argument("--version", action="version", version=f"gridswarm {__version__}")
     sub = p.add_subparsers(dest="verb", required=True, metavar="VERB", parser_class=_Parser)
 
-    def verb(name: str, func, summary: str, detail: str, scenario: bool | str = True):
+    def verb(name: str, func, summary: str, detail: str, scenario: bool | str = True, sets: bool = True):
         q = sub.add_parser(name, help=summary, description=f"{summary}.\n\n{detail}", formatter_class=fmt)
         if scenario == "optional":
             q.add_argument("scenario", nargs="?", metavar="SCENARIO", help=SCENARIO_HELP + " (default: default)")
         elif scenario:
             q.add_argument("scenario", metavar="SCENARIO", help=SCENARIO_HELP)
+        if scenario and sets:
+            q.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help=SET_HELP)
         q.set_defaults(func=func)
         return q
+
+    sl = verb(
+        "scenarios",
+        _scenarios,
+        "list the shipped scenarios with their descriptions",
+        'Any of them is a SCENARIO by name. --json prints [{"name", "description", "extends", "path"}].',
+        scenario=False,
+    )
+    sl.add_argument("--json", action="store_true", help="print the list as JSON")
 
     pf = verb(
         "powerflow",
@@ -692,8 +717,9 @@ def parser() -> argparse.ArgumentParser:
         "while it runs, `gridswarm links` changes its links. --json prints summary.json:\n"
         '{"scenario", "mode", "seed", "sim_s", "wall_s", "freq_error_pu", "p_sharing_error_pu",\n'
         '"q_sharing_error_pu", "v_spread_pu", "final", "links", "deadline_misses", "refused_setpoints",\n'
-        '"completed", "interrupted", "ended_by", "roles": {name: {"exit_code", "died_at_s", ...}},\n'
-        '"cpu_share", "files"}. Exit 1 if a process the run needs died, 130 if interrupted.',
+        '"completed", "interrupted", "ended_by", "health": {"verdict", "reasons", ...}, "status",\n'
+        '"roles": {name: {"exit_code", "died_at_s", ...}}, "cpu_share", "files"}. Exit 1 if a process\n'
+        "the run needs died, 3 if its health verdict is degraded, 4 if unstable, 130 if interrupted.",
         scenario="optional",
     )
     rn.add_argument("--mode", choices=("lockstep", "realtime"), help="clock mode (default: the scenario's)")
@@ -738,6 +764,43 @@ def parser() -> argparse.ArgumentParser:
         help="--view web: keep the viewer up after the run until Ctrl-C (default: when stdin is a terminal)",
     )
     rn.add_argument("--json", action="store_true", help="print summary.json")
+
+    sw = verb(
+        "sweep",
+        _sweep_verb,
+        "a family of runs on Dask: the grid of --set lists x seeds, each run its own folder",
+        "Runs every combination of the --set value lists (times --seeds) on dask.distributed: a local\n"
+        "cluster of --workers processes, or the scheduler of `dask scheduler` / `dask worker` on several\n"
+        "machines (--scheduler). Each run is the single run `gridswarm run SCENARIO --set ...` would be,\n"
+        "in DIR/<id> (summary.json, scenario.toml; run.mcap for swarm runs); a bad value fails only its\n"
+        "own run. Writes DIR/results.parquet and .csv (one row per run: its parameters, status, worker,\n"
+        'wall time, the summary\'s numbers). --json prints {"engine": "dask", "scheduler", "runs": [{"id",\n'
+        '"params", "status", "error", "worker", "wall_s", "summary", "out"}]}. Exit 1 if a run failed.\n'
+        "See docs/sweeps.md.",
+        sets=False,
+    )
+    sw.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=V1,V2,...",
+        help='a swept value: its values comma-separated (TOML values, e.g. 0.01,0.02 or \'"ring","chain"\'), '
+        "or START:STOP:STEP (the stop included); repeatable: the grid is their product",
+    )
+    sw.add_argument("--seeds", type=int, default=1, metavar="N", help="seeds 0..N-1 of the link emulator per point")
+    how = sw.add_mutually_exclusive_group()
+    how.add_argument("--reference", action="store_true", help="the in-process reference (no processes, no MCAP)")
+    how.add_argument("--mode", choices=("lockstep", "realtime"), help="clock mode (default: the scenario's)")
+    sw.add_argument("--duration", type=_positive("--duration"), help="simulated time [s] (default: the scenario's)")
+    where = sw.add_mutually_exclusive_group()
+    where.add_argument(
+        "--workers", type=int, metavar="N", help="local worker processes (default: one per core; 1 for realtime)"
+    )
+    where.add_argument("--scheduler", metavar="ADDR", help="a running Dask scheduler, e.g. tcp://10.0.0.5:8786")
+    sw.add_argument("--out", type=Path, metavar="DIR", help="the sweep's folder (default: a new sweeps/<name>)")
+    sw.add_argument("--resume", action="store_true", help="go on with the sweep in DIR: skip the runs that finished")
+    sw.add_argument("--plot", metavar="METRIC", help="plot a summary number against the swept parameter (PNG in DIR)")
+    sw.add_argument("--json", action="store_true", help="print the runs as JSON")
 
     de = verb(
         "deploy",
@@ -793,9 +856,12 @@ def parser() -> argparse.ArgumentParser:
         "Runs the centralised dispatch and, on links with the given delays, the proposed consensus ED\n"
         "(triggered and not) and the reference algorithm of Yang et al. (triggered and not): Table 5.3 of\n"
         "the thesis. SCENARIO needs a [dispatch] section (it may have no network). --json prints\n"
-        '{"centralised": {"lambda", "p_mw", "cost_per_h", "feasible"}, "runs": [{"algorithm", "delay_s",\n'
-        '"cost_per_h", "p_gen_mw", "p_mw", "lambda", "iterations", "messages", "converged", "e_bal_mw",\n'
-        '"wall_time_to_converge_s"}]}; with --bench, the 100-agent timing {"agents", "links", "cases": [...]}.',
+        '{"demand_mw", "start", "status", "failed", "centralised": {"lambda", "p_mw", "cost_per_h", "feasible"},\n'
+        '"runs": [{"algorithm", "delay_s", "cost_per_h", "p_gen_mw", "p_mw", "lambda", "iterations", "messages",\n'
+        '"converged", "e_bal_mw", "status", "must_balance", "wall_time_to_converge_s"}]}; with --bench, the\n'
+        '100-agent timing {"agents", "links", "cases": [...]}. Exit status 1 when a run that keeps the demand\n'
+        "by construction (triggered icost with limits = carry, triggered ref.) ends unbalanced or not converged\n"
+        "(docs/dispatch.md), 2 on bad input.",
         scenario="optional",
     )
     dp.add_argument("--delays", metavar="S,S,...", help="link delays [s] (default: the scenario's delay_s)")
@@ -831,6 +897,12 @@ def parser() -> argparse.ArgumentParser:
     )
     rp.add_argument("mcap", type=Path, help="the run's run.mcap")
     rp.add_argument("--rrd", type=Path, help="output .rrd (default: next to the MCAP)")
+    rp.add_argument(
+        "--repair",
+        action="store_true",
+        help="first write a finished copy of an MCAP cut short (recorder killed), MCAP.repaired.mcap, "
+        "that every MCAP reader opens; replay that",
+    )
     view = rp.add_mutually_exclusive_group()
     view.add_argument("--spawn", action="store_true", help="open the native viewer (needs a display)")
     view.add_argument("--web", action="store_true", help="serve the web viewer on 127.0.0.1 until Ctrl-C")
@@ -871,7 +943,12 @@ def parser() -> argparse.ArgumentParser:
             q.add_argument("--duration", type=_positive("--duration"), help="simulated time [s]")
         if name == "record":
             q.add_argument("--out", type=Path, required=True, help="MCAP file to write (never overwritten)")
-            q.add_argument("--scenario", type=Path, help="the run's scenario file, named in the MCAP's metadata")
+            q.add_argument(
+                "--scenario",
+                help="the run's scenario (a file or a shipped name): named in the MCAP's metadata, and written "
+                "into it, resolved, as the attachment scenario.toml",
+            )
+            q.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help=SET_HELP)
         if name == "view":
             q.add_argument("--connect", required=True, help="the Rerun viewer's gRPC URL (rerun+http://.../proxy)")
     return p
@@ -879,8 +956,14 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
+    warnings.showwarning = _show_warning
     try:
-        return args.func(args)
+        status = args.func(args)
+        sys.stdout.flush()  # a reader that went away shows here, not as a traceback at the interpreter's exit
+        return status
+    except BrokenPipeError:  # stdout's reader went away (`gridswarm scenarios | head`): stop quietly, as `ls` does
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
     except GridswarmError as exc:
         print(f"gridswarm {args.verb}: error: {exc}", file=sys.stderr)
         return 2 if isinstance(exc, ValueError) else 1

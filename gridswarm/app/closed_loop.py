@@ -74,7 +74,7 @@ def law_coefficients(swarm: Swarm, dg: str, m_p: float, n_q: float):
     return own, {k: c for k, c in nb.items() if any(c)}
 
 
-def closed_loop(
+def closed_loop(  # noqa: C901
     A: np.ndarray,
     C: np.ndarray,
     state_names: list[str],

@@ -113,7 +113,10 @@ def write(
     g = grants(list(swarm.agents), has_dso)
     out = Path(out)
     folder = out / "deploy"
-    (folder / "clients").mkdir(parents=True, exist_ok=True)
+    try:
+        (folder / "clients").mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"--out {out}: cannot write there ({exc.strerror})") from None
     dep = Deployment(folder, run, endpoint, listen or default_listen(endpoint), auth, tuple(g))
     root = cert_root or str((out / "certs").resolve())
     if auth == "tls":

@@ -13,13 +13,21 @@ K iterations on links of delay tau takes K max tau of (simulated) wall-clock tim
 runs step every T_s, deliver what is due and stop when the state has been stationary for one
 second (converged), when a price leaves the plausible range by far (diverged) or at the horizon.
 
+Every run starts from the same operating point (:func:`start_of`) and gets a status: "balanced"
+(converged, |e_bal| within :func:`balance_tolerance`), "unbalanced", "not converged" or "diverged".
+The runs that keep the demand by construction (:func:`must_balance`: "T. icost" with limits
+"carry", "T. ref.") decide :func:`exit_code`; the others' status is a finding (the drift of the
+non-triggered variants is the thesis's own result, Table 5.3).
+
     run("ed_4dg_benchmark")                   -> the dict of the module's JSON contract
     format_table(result)                      -> Table 5.3 side by side, for the terminal
+    exit_code(result)                         -> 0, or 1 if a run that must balance did not
     bench()                                   -> the 100-agent timing benchmark
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Iterable
@@ -34,13 +42,15 @@ from gridswarm.agents.dispatch import (
     EdParams,
     RefMsg,
     auto_gamma,
+    balance_tolerance,
     centralised,
     gamma_bounds,
     iteration_eigs,
 )
 from gridswarm.agents.graph import CommGraph, ring
 from gridswarm.bridge.links import LinkEmulator
-from gridswarm.scenario import load_scenario
+from gridswarm.errors import InputError
+from gridswarm.scenario import Scenario, load_scenario
 from gridswarm.scenario.dispatch import DispatchSettings
 from gridswarm.scenario.swarm import LinkParams, Links
 
@@ -53,6 +63,12 @@ LABELS = {
     "ref": "ref.",
 }
 RUN_ID = 1
+STATUSES = ("balanced", "unbalanced", "not converged", "diverged")
+START_RULES = {
+    "p0_mw": "the p0_mw column",
+    "balanced_share": "the equal share of demand_mw within the limits",
+    "power_flow": "the converters' P in the power flow",
+}
 STATIONARY_S = 1.0  # a non-triggered run has converged when nothing moved by tolerance for this long [s]
 RECORD_S = 0.01  # sampling of the non-triggered time series [s]
 
@@ -141,7 +157,7 @@ def run_triggered(
     )
 
 
-def run_periodic(
+def run_periodic(  # noqa: C901
     s: DispatchSettings,
     algorithm: str,
     delay_s: float | Links,
@@ -266,10 +282,32 @@ class _Recorder:
 # ----------------------------------------------------------------------------------------------
 
 
+def must_balance(s: DispatchSettings, algorithm: str) -> bool:
+    """Whether ``algorithm`` keeps sum P = P_L by construction, so that a run of it that ends off
+    balance (or does not converge) is a failure of the tool: "T. icost" with limits "carry" (sum
+    (P* + carry) is invariant) and "T. ref." (sum y + sum P is invariant). The non-triggered
+    variants mix delayed and current values and drift (Table 5.3's icost rows; ref. diverges beyond
+    a few periods of delay), and "clip" loses what crosses a limit: for them an imbalance is a
+    finding about the algorithm, reported in the status, not a failure."""
+    return algorithm == "triggered_ref" or (algorithm == "triggered_icost" and s.params.limits == "carry")
+
+
+def run_status(o: Outcome, e_bal_mw: float, tol_mw: float) -> str:
+    """One of :data:`STATUSES`: diverged, not converged, or (converged) balanced when |e_bal| <=
+    ``tol_mw``."""
+    if o.diverged:
+        return "diverged"
+    if not o.converged:
+        return "not converged"
+    return "balanced" if abs(e_bal_mw) <= tol_mw else "unbalanced"
+
+
 def _outcome_dict(s: DispatchSettings, o: Outcome, demand: float) -> dict:
     c = s.costs
     total = float(o.p.sum())
     own = centralised(c, total)
+    e_bal = total - demand
+    status = run_status(o, e_bal, balance_tolerance(c.n, s.params.eps_p))
     return {
         "algorithm": o.algorithm,
         "delay_s": o.delay_s,
@@ -282,7 +320,9 @@ def _outcome_dict(s: DispatchSettings, o: Outcome, demand: float) -> dict:
         "broadcasts": int(o.broadcasts),
         "converged": bool(o.converged),
         "diverged": bool(o.diverged),
-        "e_bal_mw": total - demand,
+        "e_bal_mw": e_bal,
+        "status": status,
+        "must_balance": must_balance(s, o.algorithm),
         "wall_time_to_converge_s": o.t_converged,
         "optimal_cost_at_p_gen_per_h": own.cost_per_h if own.feasible else None,
         "compute_s": o.compute_s,
@@ -297,8 +337,11 @@ def run_settings(
     seed: int = 0,
     name: str = "dispatch",
     series: bool = False,
+    start_rule: str | None = None,
 ) -> dict:
-    """:func:`run` on parsed settings (tests and other drivers)."""
+    """:func:`run` on parsed settings (tests and other drivers); ``start_rule`` names where the start
+    came from (a key of :data:`START_RULES`; default: the p0_mw column if any, else the balanced
+    share of demand_mw)."""
     delays = list(s.delays_s if delays is None else delays)
     algorithms = list(algorithms)
     for alg in algorithms:
@@ -314,6 +357,11 @@ def run_settings(
     out = {
         "scenario": name,
         "demand_mw": demand,
+        "start": {
+            "rule": start_rule or ("p0_mw" if s.p0_mw is not None else "balanced_share"),
+            "p_mw": dict(zip(s.names, map(float, p0))),
+        },
+        "balance_tolerance_mw": balance_tolerance(s.costs.n, s.params.eps_p),
         "gamma": s.gamma,
         "gamma_auto": s.gamma_auto,
         "epsilon": s.epsilon,
@@ -340,24 +388,73 @@ def run_settings(
                 r["series"] = {"t": o.series.t.tolist(), "p_mw": o.series.p.tolist(), "lambda": o.series.lam.tolist()}
             out["runs"].append(r)
             keep[(d, alg)] = o
+    out["failed"] = [f"{r['algorithm']} at {r['delay_s']:g} s" for r in out["runs"] if _failed(r)]
+    out["status"] = "failed" if out["failed"] else "ok"
     if plot_dir is not None:
         out["plots"] = plot(s, keep, cen, Path(plot_dir), name)
     return out
 
 
+def _failed(r: dict) -> bool:
+    return r["must_balance"] and r["status"] != "balanced"
+
+
+def exit_code(result: dict) -> int:
+    """The exit status of ``gridswarm dispatch`` for a :func:`run` result: 0 when every run that
+    must balance (:func:`must_balance`) ended balanced, 1 otherwise (2, bad input, is raised
+    before any run)."""
+    return 1 if result["failed"] else 0
+
+
+def start_of(sc: Scenario) -> tuple[DispatchSettings, str]:
+    """The dispatch settings of ``sc`` with the operating point the offline runs start from, and the
+    rule that gave it (a key of :data:`START_RULES`): the p0_mw column; else the balanced share of
+    demand_mw; else, for a case with a network, the converters' P in its power flow [MW] (the
+    plant's initial point, from which the first dispatch of a plant run at start_s = 0 starts).
+    A power-flow total the units cannot serve is an InputError."""
+    d = sc.dispatch
+    if d.p0_mw is not None:
+        return d, "p0_mw"
+    if d.demand_mw is not None:
+        return d, "balanced_share"
+    from gridswarm.plant import powerflow
+
+    system = sc.needs_system()
+    pf = powerflow.solve(system)
+    if not pf.converged:
+        raise InputError(
+            f"{sc.name}: [dispatch] has no demand_mw or p0_mw column and the power flow, which would give "
+            f"the start, did not converge (largest mismatch {pf.mismatch:.3g} pu)"
+        )
+    names = list(system.gfr.names)
+    p = np.array([pf.gfr_p[names.index(n)] for n in d.names]) * system.bases.s_va / 1e6
+    lo, hi = float(d.costs.p_min.sum()), float(d.costs.p_max.sum())
+    if not lo - 1e-9 <= p.sum() <= hi + 1e-9:
+        raise InputError(
+            f"{sc.name}: [dispatch] has no demand_mw, and the power flow's {p.sum():g} MW is outside what the "
+            f"units can give together ({lo:g} to {hi:g} MW): give demand_mw or a p0_mw column"
+        )
+    return dataclasses.replace(d, p0_mw=p), "power_flow"
+
+
 def run(scenario_path_or_name, delays: list[float] | None = None, plot_dir=None) -> dict:
     """The benchmark of Section 5.3.1 for a scenario with a [dispatch] section: the centralised
     optimum and every algorithm for each link delay (``delays`` [s], default the scenario's
-    ``delay_s``), with PNG plots into ``plot_dir`` if given. Returns the JSON contract
+    ``delay_s``), from the start of :func:`start_of`, with PNG plots into ``plot_dir`` if given.
+    Returns the JSON contract
 
-        {"centralised": {"lambda", "p_mw": {name: MW}, "cost_per_h", "feasible"},
+        {"demand_mw", "start": {"rule", "p_mw"}, "balance_tolerance_mw", "status" ("ok" | "failed"),
+         "failed": ["<algorithm> at <delay> s", ...],
+         "centralised": {"lambda", "p_mw": {name: MW}, "cost_per_h", "feasible"},
          "runs": [{"algorithm", "delay_s", "cost_per_h", "p_gen_mw", "p_mw", "lambda", "iterations",
-                   "messages", "converged", "e_bal_mw", "wall_time_to_converge_s", ...}], ...}
+                   "messages", "converged", "e_bal_mw", "status", "must_balance",
+                   "wall_time_to_converge_s", ...}], ...}
     """
     sc = load_scenario(scenario_path_or_name)
     if sc.dispatch is None:
         raise sc.source.err("this needs a [dispatch] section", "")
-    return run_settings(sc.dispatch, delays, plot_dir, name=sc.name)
+    s, rule = start_of(sc)
+    return run_settings(s, delays, plot_dir, name=sc.name, start_rule=rule)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -371,9 +468,9 @@ def format_table(result: dict) -> str:
         f"{'iter.':>6} {'messages':>9} {'t_conv [s]':>10}  status"
     )
     lines = [
-        f"dispatch {result.get('scenario', '')}: demand {result['demand_mw']:.4f} MW, gamma = "
-        f"{result['gamma']:.4g}, epsilon = {result['epsilon']:.4g}; centralised lambda* = "
-        f"{cen['lambda']:.6f} $/MWh",
+        f"dispatch {result.get('scenario', '')}: demand {result['demand_mw']:.4f} MW "
+        f"(start: {START_RULES[result['start']['rule']]}), gamma = {result['gamma']:.4g}, epsilon = "
+        f"{result['epsilon']:.4g}; centralised lambda* = {cen['lambda']:.6f} $/MWh",
         head,
         "-" * len(head),
     ]
@@ -388,7 +485,7 @@ def format_table(result: dict) -> str:
         for r in result["runs"]:
             if r["delay_s"] != d:
                 continue
-            status = "diverged" if r["diverged"] else ("converged" if r["converged"] else "not converged")
+            status = r["status"] + ("" if r["must_balance"] else " *") + (" FAILED" if _failed(r) else "")
             tc = r["wall_time_to_converge_s"]
             lines.append(
                 f"{'':>8}  {LABELS[r['algorithm']]:<16} {r['cost_per_h']:>12.4f} {r['p_gen_mw']:>11.4f} "
@@ -399,10 +496,17 @@ def format_table(result: dict) -> str:
         "iter.: iterations (non-triggered: update periods); messages: link deliveries; t_conv: simulated "
         "time to converge"
     )
+    tol = result["balance_tolerance_mw"]
+    lines.append(
+        f"balanced: converged with |e_bal| <= {tol:.3g} MW (n x tolerance); *: the algorithm does not keep the "
+        "demand by construction (non-triggered, or limits = clip): its status is a finding, not a failure"
+    )
+    if result["failed"]:
+        lines.append(f"FAILED: {', '.join(result['failed'])} should have balanced and did not")
     return "\n".join(lines)
 
 
-def plot(s: DispatchSettings, runs: dict, cen, plot_dir: Path, name: str) -> list[str]:
+def plot(s: DispatchSettings, runs: dict, cen, plot_dir: Path, name: str) -> list[str]:  # noqa: C901
     """Per delay case: totals (cost and sum P*, Figures 5.4-5.6, the reference algorithm on its own
     axes) and per-agent lambda_v,i and P*_i for every algorithm (Figure 5.7). Returns the paths."""
     import matplotlib

@@ -7,16 +7,21 @@ messages per second), and watches every child:
 
 * the run is complete when the plant's last ``Clock`` says ``done`` and the plant has exited;
 * an agent that dies is recorded (exit status, sim and wall time) and the run goes on without it;
+  so does one that lockstep has dropped for not answering (the plant's or the bridge's
+  "dropped" event): its process is stopped and its entry in the summary says ``dropped`` and why;
   so does the live view's viewer (``view``: gridswarm/app/live.py), started before the plant;
 * the plant, the bridge, the recorder or the router dying ends the run at once with an error
   naming it (the run cannot go on without them);
 * SIGTERM, SIGINT (Ctrl-C) and SIGHUP to the launcher stop every child, at any stage.
 
-Every way out writes ``summary.json`` in the run folder (``interrupted``, ``ended_by``, and each
-role's exit status and death time) and stops every child: ``Control("stop")`` on a normal end,
-SIGTERM otherwise, SIGKILL for a child that does not exit in time. A run never overwrites an
+Every way out writes ``summary.json`` in the run folder (``interrupted``, ``ended_by``, each role's
+exit status and death time, the health verdict on every measurement seen, ``status``) and stops
+every child: ``Control("stop")`` on a normal end, SIGTERM otherwise, SIGKILL for a child that
+does not exit in time. A run never overwrites an
 earlier one: the default folder is new (``runs/<run>``), an existing non-empty ``--out`` is
-refused unless ``force``. While it runs, a state file (``<XDG_STATE_HOME>/gridswarm/runs/<run>.json``:
+refused unless ``force``. The folder also gets ``scenario.toml``, the scenario as run (``extends``
+and ``--set`` resolved, CSV tables written in): every process loads that file, and the recorder
+puts it into the MCAP. While it runs, a state file (``<XDG_STATE_HOME>/gridswarm/runs/<run>.json``:
 run, endpoint, agents, folder, launcher pid) lets ``gridswarm links`` find it.
 """
 
@@ -24,7 +29,9 @@ from __future__ import annotations
 
 import ast
 import json
+import math
 import os
+import secrets
 import shutil
 import signal
 import socket
@@ -34,14 +41,17 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import msgspec
 import zenoh
 
 from gridswarm.app import deploy
 from gridswarm.app.deploy import Deployment
+from gridswarm.app.health import HealthWatch, run_status
 from gridswarm.app.summary import Observed, change_periods, summary
 from gridswarm.bridge import messages as M
 from gridswarm.bridge.access import agent_principal
 from gridswarm.bridge.keys import Keys
+from gridswarm.bridge.role import DROPPED, LAUNCHER_ENV
 from gridswarm.bridge.session import CONFIG_ENV, open_session
 from gridswarm.errors import InputError, RunError
 from gridswarm.scenario import Scenario
@@ -54,6 +64,8 @@ POLL = 0.1  # [wall s] how often the launcher looks at its children
 CPU_EVERY = 1.0  # [wall s] how often it reads their CPU times
 BACKLOG = 1 << 16  # samples of a drained subscription between two looks (30 s of the default case's Meas in lockstep)
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
+ROUTER_TRIES = 5  # free ports a run of its own tries for its router (another run may take the one it picked)
+EXIT_GRACE = 3.0  # [wall s] more for a child that has said "stopped" to exit before SIGKILL
 
 
 class Interrupted(Exception):
@@ -143,11 +155,12 @@ def run_folder(out: Path | None, run: str, force: bool) -> Path:
     if folder.is_dir() and any(folder.iterdir()):
         if not force:
             raise InputError(f"--out {folder}: holds an earlier run; choose a new folder or pass --force to replace it")
-        for name in ("run.mcap", "summary.json", "logs", ".zenoh"):
+        for name in ("run.mcap", "summary.json", "scenario.toml", "logs", ".zenoh"):
             p = folder / name
             shutil.rmtree(p) if p.is_dir() else p.unlink(missing_ok=True)
     try:
         folder.mkdir(parents=True, exist_ok=True)
+        folder.chmod(0o700)  # the recording, the logs and the credentials: this user's only
         probe = folder / ".write-test"
         probe.write_bytes(b"")
         probe.unlink()
@@ -173,13 +186,16 @@ class Child:
     exit_code: int | None = None
     died_at_s: float | None = None  # sim time when it was seen gone (unplanned ends only)
     died_wall_s: float | None = None  # wall seconds after the launch
+    dropped: str | None = None  # why lockstep dropped it (it did not answer), when it did
 
     @property
     def role(self) -> str:
         return self.name if self.name in ESSENTIAL or self.name == VIEWER else "agent"
 
     def report(self) -> dict:
-        return dict(exit_code=self.exit_code, died_at_s=self.died_at_s, died_wall_s=self.died_wall_s)
+        return dict(
+            exit_code=self.exit_code, died_at_s=self.died_at_s, died_wall_s=self.died_wall_s, dropped=self.dropped
+        )
 
 
 class Launcher:
@@ -213,17 +229,25 @@ class Launcher:
             from gridswarm.app.live import check_view
 
             check_view(view)  # before anything starts
+        if not (isinstance(seed, int) and 0 <= seed < 2**63):
+            raise InputError(f"--seed must be an integer in [0, 2**63), got {seed!r}")
         self.seed, self.progress = seed, progress
-        self.agents_per_process = agents_per_process
+        self.hosts = agent_processes(list(self.swarm.agents), agents_per_process)  # checked before anything starts
         given = Deployment.load(deployment) if deployment is not None else None
-        self.run_name = given.run if given else f"{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
+        # the pid and a random tag: runs started by one process in the same second (a sweep's) differ
+        stamp = f"{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}-{secrets.token_hex(2)}"
+        self.run_name = given.run if given else f"{sc.name}-{stamp}"
+        self.own_deployment = given is None
         self.folder = run_folder(out, self.run_name, force)
         (self.folder / "logs").mkdir(exist_ok=True)
+        self.scenario_file = self.folder / "scenario.toml"
+        self.scenario_file.write_text(sc.to_toml())
         self.keys = Keys(self.run_name)
         self.dep = given or local_deployment(sc, self.folder, self.run_name)
         self.endpoint = self.dep.endpoint
         self.children: list[Child] = []
-        self.seen = Observed()
+        self.health = HealthWatch.of(sc)  # every measurement goes by it
+        self.seen = Observed(health=self.health)
         self.meas_raw: dict[str, bytes] = {}
         self.dispatch_raw: list[bytes] = []
         self.sync_raw: list[bytes] = []
@@ -232,6 +256,8 @@ class Launcher:
         self.dso_raw: list[bytes] = []
         self.out_raw: list[bytes] = []
         self.stopped: dict[str, str] = {}  # source: the text of its "stopped" event (its counters)
+        self.dropped: dict[str, str] = {}  # agent (or "dso") lockstep dropped: the event's text
+        self.left: dict[str, float] = {}  # "<role>/<ident>" -> when its liveliness ended [monotonic s]
         self.has_dso = sc.sync is not None or sc.blackstart is not None
         self.changes = set(change_periods(sc)) if sc.dispatch is not None else set()
         self.alive: set[str] = set()
@@ -260,14 +286,17 @@ class Launcher:
             cfg = self.dep.client_config("launcher").with_name("{principal}.json5")
         else:
             cfg = self.dep.client_config(name)
-        env = dict(os.environ, **{CONFIG_ENV: str(cfg)})
+        env = dict(os.environ, **{CONFIG_ENV: str(cfg), LAUNCHER_ENV: str(os.getpid())})
         with open(log, "wb") as f:
             proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, start_new_session=True, env=env)
         self.children.append(Child(name, proc, log))
 
     def check_children(self) -> None:
-        """Record every child that has ended; RunError when the run cannot go on. The plant is
-        looked at first (when it ends, the others follow it out)."""
+        """Record every child that has ended; RunError when the run cannot go on, naming the child
+        that went first: by when its liveliness ended (a role that dies takes its token with it,
+        the roles that end because of it follow; the router first of all, as every token goes with
+        it), then one killed by a signal, then the plant (when it ends, the others follow it out)."""
+        self.stop_dropped()
         ended = [c for c in self.children if c.exit_code is None and c.proc.poll() is not None]
         for c in ended:
             c.exit_code = c.proc.returncode
@@ -276,7 +305,13 @@ class Launcher:
             while not self.done and time.monotonic() < deadline:
                 time.sleep(0.01)
                 self.drain()
-        for c in sorted(ended, key=lambda c: (c.name != "plant", c.role not in ESSENTIAL)):
+        first = lambda c: (
+            c.name != "router",
+            self.left.get(alive_key(c.name), math.inf),
+            c.exit_code >= 0,
+            c.name != "plant",
+        )
+        for c in sorted(ended, key=lambda c: (*first(c), c.role not in ESSENTIAL)):
             if c.exit_code == 0 and self.done and c.name != "router":  # complete: the roles end with the plant
                 continue
             c.died_at_s, c.died_wall_s = self.seen.t, round(time.monotonic() - self.t0, 3)
@@ -291,6 +326,16 @@ class Launcher:
                 f"({exit_text(c.exit_code)}) at t = {self.seen.t:.3f} s; the run goes on without it",
                 file=sys.stderr,
             )
+
+    def stop_dropped(self) -> None:
+        """Stop the process of every agent lockstep has dropped (a process hosting several goes on:
+        its other agents still answer); its end is then recorded as any agent's."""
+        for who, why in list(self.dropped.items()):
+            child = next((c for c in self.children if c.name == who), None)
+            if child is not None and child.dropped is None:
+                child.dropped = why
+                print(f"gridswarm run: lockstep {DROPPED}{who} at t = {self.seen.t:.3f} s: {why}", file=sys.stderr)
+                _signal_group(child.proc, signal.SIGTERM)
 
     def event(self, text: str, level: str = "info") -> None:
         """An event of the launcher's (on its own key), recorded with the run's."""
@@ -307,10 +352,32 @@ class Launcher:
                 raise RunError(f"{what} not up after {timeout:g} s; see {self.folder / 'logs'}")
             time.sleep(0.02)
 
-    def port_open(self) -> bool:
-        host, port = self.endpoint.split("/")[1].rsplit(":", 1)
-        with socket.socket() as s:
-            return s.connect_ex((host, int(port))) == 0
+    def start_router(self) -> None:
+        """The run's router, up when it is itself listening (another run's router on the same port
+        does not count). A run of its own picked a free loopback port a moment before; a run
+        started at the same moment on this host may have picked the same one. A router that
+        cannot listen there exits, and the run moves to another free port (a new local
+        deployment), up to ROUTER_TRIES ports."""
+        for _ in range(ROUTER_TRIES):
+            self.start("router", "router", "--run", self.run_name, "--endpoint", self.dep.listen)
+            router, port = self.children[-1], deploy._host_port(self.dep.listen)[2]
+            deadline = time.monotonic() + 10.0
+            while not listens(router.proc.pid, port):
+                if router.proc.poll() is not None:
+                    break
+                if time.monotonic() > deadline:
+                    raise RunError(f"the Zenoh router not up after 10 s; see {router.log}")
+                time.sleep(0.02)
+            else:
+                return
+            if not self.own_deployment or router.proc.returncode != 1:
+                router.exit_code = router.proc.returncode
+                raise RunError(f"the router process ended ({exit_text(router.proc.returncode)}); see {router.log}")
+            self.children.remove(router)
+            self.dep = local_deployment(self.sc, self.folder, self.run_name)
+            self.endpoint = self.dep.endpoint
+            self.write_state()
+        raise RunError(f"the Zenoh router found no free port to listen on in {ROUTER_TRIES} tries; see {router.log}")
 
     # -- traffic (Zenoh callbacks and drained subscriptions: assignments only) -----------------
     def drain(self) -> None:
@@ -321,6 +388,8 @@ class Launcher:
     def on_alive(self, s: zenoh.Sample) -> None:
         who = str(s.key_expr).split("/alive/", 1)[-1]
         (self.alive.add if s.kind == zenoh.SampleKind.PUT else self.alive.discard)(who)
+        if s.kind != zenoh.SampleKind.PUT:
+            self.left.setdefault(who, time.monotonic())
 
     def on_clock(self, s: zenoh.Sample) -> None:
         try:
@@ -343,18 +412,20 @@ class Launcher:
         self.seen.links = st.links
         self.delivered = sum(ln.delivered for ln in st.links)
 
-    def on_meas(self, s: zenoh.Sample) -> None:  # the newest raw payload per converter, decoded at the end
+    def on_meas(self, s: zenoh.Sample) -> None:  # every one to the health watch, the newest raw one per converter
         raw = s.payload.to_bytes()
         self.meas_raw[str(s.key_expr).rsplit("/", 1)[-1]] = raw
         if self.has_dso:  # the synchronisation's transients and the black start's stages need the series
             self.series_raw.append(raw)
-        if self.changes:  # a dispatch study is judged on the periods before its changes
-            try:
-                m = M.decode(M.Meas, raw)
-            except M.BadMessage:
-                return
-            if m.seq in self.changes:
-                self.seen.before_change.setdefault(m.seq, {})[m.dg] = m
+        try:
+            m = M.decode(M.Meas, raw)
+        except M.BadMessage:
+            if (m := nonfinite_meas(raw)) is not None:
+                self.health.see(m)
+            return
+        self.health.see(m)
+        if m.seq in self.changes:  # a dispatch study is judged on the periods before its changes
+            self.seen.before_change.setdefault(m.seq, {})[m.dg] = m
 
     def on_sync(self, s: zenoh.Sample) -> None:
         self.sync_raw.append(s.payload.to_bytes())
@@ -383,8 +454,12 @@ class Launcher:
             e = M.decode(M.Event, s.payload.to_bytes())
         except M.BadMessage:
             return
-        if e.text.startswith(STOPPED):  # the source is the key's: only that process may write it
-            self.stopped[str(s.key_expr).split("/events/", 1)[-1]] = e.text[len(STOPPED) :]
+        source = str(s.key_expr).split("/events/", 1)[-1]  # the key's: only that process may write it
+        if e.text.startswith(STOPPED):
+            self.stopped[source] = e.text[len(STOPPED) :]
+        elif e.text.startswith(DROPPED) and source in ("plant/plant", "bridge/bridge"):
+            who, _, why = e.text[len(DROPPED) :].partition(": ")
+            self.dropped.setdefault(who, why)
 
     # -- the run -------------------------------------------------------------------------------
     def run(self) -> dict:
@@ -439,10 +514,9 @@ class Launcher:
         )
 
     def launch(self) -> dict:
+        path = self.scenario_file
+        self.start_router()
         common = ["--run", self.run_name, "--endpoint", self.endpoint]
-        path = self.sc.path
-        self.start("router", "router", "--run", self.run_name, "--endpoint", self.dep.listen)
-        self.wait(self.port_open, "the Zenoh router", 10.0)
         with open_session(self.endpoint, path=self.dep.client_config("launcher")) as z:
             self.z = z
             k = self.keys
@@ -476,7 +550,7 @@ class Launcher:
                 self.start(
                     "bridge", "bridge", path, *common, "--mode", self.mode, "--scale", self.scale, "--seed", self.seed
                 )
-                for name, dgs in agent_processes(list(self.swarm.agents), self.agents_per_process).items():
+                for name, dgs in self.hosts.items():
                     self.start(name, "agent", path, "--dg", ",".join(dgs), *common, "--mode", self.mode)
                 need = {"bridge/bridge"} | {f"agent/{dg}" for dg in self.swarm.agents}
                 need |= {f"{VIEWER}/{VIEWER}"} if self.view else set()
@@ -516,7 +590,7 @@ class Launcher:
         self.view_server = ViewerServer(self.view, self.web_port, self.folder / "logs" / "viewer-server.log")
         print(f"gridswarm run: live view ({self.view}, 127.0.0.1 only): {self.view_server.url}", file=sys.stderr)
         self.wait(self.view_server.up, "the live view's Rerun viewer", 30.0)
-        self.start(VIEWER, "view", self.sc.path, *common, "--connect", self.view_server.grpc)
+        self.start(VIEWER, "view", self.scenario_file, *common, "--connect", self.view_server.grpc)
 
     def servers(self) -> list[Child]:
         """The live view's Rerun viewer as a Child, for its CPU share only."""
@@ -597,7 +671,9 @@ class Launcher:
 
     def stop_all(self, clean: bool) -> None:
         """Every child ends. After a clean end they are stopping already (Control "stop"); else
-        SIGTERM at once. Whatever is still running after the grace gets SIGKILL. The router last."""
+        SIGTERM at once. Whatever is still running after the grace gets SIGKILL, except that a role
+        that has said "stopped" (it is only exiting, slowly on a loaded machine) gets
+        ``EXIT_GRACE`` more first. The router last."""
         rest = [c for c in self.children if c.name != "router"]
         router = [c for c in self.children if c.name == "router"]
         for group in (rest, router):
@@ -606,6 +682,7 @@ class Launcher:
                     if c.proc.poll() is None:
                         _signal_group(c.proc, signal.SIGTERM)
             self.wait_exit(group, 2.0)
+            self.wait_exit([c for c in group if alive_key(c.name) in self.stopped], EXIT_GRACE)
             for c in group:
                 if c.proc.poll() is None:
                     _signal_group(c.proc, signal.SIGKILL)
@@ -646,8 +723,10 @@ class Launcher:
             except (ValueError, SyntaxError):
                 pass  # not a role's counters (the skeleton writes them as a Python literal)
         self.seen.scale = self.scale
-        files = [str(self.folder / "run.mcap"), str(self.folder / "summary.json")]
+        mcap = self.folder / "run.mcap"  # not there when the run was stopped before the recorder began
+        files = [str(mcap)] * mcap.exists() + [str(self.folder / f) for f in ("summary.json", "scenario.toml")]
         self.seen.lost = [c.name for c in self.children if c.role == "agent" and c.died_at_s is not None]
+        self.seen.lost += [dg for dg in self.dropped if dg in self.swarm.agents and dg not in self.seen.lost]
         result = summary(self.sc, self.seen, self.mode, self.seed, time.monotonic() - self.t0, files)
         result.update(
             run=self.run_name,
@@ -655,10 +734,31 @@ class Launcher:
             interrupted=interrupted,
             ended_by=ended_by,
             roles={c.name: c.report() for c in self.children},
-            cpu_share=cpu,
-        )  # CPU seconds / wall seconds while the plant ran (1.0 = one core)
+            cpu_share=cpu,  # CPU seconds / wall seconds while the plant ran (1.0 = one core)
+            status=run_status(ended_by == "completed", interrupted, result["health"]["verdict"]),
+        )
         (self.folder / "summary.json").write_text(json.dumps(result, indent=1))
         return result
+
+
+def nonfinite_meas(raw: bytes) -> M.Meas | None:
+    """The measurement of a payload that fails to decode only because the plant measured a
+    non-finite value (JSON has no NaN: it travels as null), with NaN in its place; None for any
+    other malformed payload."""
+    try:
+        d = msgspec.json.decode(raw)
+        if not isinstance(d, dict) or None not in d.values():
+            return None
+        return msgspec.convert({k: math.nan if v is None else v for k, v in d.items()}, M.Meas)
+    except (msgspec.DecodeError, msgspec.ValidationError):
+        return None
+
+
+def alive_key(name: str) -> str:
+    """The liveliness name ("<role>/<ident>") of child ``name``."""
+    if name in ESSENTIAL or name in (VIEWER, "dso"):
+        return f"{name}/{name}"
+    return f"agent/{name}"
 
 
 def _signal_group(proc: subprocess.Popen, sig: int) -> None:
@@ -668,6 +768,17 @@ def _signal_group(proc: subprocess.Popen, sig: int) -> None:
             os.killpg(proc.pid, signal.SIGCONT)
     except ProcessLookupError:
         pass
+
+
+def listens(pid: int, port: int) -> bool:
+    """Whether process ``pid`` has a TCP socket listening on ``port``."""
+    import psutil
+
+    try:
+        conns = psutil.Process(pid).net_connections("tcp")
+    except (psutil.NoSuchProcess, psutil.AccessDenied):
+        return False
+    return any(c.status == psutil.CONN_LISTEN and c.laddr.port == port for c in conns)
 
 
 def cpu_seconds(children: list[Child]) -> dict[str, float]:

@@ -65,7 +65,7 @@ from gridswarm.app.dashboard import (
     scenario_links,
 )
 from gridswarm.bridge import messages as M
-from gridswarm.bridge.role import Item, Role
+from gridswarm.bridge.role import Item, Role, die_with_parent
 from gridswarm.errors import InputError
 
 log = logging.getLogger("gridswarm.view")
@@ -138,7 +138,7 @@ class LiveLog:
         except (M.BadMessage, msgspec.DecodeError, KeyError, AttributeError, TypeError, ValueError):
             self.bad += 1
 
-    def _add(self, parts: list[str], data, wall: int) -> None:
+    def _add(self, parts: list[str], data, wall: int) -> None:  # noqa: C901
         match parts:
             case ["plant", "meas", dg]:
                 m = M.decode(M.Meas, data)
@@ -404,6 +404,9 @@ class _Seq(msgspec.Struct):
 
 # -- the viewer server ---------------------------------------------------------------------------
 def _lower_priority() -> None:
+    """In the viewer's process before exec: a lower priority, and an end with the launcher (a
+    launcher killed with SIGKILL cannot stop it)."""
+    die_with_parent()
     try:
         os.nice(NICE)
     except OSError:

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from gridswarm.agents.role import AgentCore
+from gridswarm.app.health import HealthWatch, run_status
 from gridswarm.app.launcher import run_folder
 from gridswarm.app.summary import Observed, change_periods, settling, summary
 from gridswarm.bridge import messages as M
@@ -58,7 +59,7 @@ class ReferenceRun:
     refused_closes: int = 0
 
 
-def run_reference(
+def run_reference(  # noqa: C901
     sc: Scenario,
     duration: float,
     seed: int = 0,
@@ -96,7 +97,7 @@ def run_reference(
         ]
         if pcc is not None:  # the bridge queues it on Clock(k), after the release
             out.pcc.append(pcc_message(pcc))
-            emu.send(PCC, core.t, out.pcc[-1], [routes.sync_leader])
+            emu.send(PCC, core.t, out.pcc[-1], routes.destinations(PCC, out.pcc[-1]))
         accepted = {}
         outs = []
         for m in meas:
@@ -145,17 +146,30 @@ def run_reference(
 def reference_summary(sc: Scenario, seed: int = 0, out: Path | None = None, duration: float | None = None) -> dict:
     """The in-process reference with the same summary as a launched run (``gridswarm run
     --reference``): the lockstep result without processes or middleware, for batch studies (no
-    MCAP; summary.json in ``out`` if given)."""
+    MCAP; summary.json and scenario.toml in ``out`` if given)."""
+    return reference_result(sc, seed, out, duration)[0]
+
+
+def reference_result(
+    sc: Scenario, seed: int = 0, out: Path | None = None, duration: float | None = None, force: bool = False
+) -> tuple[dict, ReferenceRun]:
+    """``reference_summary`` and the run itself (every period's measurements); ``force`` replaces
+    an earlier run in ``out``."""
     duration = duration if duration is not None else sc.run.duration
     if not duration > 0:
         raise InputError(f"--duration must be > 0 s, got {duration!r}")
-    folder = run_folder(out, f"{sc.name}-reference-{time.strftime('%Y%m%d-%H%M%S')}", force=False) if out else None
+    folder = run_folder(out, f"{sc.name}-reference-{time.strftime('%Y%m%d-%H%M%S')}", force) if out else None
     t0 = time.monotonic()
     ref = run_reference(sc, duration, seed)
     names = sc.needs_swarm().agents
+    watch = HealthWatch.of(sc)
+    for ms in ref.meas:  # every measurement, as the launcher sees them
+        for m in ms:
+            watch.see(m)
     seen = Observed(
         t=duration,
         refused=sum(ref.refused.values()),
+        refused_by_dg=ref.refused,
         meas={m.dg: m for m in ref.meas[-1]},
         links=ref.links,
         dispatch=[s for s in ref.status if isinstance(s, M.DispatchStatus)],
@@ -168,20 +182,23 @@ def reference_summary(sc: Scenario, seed: int = 0, out: Path | None = None, dura
         pcc=ref.pcc,
         series={dg: [(ms[i].t, ms[i].p_f, ms[i].q_f, ms[i].freq) for ms in ref.meas] for i, dg in enumerate(names)},
         refused_closes=ref.refused_closes,
+        health=watch,
         before_change={
             k: {m.dg: m for m in ref.meas[k]} for k in (change_periods(sc) if sc.dispatch else ()) if k < len(ref.meas)
         },
     )
-    files = [str(folder / "summary.json")] if folder else []
+    files = [str(folder / "summary.json"), str(folder / "scenario.toml")] if folder else []
     result = summary(sc, seen, "reference", seed, time.monotonic() - t0, files)
     result.update(
         completed=True,
         interrupted=False,
         ended_by="completed",
+        status=run_status(True, False, result["health"]["verdict"]),
         messages_sent=ref.sent,
         refused_by_dg=ref.refused,
         settling=settling(sc, ref.meas),
     )
     if folder:
         (folder / "summary.json").write_text(json.dumps(result, indent=1))
-    return result
+        (folder / "scenario.toml").write_text(sc.to_toml())
+    return result, ref

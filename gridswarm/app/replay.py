@@ -3,8 +3,10 @@
 ``gridswarm replay RUN.mcap [--rrd OUT.rrd] [--spawn | --web [--web-port P]]``
 
 The recording (application id "gridswarm", recording id = the run) has two timelines: ``sim_time``
-(duration: the MCAP ``publish_time``, i.e. the message's ``t``; ``t_delivered`` for a Delivery;
-interpolated from the Clock messages for liveliness changes) and ``wall`` (timestamp: ``log_time``).
+(duration: the message's ``t``; ``t_delivered`` for a Delivery; interpolated from the Clock
+messages for liveliness changes) and ``wall`` (timestamp: the MCAP ``log_time``, the wall time of
+the put; older recordings: of receipt). The sim time comes from the message, not from the MCAP's
+``publish_time``, so recordings from before ``publish_time`` became the wall time replay as well.
 The per-message logging and the blueprint are gridswarm/app/dashboard.py's. Entities:
 
 * ``dg/<dg>/frequency``, ``voltage``, ``P``, ``Q`` (Meas), ``dg/<dg>/omega_star``, ``E_star`` (the
@@ -44,6 +46,10 @@ viewer binary of rerun_cli is run as a child in its own process group (``--bind 
 that group is stopped on Ctrl-C. The Rerun CLI keeps analytics settings in the XDG directories
 (the tests point them at a temporary folder).
 
+The scenario (the feeder layout, the cost curves, S_base) is the one recorded in the MCAP
+(attachment ``scenario.toml``, bridge/recorder.py), so a replay needs no other file; a recording
+made before the recorder attached it falls back to the file its metadata names.
+
 A truncated MCAP (recorder killed) replays up to its last complete chunk.
 """
 
@@ -79,8 +85,9 @@ from gridswarm.app.dashboard import (
     scenario_links,
 )
 from gridswarm.bridge import messages as M
+from gridswarm.bridge.recorder import SCENARIO_ATTACHMENT, sim_time
 from gridswarm.errors import GridswarmError, InputError
-from gridswarm.scenario import load_scenario
+from gridswarm.scenario import load_scenario, load_scenario_text
 
 logger = logging.getLogger("gridswarm.replay")
 APP_ID = "gridswarm"
@@ -102,9 +109,12 @@ class _Run:
         self.rows: dict[tuple, list] = defaultdict(list)  # (kind, name...) -> [(pub, log, *values)]
         self.stats: list[tuple[int, int, list[M.LinkState]]] = []
         self.bad = 0
+        self.cut: str | None = None  # a recording cut short: how much of it was read
         self.scenario = ""  # the scenario file the run was launched with (the MCAP's metadata)
+        self.scenario_toml = ""  # the scenario as run (attachment scenario.toml; older recordings have none)
 
-    def add(self, topic: str, data: bytes, pub: int, log: int) -> None:
+    def add(self, topic: str, data: bytes, log: int) -> None:  # noqa: C901
+        """One message recorded at wall time ``log`` [ns]; its sim time is its own."""
         parts = topic.split("/")
         if parts[-1] == "alive":
             parts = ["alive"]
@@ -113,6 +123,8 @@ class _Run:
         else:
             return
         try:
+            t = sim_time(data)
+            pub = None if t is None else round(t * 1e9)
             match parts:
                 case ["plant", "meas", dg]:
                     m = M.decode(M.Meas, data)
@@ -165,7 +177,7 @@ class _Run:
                     self.rows["alive",].append(
                         (None, log, f"{who} {'gone' if gone else 'up'}", "WARN" if gone else "INFO")
                     )
-        except (M.BadMessage, msgspec.DecodeError, AttributeError, KeyError):
+        except (M.BadMessage, msgspec.DecodeError, AttributeError, KeyError, ValueError, OverflowError):
             self.bad += 1
 
     def delivered(self, d: M.Delivery, log: int) -> None:
@@ -176,6 +188,10 @@ class _Run:
     def add_metadata(self, metadata: dict) -> None:
         self.run = metadata.get("run") or self.run
         self.scenario = metadata.get("scenario") or self.scenario
+
+    def add_attachment(self, name: str, data: bytes) -> None:
+        if name == SCENARIO_ATTACHMENT:
+            self.scenario_toml = data.decode("utf-8", "replace")
 
     def sim_time_of(self, log: list) -> np.ndarray:
         """Sim time [ns] at wall times ``log`` [ns], interpolated between Clock messages (for
@@ -213,7 +229,7 @@ def _read(mcap_path: Path) -> _Run:
     first broken record."""
     from mcap.exceptions import McapError
     from mcap.reader import make_reader
-    from mcap.records import Channel, Message, Metadata
+    from mcap.records import Attachment, Channel, Message, Metadata
     from mcap.stream_reader import StreamReader
     from zstandard import ZstdError
 
@@ -222,22 +238,28 @@ def _read(mcap_path: Path) -> _Run:
         with open(mcap_path, "rb") as f:
             reader = make_reader(f)
             for _, channel, msg in reader.iter_messages(log_time_order=False):
-                run.add(channel.topic, msg.data, msg.publish_time, msg.log_time)
+                run.add(channel.topic, msg.data, msg.log_time)
             for md in reader.iter_metadata():
                 run.add_metadata(md.metadata)
+            for att in reader.iter_attachments():
+                run.add_attachment(att.name, att.data)
         return run
     except (McapError, ZstdError, ValueError, OSError, struct.error):  # no summary or a damaged file: read linearly
         run = _Run()
     topics: dict[int, str] = {}
+    n = 0
     with open(mcap_path, "rb") as f:
         try:
             for rec in StreamReader(f, validate_crcs=False).records:
                 if isinstance(rec, Channel):
                     topics[rec.id] = rec.topic
                 elif isinstance(rec, Message) and rec.channel_id in topics:
-                    run.add(topics[rec.channel_id], rec.data, rec.publish_time, rec.log_time)
+                    run.add(topics[rec.channel_id], rec.data, rec.log_time)
+                    n += 1
                 elif isinstance(rec, Metadata):
                     run.add_metadata(rec.metadata)
+                elif isinstance(rec, Attachment):
+                    run.add_attachment(rec.name, rec.data)
         except (
             McapError,
             ZstdError,
@@ -246,6 +268,9 @@ def _read(mcap_path: Path) -> _Run:
             struct.error,
         ):  # the incomplete record where the file was cut
             pass
+        size = os.fstat(f.fileno()).st_size
+    t_max = max((r[0] for r in chain(*run.rows.values(), run.stats) if r[0] is not None), default=0)
+    run.cut = f"{n} messages up to t = {t_max * 1e-9:.2f} s read, from a file of {size} bytes"
     return run
 
 
@@ -304,15 +329,19 @@ class _Writer:
         self.rec.set_time("wall", timestamp=np.datetime64(log, "ns"))
 
 
-def _scenario(run: _Run):
-    """The run's scenario, or None (with a warning of what is left out) if it does not load."""
-    if not run.scenario:
+def _scenario(run: _Run, mcap_path: Path):
+    """The run's scenario: the one recorded in the MCAP, else (a recording without it) the file its
+    metadata names; None (with a warning of what is left out) if it does not load."""
+    if not run.scenario_toml and not run.scenario:
         return None
+    origin = f"{mcap_path}:{SCENARIO_ATTACHMENT}" if run.scenario_toml else run.scenario
     try:
+        if run.scenario_toml:
+            return load_scenario_text(run.scenario_toml, origin)
         return load_scenario(run.scenario)
     except GridswarmError as exc:
         logger.warning(
-            "the run's scenario %s does not load (%s): no feeder layout, cost curves or P served", run.scenario, exc
+            "the run's scenario %s does not load (%s): no feeder layout, cost curves or P served", origin, exc
         )
         return None
 
@@ -461,7 +490,7 @@ def _log_sequence(w: _Writer, chart: list) -> None:
     )
 
 
-def _log_all(w: _Writer, run: _Run) -> None:
+def _log_all(w: _Writer, run: _Run) -> None:  # noqa: C901
     w.dash.start(w.rec)
     _log_layers(w, run)
     if run.layers().blackstart:
@@ -608,11 +637,13 @@ def replay(
     run = _read(mcap_path)
     if not run.rows and not run.stats:
         raise InputError(f"{mcap_path}: holds no messages of a gridswarm run")
+    if run.cut:
+        logger.warning("%s is truncated (no summary or footer: the recorder did not finish it): %s", mcap_path, run.cut)
     if run.bad:
         logger.warning("%s: skipped %d messages that do not decode to their key's type", mcap_path, run.bad)
     rec = rr.RecordingStream(APP_ID, recording_id=run.run or mcap_path.stem)
     rec.save(rrd_path)
-    sc = _scenario(run)
+    sc = _scenario(run, mcap_path)
     dash = Dashboard(run.dgs(sc), sc)
     rec.send_blueprint(dash.blueprint(Layers.of(sc) | run.layers()))
     _log_all(_Writer(rec, dash), run)

@@ -3,7 +3,8 @@
 Errors at the end of the run, in pu: the frequency against omega_ref, the spread of m_P P and of
 n_Q Q (the sharing rules of Section 2.7), the |v| spread; messages per link; deadline misses and
 refused set points; the end-to-end lag the roles measured (wall clock, never an input of a law)
-and, in realtime, whether the run was degraded by it.
+and, in realtime, whether the run was degraded by it; the health verdict on the physics
+(gridswarm/app/health.py).
 """
 
 from __future__ import annotations
@@ -13,10 +14,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from gridswarm.agents.dispatch import centralised
+from gridswarm.agents.dispatch import balance_tolerance, centralised
 from gridswarm.agents.sync import SyncState
 from gridswarm.agents.sync_design import close_transient, peak_deviation, sync_time
 from gridswarm.app.blackstart_report import blackstart_summary
+from gridswarm.app.health import HealthWatch
 from gridswarm.bridge import messages as M
 from gridswarm.scenario import Scenario
 
@@ -31,6 +33,7 @@ class Observed:
     deadline_misses: int = 0
     late_max_s: float = 0.0
     refused: int = 0
+    refused_by_dg: dict[str, int] = field(default_factory=dict)  # the same per converter (else the plant's counters)
     meas: dict[str, M.Meas] = field(default_factory=dict)
     links: list[M.LinkState] = field(default_factory=list)
     dispatch: list[M.DispatchStatus] = field(default_factory=list)  # the agents' dispatch progress, in order
@@ -47,6 +50,7 @@ class Observed:
     lost: list[str] = field(default_factory=list)  # the agents (and "dso") whose process died during the run
     counters: dict[str, dict] = field(default_factory=dict)  # "plant/plant", "agent/DG1", ...: the role's counters
     scale: float = 1.0  # realtime: sim seconds per wall second
+    health: HealthWatch | None = None  # fed every measurement (None: nothing was seen)
 
 
 def summary(sc: Scenario, seen: Observed, mode: str, seed: int, wall_s: float, files: list[str]) -> dict:
@@ -73,6 +77,7 @@ def summary(sc: Scenario, seen: Observed, mode: str, seed: int, wall_s: float, f
         late_max_s=seen.late_max_s,
         refused_setpoints=seen.refused,
         **lag_summary(sc, seen, mode),
+        health=health_summary(sc, seen),
         files=files,
         **({"dispatch": dispatch_summary(sc, seen)} if sc.dispatch is not None else {}),
         **({"sync": sync_summary(sc, seen)} if sc.sync is not None else {}),
@@ -110,6 +115,7 @@ def lag_summary(sc: Scenario, seen: Observed, mode: str) -> dict:
     rejected = dict(
         by_agents={dg: c.get("implausible", {}) for dg, c in agents.items()},
         by_bridge=bridge.get("implausible", {}),
+        excess_msgs=bridge.get("excess", {}),
         to_dead=bridge.get("to_dead"),
         stale_meas={dg: c.get("stale") for dg, c in agents.items()},
         setpoints_by_dg=plant.get("refused"),
@@ -117,6 +123,14 @@ def lag_summary(sc: Scenario, seen: Observed, mode: str) -> dict:
     )
     why = degraded_why(sc, seen, lag, plant) if mode == "realtime" else []
     return dict(lag=lag, rejected=rejected, degraded=bool(why), degraded_why=why)
+
+
+def health_summary(sc: Scenario, seen: Observed) -> dict:
+    """``health``: the verdict of the watch on the physics (HealthWatch.verdict); the set points
+    refused for their age (realtime) are the lag's, not the physics'."""
+    watch = seen.health if seen.health is not None else HealthWatch.of(sc)
+    plant = seen.counters.get("plant/plant", {})
+    return watch.verdict(seen.refused - (plant.get("refused_late") or 0), seen.refused_by_dg or plant.get("refused"))
 
 
 def degraded_why(sc: Scenario, seen: Observed, lag: dict, plant: dict) -> list[str]:
@@ -170,30 +184,58 @@ def settling(sc: Scenario, meas: list[list[M.Meas]]) -> dict:
 
 def dispatch_summary(sc: Scenario, seen: Observed) -> dict:
     """The tertiary layer of a run: how many dispatch runs started; of the last one, its iterations,
-    the messages sent in all of them, e_bal = sum P* at the end of the run - sum P* at its start
-    [MW]; the cost of the final operating point (measured P, the costs then in force) against the
-    centralised re-dispatch of the same total ("optimal")."""
+    the messages sent in all of them, its balance (:func:`balance_verdict`); ``not_balanced``: the
+    finished runs whose status is not "balanced"; the cost of the final operating point (measured P,
+    the costs then in force) against the centralised re-dispatch of the same total ("optimal"); and
+    how the hierarchy settles between changes, with one row per run (:func:`between_changes`)."""
     d = sc.dispatch
     base_mw = sc.needs_system().bases.s_va / 1e6
-    runs = max((s.run for s in seen.dispatch), default=-1) + 1
-    last = [s for s in seen.dispatch if s.run == runs - 1]
-    first = {s.src: s for s in reversed(last)}  # each agent's first status of the last run
-    final = {s.src: s for s in last}
+    settled = between_changes(sc, seen)
+    rounds = settled["rounds"]
+    last = rounds[-1] if rounds else dict(balance_verdict(d.names, 0.0, []), run=-1)
+    final = {s.src: s for s in seen.dispatch if s.run == last["run"]}
     costs = d.costs_at(seen.t)
     p = np.array([seen.meas[n].p_f * base_mw if n in seen.meas else np.nan for n in d.names])
     ok = np.isfinite(p).all()
-    done = bool(final) and all(s.done for s in final.values()) and set(final) == set(d.names)
     return dict(
-        runs=runs,
-        completed=done,
+        runs=last["run"] + 1,
+        completed=last["status"] != "running",
         iterations=max((s.k for s in final.values()), default=0),
         messages=sum(s.sent for s in final.values()),
-        e_bal_mw=float(sum(s.p_mw for s in final.values()) - sum(s.p_mw for s in first.values())) if done else None,
+        status=last["status"],
+        balanced=last["status"] == "balanced",
+        demand_mw=last["demand_mw"],
+        e_bal_mw=last["e_bal_mw"],
+        balance_tolerance_mw=balance_tolerance(len(d.names), d.params.eps_p),
+        not_balanced=[r["run"] for r in rounds if r["status"] not in ("balanced", "running")],
         p_star_mw={n: s.p_mw for n, s in final.items()},
         lambda_v={n: s.lam_v for n, s in final.items()},
         final_cost_per_h=float(costs.total_cost(p)) if ok else None,
         optimal_cost_per_h=float(centralised(costs, float(p.sum())).cost_per_h) if ok else None,
-        **between_changes(sc, seen),
+        **settled,
+    )
+
+
+def balance_verdict(names: list[str], tol_mw: float, statuses: list[M.DispatchStatus]) -> dict:
+    """The balance of one dispatch run from its agents' statuses in arrival order: ``demand_mw``, the
+    demand it started from (the sum of the measured P_i the agents started from, P*_i(0) (5.20) in
+    their statuses at k = 0) [MW]; e_bal = sum P* at the end of the run - that demand [MW]; and its
+    ``status``: "balanced" (every agent converged, |e_bal| <= ``tol_mw``), "unbalanced", "not
+    converged" (an agent stopped at k_max), "running" (not done when the plant run ended) or "no
+    start" (an agent's k = 0 status is missing: the demand is unknown)."""
+    first = {s.src: s for s in reversed(statuses)}
+    final = {s.src: s for s in statuses}
+    if set(final) != set(names) or not all(s.done for s in final.values()):
+        return dict(status="running", demand_mw=None, e_bal_mw=None)
+    if any(s.k != 0 for s in first.values()):
+        return dict(status="no start", demand_mw=None, e_bal_mw=None)
+    demand = float(sum(s.p_mw for s in first.values()))
+    e_bal = float(sum(s.p_mw for s in final.values())) - demand
+    balanced = "balanced" if abs(e_bal) <= tol_mw else "unbalanced"
+    return dict(
+        status=balanced if all(s.converged for s in final.values()) else "not converged",
+        demand_mw=demand,
+        e_bal_mw=e_bal,
     )
 
 
@@ -213,8 +255,9 @@ def between_changes(sc: Scenario, seen: Observed) -> dict:
     """How well the hierarchy settles between changes (Section 5.3.2): just before each change, the
     largest frequency error [pu] over the converters and the cost of the operating point against the
     centralised re-dispatch of the same total at the costs then in force (the "Optimal Cost" curve
-    of Figs. 5.8 and 5.10). The worst of each, and the change after which it came."""
-    d, base_mw, omega_ref = sc.dispatch, sc.needs_system().bases.s_va / 1e6, sc.needs_swarm().secondary.omega_ref
+    of Figs. 5.8 and 5.10). The worst of each, and the change after which it came; then, per
+    dispatch run, :func:`dispatch_rounds`."""
+    d, omega_ref = sc.dispatch, sc.needs_swarm().secondary.omega_ref
     worst_f, worst_c = (0.0, None), (0.0, None)
     rows = 0
     times = change_periods(sc)
@@ -224,20 +267,96 @@ def between_changes(sc: Scenario, seen: Observed) -> dict:
             continue
         t = times.get(seq, (seq + 1) * sc.needs_swarm().plant.period_s)
         err = max(abs(meas[n].freq - omega_ref) for n in d.names)
-        p = np.array([meas[n].p_f * base_mw for n in d.names])
-        costs = d.costs_at(t - 1e-6)
-        opt = centralised(costs, float(p.sum())).cost_per_h
-        gap = (costs.total_cost(p) - opt) / opt if opt > 0 else 0.0
+        gap = cost_gap(sc, meas, t)[2]
         worst_f = max(worst_f, (err, t), key=lambda x: x[0])
         worst_c = max(worst_c, (gap, t), key=lambda x: x[0])
         rows += 1
+    rounds = dispatch_rounds(sc, seen)
+    tracked = [r for r in rounds if r["p_tracking_mw"]]
     return dict(
         changes_checked=rows,
         worst_freq_error_before_change_pu=worst_f[0],
         worst_freq_error_before_s=worst_f[1],
         worst_cost_gap_before_change=worst_c[0],
         worst_cost_gap_before_s=worst_c[1],
+        worst_p_tracking_mw={n: max(abs(r["p_tracking_mw"][n]) for r in tracked) for n in d.names} if tracked else None,
+        worst_freq_error_before_dispatch_pu=max(
+            (r["freq_error_before_next_pu"] for r in rounds if r["freq_error_before_next_pu"] is not None), default=None
+        ),
+        rounds=rounds,
     )
+
+
+def cost_gap(sc: Scenario, meas: dict[str, M.Meas], t: float) -> tuple[float, float, float]:
+    """(cost [$/h], optimum [$/h], relative gap) of the measured P at the costs in force at ``t``
+    against the centralised dispatch of the same total."""
+    d, base_mw = sc.dispatch, sc.needs_system().bases.s_va / 1e6
+    p = np.array([meas[n].p_f * base_mw for n in d.names])
+    costs = d.costs_at(t - 1e-6)
+    opt = centralised(costs, float(p.sum())).cost_per_h
+    cost = costs.total_cost(p)
+    return float(cost), float(opt), float((cost - opt) / opt) if opt > 0 else 0.0
+
+
+def dispatch_rounds(sc: Scenario, seen: Observed) -> list[dict]:
+    """The plant-coupled results of Chapter 5, one row per dispatch run ``run``: its balance
+    (:func:`balance_verdict`); when it started and when the last agent was done [s]; the set points
+    P^ref,T_i it handed to the incremental secondary [MW]; then, in the period just before the first
+    change after it is done (a load step, new costs or the next run: the load is still the one the
+    run dispatched, up to a step at its own start), the largest frequency error [pu], each DG's
+    tracking error P_i - P^ref,T_i [MW] (what the secondary shares: the dispatch moves the losses,
+    and a load step at the run's start is not in its total) and the cost against the optimum; and
+    the largest frequency error [pu] just before the next run starts."""
+    d, omega_ref = sc.dispatch, sc.needs_swarm().secondary.omega_ref
+    times = change_periods(sc)
+    before = sorted(
+        (times[q], q) for q in seen.before_change if q in times and set(seen.before_change[q]) == set(d.names)
+    )
+    tol = balance_tolerance(len(d.names), d.params.eps_p)
+    by_run: dict[int, list[M.DispatchStatus]] = {}
+    for s in seen.dispatch:
+        by_run.setdefault(s.run, []).append(s)
+    rows = []
+    for run, statuses in sorted(by_run.items()):
+        first: dict[str, M.DispatchStatus] = {}
+        for s in statuses:
+            if s.done:
+                first.setdefault(s.src, s)
+        t_start = d.start_s + run * d.period_s
+        t_done = max(s.t for s in first.values()) if set(first) == set(d.names) else None
+        check = next(((t, q) for t, q in before if t_done is not None and t > t_done), None)
+        nxt = next((q for t, q in before if abs(t - (t_start + d.period_s)) < 1e-9), None)
+        row: dict = dict(
+            run=run,
+            **balance_verdict(d.names, tol, statuses),
+            t_start_s=t_start,
+            t_done_s=t_done,
+            converged=bool(first) and all(s.converged for s in first.values()),
+            setpoints_mw={n: s.p_mw for n, s in first.items()},
+            checked_at_s=None,
+            freq_error_at_check_pu=None,
+            p_tracking_mw={},
+            cost_per_h=None,
+            optimal_cost_per_h=None,
+            cost_gap=None,
+            freq_error_before_next_pu=None,
+        )
+        if check is not None:
+            meas = seen.before_change[check[1]]
+            base_mw = sc.needs_system().bases.s_va / 1e6
+            cost, opt, gap = cost_gap(sc, meas, check[0])
+            row.update(
+                checked_at_s=check[0],
+                freq_error_at_check_pu=max(abs(m.freq - omega_ref) for m in meas.values()),
+                p_tracking_mw={n: meas[n].p_f * base_mw - first[n].p_mw for n in d.names},
+                cost_per_h=cost,
+                optimal_cost_per_h=opt,
+                cost_gap=gap,
+            )
+        if nxt is not None:
+            row["freq_error_before_next_pu"] = max(abs(m.freq - omega_ref) for m in seen.before_change[nxt].values())
+        rows.append(row)
+    return rows
 
 
 def sync_summary(sc: Scenario, seen: Observed) -> dict:

@@ -426,7 +426,7 @@ def _element_shares(P_col: np.ndarray, names: list[str], kinds: dict) -> dict:
     return dict(sorted(acc.items(), key=lambda kv: -kv[1]))
 
 
-def md_sweep(
+def md_sweep(  # noqa: C901
     scenario,
     m_d_values,
     delay_s: float | None = None,

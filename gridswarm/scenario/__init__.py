@@ -4,13 +4,17 @@ Layer 1 (models and laws): imports the plant model, the agents' laws and the DSO
 their parameter types, never Zenoh, a message type or a process. The file format is documented
 in docs/scenarios.md; every mistake raises :class:`ScenarioError` with file, line and field.
 
-* :mod:`.source`: TOML, ``extends``, shipped names, file positions;
+* :mod:`.source`: TOML, ``extends``, shipped names, overrides (``--set``), file positions;
 * :mod:`.case`: the electrical case ([bases], [network], devices, [[events]], [run]);
-* :mod:`.swarm`: the swarm ([secondary], [links], [plant]).
+* :mod:`.swarm`: the swarm ([secondary], [links], [plant]);
+* :mod:`.health`: the bands a run is judged against ([health]).
+* :mod:`.tomltext`: the resolved scenario written back as TOML (``Scenario.to_toml``).
 """
 
 from __future__ import annotations
 
+import copy
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,7 +22,17 @@ from gridswarm.plant.system import System
 from gridswarm.scenario.blackstart import BlackStartSettings, parse_blackstart
 from gridswarm.scenario.case import EVENT_KINDS, SOLVERS, Event, RunSettings, parse_case
 from gridswarm.scenario.dispatch import DispatchSettings, parse_dispatch
-from gridswarm.scenario.source import SCENARIO_DIR, ScenarioError, Source, extend, read_toml, resolve_scenario
+from gridswarm.scenario.health import HealthSettings, parse_health
+from gridswarm.scenario.source import (
+    SCENARIO_DIR,
+    ScenarioError,
+    Source,
+    extend,
+    inline_tables,
+    overrides_of,
+    read_toml,
+    resolve_scenario,
+)
 from gridswarm.scenario.swarm import LinkChange, LinkParams, Links, PlantSettings, Swarm, parse_swarm
 from gridswarm.scenario.sync import SyncSettings, parse_sync
 
@@ -27,6 +41,7 @@ __all__ = [
     "SCENARIO_DIR",
     "SOLVERS",
     "Event",
+    "HealthSettings",
     "LinkChange",
     "LinkParams",
     "Links",
@@ -36,6 +51,7 @@ __all__ = [
     "ScenarioError",
     "Swarm",
     "load_scenario",
+    "load_scenario_text",
     "resolve_scenario",
 ]
 
@@ -58,6 +74,7 @@ SECTIONS = (
     "sync",
     "dispatch",
     "blackstart",
+    "health",
 )
 
 
@@ -75,6 +92,7 @@ class Scenario:
     dispatch: DispatchSettings | None = None  # [dispatch]: the tertiary layer (Chapter 5)
     sync: SyncSettings | None = None  # [sync]: re-synchronisation with the main grid (Chapter 4)
     blackstart: BlackStartSettings | None = None  # [blackstart]: distributed black start (Chapter 6)
+    health: HealthSettings = HealthSettings()  # [health]: the bands the run is judged against
 
     def needs_system(self) -> System:
         """The electrical system, or a ScenarioError for a file that has none."""
@@ -88,15 +106,52 @@ class Scenario:
             raise self.source.err("the swarm needs grid-forming converters ([gfr])", "")
         return self.swarm
 
+    def to_toml(self) -> str:
+        """The scenario as run: one TOML text, ``extends`` and overrides resolved, its CSV tables
+        written in, its name explicit. It needs no other file, and ``load_scenario_text`` turns it
+        back into the same scenario (what a run records and replays)."""
+        from gridswarm.scenario.tomltext import dumps
 
-def load_scenario(path: str | Path) -> Scenario:
-    """Parse and validate a scenario file (a path or a shipped name such as "ieee69")."""
-    path = resolve_scenario(path)
-    text = path.read_text()
+        raw = inline_tables(self.raw, self.path.parent)
+        raw["case"] = {"name": self.name, **{k: v for k, v in raw.get("case", {}).items() if k != "name"}}
+        return dumps(raw)
+
+
+def load_scenario(scenario: str | Path | Scenario, overrides: Mapping[str, object] | None = None) -> Scenario:
+    """Parse and validate a scenario file (a path or a shipped name such as "ieee69"), or derive one
+    from a loaded ``Scenario``, with ``overrides`` (dotted path -> value, ``{"links.delay_s": 0.05}``)
+    applied after ``extends`` and validated like the file; an error names the override at fault."""
+    if isinstance(scenario, Scenario):
+        if not overrides:
+            return scenario
+        path, src, raw = scenario.path, scenario.source, copy.deepcopy(scenario.raw)
+    else:
+        path = resolve_scenario(scenario)
+        text = path.read_text()
+        raw = read_toml(path, text)
+        src = Source(path, text)
+        if "extends" in raw:
+            raw = extend(src, path, raw)
+    return _parse(path, src, raw, overrides)
+
+
+def load_scenario_text(text: str, origin: str | Path, overrides: Mapping[str, object] | None = None) -> Scenario:
+    """A scenario from its TOML text (e.g. ``Scenario.to_toml``'s); ``origin`` names it in errors,
+    and relative paths in it (``extends``, CSV tables) are taken from its folder."""
+    path = Path(origin)
     raw = read_toml(path, text)
     src = Source(path, text)
     if "extends" in raw:
         raw = extend(src, path, raw)
+    return _parse(path, src, raw, overrides)
+
+
+def _parse(path: Path, src: Source, raw: dict, overrides: Mapping[str, object] | None) -> Scenario:
+    if overrides:
+        changes = overrides_of(overrides)
+        src = src.with_overrides(changes)
+        for o in changes:
+            o.apply(raw)
     for sec, val in raw.items():
         if sec not in SECTIONS:
             if not isinstance(val, dict):
@@ -119,4 +174,5 @@ def load_scenario(path: str | Path) -> Scenario:
         sync=parse_sync(src, raw, agents),
         dispatch=parse_dispatch(src, raw, agents),
         blackstart=parse_blackstart(src, raw, agents, case.system),
+        health=parse_health(src, raw, agents),
     )

@@ -217,7 +217,7 @@ def _steps(src: Source, raw, mode: str) -> tuple[PlanStep, ...]:
     return tuple(out)
 
 
-def parse_blackstart(src: Source, raw: dict, agents: tuple[str, ...], system=None) -> BlackStartSettings | None:
+def parse_blackstart(src: Source, raw: dict, agents: tuple[str, ...], system=None) -> BlackStartSettings | None:  # noqa: C901
     """The [blackstart] section of a scenario whose grid-forming converters are ``agents`` (None
     without one). With ``system`` (the case's electrical system) the plan's switches are checked
     against its lines, and every planned DG must be energised by the end of the plan."""

@@ -9,16 +9,16 @@ file, the line and what is wrong.
 
 from __future__ import annotations
 
-import csv
 import functools
 import math
 from dataclasses import dataclass
 
 import numpy as np
 
+from gridswarm.plant.model import load_scale_error
 from gridswarm.plant.system import AcNetwork, Buck, DcNetwork, GFl, GFr, Loads, MainGrid, SyncGen, System
 from gridswarm.plant.units import Bases
-from gridswarm.scenario.source import ScenarioError, Source
+from gridswarm.scenario.source import ScenarioError, Source, csv_rows
 
 EVENT_KINDS = ("load_scale", "load_set", "breaker", "setpoint", "trip", "load_profile")
 SOLVERS = ("auto", "emt", "reduced", "implicit", "adaptive")
@@ -235,7 +235,7 @@ def _scalars(src: Source, raw: dict, sec: str) -> dict:
     return out
 
 
-def _device(src: Source, raw: dict, sec: str, bases: Bases, bus_of) -> dict | None:
+def _device(src: Source, raw: dict, sec: str, bases: Bases, bus_of) -> dict | None:  # noqa: C901
     """A device section: every key a scalar (all devices) or a list (one per device); SI -> pu."""
     if sec not in raw:
         return None
@@ -313,14 +313,13 @@ _NONNEG = {
 _BOOL = {"true": True, "false": False, "1": True, "0": False, "yes": True, "no": False}
 
 
-def table(src: Source, sec: str, key: str, value, required: list[str], optional: dict) -> dict:
+def table(src: Source, sec: str, key: str, value, required: list[str], optional: dict) -> dict:  # noqa: C901
     """Rows -> column lists. ``optional`` maps column -> default. Numbers are floats unless the
     default is an int/bool/str, in which case that type is parsed."""
     if isinstance(value, str):
         path = (src.path.parent / value).resolve()
         try:
-            with open(path, newline="") as f:
-                rows = [(f"{path}:{i}", r) for i, r in enumerate(csv.DictReader(_nocomment(f)), 2)]
+            rows = [(f"{path}:{no}", r) for no, r in csv_rows(path)]
         except OSError as e:
             raise src.err(f"key '{key}': cannot read CSV {path}: {e.strerror}", sec, key) from None
     else:
@@ -355,14 +354,10 @@ def table(src: Source, sec: str, key: str, value, required: list[str], optional:
     return cols
 
 
-def _nocomment(f):
-    return (line for line in f if line.strip() and not line.lstrip().startswith("#"))
-
-
 # ----------------------------------------------------------------------------------------------
 
 
-def _system(src: Source, raw: dict, name: str, frame: str) -> tuple[System, dict[str, str]]:
+def _system(src: Source, raw: dict, name: str, frame: str) -> tuple[System, dict[str, str]]:  # noqa: C901
     """The per-unit System and the element names (name -> element kind) for the events."""
     b = _scalars(src, raw, "bases")
     for key in b:
@@ -524,6 +519,9 @@ def _loads(src: Source, raw: dict, bases: Bases, net: AcNetwork) -> Loads:
         if conn not in ("series", "parallel"):
             raise ScenarioError(f"{w}: connection {conn!r} is not series or parallel")
         seen.add(bus)
+    for w, p, q in zip(t["_where"], t[pk], t[qk]):
+        if not (math.isfinite(p) and math.isfinite(q)):
+            raise ScenarioError(f"{w}: load {pk} = {p!r}, {qk} = {q!r}: both must be finite numbers")
     n = len(t["bus"])
     return Loads(
         bus=np.asarray([net.bus_index(b) for b in t["bus"]], np.int64),
@@ -584,7 +582,7 @@ def _event_error(src: Source, index: int, msg: str, key: str | None = None) -> S
     return src.err(msg, "events", key, index)
 
 
-def _events(src: Source, raw: dict, names: dict) -> list[Event]:
+def _events(src: Source, raw: dict, names: dict) -> list[Event]:  # noqa: C901
     """[[events]]: t [s], kind, target and the kind's parameters, sorted by time (stable)."""
     evs = raw.get("events", [])
     if not isinstance(evs, list):
@@ -619,8 +617,8 @@ def _events(src: Source, raw: dict, names: dict) -> list[Event]:
         missing = [k for k, (_, req) in spec.items() if req and k not in params]
         if missing or (kind == "setpoint" and not params):
             raise err(f"missing required key '{(missing or ['omega_star or e_star'])[0]}' for a {kind} event")
-        if kind == "load_scale" and params["factor"] < 0:
-            raise err("key 'factor' must be >= 0", "factor")
+        if kind == "load_scale" and (why := load_scale_error(params["factor"])):
+            raise err(f"key 'factor' {why}", "factor")
         if kind == "load_profile":
             loads = [n for n, k in names.items() if k == "load"] if target == "all" else [target]
             out += _load_profile(err, float(t), loads, params, line)
@@ -646,14 +644,17 @@ def _load_profile(err, t0: float, loads: list[str], params: dict, line: int) -> 
     ):
         raise err("key 'points' must be a list of at least two [t, factor] pairs", "points")
     ts, fs = np.array([q[0] for q in pts], float), np.array([q[1] for q in pts], float)
-    if ts[0] != 0 or np.any(np.diff(ts) <= 0) or np.any(fs < 0):
-        raise err("key 'points': times must start at 0 and increase, factors must be >= 0", "points")
+    if ts[0] != 0 or np.any(np.diff(ts) <= 0):
+        raise err("key 'points': times must start at 0 and increase", "points")
+    if why := next(filter(None, map(load_scale_error, fs.tolist())), None):
+        raise err(f"key 'points': every factor {why}", "points")
     every = params["every_s"]
     if not every > 0:
         raise err("key 'every_s' must be > 0", "every_s")
-    steps = np.arange(every, ts[-1] + 0.5 * every, every)
+    # times rounded to 1 ns: 30 x 0.1 is 3.0000000000000004, which a run of 3 s would miss
+    steps = every * np.arange(1, int(ts[-1] / every + 0.5) + 1)
     return [
-        Event(t0 + float(ts_k), "load_scale", name, {"factor": float(np.interp(ts_k, ts, fs))}, line)
+        Event(round(t0 + float(ts_k), 9), "load_scale", name, {"factor": float(np.interp(ts_k, ts, fs))}, line)
         for ts_k in steps
         for name in loads
     ]

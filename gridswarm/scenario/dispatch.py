@@ -5,6 +5,7 @@ secondary that follows its set points (Section 2.8). Format: docs/dispatch.md.
     costs = "data/ed_4dg/costs.csv"   # or an inline array of tables; columns
                                       # name, c_a, c_b, c_c, p_min_mw, p_max_mw (+ optional p0_mw)
     demand_mw = 202.9                 # optional; default: the measured operating point (5.20)
+                                      # (offline: the p0_mw column, else the case's power flow)
     graph = "ring"                    # "ring", "chain" (both directions) or [[src, dst(, a)], ...]
     gamma = "auto"                    # common gain [MW per $/MWh per iteration] or "auto"
     epsilon = 0.008                   # learning gain of the reference algorithm (Yang et al. 2013)
@@ -39,7 +40,9 @@ from gridswarm.agents.dispatch import (
     RefAgent,
     RefPeriodicAgent,
     auto_gamma,
+    balanced_start,
     check_balance,
+    diameter,
     gamma_bounds,
 )
 from gridswarm.agents.graph import CommGraph, chain, ring
@@ -114,7 +117,7 @@ class DispatchSettings:
     epsilon: float  # learning gain of the reference algorithm
     params: EdParams  # stopping rule, k_max, relay sub-rounds
     demand_mw: float | None = None  # None: the measured operating point (5.20)
-    p0_mw: np.ndarray | None = None  # offline initial operating point (costs column p0_mw), None: equal share
+    p0_mw: np.ndarray | None = None  # offline initial operating point (costs column p0_mw), None: see initial_mw
     period_s: float = 100.0  # dispatch period in a plant run [s]
     delays_s: tuple[float, ...] = (0.1,)  # offline link delays [s]
     sample_s: float = 1e-3  # update period T_s of the non-triggered variants [s]
@@ -146,15 +149,17 @@ class DispatchSettings:
     def in_neighbours(self, name: str) -> dict[str, float]:
         return self.graph.in_neighbours(name)
 
-    def initial_mw(self, demand_mw: float | None = None) -> np.ndarray:
-        """The offline operating point P_i(0): the p0_mw column, else an equal share of the demand
-        (equal droops share equally; the thesis gives no values)."""
+    def initial_mw(self) -> np.ndarray:
+        """The offline operating point P_i(0) [MW]: the p0_mw column as given (a measured point: it
+        may lie outside the limits, the agents take it as they would in a plant run), else the equal
+        share of demand_mw projected onto the limits (:func:`balanced_start`: equal droops share
+        equally, and the sum P* that (5.21) keeps is then the demand). A scenario with neither takes
+        its start from its power flow (gridswarm.app.dispatch); here that is a ValueError."""
         if self.p0_mw is not None:
             return np.array(self.p0_mw, float)
-        d = self.demand_mw if demand_mw is None else demand_mw
-        if d is None:
+        if self.demand_mw is None:
             raise ValueError("an offline dispatch run needs demand_mw or a p0_mw column in the costs table")
-        return np.full(self.costs.n, d / self.costs.n)
+        return balanced_start(self.costs, self.demand_mw)
 
     def icost_agent(self, name: str) -> IcostAgent:
         return IcostAgent(name, self.costs.unit(name), self.in_neighbours(name), self.gamma, self.params)
@@ -167,9 +172,10 @@ class DispatchSettings:
             name,
             self.costs.unit(name),
             list(self.in_neighbours(name)),
-            len(self.graph.out_neighbours(name)),
+            self.graph.out_neighbours(name),
             self.epsilon,
             self.params,
+            diameter(self.graph.adjacency()),
         )
 
     def ref_periodic_agent(self, name: str) -> RefPeriodicAgent:
@@ -254,7 +260,7 @@ def _edges(src: Source, sec: str, raw: dict, key: str, names: tuple[str, ...], d
     )
 
 
-def _costs(src: Source, raw: dict, agents: tuple[str, ...]) -> tuple[Costs, np.ndarray | None]:
+def _costs(src: Source, raw: dict, agents: tuple[str, ...]) -> tuple[Costs, np.ndarray | None]:  # noqa: C901
     if "costs" not in raw:
         raise src.err(
             "missing required key 'costs' (a CSV path or an inline array of tables with columns "
@@ -364,7 +370,22 @@ def _random_costs(src: Source, d: dict, costs: Costs, duration_s: float) -> tupl
     return tuple(out)
 
 
-def parse_dispatch(src: Source, raw: dict, agents: tuple[str, ...]) -> DispatchSettings | None:
+def _check_servable(src: Source, costs: Costs, demand: float | None, p0: np.ndarray | None) -> None:
+    """A demand (demand_mw, or the sum of p0_mw) the units cannot serve together: no dispatch can
+    balance it, so it is bad input rather than a run that ends off balance."""
+    total, key = (demand, "demand_mw") if demand is not None else (None if p0 is None else float(p0.sum()), "costs")
+    lo, hi = float(costs.p_min.sum()), float(costs.p_max.sum())
+    if total is not None and not lo - 1e-9 <= total <= hi + 1e-9:
+        what = "demand_mw =" if key == "demand_mw" else "the p0_mw column sums to"
+        raise src.err(
+            f"{what} {total:g} MW, outside what the units can give together: {lo:g} to {hi:g} MW "
+            "(the sums of p_min_mw and p_max_mw)",
+            SEC,
+            key,
+        )
+
+
+def parse_dispatch(src: Source, raw: dict, agents: tuple[str, ...]) -> DispatchSettings | None:  # noqa: C901
     """The [dispatch] section of the (``extends``-resolved) TOML tables ``raw``, or None without one.
     ``agents``: the case's converter names, or () for a file without a network (names then come
     from the costs table)."""
@@ -381,6 +402,8 @@ def parse_dispatch(src: Source, raw: dict, agents: tuple[str, ...]) -> DispatchS
             )
     costs, p0 = _costs(src, d, tuple(agents))
     names = costs.names
+    if len(names) < 2:
+        raise src.err("the costs table has one unit: a consensus dispatch needs two or more", SEC, "costs")
     edges = _edges(src, SEC, d, "graph", names, "ring")
     if not edges and len(names) > 1:
         raise src.err("the dispatch graph has no edges", SEC, "graph")
@@ -429,6 +452,13 @@ def parse_dispatch(src: Source, raw: dict, agents: tuple[str, ...]) -> DispatchS
             "is the measured operating point (5.20); give one of them",
             SEC,
             "demand_mw",
+        )
+    _check_servable(src, costs, demand, p0)
+    if demand is None and p0 is None and not agents:
+        raise src.err(
+            "a dispatch without a network needs demand_mw or a p0_mw column in the costs table "
+            "(there is no power flow to take the demand from)",
+            SEC,
         )
     tol = _num(src, SEC, d, "tolerance", 1e-6)
     rounds = _num(src, SEC, d, "relay_rounds", EdParams.relay_rounds, positive=False, integer=True)

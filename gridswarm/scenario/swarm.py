@@ -210,7 +210,7 @@ def _links(src: Source, raw: dict, agents: tuple[str, ...]) -> Links:
 def _plant(src: Source, raw: dict) -> PlantSettings:
     ranges = ("omega_star_range", "e_star_range")
     limits = ("contactor_dead_pu", "contactor_live_pu", "contactor_sync_pu")
-    keys = {"period_s", "mode", "scale", "profile_every", "stale_periods", "stall_s", *ranges, *limits}
+    keys = {"period_s", "mode", "scale", "profile_every", "stale_periods", "stall_s", "answer_s", *ranges, *limits}
     sec = _Section(src, raw, "plant", keys)
     d = PlantSettings()
     got: dict[str, tuple[float, float]] = {}
@@ -235,6 +235,7 @@ def _plant(src: Source, raw: dict) -> PlantSettings:
         profile_every=sec.get("profile_every", 10, int),
         stale_periods=sec.get("stale_periods", 50, int),
         stall_s=sec.get("stall_s", 30.0, float),
+        answer_s=sec.get("answer_s", d.answer_s, float),
         omega_star_range=got["omega_star_range"],
         e_star_range=got["e_star_range"],
         contactor_dead_pu=sec.get("contactor_dead_pu", d.contactor_dead_pu, float),
@@ -243,7 +244,7 @@ def _plant(src: Source, raw: dict) -> PlantSettings:
     )
     if plant.mode not in MODES:
         raise sec.err(f"mode must be 'lockstep' or 'realtime', got {plant.mode!r}", "mode")
-    for key in ("period_s", "scale", "profile_every", "stale_periods", "stall_s", *limits):
+    for key in ("period_s", "scale", "profile_every", "stale_periods", "stall_s", "answer_s", *limits):
         if not getattr(plant, key) > 0:
             raise sec.err(f"{key} must be > 0, got {getattr(plant, key)!r}", key)
     if not plant.contactor_dead_pu < plant.contactor_live_pu:

@@ -130,7 +130,7 @@ def _setpoints(src: Source, steps) -> tuple[PowerStep, ...]:
     return tuple(sorted(out, key=lambda s: s.after_close_s))
 
 
-def parse_sync(src: Source, raw: dict, agents: tuple[str, ...]) -> SyncSettings | None:
+def parse_sync(src: Source, raw: dict, agents: tuple[str, ...]) -> SyncSettings | None:  # noqa: C901
     """The [sync] section of a scenario whose grid-forming converters are ``agents`` (None without one)."""
     if "sync" not in raw:
         return None

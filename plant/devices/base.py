@@ -36,10 +36,6 @@ class Block:
     def state_names(self) -> list[str]:
         return []
 
-    @property
-    def n_states(self) -> int:
-        return len(self.state_names())
-
     def attach(self, br: Branches, next_node: int, n_bus: int) -> int:
         """Add terminal nodes and branches; returns the next free node index."""
         return next_node
@@ -153,10 +149,6 @@ class RowBlock(Block):
 
     def state_names(self) -> list[str]:
         return [f"{self.names[i]}/{self.rows[k]}" for k, i in zip(*np.nonzero(self.present))]
-
-    @property
-    def n_states(self) -> int:
-        return int(self.present.sum())
 
     def unpack(self, xb: np.ndarray) -> np.ndarray:
         """State vector -> rows x devices table (absent entries zero)."""

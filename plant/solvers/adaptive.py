@@ -20,7 +20,7 @@ from scipy.integrate import solve_ivp
 from gridswarm.errors import RunError
 
 from ..model import Model
-from . import Records
+from . import Records, failure
 
 
 class AdaptiveSolver:
@@ -68,8 +68,14 @@ class AdaptiveSolver:
             atol=self.atol,
             dense_output=nrec > 0,
         )
-        if not sol.success:
-            raise RunError(f"adaptive solver ({self.method}) failed at t = {t0 + sol.t[-1]:.6f} s: {sol.message}")
+        if not sol.success:  # the states named are those that the last rates would move most in h
+            t_fail, x_fail = t0 + sol.t[-1], sol.y[:, -1]
+            with np.errstate(all="ignore"):
+                ahead = x_fail + self.h * m.rhs(t_fail, x_fail)
+            raise RunError(
+                f"adaptive solver ({self.method}) failed at t = {t_fail:.6f} s ({sol.message.rstrip('.')}): "
+                + failure.diverged(m, t_fail, x_fail, ahead)
+            )
         self.stats["steps"] += sol.t.size - 1
         for key in ("nfev", "njev", "nlu"):
             self.stats[key] += int(getattr(sol, key))

@@ -35,6 +35,7 @@ goes to the implicit solver (plant/solvers/implicit.py).
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -48,7 +49,7 @@ from gridswarm.errors import InputError
 from ..devices.gfr import INNER
 from ..devices.gfr import R as ROW
 from ..model import Model, _pairs
-from . import Records
+from . import Records, failure
 
 
 def supports(model: Model) -> str | None:
@@ -216,11 +217,12 @@ def _lu_solve(lu, b, work, out):
 
 
 @njit(cache=True, fastmath=True)
-def _run(n_steps, n_be, h, wb, t0, rec_every, br, lu, caps, src, cv, st, rec):
+def _run(n_steps, n_be, h, wb, t0, rec_every, br, lu, caps, src, cv, st, rec):  # noqa: C901
     """Advance ``n_steps`` steps of size h (the first ``n_be`` are backward-Euler half steps) from
     t0: ``br`` a KernelBranches, ``lu`` a KernelLU, ``caps`` KernelCapacitors, ``src`` KernelSources,
     ``cv`` KernelConverters, ``st`` the KernelState (updated in place) and ``rec`` the KernelRecords
-    (filled every ``rec_every`` steps), each as a plain tuple. Returns (t, number of records)."""
+    (filled every ``rec_every`` steps), each as a plain tuple. Returns (t, number of records, a
+    probe: a sum over the state, not finite once any state is not)."""
     # Each input is unpacked once, in its field order, into locals named after the fields: numba
     # dispatches plain tuples twice as fast as named ones (5 us per call), and a tuple field read
     # inside the loops would take a new reference each time (slower, and a different fast-math
@@ -367,7 +369,8 @@ def _run(n_steps, n_be, h, wb, t0, rec_every, br, lu, caps, src, cv, st, rec):
             rec_xc[nrec] = xc
             rec_sc[nrec] = sc
             nrec += 1
-    return t, nrec
+    z = np.sum(i_br) + np.sum(v_node) + np.sum(i_cap) + np.sum(xc)
+    return t, nrec, np.sum(sc) + z.real + z.imag
 
 
 # ---------------------------------------------------------------------------- Python side
@@ -443,6 +446,7 @@ class EmtSolver:
         self.inner = INNER[: self.ni]
         self.A, self.Be, self.Bo, self.Dw, self.Dwo, self.Dfr, self.Dfro = _inner_matrices(model, self.ni)
         self.t = 0.0
+        self.rewind = failure.Rewind()
         self._build()
         self.load_state(0.0, model.initial_state(polish=False))
         self.advance(0)  # compile (or load from cache) before anything is timed
@@ -611,6 +615,7 @@ class EmtSolver:
         self.hist[:, HIST_DW] = a["omega"] - 1.0
         self.rot = np.exp(1j * a["theta"])
         self.n_be = 2
+        self.rewind.reset()
 
     def state(self) -> np.ndarray:
         """The current state in the model's layout."""
@@ -640,6 +645,7 @@ class EmtSolver:
             if val is not None:
                 new = np.broadcast_to(np.asarray(val, float), (self.sc.shape[0],))
                 self.sc[:, col] = np.where(np.isnan(new), self.sc[:, col], new)
+        self.rewind.reset()
 
     def apply_event(self, kind: str, target: str, params: dict) -> None:
         if kind == "setpoint":
@@ -655,6 +661,7 @@ class EmtSolver:
         same = all(np.array_equal(a, b) for a, b in zip(layout, (self.node_model, self.br_model)))
         if same and np.array_equal(x_new, x):  # no current interrupted: the solver's own state carries over
             self.n_be = 2
+            self.rewind.reset()
         else:
             self.load_state(self.t, x_new)
 
@@ -687,32 +694,55 @@ class EmtSolver:
 
     def advance(self, n_steps: int, record_every: int = 0) -> Records:
         """Advance n_steps of h; returns (times [s], states in the model layout) every
-        ``record_every`` steps."""
-        nrec = n_steps // record_every if record_every else 0
+        ``record_every`` steps. A state that leaves the finite numbers ends the run with a RunError
+        (``failure.Rewind``)."""
+        rec = self._records(n_steps // record_every if record_every else 0)
+        self.rewind.keep(self, n_steps)
+        got = self._kernel(n_steps, max(record_every, 1), rec)
+        if got < 0:
+            raise self.rewind.failure(self)
+        return Records(rec.t[:got], lambda: self._to_x(rec.i_br[:got], rec.xc[:got], rec.sc[:got], rec.v_node[:got]))
+
+    def _records(self, nrec: int) -> KernelRecords:
         nbr, nn, ncv = self.i_br.size, self.v_node.size, self.sc.shape[0]
-        rec = KernelRecords(
+        return KernelRecords(
             np.zeros(nrec),
             np.zeros((nrec, nbr), complex),
             np.zeros((nrec, nn), complex),
             np.zeros((nrec, ncv, self.ni), complex),
             np.zeros((nrec, ncv, N_SC)),
         )
+
+    def _kernel(self, n_steps: int, rec_every: int, rec: KernelRecords) -> int:
+        """n_steps of h in the kernel; the number of records, or -1 if the state is not finite."""
         state = KernelState(self.i_br, self.v_node, self.i_cap, self.xc, self.sc, self.hist, self.rot)
         n_half = self.n_be if n_steps > 0 else 0  # two BE half steps replace the first TR step
-        t, got = _run(
+        t, got, probe = _run(
             n_steps + n_half // 2,
             n_half,
             self.h,
             self.model.omega_b,
             self.t,
-            max(record_every, 1),
+            rec_every,
             *self._kernel_inputs,
             tuple(state),
             tuple(rec),
         )
         self.t = t
         self.n_be = 0
-        return Records(rec.t[:got], lambda: self._to_x(rec.i_br[:got], rec.xc[:got], rec.sc[:got], rec.v_node[:got]))
+        return got if math.isfinite(probe) else -1
+
+    # ------------------------------------------------------------------ replay (failure.Rewind)
+    def snapshot(self) -> tuple:
+        arrays = (self.i_br, self.v_node, self.i_cap, self.xc, self.sc, self.hist, self.rot)
+        return (self.t, self.n_be) + tuple(a.copy() for a in arrays)
+
+    def restore(self, snap: tuple) -> None:
+        self.t, self.n_be = snap[:2]
+        self.i_br, self.v_node, self.i_cap, self.xc, self.sc, self.hist, self.rot = (a.copy() for a in snap[2:])
+
+    def steps(self, n: int) -> bool:
+        return self._kernel(n, 1, self._records(0)) >= 0
 
     def measure(self) -> dict[str, np.ndarray]:
         """Measurements at the current step, from the solver's own arrays (no network solve)."""

@@ -9,6 +9,7 @@ every structural event; classic RK4 with a fixed step, compiled with numba. Unit
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -21,7 +22,7 @@ from gridswarm.errors import InputError
 from ..devices.gfr import R as ROW
 from ..model import Model
 from ..network import incidence
-from . import Records
+from . import Records, failure
 
 
 def supports(model: Model) -> str | None:
@@ -92,7 +93,8 @@ def _deriv(y, t, net, cv, wb, out):
 
 @njit(cache=True)
 def _rk4(n_steps, h, t0, y, net, cv, wb, rec_every, rec_t, rec_y):
-    """Classic RK4 from (t0, y), y updated in place; records every ``rec_every`` steps."""
+    """Classic RK4 from (t0, y), y updated in place; records every ``rec_every`` steps. Returns (t,
+    number of records, a probe: the sum of y, not finite once any state is not)."""
     k1 = np.empty_like(y)
     k2 = np.empty_like(y)
     k3 = np.empty_like(y)
@@ -110,7 +112,7 @@ def _rk4(n_steps, h, t0, y, net, cv, wb, rec_every, rec_t, rec_y):
             rec_t[nrec] = t
             rec_y[nrec] = y
             nrec += 1
-    return t, nrec
+    return t, nrec, np.sum(y)
 
 
 class ReducedSolver:
@@ -121,6 +123,7 @@ class ReducedSolver:
         if why:  # the case asked for a solver that cannot run it
             raise InputError(why)
         self.model, self.gfr, self.h, self.t = model, model.need_gfr(), float(h), 0.0
+        self.rewind = failure.Rewind()
         self._inputs: tuple[tuple, tuple] | None = None  # the kernel's network and converter inputs
         self._build()
         self.load_state(0.0, model.initial_state(polish=False))
@@ -154,6 +157,7 @@ class ReducedSolver:
             self.y[:, col] = full[ROW[row]]
         self.wstar, self.estar = full[ROW["w*"]].copy(), full[ROW["E*"]].copy()
         self._inputs = None
+        self.rewind.reset()
 
     def state(self) -> np.ndarray:
         return self._to_x(self.y[None])[0]
@@ -170,17 +174,37 @@ class ReducedSolver:
         return x
 
     def advance(self, n_steps: int, record_every: int = 0) -> Records:
+        """Advance n_steps of h, recording every ``record_every`` steps. A state that leaves the
+        finite numbers ends the run with a RunError (``failure.Rewind``)."""
         nrec = n_steps // record_every if record_every else 0
         rec_t, rec_y = np.zeros(nrec), np.zeros((nrec,) + self.y.shape)
+        self.rewind.keep(self, n_steps)
+        got = self._kernel(n_steps, record_every, rec_t, rec_y)
+        if got < 0:
+            raise self.rewind.failure(self)
+        return Records(rec_t[:got], lambda: self._to_x(rec_y[:got]))
+
+    def _kernel(self, n_steps: int, record_every: int, rec_t: np.ndarray, rec_y: np.ndarray) -> int:
+        """n_steps of h in the kernel; the number of records, or -1 if the state is not finite."""
         if self._inputs is None:  # plain tuples: numba dispatches them twice as fast as named ones
             p = self.gfr.p
             net = ReducedNetwork(self.Yr, self.vg, self.wg)
             cv = ReducedConverters(p.m_p, p.n_q, p.m_d, p.tau_f, self.wstar, self.estar)
             self._inputs = (tuple(net), tuple(cv))
-        self.t, got = _rk4(
+        self.t, got, probe = _rk4(
             n_steps, self.h, self.t, self.y, *self._inputs, self.model.omega_b, record_every, rec_t, rec_y
         )
-        return Records(rec_t[:got], lambda: self._to_x(rec_y[:got]))
+        return got if math.isfinite(probe) else -1
+
+    # ------------------------------------------------------------------ replay (failure.Rewind)
+    def snapshot(self) -> tuple[float, np.ndarray]:
+        return self.t, self.y.copy()
+
+    def restore(self, snap: tuple[float, np.ndarray]) -> None:
+        self.t, self.y = snap[0], snap[1].copy()
+
+    def steps(self, n: int) -> bool:
+        return self._kernel(n, 0, np.zeros(0), np.zeros((0,) + self.y.shape)) >= 0
 
     def set_setpoints(self, omega_star: ArrayLike | None = None, e_star: ArrayLike | None = None) -> None:
         """Change omega*_i, E*_i [pu] in place (NaN keeps a value)."""
@@ -188,6 +212,7 @@ class ReducedSolver:
             if val is not None:
                 new = np.broadcast_to(np.asarray(val, float), arr.shape)
                 arr[:] = np.where(np.isnan(new), arr, new)
+        self.rewind.reset()
 
     def apply_event(self, kind: str, target: str, params: dict) -> None:
         x, structural = self.model.apply_event(kind, target, params, self.state())

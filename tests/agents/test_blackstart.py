@@ -9,6 +9,7 @@ import math
 import random
 
 import pytest
+
 from gridswarm.agents.blackstart import (
     Announce,
     BlackStartAgent,
@@ -29,7 +30,6 @@ from gridswarm.agents.blackstart import (
     SyncCheckParams,
     SyncController,
 )
-
 from gridswarm.scenario import SCENARIO_DIR, ScenarioError, load_scenario
 
 NAMES = tuple(f"DG{i}" for i in range(1, 8))

@@ -14,6 +14,7 @@ from collections import deque
 
 import numpy as np
 import pytest
+
 from gridswarm.agents import dispatch as ed
 from gridswarm.agents.graph import adjacency, chain, ring
 
@@ -25,26 +26,33 @@ A_RING = adjacency(RING, T51.names)
 DEFAULT = ed.EdParams()
 
 
-def network(costs, edges, gamma, p0, params=DEFAULT, kind="icost", eps=0.008, copies=1):
+def network(costs, edges, gamma, p0, params=DEFAULT, kind="icost", eps=0.008, copies=1, shuffle=None):
     """Run triggered agents with direct FIFO delivery (a test double of the links: the triggered
-    iterates do not depend on delays). Returns (agents, deliveries)."""
+    iterates do not depend on delays), or with ``shuffle`` (a numpy Generator) in a random order
+    of all deliveries pending (any delays). Returns (agents, deliveries)."""
     names = costs.names
     ins = {n: {s: a for s, d, a in edges if d == n} for n in names}
     outs = {n: [d for s, d, _ in edges if s == n] for n in names}
     if kind == "icost":
         agents = {n: ed.IcostAgent(n, costs.unit(n), ins[n], gamma, params) for n in names}
     else:
-        agents = {n: ed.RefAgent(n, costs.unit(n), list(ins[n]), len(outs[n]), eps, params) for n in names}
+        hops = ed.diameter(adjacency(edges, names))
+        agents = {n: ed.RefAgent(n, costs.unit(n), list(ins[n]), outs[n], eps, params, hops) for n in names}
     q = deque()
+
+    def send(src, msgs):
+        q.extend((dst, m) for m in msgs for dst in outs[src])
+
     for n, p in zip(names, p0):
-        q.extend((n, m) for m in agents[n].start(7, p))
+        send(n, agents[n].start(7, p))
     delivered = 0
     while q:
-        src, msg = q.popleft()
-        for dst in outs[src]:
-            delivered += 1
-            for _ in range(copies):
-                q.extend((dst, m) for m in agents[dst].receive(msg))
+        if shuffle is not None:
+            q.rotate(-int(shuffle.integers(len(q))))
+        dst, msg = q.popleft()
+        delivered += 1
+        for _ in range(copies):
+            send(dst, agents[dst].receive(msg))
     return agents, delivered
 
 
@@ -425,10 +433,182 @@ def test_reference_update_is_column_stochastic():
     """y keeps sum y + sum P: shares 1/(1 + out-degree) (the ring: 1/3 everywhere)."""
     assert ed.ref_lambda(3.0, [6.0, 9.0], 0.01, 100.0) == pytest.approx(6.0 + 1.0)
     assert ed.ref_mismatch(1.0, [2.0, 3.0], 0.5) == pytest.approx(5.5)
-    a = ed.RefAgent("DG1", T51.unit("DG1"), ["DG2", "DG4"], 2, 0.008)
+    a = ed.RefAgent("DG1", T51.unit("DG1"), ["DG2", "DG4"], ["DG2", "DG4"], 0.008)
     (m,) = a.start(1, 50.0)
     assert m.lam == pytest.approx(T51.unit("DG1").marginal(50.0)) and m.y_share == 0.0
     assert a.share == pytest.approx(1 / 3)
+
+
+# ---------------------------------------------------------------------------------------------
+# from any start: the demand kept and the optimum reached (seeded random instances)
+
+STARTS = ("balanced", "split", "beyond")
+
+
+def _symmetric_graph(rng, names, kind):
+    """A random connected symmetric graph: a path, a ring with chords, or a random tree (each unit
+    joins an earlier one) with chords."""
+    n = len(names)
+    chords = [tuple(int(v) for v in rng.choice(n, 2, replace=False)) for _ in range(int(rng.integers(0, n)))]
+    pairs = {
+        "path": [(i, i + 1) for i in range(n - 1)],
+        "ring": [(i, (i + 1) % n) for i in range(n)] + chords,
+        "tree": [(int(rng.integers(0, i)), i) for i in range(1, n)] + chords,
+    }[kind]
+    return sorted({e for i, j in pairs for e in ((names[i], names[j], 1.0), (names[j], names[i], 1.0))})
+
+
+def saturating_instance(seed):
+    """(costs, edges, gamma, start, demand): 3-10 units with the ranges of Section 5.3.2, a demand
+    whose optimum has a unit at a limit, a graph of :func:`_symmetric_graph` (by seed), gamma 0.5-2
+    times "auto", and a start with the same total: the balanced start (the equal share within
+    the limits), a random split, or every unit beyond a limit (by seed; both of the latter put
+    units outside [P_min, P_max], as a measured point can be)."""
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(3, 11))
+    names = tuple(f"G{i + 1}" for i in range(n))
+    lo = rng.uniform(0, 10, n)
+    costs = ed.Costs(
+        names, rng.uniform(0.02, 0.04, n), rng.uniform(2, 4, n), np.zeros(n), lo, lo + rng.uniform(10, 80, n)
+    )
+    while True:
+        demand = float(lo.sum() + rng.uniform(0.03, 0.97) * (costs.p_max - lo).sum())
+        if _binding(costs, demand):
+            break
+    edges = _symmetric_graph(rng, names, ("path", "ring", "tree")[seed % 3])
+    gamma = ed.auto_gamma(costs, adjacency(edges, names)) * rng.uniform(0.5, 2.0)
+    start = STARTS[(seed // 3) % 3]
+    if start == "balanced":
+        p0 = ed.balanced_start(costs, demand)
+    elif start == "split":
+        p0 = demand * rng.dirichlet(np.full(n, 0.5)) + rng.normal(0, 10, n)
+    else:
+        p0 = np.where(rng.random(n) < 0.5, lo - rng.uniform(1, 20, n), costs.p_max + rng.uniform(1, 20, n))
+    if start != "balanced":
+        p0 = p0 + (demand - p0.sum()) / n
+    return costs, edges, gamma, p0, demand
+
+
+def _demand_kept_at_the_optimum(costs, p, demand, agents):
+    """Converged, sum P = P_L within n eps_p (balance_tolerance), inside the limits, and the
+    optimum for P_L (KKT (5.4)-(5.5) within the accumulated stopping tolerance, the cost of the
+    centralised bisection and of scipy's QP)."""
+    tol = ed.balance_tolerance(costs.n, DEFAULT.eps_p)
+    cost = ed.centralised(costs, demand).cost_per_h
+    return (
+        all(a.converged for a in agents.values())
+        and abs(p.sum() - demand) <= tol
+        and bool(np.all((p >= costs.p_min) & (p <= costs.p_max)))
+        and ed.is_kkt(costs, p, tol_lam=1e-4)
+        and costs.total_cost(p) == pytest.approx(cost, rel=1e-6)
+        and ed.qp(costs, demand).cost_per_h == pytest.approx(cost, rel=1e-7)
+    )
+
+
+def _projection(target, lo, hi, total):
+    """scipy's min |P - target|^2 on {sum P = total, lo <= P <= hi} (SLSQP)."""
+    from scipy.optimize import minimize
+
+    res = minimize(
+        lambda x: 0.5 * np.sum((x - target) ** 2),
+        np.clip(target, lo, hi),
+        jac=lambda x: x - target,
+        bounds=list(zip(lo, hi)),
+        constraints=[{"type": "eq", "fun": lambda x: x.sum() - total}],
+        method="SLSQP",
+        options={"ftol": 1e-14, "maxiter": 500},
+    )
+    return res.x
+
+
+def test_balanced_start_is_the_projection_of_the_equal_share():
+    """sum = P_L within the limits, and the Euclidean projection of the equal share onto that set
+    (scipy's QP as the independent check)."""
+    for seed in range(40):
+        costs, _, _, _, demand = saturating_instance(seed)
+        p = ed.balanced_start(costs, demand)
+        assert p.sum() == pytest.approx(demand, rel=1e-13) and np.all((p >= costs.p_min) & (p <= costs.p_max))
+        share = np.full(costs.n, demand / costs.n)
+        np.testing.assert_allclose(p, _projection(share, costs.p_min, costs.p_max, demand), atol=1e-6)
+    with pytest.raises(ValueError, match="outside what the units can give"):
+        ed.balanced_start(T51, 321.0)
+
+
+@pytest.mark.parametrize("kind", ["icost", "ref"])
+def test_any_start_keeps_the_demand_at_the_optimum(kind):
+    """Seeded random instances with units bound at P_max and at P_min, starts inside and outside
+    the limits, paths, rings with chords and trees: both triggered algorithms end at the optimum
+    for the demand of the start, sum P within n eps_p of it (before: a start outside the limits
+    was clipped, and that part of the demand was lost)."""
+    bound = set()
+    for seed in (0, 1, 2, 3, 4, 5, 6, 16, 8):  # every graph with every start
+        costs, edges, gamma, p0, demand = saturating_instance(seed)
+        agents, _ = network(costs, edges, gamma, p0, kind=kind)
+        p, _ = final(agents)
+        assert _demand_kept_at_the_optimum(costs, p, demand, agents), seed
+        opt = ed.centralised(costs, demand).p_mw
+        bound |= {"max"} if np.any(opt >= costs.p_max) else set()
+        bound |= {"min"} if np.any(opt <= costs.p_min) else set()
+    assert bound == {"max", "min"}
+
+
+@pytest.mark.parametrize("kind", ["icost", "ref"])
+def test_any_start_same_iterates_in_any_delivery_order(kind):
+    """The result does not depend on the order in which the messages arrive (any link delays):
+    the same P and iterations to the last bit, also for the reference algorithm's stop."""
+    for seed in (1, 4, 16):
+        costs, edges, gamma, p0, _ = saturating_instance(seed)
+        fifo, _ = network(costs, edges, gamma, p0, kind=kind)
+        mixed, _ = network(costs, edges, gamma, p0, kind=kind, shuffle=np.random.default_rng(seed))
+        assert np.array_equal(final(fifo)[0], final(mixed)[0]) and final(fifo)[1] == final(mixed)[1], seed
+
+
+def test_start_beyond_a_limit_with_clip_is_counted():
+    """limits = "clip" (the equations as printed) loses what crosses a limit, the start included:
+    e_bal is exactly minus what the agents clipped."""
+    for seed in (4, 5, 13, 14):
+        costs, edges, gamma, p0, demand = saturating_instance(seed)
+        agents, _ = network(costs, edges, gamma, p0, ed.EdParams(limits="clip", relay_rounds=8))
+        p, _ = final(agents)
+        assert all(a.converged for a in agents.values()) and ed.is_kkt(costs, p, tol_lam=1e-4)
+        assert p.sum() - demand == pytest.approx(-sum(a.clipped_mw for a in agents.values()), abs=1e-5)
+
+
+def test_start_is_reported_as_given():
+    """P*_i(0) is the measured P_i as it is (5.20), also beyond a limit: what an agent reports at
+    k = 0 (its DispatchStatus in a plant run) sums to the demand the run must keep."""
+    a = ed.IcostAgent("DG1", T51.unit("DG1"), {"DG2": 1.0, "DG4": 1.0}, 1.0)
+    a.start(1, 95.0)
+    assert a.result().p_mw == 95.0 and a.result().k == 0 and a.sat == 0
+    a.receive(ed.EdMsg("DG2", 1, 0, 0, 6.0))
+    a.receive(ed.EdMsg("DG4", 1, 0, 0, 6.0))
+    assert a.p == 80.0 and a.sat == 1 and a.carry_mw == pytest.approx(95.0 + 2 * (6.0 - 9.6) - 80.0)
+    r = ed.RefAgent("DG1", T51.unit("DG1"), ["DG2"], ["DG2"], 0.008)
+    (m,) = r.start(1, 95.0)
+    assert r.p == 80.0 and m.lam == pytest.approx(8.4) and m.y_share == pytest.approx(15.0 / 2)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["icost", "ref"])
+def test_any_start_sweep(kind):
+    """200 instances of the kind above (about 15 s of CPU for T. icost, 5 s for T. ref.). Counted,
+    not checked (4 and 2 of them): the instances that (5.24) itself cannot finish in k_max at
+    their gamma (active_set_iterations), and those the reference algorithm does not finish in
+    k_max at epsilon = 0.008 (its own speed: they converge, balanced, with a larger k_max)."""
+    done, slow = 0, []
+    for seed in range(1000, 1200):
+        costs, edges, gamma, p0, demand = saturating_instance(seed)
+        if kind == "icost" and ed.active_set_iterations(costs, adjacency(edges, costs.names), gamma, demand) > 2000:
+            slow.append(seed)
+            continue
+        agents, _ = network(costs, edges, gamma, p0, kind=kind)
+        p, _ = final(agents)
+        if kind == "ref" and not all(a.converged for a in agents.values()):
+            slow.append(seed)
+            continue
+        assert _demand_kept_at_the_optimum(costs, p, demand, agents), seed
+        done += 1
+    assert len(slow) <= 0.03 * done, slow
 
 
 # ---------------------------------------------------------------------------------------------

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+
 from gridswarm.agents import graph
 
 RING = [[0, 1, 0, 1], [1, 0, 1, 0], [0, 1, 0, 1], [1, 0, 1, 0]]  # (2.99)

@@ -12,6 +12,7 @@ from typing import NamedTuple
 
 import numpy as np
 import pytest
+
 from gridswarm.agents import dispatch as ed
 from gridswarm.agents.graph import remove_links_from, ring
 from gridswarm.agents.incremental import IncrementalAgent, IncrementalParams, frequency_modes
@@ -127,9 +128,12 @@ def test_table_2_4_eigenvalues(lost, eigs):
 def test_steady_state_sharing(factor, sharing, expect):
     """A load change away from the dispatch: the leader DG1 restores 1 pu (2.81), the deviations
     are shared as k_i DP_i = const: equally with k_i = m_P ("Default SecC"), by cost with (2.94)-(2.96)
-    (expensive units rise least, fall most)."""
-    agents = make_agents(IncrementalParams(c_p=40.0, c_v=5.0, c_q=40.0, sharing=sharing, s_base_mw=SB))
-    log = simulate(agents, 2.029, 0.008, 30.0, load_at=(1.0, 2.029 * factor, 0.0096))
+    (expensive units rise least, fall most). With the default c_P = 1 /s the frequency comes back
+    with the time constant N / c_P = 4 s of (2.81): within 1e-5 pu 26 s after this 20 % step."""
+    agents = make_agents(IncrementalParams(c_v=5.0, c_q=40.0, sharing=sharing, s_base_mw=SB))
+    log = simulate(agents, 2.029, 0.008, 40.0, load_at=(1.0, 2.029 * factor, 0.0096))
+    dev = np.array([abs(x[1] - 1.0) for x in log])
+    assert dev.max() > 4e-3 and np.all(dev[2700:] < 1e-5)
     t, omega, v, p, q = log[-1]
     assert abs(omega - 1.0) < 1e-6 and abs(v - 1.0) < 1e-6  # frequency and (leader) voltage restored
     np.testing.assert_allclose(p * SB, expect, atol=2e-3)
@@ -142,7 +146,7 @@ def test_cost_based_is_cheaper_than_equal_sharing():
     cost = {}
     for sharing in ("droop", "cost"):
         for f in (0.7, 1.3):
-            agents = make_agents(IncrementalParams(c_p=40.0, sharing=sharing, s_base_mw=SB))
+            agents = make_agents(IncrementalParams(sharing=sharing, s_base_mw=SB))
             p = simulate(agents, 2.029, 0.008, 25.0, load_at=(0.5, 2.029 * f, 0.008))[-1][3]
             cost[sharing, f] = COSTS.total_cost(p * SB)
     for f in (0.7, 1.3):
@@ -151,14 +155,14 @@ def test_cost_based_is_cheaper_than_equal_sharing():
 
 
 def test_delayed_links_still_restore_frequency():
-    """100 ms on every link (Section 2.8.3). With delayed neighbour values the terms (Dw_j - Dw_i)/m_P
+    """100 ms on every link (Section 2.8.3). With delayed neighbour values the terms (Dw_j - Dw_i)
     and k_j DP_j - k_i DP_i no longer cancel in the sum over the agents: they act like a derivative
-    of the frequency error, which bounds the restoration time from below (about 20 s here, whatever
-    c_P) - the frequency still goes back to 1 pu, monotonically."""
-    agents = make_agents(IncrementalParams(c_p=20.0, sharing="cost", s_base_mw=SB))
-    log = simulate(agents, 2.029, 0.008, 60.0, load_at=(1.0, 2.029 * 0.9, 0.008), delay_steps=10)
+    of the frequency error and slow the restoration (27 s to 1e-5 pu after this 10 % step, against
+    23 s without delay) - the frequency still goes back to 1 pu, monotonically."""
+    agents = make_agents(IncrementalParams(sharing="cost", s_base_mw=SB))
+    log = simulate(agents, 2.029, 0.008, 40.0, load_at=(1.0, 2.029 * 0.9, 0.008), delay_steps=10)
     dev = np.array([abs(x[1] - 1.0) for x in log])
-    assert dev[-1] < 1e-4 and np.all(np.diff(dev[3000:]) <= 1e-12)
+    assert np.all(dev[2900:] < 1e-5) and np.all(np.diff(dev[1000:]) <= 1e-12)
     assert log[-1][3].sum() == pytest.approx(2.029 * 0.9, abs=1e-9)
 
 
@@ -167,8 +171,8 @@ def test_limits_and_leader_hand_over():
     passes to the next unsaturated DG (DG2), and the frequency is still restored."""
     small = ed.Costs(NAMES, COSTS.c_a, COSTS.c_b, COSTS.c_c, COSTS.p_min, np.array([60.0, 80, 80, 80]))
     dispatch = ed.centralised(small, 202.9)
-    agents = make_agents(IncrementalParams(c_p=40.0, sharing="droop", s_base_mw=SB), costs=small)
-    log = simulate(agents, 2.029, 0.008, 40.0, load_at=(1.0, 2.029 * 1.2, 0.008), dispatch=dispatch)
+    agents = make_agents(IncrementalParams(sharing="droop", s_base_mw=SB), costs=small)
+    log = simulate(agents, 2.029, 0.008, 60.0, load_at=(1.0, 2.029 * 1.2, 0.008), dispatch=dispatch)
     t, omega, v, p, q = log[-1]
     assert all(a.leader == "DG2" for a in agents) and agents[0].handovers == 1
     assert abs(omega - 1.0) < 1e-6 and abs(v - 1.0) < 1e-3
@@ -183,7 +187,7 @@ def test_limits_and_leader_hand_over():
 def test_reset_and_bumpless_dispatch_update():
     out = {}
     for mode in ("reset", "bumpless"):
-        agents = make_agents(IncrementalParams(c_p=40.0, on_dispatch=mode, s_base_mw=SB))
+        agents = make_agents(IncrementalParams(on_dispatch=mode, s_base_mw=SB))
         simulate(agents, 2.029, 0.008, 5.0, load_at=(0.5, 2.029 * 0.9, 0.008))
         a = agents[1]
         before = a.p_ref_mw
@@ -212,8 +216,9 @@ def test_passive_before_activation_and_bumpless_start():
     assert o.omega_star == pytest.approx(1.03, abs=0.01 * 1.0 * 0.05) and o.e_star == pytest.approx(1.01, abs=1e-3)
 
 
-def test_rate_is_the_thesis_law():
-    """One Euler step of (2.81) for DG2 (follower, in-neighbours DG1, DG3) against the printed law."""
+def test_rate_is_the_law_in_power_units():
+    """One Euler step of (2.81) for DG2 (follower, in-neighbours DG1, DG3) against the law with the
+    whole bracket over m_Pi (agents/incremental.py: the printed form mixes power and frequency)."""
     prm = IncrementalParams(c_p=3.0, sharing="droop", s_base_mw=SB)
     a = make_agents(prm)[1]
     a.set_dispatch(60.0, 6.7)
@@ -226,5 +231,5 @@ def test_rate_is_the_thesis_law():
     ]
     a.step(r._replace(seq=1, t=0.01), nb)
     dw_i, k_dp_i = 0.002, 0.05 * (0.62 - 0.60)
-    law = 3.0 * sum((m.dw - dw_i) / M_P + m.k_dp - k_dp_i for m in nb)  # (2.81), g^w = g^P = 0
+    law = 3.0 / M_P * sum((m.dw - dw_i) + m.k_dp - k_dp_i for m in nb)  # (2.81) in power units, g^w = g^P = 0
     assert (a.dp_ref - dp_ref0) / 0.01 == pytest.approx(law, rel=1e-12)

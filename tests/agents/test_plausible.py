@@ -5,11 +5,11 @@ sender's last good value is kept and its next genuine message is taken."""
 import math
 
 import pytest
+
 from gridswarm.agents import blackstart as B
 from gridswarm.agents.plausible import bounds_of, future, implausible
 from gridswarm.agents.role import AgentCore
 from gridswarm.bridge.messages import Consensus, Delivery, Dispatch, Incremental, Meas
-
 from gridswarm.scenario import load_scenario
 
 

@@ -13,6 +13,7 @@ from pathlib import Path
 import msgspec
 import pytest
 import zenoh
+
 from gridswarm.agents.role import AgentCore
 from gridswarm.bridge.keys import Keys
 from gridswarm.bridge.messages import (
@@ -28,7 +29,6 @@ from gridswarm.bridge.messages import (
     encode,
 )
 from gridswarm.bridge.session import open_session
-
 from gridswarm.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -13,6 +13,7 @@ points change; a message sent at k is delivered at k + delay (in periods).
 
 import numpy as np
 import pytest
+
 from gridswarm.agents.graph import CommGraph
 from gridswarm.agents.secondary import LocalMeas, NeighbourValue, SecondaryAgent, SecondaryParams, consensus_rates
 from gridswarm.bridge.messages import Consensus, Meas

@@ -16,6 +16,7 @@ from typing import NamedTuple
 
 import numpy as np
 import pytest
+
 from gridswarm.agents.secondary import LocalMeas, NeighbourValue, SecondaryAgent, SecondaryParams, consensus_rates
 from gridswarm.agents.sync import (
     ClosingCheck,

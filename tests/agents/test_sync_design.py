@@ -15,6 +15,7 @@ import math
 
 import numpy as np
 import pytest
+
 from gridswarm.agents.sync_design import (
     InfeasibleDesign,
     TwoDGPlant,

@@ -1,6 +1,7 @@
 """Event trigger (2.79), spec 02b 5."""
 
 import pytest
+
 from gridswarm.agents.trigger import EventTrigger, psi
 
 GAINS = dict(v=1e2, w=1e3, p=10.0, q=0.0)

@@ -5,12 +5,11 @@ import threading
 import time
 from pathlib import Path
 
+from gridswarm.app.launcher import Launcher, live_runs
 from gridswarm.bridge import messages as M
 from gridswarm.bridge.keys import Keys
 from gridswarm.bridge.recorder import read_messages
 from gridswarm.bridge.session import open_session
-
-from gridswarm.app.launcher import Launcher, live_runs
 from gridswarm.errors import RunError
 from gridswarm.scenario import SCENARIO_DIR, load_scenario
 
@@ -123,3 +122,31 @@ def fast(tmp_path, step1=6.0, extra=""):
     path = tmp_path / "bs.toml"
     path.write_text(FAST.format(step1=step1) + extra)
     return load_scenario(path)
+
+
+def assert_messages_match_schemas(path) -> dict[str, int]:
+    """Every message of the MCAP ``path`` valid against its channel's JSON Schema (``jsonschema``,
+    the dialect the schema names), every channel with an object schema; messages per schema name."""
+    import json
+
+    import jsonschema
+    from mcap.reader import make_reader
+
+    counts: dict[str, int] = {}
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        validators = {}
+        for sid, schema in summary.schemas.items():
+            doc = json.loads(schema.data)
+            assert doc.get("type") == "object" and "$ref" not in doc, f"{schema.name}: not an object schema"
+            cls = jsonschema.validators.validator_for(doc)
+            cls.check_schema(doc)
+            validators[sid] = cls(doc)
+        for channel in summary.channels.values():
+            assert channel.schema_id in validators, f"{channel.topic}: no schema"
+        for schema, channel, msg in reader.iter_messages(log_time_order=False):
+            errors = list(validators[channel.schema_id].iter_errors(json.loads(msg.data)))
+            assert not errors, f"{channel.topic} at log time {msg.log_time}: {errors[0].message}"
+            counts[schema.name] = counts.get(schema.name, 0) + 1
+    return counts

@@ -4,11 +4,11 @@ import dataclasses
 
 import numpy as np
 import pytest
-from gridswarm.plant.linear.relevance import relevance_on_subspace
 
 from gridswarm.app.analyze import kcl_basis, linear_model, report, restricted_modes
 from gridswarm.app.closed_loop import critical_delay, max_real
 from gridswarm.app.reference import run_reference
+from gridswarm.plant.linear.relevance import relevance_on_subspace
 from gridswarm.scenario import LinkParams, Links, load_scenario, resolve_scenario
 
 # Table 3.3 (case 1, no time-scale separation): the eight states "Rel." keeps.
@@ -62,6 +62,7 @@ def test_69_bus_critical_delay(ieee69):
 
 
 @pytest.mark.slow
+@pytest.mark.extended
 def test_69_bus_critical_delay_falls_to_the_thesis_value_with_faster_loops():
     """c_f = c_v = 7.5 puts the critical delay at the thesis's ~60 ms (scenario fig2_22_gain_7p5), on a
     0.3 Hz mode; the non-linear reference runs decay at 50 ms and grow at 75 ms (Fig. 2.22's pair)."""
@@ -91,6 +92,7 @@ def _restricted(build, model, T):
 
 
 @pytest.mark.slow
+@pytest.mark.extended
 def test_nonlinear_runs_either_side_of_the_critical_delay(ieee69):
     """The lockstep-equivalent reference run: the slow oscillation decays at 0.6 s and grows at 0.8 s."""
     build, model = ieee69
@@ -169,9 +171,8 @@ def test_appendix_a_eigenvalues_from_the_exact_linearisation(case, expected_hz):
 def _relevance_69(scenario: str = "ieee69"):
     """RC of the 69-bus closed loop as in section 3.6: T_d = 0 (Table C.1), inputs the references and
     the bus injections available, outputs frequency, voltage, P, Q of every converter."""
-    from gridswarm.plant.model import Model
-
     from gridswarm.app.closed_loop import closed_loop
+    from gridswarm.plant.model import Model
 
     sc = load_scenario(resolve_scenario(scenario))
     g = sc.system.gfr
@@ -256,10 +257,9 @@ def test_report_input_and_output_selection():
 def test_eigenvalue_sensitivity_to_a_plant_parameter():
     """d lambda / d K_IV of DG1 (the parameter of the Fig. A.12 sweep) on the chapter 3 closed loop, against the
     eigenvalue shift of an actual parameter change."""
+    from gridswarm.app.closed_loop import closed_loop
     from gridswarm.plant.linear.modal import parameter_sensitivity
     from gridswarm.plant.model import Model
-
-    from gridswarm.app.closed_loop import closed_loop
 
     sc = load_scenario(resolve_scenario("ch3_case1"))
     cfg = sc.swarm

@@ -13,13 +13,13 @@ import time
 from pathlib import Path
 
 import pytest
+from swarm_helpers import assert_equal_to_reference, fast, launch, messages, when_running
+
 from gridswarm.agents.blackstart import Announce
+from gridswarm.app.reference import reference_summary, run_reference
 from gridswarm.bridge.links import LinkEmulator
 from gridswarm.bridge.recorder import read_messages
 from gridswarm.bridge.routes import Routes
-from swarm_helpers import assert_equal_to_reference, fast, launch, messages, when_running
-
-from gridswarm.app.reference import reference_summary, run_reference
 
 
 def test_the_first_segment_restores_in_the_reference(tmp_path):

@@ -1,12 +1,17 @@
 """Bad input, as a user types it: one line naming what is wrong, the right exit status, nothing
 started and nothing already recorded lost; legal but suspect cases get a warning."""
 
+import os
+import signal
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import pytest
 
 from gridswarm.app.cli import main, parser
+from gridswarm.scenario import SCENARIO_DIR
 
 CASE = """\
 [bases]
@@ -120,3 +125,108 @@ def test_help_runs_as_a_command():
     """The console entry point and ``python -m gridswarm`` are the same front-end."""
     out = subprocess.run([sys.executable, "-m", "gridswarm", "--help"], capture_output=True, text=True, check=True)
     assert "run" in out.stdout and "replay" in out.stdout
+
+
+def test_output_into_a_closed_pipe_is_no_traceback():
+    """``gridswarm scenarios --json | head -1``: the reader goes away before the output is written
+    (here: before it starts); the command stops quietly with 141, as a shell tool does."""
+    r, w = os.pipe()
+    os.close(r)
+    cmd = [sys.executable, "-m", "gridswarm", "scenarios", "--json"]
+    try:
+        done = subprocess.run(cmd, stdout=w, stderr=subprocess.PIPE, text=True, timeout=60)
+    finally:
+        os.close(w)
+    assert (done.returncode, done.stderr) == (141, "")
+
+
+def gridswarm(*args, timeout=60):
+    return subprocess.run(
+        [sys.executable, "-m", "gridswarm", *map(str, args)], capture_output=True, text=True, timeout=timeout
+    )
+
+
+def _load_case(tmp_path, p: str):
+    path = tmp_path / "load.toml"
+    path.write_text(
+        f'extends = "{SCENARIO_DIR / "default.toml"}"\n[loads]\nunits = "pu"\n'
+        f"table = [{{ bus = 1, p_pu = {p}, q_pu = 0.0 }}]\n"
+    )
+    return path
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "args, word",
+    [
+        (["--seed", "-1"], "--seed must be an integer in [0, 2**63)"),
+        (["--agents-per-process", "0"], "--agents-per-process must be >= 1"),
+        ("nan", "must be finite"),
+        ("1e6", "the power flow did not converge"),
+    ],
+)
+def test_bad_run_input_is_refused_before_anything_starts(tmp_path, args, word):
+    """Nothing is started and no run folder made: one line, exit status 2."""
+    scenario = ["default"] if isinstance(args, list) else [_load_case(tmp_path, args)]
+    out = tmp_path / "run"
+    p = gridswarm("run", *scenario, *(args if isinstance(args, list) else []), "--duration", "1", "--out", out)
+    err = p.stderr.strip().splitlines()
+    assert p.returncode == 2 and len(err) == 1 and word in err[0], p.stderr
+    assert not out.exists()
+
+
+@pytest.mark.slow
+def test_deploy_into_a_folder_it_cannot_write(tmp_path):
+    p = gridswarm("deploy", "default", "--out", "/proc/self/nope")
+    assert p.returncode == 2 and p.stderr.strip().splitlines() == [
+        "gridswarm deploy: error: --out /proc/self/nope: cannot write there (No such file or directory)"
+    ], p.stderr
+
+
+def _interrupt(cmd: list, when) -> subprocess.CompletedProcess:
+    """``cmd`` with SIGINT (a Ctrl-C) once ``when()``; SIGINT as a terminal gives it, not inherited as ignored."""
+    proc = subprocess.Popen(
+        cmd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
+    deadline = time.monotonic() + 30
+    while not when() and time.monotonic() < deadline:
+        time.sleep(0.005)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=60)
+    return subprocess.CompletedProcess(cmd, proc.returncode, out, err)
+
+
+@pytest.mark.slow
+@pytest.mark.zenoh
+def test_ctrl_c_while_the_command_still_loads(tmp_path):
+    t0 = time.monotonic()
+    p = _interrupt(
+        [sys.executable, "-m", "gridswarm", "run", "--out", tmp_path / "run"], lambda: time.monotonic() - t0 > 0.2
+    )
+    assert p.returncode == 130 and "Traceback" not in p.stderr and "interrupted" in p.stderr, p.stderr
+
+
+@pytest.mark.slow
+@pytest.mark.zenoh
+def test_ctrl_c_before_the_recorder_names_no_recording(tmp_path):
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "gridswarm", "run", "--duration", "1", "--out", out]
+    p = _interrupt(cmd, lambda: (out / "logs" / "router.log").exists())
+    assert p.returncode == 130 and "Traceback" not in p.stderr, p.stderr
+    wrote = [line.split("wrote ", 1)[1] for line in p.stdout.splitlines() if "wrote " in line]
+    assert wrote and all(Path(f).exists() for f in wrote), wrote
+
+
+@pytest.mark.slow
+@pytest.mark.zenoh
+def test_the_run_folder_is_this_users_only(tmp_path):
+    """The recording, the logs and the run's credentials: 0700 on the folder (docs/security.md)."""
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "gridswarm", "run", "--duration", "1", "--out", out]
+    p = _interrupt(cmd, lambda: (out / "logs" / "router.log").exists())
+    assert p.returncode == 130, p.stderr
+    assert out.stat().st_mode & 0o777 == 0o700 and (out / ".zenoh").stat().st_mode & 0o777 == 0o700

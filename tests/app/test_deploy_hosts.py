@@ -7,9 +7,9 @@ import stat
 
 import pytest
 import zenoh
-from gridswarm.bridge.session import open_session
 
 from gridswarm.app import deploy
+from gridswarm.bridge.session import open_session
 from gridswarm.errors import InputError, RunError
 from gridswarm.scenario import load_scenario
 

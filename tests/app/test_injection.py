@@ -13,10 +13,11 @@ import threading
 
 import numpy as np
 import pytest
-from gridswarm.bridge import messages as M
 from swarm_helpers import launch, messages, open_as, when_running
 
 from gridswarm.app.reference import run_reference
+from gridswarm.bridge import messages as M
+from gridswarm.bridge.routes import Routes
 from gridswarm.scenario import SCENARIO_DIR, load_scenario
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow, pytest.mark.realtime]
@@ -71,3 +72,23 @@ def test_forged_values_and_periods_are_rejected_where_they_arrive(tmp_path):
     assert np.max(np.abs(got - ls)) < 0.1 * np.max(np.abs(ls - 1.0))
     assert res["lag"]["meas_age_at_agent_s"]["p50"] is not None
     print(res["lag"], rej)
+
+
+def _flood(z, keys, cur):
+    """One valid AgentOut of DG2 (its own credentials) carrying 60 000 consensus messages."""
+    msg = M.Consensus("DG2", 80, 0.8, 1.0, 0.01, 0.01, 1.0)
+    with open_as(cur, "agent-DG2") as dg2:
+        dg2.put(keys.agent_out("DG2"), M.encode(M.AgentOut("DG2", 80, 0.8, [msg] * 60_000)))
+
+
+def test_an_agent_out_carries_no_more_messages_than_the_graph_allows(tmp_path):
+    path = tmp_path / "s.toml"
+    path.write_text(f'extends = "{SCENARIO_DIR / "default.toml"}"\n[run]\nduration = 3.0\n')
+    th = threading.Thread(target=when_running, args=(0.8, _flood), daemon=True)
+    th.start()
+    res = launch(str(path), mode="realtime", scale=1.0, seed=7, out=tmp_path / "rt")
+    th.join(10)
+    from_dg2 = sum(len(ds) for key, ds in messages(tmp_path / "rt" / "run.mcap").items() if "/link/DG2/" in key)
+    assert from_dg2 < 2 * 300 + 100  # (at most) two out-neighbours, a message a period each, and the capped burst
+    cap = Routes(load_scenario(path)).max_msgs("DG2")
+    assert cap < 100 and res["rejected"]["excess_msgs"] == {"DG2": 60_000 - cap}, res["rejected"]

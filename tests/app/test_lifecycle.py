@@ -12,8 +12,9 @@ import time
 
 import psutil
 import pytest
+from mcap.reader import make_reader
 
-from gridswarm.app.launcher import live_runs
+from gridswarm.app.launcher import EXIT_GRACE, live_runs
 from gridswarm.scenario import SCENARIO_DIR
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
@@ -23,7 +24,7 @@ ENDS_WITHIN = 2.5  # [s] from the kill to the launcher's exit (the run ends, chi
 class Run:
     """``gridswarm run SCENARIO`` in the background, with its children found by role verb."""
 
-    def __init__(self, tmp_path, mode="lockstep", duration=60.0, scenario="default"):
+    def __init__(self, tmp_path, mode="lockstep", duration=60.0, scenario="default", extra=()):
         self.out = tmp_path / "run"
         self.proc = subprocess.Popen(
             [
@@ -39,6 +40,7 @@ class Run:
                 str(duration),
                 "--out",
                 str(self.out),
+                *extra,
             ],
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
@@ -93,6 +95,11 @@ def test_a_role_the_run_needs_dies(tmp_path, mode, verb, name):
     assert f"the {name} process ended (killed by SIGKILL)" in summary["ended_by"]
     assert summary["roles"][name]["exit_code"] == -9 and summary["roles"][name]["died_at_s"] is not None
     assert err.strip().splitlines()[-1] == f"gridswarm run: {summary['ended_by']}"
+    if name != "router":  # without the router the others cannot say anything any more
+        # the others end by themselves or on the launcher's SIGTERM, none killed while exiting,
+        # and every agent's last counters ("stopped") reach the summary
+        assert {n: r["exit_code"] for n, r in summary["roles"].items() if r["exit_code"] < 0} == {name: -9}
+        assert len(summary["lag"]["meas_age_at_agent_s"]["per_agent"]) == 7
 
 
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])
@@ -150,10 +157,54 @@ def test_a_frozen_bridge_ends_a_lockstep_run(tmp_path):
     finally:
         bridge.resume() if bridge.is_running() else None
     took = time.monotonic() - t_stop
-    assert 3.0 < took < 3.0 + ENDS_WITHIN + 1.0
+    assert 3.0 < took < 3.0 + ENDS_WITHIN + 1.0 + EXIT_GRACE  # a role that is exiting is waited for, not killed
     assert code == 1 and "the plant process ended (exit status 1)" in summary["ended_by"]
     log = (run.out / "logs" / "plant.log").read_text()
     # without the bridge's Ticks the agents cannot answer (those it ticked before it froze may have);
     # the bridge itself may be a period behind
     who = r"(DG\d+|the bridge's Tick)"
     assert re.search(rf"has waited 3 s for {who}(, {who})*: lockstep cannot go on", log), log
+
+
+@pytest.mark.parametrize("view", [(), ("--view", "web", "--no-view-hold")], ids=["", "view"])
+def test_sigkill_of_the_launcher_leaves_nothing_running(tmp_path, view):
+    """The launcher killed with SIGKILL can stop nobody: every child watches it and stops on its
+    own, the recorder finishing its file (summary and footer); so does the live view's viewer."""
+    run = Run(tmp_path, "lockstep", extra=view)
+    run.wait_running()
+    run.proc.kill()
+    run.proc.communicate(timeout=10)
+    t_kill = time.monotonic()
+    _, alive = psutil.wait_procs(run.children, timeout=10)
+    left = [p.cmdline()[3] for p in alive]
+    for p in alive:
+        p.kill()
+    assert not left, f"still running: {left}"
+    print(f"every child gone {time.monotonic() - t_kill:.2f} s after the launcher's SIGKILL")
+    with open(run.out / "run.mcap", "rb") as f:
+        assert make_reader(f).get_summary().statistics.message_count > 0
+
+
+def test_a_frozen_agent_is_dropped_in_lockstep_and_the_run_goes_on(tmp_path):
+    """SIGSTOP: the agent is still in the run (its liveliness lasts a while) but answers nothing.
+    After [plant] answer_s it is dropped as a dead one is; the summary says so."""
+    scenario = tmp_path / "frozen.toml"
+    scenario.write_text(f'extends = "{SCENARIO_DIR / "default.toml"}"\n[plant]\nanswer_s = 1.5\n')
+    run = Run(tmp_path, "lockstep", duration=6.0, scenario=str(scenario))
+    run.wait_running()
+    agent = run.role("agent", "DG3")
+    agent.suspend()
+    t_stop = time.monotonic()
+    try:
+        code, summary, err = run.finish(timeout=60)
+    finally:
+        agent.resume() if agent.is_running() else None
+    print(f"DG3 frozen; the run ended {time.monotonic() - t_stop:.2f} s later: {summary['ended_by']}")
+    assert code == 0 and summary["completed"], summary["ended_by"]
+    dg3 = summary["roles"]["DG3"]
+    assert re.match(r"no (AgentOut|set point) for period \d+ within 1.5 s", dg3["dropped"]), dg3["dropped"]
+    assert dg3["died_at_s"] is not None and dg3["died_at_s"] < 6.0
+    assert all(r["dropped"] is None for n, r in summary["roles"].items() if n != "DG3")
+    assert "dropped DG3" in err
+    for role in ("plant", "bridge"):  # each stops waiting for it
+        assert "dropped DG3: " in (run.out / "logs" / f"{role}.log").read_text(), role

@@ -9,6 +9,7 @@ XDG directories point at a temp dir (tests/conftest.py), so the Rerun CLI writes
 import io
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -19,14 +20,11 @@ import numpy as np
 import psutil
 import pytest
 from browser import Browser, find_chromium
-from gridswarm.bridge import messages as M
-from gridswarm.bridge.keys import Keys
-from gridswarm.bridge.recorder import read_messages
 from mcap.reader import make_reader
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 from rerun.chunk import RrdReader
-from swarm_helpers import fast, launch
+from swarm_helpers import assert_messages_match_schemas, fast, launch
 
 from gridswarm.app.cli import main
 from gridswarm.app.dashboard import (
@@ -41,6 +39,10 @@ from gridswarm.app.dashboard import (
 )
 from gridswarm.app.launcher import Launcher
 from gridswarm.app.replay import _stop, _viewer_binary, read_rrd_scalars, replay, serve_web
+from gridswarm.bridge import messages as M
+from gridswarm.bridge.keys import Keys
+from gridswarm.bridge.recorder import read_messages
+from gridswarm.bridge.schema import json_schema
 from gridswarm.errors import InputError
 from gridswarm.scenario import SCENARIO_DIR, load_scenario
 
@@ -51,10 +53,12 @@ SLOW_AT = 150  # DG1->DG2 and DG2->DG1 at 50 ms, 20 % loss from this period on (
 WALL0 = 1_700_000_000_000_000_000
 
 
-def _write_mcap(path):
+def _write_mcap(path):  # noqa: C901
     """A 4 s run of three converters: Meas, SetPoint, AgentOut (DG1/DG2 periodic, DG3 event
     triggered), Delivery one period later, Tick, Clock, Profile, LinkStats, LinkTable at each link
-    change, Event, liveliness."""
+    change, Event, liveliness; in the layout of the recordings made before log_time and
+    publish_time both became the wall time of the put (publish_time = sim time, liveliness
+    without a schema), which the replay still reads."""
     keys, rng = Keys(RUN), np.random.default_rng(1)
     with open(path, "wb") as f:
         w = Writer(f, chunk_size=16 * 1024, compression=CompressionType.ZSTD)
@@ -66,7 +70,7 @@ def _write_mcap(path):
             typ = type(msg)
             if typ not in schemas:
                 schemas[typ] = w.register_schema(
-                    typ.__name__, SchemaEncoding.JSONSchema, json.dumps(M.json_schema(typ)).encode()
+                    typ.__name__, SchemaEncoding.JSONSchema, json.dumps(json_schema(typ)).encode()
                 )
             if topic not in channels:
                 channels[topic] = w.register_channel(topic, MessageEncoding.JSON, schemas[typ])
@@ -347,17 +351,26 @@ def test_upper_layer_panels(tmp_path):
     }.items() <= views.items()
 
 
-def test_truncated_mcap_replays(replayed, tmp_path):
+def test_truncated_mcap_replays(replayed, tmp_path, caplog):
     mcap, _ = replayed
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(mcap.read_bytes()[: mcap.stat().st_size // 2])
     rrd = tmp_path / "cut.rrd"
     assert main(["replay", str(cut), "--rrd", str(rrd)]) == 0
+    (said,) = [r.getMessage() for r in caplog.records if "truncated" in r.getMessage()]  # and how much was read
+    assert re.search(
+        rf"is truncated .*: \d+ messages up to t = [\d.]+ s read, from a file of {cut.stat().st_size} bytes", said
+    )
     t, v = read_rrd_scalars(rrd, "dg/DG1/frequency")
     t_ref, v_ref = _mcap_series(mcap, f"gs/{RUN}/plant/meas/DG1", "freq")
     assert 0 < len(t) < PERIODS
     np.testing.assert_array_equal(t, t_ref[: len(t)])
     np.testing.assert_array_equal(v, v_ref[: len(t)])
+    # --repair: a finished copy (the seeking reader needs its summary and footer), replayed alike
+    assert main(["replay", str(cut), "--repair", "--rrd", str(tmp_path / "fixed.rrd")]) == 0
+    with open(tmp_path / "cut.repaired.mcap", "rb") as f:
+        assert make_reader(f).get_summary().statistics.message_count > 0
+    np.testing.assert_array_equal(read_rrd_scalars(tmp_path / "fixed.rrd", "dg/DG1/frequency")[1], v)
 
 
 def _wait_for(url: str) -> None:
@@ -470,6 +483,8 @@ def test_black_start_panels(tmp_path):
     phases, the graph as built and the sequence chart of Fig. 6.5, in a column of their own."""
     res = Launcher(fast(tmp_path), progress=False, out=tmp_path / "run", duration=7.0).run()
     mcap = tmp_path / "run" / "run.mcap"
+    counts = assert_messages_match_schemas(mcap)
+    assert {"BlackStartStatus", "DsoStatus", "AgentOut", "Tick"} <= set(counts)
     rrd = replay(mcap)
     t, closed = read_rrd_scalars(rrd, "blackstart/switches/10-11")
     assert _changes(closed) == [0, 1] and t[np.argmax(closed)] == pytest.approx(0.01)  # first reported closed
@@ -561,6 +576,21 @@ def test_link_set_and_cut_of_a_run_on_the_graph(links_run):
     assert "cut" in labels2
 
 
+@pytest.mark.zenoh
+@pytest.mark.slow
+def test_a_real_run_matches_its_schemas_and_is_stamped_with_wall_time(links_run):
+    """Every message of a real run is valid against its channel's JSON Schema, and the MCAP times
+    are the wall time of the put (log_time = publish_time), the sim time the message's own."""
+    mcap = links_run.with_suffix(".mcap")
+    counts = assert_messages_match_schemas(mcap)
+    wanted = {"Meas", "SetPoint", "AgentOut", "Tick", "Clock", "Profile", "LinkStats", "LinkTable", "Event", "Alive"}
+    assert wanted <= set(counts), f"missing channels: {wanted - set(counts)}"
+    clocks = [(log, pub, d) for topic, log, pub, d in read_messages(mcap) if topic.endswith("/plant/clock")]
+    assert all(log == pub for log, pub, _ in clocks)
+    assert all(0 <= pub - d["wall"] * 1e9 < 1e9 for _, pub, d in clocks)  # put just after its wall stamp
+    assert clocks[-1][2]["t"] == pytest.approx(0.6) and clocks[0][1] > 1.6e18  # not 1970
+
+
 # Where each panel of a run without upper layers sits, as fractions (x0, y0, x1, y1) of the area
 # between the viewer's top bar and its time bar: the blueprint's column and row shares.
 _CONVERTER_ROWS = [(1 + 4 * k) / 13 for k in range(4)]
@@ -650,3 +680,55 @@ def test_dashboard_in_a_real_browser(links_run, tmp_path):
     (tmp_path / "dashboard.png").write_bytes(png)
     print(f"\ndashboard loaded in {time.monotonic() - t0:.0f} s: {tmp_path / 'dashboard.png'}")
     assert not empty, f"empty panels: {empty}; see {tmp_path / 'dashboard.png'}"
+
+
+def _record(path, scenario: str, toml: str, periods: int = 30):
+    """An MCAP as the recorder's writer makes it (bridge/recorder.py), the default case's Meas."""
+    from gridswarm.bridge.recorder import _Writer
+
+    keys = Keys("self-contained")
+    with open(path, "wb") as f:
+        w = _Writer(f, keys, scenario, toml)
+        for k in range(periods):
+            for dg in DGS:
+                m = M.Meas(dg, k, k * TS, 1.0, 1.0, 0.5, 0.1, 0.99, 0.0, 1.0, 1.0, 0.05, 0.1)
+                w.sample(keys.meas(dg), M.encode(m), WALL0 + k * 10**7)
+        w.w.finish()
+
+
+def test_a_replay_needs_no_scenario_file(tmp_path, caplog):
+    """The MCAP carries the scenario as run (after extends and overrides): the replay reads it from
+    there once the user's TOML is gone, also from a file cut short."""
+    from gridswarm.app.replay import _read, _scenario
+
+    mine = tmp_path / "mine.toml"
+    mine.write_text('extends = "default"\n[gfr]\nbus = [1, 11, 21, 31, 41, 51, 69]\n')
+    sc = load_scenario(mine, {"links.delay_s": 0.04})
+    mcap = tmp_path / "run.mcap"
+    _record(mcap, str(mine), sc.to_toml())
+    mine.unlink()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(mcap.read_bytes()[: mcap.stat().st_size * 2 // 3])
+    for path in (mcap, cut):
+        got = _scenario(_read(path), path)
+        assert got.to_toml() == sc.to_toml() and got.swarm.links.default.delay_s == 0.04
+        assert list(got.system.net.bus_ids[got.system.gfr.bus]) == [1, 11, 21, 31, 41, 51, 69]
+        assert node_positions(got.swarm.agents, got) == node_positions(sc.swarm.agents, sc)
+    with caplog.at_level("WARNING", logger="gridswarm.replay"):
+        replay(mcap)
+    assert not caplog.records
+
+
+def test_a_recording_without_its_scenario_falls_back_to_the_file(tmp_path, caplog):
+    """A recording made before the scenario went into it: its metadata names the file, as before."""
+    from gridswarm.app.replay import _read, _scenario
+
+    mine = tmp_path / "mine.toml"
+    mine.write_text('extends = "default"\n[links]\ndelay_s = 0.03\n')
+    mcap = tmp_path / "old.mcap"
+    _record(mcap, str(mine), "")
+    assert _scenario(_read(mcap), mcap).swarm.links.default.delay_s == 0.03
+    mine.unlink()
+    with caplog.at_level("WARNING", logger="gridswarm.replay"):
+        assert _scenario(_read(mcap), mcap) is None
+    assert caplog.records  # a warning of what the replay leaves out

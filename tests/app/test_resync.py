@@ -8,12 +8,14 @@ import math
 import msgspec
 import numpy as np
 import pytest
+
+from gridswarm.agents.sync_design import peak_deviation
+from gridswarm.app.reference import reference_summary, run_reference
 from gridswarm.bridge import messages as M
 from gridswarm.dso.role import DsoCore
 from gridswarm.plant.core import PlantCore
-from gridswarm.plant.role import operate_breaker
-
-from gridswarm.app.reference import reference_summary, run_reference
+from gridswarm.plant.model import Model
+from gridswarm.plant.role import operate_breaker, pcc_message
 from gridswarm.scenario import SCENARIO_DIR, LinkParams, Links, load_scenario
 
 CASE = f"""extends = "{SCENARIO_DIR / "ch4_four_dg.toml"}"
@@ -27,6 +29,7 @@ t_start = {{t_start}}
 pcc_delay_s = 0.01
 [grid]
 theta = {{theta}}
+f_pu = {{f_pu}}
 [run]
 duration = 12.0
 step = 5e-5
@@ -38,9 +41,11 @@ factor = 1.0
 """
 
 
-def case(tmp_path, t_start=2.0, theta_deg=0.0):
+def case(tmp_path, t_start=2.0, theta_deg=0.0, f_pu=1.0):
+    """The 4-DG case of Fig. 4.8 (the island at 49.92 Hz); the grid ``theta_deg`` ahead at t = 0 and
+    at ``f_pu``."""
     path = tmp_path / "sync.toml"
-    path.write_text(CASE.format(t_start=t_start, theta=math.radians(theta_deg)))
+    path.write_text(CASE.format(t_start=t_start, theta=math.radians(theta_deg), f_pu=f_pu))
     return load_scenario(path)
 
 
@@ -58,6 +63,14 @@ def test_the_plant_refuses_an_unsafe_close(tmp_path):
     assert not again.ok and "open already" in again.text
 
 
+def in_sync(t0, t1, period=0.01):
+    """PCC readings of a breaker in synchronism from t0 to t1 [s] (0.06 deg, a slip of 0.5 mHz)."""
+    return [
+        M.Delivery("PCC", "dso", 0, t, t, M.Pcc(t, 1e-3, 1e-5, 0.0, 0.0, False))
+        for t in np.arange(t0, t1 + period / 2, period)
+    ]
+
+
 def test_the_dso_answers_a_retry_without_operating_again(tmp_path):
     sc = case(tmp_path)
     dso, calls = DsoCore(sc), []
@@ -68,12 +81,61 @@ def test_the_dso_answers_a_retry_without_operating_again(tmp_path):
 
     req = M.CloseRequest("DG1", 1, 5.0, "close", "grid", "conditions held 1 s", 0.001, 0.001, 0.0, 1.0)
     d = M.Delivery("DG1", "dso", 500, 5.0, 5.01, req)
-    first = dso.step(501, 5.01, [d], operate).msgs
+    first = dso.step(501, 5.01, in_sync(3.9, 5.0) + [d], operate).msgs
     retry = dso.step(700, 7.0, [d], operate).msgs
     assert first == retry and first[0].ok and len(calls) == 1
-    bad = msgspec.structs.replace(req, id=2, t=7.0, theta_diff=math.radians(20))
-    (no,) = dso.step(702, 7.02, [msgspec.structs.replace(d, msg=bad)], operate).msgs
-    assert not no.ok and "conditions reported do not hold" in no.text and len(calls) == 1
+    bad = msgspec.structs.replace(req, id=2, t=7.0)
+    out = M.Pcc(7.0, math.radians(20), 1e-5, 0.0, 0.0, False)
+    (no,) = dso.step(
+        702, 7.02, [M.Delivery("PCC", "dso", 0, 7.0, 7.0, out), msgspec.structs.replace(d, msg=bad)], operate
+    ).msgs
+    assert not no.ok and "not in synchronism" in no.text and len(calls) == 1
+
+
+def test_the_dso_judges_the_close_on_its_own_pcc_measurement(tmp_path):
+    """A leader that claims synchronism (0.06 deg, held 1 s) while the plant's PCC measurement says
+    30 deg is refused by the DSO itself, which never asks the plant to operate; a DSO with no PCC
+    reading, or only a stale one, refuses as well; with the breaker in synchronism for the hold
+    time it closes, through the plant's own check."""
+    sc = case(tmp_path, theta_deg=30.0)
+    core = PlantCore(sc.system, sc.events, sc.run.step, sc.run.solver, sc.swarm.plant)
+    calls = []
+
+    def operate(cmd):
+        calls.append(cmd)
+        return operate_breaker(core, sc.sync.params, cmd)
+
+    claim = M.CloseRequest("DG1", 1, 0.0, "close", "grid", "conditions held 1 s", 1e-3, 1e-3, 0.0, 1.0)
+    dso = DsoCore(sc)
+    (blind,) = dso.step(0, 0.0, [M.Delivery("DG1", "dso", 0, 0.0, 0.0, claim)], operate).msgs
+    assert not blind.ok and "no PCC measurement" in blind.text
+    pcc = pcc_message(core.pcc())
+    assert abs(math.degrees(pcc.theta_diff) - 30.0) < 1.0
+    req = msgspec.structs.replace(claim, id=2)
+    (no,) = dso.step(
+        1, 0.0, [M.Delivery("PCC", "dso", 0, 0.0, 0.0, pcc), M.Delivery("DG1", "dso", 0, 0.0, 0.0, req)], operate
+    ).msgs
+    assert (
+        not no.ok
+        and "refused by the DSO" in no.text
+        and "not in synchronism" in no.text
+        and "|theta_diff| = 3" in no.text
+    )
+    assert calls == [] and not core.breaker_closed("grid")
+    late = msgspec.structs.replace(claim, id=3, t=2.0)
+    (stale,) = dso.step(200, 2.0, in_sync(0.5, 1.5) + [M.Delivery("DG1", "dso", 0, 2.0, 2.0, late)], operate).msgs
+    assert not stale.ok and "older than" in stale.text and calls == []
+
+    synced = case(tmp_path, f_pu=Model(sc.system).pf.omega)  # the grid in phase, at the island's frequency
+    core = PlantCore(synced.system, synced.events, synced.run.step, synced.run.solver, synced.swarm.plant)
+    dso = DsoCore(synced)
+    readings = []
+    while core.t < 1.05:
+        readings.append(M.Delivery("PCC", "dso", 0, core.t, core.t, pcc_message(core.pcc())))
+        core.advance()
+    ask = msgspec.structs.replace(claim, id=4, t=core.t)
+    (yes,) = dso.step(core.k, core.t, readings + [M.Delivery("DG1", "dso", 0, core.t, core.t, ask)], operate).msgs
+    assert yes.ok and core.breaker_closed("grid") and len(calls) == 1
 
 
 def test_resync_closes_with_a_small_transient(tmp_path):
@@ -104,9 +166,8 @@ def test_lossy_leader_links_still_close_safely(tmp_path):
 @pytest.mark.zenoh
 @pytest.mark.slow
 def test_resync_over_zenoh_equals_the_reference(tmp_path):
-    from gridswarm.bridge.recorder import read_messages
-
     from gridswarm.app.launcher import Launcher
+    from gridswarm.bridge.recorder import read_messages
 
     sc = case(tmp_path)
     res = Launcher(sc, seed=2, out=tmp_path / "run", progress=False, duration=8.0).run()
@@ -125,3 +186,20 @@ def test_resync_over_zenoh_equals_the_reference(tmp_path):
     _, closed = read_rrd_scalars(rrd, "sync/breaker_closed")
     _, state = read_rrd_scalars(rrd, "sync/leader_state")
     assert len(t) == len(ref.pcc) and set(np.unique(state)) >= {1.0, 2.0, 4.0} and closed[-1] == 1.0
+
+
+@pytest.mark.slow
+def test_ieee69_resync_from_the_slip_before_the_secondary():
+    """Section 4.7's timeline on the 69-bus case (about 10 s): the angle across the open switch at
+    30 s is what the island slipped before the secondary restored 50 Hz (31 deg), the switch closes
+    through the DSO within 10 s, and the peak exchange on DG1 is the proportional kick's, 3.0 MW
+    (about 0.1 MW per degree of the starting angle)."""
+    sc = load_scenario("ieee69_sync")
+    ref = run_reference(sc, 40.0)
+    start = next(p for p in ref.pcc if p.t >= 30.0)
+    assert math.degrees(start.theta_diff) == pytest.approx(31.1, abs=0.5)
+    close = next(p.t for p in ref.pcc if p.closed)
+    assert 30.0 < close < 40.0 and not ref.refused_closes
+    t = np.array([ms[0].t for ms in ref.meas])
+    p_mw = np.array([[m.p_f for m in ms] for ms in ref.meas]) * sc.system.bases.s_va / 1e6
+    assert peak_deviation(t, p_mw, 30.0, close) == pytest.approx(3.0, abs=0.2)

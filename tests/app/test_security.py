@@ -17,13 +17,13 @@ import time
 import msgspec
 import pytest
 import zenoh
+
+from gridswarm.app import deploy
+from gridswarm.app.launcher import free_port
 from gridswarm.bridge import messages as M
 from gridswarm.bridge.keys import Keys
 from gridswarm.bridge.recorder import read_messages
 from gridswarm.bridge.session import open_session
-
-from gridswarm.app import deploy
-from gridswarm.app.launcher import free_port
 from gridswarm.errors import RunError
 from gridswarm.scenario import load_scenario
 

@@ -8,11 +8,11 @@ import threading
 
 import numpy as np
 import pytest
-from gridswarm.bridge import messages as M
-from gridswarm.bridge.recorder import read_messages
 from swarm_helpers import assert_equal_to_reference, launch, messages, open_as, when_running
 
 from gridswarm.app.reference import Outage, run_reference
+from gridswarm.bridge import messages as M
+from gridswarm.bridge.recorder import read_messages
 from gridswarm.scenario import SCENARIO_DIR, load_scenario
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
@@ -263,3 +263,30 @@ def test_agents_hosted_together_equal_the_reference(tmp_path):
     assert res["completed"] and set(res["roles"]) >= {"agents-DG1-DG7"}
     ref = run_reference(load_scenario(path), 0.6, seed=3)
     assert assert_equal_to_reference(messages(tmp_path / "run" / "run.mcap"), ref) == 7 * 60
+
+
+def test_a_run_whose_router_port_is_taken_moves_to_another(tmp_path):
+    """Two runs starting at the same moment on one host may pick the same free port: here something
+    else listens on the port the run picked before its router starts. The router cannot listen
+    there, so the run moves to another free port, its own router listening there with the run's
+    new credentials (the launcher's session gets in), not the other's."""
+    import socket
+
+    from gridswarm.app.deploy import _host_port
+    from gridswarm.app.launcher import Launcher, listens
+    from gridswarm.bridge.session import open_session
+
+    launcher = Launcher(load_scenario("ch4_two_dg"), "lockstep", duration=0.1, out=tmp_path / "run", progress=False)
+    picked = _host_port(launcher.dep.listen)[2]
+    try:
+        with socket.socket() as squatter:
+            squatter.bind(("127.0.0.1", picked))
+            squatter.listen()
+            launcher.start_router()
+            (router,) = launcher.children
+            port = _host_port(launcher.endpoint)[2]
+            assert port != picked and listens(router.proc.pid, port)
+            with open_session(launcher.endpoint, path=launcher.dep.client_config("launcher")) as z:
+                assert str(z.zid())
+    finally:
+        launcher.stop_all(clean=False)

@@ -18,9 +18,9 @@ import math
 
 import numpy as np
 import pytest
+
 from gridswarm.agents.sync import SyncGains, SyncParams, sync_gains, sync_pi_state_space
 from gridswarm.agents.sync_design import TwoDGPlant, closed_loop_poles
-
 from gridswarm.app.closed_loop import LinearModel, drive_setpoint, max_real
 from gridswarm.app.sync_analysis import (
     SyncLinear,

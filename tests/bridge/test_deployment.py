@@ -11,11 +11,11 @@ from pathlib import Path
 import pytest
 import yaml
 import zenoh
-from gridswarm.bridge.access import access_control, grants
-from gridswarm.bridge.session import config
 
 from gridswarm.app import deploy
 from gridswarm.app.cli import parser
+from gridswarm.bridge.access import access_control, grants
+from gridswarm.bridge.session import config
 from gridswarm.errors import InputError
 from gridswarm.scenario import load_scenario, resolve_scenario
 

@@ -1,8 +1,8 @@
 """LinkEmulator: delay, jitter, loss, cuts and reproducibility, in sim time (no middleware)."""
 
 import pytest
-from gridswarm.bridge.links import LinkEmulator
 
+from gridswarm.bridge.links import LinkEmulator
 from gridswarm.scenario import LinkParams, Links
 
 EDGES = [("DG1", "DG2", 1.0), ("DG2", "DG3", 1.0), ("DG2", "DG1", 1.0)]

@@ -1,6 +1,7 @@
 """The bridge as a real process over real Zenoh (a router on loopback); the test's own session
 plays the plant and the agents by hand, following the README protocol."""
 
+import re
 import statistics
 import subprocess
 import sys
@@ -9,13 +10,13 @@ import time
 
 import pytest
 import zenoh
+
 from gridswarm.agents.graph import parse_edges
+from gridswarm.app.links import links_command, parse_duration
 from gridswarm.bridge import messages as M
 from gridswarm.bridge.keys import Keys
 from gridswarm.bridge.session import open_session
-
-from gridswarm.app.links import links_command, parse_duration
-from gridswarm.errors import InputError
+from gridswarm.errors import InputError, RunError
 from gridswarm.scenario import SCENARIO_DIR
 
 # 3 converters; DG2 -> DG1 has a 20 ms link, every other link 10 ms (= T_s).
@@ -232,8 +233,24 @@ def test_links_command(scenario, endpoint, session):
             assert not r.ok and word in r.text, r.text
         with pytest.raises(InputError, match="loss"):
             links_command(endpoint, run, "set", [], loss=2.0)
-        r = links_command(endpoint, "nobody", "show", [], timeout=0.5)
-        assert not r.ok and "no bridge" in r.text
+        with pytest.raises(RunError, match="no bridge answered"):
+            links_command(endpoint, "nobody", "show", [], timeout=0.5)
+    finally:
+        stop_proc(proc)
+
+
+@pytest.mark.slow
+@pytest.mark.zenoh
+def test_links_cli_refuses_bad_input(scenario, endpoint, session):
+    """As the user types it: a link that does not exist and an absurd delay are bad input (2)."""
+    run = "admin-cli"
+    proc = start_bridge(scenario, endpoint, run, session)
+    try:
+        cli = [sys.executable, "-m", "gridswarm", "links", "--run", run, "--endpoint", endpoint]
+        for args, word in [(["cut", "1->3"], "is a link"), (["set", "1->2", "--delay", "1e300s"], "at most 60 s")]:
+            p = subprocess.run(cli + args, capture_output=True, text=True, timeout=30)
+            assert p.returncode == 2 and word in p.stderr and "Traceback" not in p.stderr, (args, p.stderr)
+            assert not re.search(r"\d{20}", p.stdout + p.stderr), p.stderr  # no 300-digit echo
     finally:
         stop_proc(proc)
 
@@ -249,7 +266,7 @@ def test_parsers():
     assert [parse_duration(t) for t in ("50ms", "0.05", "10 ms", "2s", "100us")] == pytest.approx(
         [0.05, 0.05, 0.01, 2.0, 1e-4]
     )
-    for bad in ("-1ms", "ten ms", "5 min", ""):
+    for bad in ("-1ms", "ten ms", "5 min", "", "1e300s", "61 s"):
         with pytest.raises(ValueError, match="duration"):
             parse_duration(bad)
 

@@ -9,12 +9,14 @@ import time
 
 import pytest
 import zenoh
-from gridswarm.bridge import messages as M
-from gridswarm.bridge.keys import Keys
-from gridswarm.bridge.recorder import read_messages
-from gridswarm.bridge.session import open_session
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
+
+from gridswarm.bridge import messages as M
+from gridswarm.bridge.keys import Keys
+from gridswarm.bridge.recorder import CLOCK, read_messages, repair
+from gridswarm.bridge.session import open_session
+from gridswarm.errors import RunError
 
 BLOCK = zenoh.CongestionControl.BLOCK
 
@@ -73,18 +75,20 @@ def test_sigterm_gives_finished_file(endpoint, session, tmp_path):
     short = {t.removeprefix(keys.root + "/"): n for t, n in counts.items()}
     assert short.pop("alive") >= 2  # DG1 put and delete (and the recorder's own token)
     assert short.pop("events/agent/DG1") == 20
-    assert short.pop("events/recorder/recorder") == 1  # its own "started"
+    assert short.pop("events/recorder/recorder") == 2  # its own "started", and the garbage counted as malformed
     assert short == {"plant/meas/DG1": 100, "plant/meas/DG2": 100, "plant/clock": 100, "custom/thing": 20, "bad": 1}
     meas_schema = summary.schemas[topics[keys.meas("DG1")].schema_id]
     assert meas_schema.name == "Meas" and meas_schema.encoding == "jsonschema"
     assert "v_pcc" in json.dumps(json.loads(meas_schema.data))
     assert topics[f"{keys.root}/custom/thing"].schema_id == 0 and topics["alive"].message_encoding == "json"
-    assert metadata["run"]["run"] == run and metadata["run"]["clock"] == "publish_time = sim time"
+    assert metadata["run"]["run"] == run and metadata["run"]["clock"] == CLOCK
 
     msgs = list(read_messages(out))
     assert len(msgs) == summary.statistics.message_count
-    clock = [(pub, d) for topic, _, pub, d in msgs if topic == keys.clock]
-    assert [pub for pub, _ in clock] == [round(d["t"] * 1e9) for _, d in clock] and clock[-1][1]["seq"] == 99
+    clock = [(log, pub, d) for topic, log, pub, d in msgs if topic == keys.clock]
+    assert all(log == pub for log, pub, _ in clock) and clock[-1][2]["seq"] == 99
+    # stamped with the put (the Clock's wall is taken just before it), not the sim time t
+    assert all(0 <= pub - d["wall"] * 1e9 < 0.1e9 for _, pub, d in clock)
     alive = [d for topic, _, _, d in msgs if topic == "alive" and d["key"] == keys.alive("agent", "DG1")]
     assert [d["kind"] for d in alive] == ["put", "delete"]
     (bad,) = [d for topic, _, _, d in msgs if topic == "bad"]
@@ -115,6 +119,17 @@ def test_sigkill_leaves_readable_chunks(endpoint, session, tmp_path):
     got = [M.decode(M.Meas, json.dumps(d).encode()) for topic, _, _, d in msgs if topic == keys.meas("DG1")]
     assert 3000 <= len(got) <= 4000
     assert [m.seq for m in got] == list(range(len(got)))
+    # repaired: a finished copy the seeking reader opens, with every message read up to the cut
+    fixed, n = repair(out)
+    assert fixed == tmp_path / "killed.repaired.mcap" and n == len(msgs)
+    with open(fixed, "rb") as f:
+        r = make_reader(f)
+        assert r.get_summary().statistics.message_count == n
+        seqs = [json.loads(m.data)["seq"] for _, _, m in r.iter_messages(topics=[keys.meas("DG1")])]
+    assert seqs == [m.seq for m in got]
+    assert list(read_messages(fixed)) == msgs
+    with pytest.raises(RunError, match="cannot write"):
+        repair(out)  # never overwritten
 
 
 @pytest.mark.zenoh
@@ -129,3 +144,35 @@ def test_an_existing_recording_is_never_overwritten(endpoint, tmp_path):
     )
     assert proc.returncode == 1 and "cannot write the recording" in proc.stderr
     assert out.read_bytes() == b"an earlier run"
+
+
+@pytest.mark.slow
+@pytest.mark.zenoh
+def test_a_time_it_cannot_index_is_malformed_not_fatal(endpoint, session, tmp_path):
+    """Any principal may put its own events: a sim time the recording cannot index (negative, past uint64
+    ns, 1e308, NaN) goes to the bad channel and the malformed count, and the recorder goes on."""
+    run, out = "badtime", tmp_path / "run.mcap"
+    keys = Keys(run)
+    proc = start_recorder(endpoint, run, out, session)
+    try:
+        for t in (-1.0, 2e10, 1e308):
+            session.put(keys.events("viewer", "viewer"), M.encode(M.Event(t, "viewer", "x")), congestion_control=BLOCK)
+        session.put(keys.events("viewer", "viewer"), b'{"t": NaN}', congestion_control=BLOCK)
+        session.put(keys.events("viewer", "viewer"), b'{"t": 1e400}', congestion_control=BLOCK)
+        for k in range(10):
+            session.put(keys.meas("DG1"), M.encode(meas("DG1", k)), congestion_control=BLOCK)
+        time.sleep(0.5)
+        assert proc.poll() is None, "the recorder died of a message"
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(10) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    msgs = list(read_messages(out))
+    bad = [d for topic, _, _, d in msgs if topic == "bad"]
+    assert len(bad) == 5 and {b["key"] for b in bad} == {keys.events("viewer", "viewer")}
+    assert [d["seq"] for topic, _, _, d in msgs if topic == keys.meas("DG1")] == list(range(10))
+    ignored = [
+        d["text"] for topic, _, _, d in msgs if topic == keys.events("recorder", "recorder") and "ignored" in d["text"]
+    ]
+    assert len(ignored) == 5 and ignored[-1].endswith("(#5)") and "outside" in ignored[0]

@@ -7,6 +7,7 @@ import dataclasses
 from typing import NamedTuple
 
 import pytest
+
 from gridswarm.agents.blackstart import (
     BlackStart,
     ConnectDeny,
@@ -18,7 +19,6 @@ from gridswarm.agents.blackstart import (
     StepDone,
 )
 from gridswarm.dso.plan import TABLE_6_3, Dso, DsoParams, DsoState, OpState, Plan, PlanStep
-
 from gridswarm.scenario import load_scenario
 
 DT = 0.05

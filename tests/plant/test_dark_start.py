@@ -9,9 +9,9 @@ import math
 
 import numpy as np
 import pytest
+
 from gridswarm.plant.core import Command, PlantCore
 from gridswarm.plant.model import Model
-
 from gridswarm.scenario import SCENARIO_DIR, ScenarioError, load_scenario
 
 PLAN = ["10-11", "20-21", "30-31", "40-41", "8-51", "60-61"]  # Table 6.3

@@ -13,11 +13,11 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from scipy.integrate import solve_ivp
+
 from gridswarm.plant.devices.gfl import GflBlock
 from gridswarm.plant.model import Model
 from gridswarm.plant.system import GFl
-from scipy.integrate import solve_ivp
-
 from gridswarm.scenario import load_scenario
 
 CASES = ("appA_case1", "appA_case2", "appA_case3")
@@ -235,6 +235,7 @@ def _pulse(t_on=0.5, t_off=1.7):
 
 
 @pytest.mark.slow
+@pytest.mark.extended
 @pytest.mark.parametrize("case", ["appA_case1_exact", "appA_case3_exact"])
 def test_adaptive_solver_follows_the_fixed_step_one(case):
     """The variable-step BDF (restarted at each event, dense output on the record grid) against the
@@ -256,8 +257,9 @@ def test_adaptive_solver_follows_the_fixed_step_one(case):
 def test_nonlinear_and_linearised_responses_to_the_pulse_overlap():
     """Fig. A.4(f) (§A.4.1): the machine frequency after the small load pulse, non-linear (adaptive
     BDF) against the exact linearisation with the load input L2/scale = 0.1 during the pulse."""
-    from gridswarm.plant.simulate import simulate
     from scipy.linalg import expm
+
+    from gridswarm.plant.simulate import simulate
 
     m = Model(_system("appA_case1_exact"))
     x0 = m.initial_state()

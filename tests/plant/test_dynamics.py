@@ -4,10 +4,10 @@ import dataclasses
 
 import numpy as np
 import pytest
+
 from gridswarm.plant import powerflow
 from gridswarm.plant.model import Model
 from gridswarm.plant.simulate import make_solver, simulate
-
 from gridswarm.scenario import Event
 
 STEP = Event(t=0.05, kind="load_scale", target="L61", params={"factor": 1.2}, line=0)
@@ -164,7 +164,6 @@ def test_emt_kron_network_with_a_main_grid(grid_x):
     network as known-voltage transfer branches; an inductive one, closed at 20 ms, turns the network
     dynamic again (the solver leaves the Kron form mid-run). EMT against BDF2."""
     from gridswarm.plant.levels import with_levels
-
     from gridswarm.scenario import load_scenario, resolve_scenario
 
     sc = load_scenario(resolve_scenario("ch4_four_dg"))
@@ -193,7 +192,6 @@ def test_emt_with_virtual_impedance_and_derivative_droop(washout, level):
     model equations, with the quasi-stationary (variant 3) and the washout (variant 4) virtual
     impedance, and as ideal sources behind the virtual impedance (B.13)."""
     from gridswarm.plant.levels import with_levels
-
     from gridswarm.scenario import load_scenario, resolve_scenario
 
     sc = load_scenario(resolve_scenario("ch4_four_dg"))

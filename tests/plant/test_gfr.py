@@ -5,6 +5,7 @@ GFr, common frame at 1 pu, set points held), not thesis numbers."""
 
 import numpy as np
 import pytest
+
 from gridswarm.plant.model import Model
 from gridswarm.plant.system import AcNetwork, GFr, Loads, MainGrid, System
 from gridswarm.plant.units import Bases

@@ -9,11 +9,11 @@ import dataclasses
 
 import numpy as np
 import pytest
+from test_gfr import stiff_bus_system
+
 from gridswarm.plant import levels
 from gridswarm.plant.devices.base import Block
 from gridswarm.plant.model import Model, fd_jacobian
-from test_gfr import stiff_bus_system
-
 from gridswarm.scenario import load_scenario
 
 

@@ -4,6 +4,8 @@ import warnings
 
 import numpy as np
 import pytest
+from scipy.interpolate import pade as scipy_pade
+
 from gridswarm.plant.linear import (
     accumulated_relevance,
     balanced_realization,
@@ -25,7 +27,6 @@ from gridswarm.plant.linear import (
     series_delay,
     truncate,
 )
-from scipy.interpolate import pade as scipy_pade
 
 try:
     import control

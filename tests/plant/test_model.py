@@ -2,10 +2,10 @@
 
 import numpy as np
 import pytest
+
 from gridswarm.plant.levels import reduced, with_levels
 from gridswarm.plant.model import Model
 from gridswarm.plant.simulate import simulate
-
 from gridswarm.scenario import SCENARIO_DIR, load_scenario
 
 

@@ -7,6 +7,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+
 from gridswarm.plant.powerflow import PowerFlowError, converter_loss, report, slack_only, solve
 from gridswarm.plant.system import (
     AcNetwork,
@@ -20,7 +21,6 @@ from gridswarm.plant.system import (
     System,
 )
 from gridswarm.plant.units import Bases
-
 from gridswarm.scenario import SCENARIO_DIR, load_scenario
 
 DATA = SCENARIO_DIR / "data" / "ieee69"  # the CSVs the scenario reads, in ohm and kW at 12.6 kV

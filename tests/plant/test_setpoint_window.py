@@ -2,10 +2,10 @@
 future (seq 2**70) is refused and counted, and the genuine set points that follow still apply."""
 
 import pytest
+
 from gridswarm.bridge.messages import SetPoint
 from gridswarm.plant.core import Command, PlantCore
 from gridswarm.plant.role import PlantRole
-
 from gridswarm.scenario import load_scenario
 
 

@@ -1,14 +1,15 @@
 """The Chapter 4 scenarios: each loads, starts islanded and at rest, and carries the settings of the
 thesis's case (Tables 4.2, 4.3, Sections 4.5.3, 4.6.2, 4.7). Where the thesis gives no value (the grid's
-initial phase, the 69-bus derivative droop) the expected value is the scenario's documented choice."""
+initial phase, the 69-bus start and derivative droop) the expected value is the scenario's documented
+choice."""
 
 import math
 
 import numpy as np
 import pytest
+
 from gridswarm.agents.sync import wrap_angle
 from gridswarm.plant.model import Model
-
 from gridswarm.scenario import SCENARIO_DIR, load_scenario
 
 NEW = ["ch4_two_dg_sync", "ch4_four_dg_sync", "ch4_four_dg_sync_clip", "ch4_lab", "ieee69_sync"]
@@ -45,11 +46,12 @@ def theta_diff_at(sc, model, x0, t):
 
 @pytest.mark.parametrize(
     "name, deg",
-    [("ch4_two_dg_sync", 179.0), ("ch4_four_dg_sync", 179.0), ("ch4_lab", -150.0), ("ieee69_sync", 179.0)],
+    [("ch4_two_dg_sync", 179.0), ("ch4_four_dg_sync", 179.0), ("ch4_lab", -150.0)],
 )
 def test_angle_when_the_synchronisation_starts(name, deg):
     """Table 4.2's initial angle of 180 deg (one degree short of the wrap) at "synchro"; the lab case
-    starts just after a wrap (Fig. 4.14's "jump in the angle before 10 seconds")."""
+    starts just after a wrap (Fig. 4.14's "jump in the angle before 10 seconds"). The 69-bus case
+    chooses no angle: it follows from the slip before the secondary restores 50 Hz."""
     sc = load_scenario(name)
     model = Model(sc.system)
     x0 = model.initial_state()
@@ -109,7 +111,9 @@ def test_ieee69_is_section_4_7():
     assert (step.after_close_s, step.p_g_w) == (10.0, 5.25e6)
     assert sw.links.default.delay_s == 0.01
     assert sw.graph.pinning == {"DG1": 1.0} and sw.secondary.c_v == 1.0  # nominal frequency while islanded
-    assert Model(s).pf.omega == pytest.approx(1.0)
+    # the droop power flow, in phase with the grid at t = 0: the island slips at 49.9914 Hz until the
+    # secondary restores 50 Hz from 10 s
+    assert Model(s).pf.omega * 50 == pytest.approx(49.9914, abs=1e-4) and s.grid.theta[0] == 0.0
     assert s.gfr.m_d[0] / s.bases.s_va == pytest.approx(1e-9)
 
 
@@ -120,6 +124,7 @@ def test_ch4_files_cite_the_thesis_not_the_spec():
 
 
 @pytest.mark.slow
+@pytest.mark.extended
 def test_fig_4_8_sequence_in_the_reference_run():
     """Fig. 4.8 as the in-process reference runs it: below 50 Hz before "synchro" (10 s), "Close 1" at
     about 20 s with a negligible P transient, the clipped PI (4.28) closing later ("Close 2"; with our

@@ -5,10 +5,10 @@ solved voltages, KCL at every AC bus, the DC link with the loss law (2.97), and 
 
 import numpy as np
 import pytest
-from gridswarm.plant import powerflow
-from gridswarm.plant.model import Model
 
 from gridswarm.app.analyze import kcl_basis, linear_model
+from gridswarm.plant import powerflow
+from gridswarm.plant.model import Model
 from gridswarm.scenario import load_scenario
 
 RING_5_28 = np.array([[0, 1, 0, 1], [1, 0, 1, 0], [0, 1, 0, 1], [1, 0, 1, 0]])  # (2.99) = (5.28)

@@ -4,10 +4,10 @@ shipped ieee69x10 its output, its power flow, the plant-scaling bench in a reduc
 
 import numpy as np
 import pytest
-from gridswarm.agents.graph import tracks_reference
-from gridswarm.plant import powerflow
 
+from gridswarm.agents.graph import tracks_reference
 from gridswarm.app import bench
+from gridswarm.plant import powerflow
 from gridswarm.scenario import SCENARIO_DIR, load_scenario
 from gridswarm.scenario import feeders as fd
 

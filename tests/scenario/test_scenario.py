@@ -106,7 +106,9 @@ def test_good_minimal(tmp_path):
         ("bus = 1\n", "bus = 7\n", 14, ["bus 7", "not in the network"]),
         ('kind = "load_scale"', 'kind = "explode"', 25, ["unknown event kind", "explode"]),
         ('target = "L2"', 'target = "L9"', 26, ["'L9'", "not an element"]),
-        ("factor = 1.1", "factor = -1.0", 27, ["'factor'", ">= 0"]),
+        ("factor = 1.1", "factor = -1.0", 27, ["'factor'", "> 0"]),
+        ("factor = 1.1", "factor = 0.0", 27, ["'factor'", "> 0", "load_set"]),  # the model refuses it mid-run
+        ("factor = 1.1", "factor = nan", 27, ["'factor'", "finite"]),
         ("factor = 1.1", "gain = 1.1", 27, ["unknown key", "gain"]),
         ("l_s = 0.05", "l_s = 0.0", 18, ["'l_s'", "> 0"]),
         ("v_v = 1e3", "v_v = -1e3", 3, ["'v_v'", "> 0"]),
@@ -122,6 +124,33 @@ def test_malformed(tmp_path, old, new, line, words):
     assert f"{p}:{line}:" in msg, msg
     for w in words:
         assert w in msg, msg
+
+
+@pytest.mark.parametrize(
+    "points, words", [("[[0.0, 1.0], [10.0, 0.0]]", "every factor"), ("[[1.0, 1.0], [2.0, 1.0]]", "start at 0")]
+)
+def test_malformed_load_profile(tmp_path, points, words):
+    text = GOOD.replace('kind = "load_scale"', 'kind = "load_profile"').replace(
+        "factor = 1.1", f"every_s = 1.0\npoints = {points}"
+    )
+    with pytest.raises(ScenarioError, match=words):
+        load_scenario(_write(tmp_path, text))
+
+
+def test_load_profile_steps_fall_on_their_times(tmp_path):
+    """Steps every 0.1 s, from t = 0.2 s for 3 s: the last at 3.2 s (not 3.2000000000000006)."""
+    text = (
+        GOOD.replace("t = 0.1", "t = 0.2")
+        .replace('kind = "load_scale"', 'kind = "load_profile"')
+        .replace("factor = 1.1", "every_s = 0.1\npoints = [[0.0, 1.0], [3.0, 0.4]]")
+    )
+    ev = load_scenario(_write(tmp_path, text)).events
+    assert (
+        len(ev) == 30
+        and [e.t for e in ev[:3]] == [0.3, 0.4, 0.5]
+        and ev[-1].t == 3.2
+        and ev[-1].params["factor"] == pytest.approx(0.4)
+    )
 
 
 def test_bad_impedance_and_csv_rows(tmp_path):

@@ -2,20 +2,20 @@
 
 The DSO decides the order of the grid actions (closings of controllable line switches, ``dso.plan``);
 the DGs decide among themselves which energised DG starts next, synchronise it and grow the
-communication graph used by the consensus secondary control (Figure 6.1). This module holds, for one
-DG, everything Algorithms 1-3 need, plus an offline discrete-event harness that runs the whole
-procedure without the plant:
+communication graph used by the consensus secondary control (Figure 6.1). This module holds one
+DG's protocol agent, :class:`BlackStartAgent`: the state of Algorithms 2 (follower) and 3 (leader),
+stepped once per control period with the DG's own measurements, the messages it received and the
+time. Its parts live beside it:
 
-* the messages: the thesis's DG-to-DG types 0-8 (Section 6.3), our type 9 (a selection round's
-  result, sent up to the leader) and type 10 (a grid action was done: run a round), and the DSO-leader
-  messages D1-D6 (Figure 6.1 implies them; their names and fields are our reconstruction);
-* :class:`SteadyStateDetector`: the end-of-transient test (6.1) with a hold window;
-* :class:`SyncController`: the synchronisation PIs (6.4)-(6.5) and the closing check (6.6);
-* :class:`BlackStartAgent`: the per-DG state of Algorithms 2 (follower) and 3 (leader), stepped once
-  per control period with the DG's own measurements, the messages it received and the time;
-* :class:`Feeder` and :class:`Harness`: the switch topology and an energisation model (a bus is live
-  when closed line switches join it to a running converter whose contactor is closed), per-link
-  delays, losses, agent deaths and DSO restarts.
+* the messages (types 0-10, D1-D6): :mod:`gridswarm.agents.blackstart_messages`;
+* the end-of-transient test (6.1) and the synchronisation PIs and closing check (6.4)-(6.6):
+  :mod:`gridswarm.agents.blackstart_detectors`;
+* the switch topology and its energisation: :mod:`gridswarm.dso.feeder`;
+* the offline discrete-event harness that runs the whole procedure without the plant:
+  :mod:`gridswarm.app.blackstart_harness`.
+
+The agent's period work depends on its :class:`Phase` (Algorithm 1): one handler per phase, chosen
+from a table; the messages are handled by one method per type, chosen the same way.
 
 Units: voltages in pu of the case's V_base (power-invariant dq magnitude, so 1 pu at nominal line
 voltage), frequencies in pu of omega_base, angles in rad in a frame common to both sides of the
@@ -38,247 +38,51 @@ answer the first follower's round never ends, so in both modes the leader answer
 candidate of its own).
 
 Layer 1: no middleware, no process; the agent needs nothing but its own measurements, the messages
-it receives and the time. The DSO is :mod:`gridswarm.dso.plan`; the harness takes it structurally.
+it receives and the time.
 """
 
 from __future__ import annotations
 
 import math
-import random
-from collections import Counter, deque
+from collections import Counter
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from enum import IntEnum
 from typing import NamedTuple, Protocol
 
-from msgspec import Struct
 from msgspec.structs import replace
 
-from gridswarm.agents.sync import pi_law, wrap_angle
-
-_T_EPS = 1e-9  # [s] tolerance on time comparisons for t = k T_s in floating point
-BROADCAST = 0  # destination 0: every neighbour whose link is up (Section 6.3, footnote)
-NOBODY = 0  # "none" in following, sending, best_id
-DSO_ID = -1  # the DSO as a message endpoint (harness logs, loss hooks)
-
-
-# ----------------------------------------------------------------------------------------------
-# Messages. DG-to-DG messages share a header:
-#   src     sender of this hop (agent ID)
-#   dst     receiver of this hop (agent ID; 0 = broadcast to every neighbour with an up link)
-#   origin  the agent that wrote the message (differs from src once forwarded)
-#   seq     origin's message counter; (origin, seq) identifies a message (duplicate suppression)
-#   t       time the origin wrote it [s]
-# ``MTYPE`` is the thesis's message type, ``LABEL`` the name used in the counters and logs.
-
-
-class Hop(Struct, frozen=True, tag=True):
-    """The header every DG-to-DG message starts with (above); each type adds its payload. Tagged by
-    the type's class name on the wire."""
-
-    src: int
-    dst: int
-    origin: int
-    seq: int
-    t: float
-
-
-class Announce(Hop):
-    """Type 0 broadcast: "a new DG" (Section 6.3). Sent as soon as v_PCC > 0.5 pu and, in the
-    hardened protocol, every T_rb while the sender is not attached (H2)."""
-
-    capacity_pu: float  # available active-power capacity C_i [pu of S_base]
-    candidate: bool  # powered, not started, not connected, C_i > 0 (a start-up candidate once attached)
-    rooted: bool  # the sender's chain of "following" ends at the leader
-    orphan_s: float  # how long the sender has been powered without being attached [s] (H8)
-    MTYPE = 0
-    LABEL = "0b"
-
-
-class ControlData(Hop):
-    """Type 0 unicast: secondary-control data from j to its follower i (a_ij = 1), Section 6.3 and
-    (2.68)-(2.76). A DG that is not connected relays its in-neighbour's values unchanged (our
-    reconstruction, so that a follower of an unconnected DG still sees data rooted at the leader);
-    the first one after an acceptance tells the new follower that it is rooted (H7). Its ``seq`` is
-    the origin's control-period index (``SecondaryAgent``'s ``Broadcast.seq``)."""
-
-    omega: float  # omega_j [pu]
-    mp_p: float  # m_Pj P_j [pu]
-    nq_q: float  # n_Qj Q_j [pu]
-    v: float  # |v_oj| [pu]
-    connected: bool  # the sender's contactor is closed
-    rooted: bool  # the sender is attached to the leader (H7)
-    valid: bool  # False: no values yet (a rooted notice from a DG that has none to relay)
-    MTYPE = 0
-    LABEL = "0u"
-
-
-class FollowMe(Hop):
-    """Type 1: "I want you to follow me" (an attached DG invites a newcomer)."""
-
-    MTYPE = 1
-    LABEL = "1"
-
-
-class IFollow(Hop):
-    """Type 2: "I confirm I follow you" (the sender sets following = dst)."""
-
-    MTYPE = 2
-    LABEL = "2"
-
-
-class LeaderFollowMe(Hop):
-    """Type 3: "follow me", and the sender confirms it is the leader."""
-
-    MTYPE = 3
-    LABEL = "3"
-
-
-class Unfollow(Hop):
-    """Type 4: "I no longer follow you"."""
-
-    MTYPE = 4
-    LABEL = "4"
-
-
-class Reject(Hop):
-    """Type 5: "stop following me" / "you cannot follow me" / "I cannot follow you"."""
-
-    reason: str  # short text for the logs ("occupied", "upstream detached", ...)
-    MTYPE = 5
-    LABEL = "5"
-
-
-class StartupRequest(Hop):
-    """Type 6: request for the start-up data (available capacity) of dst and its neighbours."""
-
-    round_no: int  # the requester's round counter (origin = requester)
-    MTYPE = 6
-    LABEL = "6"
-
-
-class StartupData(Hop):
-    """Type 7: start-up data: the best candidate the sender knows (itself or a neighbour).
-
-    ``round_no`` 0 is an unsolicited update broadcast by a DG that stops being a candidate (it was
-    ordered to start), so that its neighbours' caches do not name it again (our reconstruction)."""
-
-    round_no: int
-    best_id: int  # 0 = no candidate known
-    best_capacity_pu: float  # its C [pu of S_base]
-    sender_connected: bool  # the sender's contactor is closed (lets the leader learn it, H9)
-    MTYPE = 7
-    LABEL = "7"
-
-
-class StartupOrder(Hop):
-    """Type 8: start-up order for ``target``, forwarded hop by hop (direct when the target is a
-    neighbour with an up link, else down the followers), duplicates suppressed by (origin, seq)."""
-
-    target: int
-    MTYPE = 8
-    LABEL = "8"
-
-
-class RoundResult(Hop):
-    """Type 9 (ours): the result of a selection round, sent up the ``following`` chain to the
-    leader, which asks the DSO's permission (D2). Its arrival also tells the leader that the origin
-    has connected (only a connected token holder runs rounds)."""
-
-    round_no: int
-    best_id: int  # 0 = no candidate
-    best_capacity_pu: float
-    MTYPE = 9
-    LABEL = "9"
-
-
-class GridActionDone(Hop):
-    """Type 10 (ours): the leader tells the token holder that the DSO did a grid action (D6), so
-    the newly energised DGs are looked for ("the last DG to connect asks its neighbours")."""
-
-    step: int  # the plan step the DSO executed
-    target: int  # the token holder as the leader knows it
-    MTYPE = 10
-    LABEL = "10"
-
-
-# DSO <-> leader (our reconstruction of the arrows of Figure 6.1). Header: t [s] at the sender,
-# seq the sender's counter (a repeated message keeps its seq).
-
-
-class DsoMessage(Struct, frozen=True, tag=True):
-    """The header of the DSO-leader messages: ``t`` [s] at the sender, ``seq`` its counter."""
-
-    t: float
-    seq: int
-
-
-class BlackStart(DsoMessage):
-    """D1, DSO -> leader: the initial segment is configured; start the black start."""
-
-    step: int  # the plan step just executed (0)
-    LABEL = "D1"
-
-
-class ConnectRequest(DsoMessage):
-    """D2, leader -> DSO: permission to start and connect DG ``dg`` (or, with implicit permission,
-    the notice that it was ordered)."""
-
-    dg: int
-    capacity_pu: float
-    LABEL = "D2"
-
-
-class ConnectGrant(DsoMessage):
-    """D3, DSO -> leader: DG ``dg`` may connect."""
-
-    dg: int
-    request_seq: int  # the D2 answered
-    LABEL = "D3"
-
-
-class ConnectDeny(DsoMessage):
-    """D4, DSO -> leader: DG ``dg`` may not connect; ``reason`` starting with "busy" means "ask
-    again later"."""
-
-    dg: int
-    request_seq: int
-    reason: str
-    LABEL = "D4"
-
-
-class Ready(DsoMessage):
-    """D5, leader -> DSO: steady state, and no energised DG waiting to connect."""
-
-    step: int  # the last plan step the leader has heard of (D1/D6), so a stale D5 is recognised
-    connected: tuple[int, ...]  # the DGs the leader knows to be connected (itself included)
-    LABEL = "D5"
-
-
-class StepDone(DsoMessage):
-    """D6, DSO -> leader: grid action (plan step ``step``) done. Repeated with the same step as a
-    nudge when the DSO hears nothing for a while."""
-
-    step: int
-    LABEL = "D6"
-
-
-DG_MESSAGES = (
+from gridswarm.agents.blackstart_detectors import (
+    SteadyParams,
+    SteadyStateDetector,
+    SyncCheckParams,
+    SyncController,
+    SyncStatus,
+)
+from gridswarm.agents.blackstart_messages import (
+    BROADCAST,
+    NOBODY,
     Announce,
+    BlackStart,
+    ConnectDeny,
+    ConnectGrant,
+    ConnectRequest,
     ControlData,
     FollowMe,
+    GridActionDone,
     IFollow,
     LeaderFollowMe,
-    Unfollow,
+    Ready,
     Reject,
-    StartupRequest,
+    RoundResult,
     StartupData,
     StartupOrder,
-    RoundResult,
-    GridActionDone,
+    StartupRequest,
+    StepDone,
+    Unfollow,
 )
-DSO_MESSAGES = (BlackStart, ConnectRequest, ConnectGrant, ConnectDeny, Ready, StepDone)
-LABELS = ("0b", "0u", "1", "2", "3", "4", "5", "6", "7", "8", "9", "10")
+
+_T_EPS = 1e-9  # [s] tolerance on time comparisons for t = k T_s in floating point
 _H3 = {3: 0, 5: 1, 4: 2, 2: 3, 1: 4, 0: 5, 6: 6, 7: 7, 8: 8, 9: 9, 10: 10}  # H3 processing order
 _D_ORDER = {"D1": 11, "D3": 12, "D4": 13, "D6": 14}
 
@@ -290,50 +94,6 @@ def _order_key(m) -> tuple:
 
 # ----------------------------------------------------------------------------------------------
 # Parameters
-
-
-@dataclass(frozen=True)
-class SteadyParams:
-    """End of transient (6.1): psi_ss = A_v (v(t) - v(t - tau))^2 + A_w (w(t) - w(t - tau))^2 < 1.
-
-    The thesis gives no values; ours: |dv| < 0.01 pu and |dw| < 1e-3 pu (0.05 Hz) over tau = 1 s.
-    It lists the parameter roles in a mismatched order; we read tau as the duration, A_w as the
-    frequency gain and A_v as the voltage gain. The hold window and the peak-to-peak check are ours
-    (a two-point difference is blind to an oscillation whose period divides tau)."""
-
-    a_v: float = 1e4  # [1/pu^2]
-    a_w: float = 1e6  # [1/pu^2]
-    tau_s: float = 1.0  # look-back of (6.1) [s]
-    hold_s: float = 1.0  # psi must stay < 1 this long [s]
-    after_event_s: float = 1.0  # and this long after the last known switching event [s]
-    spread: bool = True  # also bound the peak-to-peak excursion over [t - tau, t] with the same gains
-
-
-@dataclass(frozen=True)
-class SyncCheckParams:
-    """Synchronisation of a follower before it closes its contactor, (6.4)-(6.6). The thesis gives no
-    values for Chapter 6; ours make a near-pi initial angle error give a ~1 Hz excursion (the
-    "above 51 Hz" peaks of Figure 6.4). Chapter 4's K_PS, K_IS belong to another loop."""
-
-    k_p_w: float = 2.0  # K_P,sync,w [(rad/s)/rad]
-    k_i_w: float = 1.0  # K_I,sync,w [(rad/s^2)/rad]
-    k_p_v: float = 0.5  # K_P,sync,v [pu/pu]
-    k_i_v: float = 5.0  # K_I,sync,v [1/s]
-    eps_v_pu: float = 0.01  # epsilon_v [pu]
-    eps_theta_rad: float = math.radians(2.0)  # epsilon_theta [rad]
-    tau_sync_s: float = 0.5  # tau_sync [s]
-    t_start_ramp_s: float = 1.0  # follower start-up: output voltage ramped 0 -> v_PCC over this [s]
-
-    @property
-    def slip_bound_rad_s(self) -> float:
-        """The thesis's (6.7): |w_grid - w_own| < epsilon_theta / tau_sync [rad/s]."""
-        return self.eps_theta_rad / self.tau_sync_s
-
-    @property
-    def mean_slip_bound_rad_s(self) -> float:
-        """What (6.6) actually bounds: the mean slip over tau_sync, 2 epsilon_theta / tau_sync (the
-        angle may travel from -epsilon to +epsilon) [rad/s]."""
-        return 2.0 * self.eps_theta_rad / self.tau_sync_s
 
 
 @dataclass(frozen=True)
@@ -375,165 +135,6 @@ class ProtocolParams:
     def explicit(self) -> bool:
         """Explicit DSO permission: the default of the hardened protocol; literal means implicit."""
         return (self.permission or ("explicit" if self.hardened else "implicit")) == "explicit"
-
-
-# ----------------------------------------------------------------------------------------------
-# End of transient (6.1)
-
-
-class _Extrema:
-    """Running max and min of a sampled signal over a sliding time window (monotonic deques)."""
-
-    def __init__(self):
-        self.hi: deque = deque()
-        self.lo: deque = deque()
-
-    def clear(self):
-        self.hi.clear()
-        self.lo.clear()
-
-    def push(self, t: float, x: float, t_from: float) -> tuple[float, float]:
-        hi, lo = self.hi, self.lo
-        while hi and hi[-1][1] <= x:
-            hi.pop()
-        hi.append((t, x))
-        while lo and lo[-1][1] >= x:
-            lo.pop()
-        lo.append((t, x))
-        while hi[0][0] < t_from - _T_EPS:
-            hi.popleft()
-        while lo[0][0] < t_from - _T_EPS:
-            lo.popleft()
-        return hi[0][1], lo[0][1]
-
-
-class SteadyStateDetector:
-    """Local end-of-transient test (6.1) on the agent's own voltage amplitude and frequency [pu].
-
-    ``psi`` is (6.1) with the sample at t - tau (the newest sample not later than it); with
-    ``spread`` the peak-to-peak excursions over [t - tau, t] are bounded with the same gains
-    (psi_pp), and the index used is max(psi, psi_pp). Steady when that index has stayed < 1 for
-    ``hold_s`` and ``after_event_s`` has passed since the last :meth:`event`. Not steady before tau
-    of history exists. Works at any (also irregular) sampling."""
-
-    def __init__(self, p: SteadyParams):
-        self.p = p
-        self.lag: deque = deque()
-        self.v_ext = _Extrema()
-        self.w_ext = _Extrema()
-        self.t_event = -math.inf
-        self.since: float | None = None
-        self.psi = math.inf  # (6.1)
-        self.psi_pp = math.inf  # peak-to-peak index
-        self.steady = False
-
-    def clear(self) -> None:
-        """Forget the history (the signal was not measured, e.g. before power-up)."""
-        self.lag.clear()
-        self.v_ext.clear()
-        self.w_ext.clear()
-        self.since = None
-        self.steady = False
-
-    def event(self, t: float) -> None:
-        """A switching event the agent knows of (its own contactor, its power-up): no steady state for
-        ``after_event_s`` (the signals themselves decide after that)."""
-        self.t_event = t
-        self.steady = False
-
-    def update(self, t: float, v: float, omega: float) -> bool:
-        p = self.p
-        lag = self.lag
-        lag.append((t, v, omega))
-        t_lag = t - p.tau_s
-        while len(lag) > 1 and lag[1][0] <= t_lag + _T_EPS:
-            lag.popleft()
-        v_hi, v_lo = self.v_ext.push(t, v, t_lag)
-        w_hi, w_lo = self.w_ext.push(t, omega, t_lag)
-        if lag[0][0] <= t_lag + _T_EPS:
-            _, v0, w0 = lag[0]
-            self.psi = p.a_v * (v - v0) ** 2 + p.a_w * (omega - w0) ** 2
-            self.psi_pp = p.a_v * (v_hi - v_lo) ** 2 + p.a_w * (w_hi - w_lo) ** 2
-        else:
-            self.psi = self.psi_pp = math.inf
-        index = max(self.psi, self.psi_pp) if p.spread else self.psi
-        if index < 1.0:
-            if self.since is None:
-                self.since = t
-        else:
-            self.since = None
-        self.steady = (
-            self.since is not None
-            and t - self.since >= p.hold_s - _T_EPS
-            and t - self.t_event >= p.after_event_s - _T_EPS
-        )
-        return self.steady
-
-
-# ----------------------------------------------------------------------------------------------
-# Synchronisation (6.4)-(6.6)
-
-
-class SyncStatus(NamedTuple):
-    d_omega: float  # PI term of (6.4) [pu of omega_base], added to the droop frequency
-    d_v: float  # PI term of (6.5) [pu], added to the droop voltage
-    theta_err: float  # theta_grid - theta_own wrapped to (-pi, pi] [rad]
-    v_err: float  # v_grid - v_own [pu]
-    ok: bool  # both inequalities of (6.6) hold now
-    held_s: float  # since t_0 [s]
-    ready: bool  # (6.6) has held for tau_sync: close the contactor
-
-
-class SyncController:
-    """The synchronisation PIs of (6.4)-(6.5) and the closing check (6.6) of one follower.
-
-    Both voltages are local measurements at the two terminals of the DG's own contactor (the PCC or
-    grid side and the converter side), so nothing is communicated (unlike Chapter 4). The v-PI
-    integrator starts at v_grid - v_ref, so that the hand-over from the start-up ramp (which ends at
-    v_grid) is bumpless; at closing, :meth:`transfer` gives the integrator outputs to add into the
-    secondary states (our reconstruction of a bumpless transfer), after which the PIs stop. If
-    either inequality of (6.6) breaks, the timer restarts (t_0 := the next instant both hold)."""
-
-    def __init__(self, p: SyncCheckParams, omega_base: float):
-        self.p = p
-        self.omega_base = float(omega_base)
-        self.x_w = 0.0  # [rad/s]
-        self.x_v = 0.0  # [pu]
-        self.t0: float | None = None
-        self.restarts = 0
-        self.active = False
-
-    def start(self, v_grid: float, v_ref: float) -> None:
-        self.x_w, self.x_v = 0.0, v_grid - v_ref
-        self.t0, self.restarts, self.active = None, 0, True
-
-    def update(
-        self, t: float, dt: float, v_grid: float, theta_grid: float, v_own: float, theta_own: float
-    ) -> SyncStatus:
-        p = self.p
-        e_th = wrap_angle(theta_grid - theta_own)
-        e_v = v_grid - v_own
-        u_w, dx_w = pi_law(self.x_w, e_th, p.k_p_w, p.k_i_w)
-        u_v, dx_v = pi_law(self.x_v, e_v, p.k_p_v, p.k_i_v)
-        self.x_w += dt * dx_w
-        self.x_v += dt * dx_v
-        ok = abs(e_v) < p.eps_v_pu and abs(e_th) < p.eps_theta_rad
-        if ok:
-            if self.t0 is None:
-                self.t0 = t
-            held = t - self.t0
-        else:
-            if self.t0 is not None:
-                self.restarts += 1
-            self.t0, held = None, 0.0
-        return SyncStatus(u_w / self.omega_base, u_v, e_th, e_v, ok, held, ok and held >= p.tau_sync_s - _T_EPS)
-
-    def transfer(self) -> tuple[float, float]:
-        """(d omega*, d E*) [pu] to add into the secondary states at closing; stops the PIs."""
-        out = (self.x_w / self.omega_base, self.x_v)
-        self.x_w = self.x_v = 0.0
-        self.t0, self.active = None, False
-        return out
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1244,7 +845,7 @@ class BlackStartAgent:
             self.lost.discard(origin)
             if origin == self.token_at:
                 self.await_until = None
-        if k and (k in self.connected_known or k in self.starting or k in self.denied or k == self.id):
+        if k and (self._spoken_for(k) or k == self.id):
             k = NOBODY
         if not self.explicit:
             if k:
@@ -1260,19 +861,27 @@ class BlackStartAgent:
             self.proposals[k] = c
         self.ready_due = True
 
-    def _leader_tick(self) -> None:  # noqa: C901
+    def _spoken_for(self, k: int) -> bool:
+        """DG ``k`` is connected, ordered to start or refused by the DSO: no candidate any more."""
+        return k in self.connected_known or k in self.starting or k in self.denied
+
+    def _settled(self) -> bool:
+        """Steady after the ramp, and no round running or due: what D5 waits for."""
+        return self.steady and self.ramp_done and self.rnd is None and self.round_due is None
+
+    def _leader_tick(self) -> None:
+        """The leader's period after its phase's: the H9 watchdogs, then the DSO's permission (D2)
+        or, with implicit permission, D5 once every ordered DG has reported."""
+        self._watch_token()
+        if self.explicit:
+            self._ask_permission()
+        elif self.ready_due and not self.starting and self._settled():
+            self._ready()
+
+    def _watch_token(self) -> None:
+        """H9: a DG ordered to start that does not report within T_token is lost; the token comes
+        back when its holder does not report or the grid-action notice goes unanswered."""
         t, p = self.t, self.p
-        if self.phase == Phase.BLACK_START:
-            if t - self.t_start >= p.t_ramp_s - _T_EPS:
-                self.e_ref = None
-                self.ramp_done = True
-                self.phase = Phase.CONNECTED
-                self.t_connected = t
-                if self.round_due is None:
-                    self.round_due = t  # Alg. 1 line 2: wait for psi < 1, then the first round
-                self._note("ramp done")
-            else:
-                self.e_ref = p.v_ref * max(0.0, (t - self.t_start) / p.t_ramp_s)
         for k, t0 in list(self.starting.items()):
             if t - t0 >= p.t_token_s - _T_EPS:
                 del self.starting[k]
@@ -1282,23 +891,17 @@ class BlackStartAgent:
                     self._reclaim("no report")
         if self.await_until is not None and t >= self.await_until - _T_EPS:
             self._reclaim("no answer to the grid-action notice")
-        if not self.explicit:
-            if (
-                self.ready_due
-                and not self.starting
-                and self.steady
-                and self.ramp_done
-                and self.rnd is None
-                and self.round_due is None
-            ):
-                self._ready()
-            return
+
+    def _ask_permission(self) -> None:
+        """Explicit permission: repeat an unanswered D2, else ask for the best proposal once nobody
+        is starting, else D5 when settled."""
+        t = self.t
         if self.d2 is not None:
-            if t - self.d2.t_sent >= p.t_dso_retry_s - _T_EPS:
+            if t - self.d2.t_sent >= self.p.t_dso_retry_s - _T_EPS:
                 self.d2 = self.d2._replace(t_sent=t)
                 self._to_dso(self.d2_msg())
             return
-        for k in [k for k in self.proposals if k in self.connected_known or k in self.starting or k in self.denied]:
+        for k in [k for k in self.proposals if self._spoken_for(k)]:
             del self.proposals[k]
         if self.starting:
             return
@@ -1310,14 +913,7 @@ class BlackStartAgent:
             self._to_dso(self.d2_msg())
             self._note(f"D2: asking the DSO to connect DG{k}")
             return
-        if (
-            self.ready_due
-            and not self.proposals
-            and self.steady
-            and self.ramp_done
-            and self.rnd is None
-            and self.round_due is None
-        ):
+        if self.ready_due and not self.proposals and self._settled():
             self._ready()
 
     def _ready(self) -> None:
@@ -1383,35 +979,6 @@ class BlackStartAgent:
                 self._graph()
         return False
 
-    def _lifecycle(self, dt: float, meas: BlackStartReading) -> None:
-        if self.is_leader:
-            return
-        t, p = self.t, self.p.sync
-        if self.phase == Phase.SELECTED:
-            r = 1.0 if p.t_start_ramp_s <= 0 else (t - self.t_sel) / p.t_start_ramp_s
-            if r >= 1.0 - _T_EPS:
-                self.phase = Phase.SYNCING
-                self.t_sync = t
-                self.e_ref = None
-                self.sync.start(meas.v_pcc, self.p.v_ref)
-                self._note("synchronising (6.4)-(6.6)")
-            else:
-                self.e_ref = max(0.0, r) * meas.v_pcc
-                return
-        if self.phase == Phase.SYNCING:
-            if meas.contactor_closed:
-                self._connect()
-                return
-            st = self.sync.update(t, dt, meas.v_pcc, meas.theta_pcc, meas.v_own, meas.theta_own)
-            self.last_sync = st
-            self.d_omega, self.d_v = st.d_omega, st.d_v
-            if st.ready and not self.close_req:
-                self.close_req = True
-                self._note(
-                    f"(6.6) held for {st.held_s:.2f} s: closing (|dtheta| = {abs(st.theta_err):.4f} rad, "
-                    f"|dv| = {abs(st.v_err):.4f} pu, {self.sync.restarts} restarts)"
-                )
-
     def _connect(self) -> None:
         self._transfer = self.sync.transfer()
         self.d_omega = self.d_v = 0.0
@@ -1423,6 +990,66 @@ class BlackStartAgent:
         self.detector.event(self.t)
         self._note("connected (contactor closed); token")
 
+    # -- the phases (Algorithm 1): what each does by the period ----------------------------
+
+    def _rest(self, dt: float, meas: BlackStartReading) -> None:
+        """UNPOWERED, IDLE, CONNECTED: nothing by the period (messages and timers move them on)."""
+
+    def _black_start(self, dt: float, meas: BlackStartReading) -> None:
+        """BLACK_START, the leader after D1: the voltage ramp 0 -> v_ref onto the dead segment,
+        then CONNECTED and the first round once psi < 1 (Alg. 1 line 2)."""
+        t, p = self.t, self.p
+        if t - self.t_start >= p.t_ramp_s - _T_EPS:
+            self.e_ref = None
+            self.ramp_done = True
+            self.phase = Phase.CONNECTED
+            self.t_connected = t
+            if self.round_due is None:
+                self.round_due = t
+            self._note("ramp done")
+        else:
+            self.e_ref = p.v_ref * max(0.0, (t - self.t_start) / p.t_ramp_s)
+
+    def _start_up(self, dt: float, meas: BlackStartReading) -> None:
+        """SELECTED: the converter's voltage ramped 0 -> v_PCC with the contactor open, then
+        SYNCING from this very period."""
+        t, p = self.t, self.p.sync
+        r = 1.0 if p.t_start_ramp_s <= 0 else (t - self.t_sel) / p.t_start_ramp_s
+        if r >= 1.0 - _T_EPS:
+            self.phase = Phase.SYNCING
+            self.t_sync = t
+            self.e_ref = None
+            self.sync.start(meas.v_pcc, self.p.v_ref)
+            self._note("synchronising (6.4)-(6.6)")
+            self._synchronise(dt, meas)
+        else:
+            self.e_ref = max(0.0, r) * meas.v_pcc
+
+    def _synchronise(self, dt: float, meas: BlackStartReading) -> None:
+        """SYNCING: the PIs (6.4)-(6.5) until (6.6) has held for tau_sync, then the closing request;
+        CONNECTED once the plant reports the contactor closed."""
+        if meas.contactor_closed:
+            self._connect()
+            return
+        st = self.sync.update(self.t, dt, meas.v_pcc, meas.theta_pcc, meas.v_own, meas.theta_own)
+        self.last_sync = st
+        self.d_omega, self.d_v = st.d_omega, st.d_v
+        if st.ready and not self.close_req:
+            self.close_req = True
+            self._note(
+                f"(6.6) held for {st.held_s:.2f} s: closing (|dtheta| = {abs(st.theta_err):.4f} rad, "
+                f"|dv| = {abs(st.v_err):.4f} pu, {self.sync.restarts} restarts)"
+            )
+
+    _PHASES: dict[Phase, Callable[[BlackStartAgent, float, BlackStartReading], None]] = {
+        Phase.UNPOWERED: _rest,
+        Phase.IDLE: _rest,
+        Phase.SELECTED: _start_up,
+        Phase.SYNCING: _synchronise,
+        Phase.CONNECTED: _rest,
+        Phase.BLACK_START: _black_start,
+    }
+
     # -- the period ------------------------------------------------------------------------
 
     def step(
@@ -1433,38 +1060,61 @@ class BlackStartAgent:
         links_up: Iterable[int] | None = None,
         secondary=None,
     ) -> StepOutput:
+        """One control period (above). The order is part of the protocol: a follower's phase acts
+        before (6.1) sees the period (closing its contactor is a switching event), the leader's after
+        the round check (its first round waits for the period after its ramp)."""
         dt = 0.0 if self.t == -math.inf else max(0.0, t - self.t)
         self.t = t
         self._out, self._dso_out, self._reports = [], [], []
         self._transfer = (0.0, 0.0)
         fresh = self._power(meas)
         if self.powered:
-            up = self.nbrs if links_up is None else self.nbrs & frozenset(links_up)
-            lost, self.up = self.up - up, up
-            for j in sorted(lost):
-                if self.hard:
-                    self._lost_link(j)
-                else:
-                    self.cache.pop(j, None)
+            self._links(links_up)
             if fresh:
                 self._announce()  # Section 6.3: a type-0 broadcast as soon as v_PCC > 0.5 pu
-            msgs = list(inbox)
-            if self.hard and self.p.h3_order:
-                msgs.sort(key=_order_key)
-            for m in msgs:
-                self.received[m.LABEL] += 1
-                self._HANDLERS[type(m)](self, m)
+            self._receive(inbox)
             self._timers()
-        self._lifecycle(dt, meas)
+        if not self.is_leader:
+            self._PHASES[self.phase](self, dt, meas)
         if self.powered:
             v = meas.v_own if meas.contactor_closed else meas.v_pcc
             self.steady = self.detector.update(t, v, meas.omega)
             self._rounds()
             if self.is_leader:
+                self._PHASES[self.phase](self, dt, meas)
                 self._leader_tick()
             if secondary is not None:
                 self._data(secondary)
-        a = Actions(
+        return StepOutput(
+            tuple(self._out),
+            tuple(self._dso_out),
+            self._actions(),
+            tuple(self._reports),
+            self.phase,
+            self.graph_version,
+        )
+
+    def _links(self, links_up: Iterable[int] | None) -> None:
+        """The neighbours whose link is up now (None: all); a lost one is a type 4 or 5 (hardened)."""
+        up = self.nbrs if links_up is None else self.nbrs & frozenset(links_up)
+        lost, self.up = self.up - up, up
+        for j in sorted(lost):
+            if self.hard:
+                self._lost_link(j)
+            else:
+                self.cache.pop(j, None)
+
+    def _receive(self, inbox: Iterable) -> None:
+        """Every message of the period to its type's handler, in the H3 order when hardened."""
+        msgs = list(inbox)
+        if self.hard and self.p.h3_order:
+            msgs.sort(key=_order_key)
+        for m in msgs:
+            self.received[m.LABEL] += 1
+            self._HANDLERS[type(m)](self, m)
+
+    def _actions(self) -> Actions:
+        return Actions(
             self.converter_on,
             self.close_req,
             self.is_leader and self.close_req,
@@ -1475,9 +1125,6 @@ class BlackStartAgent:
             self._transfer[1],
             self.phase == Phase.CONNECTED and (self.ramp_done or not self.is_leader),
             self.pinning(),
-        )
-        return StepOutput(
-            tuple(self._out), tuple(self._dso_out), a, tuple(self._reports), self.phase, self.graph_version
         )
 
     def _data(self, b) -> None:
@@ -1521,429 +1168,3 @@ class BlackStartAgent:
             self._announce()
         if not self.is_leader and not self.following and t >= self.t_next_rb - _T_EPS:
             self._announce()  # H2
-
-
-# ----------------------------------------------------------------------------------------------
-# Offline harness: switch topology, energisation, per-link delays
-
-
-class Feeder:
-    """The switch topology of a feeder: buses (external IDs), branches (from, to, name "a-b") with
-    their default state, each DG's PCC bus, and optional bus loads [kW, kVAr] for reports.
-
-    :meth:`live` is the energisation model of the offline harness (the plant's job in a plant run): a
-    bus is live when a path of closed branches joins it to the PCC of a source (a running converter
-    with its contactor closed). The DSO uses the same reachability on its own topology."""
-
-    def __init__(
-        self,
-        bus_ids: Iterable[int],
-        branches: Iterable[tuple[int, int, str]],
-        closed: Mapping[str, bool],
-        dg_bus: Mapping[int, int],
-        loads_kw: Mapping[int, tuple[float, float]] | None = None,
-    ):
-        self.bus_ids = tuple(int(b) for b in bus_ids)
-        self.branches = tuple((int(a), int(b), str(n)) for a, b, n in branches)
-        self.closed = {n: bool(closed.get(n, True)) for _, _, n in self.branches}
-        self.dg_bus = {int(k): int(v) for k, v in dg_bus.items()}
-        self.loads_kw = dict(loads_kw or {})
-        self.names = {n for _, _, n in self.branches}
-        self._adj: dict[int, list[tuple[int, str]]] = {b: [] for b in self.bus_ids}
-        for a, b, n in self.branches:
-            self._adj[a].append((b, n))
-            self._adj[b].append((a, n))
-        self._memo: dict = {}
-
-    @classmethod
-    def from_system(cls, system, open_switches: Iterable[str] = ()) -> Feeder:
-        """From a :class:`gridswarm.plant.system.System`: ``net.br_from``/``br_to`` (indices into
-        ``bus_ids``), ``br_names`` ("10-11"), ``br_closed``; DG k = the k-th converter of ``gfr``;
-        ``open_switches`` are open whatever the case says (the state after the blackout)."""
-        net = system.net
-        ids = [int(b) for b in net.bus_ids]
-        names = list(net.br_names) or [f"{ids[a]}-{ids[b]}" for a, b in zip(net.br_from, net.br_to)]
-        shut = set(open_switches)
-        unknown = shut - set(names)
-        if unknown:
-            raise KeyError(f"no such line switch: {', '.join(sorted(unknown))}")
-        closed = {n: bool(c) and n not in shut for n, c in zip(names, net.br_closed)}
-        dg_bus = {k + 1: ids[int(b)] for k, b in enumerate(system.gfr.bus)} if system.gfr is not None else {}
-        loads: dict[int, tuple[float, float]] = {}
-        if system.loads is not None:
-            s_kw = system.bases.s_va / 1e3
-            for b, p, q in zip(system.loads.bus, system.loads.p, system.loads.q):
-                old = loads.get(ids[int(b)], (0.0, 0.0))
-                loads[ids[int(b)]] = (old[0] + float(p) * s_kw, old[1] + float(q) * s_kw)
-        return cls(ids, [(ids[a], ids[b], n) for a, b, n in zip(net.br_from, net.br_to, names)], closed, dg_bus, loads)
-
-    def live(self, closed: Mapping[str, bool], sources: Iterable[int]) -> frozenset[int]:
-        """Buses joined to a source bus by closed branches (``closed`` overrides the defaults)."""
-        key = (tuple(sorted((n, bool(v)) for n, v in closed.items())), tuple(sorted(set(sources))))
-        hit = self._memo.get(key)
-        if hit is not None:
-            return hit
-        state = {**self.closed, **closed}
-        seen = set(key[1])
-        todo = list(seen)
-        while todo:
-            b = todo.pop()
-            for nb, n in self._adj.get(b, ()):
-                if nb not in seen and state.get(n, True):
-                    seen.add(nb)
-                    todo.append(nb)
-        out = frozenset(seen)
-        if len(self._memo) > 256:
-            self._memo.clear()
-        self._memo[key] = out
-        return out
-
-    def load_kw(self, buses: Iterable[int]) -> tuple[float, float]:
-        """Nominal P [kW], Q [kVAr] of the loads at ``buses``."""
-        p = q = 0.0
-        for b in buses:
-            lp, lq = self.loads_kw.get(b, (0.0, 0.0))
-            p, q = p + lp, q + lq
-        return p, q
-
-
-class SwitchAck(NamedTuple):
-    """The harness plant's answer to a switch operation (the fields the DSO reads)."""
-
-    op_id: int
-    switch: str
-    ok: bool
-    reason: str  # "" when operated; "already closed" when nothing had to be done; a refusal's reason
-    operated: bool  # the switch physically changed state
-
-
-class DsoLike(Protocol):
-    def step(
-        self, t: float, inbox: Iterable = (), switches: Mapping[str, bool] | None = None, replies: Iterable = ()
-    ): ...
-
-
-@dataclass
-class HarnessConfig:
-    """Offline run settings (time step, delays, impairments)."""
-
-    dt: float = 0.05  # harness period [s]; delays are rounded to whole periods
-    t_end: float = 300.0  # [s]
-    delay_s: float = 0.1  # per DG-DG hop (Section 6.3: 100 ms on every link)
-    dso_delay_s: float = 0.1  # DSO <-> leader
-    plant_delay_s: float = 0.0  # DSO <-> switching service, each way
-    shuffle_seed: int | None = None  # random order of same-instant deliveries; None: in send order
-    power_offsets_s: Mapping[int, float] = field(default_factory=dict)  # extra power-up delay of a DG [s]
-    theta0: float | Mapping[int, float] = -3.0  # a follower converter's angle at start vs the grid [rad]
-    drop: Callable[[object, int, int, float], bool] | None = None  # (msg, src, dst, t) -> lose it (DSO = -1)
-    drop_reply: Callable[[object], bool] | None = None  # lose a switching-service reply
-    refuse: Callable[[object], str] | None = None  # a refusal reason for a switch request, "" to operate
-    die: Mapping[int, float] = field(default_factory=dict)  # agent ID -> time it dies [s]
-    dso_restarts: Sequence[float] = ()  # times at which the DSO is replaced by a fresh instance [s]
-    stop_after_end_s: float | None = 5.0  # stop this long after the DSO ended; None: run to t_end
-
-
-class DgTrace(NamedTuple):
-    powered: float | None  # v_PCC first above the threshold [s]
-    selected: float | None  # start-up order received [s]
-    sync_start: float | None  # (6.4)-(6.5) on [s]
-    connected: float | None  # contactor closed [s]
-    sync_restarts: int  # (6.6) timer restarts
-    f_max_hz: float  # highest own frequency while synchronising [Hz] (nominal if it never synchronised)
-    f_min_hz: float  # lowest [Hz]
-
-
-@dataclass
-class HarnessResult:
-    t_end: float
-    agents: dict[int, BlackStartAgent]
-    dso: object
-    dg: dict[int, DgTrace]
-    switch_times: dict[str, float]  # first time each switch closed [s]
-    switch_operations: Counter  # physical operations per switch
-    energised_kw: list[tuple[float, float, float]]  # (t, P kW, Q kVAr) after each switching
-    messages: list[tuple[float, float, str, int, int]]  # (t sent, t delivered, label, src, dst) per delivery
-    lost: Counter  # messages lost, by label (loss hook or link down at arrival)
-    dso_ended_at: float | None
-    dead: set[int]
-
-    def connection_order(self) -> list[int]:
-        done = [(tr.connected, k) for k, tr in self.dg.items() if tr.connected is not None]
-        return [k for _, k in sorted(done)]
-
-    def used_graph(self) -> list[tuple[int, int]]:
-        """The used communication graph as (j, i) pairs, information flowing j -> i (a_ij = 1)."""
-        return sorted((a.following, i) for i, a in self.agents.items() if a.following and i not in self.dead)
-
-    def orphans(self) -> list[int]:
-        """Living, powered DGs that the leader's data does not reach (no chain of ``following`` to it)."""
-        out = []
-        for i, a in self.agents.items():
-            if a.is_leader or not a.powered or i in self.dead:
-                continue
-            j, hops = i, 0
-            while j and not self.agents[j].is_leader and hops <= len(self.agents):
-                j, hops = self.agents[j].following, hops + 1
-            if not j or j in self.dead or not self.agents[j].is_leader:  # detached, cut or a cycle
-                out.append(i)
-        return out
-
-    def spanning_tree(self) -> bool:
-        return not self.orphans()
-
-    def counts(self, what: str = "sent") -> dict[int, dict[str, int]]:
-        """Per DG and label: "sent" (written), "forwarded", "tx" (link transmissions)."""
-        return {i: dict(getattr(a, what)) for i, a in self.agents.items()}
-
-    def totals(self, what: str = "sent") -> Counter:
-        out: Counter = Counter()
-        for a in self.agents.values():
-            out.update(getattr(a, what))
-        return out
-
-
-class _Gear:
-    """The harness's switching service: idempotent per op_id and per state."""
-
-    def __init__(self, closed: dict[str, bool], refuse):
-        self.closed = closed
-        self.refuse = refuse
-        self.replies: dict[int, SwitchAck] = {}
-        self.operations: Counter = Counter()
-
-    def handle(self, req) -> SwitchAck:
-        old = self.replies.get(req.op_id)
-        if old is not None:  # a repeated request: answer again, operate nothing
-            return old._replace(operated=False, reason=old.reason or "repeated request")
-        if req.switch not in self.closed:
-            ack = SwitchAck(req.op_id, req.switch, False, "unknown switch", False)
-        elif self.refuse is not None and (why := self.refuse(req)):
-            ack = SwitchAck(req.op_id, req.switch, False, why, False)
-        elif self.closed[req.switch] == bool(req.close):
-            ack = SwitchAck(req.op_id, req.switch, True, "already " + ("closed" if req.close else "open"), False)
-        else:
-            self.closed[req.switch] = bool(req.close)
-            self.operations[req.switch] += 1
-            ack = SwitchAck(req.op_id, req.switch, True, "", True)
-        if ack.ok:
-            self.replies[req.op_id] = ack
-        return ack
-
-
-class Harness:
-    """Runs N :class:`BlackStartAgent` and a DSO (anything with ``step(t, inbox, switches,
-    replies)`` returning ``to_leader``, ``requests`` and ``ended``) over a :class:`Feeder`, with
-    fixed per-hop delays, an ideal converter model (output voltage = its set point, angle the
-    integral of the (6.4) term, frequency 1 pu once connected) and the link-up rule: a link is up
-    when both ends are alive and powered (the leader always, a follower when v_PCC > threshold).
-    ``make_dso`` builds a DSO (called again at each restart in ``config.dso_restarts``)."""
-
-    def __init__(
-        self,
-        agents: Sequence[BlackStartAgent],
-        make_dso: Callable[[], DsoLike],
-        feeder: Feeder,
-        edges: Iterable[tuple[int, int]],
-        config: HarnessConfig | None = None,
-        switches: Iterable[str] = (),
-    ):
-        self.agents = {a.id: a for a in agents}
-        self.leader = next(a.id for a in agents if a.is_leader)
-        self.make_dso = make_dso
-        self.feeder = feeder
-        self.cfg = config or HarnessConfig()
-        self.nbrs: dict[int, set[int]] = {i: set() for i in self.agents}
-        for a, b in edges:
-            self.nbrs[a].add(b)
-            self.nbrs[b].add(a)
-        self.switches = tuple(switches)
-
-    def run(self) -> HarnessResult:  # noqa: C901
-        cfg, ag, feeder = self.cfg, self.agents, self.feeder
-        dt = cfg.dt
-        n_end = int(round(cfg.t_end / dt))
-        hop = max(1, int(round(cfg.delay_s / dt)))
-        dso_hop = max(0, int(round(cfg.dso_delay_s / dt)))
-        plant_hop = max(0, int(round(cfg.plant_delay_s / dt)))
-        rng = random.Random(cfg.shuffle_seed) if cfg.shuffle_seed is not None else None
-        restarts = sorted(int(round(t / dt)) for t in cfg.dso_restarts)
-        die = {i: int(round(t / dt)) for i, t in cfg.die.items()}
-        closed = dict(feeder.closed)
-        controllable = self.switches or tuple(sorted(n for n, c in closed.items() if not c))
-        gear = _Gear(closed, cfg.refuse)
-        dso = self.make_dso()
-        queue: dict[int, list] = {}
-        order = 0
-        v_ref = next(iter(ag.values())).p.v_ref
-        omega_b = next(iter(ag.values())).p.omega_base
-        conv = {i: False for i in ag}
-        cont = {i: False for i in ag}
-        theta = {i: 0.0 for i in ag}
-        v_conv = {i: 0.0 for i in ag}
-        w_conv = {i: 1.0 for i in ag}
-        live_since: dict[int, float] = {}
-        f_b = omega_b / (2 * math.pi)
-        trace = {
-            i: dict(powered=None, selected=None, sync_start=None, connected=None, restarts=0, f_max=f_b, f_min=f_b)
-            for i in ag
-        }
-        switch_times: dict[str, float] = {}
-        energised: list[tuple[float, float, float]] = []
-        messages: list[tuple[float, float, str, int, int]] = []
-        lost: Counter = Counter()
-        dead: set[int] = set()
-        dso_end: float | None = None
-        last_live: frozenset = frozenset()
-
-        def put(k, kind, dst, msg, src):
-            nonlocal order
-            order += 1
-            queue.setdefault(k, []).append((order, kind, dst, msg, src, k))
-
-        t = 0.0
-        for k in range(n_end + 1):
-            t = k * dt
-            while restarts and restarts[0] <= k:
-                restarts.pop(0)
-                dso = self.make_dso()
-            for i, kd in die.items():
-                if kd == k and i not in dead:
-                    dead.add(i)
-                    conv[i] = cont[i] = False
-            items = queue.pop(k, [])
-            if rng is not None:
-                rng.shuffle(items)
-            plant_reqs = [x for x in items if x[1] == "plant"]
-            replies = [x[3] for x in items if x[1] == "reply"]
-            for _, _, _, req, _, _ in plant_reqs:
-                ack = gear.handle(req)
-                if ack.operated and req.close and req.switch not in switch_times:
-                    switch_times[req.switch] = t
-                if cfg.drop_reply is not None and cfg.drop_reply(ack):
-                    lost["reply"] += 1
-                    continue
-                if plant_hop == 0:
-                    replies.append(ack)
-                else:
-                    put(k + plant_hop, "reply", DSO_ID, ack, DSO_ID)
-            # energisation and measurements
-            sources = [feeder.dg_bus[i] for i in ag if conv[i] and cont[i] and i not in dead]
-            live = feeder.live({n: closed[n] for n in controllable}, sources)
-            v_isl = max((v_conv[i] for i in ag if conv[i] and cont[i] and i not in dead), default=0.0)
-            if live != last_live and sources:
-                energised.append((t, *feeder.load_kw(live)))
-            last_live = live
-            readings, powered = {}, {}
-            for i, a in ag.items():
-                v_pcc = v_isl if feeder.dg_bus[i] in live else 0.0
-                if v_pcc > a.p.v_powered_pu:  # a power-up offset holds v_PCC at the threshold a little longer
-                    live_since.setdefault(i, t)
-                    if t < live_since[i] + cfg.power_offsets_s.get(i, 0.0) - _T_EPS:
-                        v_pcc = a.p.v_powered_pu
-                else:
-                    live_since.pop(i, None)
-                running = conv[i] and i not in dead
-                readings[i] = Measurement(
-                    v_pcc,
-                    0.0,
-                    v_conv[i] if running else 0.0,
-                    0.0 if cont[i] else theta[i],
-                    w_conv[i] if running and not cont[i] else 1.0,
-                    cont[i],
-                )
-                powered[i] = i not in dead and (a.is_leader or v_pcc > a.p.v_powered_pu)
-            up = {i: {j for j in self.nbrs[i] if powered[i] and powered[j]} for i in ag}
-            inbox: dict[int, list] = {i: [] for i in ag}
-            dso_inbox = []
-            for _, kind, dst, msg, src, _ in items:
-                if kind == "dg":
-                    if dst in dead or src not in up.get(dst, ()):
-                        lost[msg.LABEL] += 1
-                        continue
-                    inbox[dst].append(msg)
-                    messages.append((t - hop * dt, t, msg.LABEL, src, dst))
-                elif kind == "to_leader":
-                    if self.leader in dead:
-                        continue
-                    inbox[self.leader].append(msg)
-                    messages.append((t - dso_hop * dt, t, msg.LABEL, DSO_ID, self.leader))
-                elif kind == "to_dso":
-                    dso_inbox.append(msg)
-                    messages.append((t - dso_hop * dt, t, msg.LABEL, self.leader, DSO_ID))
-            # DSO
-            out = dso.step(t, dso_inbox, {n: closed[n] for n in controllable}, replies)
-            for m in out.to_leader:
-                if cfg.drop is not None and cfg.drop(m, DSO_ID, self.leader, t):
-                    lost[m.LABEL] += 1
-                    continue
-                put(k + dso_hop, "to_leader", self.leader, m, DSO_ID)
-            for req in out.requests:  # operated at the next period at the earliest
-                put(k + max(1, plant_hop), "plant", DSO_ID, req, DSO_ID)
-            if out.ended and dso_end is None:
-                dso_end = t
-            # agents
-            for i, a in ag.items():
-                if i in dead:
-                    continue
-                o = a.step(t, readings[i], inbox[i], up[i])
-                for m in o.send:
-                    dsts = sorted(up[i]) if m.dst == BROADCAST else [m.dst]
-                    for j in dsts:
-                        if cfg.drop is not None and cfg.drop(m, i, j, t):
-                            lost[m.LABEL] += 1
-                            continue
-                        put(k + hop, "dg", j, m, i)
-                for m in o.to_dso:
-                    if cfg.drop is not None and cfg.drop(m, i, DSO_ID, t):
-                        lost[m.LABEL] += 1
-                        continue
-                    put(k + dso_hop, "to_dso", DSO_ID, m, i)
-                act = o.actions
-                tr = trace[i]
-                if powered[i] and tr["powered"] is None:
-                    tr["powered"] = t
-                if act.converter_on and not conv[i]:
-                    theta[i] = (
-                        0.0
-                        if a.is_leader
-                        else (cfg.theta0 if isinstance(cfg.theta0, (int, float)) else cfg.theta0.get(i, -3.0))
-                    )
-                conv[i] = act.converter_on
-                if act.close_contactor and conv[i] and not cont[i]:
-                    cont[i] = True
-                    tr["connected"] = t
-                if conv[i]:
-                    base = act.e_ref if act.e_ref is not None else v_ref
-                    v_conv[i] = base + (act.d_v if not cont[i] else 0.0)
-                    if not cont[i]:
-                        theta[i] = wrap_angle(theta[i] + omega_b * act.d_omega * dt)
-                        w_conv[i] = 1.0 + act.d_omega
-                        if o.phase == Phase.SYNCING:
-                            tr["f_max"] = max(tr["f_max"], w_conv[i] * f_b)
-                            tr["f_min"] = min(tr["f_min"], w_conv[i] * f_b)
-                    else:
-                        theta[i], w_conv[i] = 0.0, 1.0
-                else:
-                    v_conv[i] = 0.0
-                if o.phase == Phase.SELECTED and tr["selected"] is None:
-                    tr["selected"] = t
-                if o.phase == Phase.SYNCING and tr["sync_start"] is None:
-                    tr["sync_start"] = t
-                tr["restarts"] = max(tr["restarts"], a.sync.restarts)
-            if dso_end is not None and cfg.stop_after_end_s is not None and t >= dso_end + cfg.stop_after_end_s:
-                break
-        dg = {
-            i: DgTrace(
-                tr["powered"],
-                tr["selected"],
-                tr["sync_start"],
-                tr["connected"],
-                tr["restarts"],
-                tr["f_max"],
-                tr["f_min"],
-            )
-            for i, tr in trace.items()
-        }
-        return HarnessResult(
-            t, dict(ag), dso, dg, switch_times, gear.operations, energised, messages, lost, dso_end, dead
-        )

@@ -26,7 +26,8 @@ from __future__ import annotations
 from collections.abc import Iterable
 from typing import NamedTuple, Protocol
 
-from gridswarm.agents.blackstart import NOBODY, BlackStartAgent, Measurement
+from gridswarm.agents.blackstart import BlackStartAgent, Measurement
+from gridswarm.agents.blackstart_messages import NOBODY
 from gridswarm.agents.secondary import SecondaryAgent, SecondaryParams
 
 

@@ -30,7 +30,6 @@ from collections import Counter
 
 import msgspec
 
-from gridswarm.agents import blackstart as B
 from gridswarm.agents import plausible
 from gridswarm.agents.blackstart_dg import BlackStartDG
 from gridswarm.agents.incremental import IncrementalAgent
@@ -43,7 +42,7 @@ from gridswarm.bridge.role import Role
 from gridswarm.scenario import Scenario
 
 _T_EPS = 1e-9  # [s] tolerance on t >= t_next for t = k T_s in floating point
-PERIOD_SEQ = (M.Consensus, M.Incremental, B.ControlData)  # payloads whose seq is the sender's period k
+PERIOD_SEQ = (M.Consensus, M.Incremental, M.ControlData)  # payloads whose seq is the sender's period k
 
 
 def payload(dg: str, b) -> M.Consensus | M.Incremental:
@@ -200,7 +199,7 @@ class AgentCore:
 
     def black_start_step(self, meas: M.Meas, deliveries: list[M.Delivery], up: tuple[str, ...] | None):
         assert self.blackstart is not None
-        inbox = [d.msg for d in deliveries if isinstance(d.msg, B.DG_MESSAGES + B.DSO_MESSAGES)]
+        inbox = [d.msg for d in deliveries if isinstance(d.msg, M.DG_MESSAGES + M.DSO_MESSAGES)]
         p = self.blackstart.step(meas, inbox, up)
         status = [] if p.state is None else [M.BlackStartStatus(self.dg, meas.t, *p.state)]
         return (

@@ -7,8 +7,9 @@ pu on the case bases; angles in rad. ``seq`` is the control-period index k (t = 
 counts and logs those and never passes them on.
 
 The black start's DG-to-DG messages (types 0-10) and the DSO-leader messages D1-D6 are the very
-structs of ``gridswarm.agents.blackstart`` (agent IDs, not names, as in Section 6.3): the agent
-layer defines them, the wire carries them unchanged in ``Payload``.
+structs of ``gridswarm.agents.blackstart_messages`` (agent IDs, not names, as in Section 6.3): the
+protocol (layer 1) speaks them, so it defines them; the wire carries them unchanged in ``Payload``
+and re-exports them, so that the rest of the wire and the roles find every message type here.
 """
 
 from __future__ import annotations
@@ -16,7 +17,30 @@ from __future__ import annotations
 import msgspec
 from msgspec import Struct
 
-from gridswarm.agents import blackstart as B
+# re-exported, as are the Structs: the routes and the roles read them here
+from gridswarm.agents.blackstart_messages import BROADCAST as BROADCAST
+from gridswarm.agents.blackstart_messages import DG_MESSAGES as DG_MESSAGES
+from gridswarm.agents.blackstart_messages import DSO_MESSAGES as DSO_MESSAGES
+from gridswarm.agents.blackstart_messages import (
+    Announce,
+    BlackStart,
+    ConnectDeny,
+    ConnectGrant,
+    ConnectRequest,
+    ControlData,
+    FollowMe,
+    GridActionDone,
+    IFollow,
+    LeaderFollowMe,
+    Ready,
+    Reject,
+    RoundResult,
+    StartupData,
+    StartupOrder,
+    StartupRequest,
+    StepDone,
+    Unfollow,
+)
 
 
 class BadMessage(ValueError):
@@ -149,24 +173,24 @@ Payload = (
     | Pcc
     | CloseRequest
     | CloseReply
-    | B.Announce
-    | B.ControlData
-    | B.FollowMe
-    | B.IFollow
-    | B.LeaderFollowMe
-    | B.Unfollow
-    | B.Reject
-    | B.StartupRequest
-    | B.StartupData
-    | B.StartupOrder
-    | B.RoundResult
-    | B.GridActionDone
-    | B.BlackStart
-    | B.ConnectRequest
-    | B.ConnectGrant
-    | B.ConnectDeny
-    | B.Ready
-    | B.StepDone
+    | Announce
+    | ControlData
+    | FollowMe
+    | IFollow
+    | LeaderFollowMe
+    | Unfollow
+    | Reject
+    | StartupRequest
+    | StartupData
+    | StartupOrder
+    | RoundResult
+    | GridActionDone
+    | BlackStart
+    | ConnectRequest
+    | ConnectGrant
+    | ConnectDeny
+    | Ready
+    | StepDone
 )
 
 

@@ -35,7 +35,6 @@ from collections import Counter
 
 import msgspec
 
-from gridswarm.agents import blackstart as B
 from gridswarm.agents import plausible
 from gridswarm.bridge import messages as M
 from gridswarm.bridge.lag import Lag
@@ -181,7 +180,7 @@ class BridgeRole(Role):
         """Why ``out`` must not be forwarded: a period from the future, or a message of it with an
         implausible value or period (``agents/plausible.py``); None when it may go. Periods are
         judged once the plant's first Clock is in."""
-        seqs = [out.seq] + [m.seq for m in out.msgs if isinstance(m, (M.Consensus, M.Incremental, B.ControlData))]
+        seqs = [out.seq] + [m.seq for m in out.msgs if isinstance(m, (M.Consensus, M.Incremental, M.ControlData))]
         for seq in seqs if self.k is not None else ():
             if (why := plausible.future(seq, self.k, self.bounds)) is not None:
                 return why

@@ -21,7 +21,6 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Iterable
 
-from gridswarm.agents import blackstart as B
 from gridswarm.agents.graph import CommGraph
 from gridswarm.bridge import messages as M
 from gridswarm.scenario import LinkParams, Scenario
@@ -70,9 +69,9 @@ class Routes:
                     self._extra.append((a, b))
                     extra_params[a, b] = self.links.edges.get((a, b), hop)
             lead = bs.leader
-            self._dst.update({(kind, lead): [DSO] for kind in (B.ConnectRequest, B.Ready)})
+            self._dst.update({(kind, lead): [DSO] for kind in (M.ConnectRequest, M.Ready)})
             self._dst.update(
-                {(kind, DSO): [lead] for kind in (B.BlackStart, B.ConnectGrant, B.ConnectDeny, B.StepDone)}
+                {(kind, DSO): [lead] for kind in (M.BlackStart, M.ConnectGrant, M.ConnectDeny, M.StepDone)}
             )
             self._extra += [(lead, DSO), (DSO, lead)]
             extra_params[lead, DSO] = extra_params[DSO, lead] = dataclasses.replace(
@@ -112,7 +111,7 @@ class Routes:
         in a black start, for each DG message kind to each available neighbour and to all."""
         kinds = sum(1 for _, s in self._dst if s == src)
         if src in self.available:
-            kinds += len(B.DG_MESSAGES) * (len(self.available[src]) + 1)
+            kinds += len(M.DG_MESSAGES) * (len(self.available[src]) + 1)
         return PER_KIND * max(kinds, 1)
 
     def link_up(self, src: str, dst: str) -> bool:
@@ -123,8 +122,8 @@ class Routes:
 
     def destinations(self, src: str, msg) -> list[str]:
         """The out-neighbours of ``src`` that ``msg`` goes to."""
-        if isinstance(msg, B.DG_MESSAGES):
-            if msg.dst == B.BROADCAST:
+        if isinstance(msg, M.DG_MESSAGES):
+            if msg.dst == M.BROADCAST:
                 return sorted(self.up.get(src, ()))
             dst = self.names[msg.dst - 1] if 1 <= msg.dst <= len(self.names) else None
             return [dst] if dst in self.available.get(src, ()) else []

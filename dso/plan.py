@@ -27,7 +27,8 @@ closed switch, and it re-sends D1 (and, past step 0, D6 for the last done step) 
 reports again. The energisation test of the plant is not repeated here: the DSO only reasons on its
 own topology (which DG PCCs are joined to the leader's bus by closed branches).
 
-Messages D1-D6 are defined in :mod:`gridswarm.agents.blackstart`. Layer 1: no middleware, no process.
+Messages D1-D6 are defined in :mod:`gridswarm.agents.blackstart_messages`, the topology in
+:mod:`gridswarm.dso.feeder`. Layer 1: no middleware, no process.
 """
 
 from __future__ import annotations
@@ -41,15 +42,15 @@ from typing import NamedTuple, Protocol
 
 from msgspec.structs import replace
 
-from gridswarm.agents.blackstart import (
+from gridswarm.agents.blackstart_messages import (
     BlackStart,
     ConnectDeny,
     ConnectGrant,
     ConnectRequest,
-    Feeder,
     Ready,
     StepDone,
 )
+from gridswarm.dso.feeder import Feeder
 
 _T_EPS = 1e-9
 MODES = ("scripted", "events")

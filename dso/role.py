@@ -32,7 +32,6 @@ import math
 from collections.abc import Callable
 from typing import NamedTuple
 
-from gridswarm.agents import blackstart as B
 from gridswarm.agents.sync import ClosingCheck, ClosingStatus
 from gridswarm.bridge import messages as M
 from gridswarm.bridge.role import Role
@@ -150,7 +149,7 @@ class DsoCore:
         msgs: list = [self.answer(t, d.msg, operate) for d in ordered if isinstance(d.msg, M.CloseRequest)]
         self.status = None
         if self.plan is not None:
-            inbox = [d.msg for d in ordered if isinstance(d.msg, (B.ConnectRequest, B.Ready))]
+            inbox = [d.msg for d in ordered if isinstance(d.msg, (M.ConnectRequest, M.Ready))]
             out = self.plan.step(t, inbox, switches, self.replies)
             msgs += out.to_leader
             self.replies = []

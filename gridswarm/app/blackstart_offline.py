@@ -1,5 +1,5 @@
 """``gridswarm blackstart SCENARIO``: the black-start protocol alone, on the offline harness
-(``agents.blackstart.Harness``: ideal converters, the switch topology's energisation, per-hop delays;
+(``app.blackstart_harness.Harness``: ideal converters, the switch topology's energisation, per-hop delays;
 no plant, no processes), in seconds.
 
 * one run: the connection order, the used graph, the switching times and the messages by type;
@@ -16,7 +16,7 @@ from __future__ import annotations
 import dataclasses
 import random
 
-from gridswarm.agents.blackstart import HarnessConfig
+from gridswarm.app.blackstart_harness import Harness, HarnessConfig
 from gridswarm.app.blackstart_report import label_order
 from gridswarm.errors import InputError
 from gridswarm.scenario import Scenario
@@ -48,7 +48,8 @@ def harness_run(sc: Scenario, protocol: str | None = None, horizon_s: float | No
     """One offline run of ``sc``'s black start (``protocol`` overrides [blackstart] protocol)."""
     bs = _settings(sc, protocol)
     cfg = HarnessConfig(delay_s=bs.delay_s, dso_delay_s=bs.dso_delay_s, t_end=horizon_s or sc.run.duration)
-    return dict(protocol=bs.protocol.protocol, **_row(bs.harness(sc.needs_system(), cfg).run(), bs.agents))
+    r = Harness.from_settings(bs, sc.needs_system(), cfg).run()
+    return dict(protocol=bs.protocol.protocol, **_row(r, bs.agents))
 
 
 def orphan_race(sc: Scenario, orderings: int, protocol: str | None = None, horizon_s: float = 8.0) -> dict:
@@ -71,7 +72,7 @@ def orphan_race(sc: Scenario, orderings: int, protocol: str | None = None, horiz
             power_offsets_s={k: rng.choice(OFFSETS_S) for k in together},
             stop_after_end_s=None,
         )
-        r = bs.harness(sc.needs_system(), cfg).run()
+        r = Harness.from_settings(bs, sc.needs_system(), cfg).run()
         runs.append(dict(seed=seed, orphans=[bs.agents[k - 1] for k in r.orphans()]))
     return dict(
         protocol=bs.protocol.protocol,

@@ -22,7 +22,7 @@ from collections.abc import Iterable
 
 import numpy as np
 
-from gridswarm.agents import blackstart as B
+from gridswarm.agents.blackstart_messages import LABELS
 from gridswarm.bridge import messages as M
 from gridswarm.scenario import Scenario
 
@@ -190,7 +190,7 @@ def blackstart_summary(  # noqa: C901
 
 
 def label_order(label: str) -> tuple:
-    return (B.LABELS.index(label), "") if label in B.LABELS else (len(B.LABELS), label)
+    return (LABELS.index(label), "") if label in LABELS else (len(LABELS), label)
 
 
 def orphans(leader: str, last: dict[str, M.BlackStartStatus]) -> list[str]:

@@ -94,10 +94,10 @@ APP_ID = "gridswarm"
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 # The types of the sequence chart (Fig. 6.5), each with its colour.
 _CHART = {
-    B.FollowMe: (70, 130, 230),
-    B.IFollow: (40, 170, 70),
-    B.LeaderFollowMe: (160, 80, 210),
-    B.StartupOrder: (220, 60, 50),
+    M.FollowMe: (70, 130, 230),
+    M.IFollow: (40, 170, 70),
+    M.LeaderFollowMe: (160, 80, 210),
+    M.StartupOrder: (220, 60, 50),
 }
 
 

@@ -40,16 +40,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from gridswarm.agents.blackstart import (
-    BlackStartAgent,
-    Feeder,
-    Harness,
-    HarnessConfig,
-    ProtocolParams,
-    SteadyParams,
-    SyncCheckParams,
-)
+from gridswarm.agents.blackstart import BlackStartAgent, ProtocolParams
+from gridswarm.agents.blackstart_detectors import SteadyParams, SyncCheckParams
 from gridswarm.agents.graph import parse_edges
+from gridswarm.dso.feeder import Feeder
 from gridswarm.dso.plan import Dso, DsoParams, Plan, PlanStep
 from gridswarm.scenario.source import Source, Table
 
@@ -132,22 +126,6 @@ class BlackStartSettings:
     def make_dso(self, system, session: int | None = None) -> Dso:
         """The DSO (what the DSO process constructs); ``session`` distinguishes restarted instances."""
         return Dso(self.plan, self.feeder(system), self.dso, self.leader_id, session)
-
-    def harness(self, system, config: HarnessConfig | None = None) -> Harness:
-        """The offline discrete-event run of these settings on ``system`` (no plant). The DSO is made
-        again, with a new session, at every restart of ``config.dso_restarts``."""
-        cfg = config or HarnessConfig(delay_s=self.delay_s, dso_delay_s=self.dso_delay_s)
-        sessions = iter(range(1, 1_000))
-        feeder = self.feeder(system)
-        agents = [self.make_agent(n) for n in self.agents]
-        return Harness(
-            agents,
-            lambda: Dso(self.plan, feeder, self.dso, self.leader_id, next(sessions)),
-            feeder,
-            self.edge_ids(),
-            cfg,
-            self.plan.switches,
-        )
 
 
 def _links(sec: Table, agents: tuple[str, ...]) -> tuple[tuple[str, str], ...]:

@@ -1,6 +1,7 @@
-"""The distributed black start of thesis Chapter 6 (agents/blackstart.py): the end-of-transient test
-(6.1), the synchronisation PIs and closing check (6.4)-(6.6), the protocol agent in its literal and
-hardened modes, and whole restorations of the 69-bus case study on the offline harness (Section 6.4:
+"""The distributed black start of thesis Chapter 6 (agents/blackstart.py and its parts beside it):
+the end-of-transient test (6.1), the synchronisation PIs and closing check (6.4)-(6.6), the protocol
+agent in its literal and hardened modes, and whole restorations of the 69-bus case study on the
+offline harness (gridswarm/app/blackstart_harness.py, Section 6.4:
 Table 6.3, the ring of Fig. 6.3, 100 ms links) including the literal protocol's orphan race, lost
 messages and a DG that dies; and the [blackstart] section's errors."""
 
@@ -10,26 +11,21 @@ import random
 
 import pytest
 
-from gridswarm.agents.blackstart import (
+from gridswarm.agents.blackstart import BlackStartAgent, Measurement, Phase, ProtocolParams
+from gridswarm.agents.blackstart_detectors import SteadyParams, SteadyStateDetector, SyncCheckParams, SyncController
+from gridswarm.agents.blackstart_messages import (
     Announce,
-    BlackStartAgent,
+    BlackStart,
     ControlData,
     FollowMe,
-    HarnessConfig,
     IFollow,
     LeaderFollowMe,
-    Measurement,
-    Phase,
-    ProtocolParams,
     Reject,
     StartupData,
     StartupOrder,
     StartupRequest,
-    SteadyParams,
-    SteadyStateDetector,
-    SyncCheckParams,
-    SyncController,
 )
+from gridswarm.app.blackstart_harness import Harness, HarnessConfig
 from gridswarm.scenario import SCENARIO_DIR, ScenarioError, load_scenario
 
 NAMES = tuple(f"DG{i}" for i in range(1, 8))
@@ -49,7 +45,8 @@ def settings(case, **protocol):
 
 def run(case, bs=None, **cfg):
     bs = bs or case.blackstart
-    return bs.harness(case.system, HarnessConfig(delay_s=bs.delay_s, dso_delay_s=bs.dso_delay_s, **cfg)).run()
+    cfg = HarnessConfig(delay_s=bs.delay_s, dso_delay_s=bs.dso_delay_s, **cfg)
+    return Harness.from_settings(bs, case.system, cfg).run()
 
 
 def sent_by(r, label):
@@ -320,8 +317,6 @@ def test_an_unconnected_dg_relays_its_in_neighbours_data_and_reports_it_for_the_
 
 
 def test_the_leader_black_start_forced_close_and_ramp():
-    from gridswarm.agents.blackstart import BlackStart
-
     lead = agent(1)
     out = lead.step(0.0, DARK, [BlackStart(0.0, 1, 0)], [])
     assert out.actions.converter_on and out.actions.close_contactor and out.actions.forced_close

@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from gridswarm.agents import blackstart as B
+from gridswarm.agents.blackstart_messages import ControlData
 from gridswarm.agents.plausible import bounds_of, future, implausible
 from gridswarm.agents.role import AgentCore
 from gridswarm.bridge.messages import Consensus, Delivery, Dispatch, Incremental, Meas
@@ -38,8 +38,8 @@ def test_implausible_values(ch3):
     inc = Incremental("DG1", 5, 0.005, 0.0, 0.0, 0.0, 0.0, 0.0, None, 0, "DG1", 0)
     assert implausible(inc, b) is None and "sat" in implausible(Incremental(**{**_d(inc), "sat": 7}), b)
     cd = dict(src=1, dst=2, origin=1, seq=3, t=0.0, connected=True, rooted=True)
-    assert implausible(B.ControlData(**cd, omega=0.0, mp_p=0.0, nq_q=0.0, v=0.0, valid=False), b) is None
-    assert "omega" in implausible(B.ControlData(**cd, omega=0.0, mp_p=0.0, nq_q=0.0, v=0.0, valid=True), b)
+    assert implausible(ControlData(**cd, omega=0.0, mp_p=0.0, nq_q=0.0, v=0.0, valid=False), b) is None
+    assert "omega" in implausible(ControlData(**cd, omega=0.0, mp_p=0.0, nq_q=0.0, v=0.0, valid=True), b)
     assert future(5 + b.ahead, 5, b) is None and "seq" in future(2**70, 5, b) and "seq" in future(-1, 5, b)
 
 

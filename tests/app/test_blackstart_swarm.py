@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 from swarm_helpers import assert_equal_to_reference, fast, launch, messages, when_running
 
-from gridswarm.agents.blackstart import Announce
+from gridswarm.agents.blackstart_messages import Announce
 from gridswarm.app.reference import reference_summary, run_reference
 from gridswarm.bridge.links import LinkEmulator
 from gridswarm.bridge.recorder import read_messages

@@ -8,7 +8,6 @@ import jsonschema
 import msgspec
 import pytest
 
-from gridswarm.agents import blackstart as B
 from gridswarm.bridge import messages as M
 from gridswarm.bridge.recorder import Alive, Bad
 from gridswarm.bridge.schema import FIELDS, json_schema
@@ -64,8 +63,8 @@ def test_what_the_wire_carries_is_valid():
         [
             M.Consensus("DG1", 3, 0.03, 1.0, 0.05, 0.01, 1.0),
             M.Incremental("DG1", 3, 0.03, 0.0, 0.0, 0.1, 0.0, 0.0, None, 0, "DG1", 0),
-            B.Announce(**hop, capacity_pu=0.5, candidate=True, rooted=False, orphan_s=0.0),
-            B.Ready(t=1.0, seq=2, step=1, connected=(1, 2)),
+            M.Announce(**hop, capacity_pu=0.5, candidate=True, rooted=False, orphan_s=0.0),
+            M.Ready(t=1.0, seq=2, step=1, connected=(1, 2)),
         ],
     )
     clock = M.Clock(3, 0.03, 1.7e9, 1.0, 0, 0, pcc=M.Pcc(0.03, 0.1, None, 0.0, 0.0, False), switches={"10-11": True})

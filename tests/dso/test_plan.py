@@ -8,16 +8,16 @@ from typing import NamedTuple
 
 import pytest
 
-from gridswarm.agents.blackstart import (
+from gridswarm.agents.blackstart_messages import (
     BlackStart,
     ConnectDeny,
     ConnectGrant,
     ConnectRequest,
-    Feeder,
-    HarnessConfig,
     Ready,
     StepDone,
 )
+from gridswarm.app.blackstart_harness import Harness, HarnessConfig
+from gridswarm.dso.feeder import Feeder
 from gridswarm.dso.plan import TABLE_6_3, Dso, DsoParams, DsoState, OpState, Plan, PlanStep
 from gridswarm.scenario import load_scenario
 
@@ -251,7 +251,7 @@ def case():
 def test_a_dso_restarted_mid_plan_resumes_and_the_restoration_finishes(case):
     bs = case.blackstart
     # at 100 s between two steps; at 150.1 s while 8-51 is requested but not yet operated (0.2 s plant)
-    r = bs.harness(case.system, HarnessConfig(dso_restarts=(100.0, 150.1), plant_delay_s=0.2)).run()
+    r = Harness.from_settings(bs, case.system, HarnessConfig(dso_restarts=(100.0, 150.1), plant_delay_s=0.2)).run()
     assert r.connection_order() == [1, 2, 3, 4, 5, 6, 7] and r.spanning_tree()
     assert dict(r.switch_operations) == dict.fromkeys(TABLE_6_3.switches, 1)  # never twice
     assert r.dso.resumed and r.dso.ended
@@ -261,7 +261,7 @@ def test_a_dso_restarted_mid_plan_resumes_and_the_restoration_finishes(case):
 def test_an_event_driven_dso_restarted_mid_plan_continues_from_the_feeder(case):
     bs = case.blackstart
     ev = dataclasses.replace(bs, dso=dataclasses.replace(bs.dso, mode="events"))
-    r = ev.harness(case.system, HarnessConfig(dso_restarts=(40.0,))).run()
+    r = Harness.from_settings(ev, case.system, HarnessConfig(dso_restarts=(40.0,))).run()
     assert r.connection_order() == [1, 2, 3, 4, 5, 6, 7] and r.dso.ended
     assert dict(r.switch_operations) == dict.fromkeys(TABLE_6_3.switches, 1)
     resumed = next(n for _, n in r.dso.log if n.startswith("resumed"))

@@ -83,12 +83,12 @@ def _flood(z, keys, cur):
 
 def test_an_agent_out_carries_no_more_messages_than_the_graph_allows(tmp_path):
     path = tmp_path / "s.toml"
-    path.write_text(f'extends = "{SCENARIO_DIR / "default.toml"}"\n[run]\nduration = 3.0\n')
+    path.write_text(f'extends = "{SCENARIO_DIR / "default.toml"}"\n[run]\nduration = 5.0\n')
     th = threading.Thread(target=when_running, args=(0.8, _flood), daemon=True)
     th.start()
     res = launch(str(path), mode="realtime", scale=1.0, seed=7, out=tmp_path / "rt")
     th.join(10)
     from_dg2 = sum(len(ds) for key, ds in messages(tmp_path / "rt" / "run.mcap").items() if "/link/DG2/" in key)
-    assert from_dg2 < 2 * 300 + 100  # (at most) two out-neighbours, a message a period each, and the capped burst
+    assert from_dg2 < 2 * 500 + 100  # (at most) two out-neighbours, a message a period each, and the capped burst
     cap = Routes(load_scenario(path)).max_msgs("DG2")
     assert cap < 100 and res["rejected"]["excess_msgs"] == {"DG2": 60_000 - cap}, res["rejected"]

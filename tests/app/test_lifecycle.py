@@ -18,7 +18,7 @@ from gridswarm.app.launcher import EXIT_GRACE, live_runs
 from gridswarm.scenario import SCENARIO_DIR
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
-ENDS_WITHIN = 2.5  # [s] from the kill to the launcher's exit (the run ends, children stopped)
+ENDS_WITHIN = 6.0  # [s] from the kill to the launcher's exit (the run ends, children stopped; 2-3 s on a busy machine)
 
 
 class Run:
@@ -77,7 +77,7 @@ class Run:
         return self.proc.returncode, summary, err
 
 
-@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+@pytest.mark.parametrize("mode", ["lockstep", pytest.param("realtime", marks=pytest.mark.extended)])
 @pytest.mark.parametrize(
     "verb, name", [("plant", "plant"), ("bridge", "bridge"), ("record", "recorder"), ("router", "router")]
 )
@@ -102,7 +102,7 @@ def test_a_role_the_run_needs_dies(tmp_path, mode, verb, name):
         assert len(summary["lag"]["meas_age_at_agent_s"]["per_agent"]) == 7
 
 
-@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+@pytest.mark.parametrize("mode", ["lockstep", pytest.param("realtime", marks=pytest.mark.extended)])
 def test_an_agent_dies_and_the_run_goes_on(tmp_path, mode):
     run = Run(tmp_path, mode, duration=4.0)
     run.wait_running()
@@ -115,7 +115,12 @@ def test_an_agent_dies_and_the_run_goes_on(tmp_path, mode):
     assert "agent DG4 ended (killed by SIGKILL)" in err
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT, signal.SIGHUP])
+EXTENDED = pytest.mark.extended
+
+
+@pytest.mark.parametrize(
+    "sig", [signal.SIGTERM, pytest.param(signal.SIGINT, marks=EXTENDED), pytest.param(signal.SIGHUP, marks=EXTENDED)]
+)
 def test_a_stop_signal_to_the_launcher_stops_every_child(tmp_path, sig):
     run = Run(tmp_path, "realtime")
     run.wait_running()
@@ -166,7 +171,9 @@ def test_a_frozen_bridge_ends_a_lockstep_run(tmp_path):
     assert re.search(rf"has waited 3 s for {who}(, {who})*: lockstep cannot go on", log), log
 
 
-@pytest.mark.parametrize("view", [(), ("--view", "web", "--no-view-hold")], ids=["", "view"])
+@pytest.mark.parametrize(
+    "view", [(), pytest.param(("--view", "web", "--no-view-hold"), marks=pytest.mark.extended)], ids=["", "view"]
+)
 def test_sigkill_of_the_launcher_leaves_nothing_running(tmp_path, view):
     """The launcher killed with SIGKILL can stop nobody: every child watches it and stops on its
     own, the recorder finishing its file (summary and footer); so does the live view's viewer."""

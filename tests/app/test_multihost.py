@@ -111,7 +111,7 @@ def lan():
         yield net
 
 
-@pytest.mark.parametrize("tls", [False, True], ids=["tcp", "tls"])
+@pytest.mark.parametrize("tls", [pytest.param(False, marks=pytest.mark.extended), True], ids=["tcp", "tls"])
 def test_lockstep_across_three_hosts_equals_the_reference(lan, tmp_path, tls):
     sc_path = tmp_path / "s.toml"
     sc_path.write_text(f'extends = "{SCENARIO_DIR / "default.toml"}"\n[run]\nduration = {DURATION}\n')

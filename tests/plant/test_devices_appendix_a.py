@@ -206,6 +206,7 @@ def test_dc_bus_without_capacitance_is_rejected():
 
 
 @pytest.mark.slow
+@pytest.mark.extended
 def test_case3_load_pulse_returns_to_steady_state():
     """+10 % at bus 2 for 1.2 s (the scenario's 25-26.2 s pulse, moved to 1-2.2 s), Radau on Model.rhs."""
     m = Model(_system("appA_case3"))

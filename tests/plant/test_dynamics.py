@@ -136,8 +136,8 @@ MIXED = dict(
     "levels, kron",
     [
         (MIXED, True),
-        (dict(lines="static", loads="static", gfr="static_cc"), True),
-        (dict(lines="static", gfr={"DG3": "static_cc", "DG5": "ideal"}), False),
+        pytest.param(dict(lines="static", loads="static", gfr="static_cc"), True, marks=pytest.mark.extended),
+        pytest.param(dict(lines="static", gfr={"DG3": "static_cc", "DG5": "ideal"}), False, marks=pytest.mark.extended),
     ],
 )
 @pytest.mark.slow
@@ -158,7 +158,7 @@ def test_emt_integrates_reduced_levels(ieee69, levels, kron):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("grid_x", [0.0, 0.01])
+@pytest.mark.parametrize("grid_x", [0.0, pytest.param(0.01, marks=pytest.mark.extended)])
 def test_emt_kron_network_with_a_main_grid(grid_x):
     """Chapter 4's system with an algebraic network: a resistive main grid enters the Kron-reduced
     network as known-voltage transfer branches; an inductive one, closed at 20 ms, turns the network
@@ -186,7 +186,14 @@ def test_emt_kron_network_with_a_main_grid(grid_x):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("washout, level", [(None, "full"), (20.0, "full"), (None, "ideal")])
+@pytest.mark.parametrize(
+    "washout, level",
+    [
+        (None, "full"),
+        pytest.param(20.0, "full", marks=pytest.mark.extended),
+        pytest.param(None, "ideal", marks=pytest.mark.extended),
+    ],
+)
 def test_emt_with_virtual_impedance_and_derivative_droop(washout, level):
     """Chapter 4's converters (virtual inductance, derivative droop m_D): EMT against BDF2 on the
     model equations, with the quasi-stationary (variant 3) and the washout (variant 4) virtual

@@ -1,20 +1,31 @@
 # gridswarm: scenario default, run 'demo', written by `gridswarm deploy` (do not edit: rerun it).
-# Build the image with `docker build -t gridswarm .`; create the certificates with
-# `gridswarm deploy default --out . --cert-root /certs --certs` (certs/: one key per service).
+# Image: docker build --build-arg UID=$(id -u) --build-arg GID=$(id -g) -t gridswarm .
+# Certificates: gridswarm deploy default --out . --cert-root /certs --certs --force (the CA: ca/)
+# Run: docker compose up --exit-code-from plant (recording: runs/demo-<UTC time>/run.mcap).
+# The router's port 7447 is published on 127.0.0.1 only (GS_PUBLISH=0.0.0.0: on every interface).
+# Links: docker compose run --rm operator links show --run demo --endpoint tls/router:7447
+# More in docs/deployment.md.
 services:
   router:
-    image: eclipse/zenoh:1.10.2
-    command: ["-c", "/deploy/router.json5"]
+    image: gridswarm:latest
+    command: ["router", "--run", "demo", "--endpoint", "tls/0.0.0.0:7447"]
+    environment:
+      GS_ZENOH_CONFIG: /deploy/router.json5
     volumes:
       - ./deploy/router.json5:/deploy/router.json5:ro
       - ./certs/ca.crt:/certs/ca.crt:ro
       - ./certs/router.crt:/certs/router.crt:ro
       - ./certs/router.key:/certs/router.key:ro
-    ports: ["7447:7447"]
+    ports: ["${GS_PUBLISH:-127.0.0.1}:7447:7447"]
+    healthcheck:
+      test: ["CMD", "python", "-c", "import socket; socket.create_connection(('127.0.0.1', 7447), 1).close()"]
+      interval: 1s
+      retries: 120
 
   recorder:
     image: gridswarm:latest
-    command: ["record", "--run", "demo", "--endpoint", "tls/router:7447", "--out", "/runs/run.mcap", "--scenario", "default"]
+    entrypoint: ["sh", "-c", "run=/runs/demo-$$(date -u +%Y%m%d-%H%M%S) && mkdir \"$$run\" && ln -sfn \"$$run\" /tmp/run && exec gridswarm \"$$@\"", "gridswarm"]
+    command: ["record", "--run", "demo", "--endpoint", "tls/router:7447", "--out", "/tmp/run/run.mcap", "--scenario", "default"]
     environment:
       GS_ZENOH_CONFIG: /deploy/clients/recorder.json5
     volumes:
@@ -23,7 +34,12 @@ services:
       - ./certs/recorder.crt:/certs/recorder.crt:ro
       - ./certs/recorder.key:/certs/recorder.key:ro
       - ./runs:/runs
-    depends_on: [router]
+    healthcheck:
+      test: ["CMD", "test", "-f", "/tmp/run/run.mcap"]
+      interval: 1s
+      retries: 120
+    depends_on:
+      router: {condition: service_healthy}
 
   bridge:
     image: gridswarm:latest
@@ -35,7 +51,9 @@ services:
       - ./certs/ca.crt:/certs/ca.crt:ro
       - ./certs/bridge.crt:/certs/bridge.crt:ro
       - ./certs/bridge.key:/certs/bridge.key:ro
-    depends_on: [router]
+    depends_on:
+      router: {condition: service_healthy}
+      recorder: {condition: service_healthy}
 
   agent-dg1:
     image: gridswarm:latest
@@ -47,7 +65,9 @@ services:
       - ./certs/ca.crt:/certs/ca.crt:ro
       - ./certs/agent-DG1.crt:/certs/agent-DG1.crt:ro
       - ./certs/agent-DG1.key:/certs/agent-DG1.key:ro
-    depends_on: [router]
+    depends_on:
+      router: {condition: service_healthy}
+      recorder: {condition: service_healthy}
 
   agent-dg2:
     image: gridswarm:latest
@@ -59,7 +79,9 @@ services:
       - ./certs/ca.crt:/certs/ca.crt:ro
       - ./certs/agent-DG2.crt:/certs/agent-DG2.crt:ro
       - ./certs/agent-DG2.key:/certs/agent-DG2.key:ro
-    depends_on: [router]
+    depends_on:
+      router: {condition: service_healthy}
+      recorder: {condition: service_healthy}
 
   agent-dg3:
     image: gridswarm:latest
@@ -71,7 +93,9 @@ services:
       - ./certs/ca.crt:/certs/ca.crt:ro
       - ./certs/agent-DG3.crt:/certs/agent-DG3.crt:ro
       - ./certs/agent-DG3.key:/certs/agent-DG3.key:ro
-    depends_on: [router]
+    depends_on:
+      router: {condition: service_healthy}
+      recorder: {condition: service_healthy}
 
   agent-dg4:
     image: gridswarm:latest
@@ -83,7 +107,9 @@ services:
       - ./certs/ca.crt:/certs/ca.crt:ro
       - ./certs/agent-DG4.crt:/certs/agent-DG4.crt:ro
       - ./certs/agent-DG4.key:/certs/agent-DG4.key:ro
-    depends_on: [router]
+    depends_on:
+      router: {condition: service_healthy}
+      recorder: {condition: service_healthy}
 
   agent-dg5:
     image: gridswarm:latest
@@ -95,7 +121,9 @@ services:
       - ./certs/ca.crt:/certs/ca.crt:ro
       - ./certs/agent-DG5.crt:/certs/agent-DG5.crt:ro
       - ./certs/agent-DG5.key:/certs/agent-DG5.key:ro
-    depends_on: [router]
+    depends_on:
+      router: {condition: service_healthy}
+      recorder: {condition: service_healthy}
 
   agent-dg6:
     image: gridswarm:latest
@@ -107,7 +135,9 @@ services:
       - ./certs/ca.crt:/certs/ca.crt:ro
       - ./certs/agent-DG6.crt:/certs/agent-DG6.crt:ro
       - ./certs/agent-DG6.key:/certs/agent-DG6.key:ro
-    depends_on: [router]
+    depends_on:
+      router: {condition: service_healthy}
+      recorder: {condition: service_healthy}
 
   agent-dg7:
     image: gridswarm:latest
@@ -119,7 +149,9 @@ services:
       - ./certs/ca.crt:/certs/ca.crt:ro
       - ./certs/agent-DG7.crt:/certs/agent-DG7.crt:ro
       - ./certs/agent-DG7.key:/certs/agent-DG7.key:ro
-    depends_on: [router]
+    depends_on:
+      router: {condition: service_healthy}
+      recorder: {condition: service_healthy}
 
   plant:
     image: gridswarm:latest
@@ -131,4 +163,18 @@ services:
       - ./certs/ca.crt:/certs/ca.crt:ro
       - ./certs/plant.crt:/certs/plant.crt:ro
       - ./certs/plant.key:/certs/plant.key:ro
-    depends_on: [router]
+    depends_on:
+      router: {condition: service_healthy}
+      recorder: {condition: service_healthy}
+
+  operator:
+    image: gridswarm:latest
+    profiles: ["operator"]
+    command: ["links", "show", "--run", "demo", "--endpoint", "tls/router:7447"]
+    environment:
+      GS_ZENOH_CONFIG: /deploy/clients/operator.json5
+    volumes:
+      - ./deploy/clients/operator.json5:/deploy/clients/operator.json5:ro
+      - ./certs/ca.crt:/certs/ca.crt:ro
+      - ./certs/operator.crt:/certs/operator.crt:ro
+      - ./certs/operator.key:/certs/operator.key:ro

@@ -349,7 +349,18 @@ def _deploy(args) -> int:
     from gridswarm.app.deploy import write
 
     sc = _scenario(args)
-    dep = write(sc, args.out, args.run, args.endpoint, "tls", args.listen, args.cert_root, args.certs, compose=True)
+    dep = write(
+        sc,
+        args.out,
+        args.run,
+        args.endpoint,
+        "tls",
+        args.listen,
+        args.cert_root,
+        args.certs,
+        compose=True,
+        overwrite=args.force,
+    )
     print(f"wrote {dep.folder} ({len(dep.principals)} principals: {', '.join(dep.principals)})")
     print(f"run {dep.run!r}: router listens on {dep.listen}, processes connect to {dep.endpoint}")
     return 0
@@ -809,8 +820,10 @@ def parser() -> argparse.ArgumentParser:  # noqa: C901
         "Writes DIR/deploy/router.json5 (listener, authentication, access control: deny by default, each\n"
         "process only its own keys), DIR/deploy/clients/<principal>.json5 (one per process, given to it\n"
         "as GS_ZENOH_CONFIG), DIR/deploy/deployment.json and DIR/docker-compose.yml (one service per\n"
-        "process, each mounting only its own key); with --certs, DIR/certs/ (a new CA and one key and\n"
-        "certificate per principal, keys 0600). See docs/deployment.md and docs/security.md.",
+        "process, each mounting only its own key); with --certs, DIR/certs/ (one key and certificate per\n"
+        "principal, keys 0600, signed by the deployment's CA in DIR/ca: made once, then kept). A DIR that\n"
+        "holds a deployment is rewritten only with --force, keeping the CA and the certificates that are\n"
+        "still right: that is how a deployment grows. See docs/deployment.md and docs/security.md.",
     )
     de.add_argument("--out", type=Path, required=True, help="folder to write into")
     de.add_argument("--run", default="demo", help="run name: the key prefix gs/<run>/ (default: demo)")
@@ -823,7 +836,14 @@ def parser() -> argparse.ArgumentParser:  # noqa: C901
         default="/certs",
         help="where the processes find the certificates (default: /certs, where the compose services mount them)",
     )
-    de.add_argument("--certs", action="store_true", help="also create a CA and the per-principal certificates")
+    de.add_argument(
+        "--certs", action="store_true", help="also write the per-principal certificates (the CA too, the first time)"
+    )
+    de.add_argument(
+        "--force",
+        action="store_true",
+        help="rewrite a deployment already in DIR, keeping its CA and the certificates still right",
+    )
 
     ln = verb(
         "links",

@@ -9,10 +9,15 @@ and the shipped ``docker-compose.yml`` + ``deploy/`` cannot drift apart:
 * ``deploy/clients/<principal>.json5``: one per process identity, with the project's session
   settings and its own credentials. A process reads it through ``GS_ZENOH_CONFIG``.
 * ``deploy/deployment.json``: the manifest (run, endpoint, authentication, principals).
-* With TLS, ``certs/``: a CA and one certificate per principal (``--certs``); the common name
-  names the principal. With user/password (the local run's mode), ``deploy/users.txt``: one
-  random secret per principal. Secrets and keys are written 0600.
+* With TLS, ``certs/``: one certificate per principal (``--certs``), the common name naming the
+  principal, signed by the deployment's CA in ``ca/`` (``ca.key``: made once, then kept, never
+  mounted or copied to a host; ``certs/ca.crt`` is its public copy). With user/password (the local
+  run's mode), ``deploy/users.txt``: one random secret per principal. Secrets and keys are 0600.
 * ``docker-compose.yml``: one service per process, each mounting only its own key.
+
+Rewriting a deployment keeps its CA and every certificate that is still right, so a deployment
+grows (more converters, another router address) without touching the hosts already set up;
+``gridswarm deploy`` rewrites one only with ``--force``.
 """
 
 from __future__ import annotations
@@ -31,9 +36,12 @@ from gridswarm.errors import InputError
 from gridswarm.scenario import Scenario
 
 CN_PREFIX = "gridswarm-"
-ROUTER_IMAGE = "eclipse/zenoh:1.10.2"
+IMAGE = "gridswarm:latest"  # every compose service, the router too (`docker build -t gridswarm .`)
 CONTAINER_CERTS = "/certs"  # where the compose services mount their certificates
+CONTAINER_RUN = "/tmp/run"  # in the recorder's container: a link to this run's new folder under /runs
 AUTH = ("tls", "usrpwd")
+CA_DAYS, CERT_DAYS = 3650, 365  # validity of the CA and of the certificates it signs
+RENEW_DAYS = 30  # a certificate that expires sooner is issued again
 
 
 @dataclass(frozen=True)
@@ -99,10 +107,13 @@ def write(
     cert_root: str | None = None,
     certs: bool = False,
     compose: bool = False,
+    overwrite: bool = True,
 ) -> Deployment:
-    """Write the deployment of ``sc`` under ``out`` (``out/deploy/``, ``out/certs/``,
-    ``out/docker-compose.yml``); ``cert_root`` is where the processes find the certificates
-    (default: ``out/certs``)."""
+    """Write the deployment of ``sc`` under ``out`` (``out/deploy/``, ``out/certs/`` signed by the CA
+    in ``out/ca/``, ``out/docker-compose.yml`` and its ``out/runs/``); ``cert_root`` is where the
+    processes find the certificates (default: ``out/certs``). ``overwrite=False`` refuses an
+    ``out`` that holds a deployment already (``gridswarm deploy`` without ``--force``; the launcher
+    rewrites its own when it moves its router to another port)."""
     if auth not in AUTH:
         raise InputError(f"authentication {auth!r} must be one of {', '.join(AUTH)}")
     proto, host, _ = _host_port(endpoint)
@@ -113,6 +124,11 @@ def write(
     g = grants(list(swarm.agents), has_dso)
     out = Path(out)
     folder = out / "deploy"
+    if (folder / "deployment.json").exists() and not overwrite:
+        raise InputError(
+            f"--out {out} holds a deployment already ({folder / 'deployment.json'}); pass --force to rewrite it, "
+            f"keeping its CA ({out / 'ca'}/) and the certificates that are still right"
+        )
     try:
         (folder / "clients").mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -124,7 +140,7 @@ def write(
         router_auth = {"link": {"tls": _tls(root, "router", "listen")}}
         client_auth = {p: {"link": {"tls": _tls(root, p, "connect")}} for p in g}
         if certs:
-            write_certs(out / "certs", [*g, "router"], [host, "localhost", "127.0.0.1"])
+            write_certs(out / "certs", [*g, "router"], [host, "localhost", "127.0.0.1"], out / "ca")
     else:
         subjects = {p: p for p in g}
         words = {p: secrets.token_urlsafe(24) for p in g}
@@ -149,6 +165,7 @@ def write(
     (folder / "deployment.json").write_text(json.dumps(manifest, indent=2) + "\n")
     if compose:
         (out / "docker-compose.yml").write_text(compose_text(sc, dep, has_dso, root))
+        (out / "runs").mkdir(exist_ok=True)  # made by this user, not by Docker as root: the recorder writes there
     return dep
 
 
@@ -180,27 +197,20 @@ def write_private(path: Path, text: str) -> None:
         f.write(text)
 
 
-def write_certs(folder: Path, names: list[str], hosts: list[str]) -> None:
-    """A CA and one key + certificate per name (common name ``gridswarm-<name>``; the router's
-    also valid for ``hosts``). The CA's key is not kept: a new deployment gets a new CA."""
+def write_certs(folder: Path, names: list[str], hosts: list[str], ca_folder: Path) -> None:
+    """One key + certificate per name in ``folder`` (common name ``gridswarm-<name>``; the router's
+    also valid for ``hosts``), signed by the CA in ``ca_folder`` (made there the first time, then
+    kept; ``folder`` gets its public ``ca.crt``). A certificate already in ``folder`` that this CA
+    signed, for the same names and valid for RENEW_DAYS more, is kept with its key, so a host that
+    has its files keeps them."""
     from cryptography import x509
     from cryptography.hazmat.primitives import hashes, serialization
     from cryptography.hazmat.primitives.asymmetric import ec
-    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+    from cryptography.x509.oid import ExtendedKeyUsageOID
 
-    folder.mkdir(parents=True, exist_ok=True)
     now = datetime.datetime.now(datetime.UTC)
-    valid = dict(not_valid_before=now - datetime.timedelta(hours=1), not_valid_after=now + datetime.timedelta(days=365))
-    name = lambda cn: x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)])
-    ca_key = ec.generate_private_key(ec.SECP256R1())
-    ca = (
-        x509.CertificateBuilder(subject_name=name(CN_PREFIX + "ca"), issuer_name=name(CN_PREFIX + "ca"), **valid)
-        .public_key(ca_key.public_key())
-        .serial_number(x509.random_serial_number())
-        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-        .add_extension(x509.KeyUsage(False, False, False, False, False, True, True, False, False), critical=True)
-        .sign(ca_key, hashes.SHA256())
-    )
+    ca, ca_key = _authority(ca_folder, now)
+    folder.mkdir(parents=True, exist_ok=True)
     (folder / "ca.crt").write_bytes(ca.public_bytes(serialization.Encoding.PEM))
     sans: list[x509.GeneralName] = []
     for h in dict.fromkeys(hosts):
@@ -208,18 +218,27 @@ def write_certs(folder: Path, names: list[str], hosts: list[str]) -> None:
             sans.append(x509.IPAddress(ipaddress.ip_address(h)))
         except ValueError:
             sans.append(x509.DNSName(h))
+    until = min(now + datetime.timedelta(days=CERT_DAYS), ca.not_valid_after_utc)
     for n in names:
+        wanted = sans if n == "router" else []
+        if _kept(folder, n, ca, wanted, now):
+            continue
         key = ec.generate_private_key(ec.SECP256R1())
         usage = ExtendedKeyUsageOID.SERVER_AUTH if n == "router" else ExtendedKeyUsageOID.CLIENT_AUTH
         b = (
-            x509.CertificateBuilder(subject_name=name(CN_PREFIX + n), issuer_name=ca.subject, **valid)
+            x509.CertificateBuilder(
+                subject_name=_name(CN_PREFIX + n),
+                issuer_name=ca.subject,
+                not_valid_before=now - datetime.timedelta(hours=1),
+                not_valid_after=until,
+            )
             .public_key(key.public_key())
             .serial_number(x509.random_serial_number())
             .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
             .add_extension(x509.ExtendedKeyUsage([usage]), critical=False)
         )
-        if n == "router":
-            b = b.add_extension(x509.SubjectAlternativeName(sans), critical=False)
+        if wanted:
+            b = b.add_extension(x509.SubjectAlternativeName(wanted), critical=False)
         (folder / f"{n}.crt").write_bytes(b.sign(ca_key, hashes.SHA256()).public_bytes(serialization.Encoding.PEM))
         pem = key.private_bytes(
             serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
@@ -227,12 +246,92 @@ def write_certs(folder: Path, names: list[str], hosts: list[str]) -> None:
         write_private(folder / f"{n}.key", pem.decode())
 
 
-def role_commands(sc: Scenario, run: str, endpoint: str, mode: str, has_dso: bool) -> dict[str, list[str]]:
-    """The command line (after ``gridswarm``) of every process of a deployed run, by principal."""
-    common = ["--run", run, "--endpoint", endpoint]
+def _name(cn: str):
+    from cryptography import x509
+    from cryptography.x509.oid import NameOID
+
+    return x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)])
+
+
+def _authority(folder: Path, now: datetime.datetime):
+    """The CA in ``folder`` (its certificate and key): read, or made and written the first time
+    (``ca.key`` 0600 in a 0700 folder). One that would expire within RENEW_DAYS is refused."""
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+
+    crt, key = folder / "ca.crt", folder / "ca.key"
+    if crt.exists() or key.exists():
+        try:
+            ca = x509.load_pem_x509_certificate(crt.read_bytes())
+            ca_key = serialization.load_pem_private_key(key.read_bytes(), None)
+        except (OSError, ValueError) as exc:
+            raise InputError(f"{folder}: not a CA (ca.crt and ca.key): {exc}") from None
+        if not isinstance(ca_key, ec.EllipticCurvePrivateKey) or ca_key.public_key() != ca.public_key():
+            raise InputError(f"{key} is not the key of {crt}")
+        if ca.not_valid_after_utc < now + datetime.timedelta(days=RENEW_DAYS):
+            raise InputError(
+                f"{crt} expires on {ca.not_valid_after_utc:%Y-%m-%d}: move {folder} away to make a new CA "
+                "(every certificate is then issued again)"
+            )
+        return ca, ca_key
+    folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+    ca_key = ec.generate_private_key(ec.SECP256R1())
+    ca = (
+        x509.CertificateBuilder(
+            subject_name=_name(CN_PREFIX + "ca"),
+            issuer_name=_name(CN_PREFIX + "ca"),
+            not_valid_before=now - datetime.timedelta(hours=1),
+            not_valid_after=now + datetime.timedelta(days=CA_DAYS),
+        )
+        .public_key(ca_key.public_key())
+        .serial_number(x509.random_serial_number())
+        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+        .add_extension(x509.KeyUsage(False, False, False, False, False, True, True, False, False), critical=True)
+        .sign(ca_key, hashes.SHA256())
+    )
+    pem = ca_key.private_bytes(
+        serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
+    )
+    write_private(key, pem.decode())
+    crt.write_bytes(ca.public_bytes(serialization.Encoding.PEM))
+    return ca, ca_key
+
+
+def _kept(folder: Path, name: str, ca, sans: list, now: datetime.datetime) -> bool:
+    """Whether ``folder`` holds a certificate and key for ``name`` that can stay: signed by ``ca``,
+    for this common name and exactly these subject alternative names, its key's, and valid for
+    RENEW_DAYS more."""
+    from cryptography import x509
+    from cryptography.exceptions import InvalidSignature
+    from cryptography.hazmat.primitives import serialization
+
+    try:
+        cert = x509.load_pem_x509_certificate((folder / f"{name}.crt").read_bytes())
+        key = serialization.load_pem_private_key((folder / f"{name}.key").read_bytes(), None)
+        cert.verify_directly_issued_by(ca)
+    except (OSError, ValueError, TypeError, InvalidSignature):
+        return False
+    try:
+        alt = list(cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value)
+    except x509.ExtensionNotFound:
+        alt = []
+    return (
+        cert.subject == _name(CN_PREFIX + name)
+        and key.public_key() == cert.public_key()
+        and set(alt) == set(sans)
+        and cert.not_valid_after_utc >= now + datetime.timedelta(days=RENEW_DAYS)
+    )
+
+
+def role_commands(sc: Scenario, dep: Deployment, mode: str, has_dso: bool) -> dict[str, list[str]]:
+    """The command line (after ``gridswarm``) of every process of a deployed run, by principal, in
+    start order: the router, the recorder (into CONTAINER_RUN), the roles, the plant."""
+    common = ["--run", dep.run, "--endpoint", dep.endpoint]
     scenario = str(sc.name)
     cmds = {
-        "recorder": ["record", *common, "--out", "/runs/run.mcap", "--scenario", scenario],
+        "router": ["router", "--run", dep.run, "--endpoint", dep.listen],
+        "recorder": ["record", *common, "--out", f"{CONTAINER_RUN}/run.mcap", "--scenario", scenario],
         "bridge": ["bridge", scenario, *common, "--mode", mode, "--seed", "0"],
     }
     for dg in sc.needs_swarm().agents:
@@ -244,40 +343,69 @@ def role_commands(sc: Scenario, run: str, endpoint: str, mode: str, has_dso: boo
 
 
 def compose_text(sc: Scenario, dep: Deployment, has_dso: bool, cert_root: str) -> str:
-    """docker-compose.yml: the router image with router.json5, one gridswarm service per process,
-    each given its own client configuration and only its own key."""
-    lines = [
+    """docker-compose.yml: one service of the gridswarm image per process, each given its own Zenoh
+    configuration and only its own key. The router is healthy when its port takes connections, the
+    recorder when its file is open (it has subscribed by then); every role starts after both, so
+    the recording holds the run from its start. Each start of the recorder makes a new folder
+    ``runs/<run>-<UTC time>/`` (``$`` doubled: compose's escape). ``up --exit-code-from plant``
+    ends with the plant: compose stops the others (the recorder finishes its file on SIGTERM). The
+    operator (profile ``operator``, not started by ``up``) runs ``gridswarm links`` on the run."""
+    port = _host_port(dep.listen)[2]
+    new_folder = (
+        f'run=/runs/{dep.run}-$$(date -u +%Y%m%d-%H%M%S) && mkdir "$$run" '
+        f'&& ln -sfn "$$run" {CONTAINER_RUN} && exec gridswarm "$$@"'
+    )
+    started = ["    depends_on:", *(f"      {s}: {{condition: service_healthy}}" for s in ("router", "recorder"))]
+    header = [
         f"# gridswarm: scenario {sc.name}, run {dep.run!r}, written by `gridswarm deploy` (do not edit: rerun it).",
-        "# Build the image with `docker build -t gridswarm .`; create the certificates with",
-        f"# `gridswarm deploy {sc.name} --out . --cert-root {cert_root} --certs` (certs/: one key per service).",
+        "# Image: docker build --build-arg UID=$(id -u) --build-arg GID=$(id -g) -t gridswarm .",
+        f"# Certificates: gridswarm deploy {sc.name} --out . --cert-root {cert_root} --certs --force (the CA: ca/)",
+        f"# Run: docker compose up --exit-code-from plant (recording: runs/{dep.run}-<UTC time>/run.mcap).",
+        f"# The router's port {port} is published on 127.0.0.1 only (GS_PUBLISH=0.0.0.0: on every interface).",
+        f"# Links: docker compose run --rm operator links show --run {dep.run} --endpoint {dep.endpoint}",
+        "# More in docs/deployment.md.",
         "services:",
-        "  router:",
-        f"    image: {ROUTER_IMAGE}",
-        '    command: ["-c", "/deploy/router.json5"]',
-        "    volumes:",
-        "      - ./deploy/router.json5:/deploy/router.json5:ro",
-        *_cert_mounts("router"),
-        f'    ports: ["{_host_port(dep.listen)[2]}:{_host_port(dep.listen)[2]}"]',
     ]
-    for p, cmd in role_commands(sc, dep.run, dep.endpoint, "realtime", has_dso).items():
-        lines += [
-            "",
-            f"  {p.lower()}:",
-            "    image: gridswarm:latest",
-            f"    command: {json.dumps(cmd)}",
-            "    environment:",
-            f"      GS_ZENOH_CONFIG: /deploy/clients/{p}.json5",
-            "    volumes:",
-            f"      - ./deploy/clients/{p}.json5:/deploy/clients/{p}.json5:ro",
-            *_cert_mounts(p),
-            *(["      - ./runs:/runs"] if p == "recorder" else []),
-            "    depends_on: [router]",
-        ]
-    return "\n".join(lines) + "\n"
+    services = []
+    for p, cmd in role_commands(sc, dep, "realtime", has_dso).items():
+        head, tail = [], started
+        if p == "router":
+            test = ["CMD", "python", "-c", f"import socket; socket.create_connection(('127.0.0.1', {port}), 1).close()"]
+            tail = [f'    ports: ["${{GS_PUBLISH:-127.0.0.1}}:{port}:{port}"]', *_healthcheck(test)]
+        elif p == "recorder":
+            head = [f"    entrypoint: {json.dumps(['sh', '-c', new_folder, 'gridswarm'])}"]
+            tail = [
+                "      - ./runs:/runs",
+                *_healthcheck(["CMD", "test", "-f", f"{CONTAINER_RUN}/run.mcap"]),
+                "    depends_on:",
+                "      router: {condition: service_healthy}",
+            ]
+        services.append(_service(p, cmd, head, tail))
+    links = ["links", "show", "--run", dep.run, "--endpoint", dep.endpoint]
+    services.append(_service("operator", links, ['    profiles: ["operator"]'], []))
+    return "\n".join(header) + "\n" + "\n\n".join("\n".join(s) for s in services) + "\n"
 
 
-def _cert_mounts(name: str) -> list[str]:
-    return [f"      - ./certs/{f}:{CONTAINER_CERTS}/{f}:ro" for f in ("ca.crt", f"{name}.crt", f"{name}.key")]
+def _service(principal: str, command: list[str], head: list[str], tail: list[str]) -> list[str]:
+    """The lines of the compose service of ``principal``: ``head`` before its command, ``tail``
+    after its mounts (more mounts first)."""
+    config = "router.json5" if principal == "router" else f"clients/{principal}.json5"
+    return [
+        f"  {principal.lower()}:",
+        f"    image: {IMAGE}",
+        *head,
+        f"    command: {json.dumps(command)}",
+        "    environment:",
+        f"      GS_ZENOH_CONFIG: /deploy/{config}",
+        "    volumes:",
+        f"      - ./deploy/{config}:/deploy/{config}:ro",
+        *(f"      - ./certs/{f}:{CONTAINER_CERTS}/{f}:ro" for f in ("ca.crt", f"{principal}.crt", f"{principal}.key")),
+        *tail,
+    ]
+
+
+def _healthcheck(test: list[str]) -> list[str]:
+    return ["    healthcheck:", f"      test: {json.dumps(test)}", "      interval: 1s", "      retries: 120"]
 
 
 # ---------------------------------------------------------------------------- several hosts
@@ -346,11 +474,12 @@ def write_hosts(
     for the principals of that host only, and ``out/deploy/hosts/hosts.json`` (the manifest).
 
     ``tls``: the hub's listener speaks TLS, so what crosses the network between the hosts is
-    encrypted and the spokes know the hub by its certificate. A new CA signs one server
-    certificate for the hub (valid for its address and loopback; ``<hub>/certs/``: ``ca.crt``,
-    ``router.crt``, ``router.key``); every host gets ``certs/ca.crt``, and the spokes' routers and
-    the hub's own processes verify the hub against it. Clients still authenticate with their
-    passwords, now inside TLS. The spokes' routers keep plain TCP on loopback for their own
+    encrypted and the spokes know the hub by its certificate. The deployment's CA (``out/ca/``,
+    outside every host's folder: made the first time, then kept) signs one server certificate for
+    the hub (valid for its address and loopback; ``<hub>/certs/``: ``ca.crt``, ``router.crt``,
+    ``router.key``, kept while right: ``write_certs``); every host gets ``certs/ca.crt``, and the
+    spokes' routers and the hub's own processes verify the hub against it. Clients still
+    authenticate with their passwords, now inside TLS. The spokes' routers keep plain TCP on loopback for their own
     processes.
 
     The first host is the hub: its router listens on every interface, and every other host's
@@ -361,7 +490,8 @@ def write_hosts(
     password) and the hub grants it every message on the run's keys; on the spoke, the hub's
     router (which does not authenticate to the connecting side) is told apart by its Zenoh id,
     fixed in its configuration, and granted the same. A principal runs on at most one host; one
-    left out (the launcher, the operator) gets no credentials."""
+    left out (the launcher, the operator) gets no credentials. Written again into the same ``out``
+    (one more host), the passwords are new, the CA and the hub's certificate are not."""
     g = grants(list(sc.needs_swarm().agents), sc.sync is not None or sc.blackstart is not None)
     placed = [p for h in hosts for p in h.principals]
     unknown = sorted(set(placed) - set(g))
@@ -375,7 +505,7 @@ def write_hosts(
     words = {ROUTER_PREFIX + h.name: secrets.token_urlsafe(24) for h in hosts[1:]}
     hub_certs = folder / hosts[0].name / "certs"
     if tls:
-        write_certs(hub_certs, ["router"], [hosts[0].address, "127.0.0.1", "localhost"])
+        write_certs(hub_certs, ["router"], [hosts[0].address, "127.0.0.1", "localhost"], Path(out) / "ca")
     ca = lambda hf: {"root_ca_certificate": str((hf / "certs" / "ca.crt").resolve())}
     for i, h in enumerate(hosts):
         hf = folder / h.name

@@ -120,3 +120,24 @@ def test_router_ids_are_ones_zenoh_accepts():
     # of that host would not start
     for _ in range(400):
         zenoh.Config.from_json5(json.dumps({"id": deploy.zenoh_id(), "mode": "router"}))
+
+
+def test_a_host_added_later_keeps_the_ca(tmp_path):
+    """The CA is kept in out/ca/, outside every host's folder; writing the deployment again with
+    one more host keeps it and the hub's certificate, so the new host's ca.crt is the one the
+    others have."""
+    from cryptography import x509
+
+    sc = load_scenario("default")
+    first = [HOSTS[0], deploy.Host("b", "10.0.0.2", tuple(f"agent-DG{i}" for i in range(1, 8)))]
+    dep = deploy.write_hosts(sc, tmp_path, "R", first, tls=True)
+    hub_cert = (dep.folder / "a" / "certs" / "router.crt").read_bytes()
+    key = tmp_path / "ca" / "ca.key"
+    assert stat.S_IMODE(key.stat().st_mode) == 0o600
+    assert not list(dep.folder.rglob("ca.key"))  # no host's folder holds it
+    dep = deploy.write_hosts(sc, tmp_path, "R", HOSTS, tls=True)
+    assert (dep.folder / "a" / "certs" / "router.crt").read_bytes() == hub_cert
+    ca = x509.load_pem_x509_certificate((tmp_path / "ca" / "ca.crt").read_bytes())
+    for h in "abc":
+        assert (dep.folder / h / "certs" / "ca.crt").read_bytes() == (tmp_path / "ca" / "ca.crt").read_bytes()
+    x509.load_pem_x509_certificate(hub_cert).verify_directly_issued_by(ca)

@@ -39,8 +39,9 @@ def tls(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("tls")
     dep = deploy.write(load_scenario("default"), tmp, RUN, f"tls/127.0.0.1:{free_port()}", "tls")
     hosts = ["127.0.0.1", "localhost"]
-    deploy.write_certs(tmp / "certs", [*dep.principals, "router", "intruder"], hosts)  # intruder: same CA, no grant
-    deploy.write_certs(tmp / "foreign", ["agent-DG2", "router"], hosts)  # another CA
+    # the intruder: a certificate of the deployment's CA without a grant; foreign: another CA's
+    deploy.write_certs(tmp / "certs", [*dep.principals, "router", "intruder"], hosts, tmp / "ca")
+    deploy.write_certs(tmp / "foreign", ["agent-DG2", "router"], hosts, tmp / "foreign-ca")
     own = dep.client_config("agent-DG2").read_text()
     (tmp / "intruder.json5").write_text(own.replace("certs/agent-DG2.", "certs/intruder."))
     (tmp / "foreign.json5").write_text(own.replace("/certs/agent-DG2.", "/foreign/agent-DG2."))

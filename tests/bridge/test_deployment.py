@@ -1,7 +1,9 @@
 """The generated deployment: the shipped files are `gridswarm deploy`'s output, every compose service
 runs a valid gridswarm command with only its own key, the access control grants only what each role
-needs, and a process's endpoint wins over its configuration file. Running it over TLS with attacks
-is test_security.py."""
+needs, and a process's endpoint wins over its configuration file; the deployment's CA is kept (0600,
+outside what goes to a host) and signs what a later `deploy --force` adds, and a deployment is not
+overwritten without --force. Running it over TLS with attacks is test_security.py; the compose
+file's start order and run folders are test_docker.py."""
 
 import json
 import os
@@ -34,7 +36,7 @@ def test_shipped_files_are_the_generated_ones(default, tmp_path):
     assert shipped == files(tmp_path / "deploy")
     for rel in shipped:
         assert (ROOT / "deploy" / rel).read_text() == (tmp_path / "deploy" / rel).read_text(), (
-            f"deploy/{rel} is out of date: run `gridswarm deploy default --out . --cert-root /certs`"
+            f"deploy/{rel} is out of date: run `gridswarm deploy default --out . --cert-root /certs --force`"
         )
     assert (ROOT / "docker-compose.yml").read_text() == (tmp_path / "docker-compose.yml").read_text()
 
@@ -42,20 +44,22 @@ def test_shipped_files_are_the_generated_ones(default, tmp_path):
 def test_compose_services_run_valid_commands_with_their_own_key_only(default):
     services = yaml.safe_load((ROOT / "docker-compose.yml").read_text())["services"]
     agents = default.system.gfr.names
-    assert {"router", "recorder", "bridge", "plant"} | {f"agent-{a.lower()}" for a in agents} == set(services)
+    assert {"router", "recorder", "bridge", "plant", "operator"} | {f"agent-{a.lower()}" for a in agents} == set(
+        services
+    )
+    verbs = dict(router="router", recorder="record", bridge="bridge", plant="plant", operator="links")
     for name, svc in services.items():
+        assert svc["image"] == "gridswarm:latest"
         keys = [v for v in svc["volumes"] if ".key:" in v]
-        principal = "router" if name == "router" else Path(svc["environment"]["GS_ZENOH_CONFIG"]).stem
+        principal = Path(svc["environment"]["GS_ZENOH_CONFIG"]).stem
         assert keys == [f"./certs/{principal}.key:/certs/{principal}.key:ro"]
-        if name == "router":
-            assert svc["image"].startswith("eclipse/zenoh")
-            continue
-        args = parser().parse_args(svc["command"])
-        assert args.verb in ("record", "bridge", "agent", "plant") and args.run == "demo"
-        assert args.endpoint == "tls/router:7447"
         assert name == principal.lower()
+        args = parser().parse_args(svc["command"])
+        assert args.verb == verbs.get(name, "agent") and args.run == "demo"
+        assert args.endpoint == ("tls/0.0.0.0:7447" if name == "router" else "tls/router:7447")
         if args.verb == "agent":
             assert principal == f"agent-{args.dg}"
+    assert not any("ca.key" in v for svc in services.values() for v in svc["volumes"])
 
 
 def test_configs_parse_with_tls_access_control_and_no_scouting():
@@ -132,3 +136,69 @@ def test_the_given_endpoint_wins_over_the_file(tmp_path, monkeypatch):
     c = config("client", connect=["tcp/127.0.0.1:7447"])
     assert json.loads(c.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]
     assert json.loads(c.get_json("mode")) == "client"
+
+
+def _cert(path):
+    from cryptography import x509
+
+    return x509.load_pem_x509_certificate(path.read_bytes())
+
+
+def test_the_ca_is_kept_and_signs_what_a_later_deploy_adds(tmp_path):
+    """The first --certs makes the CA in DIR/ca (key 0600), never in certs/ (what the hosts and
+    the containers get); a later deploy --force with two more converters keeps the CA and every
+    certificate byte for byte and issues the new ones from the same CA; a new router address
+    re-issues the router's certificate only; a new CA, all of them."""
+    from cryptography import x509
+
+    two, four = load_scenario("ch4_two_dg"), load_scenario("ch4_four_dg")
+    deploy.write(two, tmp_path, "r", "tls/router:7447", "tls", certs=True, compose=True)
+    ca_dir, certs = tmp_path / "ca", tmp_path / "certs"
+    assert stat.S_IMODE(os.stat(ca_dir / "ca.key").st_mode) == 0o600 and stat.S_IMODE(os.stat(ca_dir).st_mode) == 0o700
+    assert not [p for p in tmp_path.rglob("ca.key") if p.parent != ca_dir]
+    assert (certs / "ca.crt").read_bytes() == (ca_dir / "ca.crt").read_bytes()
+    before = {p.name: p.read_bytes() for p in certs.iterdir()}
+    assert "agent-DG3.crt" not in before
+
+    deploy.write(four, tmp_path, "r", "tls/router:7447", "tls", certs=True, compose=True)
+    after = {p.name: p.read_bytes() for p in certs.iterdir()}
+    assert {n: after[n] for n in before} == before  # the hosts already set up keep their files
+    ca = _cert(ca_dir / "ca.crt")
+    for dg in ("DG3", "DG4"):
+        new = _cert(certs / f"agent-{dg}.crt")
+        new.verify_directly_issued_by(ca)
+        assert new.subject.rfc4514_string() == f"CN=gridswarm-agent-{dg}"
+        assert stat.S_IMODE(os.stat(certs / f"agent-{dg}.key").st_mode) == 0o600
+    assert "agent-DG4" in (tmp_path / "deploy" / "router.json5").read_text()
+
+    deploy.write(four, tmp_path, "r", "tls/10.0.0.9:7447", "tls", certs=True)
+    moved = {p.name: p.read_bytes() for p in certs.iterdir()}
+    assert sorted(n for n in after if moved[n] != after[n]) == ["router.crt", "router.key"]
+    router = _cert(certs / "router.crt")
+    router.verify_directly_issued_by(ca)
+    names = router.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert "10.0.0.9" in {str(ip) for ip in names.get_values_for_type(x509.IPAddress)}
+
+    ca_dir.rename(tmp_path / "old-ca")  # a CA replaced: every certificate issued again, by the new one
+    deploy.write(four, tmp_path, "r", "tls/10.0.0.9:7447", "tls", certs=True)
+    ca = _cert(ca_dir / "ca.crt")
+    for name in moved:
+        assert (certs / name).read_bytes() != moved[name], name
+        if name.endswith(".crt"):
+            _cert(certs / name).verify_directly_issued_by(ca)
+
+
+def test_an_existing_deployment_is_not_overwritten(default, tmp_path, capsys):
+    from gridswarm.app.cli import main
+
+    out = tmp_path / "dep"
+    assert main(["deploy", "default", "--out", str(out), "--certs"]) == 0
+    key = (tmp_path / "dep" / "ca" / "ca.key").read_bytes()
+    capsys.readouterr()
+    assert main(["deploy", "default", "--out", str(out), "--certs"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "holds a deployment already" in err and "--force" in err
+    assert main(["deploy", "default", "--out", str(out), "--certs", "--force"]) == 0
+    assert (out / "ca" / "ca.key").read_bytes() == key
+    with pytest.raises(InputError, match="--force"):
+        deploy.write(default, out, "demo", "tls/router:7447", "tls", overwrite=False)

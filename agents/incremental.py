@@ -32,6 +32,12 @@ m_Pk sum_i (1/m_Pi) / c_P (N / c_P for equal droops: 4 s and 7 s on the two syst
 the droop's magnitude. The steady state is the thesis's: Dw = 0, k_i DP_i equal.
 
 Pinning: one leader k with g^w_k = g^v_k = 1 (2.91) and no power pinning, g^P = g^Q = 0 (2.92).
+Reactive power, our reading of Section 5.3.3 ("the reactive power sharing is set equal to all
+converters except DG1", the leader; a "voltage leader" has a_kj = 0 in Section 2.6): the leader
+holds its DQ^ref_k and the followers leave it out of their sums of (2.83). With the leader in A^Q
+as (2.99) prints it ("all"), E*_k carries two conditions, |v_k| = v^ref and DQ_k equal to its
+neighbours', that the plant does not meet together: Dv^ref_k and n_Qk DQ^ref_k then run apart
+without end (0.10 and -0.10 pu after 40 s on ed_4dg_hour), the followers' voltages with them.
 The primary receives x^ref,T_i + Dx^ref_i (thesis footnote 8) in the set-point droop form (2.65);
 for the plant's omega* / E* interface:
 
@@ -74,6 +80,7 @@ _T_EPS = 1e-9  # [s]
 SHARING = ("cost", "droop")
 ON_DISPATCH = ("reset", "bumpless")
 SATURATED = ("relay", "exclude")
+Q_SHARING = ("followers", "all")
 
 
 @dataclass(frozen=True)
@@ -90,11 +97,17 @@ class IncrementalParams:
     deadband_pu: float = 1e-4  # |DP_i| below this keeps the previous branch of (2.96) [pu]
     on_dispatch: str = "reset"  # at a new P^ref,T: "reset" DP^ref := 0, or "bumpless"
     saturated: str = "relay"  # a clamped agent relays its neighbours' k DP, or is "exclude"d
+    q_sharing: str = "followers"  # (2.83) among the followers only (Section 5.3.3), or "all" of A^Q
     s_base_mw: float = 100.0  # power base [MW] to convert the dispatch (MW) to pu
     t_on: float = 0.0  # switched on at [s]; passive before
 
     def __post_init__(self):
-        for key, allowed in (("sharing", SHARING), ("on_dispatch", ON_DISPATCH), ("saturated", SATURATED)):
+        for key, allowed in (
+            ("sharing", SHARING),
+            ("on_dispatch", ON_DISPATCH),
+            ("saturated", SATURATED),
+            ("q_sharing", Q_SHARING),
+        ):
             if getattr(self, key) not in allowed:
                 raise ValueError(f"{key} must be one of {', '.join(allowed)}, got {getattr(self, key)!r}")
         if not self.s_base_mw > 0:
@@ -338,7 +351,7 @@ class IncrementalAgent:
         r_p = consensus_rates(own, nb_vals, a_p, g, self._pp)[0] / r.m_p  # (2.81), the bracket over m_Pi
         r_w = _pinned(self.dw_ref, {j: m.dw_ref for j, m in nb.items() if j in self.a_w}, self.a_w, g, self._pw)
         r_v = _pinned(dv, {j: m.dv for j, m in nb.items() if j in self.a_v}, self.a_v, g, self._pv)
-        r_q = _pinned(dq, {j: m.dq for j, m in nb.items() if j in self.a_q}, self.a_q, 0.0, self._pq)
+        r_q = self._q_rate(dq, nb, lead)
 
         h = self.period_s
         self.dw_ref += h * r_w
@@ -361,6 +374,16 @@ class IncrementalAgent:
         w_star = prm.omega_ref + self.dw_ref + r.m_p * (self.p_ref_t + self.dp_ref)
         e_star = prm.v_ref + self.dv_ref + r.n_q * (self.q_ref_t + self.dq_ref)
         return Output(w_star, e_star, msg)
+
+    def _q_rate(self, dq: float, nb: Mapping[str, IncReport], lead: bool) -> float:
+        """(2.83) with g^Q = 0. With "followers" the voltage leader holds its DQ^ref and leaves the
+        followers' sums: a leader pinned in |v| and also sharing Q has both conditions on one set
+        point E*_k, and the two integrators run against each other without end."""
+        shared = self.params.q_sharing == "all"
+        if lead and not shared:
+            return 0.0
+        q = {j: m.dq for j, m in nb.items() if j in self.a_q and (shared or j != self.leader)}
+        return _pinned(dq, q, self.a_q, 0.0, self._pq)
 
     def _hand_over(self) -> None:
         n = len(self.order)

@@ -46,7 +46,14 @@ from gridswarm.agents.dispatch import (
     gamma_bounds,
 )
 from gridswarm.agents.graph import CommGraph, chain, ring
-from gridswarm.agents.incremental import ON_DISPATCH, SATURATED, SHARING, IncrementalAgent, IncrementalParams
+from gridswarm.agents.incremental import (
+    ON_DISPATCH,
+    Q_SHARING,
+    SATURATED,
+    SHARING,
+    IncrementalAgent,
+    IncrementalParams,
+)
 from gridswarm.scenario.case import table
 from gridswarm.scenario.source import ScenarioError, Source
 
@@ -91,10 +98,11 @@ _INC_KEYS = {
     "deadband_pu",
     "on_dispatch",
     "saturated",
+    "q_sharing",
     "s_base_mva",
     "t_on",
 }
-_INC_CHOICES = {"sharing": SHARING, "on_dispatch": ON_DISPATCH, "saturated": SATURATED}
+_INC_CHOICES = {"sharing": SHARING, "on_dispatch": ON_DISPATCH, "saturated": SATURATED, "q_sharing": Q_SHARING}
 
 
 @dataclass(frozen=True)

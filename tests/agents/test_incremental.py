@@ -137,9 +137,25 @@ def test_steady_state_sharing(factor, sharing, expect):
     t, omega, v, p, q = log[-1]
     assert abs(omega - 1.0) < 1e-6 and abs(v - 1.0) < 1e-6  # frequency and (leader) voltage restored
     np.testing.assert_allclose(p * SB, expect, atol=2e-3)
-    dq = q - q[0]
-    assert np.max(np.abs(dq)) < 1e-6  # equal reactive-power deviations (2.83), A^Q = ring
+    assert np.ptp(q[1:]) < 1e-6  # equal reactive-power deviations (2.83) among the followers
     assert all(a.leader == "DG1" and not a.sat for a in agents)
+
+
+@pytest.mark.parametrize("q_sharing", ["followers", "all"])
+def test_the_voltage_leader_shares_reactive_power_only_when_asked(q_sharing):
+    """Section 5.3.3: "the reactive power sharing is set equal to all converters except DG1", the
+    voltage leader. With "followers" DG1 holds its DQ^ref and leaves the followers' sums; with
+    "all" (A^Q of (2.99) read literally) it shares too. Either way |v| comes back to 1 pu."""
+    agents = make_agents(IncrementalParams(c_v=5.0, c_q=40.0, q_sharing=q_sharing, s_base_mw=SB))
+    dq_ref0 = agents[0].dq_ref
+    log = simulate(agents, 2.029, 0.008, 30.0, load_at=(1.0, 2.029, 0.4))
+    t, omega, v, p, q = log[-1]
+    assert abs(v - 1.0) < 1e-6
+    assert np.ptp(q[1:]) < 1e-6
+    if q_sharing == "followers":
+        assert agents[0].dq_ref == dq_ref0 and q[0] - q[1] > 0.01
+    else:
+        assert np.ptp(q) < 1e-6
 
 
 def test_cost_based_is_cheaper_than_equal_sharing():

@@ -18,7 +18,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from gridswarm.errors import ModelError
+from gridswarm.errors import InputError, ModelError
+from gridswarm.plant.events import Action, Breaker, target_error
 from gridswarm.plant.model import Model
 from gridswarm.plant.settings import PlantSettings
 from gridswarm.plant.simulate import make_solver
@@ -70,7 +71,8 @@ CONTACTOR_REQUESTS = (None, "close", "force")
 class PlantCore:
     """Solver + events + set-point interface of ``system``, stepped one control period at a time.
 
-    ``events`` are objects with t [s], kind, target, params (the scenario's [[events]]); ``step``
+    ``events`` are objects with t [s] and action (the scenario's [[events]], checked when it
+    loaded); ``step``
     [s] is the integration step, ``solver`` a name for ``plant.simulate.make_solver``."""
 
     def __init__(self, system: System, events, step: float, solver: str, settings: PlantSettings):
@@ -172,7 +174,7 @@ class PlantCore:
                         f"{dg}: close refused: out of synchronism (|v_o - v_pcc| = {dv:.3f} pu, "
                         f"needs < {s.contactor_sync_pu:g} pu)"
                     )
-        self.operate("breaker", dg, {"closed": close})
+        self.operate(Breaker(dg, close))
         return None
 
     def profile(self) -> tuple[np.ndarray, np.ndarray]:
@@ -268,9 +270,13 @@ class PlantCore:
             self.solver.set_setpoints(w, e)
         return refused
 
-    def operate(self, kind: str, target: str, params: dict) -> None:
-        """An operation during the run (a breaker, a load step); ValueError/KeyError if invalid."""
-        self.solver.apply_event(kind, target, params)
+    def operate(self, ev: Action) -> None:
+        """Carry out an operation that arrived during the run (a breaker, a load step), checked here
+        as the loader checks a scenario's events: InputError if its target is none it may act on."""
+        found = self.model.find(ev.target)
+        if why := target_error(ev, found[0] if found else None):
+            raise InputError(why)
+        self.solver.apply_event(ev)
 
     def advance(self) -> list:
         """Integrate one control period, applying scenario events at their steps; returns them."""
@@ -282,7 +288,7 @@ class PlantCore:
             if at > step0:
                 self.solver.advance(at - step0)
                 step0 = at
-            self.operate(ev.kind, ev.target, ev.params)
+            self.solver.apply_event(ev.action)
             done.append(ev)
         self.solver.advance((self.k + 1) * self.per_period - step0)
         self.k += 1

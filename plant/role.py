@@ -32,6 +32,7 @@ from gridswarm.bridge.role import Item, Role
 from gridswarm.bridge.routes import ticks_ahead
 from gridswarm.errors import RunError
 from gridswarm.plant.core import Command, PccReading, PlantCore, Readings
+from gridswarm.plant.events import Breaker
 from gridswarm.scenario import Scenario
 
 BRIDGE = "bridge/bridge"
@@ -125,7 +126,7 @@ def operate_breaker(core: PlantCore, sync: SyncParams | None, cmd: M.BreakerComm
         if not ok:
             return M.Reply(False, f"grid close refused by the plant at t = {t:.4f} s: {why}", t)
     try:
-        core.operate("breaker", cmd.target, {"closed": cmd.closed})
+        core.operate(Breaker(cmd.target, cmd.closed))
     except ValueError as exc:
         return M.Reply(False, str(exc), t)
     return M.Reply(True, f"{cmd.target} {'closed' if cmd.closed else 'opened'} at t = {t:.4f} s", t)

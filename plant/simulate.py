@@ -124,8 +124,8 @@ def simulate(
     """Integrate ``model`` from ``x0`` (default: the power-flow initial state) for ``duration`` s.
 
     ``solver``: a name for ``make_solver`` or a solver object set up on a model of its own (its
-    options chosen by the caller). ``events``: objects with t [s], kind, target, params
-    (gridswarm.scenario.Event); each is applied at the step nearest its time. ``meta['wall_s']`` is the
+    options chosen by the caller). ``events``: objects with t [s] and action (plant/events.py),
+    such as gridswarm.scenario.Event; each is applied at the step nearest its time. ``meta['wall_s']`` is the
     integration wall time (recording excluded).
     """
     x0 = model.initial_state() if x0 is None else x0
@@ -157,7 +157,7 @@ def simulate(
             step = stop
         if ev is not None:
             tic = time.perf_counter()
-            sol.apply_event(ev.kind, ev.target, ev.params)
+            sol.apply_event(ev.action)
             wall += time.perf_counter() - tic
     t, x = np.concatenate(ts), np.concatenate(xs)
     outputs = {k: np.array([s[k] for s in samples]) for k in samples[0]}

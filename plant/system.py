@@ -1,7 +1,7 @@
 """The electrical system as data: one table per element type, every value in per unit.
 
 This is what a scenario file becomes (plant/scenario.py), what the power flow solves
-(plant/powerflow.py) and what the dynamic model is assembled from (plant/model.py). Each table holds
+(plant/powerflow.py) and what the dynamic model is assembled from (plant/assembly.py). Each table holds
 NumPy arrays, one entry per element, so a block of any size costs the same code (thesis §A.2.1).
 
 Conventions (thesis §2.3.1-2.3.2): power-invariant d-q (2.12)-(2.13), pu on the case bases

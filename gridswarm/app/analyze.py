@@ -23,6 +23,7 @@ from gridswarm.app.closed_loop import LinearModel, closed_loop, critical_delay, 
 from gridswarm.errors import InputError
 from gridswarm.plant.linear.modal import ModalResult, modes, participation, phase_magnitude
 from gridswarm.plant.linear.relevance import relevance_on_subspace
+from gridswarm.plant.linear.statespace import linearize
 from gridswarm.plant.model import Model
 from gridswarm.scenario import Scenario, load_scenario
 
@@ -89,13 +90,13 @@ LAW_OUTPUTS = ("freq", "v", "p_f", "q_f")  # what the consensus laws read; alway
 def linear_model(scenario: str | Scenario, order: int = 3, inputs=("injection",), outputs=()):
     """(build, model): build(T) is the closed-loop LinearModel with link delay T [s] (None: the
     scenario's links), from one exact linearisation of the plant with the plant ``inputs`` of
-    ``Model.linearize`` (plus the references) and outputs LAW_OUTPUTS + ``outputs``."""
+    ``plant.linear.linearize`` (plus the references) and outputs LAW_OUTPUTS + ``outputs``."""
     sc = load_scenario(scenario)
     swarm = sc.needs_swarm()
     model = Model(dataclasses.replace(sc.system, frame="device"))
     x0 = model.initial_state()
     outs = LAW_OUTPUTS + tuple(o for o in outputs if o not in LAW_OUTPUTS)
-    A, B, C, D, u_names, y_names = model.linearize(0.0, x0, inputs=tuple(inputs), outputs=outs)
+    A, B, C, D, u_names, y_names = linearize(model, 0.0, x0, inputs=tuple(inputs), outputs=outs)
     g = sc.system.gfr
 
     def build(delay_s: float | None = None) -> LinearModel:

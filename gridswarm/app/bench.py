@@ -205,7 +205,7 @@ def _solver_run(case: Case, model: Model, x0: np.ndarray, h: float, measure: boo
                 fs.append(f), ps.append(p)
         if ev is not None:
             tic = time.perf_counter()
-            sol.apply_event(ev.kind, ev.target, ev.params)
+            sol.apply_event(ev.action)
             wall += time.perf_counter() - tic
     if not measure:
         return wall, None, None, None
@@ -239,7 +239,7 @@ def _chunked(case: Case, model: Model, x_ref: np.ndarray, pre: float, post: floa
     m = model.fresh()
     for ev in case.events:  # events before the window: applied untimed
         if ev.t <= t0 - 1e-12:
-            m.apply_event(ev.kind, ev.target, ev.params, x_ref[0])
+            m.apply_event(ev.action, x_ref[0])
     x = x_ref[int(round(t0 / DT_OUT))].copy()
     marks = sorted(
         set(np.round(np.arange(t0, t1 + 1e-12, CHUNK), 9))
@@ -253,7 +253,7 @@ def _chunked(case: Case, model: Model, x_ref: np.ndarray, pre: float, post: floa
     for a, b in zip(marks[:-1], marks[1:]):
         while pending and pending[0].t <= a + 1e-12:
             ev = pending.pop(0)
-            sol.apply_event(ev.kind, ev.target, ev.params)
+            sol.apply_event(ev.action)
         tic = time.perf_counter()
         sol.advance(int(round((b - a) / DT_OUT)))  # one solve_ivp call: a co-simulation restart
         wall += time.perf_counter() - tic
@@ -275,7 +275,7 @@ def _radau_check(case: Case, model: Model, x_r, f_r, p_r, before: float = 0.005,
     tic = time.perf_counter()
     r1 = sol.advance(ke - k0, 1)
     f1, p1 = _outputs(m, np.r_[grid[k0], r1.t], np.vstack([x_r[k0], r1.x]))
-    sol.apply_event(ev.kind, ev.target, ev.params)
+    sol.apply_event(ev.action)
     r2 = sol.advance(k1 - ke, 1)
     f2, p2 = _outputs(m, r2.t, r2.x)
     f, p = np.concatenate([f1, f2]), np.concatenate([p1, p2])

@@ -28,6 +28,7 @@ from gridswarm.bridge.routes import DSO, PCC, Routes
 from gridswarm.dso.role import DsoCore
 from gridswarm.errors import InputError
 from gridswarm.plant.core import PlantCore
+from gridswarm.plant.events import Action
 from gridswarm.plant.role import BreakerService, black_start_state, command, meas_messages, pcc_message
 from gridswarm.scenario import Scenario
 
@@ -64,10 +65,10 @@ def run_reference(  # noqa: C901
     duration: float,
     seed: int = 0,
     outages: dict[str, Outage] | None = None,
-    operations: list[tuple[int, str, str, dict]] = (),
+    operations: list[tuple[int, Action]] = (),
 ) -> ReferenceRun:
     """Run ``duration`` [s] in lockstep order; ``outages`` by agent name, ``operations`` (period,
-    kind, target, params) applied to the plant during that period (as the plant applies a breaker
+    event) applied to the plant during that period (as the plant applies a breaker
     query between receiving set points and integrating)."""
     swarm = sc.needs_swarm()
     outages = outages or {}
@@ -127,9 +128,9 @@ def run_reference(  # noqa: C901
                 out.status.append(dso.status)
             for msg in answers.msgs:
                 emu.send(DSO, core.t, msg, routes.destinations(DSO, msg))
-        for k, kind, target, params in operations:
+        for k, ev in operations:
             if k == core.k:
-                core.operate(kind, target, params)
+                core.operate(ev)
         out.meas.append(meas)
         out.setpoints.append(accepted)
         out.deliveries.append(due)

@@ -53,6 +53,7 @@ from gridswarm.app.closed_loop import LinearModel, closed_loop, drive_setpoint, 
 from gridswarm.errors import InputError
 from gridswarm.plant import powerflow
 from gridswarm.plant.linear.modal import phase_magnitude, root_locus
+from gridswarm.plant.linear.statespace import linearize
 from gridswarm.plant.model import Model
 from gridswarm.scenario import LinkParams, Links, Scenario, load_scenario, resolve_scenario
 
@@ -375,7 +376,7 @@ class SyncLinear:
         x0 = model.initial_state()
         names = list(model.grid.names)
         grid = self.sc.sync.params.breaker if self.sc.sync.params.breaker in names else names[0]
-        A, B, C, D, u_names, y_names = model.linearize(0.0, x0, inputs=(), outputs=LAW_OUTPUTS + ("grid.theta_pcc",))
+        A, B, C, D, u_names, y_names = linearize(model, 0.0, x0, inputs=(), outputs=LAW_OUTPUTS + ("grid.theta_pcc",))
         lin = closed_loop(
             A,
             C,

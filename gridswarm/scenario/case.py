@@ -15,23 +15,36 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gridswarm.plant.model import load_scale_error
+from gridswarm.plant.events import ACTIONS, Action, EventError, LoadScale, parameters, params_of, target_error
 from gridswarm.plant.system import AcNetwork, Buck, DcNetwork, GFl, GFr, Loads, MainGrid, SyncGen, System
 from gridswarm.plant.units import Bases
 from gridswarm.scenario.source import ScenarioError, Source, csv_rows
 
-EVENT_KINDS = ("load_scale", "load_set", "breaker", "setpoint", "trip", "load_profile")
+EVENT_KINDS = (*ACTIONS, "load_profile")  # a load_profile stands for load_scale steps
 SOLVERS = ("auto", "emt", "reduced", "implicit", "adaptive")
 ELECTRICAL = ("bases", "network", "loads", "gfr", "gfl", "sg", "grid", "dc", "buck", "events")
 
 
 @dataclass(frozen=True)
 class Event:
+    """A timed plant event: ``action`` (plant/events.py: what happens to which element, checked
+    when the file loaded) at ``t``."""
+
     t: float  # s
-    kind: str  # "load_scale" | "load_set" | "breaker" | "setpoint" | "trip"
-    target: str  # element name: load "L61", converter "DG4", line "10-11", main grid "grid"
-    params: dict  # load_scale {factor}, load_set {p, q} (pu), breaker {closed}, setpoint {omega_star, e_star}, trip {}
+    action: Action
     line: int  # line of the event in the scenario file, for error messages
+
+    @property
+    def kind(self) -> str:
+        return self.action.kind
+
+    @property
+    def target(self) -> str:
+        return self.action.target
+
+    @property
+    def params(self) -> dict:
+        return params_of(self.action)
 
 
 @dataclass(frozen=True)
@@ -568,22 +581,16 @@ def _dc(src: Source, raw: dict) -> DcNetwork:
     )
 
 
-_EVENT_KEYS = {  # kind -> (params: key -> (type, required), element kinds it may target)
-    "load_scale": ({"factor": ("float", True)}, ("load",)),
-    "load_set": ({"p": ("float", True), "q": ("float", True)}, ("load",)),
-    "breaker": ({"closed": ("bool", True)}, ("line", "load", "gfr", "gfl", "grid")),
-    "setpoint": ({"omega_star": ("float", False), "e_star": ("float", False)}, ("gfr",)),
-    "trip": ({}, ("gfr", "gfl", "sg", "buck")),
-    "load_profile": ({"every_s": ("float", True), "points": ("list", True)}, ("load", "all")),
-}
+_PROFILE_KEYS = {"every_s": ("float", True), "points": ("list", True)}  # key -> (type, required)
 
 
 def _event_error(src: Source, index: int, msg: str, key: str | None = None) -> ScenarioError:
     return src.err(msg, "events", key, index)
 
 
-def _events(src: Source, raw: dict, names: dict) -> list[Event]:  # noqa: C901
-    """[[events]]: t [s], kind, target and the kind's parameters, sorted by time (stable)."""
+def _events(src: Source, raw: dict, names: dict) -> list[Event]:
+    """[[events]]: t [s], kind, target and the kind's parameters, sorted by time (stable). A kind's
+    parameters and its rules are those of its value in plant/events.py."""
     evs = raw.get("events", [])
     if not isinstance(evs, list):
         raise src.err("events must be an array of tables [[events]]", "events")
@@ -598,40 +605,50 @@ def _events(src: Source, raw: dict, names: dict) -> list[Event]:  # noqa: C901
         if not isinstance(t, (int, float)) or isinstance(t, bool) or t < 0:
             raise err(f"key 't' must be a time >= 0 in s, got {t!r}", "t")
         kind, target = e["kind"], e["target"]
-        if kind not in _EVENT_KEYS:
+        if kind not in EVENT_KINDS:
             raise err(f"unknown event kind {kind!r} (known: {', '.join(EVENT_KINDS)})", "kind")
-        spec, allowed = _EVENT_KEYS[kind]
-        if names.get(target) not in allowed and not (target == "all" and "all" in allowed):
-            what = f"is a {names[target]}" if target in names else "is not an element of the scenario"
-            raise err(f"target {target!r} {what}; a {kind} event needs a {' or '.join(allowed)}", "target")
-        params = {}
-        for key, val in e.items():
-            if key in ("t", "kind", "target"):
-                continue
-            if key not in spec:
-                raise err(f"unknown key '{key}' for a {kind} event (known: {', '.join(spec) or 'none'})", key)
-            typ = spec[key][0]
-            if not isinstance(val, _TYPES[typ]) or (typ == "float" and isinstance(val, bool)):
-                raise err(f"key '{key}' must be {typ}, got {val!r}", key)
-            params[key] = float(val) if typ == "float" else val
-        missing = [k for k, (_, req) in spec.items() if req and k not in params]
-        if missing or (kind == "setpoint" and not params):
-            raise err(f"missing required key '{(missing or ['omega_star or e_star'])[0]}' for a {kind} event")
-        if kind == "load_scale" and (why := load_scale_error(params["factor"])):
-            raise err(f"key 'factor' {why}", "factor")
         if kind == "load_profile":
+            if target != "all" and names.get(target) != "load":
+                what = f"is a {names[target]}" if target in names else "is not an element of the scenario"
+                raise err(f"target {target!r} {what}; a load_profile event needs a load or all", "target")
+            params = _event_params(err, kind, e, _PROFILE_KEYS)
             loads = [n for n, k in names.items() if k == "load"] if target == "all" else [target]
             out += _load_profile(err, float(t), loads, params, line)
-        else:
-            out.append(Event(float(t), kind, target, params, line))
+            continue
+        params = _event_params(err, kind, e, parameters(ACTIONS[kind]))
+        try:
+            action = ACTIONS[kind](target, **params)
+        except EventError as exc:
+            raise err(str(exc), exc.key) from None
+        if why := target_error(action, names.get(target)):
+            raise err(why, "target")
+        out.append(Event(float(t), action, line))
     return sorted(out, key=lambda ev: ev.t)
+
+
+def _event_params(err, kind: str, e: dict, spec: dict[str, tuple[str, bool]]) -> dict:
+    """The keys of event table ``e`` but t, kind and target, each of the type ``spec`` gives."""
+    params = {}
+    for key, val in e.items():
+        if key in ("t", "kind", "target"):
+            continue
+        if key not in spec:
+            raise err(f"unknown key '{key}' for a {kind} event (known: {', '.join(spec) or 'none'})", key)
+        typ = spec[key][0]
+        if not isinstance(val, _TYPES[typ]) or (typ == "float" and isinstance(val, bool)):
+            raise err(f"key '{key}' must be {typ}, got {val!r}", key)
+        params[key] = float(val) if typ == "float" else val
+    missing = [k for k, (_, req) in spec.items() if req and k not in params]
+    if missing:
+        raise err(f"missing required key '{missing[0]}' for a {kind} event")
+    return params
 
 
 def _load_profile(err, t0: float, loads: list[str], params: dict, line: int) -> list[Event]:
     """A load profile as the load_scale steps it stands for: ``points`` = [[t, factor], ...] (t [s]
     from the event's time t0, factors of the scenario's loads, interpolated linearly), sampled every
     ``every_s`` from t0 + every_s to the last point (a staircase: the loads of Section 5.3.2 are
-    "changed linearly every 20 s")."""
+    "changed linearly every 20 s"). Each step is checked as the load_scale event it is."""
     pts = params["points"]
     if not (
         len(pts) >= 2
@@ -646,15 +663,14 @@ def _load_profile(err, t0: float, loads: list[str], params: dict, line: int) -> 
     ts, fs = np.array([q[0] for q in pts], float), np.array([q[1] for q in pts], float)
     if ts[0] != 0 or np.any(np.diff(ts) <= 0):
         raise err("key 'points': times must start at 0 and increase", "points")
-    if why := next(filter(None, map(load_scale_error, fs.tolist())), None):
-        raise err(f"key 'points': every factor {why}", "points")
     every = params["every_s"]
     if not every > 0:
         raise err("key 'every_s' must be > 0", "every_s")
-    # times rounded to 1 ns: 30 x 0.1 is 3.0000000000000004, which a run of 3 s would miss
-    steps = every * np.arange(1, int(ts[-1] / every + 0.5) + 1)
-    return [
-        Event(round(t0 + float(ts_k), 9), "load_scale", name, {"factor": float(np.interp(ts_k, ts, fs))}, line)
-        for ts_k in steps
-        for name in loads
-    ]
+    out = []
+    for ts_k in every * np.arange(1, int(ts[-1] / every + 0.5) + 1):
+        factor = float(np.interp(ts_k, ts, fs))
+        try:  # times rounded to 1 ns: 30 x 0.1 is 3.0000000000000004, which a run of 3 s would miss
+            out += [Event(round(t0 + float(ts_k), 9), LoadScale(name, factor), line) for name in loads]
+        except EventError as exc:
+            raise err(f"key 'points': every factor {exc.why} (the step at {float(ts_k):g} s)", "points") from None
+    return out

@@ -1,4 +1,4 @@
-"""What a device block provides to the model (plant/model.py).
+"""What a device block provides to the model (plant/assembly.py, plant/model.py).
 
 A block holds every device of one type (and complexity level) with NumPy parameter arrays. It
 joins the network in one of two ways:

@@ -1,5 +1,6 @@
-"""Small-signal analysis of a linearised plant (thesis Ch. 3 §3.2-3.3, §A.3.3, App. B, §2.7.2): modal
-analysis, state relevance (RC), linear model-order reduction and Padé delay blocks."""
+"""Small-signal analysis of the plant (thesis Ch. 3 §3.2-3.3, §A.3.2-A.3.3, App. B, §2.7.2): the
+exact state-space linearisation of the model, modal analysis, state relevance (RC), linear
+model-order reduction and Padé delay blocks."""
 
 from .modal import (
     ModalResult,
@@ -29,12 +30,14 @@ from .relevance import (
     hankel_singular_values,
     relevance,
 )
+from .statespace import StateSpace, injection_buses_admissible, linearize
 
 __all__ = [
     "Balanced",
     "ModalResult",
     "Reduced",
     "RelevanceResult",
+    "StateSpace",
     "accumulated_relevance",
     "balanced_realization",
     "balanced_reduce",
@@ -42,6 +45,8 @@ __all__ = [
     "eigenvalue_sensitivity",
     "gramians",
     "hankel_singular_values",
+    "injection_buses_admissible",
+    "linearize",
     "modal_reduce",
     "modes",
     "parameter_sensitivity",

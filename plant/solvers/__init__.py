@@ -13,6 +13,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 if TYPE_CHECKING:
+    from ..events import Action
     from ..model import Model
 
 
@@ -44,6 +45,6 @@ class Solver(Protocol):
 
     def set_setpoints(self, omega_star: ArrayLike | None = None, e_star: ArrayLike | None = None) -> None: ...
 
-    def apply_event(self, kind: str, target: str, params: dict) -> None: ...
+    def apply_event(self, ev: Action) -> None: ...
 
     def measure(self) -> dict[str, np.ndarray]: ...

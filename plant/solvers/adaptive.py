@@ -19,6 +19,7 @@ from scipy.integrate import solve_ivp
 
 from gridswarm.errors import RunError
 
+from ..events import Action
 from ..model import Model
 from . import Records, failure
 
@@ -86,8 +87,8 @@ class AdaptiveSolver:
     def set_setpoints(self, omega_star: ArrayLike | None = None, e_star: ArrayLike | None = None) -> None:
         self.x = self.model.set_setpoints(self.x, omega_star, e_star)
 
-    def apply_event(self, kind: str, target: str, params: dict) -> None:
-        self.x, _ = self.model.apply_event(kind, target, params, self.x)
+    def apply_event(self, ev: Action) -> None:
+        self.x, _ = self.model.apply_event(ev, self.x)
 
     def measure(self) -> dict[str, np.ndarray]:
         return self.model.measurements(self.t, self.x)

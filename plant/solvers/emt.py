@@ -46,9 +46,11 @@ from numpy.typing import ArrayLike
 
 from gridswarm.errors import InputError
 
+from ..assembly import pairs
 from ..devices.gfr import INNER
 from ..devices.gfr import R as ROW
-from ..model import Model, _pairs
+from ..events import Action, Setpoint, setpoint_vectors
+from ..model import Model
 from . import Records, failure
 
 
@@ -626,10 +628,10 @@ class EmtSolver:
         m, g = self.model, self.gfr
         L = m.layout
         x = np.zeros((i_br.shape[0], m.n))
-        d, q = _pairs(L.branch_slice)
+        d, q = pairs(L.branch_slice)
         kb, kn = self.br_of[L.branch_states], self.node_of[L.buscap_nodes]
         x[:, d], x[:, q] = i_br[:, kb].real, i_br[:, kb].imag
-        cd, cq = _pairs(L.buscap_slice)
+        cd, cq = pairs(L.buscap_slice)
         x[:, cd], x[:, cq] = v_node[:, kn].real, v_node[:, kn].imag
         full = np.zeros((i_br.shape[0],) + g.present.shape)
         for k, name in enumerate(self.inner):
@@ -647,15 +649,12 @@ class EmtSolver:
                 self.sc[:, col] = np.where(np.isnan(new), self.sc[:, col], new)
         self.rewind.reset()
 
-    def apply_event(self, kind: str, target: str, params: dict) -> None:
-        if kind == "setpoint":
-            _, k = self.model.element(target)
-            w, e = np.full(self.sc.shape[0], np.nan), np.full(self.sc.shape[0], np.nan)
-            w[k], e[k] = params.get("omega_star", np.nan), params.get("e_star", np.nan)
-            self.set_setpoints(w, e)
+    def apply_event(self, ev: Action) -> None:
+        if isinstance(ev, Setpoint):
+            self.set_setpoints(*setpoint_vectors(ev, self.model.element(ev.target)[1], self.sc.shape[0]))
             return
         x = self.state()
-        x_new, _ = self.model.apply_event(kind, target, params, x)
+        x_new, _ = self.model.apply_event(ev, x)
         layout = (self.node_model, self.br_model)
         self._build()
         same = all(np.array_equal(a, b) for a, b in zip(layout, (self.node_model, self.br_model)))

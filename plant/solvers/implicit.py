@@ -32,6 +32,7 @@ from numpy.typing import ArrayLike
 
 from gridswarm.errors import RunError
 
+from ..events import Action
 from ..model import Model
 from . import Records, failure
 
@@ -151,8 +152,8 @@ class ImplicitSolver:
         self.x = self.model.set_setpoints(self.x, omega_star, e_star)
         self.x_prev = None
 
-    def apply_event(self, kind: str, target: str, params: dict) -> None:
-        self.x, structural = self.model.apply_event(kind, target, params, self.x)
+    def apply_event(self, ev: Action) -> None:
+        self.x, structural = self.model.apply_event(ev, self.x)
         self.x_prev = None
         self._lu = None if structural else self._lu
 

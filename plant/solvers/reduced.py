@@ -20,6 +20,7 @@ from numpy.typing import ArrayLike
 from gridswarm.errors import InputError
 
 from ..devices.gfr import R as ROW
+from ..events import Action
 from ..model import Model
 from ..network import incidence
 from . import Records, failure
@@ -214,8 +215,8 @@ class ReducedSolver:
                 arr[:] = np.where(np.isnan(new), arr, new)
         self.rewind.reset()
 
-    def apply_event(self, kind: str, target: str, params: dict) -> None:
-        x, structural = self.model.apply_event(kind, target, params, self.state())
+    def apply_event(self, ev: Action) -> None:
+        x, structural = self.model.apply_event(ev, self.state())
         self.load_state(self.t, x)
         if structural:
             self._build()

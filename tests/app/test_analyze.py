@@ -9,6 +9,7 @@ from gridswarm.app.analyze import kcl_basis, linear_model, report, restricted_mo
 from gridswarm.app.closed_loop import critical_delay, max_real
 from gridswarm.app.reference import run_reference
 from gridswarm.plant.linear.relevance import relevance_on_subspace
+from gridswarm.plant.linear.statespace import linearize
 from gridswarm.scenario import LinkParams, Links, load_scenario, resolve_scenario
 
 # Table 3.3 (case 1, no time-scale separation): the eight states "Rel." keeps.
@@ -177,7 +178,7 @@ def _relevance_69(scenario: str = "ieee69"):
     sc = load_scenario(resolve_scenario(scenario))
     g = sc.system.gfr
     m = Model(dataclasses.replace(sc.system, frame="device"))
-    A, B, C, D, un, yn = m.linearize(0.0, m.initial_state())
+    A, B, C, D, un, yn = linearize(m, 0.0, m.initial_state())
     lin = closed_loop(
         A, C, m.state_names(), yn, sc.swarm, g.m_p, g.n_q, delay_s=0.0, B=B, D=D, input_names=un, references=True
     )
@@ -270,7 +271,7 @@ def test_eigenvalue_sensitivity_to_a_plant_parameter():
         k[0] = k_iv1
         s = dataclasses.replace(s, gfr=dataclasses.replace(s.gfr, k_iv=k))
         m = Model(s)
-        A, B, C, D, un, yn = m.linearize(0.0, m.initial_state())
+        A, B, C, D, un, yn = linearize(m, 0.0, m.initial_state())
         lin = closed_loop(A, C, m.state_names(), yn, cfg, s.gfr.m_p, s.gfr.n_q, delay_s=0.0)
         N = kcl_basis(m, lin.A.shape[0])
         return N.T @ lin.A @ N

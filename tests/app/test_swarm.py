@@ -13,6 +13,7 @@ from swarm_helpers import assert_equal_to_reference, launch, messages, open_as, 
 from gridswarm.app.reference import Outage, run_reference
 from gridswarm.bridge import messages as M
 from gridswarm.bridge.recorder import read_messages
+from gridswarm.plant.events import Breaker
 from gridswarm.scenario import SCENARIO_DIR, load_scenario
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
@@ -174,7 +175,7 @@ def test_kill_9_of_an_agent_mid_run(tmp_path):
         1.5,
         seed=1,
         outages={"DG4": outage},
-        operations=[(round(opened[0] / ts), "breaker", "60-61", {"closed": False})],
+        operations=[(round(opened[0] / ts), Breaker("60-61", closed=False))],
     )
     assert assert_equal_to_reference(rows, ref) == 7 * 150
 

@@ -11,6 +11,8 @@ import numpy as np
 import pytest
 
 from gridswarm.plant.core import Command, PlantCore
+from gridswarm.plant.events import Breaker
+from gridswarm.plant.linear.statespace import linearize
 from gridswarm.plant.model import Model
 from gridswarm.scenario import SCENARIO_DIR, ScenarioError, load_scenario
 
@@ -41,7 +43,7 @@ def _energise(bs, ramp_s: float = 1.0):
     its voltage ramp E* 0 -> 1 pu, then 1 s at rest. Returns (core, omega*, E*)."""
     core = _core(bs)
     for sw in ("10-11", "20-21"):
-        core.operate("breaker", sw, {"closed": True})
+        core.operate(Breaker(sw, closed=True))
     assert core.contactor("DG1", True, forced=True) is None
     w, e = np.ones(7), np.zeros(7)
     n = int(round(ramp_s / core.settings.period_s))
@@ -218,7 +220,7 @@ def test_theta_o_tangent_matches_finite_differences():
     m = Model(load_scenario("ch3_case1").system)
     x = m.initial_state()
     x = x + 1e-4 * np.random.default_rng(1).standard_normal(x.size)
-    _, _, C, _, _, yn = m.linearize(0.0, x, inputs=("w_star",), outputs=("theta_o",))
+    _, _, C, _, _, yn = linearize(m, 0.0, x, inputs=("w_star",), outputs=("theta_o",))
     assert yn == [f"{nm}/theta_o" for nm in m.gfr.names]
     Cf = np.empty_like(C)
     for k in range(m.n):
@@ -232,10 +234,10 @@ def test_theta_o_tangent_matches_finite_differences():
 def test_powered_follows_the_switches(bs):
     core, w, e = _energise(bs, ramp_s=0.5)
     assert core.powered(0.5).tolist() == [True, True, True, False, False, False, False]
-    core.operate("breaker", "30-31", {"closed": True})
+    core.operate(Breaker("30-31", closed=True))
     _run(core, 20, w, e)
     assert core.powered(0.5).tolist() == [True] * 4 + [False] * 3
-    core.operate("breaker", "10-11", {"closed": False})  # sections B and C (DG2, DG3) are behind it
+    core.operate(Breaker("10-11", closed=False))  # sections B and C (DG2, DG3) are behind it
     _run(core, 20, w, e)
     assert core.powered(0.5).tolist() == [True, False, False, True, False, False, False]
     assert core.powered(1.5).sum() == 0

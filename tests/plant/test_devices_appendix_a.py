@@ -16,6 +16,8 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from gridswarm.plant.devices.gfl import GflBlock
+from gridswarm.plant.events import LoadScale
+from gridswarm.plant.linear.statespace import linearize
 from gridswarm.plant.model import Model
 from gridswarm.plant.system import GFl
 from gridswarm.scenario import load_scenario
@@ -216,7 +218,7 @@ def test_case3_load_pulse_returns_to_steady_state():
     x, dev, w_min = x0, [], []
     for t0, t1, factor in ((0.0, 1.0, None), (1.0, 2.2, 1.1), (2.2, 25.0, 1.0)):
         if factor is not None:
-            x, _ = m.apply_event("load_scale", "L2", {"factor": factor}, x)
+            x, _ = m.apply_event(LoadScale("L2", factor), x)
         r = solve_ivp(m.rhs, (t0, t1), x, method="Radau", rtol=1e-5, atol=1e-6, jac=J0)
         assert r.success and np.all(np.isfinite(r.y))
         x = r.y[:, -1]
@@ -231,7 +233,7 @@ def _pulse(t_on=0.5, t_off=1.7):
     """The scenarios' +10 % pulse at bus 2, moved earlier to keep the runs short."""
     from gridswarm.scenario import Event
 
-    return [Event(t_on, "load_scale", "L2", {"factor": 1.1}, 0), Event(t_off, "load_scale", "L2", {"factor": 1.0}, 0)]
+    return [Event(t_on, LoadScale("L2", 1.1), 0), Event(t_off, LoadScale("L2", 1.0), 0)]
 
 
 @pytest.mark.slow
@@ -263,7 +265,7 @@ def test_nonlinear_and_linearised_responses_to_the_pulse_overlap():
 
     m = Model(_system("appA_case1_exact"))
     x0 = m.initial_state()
-    A, B, C, D, ins, outs = m.linearize(0.0, x0, inputs=("load",), outputs=("sg.freq",))
+    A, B, C, D, ins, outs = linearize(m, 0.0, x0, inputs=("load",), outputs=("sg.freq",))
     u_col, y_row = ins.index("L2/scale"), outs.index("SG1/freq")
     tr = simulate(m, 4.0, 1e-4, "adaptive", _pulse(), record_every=10, x0=x0)
     h, n = 1e-3, A.shape[0]

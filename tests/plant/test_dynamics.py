@@ -6,11 +6,12 @@ import numpy as np
 import pytest
 
 from gridswarm.plant import powerflow
+from gridswarm.plant.events import Breaker, LoadScale
 from gridswarm.plant.model import Model
 from gridswarm.plant.simulate import make_solver, simulate
 from gridswarm.scenario import Event
 
-STEP = Event(t=0.05, kind="load_scale", target="L61", params={"factor": 1.2}, line=0)
+STEP = Event(t=0.05, action=LoadScale("L61", 1.2), line=0)
 
 
 def test_droop_load_step_matches_the_quasi_static_prediction(ieee69, ieee69_model):
@@ -67,7 +68,7 @@ def test_emt_agrees_with_the_implicit_solver_on_the_model_equations(ieee69_model
 @pytest.mark.parametrize("target", ["60-61", "DG4"])
 def test_breaker_open_and_close_keeps_a_consistent_state(ieee69_model, target):
     """Open at 50 ms, reclose at 150 ms: finite, KCL held, and second-order convergence afterwards."""
-    events = [Event(0.05, "breaker", target, {"closed": False}, 0), Event(0.15, "breaker", target, {"closed": True}, 0)]
+    events = [Event(0.05, Breaker(target, closed=False), 0), Event(0.15, Breaker(target, closed=True), 0)]
     runs = {h: _step_run(ieee69_model, h, t_end=0.25, events=events) for h in (1e-4, 5e-5, 1.25e-5)}
     for tr in runs.values():
         assert np.all(np.isfinite(tr.x))
@@ -81,7 +82,7 @@ def test_breaker_open_and_close_keeps_a_consistent_state(ieee69_model, target):
     sol = make_solver(m, "emt", 1e-4)
     sol.load_state(0.0, m.initial_state())
     sol.advance(100)
-    sol.apply_event("breaker", target, {"closed": False})
+    sol.apply_event(Breaker(target, closed=False))
     x = sol.state()
     _, k = m.element(target)
     b = m.gfr.branches[k] if target.startswith("DG") else k
@@ -174,7 +175,7 @@ def test_emt_kron_network_with_a_main_grid(grid_x):
     m = Model(s)
     sol = make_solver(m, "emt", 5e-5)
     assert sol.k_nbus == len(set(s.gfr.bus)) and sol.sources.node.size == 1
-    ev = [Event(0.02, "breaker", m.grid.names[0], {"closed": True}, 0)] if grid_x else []
+    ev = [Event(0.02, Breaker(m.grid.names[0], closed=True), 0)] if grid_x else []
     ev.append(dataclasses.replace(sc.events[0], t=0.04))
     a = simulate(m, 0.1, 2e-5, "emt", ev, record_every=50)
     b = simulate(m, 0.1, 2e-5, "implicit", ev, record_every=50)

@@ -13,6 +13,8 @@ from test_gfr import stiff_bus_system
 
 from gridswarm.plant import levels
 from gridswarm.plant.devices.base import Block
+from gridswarm.plant.events import LoadScale, Trip
+from gridswarm.plant.linear.statespace import injection_buses_admissible, linearize
 from gridswarm.plant.model import Model, fd_jacobian
 from gridswarm.scenario import load_scenario
 
@@ -147,7 +149,7 @@ def test_linearize_matches_finite_differences(name, inputs):
     m = Model(VARIANTS[name])
     x = m.initial_state()
     x = x + 1e-4 * np.random.default_rng(3).standard_normal(x.size)
-    A, B, C, D, un, yn = m.linearize(0.0, x, inputs=inputs, outputs=outputs)
+    A, B, C, D, un, yn = linearize(m, 0.0, x, inputs=inputs, outputs=outputs)
     ng = m.gfr.n
     assert A.shape == (m.n, m.n) and B.shape == (m.n, len(un)) and C.shape == (len(yn), m.n)
     assert D.shape == (len(yn), len(un)) and len(yn) == ng * len(outputs)
@@ -199,12 +201,12 @@ def test_linearize_load_inputs_match_load_scale_events(name, outputs):
     static load branches, parallel R || L loads (Appendix A case 1)."""
     m = Model(VARIANTS[name])
     x = m.initial_state()
-    A, B, C, D, un, yn = m.linearize(0.0, x, inputs=("load",), outputs=outputs)
+    A, B, C, D, un, yn = linearize(m, 0.0, x, inputs=("load",), outputs=outputs)
     assert un == [f"{nm}/scale" for nm in m.load_names] and len(un) > 0
 
     def scaled(load, factor):
         mm = m.fresh()
-        mm.apply_event("load_scale", load, {"factor": factor}, x)
+        mm.apply_event(LoadScale(load, factor), x)
         meas = mm.measurements(0.0, x)
         return mm.rhs(0.0, x), np.concatenate([np.atleast_1d(meas[o]) for o in outputs])
 
@@ -242,7 +244,7 @@ def test_linearize_appendix_a_case3_injection_and_gfl_outputs():
     """Capacitor buses take current injections; other blocks' outputs come prefixed ("gfl.freq")."""
     m = Model(VARIANTS["appA_case3"])
     x = m.initial_state()
-    A, B, C, D, un, yn = m.linearize(0.0, x, inputs=("injection",), outputs=("gfl.freq", "sg.freq"))
+    A, B, C, D, un, yn = linearize(m, 0.0, x, inputs=("injection",), outputs=("gfl.freq", "sg.freq"))
     assert len(un) == 2 * m.n_bus and un[0].startswith("bus")
     gfl_name = f"{m.blocks[1].names[0]}/freq" if m.blocks[1].names else "gfl[0]/freq"
     assert yn == [gfl_name, f"{m.blocks[0].names[0]}/freq"]
@@ -270,24 +272,24 @@ def test_linearize_ieee69_with_tiny_shunts():
     s.net.bus_c_extra = np.full(s.net.n_bus, 1e-4)
     m = Model(s)
     x = m.initial_state(polish=False)
-    A, B, C, D, un, yn = m.linearize(0.0, x)
+    A, B, C, D, un, yn = linearize(m, 0.0, x)
     assert len(un) == 2 * 69 and un[:2] == ["bus1/id", "bus1/iq"] and len(yn) == 4 * m.gfr.n
     h = 1e-3
     for j in (0, 1, 51, 137):
         e = np.zeros(m.n_bus, complex)
         e[j // 2] = h * (1.0 if j % 2 == 0 else 1j)
         _assert_close(B[:, [j]], ((m.rhs(0.0, x, e) - m.rhs(0.0, x, -e)) / (2 * h))[:, None])
-    assert Model(VARIANTS["ieee69"]).injection_buses_admissible().size == 0
+    assert injection_buses_admissible(Model(VARIANTS["ieee69"])).size == 0
 
 
 def test_jacobian_after_events():
     """Tripped GFr (frozen states), scaled load, opened GFl: the model's current topology."""
     m = Model(VARIANTS["ch4_four_dg"])
     x = m.initial_state()
-    x, _ = m.apply_event("trip", m.gfr.names[1], {}, x)
-    x, _ = m.apply_event("load_scale", m.system.loads.names[0] if m.system.loads.names else "L1", {"factor": 1.5}, x)
+    x, _ = m.apply_event(Trip(m.gfr.names[1]), x)
+    x, _ = m.apply_event(LoadScale(m.system.loads.names[0] if m.system.loads.names else "L1", 1.5), x)
     _assert_close(m.jacobian(0.0, x), fd_jacobian(m.rhs, 0.0, x))
     m = Model(VARIANTS["appA_case3"])
     x = m.initial_state()
-    x, _ = m.apply_event("trip", m.blocks[1].names[0], {}, x)
+    x, _ = m.apply_event(Trip(m.blocks[1].names[0]), x)
     _assert_close(m.jacobian(0.0, x), fd_jacobian(m.rhs, 0.0, x))

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from gridswarm.errors import RunError
+from gridswarm.plant.events import LoadScale
 from gridswarm.plant.levels import reduced
 from gridswarm.plant.model import Model
 from gridswarm.plant.simulate import make_solver, simulate
@@ -24,7 +25,7 @@ FACTORS = (0.1, 0.5, 1.5, 1.9)  # 90 % and 50 % down and up
 
 def load_steps(model: Model, t: float, factor: float) -> list[Event]:
     """Every load of the case scaled to ``factor`` of its size at t [s]."""
-    return [Event(t, "load_scale", name, {"factor": factor}, 0) for name in model.load_names]
+    return [Event(t, LoadScale(name, factor), 0) for name in model.load_names]
 
 
 @pytest.fixture(scope="module")

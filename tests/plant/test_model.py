@@ -67,13 +67,13 @@ def test_the_polish_is_kept_only_where_it_lowers_the_residual_and_is_affordable(
     """On the 69-bus case the Newton polish lowers the largest state residual; above
     POLISH_MAX_STATES it is skipped: the power-flow state as it is, no dense Jacobian (whose step
     at 690 buses cost about 13 s)."""
-    from gridswarm.plant import model as model_module
+    from gridswarm.plant import initial
 
     m = Model(ieee69.system)
     raw, polished = m.initial_state(polish=False), m.initial_state()
     rest = lambda x: np.max(np.abs(m.rhs(0.0, x) - m.rest_derivative(x)))
     assert rest(polished) < rest(raw)
-    monkeypatch.setattr(model_module, "POLISH_MAX_STATES", m.n - 1)
+    monkeypatch.setattr(initial, "POLISH_MAX_STATES", m.n - 1)
     monkeypatch.setattr(Model, "jacobian", lambda *a: pytest.fail("a dense Jacobian above the limit"))
     assert np.array_equal(m.initial_state(), raw)
 

@@ -71,9 +71,9 @@ CONTACTOR_REQUESTS = (None, "close", "force")
 class PlantCore:
     """Solver + events + set-point interface of ``system``, stepped one control period at a time.
 
-    ``events`` are objects with t [s] and action (the scenario's [[events]], checked when it
-    loaded); ``step``
-    [s] is the integration step, ``solver`` a name for ``plant.simulate.make_solver``."""
+    ``events`` are objects with t [s] and action (the scenario's [[events]], checked when they
+    loaded); ``step`` [s] is the integration step, ``solver`` a name for
+    ``plant.simulate.make_solver``."""
 
     def __init__(self, system: System, events, step: float, solver: str, settings: PlantSettings):
         if system.gfr is None:

@@ -121,7 +121,8 @@ ACTIONS: dict[str, type[Action]] = {a.kind: a for a in (LoadScale, LoadSet, Brea
 
 
 def parameters(action: type[Action]) -> dict[str, tuple[str, bool]]:
-    """The parameters of an event kind: name -> (type name, required)."""
+    """The parameters of an event kind: name -> (type name, required); the type names are the
+    annotations as written ("float", "bool"), which this module keeps as strings."""
     return {f.name: (str(f.type), f.default is MISSING) for f in fields(action) if f.name != "target"}
 
 

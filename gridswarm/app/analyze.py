@@ -14,12 +14,15 @@ for a chosen subset of both (``io_selection``).
 from __future__ import annotations
 
 import dataclasses
+import warnings
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 from scipy.linalg import null_space
 
 from gridswarm.app.closed_loop import LinearModel, closed_loop, critical_delay, delay_sweep, structural
+from gridswarm.app.tables import table
 from gridswarm.errors import InputError
 from gridswarm.plant.linear.modal import ModalResult, modes, participation, phase_magnitude
 from gridswarm.plant.linear.relevance import relevance_on_subspace
@@ -225,8 +228,9 @@ def report(
     outputs=LAW_OUTPUTS,
 ) -> dict:
     """The JSON contract: {"eigenvalues": [{"re", "im", "freq_hz", "damping", "dominant_states"}],
-    "relevance": [{"state", "element", "rc_max", "rc_sum"}], "critical_delay_s": null or a number},
-    plus "states", "relevance_by_element", "relevance_by_converter" (GFr name -> element -> max RC),
+    "relevance": [{"state", "element", "rc_max", "rc_sum"}], "critical_delay_s": null or a number,
+    "notes": the numerical warnings of the analysis, one line each}, plus "states",
+    "relevance_by_element", "relevance_by_converter" (GFr name -> element -> max RC),
     with a sweep "delay_sweep" (max real part per delay) and
     with ``reduce`` a relevance threshold: "reduction" (the levels chosen, validated by simulation).
     The relevance is that of the chosen ``inputs`` to the chosen ``outputs`` (see ``io_selection``),
@@ -247,8 +251,10 @@ def report(
         "eigenvalues": [],
         "relevance": [],
         "critical_delay_s": None,
+        "notes": [],  # the numerical warnings of the analysis, one line each
     }
-    md = restricted_modes(lin.A, N, lin.state_names)
+    with noted(out["notes"], "eigenvalues"):
+        md = restricted_modes(lin.A, N, lin.state_names)
     if eig or participation:
         order = np.argsort(md.damping)
         out["eigenvalues"] = [
@@ -264,7 +270,8 @@ def report(
         ]
     if rel:
         B, C, D, out["relevance_inputs"], out["relevance_outputs"] = io_selection(lin, inputs, outputs)
-        r = relevance_on_subspace(lin.A, B, C, N, D, names=lin.state_names)
+        with noted(out["notes"], "relevance"):
+            r = relevance_on_subspace(lin.A, B, C, N, D, names=lin.state_names)
         out["relevance"] = sorted(
             (
                 dict(state=s, element=element_of(s, kinds), rc_max=float(a), rc_sum=float(b))
@@ -285,21 +292,127 @@ def report(
 
         if "relevance_by_element" not in out:
             raise InputError("a reduction from the relevance report needs the relevance (--relevance)")
-        out["reduction"] = dict(
-            threshold=reduce,
-            **validate_reduction(
-                scenario, levels_from_relevance(out["relevance_by_element"], reduce, out["relevance_by_converter"])
-            ),
-        )
+        with noted(out["notes"], "reduction"):
+            out["reduction"] = dict(
+                threshold=reduce,
+                **validate_reduction(
+                    scenario, levels_from_relevance(out["relevance_by_element"], reduce, out["relevance_by_converter"])
+                ),
+            )
     if delays is not None:
-        sweep = delay_sweep(build, delays)
-        out["delay_sweep"] = [dict(delay_s=T, max_re=float(np.max(lam[~structural(lam)].real))) for T, lam in sweep]
-        out["critical_delay_s"] = critical_delay(build, delays)
+        with noted(out["notes"], "delay sweep"):
+            sweep = delay_sweep(build, delays)
+            out["delay_sweep"] = [
+                dict(delay_s=T, max_re=float(np.max(lam[~structural(lam)].real, initial=-np.inf))) for T, lam in sweep
+            ]
+            out["critical_delay_s"] = critical_delay(build, delays, max_re=[r["max_re"] for r in out["delay_sweep"]])
         if plots is not None:
             _plot_sweep(sweep, Path(plots))
     if plots is not None:
         _plot_modes(md.lam, out.get("relevance"), Path(plots))
     return out
+
+
+SWEEP_ROWS = 20  # delays shown of a longer sweep (evenly spread, and the two around the crossing)
+
+
+def format_report(rep: dict) -> str:
+    """:func:`report` for the terminal: a table per part asked."""
+    lines = [f"{rep['scenario']}: {rep['states']} states (closed loop with the consensus secondary and Pade links)"]
+    if rep["eigenvalues"]:
+        shown = rep["eigenvalues"][:25]
+        lines.append(f"least damped modes ({len(shown)} of {len(rep['eigenvalues'])}):")
+        lines += table(
+            ["Re [1/s]", "Im [rad/s]", "f [Hz]", "damping", "dominant states"],
+            [
+                [
+                    f"{e['re']:.4f}",
+                    f"{e['im']:+.4f}",
+                    f"{e['freq_hz']:.3f}",
+                    f"{e['damping']:.4f}",
+                    ", ".join(e["dominant_states"]),
+                ]
+                for e in shown
+            ],
+        )
+    if rep["relevance"]:
+        shown = rep["relevance"][:20]
+        lines.append(f"most relevant states ({len(shown)} of {len(rep['relevance'])}):")
+        lines += table(
+            ["RC max", "RC sum-norm", "state", "element"],
+            [[f"{d['rc_max']:.5f}", f"{d['rc_sum']:.2e}", d["state"], d["element"]] for d in shown],
+        )
+    if rep.get("relevance_by_element"):
+        lines.append("largest RC by element type:")
+        lines += table(["element", "RC max"], [[k, f"{v:.3f}"] for k, v in rep["relevance_by_element"].items()])
+    if rep.get("reduction"):
+        lines += _reduction_lines(rep["reduction"])
+    if rep.get("delay_sweep"):
+        lines += _sweep_lines(rep["delay_sweep"], rep["critical_delay_s"])
+    lines += [f"note: {n}" for n in rep["notes"]]
+    return "\n".join(lines)
+
+
+def _reduction_lines(r: dict) -> list[str]:
+    levels = ", ".join(
+        f"{k} {v}" if isinstance(v, str) else f"{k} " + ", ".join(f"{n} {lv}" for n, lv in v.items())
+        for k, v in r["levels"].items()
+    )
+    pct = lambda x: "-" if x is None else f"{100 * x:.2f} %"
+    return [
+        f"reduction at RC < {r['threshold']:g}: {levels or 'none'}; {r['states_reduced']} of {r['states_full']} states",
+        f"  checked by simulation over {r['duration_s']:g} s:",
+        *table(
+            ["error of the reduced model", "frequency [pu]", "of the excursion", "P [pu]"],
+            [
+                ["all along", f"{r['freq_error_pu']:.2e}", pct(r["freq_error_rel"]), f"{r['p_error_pu']:.2e}"],
+                [
+                    "from 50 ms after each event",
+                    f"{r['freq_error_slow_pu']:.2e}",
+                    pct(r["freq_error_slow_rel"]),
+                    f"{r['p_error_slow_pu']:.2e}",
+                ],
+            ],
+            indent="    ",
+        ),
+        f"  real-time factor {r['rtf_reduced']:.0f} ({r['solver_reduced']}) against {r['rtf_full']:.0f} "
+        f"({r['solver_full']}) for the full model",
+    ]
+
+
+def _sweep_lines(sweep: list[dict], crit: float | None) -> list[str]:
+    """The delay sweep: at most SWEEP_ROWS delays, always the last stable and the first unstable."""
+    n = len(sweep)
+    keep = set(np.linspace(0, n - 1, min(n, SWEEP_ROWS)).round().astype(int).tolist())
+    first = next((k for k, r in enumerate(sweep) if r["max_re"] > 0), None)
+    if first is not None:
+        keep |= {max(first - 1, 0), first}
+    rows = [
+        [
+            f"{sweep[k]['delay_s'] * 1e3:g}",
+            f"{sweep[k]['max_re']:+.4f}",
+            "stable" if sweep[k]["max_re"] <= 0 else "UNSTABLE",
+        ]
+        for k in sorted(keep)
+    ]
+    shown = "" if len(keep) == n else f" ({len(keep)} of {n} delays; --json for all)"
+    return [
+        f"delay sweep{shown}: critical delay " + ("none in the sweep" if crit is None else f"{crit * 1e3:.1f} ms"),
+        *table(["delay [ms]", "max Re [1/s]", "stability"], rows),
+    ]
+
+
+@contextmanager
+def noted(notes: list[str], what: str):
+    """The warnings raised inside (a solver's residual, values floored) as lines "<what>: <text>"
+    appended to ``notes``, once each, instead of Python's display with the source line."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        yield
+    for w in caught:
+        line = f"{what}: {w.message}"
+        if line not in notes:
+            notes.append(line)
 
 
 def _plot_modes(lam, rel, folder: Path):

@@ -236,7 +236,7 @@ def run(
             raise InputError("--view watches the processes of a run; --reference has none")
         from gridswarm.app.reference import reference_result
 
-        summary, ref = reference_result(sc, seed, out, duration, force)
+        summary, ref = reference_result(sc, seed, out, duration, force, progress=progress)
         folder = Path(out) if out else None
         return RunResult(sc, summary, folder, None, _periods=ref.meas)
     from gridswarm.app.launcher import Launcher

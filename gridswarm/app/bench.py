@@ -94,6 +94,8 @@ import time
 
 import numpy as np
 
+from gridswarm.app.progress import Progress
+from gridswarm.app.tables import table
 from gridswarm.plant.levels import reduced, with_levels
 from gridswarm.plant.model import Model, fd_jacobian
 from gridswarm.plant.simulate import make_solver, simulate
@@ -339,33 +341,37 @@ def appendix_a(quick: bool = False, repeats: int = 3) -> list[dict]:
     from gridswarm.scenario import resolve_scenario
 
     out = []
-    for name in ["appA_case3_exact"] if quick else list(VFLEXP_S):
-        sc = load_scenario(resolve_scenario(name))
-        model = Model(sc.system)
-        x0 = model.initial_state()
+    names = ["appA_case3_exact"] if quick else list(VFLEXP_S)
+    with Progress("Appendix A runs", len(names), "cases") as bar:
+        for name in names:
+            bar.doing(name)
+            sc = load_scenario(resolve_scenario(name))
+            model = Model(sc.system)
+            x0 = model.initial_state()
 
-        ref, _ = _adaptive_run(sc, model, x0, rtol=1e-8, atol=1e-10)
-        runs = [_adaptive_run(sc, model, x0) for _ in range(repeats)]
-        tr, sol = min(runs, key=lambda r: r[0].meta["wall_s"])
-        f, f_ref = tr.outputs["sg.freq"][:, 0], ref.outputs["sg.freq"][:, 0]
-        exc = float(np.max(np.abs(f_ref - f_ref[0])))
-        wall = tr.meta["wall_s"]
-        out.append(
-            dict(
-                name=name,
-                states=model.n,
-                method=sol.method,
-                rtol=sol.rtol,
-                duration_s=sc.run.duration,
-                wall_s=wall,
-                steps=sol.stats["steps"],
-                jacobians=sol.stats["njev"],
-                freq_error_rel=float(np.max(np.abs(f - f_ref))) / exc,
-                freq_excursion_pu=exc,
-                vflexp_s=VFLEXP_S[name],
-                x_vflexp=VFLEXP_S[name] / wall,
+            ref, _ = _adaptive_run(sc, model, x0, rtol=1e-8, atol=1e-10)
+            runs = [_adaptive_run(sc, model, x0) for _ in range(repeats)]
+            tr, sol = min(runs, key=lambda r: r[0].meta["wall_s"])
+            f, f_ref = tr.outputs["sg.freq"][:, 0], ref.outputs["sg.freq"][:, 0]
+            exc = float(np.max(np.abs(f_ref - f_ref[0])))
+            wall = tr.meta["wall_s"]
+            out.append(
+                dict(
+                    name=name,
+                    states=model.n,
+                    method=sol.method,
+                    rtol=sol.rtol,
+                    duration_s=sc.run.duration,
+                    wall_s=wall,
+                    steps=sol.stats["steps"],
+                    jacobians=sol.stats["njev"],
+                    freq_error_rel=float(np.max(np.abs(f - f_ref))) / exc,
+                    freq_excursion_pu=exc,
+                    vflexp_s=VFLEXP_S[name],
+                    x_vflexp=VFLEXP_S[name] / wall,
+                )
             )
-        )
+            bar.advance()
     return out
 
 
@@ -388,17 +394,19 @@ def run(quick: bool = False, repeats: int = 3, names: list[str] | None = None) -
     old_aff = pin_to_cpu1(machine)
     refs: dict = {}
     out = []
+    todo = [
+        case
+        for case in cases(quick)
+        if names is None or case.name in names or any(c.full_ref == case.name for c in cases(quick) if c.name in names)
+    ]
     try:
-        for case in cases(quick):
-            if (
-                names is not None
-                and case.name not in names
-                and not any(c.full_ref == case.name for c in cases(quick) if c.name in names)
-            ):
-                continue
-            res = _run_case(case, quick, repeats, refs)
-            if names is None or case.name in names:
-                out.append(res)
+        with Progress("plant bench", len(todo), "cases") as bar:
+            for case in todo:
+                bar.doing(case.name)
+                res = _run_case(case, quick, repeats, refs)
+                if names is None or case.name in names:
+                    out.append(res)
+                bar.advance()
         appx = appendix_a(quick, repeats) if names is None else []
     finally:
         if old_aff is not None:
@@ -543,8 +551,12 @@ def scaling(
     n_steps = int(round(duration / h))
     rec = max(1, int(round(DT_OUT / h)))
     try:
-        with tempfile.TemporaryDirectory(prefix="gs-scaling-") as tmp:
+        with (
+            tempfile.TemporaryDirectory(prefix="gs-scaling-") as tmp,
+            Progress("plant scaling", len(feeders), "sizes") as bar,
+        ):
             for n in feeders:
+                bar.doing(f"{n} feeders")
                 sc = load_scenario(fd.write(n, Path(tmp)))
                 tic = time.perf_counter()
                 model = Model(sc.system)
@@ -579,6 +591,7 @@ def scaling(
                         max_freq_dev_pu=float(np.max(np.abs(freq - 1.0))),
                     )
                 )
+                bar.advance()
     finally:
         if old_aff is not None:
             os.sched_setaffinity(0, old_aff)
@@ -598,12 +611,23 @@ def scaling(
     )
 
 
+def _threads(machine: dict) -> str:
+    """The thread settings the bench ran with, e.g. "OMP_NUM_THREADS=1" ("threads unset": none)."""
+    set_ = [f"{k}={v}" for k, v in machine["threads"].items() if v is not None]
+    return ", ".join(set_) or "threads unset"
+
+
+def _load(machine: dict) -> str:
+    """The 1, 5 and 15 minute load averages."""
+    load = machine["loadavg_at_start"]
+    return "unknown" if load is None else " / ".join(f"{x:.2f}" for x in load)
+
+
 def format_scaling(result: dict) -> str:
     m = result["machine"]
     lines = [
         f"plant scaling: EMT, h = {result['step_s'] * 1e6:g} us, {result['duration_s']:g} s steady state, "
-        f"best of {result['repeats']}; {m['cpu']}, pinned to {m['pinned_cpu']}, load at start "
-        f"{m['loadavg_at_start']}",
+        f"best of {result['repeats']}; {m['cpu']}, pinned to {m['pinned_cpu']}, load at start {_load(m)}",
         f"{'feeders':>7} {'buses':>6} {'GFr':>4} {'states':>6} {'LU nnz':>7} {'fill-in':>7} {'us/step':>8} "
         f"{'ms/sim s':>9} {'rtf':>7} {'set-up s':>8}",
     ]
@@ -617,6 +641,7 @@ def format_scaling(result: dict) -> str:
 
 
 # ---------------------------------------------------------------------------- report
+HIGHER_IS_BETTER = ("rtf", "speedup_vs_baseline", "speedup_vs_chunked")  # the other targets are upper bounds
 TARGETS = {  # the project's speed targets for the plant
     "ieee69-full": dict(
         rtf=50, freq_error_pu=1e-7, freq_error_rel=5e-3, p_error_pu=1e-4, speedup_vs_baseline=5, speedup_vs_chunked=100
@@ -626,12 +651,12 @@ TARGETS = {  # the project's speed targets for the plant
 
 
 def check_targets(result: dict) -> list[tuple[str, str, float, float, bool]]:
-    """(case, key, value, target, met) for every issue target of a case present in ``result``."""
+    """(case, key, value, target, met) for every target of a case present in ``result``."""
     rows = []
     for c in result["cases"]:
         for key, tgt in TARGETS.get(c["name"], {}).items():
             val = c[key]
-            met = val >= tgt if key in ("rtf", "speedup_vs_baseline", "speedup_vs_chunked") else val <= tgt
+            met = val >= tgt if key in HIGHER_IS_BETTER else val <= tgt
             rows.append((c["name"], key, val, tgt, met))
     return rows
 
@@ -641,8 +666,8 @@ def format_table(result: dict) -> str:
     lines = [
         f"plant bench ({'quick' if result.get('quick') else 'full'}, best of {result.get('repeats')}): "
         f"{m['cpu']}, {m['n_cpus']} cpu, pinned to {m['pinned_cpu']}; python {m['python']}, numpy "
-        f"{m['numpy']}, scipy {m['scipy']}, numba {m['numba']}; threads {m['threads']}; "
-        f"load at start {m['loadavg_at_start']}; bench wall {result.get('bench_wall_s', float('nan')):.1f} s"
+        f"{m['numpy']}, scipy {m['scipy']}, numba {m['numba']}; {_threads(m)}; "
+        f"load at start {_load(m)}; bench wall {result.get('bench_wall_s', float('nan')):.1f} s"
     ]
     hdr = (
         f"{'case':<17} {'states':>6} {'solver':>7} {'h':>7} {'rtf':>8} {'ms/sim s':>9} {'err w':>9} "
@@ -697,14 +722,13 @@ def format_table(result: dict) -> str:
             )
     rows = check_targets(result)
     if rows:
-        lines.append("")
-        lines.append(
-            "issue targets: "
-            + "; ".join(
-                f"{n} {k} {v:.3g} ({'>=' if k in ('rtf', 'speedup_vs_baseline', 'speedup_vs_chunked') else '<='} "
-                f"{t:g}) {'met' if ok else 'MISSED'}"
+        lines += ["", "the plant's targets (docs/benchmarks.md, Reproducing):"]
+        lines += table(
+            ["case", "measure", "value", "target", "met"],
+            [
+                [n, k, f"{v:.3g}", f"{'>=' if k in HIGHER_IS_BETTER else '<='} {t:g}", "yes" if ok else "NO"]
                 for n, k, v, t, ok in rows
-            )
+            ],
         )
     return "\n".join(lines)
 

@@ -17,6 +17,7 @@ import tempfile
 from pathlib import Path
 
 from gridswarm.app.launcher import Launcher
+from gridswarm.app.progress import Progress
 from gridswarm.bridge.recorder import read_messages
 from gridswarm.scenario import SCENARIO_DIR, Scenario, feeders, load_scenario
 
@@ -103,8 +104,12 @@ def run(cases: list[Case] | None = None, duration_s: float = 3.0) -> dict:
     """Every case, one after the other on this machine; ``{"cases": [...]}``."""
     out = []
     with tempfile.TemporaryDirectory(prefix="gridswarm-bench-") as tmp:
-        for i, case in enumerate(cases or default_cases(duration_s)):
-            out.append(measure(case, Path(tmp) / f"case{i}"))
+        todo = cases or default_cases(duration_s)
+        with Progress("swarm bench", len(todo), "cases") as bar:
+            for i, case in enumerate(todo):
+                bar.doing(case.name)
+                out.append(measure(case, Path(tmp) / f"case{i}"))
+                bar.advance()
     return {"cases": out}
 
 

@@ -18,6 +18,7 @@ import random
 
 from gridswarm.agents.blackstart import HarnessConfig
 from gridswarm.app.blackstart_report import label_order
+from gridswarm.app.progress import Progress
 from gridswarm.errors import InputError
 from gridswarm.scenario import Scenario
 
@@ -61,18 +62,20 @@ def orphan_race(sc: Scenario, orderings: int, protocol: str | None = None, horiz
     live = feeder.live(dict.fromkeys(first, True), [feeder.dg_bus[bs.leader_id]])
     together = sorted(k for k, b in feeder.dg_bus.items() if b in live and k != bs.leader_id)
     runs = []
-    for seed in range(orderings):
-        rng = random.Random(seed)
-        cfg = HarnessConfig(
-            delay_s=bs.delay_s,
-            dso_delay_s=bs.dso_delay_s,
-            t_end=horizon_s,
-            shuffle_seed=seed,
-            power_offsets_s={k: rng.choice(OFFSETS_S) for k in together},
-            stop_after_end_s=None,
-        )
-        r = bs.harness(sc.needs_system(), cfg).run()
-        runs.append(dict(seed=seed, orphans=[bs.agents[k - 1] for k in r.orphans()]))
+    with Progress("orphan race", orderings, "orderings") as bar:
+        for seed in range(orderings):
+            rng = random.Random(seed)
+            cfg = HarnessConfig(
+                delay_s=bs.delay_s,
+                dso_delay_s=bs.dso_delay_s,
+                t_end=horizon_s,
+                shuffle_seed=seed,
+                power_offsets_s={k: rng.choice(OFFSETS_S) for k in together},
+                stop_after_end_s=None,
+            )
+            r = bs.harness(sc.needs_system(), cfg).run()
+            runs.append(dict(seed=seed, orphans=[bs.agents[k - 1] for k in r.orphans()]))
+            bar.advance(note=f"{sum(1 for x in runs if x['orphans'])} with orphans")
     return dict(
         protocol=bs.protocol.protocol,
         orderings=orderings,

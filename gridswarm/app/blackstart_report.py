@@ -4,9 +4,10 @@ in-process reference: what Figures 6.4-6.8 of the thesis show, in numbers.
 * ``stages``: one per grid action (a plan step: the switches, the buses it energised and their
   nominal load) and per DG connection (the leader's forced close; a follower's synchronisation
   time from the start of (6.4)-(6.5) to its contactor closing, its frequency peak meanwhile, its P
-  peak just after). Each stage ends where the next begins; its ``end`` is the state then: the
-  frequency error and the P, Q spread among the connected DGs, the P served (Section 6.4: after
-  every step the secondary restores 50 Hz and the programmed sharing).
+  peak just after). Each stage ends where the next begins: ``p_served_kw``, ``q_served_kvar`` are
+  what the connected DGs serve then (0 while none is), ``end`` the state then: the connected DGs,
+  their frequency error and P, Q spread (Section 6.4: after every step the secondary restores 50 Hz
+  and the programmed sharing).
 * ``final_graph``: the used communication graph (j -> i, a_ij = 1), ``orphans``: powered DGs
   whose chain of "following" does not reach the leader.
 * ``messages_by_dg`` and ``messages_by_type``: messages each DG wrote, by the labels of Section
@@ -115,7 +116,7 @@ def blackstart_summary(  # noqa: C901
             continue
         row: dict = dict(action=f"{dg} connected", dg_connected=dg)
         t_sel, t_sync = first.get((dg, "SELECTED")), first.get((dg, "SYNCING"))
-        row["sync_time_s"] = t_close - t_sync if t_sync is not None else None
+        row["sync_time_s"] = round(t_close - t_sync, 9) if t_sync is not None else None  # no float residue
         ms = trace.get(dg, [])
         if ms and t_sel is not None:
             f = np.array([m.freq for m in ms])
@@ -133,23 +134,22 @@ def blackstart_summary(  # noqa: C901
     for n, (t, row) in enumerate(events):
         t_next = events[n + 1][0] if n + 1 < len(events) else t_end + 1e-9
         stage = dict(t_s=t, **row)
-        ms = []  # each connected DG's last measurement before the next stage
+        before_next = []  # each DG's last measurement before the next stage
         for dg in names:
             k = int(np.searchsorted(times[dg], t_next, side="left")) - 1
-            if k >= 0 and times[dg][k] >= t and trace[dg][k].pcc_closed:
-                ms.append(trace[dg][k])
-        if ms:
-            p = np.array([m.p_f for m in ms]) * s_kw
-            q = np.array([m.q_f for m in ms]) * s_kw
-            stage["end"] = dict(
-                t_s=max(m.t for m in ms),
-                connected=[m.dg for m in ms],
-                freq_error_hz=float(max(abs(m.freq - omega_ref) for m in ms) * f_b),
-                p_served_kw=float(p.sum()),
-                q_served_kvar=float(q.sum()),
-                p_spread_pct=_spread_pct(p),
-                q_spread_pct=_spread_pct(q),
-            )
+            if k >= 0 and times[dg][k] >= t:
+                before_next.append(trace[dg][k])
+        ms = [m for m in before_next if m.pcc_closed]  # the connected DGs'
+        p = np.array([m.p_f for m in ms]) * s_kw
+        q = np.array([m.q_f for m in ms]) * s_kw
+        stage.update(p_served_kw=float(p.sum()), q_served_kvar=float(q.sum()))
+        stage["end"] = dict(
+            t_s=max((m.t for m in before_next), default=t),
+            connected=[m.dg for m in ms],
+            freq_error_hz=float(max(abs(m.freq - omega_ref) for m in ms) * f_b) if ms else None,
+            p_spread_pct=_spread_pct(p),
+            q_spread_pct=_spread_pct(q),
+        )
         stages.append(stage)
 
     by_dg: dict[str, Counter] = {dg: Counter() for dg in names}

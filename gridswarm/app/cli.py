@@ -1,10 +1,11 @@
-"""The ``gridswarm`` command: one verb per job, the only command-line front-end of the project.
+"""The gridswarm command: one verb per job, the only command-line front-end of the project.
 
-SCENARIO is a scenario file (TOML) or the name of a shipped one (``default``, ``ieee69``,
-``ch3_case1``, ...; ``gridswarm scenarios`` lists them); ``--set SECTION.KEY=VALUE`` (repeatable)
-overrides a value of it. Every verb that produces numbers has ``--json``. Exit status: 0 done, 1
-the job ran but failed (a role died, no convergence), 2 bad input (the message names the file,
-line or option at fault), 130 interrupted, 141 the reader of stdout went away; ``run`` also 3
+SCENARIO is a scenario file (TOML) or the name of a shipped one (default, ieee69, ch3_case1, ...;
+"gridswarm scenarios" lists them); --set SECTION.KEY=VALUE (repeatable) overrides a value of it.
+Every verb that produces numbers has --json. A job that takes more than a few seconds shows its
+progress on stderr: a bar on a terminal, else a line every 5 s (none with --json). Exit status:
+0 done, 1 the job ran but failed (a role died, no convergence), 2 bad input (the message names the
+file, line or option at fault), 130 interrupted, 141 the reader of stdout went away; run also 3
 when the run's health verdict is "degraded" and 4 when it is "unstable" (docs/wire.md). The verbs
 call the Python API (gridswarm/app/api.py).
 """
@@ -22,12 +23,15 @@ from pathlib import Path
 import numpy as np
 
 from gridswarm import __version__
+from gridswarm.app import progress
+from gridswarm.app.tables import num
 from gridswarm.errors import GridswarmError, InputError
-from gridswarm.scenario import SCENARIO_DIR, SOLVERS, Scenario, load_scenario
+from gridswarm.scenario import SOLVERS, Scenario, load_scenario
 from gridswarm.scenario.source import parse_set, parse_value
 
-SHIPPED = ", ".join(sorted(p.stem for p in SCENARIO_DIR.glob("*.toml")))
-SCENARIO_HELP = f"a scenario file (.toml) or a shipped name: {SHIPPED}"
+RUN_DEFAULT = "default"  # the scenario of a bare `gridswarm run`
+DISPATCH_DEFAULT = "ed_4dg_benchmark"  # of a bare `gridswarm dispatch`: Table 5.3 of the thesis
+SCENARIO_HELP = "a scenario file (.toml) or the name of a shipped one (gridswarm scenarios lists them)"
 SET_HELP = (
     "override a value of the scenario, after its extends, validated like the file (repeatable): "
     "--set links.delay_s=0.05, --set 'secondary.graph=\"ring\"', --set 'gfr.m_p=[1e-7, 2e-7]' "
@@ -48,14 +52,13 @@ def _positive(name: str):
     return parse
 
 
-def _show_warning(message, category, filename, lineno, file=None, line=None, _default=warnings.showwarning):
-    """The API's warnings about an operating point as one line each; any other as Python shows it."""
+def _show_warning(message, category, filename, lineno, file=None, line=None):
+    """A warning as one line (no source line): the API's about an operating point as it words
+    them, any other (a library's) with its kind."""
     from gridswarm.app.api import OperatingPointWarning
 
-    if issubclass(category, OperatingPointWarning):
-        print(f"gridswarm: warning: {message}", file=sys.stderr)
-    else:
-        _default(message, category, filename, lineno, file, line)
+    kind = "" if issubclass(category, OperatingPointWarning) else f"{category.__name__}: "
+    print(f"gridswarm: warning: {kind}{message}", file=sys.stderr)
 
 
 def _scenario(args, default: str | None = None) -> Scenario:
@@ -118,7 +121,7 @@ def _sweep(text: str, option: str = "--delay-sweep") -> np.ndarray:
         raise InputError(f"{option} wants start:stop:step, e.g. 0:0.1:0.005, got {text!r}") from None
     if not (0 <= a < b and c > 0):
         raise InputError(f"{option} {text!r}: need 0 <= start < stop and step > 0")
-    return np.arange(a, b + 0.5 * c, c)
+    return np.round(a + c * np.arange(int((b - a) / c + 1e-9) + 1), 12)  # 0.4, not 0.39999999999999997
 
 
 def _sync_analysis(args) -> int:
@@ -134,36 +137,14 @@ def _sync_analysis(args) -> int:
     if args.json:
         print(json.dumps(out, indent=1))
         return 0
-    if "md_sweep" in out:
-        r = out["md_sweep"]
-        lim = r["limit_m_d"]
-        print(
-            f"{r['scenario']}: closed loop with the sync PI of {r['leader']} (Fig. 4.7); stability limit in m_D: "
-            + ("none in the sweep" if lim is None else f"{lim:.3g} rad/W")
-        )
-        for row in r["sweep"]:
-            print(
-                f"  m_D = {row['m_d']:9.3g} rad/W: max Re = {row['max_re']:+10.4f} 1/s  "
-                f"{'stable' if row['stable'] else 'UNSTABLE'}"
-            )
-    if "sync_sweeps" in out:
-        s = out["sync_sweeps"]
-        for key in ("fig4_5_phase_margin", "fig4_5_delay", "fig4_6_m_d"):
-            print(f"  {key}:")
-            for row in s.get(key, []):
-                print(
-                    "    "
-                    + ", ".join(
-                        f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}"
-                        for k, v in row.items()
-                        if v is not None and k != "reason"
-                    )
-                )
+    parts = [sa.format_md_sweep(out["md_sweep"])] if "md_sweep" in out else []
+    parts += [sa.format_sync_sweeps(out["sync_sweeps"])] if "sync_sweeps" in out else []
+    print("\n".join(parts))
     return 0
 
 
 def _analyze(args) -> int:
-    from gridswarm.app.analyze import report
+    from gridswarm.app.analyze import format_report, report
 
     if args.sync_sweeps or args.md_sweep:
         return _sync_analysis(args)
@@ -179,30 +160,7 @@ def _analyze(args) -> int:
         inputs=args.inputs.split(","),
         outputs=args.outputs.split(","),
     )
-    if args.json:
-        print(json.dumps(rep, indent=1))
-        return 0
-    print(f"{rep['scenario']}: {rep['states']} states (closed loop with the consensus secondary and Pade links)")
-    for e in rep.get("eigenvalues", [])[:25]:
-        dom = ", ".join(e["dominant_states"])
-        print(f"  {e['re']:12.4f} {e['im']:+12.4f}j  {e['freq_hz']:9.3f} Hz  zeta {e['damping']:7.4f}  {dom}")
-    for d in rep.get("relevance", [])[:20]:
-        print(f"  RC {d['rc_max']:.5f} (sum-norm {d['rc_sum']:.2e})  {d['state']}  [{d['element']}]")
-    if rep.get("relevance_by_element"):
-        print("  by element: " + ", ".join(f"{k} {v:.3f}" for k, v in rep["relevance_by_element"].items()))
-    if rep.get("reduction"):
-        r = rep["reduction"]
-        print(
-            f"  reduction at RC < {r['threshold']:g}: {r['levels']} -> {r['states_reduced']} of {r['states_full']} "
-            f"states; frequency error {r['freq_error_pu']:.2e} pu ({100 * (r['freq_error_rel'] or 0):.1f} % of the "
-            f"excursion), P error {r['p_error_pu']:.2e} pu; 50 ms after each event on: frequency "
-            f"{100 * (r['freq_error_slow_rel'] or 0):.2f} %, P {r['p_error_slow_pu']:.2e} pu; "
-            f"RTF {r['rtf_reduced']:.0f} ({r['solver_reduced']}) "
-            f"against {r['rtf_full']:.0f} ({r['solver_full']})"
-        )
-    if rep.get("delay_sweep"):
-        crit = rep["critical_delay_s"]
-        print(f"  critical delay: {'none in the sweep' if crit is None else f'{crit * 1e3:.1f} ms'}")
+    print(json.dumps(rep, indent=1) if args.json else format_report(rep))
     return 0
 
 
@@ -227,15 +185,20 @@ def _bench(args) -> int:
 
 def _run(args) -> int:
     from gridswarm.app import api
+    from gridswarm.app.launcher import new_run_name
+    from gridswarm.app.run_text import format_run
 
-    sc = _scenario(args, "default")
+    sc = _scenario(args, RUN_DEFAULT)
     if args.reference and args.view:
         raise InputError("--view watches the processes of a run; --reference has none")
+    out = args.out
+    if args.reference and out is None:  # the run folder of a swarm run (no MCAP, no logs: no processes)
+        out = Path("runs") / new_run_name(f"{sc.name}-reference")
     res = api.run(
         sc,
         "reference" if args.reference else args.mode,
         args.duration,
-        args.out,
+        out,
         seed=args.seed,
         scale=args.scale,
         force=args.force,
@@ -247,42 +210,10 @@ def _run(args) -> int:
         view_hold=args.view_hold if args.view_hold is not None else sys.stdin.isatty(),
     )
     try:
-        _print_run(res.summary, args.json)
+        print(json.dumps(res.summary, indent=1) if args.json else format_run(res.summary, sc))
     finally:
         res.hold_view()
     return _run_status(res.summary)
-
-
-def _print_run(res: dict, as_json: bool) -> None:
-    if as_json:
-        print(json.dumps(res, indent=1))
-    else:
-        print(
-            f"{res['scenario']} ({res['mode']}, seed {res['seed']}): {res['sim_s']:.2f} s simulated in "
-            f"{res['wall_s']:.1f} s wall, {res['deadline_misses']} deadline misses, "
-            f"{res['refused_setpoints']} set points refused; {res['ended_by']}, status {res['status']}"
-        )
-        if res["freq_error_pu"] is not None:
-            print(
-                f"  frequency error {res['freq_error_pu']:.3e} pu, m_P P sharing error "
-                f"{res['p_sharing_error_pu']:.3e} pu, n_Q Q sharing error {res['q_sharing_error_pu']:.3e} pu, "
-                f"|v| spread {res['v_spread_pu']:.4f} pu"
-            )
-        for ln in res["links"]:
-            print(
-                f"  link {ln['src']}->{ln['dst']}: sent {ln['sent']}, delivered {ln['delivered']}, "
-                f"dropped {ln['dropped']}"
-            )
-        for name, r in res.get("roles", {}).items():
-            if r["died_at_s"] is not None:
-                print(f"  {name} ended early at t = {r['died_at_s']:.3f} s (exit status {r['exit_code']})")
-        print(f"  health: {res['health']['verdict']}")
-        for why in res["health"]["reasons"]:
-            print(f"    {why}")
-        if res["degraded"]:
-            print(f"  realtime lag: {'; '.join(res['degraded_why'])}")
-        for f in res["files"]:
-            print(f"  wrote {f}")
 
 
 RUN_EXIT = {"ok": 0, "error": 1, "degraded": 3, "unstable": 4, "interrupted": 130}  # by summary.json "status"
@@ -332,9 +263,9 @@ def _sweep_verb(args) -> int:
     else:
         print(f"{len(result.rows)} runs on dask ({result.scheduler or 'nothing left to run'}), in {result.folder}")
         for r in result.rows:
-            params = ", ".join(f"{k} = {v}" for k, v in r["params"].items())
+            params = ", ".join(f"{k} = {v:g}" if isinstance(v, float) else f"{k} = {v}" for k, v in r["params"].items())
             s = r["summary"] or {}
-            got = r["error"] if r["status"] != "done" else f"frequency error {s.get('freq_error_pu')} pu"
+            got = r["error"] if r["status"] != "done" else f"frequency error {num(s.get('freq_error_pu'))} pu"
             print(f"  {r['id']}  {params}: {r['status']}; {got}")
         print(f"  wrote {result.folder / 'results.parquet'}, {result.folder / 'results.csv'}")
         if plotted:
@@ -439,9 +370,9 @@ def _dispatch(args) -> int:
         result = dispatch.bench()
         print(json.dumps(result, indent=1) if args.json else dispatch.format_bench(result))
         return 0
-    if args.scenario is None:
-        raise InputError("give a SCENARIO with a [dispatch] section (or --bench)")
-    result = api.dispatch(_scenario(args), _delays(args.delays) if args.delays else None, plot=args.plot)
+    result = api.dispatch(
+        _scenario(args, DISPATCH_DEFAULT), _delays(args.delays) if args.delays else None, plot=args.plot
+    )
     print(json.dumps(result, indent=1) if args.json else dispatch.format_table(result))
     return dispatch.exit_code(result)
 
@@ -587,9 +518,10 @@ def parser() -> argparse.ArgumentParser:  # noqa: C901
     sub = p.add_subparsers(dest="verb", required=True, metavar="VERB", parser_class=_Parser)
 
     def verb(name: str, func, summary: str, detail: str, scenario: bool | str = True, sets: bool = True):
+        """``scenario``: True (required), False (none) or the name of the shipped one it defaults to."""
         q = sub.add_parser(name, help=summary, description=f"{summary}.\n\n{detail}", formatter_class=fmt)
-        if scenario == "optional":
-            q.add_argument("scenario", nargs="?", metavar="SCENARIO", help=SCENARIO_HELP + " (default: default)")
+        if isinstance(scenario, str):
+            q.add_argument("scenario", nargs="?", metavar="SCENARIO", help=f"{SCENARIO_HELP} (default: {scenario})")
         elif scenario:
             q.add_argument("scenario", metavar="SCENARIO", help=SCENARIO_HELP)
         if scenario and sets:
@@ -713,14 +645,18 @@ def parser() -> argparse.ArgumentParser:  # noqa: C901
         "run",
         _run,
         "launch the swarm (router, recorder, bridge, agents, plant) and summarise it",
-        "The main job. Writes the run folder (run.mcap, summary.json, logs/) and prints a summary;\n"
-        "while it runs, `gridswarm links` changes its links. --json prints summary.json:\n"
-        '{"scenario", "mode", "seed", "sim_s", "wall_s", "freq_error_pu", "p_sharing_error_pu",\n'
-        '"q_sharing_error_pu", "v_spread_pu", "final", "links", "deadline_misses", "refused_setpoints",\n'
-        '"completed", "interrupted", "ended_by", "health": {"verdict", "reasons", ...}, "status",\n'
-        '"roles": {name: {"exit_code", "died_at_s", ...}}, "cpu_share", "files"}. Exit 1 if a process\n'
-        "the run needs died, 3 if its health verdict is degraded, 4 if unstable, 130 if interrupted.",
-        scenario="optional",
+        "The main job. Writes the run folder (run.mcap, summary.json, scenario.toml, logs/; with\n"
+        "--reference summary.json and scenario.toml) and prints the study's summary: the steady state,\n"
+        "or the re-synchronisation, the black start's stages, the economic dispatch against its optimum.\n"
+        "While it runs, `gridswarm links` changes its links. --json prints summary.json:\n"
+        '{"scenario", "mode", "seed", "sim_s", "wall_s", "freq_error_pu", "freq_error_hz",\n'
+        '"p_sharing_error_pu", "p_sharing_error_kw", "q_sharing_error_pu", "q_sharing_error_kvar",\n'
+        '"v_spread_pu", "final", "links", "deadline_misses", "refused_setpoints", "completed",\n'
+        '"interrupted", "ended_by", "health": {"verdict", "reasons", ...}, "status", "roles": {name:\n'
+        '{"exit_code", "died_at_s", ...}}, "cpu_share", "files"; "sync", "blackstart", "dispatch" for\n'
+        "those studies}. Exit 1 if a process the run needs died, 3 if its health verdict is degraded,\n"
+        "4 if unstable, 130 if interrupted.",
+        scenario=RUN_DEFAULT,
     )
     rn.add_argument("--mode", choices=("lockstep", "realtime"), help="clock mode (default: the scenario's)")
     rn.add_argument(
@@ -733,7 +669,8 @@ def parser() -> argparse.ArgumentParser:  # noqa: C901
     rn.add_argument(
         "--reference",
         action="store_true",
-        help="run the in-process reference instead of processes (same result as lockstep, no MCAP)",
+        help="run the in-process reference instead of processes (same result as lockstep; its run folder has "
+        "no MCAP and no logs)",
     )
     rn.add_argument(
         "--deployment",
@@ -862,7 +799,7 @@ def parser() -> argparse.ArgumentParser:  # noqa: C901
         '100-agent timing {"agents", "links", "cases": [...]}. Exit status 1 when a run that keeps the demand\n'
         "by construction (triggered icost with limits = carry, triggered ref.) ends unbalanced or not converged\n"
         "(docs/dispatch.md), 2 on bad input.",
-        scenario="optional",
+        scenario=DISPATCH_DEFAULT,
     )
     dp.add_argument("--delays", metavar="S,S,...", help="link delays [s] (default: the scenario's delay_s)")
     dp.add_argument("--plot", type=Path, metavar="DIR", help="folder for PNG plots")
@@ -957,6 +894,7 @@ def parser() -> argparse.ArgumentParser:  # noqa: C901
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     warnings.showwarning = _show_warning
+    progress.enable(not getattr(args, "json", False))
     try:
         status = args.func(args)
         sys.stdout.flush()  # a reader that went away shows here, not as a traceback at the interpreter's exit

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gridswarm.agents.secondary import LocalMeas, NeighbourValue, consensus_rates
+from gridswarm.app.progress import Progress
 from gridswarm.plant.linear.pade import pade
 from gridswarm.scenario import Swarm
 
@@ -223,15 +224,21 @@ def max_real(A: np.ndarray) -> float:
 
 def delay_sweep(build, delays) -> list[tuple[float, np.ndarray]]:
     """Eigenvalues of ``build(T).A`` for every delay T [s] (Figure 2.22)."""
-    return [(float(T), np.linalg.eigvals(build(T).A)) for T in delays]
+    out = []
+    with Progress("delay sweep", len(delays), "delays") as bar:
+        for T in delays:
+            out.append((float(T), np.linalg.eigvals(build(T).A)))
+            bar.advance(note=f"T = {T * 1e3:g} ms")
+    return out
 
 
-def critical_delay(build, delays, tol: float = 1e-4) -> float | None:
+def critical_delay(build, delays, tol: float = 1e-4, max_re=None) -> float | None:
     """The smallest delay [s] at which an eigenvalue crosses into Re > 0: first unstable point of the
-    sweep, refined by bisection to ``tol``; None if the whole sweep is stable."""
+    sweep, refined by bisection to ``tol``; None if the whole sweep is stable. ``max_re``: the
+    largest non-structural real part at each of ``delays`` when a sweep has them already."""
     stable_T = None
-    for T in delays:
-        if max_real(build(T).A) > 0:
+    for k, T in enumerate(delays):
+        if (max_re[k] if max_re is not None else max_real(build(T).A)) > 0:
             lo, hi = (stable_T if stable_T is not None else 0.0), float(T)
             while hi - lo > tol:
                 mid = 0.5 * (lo + hi)

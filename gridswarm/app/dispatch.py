@@ -48,6 +48,7 @@ from gridswarm.agents.dispatch import (
     iteration_eigs,
 )
 from gridswarm.agents.graph import CommGraph, ring
+from gridswarm.app.progress import Progress
 from gridswarm.bridge.links import LinkEmulator
 from gridswarm.errors import InputError
 from gridswarm.scenario import Scenario, load_scenario
@@ -379,15 +380,22 @@ def run_settings(
         "runs": [],
     }
     keep = {}
-    for d in delays:
-        for alg in algorithms:
-            run = run_triggered if alg.startswith("triggered") else run_periodic
-            o = run(s, alg, d, p0, seed=seed, record=plot_dir is not None or series)
-            r = _outcome_dict(s, o, demand)
-            if series and o.series is not None:
-                r["series"] = {"t": o.series.t.tolist(), "p_mw": o.series.p.tolist(), "lambda": o.series.lam.tolist()}
-            out["runs"].append(r)
-            keep[(d, alg)] = o
+    with Progress(f"dispatch {name}", len(delays) * len(algorithms), "runs") as bar:
+        for d in delays:
+            for alg in algorithms:
+                bar.doing(f"{LABELS[alg]} at {d * 1e3:g} ms")
+                run = run_triggered if alg.startswith("triggered") else run_periodic
+                o = run(s, alg, d, p0, seed=seed, record=plot_dir is not None or series)
+                r = _outcome_dict(s, o, demand)
+                if series and o.series is not None:
+                    r["series"] = {
+                        "t": o.series.t.tolist(),
+                        "p_mw": o.series.p.tolist(),
+                        "lambda": o.series.lam.tolist(),
+                    }
+                out["runs"].append(r)
+                keep[(d, alg)] = o
+                bar.advance()
     out["failed"] = [f"{r['algorithm']} at {r['delay_s']:g} s" for r in out["runs"] if _failed(r)]
     out["status"] = "failed" if out["failed"] else "ok"
     if plot_dir is not None:

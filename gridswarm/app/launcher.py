@@ -2,8 +2,9 @@
 
 Processes (each its own OS process, spawned with ``python -m gridswarm <role verb>``, never
 forked, each in its own process group): router, recorder, bridge, one agent per converter, plant.
-The launcher waits for their liveliness tokens, shows a progress bar (sim time, real-time factor,
-messages per second), and watches every child:
+The launcher waits for their liveliness tokens, shows the run's progress (gridswarm/app/progress.py:
+sim time, elapsed, ETA, real-time factor, link messages per simulated second), and watches every
+child:
 
 * the run is complete when the plant's last ``Clock`` says ``done`` and the plant has exited;
 * an agent that dies is recorded (exit status, sim and wall time) and the run goes on without it;
@@ -47,6 +48,7 @@ import zenoh
 from gridswarm.app import deploy
 from gridswarm.app.deploy import Deployment
 from gridswarm.app.health import HealthWatch, run_status
+from gridswarm.app.progress import Progress
 from gridswarm.app.summary import Observed, change_periods, summary
 from gridswarm.bridge import messages as M
 from gridswarm.bridge.access import agent_principal
@@ -147,6 +149,12 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def new_run_name(prefix: str) -> str:
+    """``<prefix>-<date>-<time>-<pid>-<random tag>``: the pid and the tag tell apart runs started
+    in the same second by one process (a sweep's) or by several."""
+    return f"{prefix}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}-{secrets.token_hex(2)}"
+
+
 def run_folder(out: Path | None, run: str, force: bool) -> Path:
     """The run's folder: new, or an existing one only when empty or with ``force``."""
     folder = Path(out) if out else Path("runs") / run
@@ -234,9 +242,7 @@ class Launcher:
         self.seed, self.progress = seed, progress
         self.hosts = agent_processes(list(self.swarm.agents), agents_per_process)  # checked before anything starts
         given = Deployment.load(deployment) if deployment is not None else None
-        # the pid and a random tag: runs started by one process in the same second (a sweep's) differ
-        stamp = f"{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}-{secrets.token_hex(2)}"
-        self.run_name = given.run if given else f"{sc.name}-{stamp}"
+        self.run_name = given.run if given else new_run_name(sc.name)
         self.own_deployment = given is None
         self.folder = run_folder(out, self.run_name, force)
         (self.folder / "logs").mkdir(exist_ok=True)
@@ -263,7 +269,8 @@ class Launcher:
         self.alive: set[str] = set()
         self.done = False  # the plant's Clock said done
         self.clocked = False  # a Clock has come: the plant's periods have begun
-        self.delivered = 0
+        self.link_counts: tuple[float, int] | None = None  # the newest LinkStats: (its sim time, delivered)
+        self.link_rate: float | None = None  # [messages per sim s] between the last two LinkStats
         self.t0 = time.monotonic()
         self.state_file = state_dir() / f"{self.run_name}.json"
         self.z: zenoh.Session | None = None  # the launcher's session while the run goes on
@@ -410,7 +417,12 @@ class Launcher:
         except M.BadMessage:
             return
         self.seen.links = st.links
-        self.delivered = sum(ln.delivered for ln in st.links)
+        delivered = sum(ln.delivered for ln in st.links)
+        # The counters come about once a wall second, stamped with the bridge's sim time: the rate
+        # is over the interval between two of them, not over the launcher's looks.
+        if self.link_counts is not None and st.t > self.link_counts[0]:
+            self.link_rate = (delivered - self.link_counts[1]) / (st.t - self.link_counts[0])
+        self.link_counts = (st.t, delivered)
 
     def on_meas(self, s: zenoh.Sample) -> None:  # every one to the health watch, the newest raw one per converter
         raw = s.payload.to_bytes()
@@ -613,16 +625,14 @@ class Launcher:
         """Until the plant is done and gone; returns the CPU share of each child and of the launcher
         over the plant's periods (from its first Clock; from its start when the run is too short
         for a sample after that)."""
-        bar = self.bar()
         samples = [(time.monotonic(), self.cpu_seconds())]  # (wall, CPU seconds so far per process)
         first = None  # the sample taken at the first Clock
-        last = (samples[0][0], 0)
         plant = next(c for c in self.children if c.name == "plant")
 
         def sample() -> None:  # a process that has exited keeps its last CPU time
             samples.append((time.monotonic(), dict(samples[-1][1], **self.cpu_seconds())))
 
-        try:
+        with Progress(f"run {self.sc.name}", self.duration, "sim s", decimals=2, show=self.progress, delay_s=0) as bar:
             while not (self.done and plant.exit_code is not None):
                 self.drain()
                 if first is None and self.clocked:
@@ -632,37 +642,19 @@ class Launcher:
                 time.sleep(POLL)
                 if time.monotonic() - samples[-1][0] >= CPU_EVERY:  # the roles exit with the plant: sample now
                     sample()
-                if bar is not None:
-                    now = time.monotonic()
-                    rate = (self.delivered - last[1]) / max(now - last[0], 1e-9)
-                    last = (now, self.delivered)
-                    bar.n = round(min(self.seen.t, self.duration), 2)
-                    bar.set_postfix_str(
-                        f"RTF {self.seen.rtf:5.2f}  links {rate:6.0f} msg/s  misses {self.seen.deadline_misses}"
-                    )
-                    bar.refresh()
-        finally:
-            if bar is not None:
-                bar.close()
+                bar.set(self.seen.t, self.progress_note())
         (w0, c0), (w1, c1) = samples[first if first is not None and first < len(samples) - 1 else 0], samples[-1]
         return {n: round((c - c0.get(n, 0.0)) / max(w1 - w0, 1e-9), 4) for n, c in c1.items()}
+
+    def progress_note(self) -> str:
+        """The real-time factor, the links' delivery rate [messages per simulated second] over the
+        last interval the bridge's counters cover, the deadline misses."""
+        rate = "-" if self.link_rate is None else f"{self.link_rate:.0f}"
+        return f"RTF {self.seen.rtf:.2f}, links {rate} msg/sim s, misses {self.seen.deadline_misses}"
 
     def cpu_seconds(self) -> dict[str, float]:
         t = os.times()
         return dict(cpu_seconds(self.children + self.servers()), launcher=t.user + t.system)
-
-    def bar(self):
-        if not self.progress:
-            return None
-        from tqdm import tqdm
-
-        return tqdm(
-            total=self.duration,
-            unit="sim s",
-            bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} s {postfix}",
-            file=sys.stderr,
-            disable=None,
-        )  # no bar when stderr is not a terminal
 
     def wait_exit(self, children: list[Child], timeout: float) -> None:
         deadline = time.monotonic() + timeout

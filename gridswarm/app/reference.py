@@ -21,6 +21,7 @@ from pathlib import Path
 from gridswarm.agents.role import AgentCore
 from gridswarm.app.health import HealthWatch, run_status
 from gridswarm.app.launcher import run_folder
+from gridswarm.app.progress import Progress
 from gridswarm.app.summary import Observed, change_periods, settling, summary
 from gridswarm.bridge import messages as M
 from gridswarm.bridge.links import LinkEmulator
@@ -65,10 +66,12 @@ def run_reference(  # noqa: C901
     seed: int = 0,
     outages: dict[str, Outage] | None = None,
     operations: list[tuple[int, str, str, dict]] = (),
+    progress: bool | None = None,
 ) -> ReferenceRun:
     """Run ``duration`` [s] in lockstep order; ``outages`` by agent name, ``operations`` (period,
     kind, target, params) applied to the plant during that period (as the plant applies a breaker
-    query between receiving set points and integrating)."""
+    query between receiving set points and integrating); ``progress``: that of
+    gridswarm/app/progress.py (None: the command line's choice)."""
     swarm = sc.needs_swarm()
     outages = outages or {}
     core = PlantCore(sc.needs_system(), sc.events, sc.run.step, sc.run.solver, swarm.plant)
@@ -80,62 +83,64 @@ def run_reference(  # noqa: C901
     breakers = BreakerService(core, sync)
     out = ReferenceRun()
     scheduled = list(swarm.links.events)
-    for _ in range(int(round(duration / swarm.plant.period_s))):
-        while scheduled and scheduled[0].t <= core.t + 1e-12:  # the bridge applies them on Clock(k)
-            emu.command(scheduled.pop(0))
-        pcc = core.pcc() if sync is not None else None  # as the plant role publishes them
-        meas = meas_messages(core.k, core.t, core.names, core.readings())
-        listed = {dg for dg in swarm.agents if dg not in outages or core.k < outages[dg].noticed} | {DSO}
-        grid = black_start_state(core, sc.blackstart)  # as the plant puts it in Clock(k)
-        routes.power(grid.get("powered"), listed)
-        if "switches" in grid and (not out.switches or out.switches[-1][1] != grid["switches"]):
-            out.switches.append((core.t, grid["switches"]))
-        due = [
-            M.Delivery(d.src, d.dst, core.k, d.t_sent, core.t, d.msg)
-            for d in emu.due(core.t, routes.link_up)
-            if d.dst in listed
-        ]
-        if pcc is not None:  # the bridge queues it on Clock(k), after the release
-            out.pcc.append(pcc_message(pcc))
-            emu.send(PCC, core.t, out.pcc[-1], routes.destinations(PCC, out.pcc[-1]))
-        accepted = {}
-        outs = []
-        for m in meas:
-            gone = outages.get(m.dg)
-            if gone is not None and core.k > gone.last_step:
-                continue
-            agent = agents[m.dg]
-            for j in agent.a:
-                if j in outages and core.k >= outages[j].noticed:
-                    agent.drop_neighbour(j)
-            up = tuple(sorted(routes.up.get(m.dg, ()))) if sc.blackstart is not None else None
-            sent, sp, status = agent.step(m, [d for d in due if d.dst == m.dg], up)
-            outs.append(sent)
-            for msg in sent.msgs:
-                emu.send(m.dg, m.t, msg, routes.destinations(m.dg, msg))
-            out.status += status
-            if gone is not None and core.k > gone.last_setpoint:
-                continue
-            if core.check(m.dg, command(sp), lockstep=True) is None:
-                accepted[m.dg] = sp
-            else:
-                core.refuse(m.dg)
-        if dso is not None:
-            answers = dso.step(core.k, core.t, [d for d in due if d.dst == DSO], breakers, grid.get("switches"))
-            outs.append(answers)
-            if dso.status is not None:
-                out.status.append(dso.status)
-            for msg in answers.msgs:
-                emu.send(DSO, core.t, msg, routes.destinations(DSO, msg))
-        for k, kind, target, params in operations:
-            if k == core.k:
-                core.operate(kind, target, params)
-        out.meas.append(meas)
-        out.setpoints.append(accepted)
-        out.deliveries.append(due)
-        out.outs.append(outs)
-        core.apply_setpoints([command(sp) for sp in accepted.values()])
-        core.advance()
+    with Progress(f"reference {sc.name}", duration, "sim s", decimals=2, show=progress) as bar:
+        for _ in range(int(round(duration / swarm.plant.period_s))):
+            bar.set(core.t)
+            while scheduled and scheduled[0].t <= core.t + 1e-12:  # the bridge applies them on Clock(k)
+                emu.command(scheduled.pop(0))
+            pcc = core.pcc() if sync is not None else None  # as the plant role publishes them
+            meas = meas_messages(core.k, core.t, core.names, core.readings())
+            listed = {dg for dg in swarm.agents if dg not in outages or core.k < outages[dg].noticed} | {DSO}
+            grid = black_start_state(core, sc.blackstart)  # as the plant puts it in Clock(k)
+            routes.power(grid.get("powered"), listed)
+            if "switches" in grid and (not out.switches or out.switches[-1][1] != grid["switches"]):
+                out.switches.append((core.t, grid["switches"]))
+            due = [
+                M.Delivery(d.src, d.dst, core.k, d.t_sent, core.t, d.msg)
+                for d in emu.due(core.t, routes.link_up)
+                if d.dst in listed
+            ]
+            if pcc is not None:  # the bridge queues it on Clock(k), after the release
+                out.pcc.append(pcc_message(pcc))
+                emu.send(PCC, core.t, out.pcc[-1], routes.destinations(PCC, out.pcc[-1]))
+            accepted = {}
+            outs = []
+            for m in meas:
+                gone = outages.get(m.dg)
+                if gone is not None and core.k > gone.last_step:
+                    continue
+                agent = agents[m.dg]
+                for j in agent.a:
+                    if j in outages and core.k >= outages[j].noticed:
+                        agent.drop_neighbour(j)
+                up = tuple(sorted(routes.up.get(m.dg, ()))) if sc.blackstart is not None else None
+                sent, sp, status = agent.step(m, [d for d in due if d.dst == m.dg], up)
+                outs.append(sent)
+                for msg in sent.msgs:
+                    emu.send(m.dg, m.t, msg, routes.destinations(m.dg, msg))
+                out.status += status
+                if gone is not None and core.k > gone.last_setpoint:
+                    continue
+                if core.check(m.dg, command(sp), lockstep=True) is None:
+                    accepted[m.dg] = sp
+                else:
+                    core.refuse(m.dg)
+            if dso is not None:
+                answers = dso.step(core.k, core.t, [d for d in due if d.dst == DSO], breakers, grid.get("switches"))
+                outs.append(answers)
+                if dso.status is not None:
+                    out.status.append(dso.status)
+                for msg in answers.msgs:
+                    emu.send(DSO, core.t, msg, routes.destinations(DSO, msg))
+            for k, kind, target, params in operations:
+                if k == core.k:
+                    core.operate(kind, target, params)
+            out.meas.append(meas)
+            out.setpoints.append(accepted)
+            out.deliveries.append(due)
+            out.outs.append(outs)
+            core.apply_setpoints([command(sp) for sp in accepted.values()])
+            core.advance()
     out.links = emu.state()
     out.sent = {dg: a.law.sent for dg, a in agents.items()}
     out.refused = dict(core.refused)
@@ -151,16 +156,21 @@ def reference_summary(sc: Scenario, seed: int = 0, out: Path | None = None, dura
 
 
 def reference_result(
-    sc: Scenario, seed: int = 0, out: Path | None = None, duration: float | None = None, force: bool = False
+    sc: Scenario,
+    seed: int = 0,
+    out: Path | None = None,
+    duration: float | None = None,
+    force: bool = False,
+    progress: bool | None = None,
 ) -> tuple[dict, ReferenceRun]:
     """``reference_summary`` and the run itself (every period's measurements); ``force`` replaces
-    an earlier run in ``out``."""
+    an earlier run in ``out``; ``progress`` as :func:`run_reference`'s."""
     duration = duration if duration is not None else sc.run.duration
     if not duration > 0:
         raise InputError(f"--duration must be > 0 s, got {duration!r}")
-    folder = run_folder(out, f"{sc.name}-reference-{time.strftime('%Y%m%d-%H%M%S')}", force) if out else None
+    folder = run_folder(out, Path(out).name, force) if out else None
     t0 = time.monotonic()
-    ref = run_reference(sc, duration, seed)
+    ref = run_reference(sc, duration, seed, progress=progress)
     names = sc.needs_swarm().agents
     watch = HealthWatch.of(sc)
     for ms in ref.meas:  # every measurement, as the launcher sees them
@@ -190,6 +200,7 @@ def reference_result(
     files = [str(folder / "summary.json"), str(folder / "scenario.toml")] if folder else []
     result = summary(sc, seen, "reference", seed, time.monotonic() - t0, files)
     result.update(
+        **({"run": folder.name} if folder else {}),
         completed=True,
         interrupted=False,
         ended_by="completed",

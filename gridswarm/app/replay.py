@@ -84,6 +84,7 @@ from gridswarm.app.dashboard import (
     natural,
     scenario_links,
 )
+from gridswarm.app.progress import Progress
 from gridswarm.bridge import messages as M
 from gridswarm.bridge.recorder import SCENARIO_ATTACHMENT, sim_time
 from gridswarm.errors import GridswarmError, InputError
@@ -224,33 +225,58 @@ class _Run:
         return min(((r[0], r[1]) for r in chain(*self.rows.values(), self.stats) if r[0] is not None), default=(0, 0))
 
 
+READ_EVERY = 1000  # messages read between two updates of the progress
+
+
 def _read(mcap_path: Path) -> _Run:
     """Read every message; if the indexed read fails (truncated file), re-read linearly up to the
     first broken record."""
     from mcap.exceptions import McapError
+    from zstandard import ZstdError
+
+    try:
+        return _read_indexed(mcap_path)
+    except (McapError, ZstdError, ValueError, OSError, struct.error):  # no summary or a damaged file: read linearly
+        return _read_linear(mcap_path)
+
+
+def _read_indexed(mcap_path: Path) -> _Run:
     from mcap.reader import make_reader
+
+    run = _Run()
+    with open(mcap_path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        stats = summary.statistics if summary is not None else None
+        total = stats.message_count if stats is not None else None
+        with Progress(f"replay: reading {mcap_path.name}", total, "messages") as bar:
+            for k, (_, channel, msg) in enumerate(reader.iter_messages(log_time_order=False), 1):
+                run.add(channel.topic, msg.data, msg.log_time)
+                if k % READ_EVERY == 0:
+                    bar.set(k)
+        for md in reader.iter_metadata():
+            run.add_metadata(md.metadata)
+        for att in reader.iter_attachments():
+            run.add_attachment(att.name, att.data)
+    return run
+
+
+def _read_linear(mcap_path: Path) -> _Run:
+    """Every record up to the first broken one (where the file was cut)."""
+    from mcap.exceptions import McapError
     from mcap.records import Attachment, Channel, Message, Metadata
     from mcap.stream_reader import StreamReader
     from zstandard import ZstdError
 
     run = _Run()
-    try:
-        with open(mcap_path, "rb") as f:
-            reader = make_reader(f)
-            for _, channel, msg in reader.iter_messages(log_time_order=False):
-                run.add(channel.topic, msg.data, msg.log_time)
-            for md in reader.iter_metadata():
-                run.add_metadata(md.metadata)
-            for att in reader.iter_attachments():
-                run.add_attachment(att.name, att.data)
-        return run
-    except (McapError, ZstdError, ValueError, OSError, struct.error):  # no summary or a damaged file: read linearly
-        run = _Run()
     topics: dict[int, str] = {}
     n = 0
-    with open(mcap_path, "rb") as f:
+    size = os.path.getsize(mcap_path)
+    with open(mcap_path, "rb") as f, Progress(f"replay: reading {mcap_path.name}", size / 1e6, "MB", decimals=1) as bar:
         try:
-            for rec in StreamReader(f, validate_crcs=False).records:
+            for k, rec in enumerate(StreamReader(f, validate_crcs=False).records, 1):
+                if k % READ_EVERY == 0:
+                    bar.set(f.tell() / 1e6)
                 if isinstance(rec, Channel):
                     topics[rec.id] = rec.topic
                 elif isinstance(rec, Message) and rec.channel_id in topics:
@@ -268,7 +294,6 @@ def _read(mcap_path: Path) -> _Run:
             struct.error,
         ):  # the incomplete record where the file was cut
             pass
-        size = os.fstat(f.fileno()).st_size
     t_max = max((r[0] for r in chain(*run.rows.values(), run.stats) if r[0] is not None), default=0)
     run.cut = f"{n} messages up to t = {t_max * 1e-9:.2f} s read, from a file of {size} bytes"
     return run
@@ -294,8 +319,8 @@ def _columns(rows: list, collapse: bool = False):
 
 
 class _Writer:
-    def __init__(self, rec, dash: Dashboard):
-        self.rr, self.rec, self.dash = dash.rr, rec, dash
+    def __init__(self, rec, dash: Dashboard, bar: Progress):
+        self.rr, self.rec, self.dash, self.bar = dash.rr, rec, dash, bar  # bar: counts the series sent
 
     def indexes(self, pub, log):
         return [
@@ -315,6 +340,7 @@ class _Writer:
             indexes=self.indexes(pub, log),
             columns=self.rr.Scalars.columns(scalars=np.asarray(values, np.float64)),
         )
+        self.bar.advance()
 
     def text(self, entity: str, rows: list) -> None:
         pub, log, (text, level) = _columns(rows)
@@ -323,6 +349,7 @@ class _Writer:
             indexes=self.indexes(pub, log),
             columns=self.rr.TextLog.columns(text=text.tolist(), level=level.tolist()),
         )
+        self.bar.advance()
 
     def at(self, pub: int, log: int) -> None:
         self.rec.set_time("sim_time", duration=np.timedelta64(pub, "ns"))
@@ -646,7 +673,8 @@ def replay(
     sc = _scenario(run, mcap_path)
     dash = Dashboard(run.dgs(sc), sc)
     rec.send_blueprint(dash.blueprint(Layers.of(sc) | run.layers()))
-    _log_all(_Writer(rec, dash), run)
+    with Progress(f"replay: writing {rrd_path.name}", None, "series") as bar:
+        _log_all(_Writer(rec, dash, bar), run)
     rec.flush()
     rec.disconnect()
     if spawn:

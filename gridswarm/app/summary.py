@@ -1,7 +1,8 @@
 """The summary of a run (summary.json), the same for a launched run and the in-process reference.
 
-Errors at the end of the run, in pu: the frequency against omega_ref, the spread of m_P P and of
-n_Q Q (the sharing rules of Section 2.7), the |v| spread; messages per link; deadline misses and
+Errors at the end of the run: the frequency against omega_ref [pu and Hz], the spread of m_P P and
+of n_Q Q (the sharing rules of Section 2.7) [pu] and how far the worst converter is from its share
+[kW, kvar], the |v| spread [pu]; messages per link; deadline misses and
 refused set points; the end-to-end lag the roles measured (wall clock, never an input of a law)
 and, in realtime, whether the run was degraded by it; the health verdict on the physics
 (gridswarm/app/health.py).
@@ -54,22 +55,25 @@ class Observed:
 
 
 def summary(sc: Scenario, seen: Observed, mode: str, seed: int, wall_s: float, files: list[str]) -> dict:
-    swarm = sc.needs_swarm()
+    swarm, base = sc.needs_swarm(), sc.needs_system().bases
     meas = [seen.meas[dg] for dg in swarm.agents if dg in seen.meas]
     f = np.array([m.freq for m in meas])
-    mpp = np.array([m.m_p * m.p_f for m in meas])
-    nqq = np.array([m.n_q * m.q_f for m in meas])
     v = np.array([m.v for m in meas])
-    err = lambda a: float(np.max(np.abs(a - a.mean()))) if a.size else None
+    f_err = float(np.max(np.abs(f - swarm.secondary.omega_ref))) if f.size else None
+    p_err, p_kw = sharing_error(np.array([m.m_p for m in meas]), np.array([m.p_f for m in meas]))
+    q_err, q_kvar = sharing_error(np.array([m.n_q for m in meas]), np.array([m.q_f for m in meas]))
     return dict(
         scenario=sc.name,
         mode=mode,
         seed=seed,
         sim_s=seen.t,
         wall_s=wall_s,
-        freq_error_pu=float(np.max(np.abs(f - swarm.secondary.omega_ref))) if f.size else None,
-        p_sharing_error_pu=err(mpp),
-        q_sharing_error_pu=err(nqq),
+        freq_error_pu=f_err,
+        freq_error_hz=f_err * base.f_hz if f_err is not None else None,
+        p_sharing_error_pu=p_err,
+        p_sharing_error_kw=p_kw * base.s_va / 1e3 if p_kw is not None else None,
+        q_sharing_error_pu=q_err,
+        q_sharing_error_kvar=q_kvar * base.s_va / 1e3 if q_kvar is not None else None,
         v_spread_pu=float(np.ptp(v)) if v.size else None,
         final={m.dg: dict(freq_pu=m.freq, p_pu=m.p_f, q_pu=m.q_f, v_pu=m.v) for m in meas},
         links=[dict(src=s.src, dst=s.dst, sent=s.sent, delivered=s.delivered, dropped=s.dropped) for s in seen.links],
@@ -83,6 +87,17 @@ def summary(sc: Scenario, seen: Observed, mode: str, seed: int, wall_s: float, f
         **({"sync": sync_summary(sc, seen)} if sc.sync is not None else {}),
         **({"blackstart": black_start(sc, seen)} if sc.blackstart is not None else {}),
     )
+
+
+def sharing_error(droop: np.ndarray, x: np.ndarray) -> tuple[float | None, float | None]:
+    """The sharing rule m_i x_i = m_j x_j (m_P P, n_Q Q; Section 2.7) at the end of a run: the
+    largest |m_i x_i - mean(m x)| [pu of frequency or voltage], and the largest distance of a
+    converter's x from its share, |m_i x_i - mean(m x)| / m_i [pu of power] (None: no converter
+    measured, or a droop of 0, which shares nothing)."""
+    if not x.size:
+        return None, None
+    dev = np.abs(droop * x - np.mean(droop * x))
+    return float(dev.max()), (float(np.max(dev / droop)) if np.all(droop > 0) else None)
 
 
 def lag_summary(sc: Scenario, seen: Observed, mode: str) -> dict:
@@ -362,9 +377,10 @@ def dispatch_rounds(sc: Scenario, seen: Observed) -> list[dict]:
 def sync_summary(sc: Scenario, seen: Observed) -> dict:
     """The re-synchronisation of a run (Chapter 4): when the leader began to synchronise and when
     the grid breaker closed [s]; the synchronisation time (|theta_diff| below 2 deg for good,
-    Section 4.4.1) [s]; the peak deviation of the converters' P during the synchronisation [pu]
-    (the thesis's peak P_12 of the two-DG case); the largest P, Q [pu] and frequency [Hz] steps
-    within 1 s of the close; the close requests turned down."""
+    Section 4.4.1) [s]; the peak deviation of the converters' P during the synchronisation [pu and
+    kW] (the thesis's peak P_12 of the two-DG case); the largest P, Q [pu and kW, kvar] and
+    frequency [Hz] steps within 1 s of the close; the close requests turned down."""
+    s_kw = sc.needs_system().bases.s_va / 1e3
     start = next((s.t for s in seen.sync if s.state >= SyncState.SYNCHRONISING), None)
     close = next((p.t for p in seen.pcc if p.closed), None)
     t = np.array([p.t for p in seen.pcc])
@@ -374,8 +390,11 @@ def sync_summary(sc: Scenario, seen: Observed) -> dict:
         t_close_s=close,
         sync_time_s=None,
         peak_p12_pu=None,
+        peak_p12_kw=None,
         close_dp_pu=None,
+        close_dp_kw=None,
         close_dq_pu=None,
+        close_dq_kvar=None,
         close_df_hz=None,
         refused_closes=seen.refused_closes,
     )
@@ -387,8 +406,15 @@ def sync_summary(sc: Scenario, seen: Observed) -> dict:
     if start is not None and names:
         ts = np.array([r[0] for r in seen.series[names[0]]])
         cols = [np.array([[r[k] for r in seen.series[dg]] for dg in names]).T for k in (1, 2, 3)]
-        out["peak_p12_pu"] = peak_deviation(ts, cols[0], start, close)
+        peak = peak_deviation(ts, cols[0], start, close)
+        out.update(peak_p12_pu=peak, peak_p12_kw=peak * s_kw)
         if close is not None and ts[0] < close:
             ct = close_transient(ts, close, cols[0], cols[1], cols[2] * sc.needs_system().bases.f_hz)
-            out.update(close_dp_pu=ct.dp, close_dq_pu=ct.dq, close_df_hz=ct.df)
+            out.update(
+                close_dp_pu=ct.dp,
+                close_dp_kw=ct.dp * s_kw,
+                close_dq_pu=ct.dq,
+                close_dq_kvar=ct.dq * s_kw,
+                close_df_hz=ct.df,
+            )
     return out

@@ -45,6 +45,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import gridswarm
+from gridswarm.app.progress import Progress
 from gridswarm.errors import GridswarmError, InputError, RunError
 from gridswarm.scenario import Scenario, ScenarioError, load_scenario, load_scenario_text, tomltext
 from gridswarm.scenario.source import Override, parse_value
@@ -251,7 +252,6 @@ def sweep(
 def _run_all(todo, mode, duration, folder: Path, journal: Path, rows: dict, workers, scheduler, progress) -> str:
     """Submit every run, record each as it finishes; the scheduler's address."""
     from distributed import Client, LocalCluster, as_completed
-    from tqdm import tqdm
 
     cluster = None
     if scheduler is not None:
@@ -275,8 +275,8 @@ def _run_all(todo, mode, duration, folder: Path, journal: Path, rows: dict, work
                 run_point, text, seed, mode, duration, str(folder / p.id), gridswarm.__version__, key=f"run-{p.id}"
             )
             futures[fut] = p
-        bar = tqdm(total=len(futures), unit="run", file=sys.stderr, disable=None if progress else True)
-        with bar:
+        with Progress("sweep", len(futures), "runs", show=progress, delay_s=0) as bar:
+            failed = 0
             for fut in as_completed(futures):
                 p = futures[fut]
                 try:
@@ -284,7 +284,8 @@ def _run_all(todo, mode, duration, folder: Path, journal: Path, rows: dict, work
                 except Exception as exc:  # the worker died, the task could not be sent back
                     res = dict(status="failed", error=_one_line(exc))
                 rows[p.id] = _record(journal, p, folder, res)
-                bar.update()
+                failed += rows[p.id]["status"] != "done"
+                bar.advance(note=f"{failed} failed" if failed else None)
     finally:
         client.cancel(list(futures))
         client.close()

@@ -50,6 +50,8 @@ from gridswarm.agents.sync_design import (
 )
 from gridswarm.app.analyze import GROUPS, LAW_OUTPUTS, element_of, kcl_basis, restricted_modes
 from gridswarm.app.closed_loop import LinearModel, closed_loop, drive_setpoint, max_real, structural
+from gridswarm.app.progress import Progress
+from gridswarm.app.tables import num, table
 from gridswarm.errors import InputError
 from gridswarm.plant import powerflow
 from gridswarm.plant.linear.modal import phase_magnitude, root_locus
@@ -226,34 +228,38 @@ def phase_margin_sweep(plant: TwoDGPlant, omega_0s, phi_m_degs, m_ds, start: dic
     :func:`two_dg_metrics`; default Table 4.2's: 180 deg, MG at 49.5 Hz, grid at 50 Hz). A
     specification no PI meets is a row with ``feasible`` false and the reason."""
     start = start or {}
-    return [
-        _design_row(dataclasses.replace(plant, m_d1=m, m_d2=m), w, ph, start, dt)
-        for m in m_ds
-        for ph in phi_m_degs
-        for w in omega_0s
-    ]
+    grid = [(m, ph, w) for m in m_ds for ph in phi_m_degs for w in omega_0s]
+    rows = []
+    with Progress("Fig. 4.5 phase-margin sweep", len(grid), "designs") as bar:
+        for m, ph, w in grid:
+            rows.append(_design_row(dataclasses.replace(plant, m_d1=m, m_d2=m), w, ph, start, dt))
+            bar.advance()
+    return rows
 
 
 def delay_sweep_two_dg(plant: TwoDGPlant, delays_s, omega_0s, phi_m_deg, m_ds, start=None, dt=2e-4) -> list:
     """Fig. 4.5e-f: one row per (m_D, T_d, omega_0) at the phase margin ``phi_m_deg``, the PI
     designed anew for every delay (the thesis designs for the largest expected delay)."""
     start = start or {}
-    return [
-        _design_row(dataclasses.replace(plant, m_d1=m, m_d2=m, t_d=float(td)), w, phi_m_deg, start, dt)
-        for m in m_ds
-        for td in delays_s
-        for w in omega_0s
-    ]
+    grid = [(m, td, w) for m in m_ds for td in delays_s for w in omega_0s]
+    rows = []
+    with Progress("Fig. 4.5 delay sweep", len(grid), "designs") as bar:
+        for m, td, w in grid:
+            rows.append(_design_row(dataclasses.replace(plant, m_d1=m, m_d2=m, t_d=float(td)), w, phi_m_deg, start, dt))
+            bar.advance()
+    return rows
 
 
 def md_sweep_two_dg(plant: TwoDGPlant, k_ps: float, k_is: float, m_ds, start=None, dt=2e-4) -> list:
     """Fig. 4.6 (dashed, the simplified model): fixed gains, one row per m_D."""
     start = start or {}
     rows = []
-    for m in m_ds:
-        p = dataclasses.replace(plant, m_d1=float(m), m_d2=float(m))
-        ts, pk = two_dg_metrics(p, k_ps, k_is, dt=dt, **start)
-        rows.append(dict(m_d=float(m), sync_time_s=_finite(ts), peak_w=pk))
+    with Progress("Fig. 4.6 m_D sweep", len(m_ds), "runs") as bar:
+        for m in m_ds:
+            p = dataclasses.replace(plant, m_d1=float(m), m_d2=float(m))
+            ts, pk = two_dg_metrics(p, k_ps, k_is, dt=dt, **start)
+            rows.append(dict(m_d=float(m), sync_time_s=_finite(ts), peak_w=pk))
+            bar.advance()
     return rows
 
 
@@ -319,6 +325,75 @@ def sync_sweeps(
     if plots is not None:
         _plot_sweeps(out, Path(plots))
     return out
+
+
+def format_sync_sweeps(out: dict) -> str:
+    """:func:`sync_sweeps` for the terminal: the scenario's gains, then a table per figure."""
+    lines = [f"{out['scenario']}: two-DG re-synchronisation (reduced model, Figs. 4.5 and 4.6)"]
+    g = out["gains"]
+    lines.append(f"the scenario's sync PI: k_ps = {g['k_ps']:.4g}, k_is = {g['k_is']:.4g}")
+    lines += table(
+        ["m_D [rad/W]", "crossover [rad/s]", "phase margin [deg]", "sync time [s]", "peak P_12 [W]"],
+        [
+            [
+                f"{r['m_d']:.3g}",
+                num(r["omega_c"], ".4g"),
+                num(r["phase_margin_deg"], ".1f"),
+                num(r["sync_time_s"], ".2f"),
+                num(r["peak_w"], ".0f"),
+            ]
+            for r in (g["without_m_d"], g["with_m_d"])
+        ],
+    )
+    design = [
+        "m_D [rad/W]",
+        "T_d [ms]",
+        "phase margin [deg]",
+        "omega_0 [rad/s]",
+        "k_ps",
+        "k_is",
+        "sync time [s]",
+        "peak P_12 [W]",
+    ]
+    for key, title in (
+        ("fig4_5_phase_margin", "Fig. 4.5a-d: the PI designed for a crossover omega_0 and a phase margin"),
+        ("fig4_5_delay", "Fig. 4.5e-f: the PI designed anew for each delay T_d"),
+    ):
+        lines.append(f"{title} (-: no PI meets it, or it never synchronised):")
+        lines += table(
+            design,
+            [
+                [
+                    f"{r['m_d']:.3g}",
+                    f"{r['t_d_s'] * 1e3:g}",
+                    f"{r['phi_m_deg']:g}",
+                    f"{r['omega_0']:g}",
+                    num(r["k_ps"], ".4g"),
+                    num(r["k_is"], ".4g"),
+                    num(r["sync_time_s"], ".2f"),
+                    num(r["peak_w"], ".0f"),
+                ]
+                for r in out[key]
+            ],
+        )
+    lines.append("Fig. 4.6: the scenario's PI against m_D:")
+    lines += table(
+        ["m_D [rad/W]", "sync time [s]", "peak P_12 [W]"],
+        [[f"{r['m_d']:.3g}", num(r["sync_time_s"], ".2f"), num(r["peak_w"], ".0f")] for r in out["fig4_6_m_d"]],
+    )
+    return "\n".join(lines)
+
+
+def format_md_sweep(r: dict) -> str:
+    """:func:`md_sweep` for the terminal."""
+    lim = r["limit_m_d"]
+    head = f"{r['scenario']}: closed loop with the sync PI of {r['leader']} (Fig. 4.7); stability limit in m_D: " + (
+        "none in the sweep" if lim is None else f"{lim:.3g} rad/W"
+    )
+    rows = [
+        [f"{row['m_d']:.3g}", f"{row['max_re']:+.4f}", "stable" if row["stable"] else "UNSTABLE"] for row in r["sweep"]
+    ]
+    return "\n".join([head, *table(["m_D [rad/W]", "max Re [1/s]", "stability"], rows)])
 
 
 # ----------------------------------------------------------------------------------------------
@@ -479,7 +554,11 @@ def md_sweep(  # noqa: C901
             cache[v] = lin_builder.build(v)[0].A
         return cache[v]
 
-    sweep = [dict(m_d=v, max_re=max_real(A_of(v))) for v in values]
+    sweep = []
+    with Progress("m_D sweep", len(values), "values") as bar:
+        for v in values:
+            sweep.append(dict(m_d=v, max_re=max_real(A_of(v))))
+            bar.advance()
     for row in sweep:
         row["stable"] = bool(row["max_re"] < 0)
     # Stability limit: the first unstable point of the sweep, then bisection (as critical_delay).

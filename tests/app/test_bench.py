@@ -68,6 +68,8 @@ def test_format_table(quick):
     text = bench.format_table(quick)
     for name in CASE_NAMES:
         assert name in text
+    assert "{" not in text and "issue" not in text  # no dict reprs, no tracker's words
+    assert "the plant's targets" in text
 
 
 def test_appendix_a_runs(quick):

@@ -118,7 +118,25 @@ def test_every_verb_says_what_it_does_and_what_json_prints():
         if any("--json" in a.option_strings for a in sub._actions):
             assert "--json prints" in text, name
         if any(a.dest == "scenario" and not a.option_strings for a in sub._actions):
-            assert "shipped name" in text, name
+            assert "gridswarm scenarios lists them" in text, name
+            assert "appA_case1_exact" not in text, name  # the names are the scenarios verb's, not every verb's
+
+
+def test_the_top_level_help_is_plain_text():
+    assert "``" not in parser().format_help()
+
+
+def test_a_verb_without_scenario_runs_the_default_its_help_names():
+    """`gridswarm run` and `gridswarm dispatch` with no SCENARIO: the help's default is a shipped
+    scenario fit for the verb (dispatch's has a [dispatch] section)."""
+    from gridswarm.app.cli import DISPATCH_DEFAULT, RUN_DEFAULT
+    from gridswarm.scenario import load_scenario
+
+    verbs = parser()._subparsers._group_actions[0].choices  # noqa: SLF001
+    for name, default in (("run", RUN_DEFAULT), ("dispatch", DISPATCH_DEFAULT)):
+        assert f"(default: {default})" in " ".join(verbs[name].format_help().split()), name
+    assert load_scenario(DISPATCH_DEFAULT).dispatch is not None
+    load_scenario(RUN_DEFAULT).needs_swarm()
 
 
 def test_help_runs_as_a_command():

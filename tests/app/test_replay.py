@@ -495,10 +495,10 @@ def test_black_start_panels(tmp_path):
     _, phase = read_rrd_scalars(rrd, "blackstart/phase/DG2")
     assert _changes(phase) == [0, 1, 2, 3, 4]  # UNPOWERED, IDLE, SELECTED, SYNCING, CONNECTED
     t, served = read_rrd_scalars(rrd, "blackstart/p_served_kw")
-    ends = [s["end"] for s in res["blackstart"]["stages"] if "end" in s]
-    assert ends and served[0] == 0
-    for end in ends:  # the report's P served at the end of each stage
-        assert served[np.searchsorted(t, end["t_s"] - 1e-9)] == pytest.approx(end["p_served_kw"], rel=1e-12)
+    stages = res["blackstart"]["stages"]
+    assert stages and served[0] == 0
+    for s in stages:  # the report's P served at the end of each stage
+        assert served[np.searchsorted(t, s["end"]["t_s"] - 1e-9)] == pytest.approx(s["p_served_kw"], rel=1e-12)
     graph = [c.to_record_batch() for c in RrdReader(rrd).stream().filter(content="/blackstart/graph")]
     edges = sorted(
         (ts, [[e["first"], e["second"]] for e in es])

@@ -117,7 +117,7 @@ def black_start_lines(b: dict) -> list:
             num(s.get("max_freq_hz"), ".3f") if "max_freq_hz" in s else "",
             num(s.get("close_peak_p_kw"), ".1f") if "close_peak_p_kw" in s else "",
             f"{s['p_served_kw']:.1f}",
-            num(s["end"]["freq_error_hz"], ".2g"),
+            num(s["end"]["freq_error_hz"], ".1e"),
             num(s["end"]["p_spread_pct"], ".2f"),
         ]
         for s in b["stages"]

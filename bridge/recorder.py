@@ -25,6 +25,8 @@ zstd chunks of at most 256 KiB, also closed after 1 s of wall time, each handed 
 after a SIGKILL every complete chunk is readable with :func:`read_messages`, and :func:`repair`
 writes a finished copy that any MCAP reader opens (``gridswarm replay --repair``). SIGTERM, SIGINT, ``stop`` or
 ``Control("stop")`` (after a 1 s grace for the last messages) finish the file (summary, footer).
+With ``until_end`` (``gridswarm record --until-end``: compose has no launcher to stop it) the
+recorder also finishes the file and exits 0 once the run has ended (:class:`RunEnd`).
 
 The recorder is never on a run's critical path, so it does not take its samples one callback at a
 time as the other roles do (a thread wake-up and a GIL hand-over per message, the largest cost per
@@ -59,7 +61,8 @@ log = logging.getLogger("gridswarm.recorder")
 
 CHUNK_BYTES = 256 * 1024  # uncompressed chunk size limit
 FLUSH_EVERY = 1.0  # [wall s] close the open chunk at least this often
-STOP_GRACE = 1.0  # [wall s] keep recording after Control("stop")
+STOP_GRACE = 1.0  # [wall s] keep recording after Control("stop"), and after the end of the run
+END_WAIT = 10.0  # [wall s] after the plant's end, at most this long for the roles that end with it
 DRAIN_EVERY = 0.005  # [wall s] how often the loop takes what has come in
 BACKLOG = 1 << 20  # samples the subscription holds between two drains before it holds the senders back
 SCENARIO_ATTACHMENT = "scenario.toml"
@@ -90,6 +93,15 @@ class _Stamp(msgspec.Struct):
 
 
 _STAMP = msgspec.json.Decoder(_Stamp)
+
+
+class _Done(msgspec.Struct):
+    """Whether a Clock is the last one of a run that reached its end (``Clock.done``)."""
+
+    done: bool = False
+
+
+_DONE = msgspec.json.Decoder(_Done)
 
 
 def sim_time(payload: bytes) -> float | None:
@@ -159,18 +171,69 @@ class _Writer:
         self.add(self.channel("alive", Alive), msgspec.json.encode(Alive(key, kind)), wall_ns)
 
 
+class RunEnd:
+    """When a recorder that ends by itself stops (``until_end``): from the plant's Clocks and the
+    run's liveliness, as the recorder sees them.
+
+    The run has ended when the plant's last Clock said ``done`` (the run reached its end: the
+    signal the other processes take too, plant/role.py) and the plant's liveliness token has gone
+    (in either order: data and liveliness travel apart). Then every role still in the run but the
+    recorder and the router (the bridge, the agents, the DSO: they stop when the plant leaves) has
+    up to END_WAIT s to leave too, so that their "stopped" events are in the file; the recorder
+    stops STOP_GRACE s after that, for the last messages. A plant that is slow changes nothing; one
+    that leaves without a ``done`` Clock (stopped, failed, killed, or restarting) ends nothing: the
+    recorder goes on, and records a plant that comes back, until a signal or Control("stop")."""
+
+    STAYS = frozenset({"recorder/recorder", "router/router"})  # tokens that outlive the roles
+
+    def __init__(self) -> None:
+        self.alive: set[str] = set()  # "<role>/<ident>" of every token in the run now
+        self.done = False
+        self.plant_gone_at: float | None = None  # [monotonic s] when done and without a plant
+        self.stop_at: float | None = None  # [monotonic s]
+
+    def clock(self, payload: bytes) -> None:
+        try:
+            self.done |= _DONE.decode(payload).done
+        except msgspec.DecodeError:  # no Clock: no end (a payload that is not JSON is recorded as bad)
+            pass
+
+    def token(self, who: str, up: bool) -> None:
+        (self.alive.add if up else self.alive.discard)(who)
+
+    def over(self, now: float) -> bool:
+        """Whether the recorder should stop now (``now``: monotonic [s])."""
+        if self.stop_at is None and self.done and "plant/plant" not in self.alive:
+            if self.plant_gone_at is None:
+                self.plant_gone_at = now
+            if not self.alive - self.STAYS or now - self.plant_gone_at >= END_WAIT:
+                self.stop_at = now + STOP_GRACE
+        return self.stop_at is not None and now >= self.stop_at
+
+
 class RecorderRole(Role):
     """Records run ``run`` into the MCAP file ``path`` until a stop (Control("stop") after a grace
-    of STOP_GRACE s for the last messages; a signal at once); the file is finished on every way out.
-    ``scenario`` names the run's scenario, ``scenario_toml`` is its resolved text (both optional)."""
+    of STOP_GRACE s for the last messages; a signal at once; with ``until_end`` also the end of the
+    run, :class:`RunEnd`); the file is finished on every way out. ``scenario`` names the run's
+    scenario, ``scenario_toml`` is its resolved text (both optional)."""
 
     role = "recorder"
     stop_grace = STOP_GRACE
 
-    def __init__(self, run: str, endpoint: str, path: Path, scenario: str = "", scenario_toml: str = "", **kw):
+    def __init__(
+        self,
+        run: str,
+        endpoint: str,
+        path: Path,
+        scenario: str = "",
+        scenario_toml: str = "",
+        until_end: bool = False,
+        **kw,
+    ):
         super().__init__(run, endpoint, "recorder", **kw)
         self.path, self.scenario, self.scenario_toml = Path(path), scenario, scenario_toml
         self.writer: _Writer | None = None
+        self.end = RunEnd() if until_end else None
 
     def declare(self) -> None:
         assert self.session is not None
@@ -197,8 +260,13 @@ class RecorderRole(Role):
                     while (item := self.next(0)) is not None:  # liveliness changes
                         kind = "put" if item.data else "delete"
                         w.alive(f"{self.keys.root}/alive/{item.key}", kind, item.received_ns)
+                        if self.end is not None:
+                            self.end.token(item.key, item.data)
                     if stopping:
                         break
+                    if self.end is not None and self.end.over(time.monotonic()):
+                        self.event("the run has ended: the recording is complete")
+                        self.stop.set()
                     if time.monotonic() - last_flush >= FLUSH_EVERY:
                         w.w.flush()
                         last_flush = time.monotonic()
@@ -214,8 +282,11 @@ class RecorderRole(Role):
         while (s := self.samples.try_recv()) is not None:
             key = str(s.key_expr)
             put_ns = now if s.timestamp is None else s.timestamp.get_time_as_ntp64().as_nanos()
-            if (error := w.sample(key, s.payload.to_bytes(), put_ns)) is not None:
+            payload = s.payload.to_bytes()
+            if (error := w.sample(key, payload, put_ns)) is not None:
                 self.bad(f"{key}: {error}")
+            elif self.end is not None and key == self.keys.clock:
+                self.end.clock(payload)
             n += 1
         return n
 

@@ -563,7 +563,7 @@ def _record(args) -> int:
 
     text = _scenario(args).to_toml() if args.scenario else ""
     _role_logging()
-    return RecorderRole(args.run, args.endpoint, args.out, str(args.scenario or ""), text).run()
+    return RecorderRole(args.run, args.endpoint, args.out, str(args.scenario or ""), text, args.until_end).run()
 
 
 def _view(args) -> int:
@@ -969,6 +969,12 @@ def parser() -> argparse.ArgumentParser:  # noqa: C901
                 "into it, resolved, as the attachment scenario.toml",
             )
             q.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help=SET_HELP)
+            q.add_argument(
+                "--until-end",
+                action="store_true",
+                help="also stop, the file finished, once the run has ended: the plant's last Clock said done, "
+                "the plant has left and so have the roles that end with it (docker compose: no launcher stops it)",
+            )
         if name == "view":
             q.add_argument("--connect", required=True, help="the Rerun viewer's gRPC URL (rerun+http://.../proxy)")
     return p

@@ -1,5 +1,5 @@
 """The recorder as a real process over real Zenoh: a finished MCAP after SIGTERM, a readable one
-after SIGKILL."""
+after SIGKILL, and with --until-end after the run's end (not after a plant that only leaves)."""
 
 import json
 import signal
@@ -14,7 +14,7 @@ from mcap.reader import make_reader
 
 from gridswarm.bridge import messages as M
 from gridswarm.bridge.keys import Keys
-from gridswarm.bridge.recorder import CLOCK, read_messages, repair
+from gridswarm.bridge.recorder import CLOCK, END_WAIT, STOP_GRACE, RunEnd, read_messages, repair
 from gridswarm.bridge.session import open_session
 from gridswarm.errors import RunError
 
@@ -27,9 +27,9 @@ def session(endpoint):
         yield s
 
 
-def start_recorder(endpoint, run, out, session):
+def start_recorder(endpoint, run, out, session, *more):
     proc = subprocess.Popen(
-        [sys.executable, "-m", "gridswarm", "record", "--run", run, "--endpoint", endpoint, "--out", str(out)]
+        [sys.executable, "-m", "gridswarm", "record", "--run", run, "--endpoint", endpoint, "--out", str(out), *more]
     )
     key = Keys(run).alive("recorder", "recorder")
     end = time.monotonic() + 15
@@ -176,3 +176,85 @@ def test_a_time_it_cannot_index_is_malformed_not_fatal(endpoint, session, tmp_pa
         d["text"] for topic, _, _, d in msgs if topic == keys.events("recorder", "recorder") and "ignored" in d["text"]
     ]
     assert len(ignored) == 5 and ignored[-1].endswith("(#5)") and "outside" in ignored[0]
+
+
+def clock(k, done=False):
+    return M.encode(M.Clock(k, k * 0.01, time.time(), 1.0, 0, 0, done=done))
+
+
+def test_the_run_ends_with_the_done_clock_and_the_plant_gone_in_either_order():
+    for order in ("clock first", "token first"):
+        end = RunEnd()
+        for who in ("router/router", "recorder/recorder", "plant/plant", "bridge/bridge", "agent/DG1"):
+            end.token(who, True)
+        end.clock(clock(0))
+        if order == "clock first":
+            end.clock(clock(1, done=True))
+        end.token("plant/plant", False)
+        assert not end.over(10.0), order
+        if order == "token first":
+            end.clock(clock(1, done=True))
+        end.token("bridge/bridge", False)
+        end.token("agent/DG1", False)  # the roles that end with the plant have gone: the router stays
+        assert not end.over(11.0) and not end.over(11.0 + STOP_GRACE - 0.01), order
+        assert end.over(11.0 + STOP_GRACE), order
+
+
+def test_a_plant_that_leaves_without_done_or_is_slow_ends_nothing():
+    end = RunEnd()
+    end.token("plant/plant", True)
+    end.clock(clock(0))
+    end.clock(b"garbage")
+    assert not end.over(1e6)  # slow: no Clock for a long time
+    end.token("plant/plant", False)  # stopped, failed or restarting: no done Clock
+    assert not end.over(2e6)
+    end.token("plant/plant", True)
+    end.clock(clock(1, done=True))
+    assert not end.over(3e6)  # done, but the plant is still in the run
+    end.token("plant/plant", False)
+    assert not end.over(4e6) and end.over(4e6 + STOP_GRACE)  # no role left: only the grace
+
+
+def test_a_role_that_does_not_leave_holds_the_end_back_at_most_end_wait():
+    end = RunEnd()
+    end.token("agent/DG1", True)
+    end.clock(clock(1, done=True))
+    assert not end.over(0.0) and not end.over(END_WAIT - 0.01)
+    assert not end.over(END_WAIT) and end.over(END_WAIT + STOP_GRACE)
+
+
+@pytest.mark.slow
+@pytest.mark.zenoh
+def test_until_end_finishes_the_file_and_exits_after_the_run(endpoint, session, tmp_path):
+    """A plant that leaves without a done Clock (a restart) does not end the recording; the one
+    that ends the run does, once the agent that ends with it has left too."""
+    run, out = "ends", tmp_path / "run.mcap"
+    keys = Keys(run)
+    proc = start_recorder(endpoint, run, out, session, "--until-end")
+    try:
+        agent = session.liveliness().declare_token(keys.alive("agent", "DG1"))
+        plant = session.liveliness().declare_token(keys.alive("plant", "plant"))
+        session.put(keys.clock, clock(0), congestion_control=BLOCK)
+        plant.undeclare()
+        time.sleep(STOP_GRACE + 0.5)
+        assert proc.poll() is None, "a plant that left without a done Clock ended the recording"
+        plant = session.liveliness().declare_token(keys.alive("plant", "plant"))
+        for k in range(10):
+            session.put(keys.clock, clock(k, done=k == 9), congestion_control=BLOCK)
+        plant.undeclare()
+        time.sleep(STOP_GRACE + 0.5)
+        assert proc.poll() is None, "the recording ended before the agent left"
+        stopped = M.encode(M.Event(0.09, "agent/DG1", "stopped: {}"))
+        session.put(keys.events("agent", "DG1"), stopped, congestion_control=BLOCK)
+        agent.undeclare()
+        assert proc.wait(10) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    with open(out, "rb") as f:
+        assert make_reader(f).get_summary() is not None  # finished: summary and footer
+    msgs = [(topic, d) for topic, _, _, d in read_messages(out)]
+    assert [d["seq"] for topic, d in msgs if topic == keys.clock] == [0, *range(10)]
+    assert (keys.events("agent", "DG1"), "stopped: {}") in [(topic, d.get("text")) for topic, d in msgs]
+    alive = [d for topic, d in msgs if topic == "alive" and d["key"] == keys.alive("agent", "DG1")]
+    assert [d["kind"] for d in alive] == ["put", "delete"]

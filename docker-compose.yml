@@ -1,13 +1,15 @@
 # gridswarm: scenario default, run 'demo', written by `gridswarm deploy` (do not edit: rerun it).
 # Image: docker build --build-arg UID=$(id -u) --build-arg GID=$(id -g) -t gridswarm .
 # Certificates: gridswarm deploy default --out . --cert-root /certs --certs --force (the CA: ca/)
-# Run: docker compose up --exit-code-from plant (recording: runs/demo-<UTC time>/run.mcap).
+# Run: docker compose up: it returns once the run is over (recording: runs/demo-<UTC time>/run.mcap);
+# the router stays up for the next run (docker compose down ends it).
 # The router's port 7447 is published on 127.0.0.1 only (GS_PUBLISH=0.0.0.0: on every interface).
 # Links: docker compose run --rm operator links show --run demo --endpoint tls/router:7447
 # More in docs/deployment.md.
 services:
   router:
     image: gridswarm:latest
+    attach: false
     command: ["router", "--run", "demo", "--endpoint", "tls/0.0.0.0:7447"]
     environment:
       GS_ZENOH_CONFIG: /deploy/router.json5
@@ -25,7 +27,7 @@ services:
   recorder:
     image: gridswarm:latest
     entrypoint: ["sh", "-c", "run=/runs/demo-$$(date -u +%Y%m%d-%H%M%S) && mkdir \"$$run\" && ln -sfn \"$$run\" /tmp/run && exec gridswarm \"$$@\"", "gridswarm"]
-    command: ["record", "--run", "demo", "--endpoint", "tls/router:7447", "--out", "/tmp/run/run.mcap", "--scenario", "default"]
+    command: ["record", "--run", "demo", "--endpoint", "tls/router:7447", "--out", "/tmp/run/run.mcap", "--scenario", "default", "--until-end"]
     environment:
       GS_ZENOH_CONFIG: /deploy/clients/recorder.json5
     volumes:

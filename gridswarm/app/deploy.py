@@ -326,12 +326,13 @@ def _kept(folder: Path, name: str, ca, sans: list, now: datetime.datetime) -> bo
 
 def role_commands(sc: Scenario, dep: Deployment, mode: str, has_dso: bool) -> dict[str, list[str]]:
     """The command line (after ``gridswarm``) of every process of a deployed run, by principal, in
-    start order: the router, the recorder (into CONTAINER_RUN), the roles, the plant."""
+    start order: the router, the recorder (into CONTAINER_RUN, until the run's end), the roles, the
+    plant."""
     common = ["--run", dep.run, "--endpoint", dep.endpoint]
     scenario = str(sc.name)
     cmds = {
         "router": ["router", "--run", dep.run, "--endpoint", dep.listen],
-        "recorder": ["record", *common, "--out", f"{CONTAINER_RUN}/run.mcap", "--scenario", scenario],
+        "recorder": ["record", *common, "--out", f"{CONTAINER_RUN}/run.mcap", "--scenario", scenario, "--until-end"],
         "bridge": ["bridge", scenario, *common, "--mode", mode, "--seed", "0"],
     }
     for dg in sc.needs_swarm().agents:
@@ -347,9 +348,11 @@ def compose_text(sc: Scenario, dep: Deployment, has_dso: bool, cert_root: str) -
     configuration and only its own key. The router is healthy when its port takes connections, the
     recorder when its file is open (it has subscribed by then); every role starts after both, so
     the recording holds the run from its start. Each start of the recorder makes a new folder
-    ``runs/<run>-<UTC time>/`` (``$`` doubled: compose's escape). ``up --exit-code-from plant``
-    ends with the plant: compose stops the others (the recorder finishes its file on SIGTERM). The
-    operator (profile ``operator``, not started by ``up``) runs ``gridswarm links`` on the run."""
+    ``runs/<run>-<UTC time>/`` (``$`` doubled: compose's escape). A plain ``up`` returns once the
+    run is over: the roles end with the plant, the recorder (``--until-end``) after them, its file
+    finished; ``up`` does not wait for the router (``attach: false``), which stays up for the next
+    ``up`` until ``down``. The operator (profile ``operator``, not started by ``up``) runs
+    ``gridswarm links`` on the run."""
     port = _host_port(dep.listen)[2]
     new_folder = (
         f'run=/runs/{dep.run}-$$(date -u +%Y%m%d-%H%M%S) && mkdir "$$run" '
@@ -360,7 +363,8 @@ def compose_text(sc: Scenario, dep: Deployment, has_dso: bool, cert_root: str) -
         f"# gridswarm: scenario {sc.name}, run {dep.run!r}, written by `gridswarm deploy` (do not edit: rerun it).",
         "# Image: docker build --build-arg UID=$(id -u) --build-arg GID=$(id -g) -t gridswarm .",
         f"# Certificates: gridswarm deploy {sc.name} --out . --cert-root {cert_root} --certs --force (the CA: ca/)",
-        f"# Run: docker compose up --exit-code-from plant (recording: runs/{dep.run}-<UTC time>/run.mcap).",
+        f"# Run: docker compose up: it returns once the run is over (recording: runs/{dep.run}-<UTC time>/run.mcap);",
+        "# the router stays up for the next run (docker compose down ends it).",
         f"# The router's port {port} is published on 127.0.0.1 only (GS_PUBLISH=0.0.0.0: on every interface).",
         f"# Links: docker compose run --rm operator links show --run {dep.run} --endpoint {dep.endpoint}",
         "# More in docs/deployment.md.",
@@ -371,6 +375,7 @@ def compose_text(sc: Scenario, dep: Deployment, has_dso: bool, cert_root: str) -
         head, tail = [], started
         if p == "router":
             test = ["CMD", "python", "-c", f"import socket; socket.create_connection(('127.0.0.1', {port}), 1).close()"]
+            head = ["    attach: false"]  # `up` waits for the attached services only: the run's, not the router
             tail = [f'    ports: ["${{GS_PUBLISH:-127.0.0.1}}:{port}:{port}"]', *_healthcheck(test)]
         elif p == "recorder":
             head = [f"    entrypoint: {json.dumps(['sh', '-c', new_folder, 'gridswarm'])}"]

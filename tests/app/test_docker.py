@@ -4,7 +4,8 @@ the numba cache; the image runs a non-editable install as a user, not root; the 
 only what the build copies. The compose file starts the router, then the recorder, then the roles,
 each after the healthchecks it depends on pass; publishes the router on loopback; has an operator
 service; and its recorder makes a new folder at each start. Its services, run as processes here
-with their mounts mapped onto this host, make a run that ends with the plant, twice."""
+with their mounts mapped onto this host, make a run after which every service but the router
+ends by itself, the recording complete, twice."""
 
 import os
 import re
@@ -18,6 +19,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from mcap.reader import make_reader
 
 from gridswarm.app import deploy
 from gridswarm.app.cli import parser
@@ -113,7 +115,12 @@ def test_compose_starts_router_recorder_roles_in_that_order(services):
     for name in roles:
         assert services[name]["depends_on"] == ROLES_AFTER, name
     # the recording is the service's command; only the folder comes from the entrypoint
-    assert parser().parse_args(services["recorder"]["command"]).out == Path("/tmp/run/run.mcap")
+    recorder = parser().parse_args(services["recorder"]["command"])
+    assert recorder.out == Path("/tmp/run/run.mcap") and recorder.until_end
+
+
+def test_compose_up_waits_for_every_service_but_the_router(services):
+    assert [n for n, s in services.items() if s.get("attach", True) is False] == ["router"]
 
 
 def test_compose_publishes_the_router_on_loopback_only(services):
@@ -192,12 +199,16 @@ class Container:
         return subprocess.run(test, env=self.env, capture_output=True).returncode == 0
 
 
-def compose_up(services: dict, project: Path, env: dict, operator_while_running: bool) -> tuple[int, dict]:
-    """What `docker compose up --exit-code-from plant` does, with processes: each service started
-    once the healthchecks of what it depends on pass; when the plant has exited, SIGTERM to the
-    rest. The plant's exit status and every container's."""
-    run = {n: Container(n, s, project, env) for n, s in services.items() if "profiles" not in s}
-    up: set[str] = set()
+def compose_up(services: dict, project: Path, env: dict, kept: dict, operator_while_running: bool) -> dict:
+    """What a plain `docker compose up` does, with processes: each service started once the
+    healthchecks of what it depends on pass (one still running from an earlier `up`, in ``kept``,
+    is not started again); it returns when every attached service has exited, and waits for no
+    other (``attach: false``): those stay running, in ``kept``. No service is stopped: each must
+    exit by itself after the run. The exit status of every attached service."""
+    run = {n: kept.get(n) or Container(n, s, project, env) for n, s in services.items() if "profiles" not in s}
+    attached = {n for n in run if services[n].get("attach", True)}
+    kept.update((n, run[n]) for n in set(run) - attached)
+    up = {n for n in run if run[n].proc is not None}
     links = None
     try:
         while len(up) < len(run):
@@ -215,37 +226,61 @@ def compose_up(services: dict, project: Path, env: dict, operator_while_running:
             while links is None or (links.returncode and time.monotonic() < end):
                 cmd = [op.host(a) for a in ("gridswarm", *op.svc["command"])]
                 links = subprocess.run(cmd, env=op.env, capture_output=True, text=True, timeout=60)
-        status = run["plant"].proc.wait(timeout=240)
+        exits = {n: run[n].proc.wait(timeout=240) for n in attached}
     finally:
-        for c in run.values():
-            if c.proc and c.proc.poll() is None:
-                c.proc.send_signal(signal.SIGTERM)
-        exits = {n: c.proc.wait(timeout=30) for n, c in run.items() if c.proc}
+        for n in attached:  # only when a service did not end by itself: the test fails
+            if run[n].proc and run[n].proc.poll() is None:
+                run[n].proc.send_signal(signal.SIGTERM)
+                run[n].proc.wait(timeout=30)
     if operator_while_running:
         assert links is not None and links.returncode == 0 and "DG1" in links.stdout, links
-    return status, exits
+    return exits
+
+
+def assert_complete(mcap: Path, roles: set[str]) -> None:
+    """A recording its recorder finished (summary and footer) after the run's end: the plant's
+    done Clock once, and the "stopped" event of every role that ended with it."""
+    with open(mcap, "rb") as f:
+        assert make_reader(f).get_summary() is not None, mcap
+    events = Keys("demo").root + "/events/"
+    msgs = [(topic, m) for topic, _, _, m in read_messages(mcap)]
+    assert len([m for topic, m in msgs if topic == Keys("demo").clock and m.get("done")]) == 1, mcap
+    stopped = {topic.removeprefix(events) for topic, m in msgs if m.get("text", "").startswith("stopped: ")}
+    assert roles <= stopped, (mcap, roles - stopped)
+    assert any(m.get("text") == "the run has ended: the recording is complete" for _, m in msgs), mcap
 
 
 @pytest.mark.zenoh
 @pytest.mark.slow
-def test_the_compose_services_make_a_run_that_ends_and_keeps_earlier_recordings(tmp_path):
+def test_the_compose_services_end_by_themselves_and_keep_earlier_recordings(tmp_path):
     """The compose file `gridswarm deploy` writes for loopback (the endpoint and the certificates'
-    folder the only differences from the shipped one), its services run as processes: the plant
-    ends the run, the recording is complete, the operator reached the bridge; a second `up`
-    records into a second folder and leaves the first alone."""
+    folder the only differences from the shipped one), its services run as processes: after the
+    plant's run every service but the router exits by itself with status 0, the recorder after the
+    others (their last events are in its file), its file complete, so a plain `up` returns; the
+    operator reached the bridge. A second `up`, on the router the first left running, records into
+    a second folder and leaves the first alone."""
     sc = load_scenario("ch4_two_dg")  # 2 s, two agents: the smallest swarm
     ep = f"tls/127.0.0.1:{free_port()}"
     deploy.write(sc, tmp_path, "demo", ep, "tls", cert_root=str(tmp_path / "certs"), certs=True, compose=True)
     services = yaml.safe_load((tmp_path / "docker-compose.yml").read_text())["services"]
     env = shim(tmp_path / "bin")
-    first = compose_up(services, tmp_path, env, operator_while_running=True)
-    assert first == (0, dict.fromkeys(first[1], 0)), first
-    time.sleep(1.0)  # the folders are named to the second
-    second = compose_up(services, tmp_path, env, operator_while_running=False)
-    assert second[0] == 0, second
+    kept: dict[str, Container] = {}
+    try:
+        first = compose_up(services, tmp_path, env, kept, operator_while_running=True)
+        assert set(first) == set(services) - {"router", "operator"} and set(kept) == {"router"}
+        assert first == dict.fromkeys(first, 0), first
+        router = kept["router"].proc
+        assert router is not None and router.poll() is None  # the one service `up` does not wait for
+        time.sleep(1.0)  # the folders are named to the second
+        second = compose_up(services, tmp_path, env, kept, operator_while_running=False)
+        assert second == dict.fromkeys(first, 0) and kept["router"].proc is router, second
+    finally:
+        for c in kept.values():  # `docker compose down`
+            if c.proc is not None and c.proc.poll() is None:
+                c.proc.send_signal(signal.SIGTERM)
+                c.proc.wait(timeout=30)
     folders = sorted((tmp_path / "runs").iterdir())
     assert [re.fullmatch(r"demo-\d{8}-\d{6}", f.name) is not None for f in folders] == [True, True]
-    clock = Keys("demo").clock
+    roles = {"plant/plant", "bridge/bridge", *(f"agent/{dg}" for dg in sc.needs_swarm().agents)}
     for f in folders:
-        done = [m for topic, _, _, m in read_messages(f / "run.mcap") if topic == clock and m.get("done")]
-        assert len(done) == 1, f
+        assert_complete(f / "run.mcap", roles)

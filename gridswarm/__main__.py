@@ -1,4 +1,4 @@
-"""``python -m gridswarm`` and the ``gridswarm`` console script: the command of gridswarm/app/cli.py.
+"""``python -m gridswarm`` and the ``gridswarm`` console script: the command of gridswarm/app/cli/.
 
 Imported from here, so that a Ctrl-C while its modules still load (numpy, scipy, zenoh: a second
 or more on a small machine) ends with "interrupted" and status 130, not a traceback."""

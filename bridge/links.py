@@ -32,7 +32,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from gridswarm.bridge.messages import LinkCommand, LinkState
+from gridswarm.bridge.messages import MAX_DELAY_S, LinkCommand, LinkState
 from gridswarm.scenario import Links
 
 EPS = 1e-12  # [s] tolerance on t_due <= t, absorbs round-off of k * T_s + delay
@@ -60,9 +60,6 @@ class _Link:
     sent: int = 0
     delivered: int = 0
     dropped: int = 0
-
-
-MAX_DELAY_S = 60.0  # [s] the longest delay or jitter a link command may set (the laws' periods are ms)
 
 
 def _check(delay_s, jitter_s, loss):

@@ -349,9 +349,13 @@ class LinkTable(Struct, frozen=True):
     links: list[LinkState]
 
 
+MAX_DELAY_S = 60.0  # [s] the longest delay or jitter a LinkCommand may set (the laws' periods are ms)
+
+
 class LinkCommand(Struct, frozen=True):
     """Request to the bridge's queryable admin/links: op "set", "cut", "restore" or "show".
-    ``edges`` are [src, dst] pairs (both directions listed for an undirected cut)."""
+    ``edges`` are [src, dst] pairs (both directions listed for an undirected cut). In lockstep a
+    change waits for the next period start; its Reply's ``t`` is that period's sim time."""
 
     op: str
     edges: list[list[str]] = []
@@ -369,6 +373,9 @@ class BreakerCommand(Struct, frozen=True):
 
 
 class Reply(Struct, frozen=True):
+    """Answer of a queryable (admin/links, plant/breaker): ``t`` [s] is the sim time the request
+    took effect at (a refusal: the sim time it was refused at)."""
+
     ok: bool
     text: str
     t: float = 0.0

@@ -25,7 +25,11 @@ agent that has left (its liveliness token is gone) are dropped at delivery and c
 kept as a streaming histogram and reported in the counters beside the configured one.
 ``LinkStats`` go out about once a wall second and at the end; every change of a link (a scheduled
 [[links.event]] or an ``admin/links`` query) is an ``Event`` and a ``LinkTable`` with every link as
-it is now. The bridge ends on a stop or when the plant leaves the run.
+it is now, stamped with the sim time it took effect at. In lockstep an ``admin/links`` change waits
+for the next period start t_k, as a [[links.event]] does, so it applies to every message of period
+k and after, and its ``Reply`` is sent then, with t = t_k (before the first period and after the
+last it applies at once). In realtime it applies on arrival, stamped with the newest Clock's t.
+The bridge ends on a stop or when the plant leaves the run.
 """
 
 from __future__ import annotations
@@ -81,6 +85,8 @@ class BridgeRole(Role):
         self.pubs: dict[str, object] = {}
         self.period: tuple[int, set[str], int] | None = None  # lockstep: seq, agents still to answer, deliveries
         self.scheduled = list(swarm.links.events)  # [[links.event]], by time
+        self.queued: list = []  # lockstep: admin/links queries of changes, for the next period start
+        self.done = False  # the plant's last Clock is in: no period starts any more
         self.plant_seen = False
         self.ended = False
         self.bounds = plausible.bounds_of(scenario)
@@ -144,6 +150,9 @@ class BridgeRole(Role):
         # apart): close that period all the same, so that every run of a seed ends on the same ticks.
         while self.ended and not self.stop.is_set() and (item := self.next(LAST_WORDS)) is not None:
             self.handle(item)
+        for query, _ in self.queued:
+            refused = M.Reply(False, "the bridge stopped before the next period start", self.t, self.emu.state())
+            self.reply(query, self.keys.admin_links, refused)
         self.stats()
         return 0
 
@@ -191,7 +200,7 @@ class BridgeRole(Role):
         if role == "plant":
             self.plant_seen |= up
             self.ended = self.plant_seen and not up
-            return
+            return self.apply_queued() if self.ended else None
         if role == DSO:
             dg = DSO
         elif role != "agent":
@@ -212,7 +221,8 @@ class BridgeRole(Role):
     def on_clock(self, c: M.Clock, t_sent: float) -> None:
         self.t, self.k = max(self.t, c.t), max(self.k or 0, c.seq)  # ticking ahead, it may be there already
         if c.done:  # the run's last Clock closes it: no period follows, nothing to release or tick
-            return
+            self.done = True
+            return self.apply_queued()
         self.apply_scheduled(c.t)
         self.routes.power(c.powered, self.live)
         if self.mode != "lockstep":
@@ -227,6 +237,7 @@ class BridgeRole(Role):
             if self.period is not None and self.period[0] == c.seq:  # the agents can answer it from now
                 self.released_at = time.monotonic()  # (its Meas go out with this Clock)
             return
+        self.apply_queued()
         if self.period is not None:
             self.event(
                 f"Clock({c.seq}) before all AgentOut({self.period[0]}); still waiting for "
@@ -296,6 +307,7 @@ class BridgeRole(Role):
                 nxt = seq + 1
                 self.t = nxt * self.period_s
                 self.apply_scheduled(self.t)
+                self.apply_queued()
                 self.release(nxt, self.t)
 
     def release_realtime(self) -> None:
@@ -317,12 +329,29 @@ class BridgeRole(Role):
 
     # -- link changes --------------------------------------------------------------------------
     def on_query(self, query) -> None:
+        """Answer a link command: at once (show, a malformed one, realtime, no period to come) or,
+        in lockstep during a run, at the next period start (``apply_queued``)."""
         try:
             cmd = M.decode(M.LinkCommand, query.payload.to_bytes() if query.payload is not None else b"")
+        except M.BadMessage as exc:
+            return self.reply(query, self.keys.admin_links, M.Reply(False, str(exc), self.t, self.emu.state()))
+        periods_to_come = self.mode == "lockstep" and self.k is not None and not (self.done or self.ended)
+        if periods_to_come and cmd.op != "show":
+            return self.queued.append((query, cmd))
+        self.answer(query, cmd)
+
+    def answer(self, query, cmd: M.LinkCommand) -> None:
+        try:
             reply = M.Reply(True, self.change(cmd), self.t, self.emu.state())
-        except ValueError as exc:  # BadMessage included
+        except ValueError as exc:
             reply = M.Reply(False, str(exc), self.t, self.emu.state())
         self.reply(query, self.keys.admin_links, reply)
+
+    def apply_queued(self) -> None:
+        """Lockstep, at a period start (``self.t``): carry out the queued link commands, in order."""
+        queued, self.queued = self.queued, []
+        for query, cmd in queued:
+            self.answer(query, cmd)
 
     def change(self, cmd) -> str:
         """Carry out a link command (``LinkEmulator.command``) and log it."""

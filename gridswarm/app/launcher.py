@@ -23,7 +23,8 @@ earlier one: the default folder is new (``runs/<run>``), an existing non-empty `
 refused unless ``force``. The folder also gets ``scenario.toml``, the scenario as run (``extends``
 and ``--set`` resolved, CSV tables written in): every process loads that file, and the recorder
 puts it into the MCAP. While it runs, a state file (``<XDG_STATE_HOME>/gridswarm/runs/<run>.json``:
-run, endpoint, agents, folder, launcher pid) lets ``gridswarm links`` find it.
+run, endpoint, agents, folder, launcher pid; gridswarm/app/runstate.py) lets ``gridswarm links``
+find it.
 """
 
 from __future__ import annotations
@@ -49,6 +50,8 @@ from gridswarm.app import deploy
 from gridswarm.app.deploy import Deployment
 from gridswarm.app.health import HealthWatch, run_status
 from gridswarm.app.progress import Progress
+from gridswarm.app.runstate import find_run as find_run  # cli.py's links verb imports it from here
+from gridswarm.app.runstate import state_dir
 from gridswarm.app.summary import Observed, change_periods, summary
 from gridswarm.bridge import messages as M
 from gridswarm.bridge.access import agent_principal
@@ -72,51 +75,6 @@ EXIT_GRACE = 3.0  # [wall s] more for a child that has said "stopped" to exit be
 
 class Interrupted(Exception):
     """The launcher received a stop signal."""
-
-
-def state_dir() -> Path:
-    base = os.environ.get("XDG_STATE_HOME") or os.path.expanduser("~/.local/state")
-    return Path(base) / "gridswarm" / "runs"
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-def live_runs() -> list[dict]:
-    """The runs of this user in progress (their launcher is alive), newest first."""
-    runs = []
-    for path in state_dir().glob("*.json"):
-        try:
-            info = json.loads(path.read_text())
-        except (OSError, ValueError):
-            continue
-        if _pid_alive(int(info.get("pid", -1))):
-            runs.append(info)
-    return sorted(runs, key=lambda r: r.get("started", 0), reverse=True)
-
-
-def find_run(name: str | None) -> dict:
-    """The run called ``name``, or the only one in progress; InputError otherwise."""
-    runs = live_runs()
-    if name:
-        for info in runs:
-            if info["run"] == name:
-                return info
-        raise InputError(
-            f"no run {name!r} in progress" + (f" (in progress: {', '.join(r['run'] for r in runs)})" if runs else "")
-        )
-    if not runs:
-        raise InputError("no run in progress (start one with `gridswarm run`)")
-    if len(runs) > 1:
-        raise InputError(f"{len(runs)} runs in progress: choose one with --run ({', '.join(r['run'] for r in runs)})")
-    return runs[0]
 
 
 def agent_processes(agents: list[str], per_process: int | None) -> dict[str, list[str]]:

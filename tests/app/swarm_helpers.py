@@ -5,7 +5,8 @@ import threading
 import time
 from pathlib import Path
 
-from gridswarm.app.launcher import Launcher, live_runs
+from gridswarm.app.launcher import Launcher
+from gridswarm.app.runstate import live_runs
 from gridswarm.bridge import messages as M
 from gridswarm.bridge.keys import Keys
 from gridswarm.bridge.recorder import read_messages

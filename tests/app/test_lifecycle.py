@@ -14,7 +14,8 @@ import psutil
 import pytest
 from mcap.reader import make_reader
 
-from gridswarm.app.launcher import EXIT_GRACE, live_runs
+from gridswarm.app.launcher import EXIT_GRACE
+from gridswarm.app.runstate import live_runs
 from gridswarm.scenario import SCENARIO_DIR
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]

@@ -26,7 +26,7 @@ def zenoh_router(proto: str = "tcp", config=None, run: str = "test"):
     cmd = [sys.executable, "-m", "gridswarm", "router", "--run", run, "--endpoint", ep]
     proc = subprocess.Popen(cmd, stderr=subprocess.DEVNULL, env=env)
     try:
-        end = time.monotonic() + 10
+        end = time.monotonic() + 30  # a busy machine takes its time to start a Python process
         while True:
             try:
                 socket.create_connection(("127.0.0.1", port), 0.2).close()

@@ -126,6 +126,7 @@ def test_every_module_is_classified():
     ] == [1, 2, 3, 4]
 
 
+@pytest.mark.slow
 def test_layers_import_only_downward():
     bad = list(violations())
     assert not bad, "\n".join(bad)

@@ -342,6 +342,7 @@ def _binding(costs, demand):
     return np.any(np.isclose(d.p_mw, costs.p_min, atol=1e-9) | np.isclose(d.p_mw, costs.p_max, atol=1e-9))
 
 
+@pytest.mark.slow
 def test_random_instances_with_binding_limits():
     """200 seeded instances whose optimum has binding limits, default settings: the triggered
     consensus ends at the centralised optimum for its own final total (1e-6 relative), and at the
@@ -369,6 +370,7 @@ def test_random_instances_with_binding_limits():
     assert untouched >= 30
 
 
+@pytest.mark.slow
 def test_random_instances_clip():
     """The equations as printed (limits "clip"): optimal for the run's own total, and the imbalance
     is exactly what was clipped away."""

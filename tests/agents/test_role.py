@@ -56,6 +56,7 @@ def start_agent(run, router, mode):
     )
 
 
+@pytest.mark.slow
 @pytest.mark.zenoh
 def test_agent_process_lockstep(router):
     sc = load_scenario(SCENARIO)
@@ -145,6 +146,7 @@ def test_agent_process_lockstep(router):
                 agent.wait()
 
 
+@pytest.mark.slow
 @pytest.mark.zenoh
 def test_agent_process_realtime(router):
     """Realtime: every Meas is answered at once with the deliveries received so far."""

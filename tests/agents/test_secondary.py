@@ -161,6 +161,7 @@ def test_voltage_consensus_mode():
     assert np.allclose(v, 1.0, atol=1e-6) and spread(N_Q * q) > 1e-3
 
 
+@pytest.mark.slow
 def test_both_mode_in_between():
     """B = beta = 1: voltage spread below the Q-sharing mode, Q spread below the V-consensus mode."""
     res = {}
@@ -172,6 +173,7 @@ def test_both_mode_in_between():
     assert res[1, 1][0] > 1e-4 and res[1, 1][1] > 1e-4  # neither exact
 
 
+@pytest.mark.slow
 def test_event_triggered_counts_and_residual():
     """(2.79): fewer messages for smaller gains; residual error of the order of 1/A."""
     load = lambda t: (1.0 if t < 20 else 1.3, 0.6 if t < 20 else 0.7)

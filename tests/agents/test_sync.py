@@ -247,6 +247,7 @@ def test_sequence_s0_to_s5_with_bumpless_switch():
     assert out[int(3.0 / T_S)][1].delta_omega > 0
 
 
+@pytest.mark.slow
 def test_never_requests_close_without_the_hold():
     """Random PCC data (angles, slips, voltage errors, 0-2 periods of delay, gaps): a close request is
     only ever sent when every PCC measurement of the last hold_s satisfied all three tolerances
@@ -416,6 +417,7 @@ class ToyMG:
             self.t += h
 
 
+@pytest.mark.slow
 def test_closed_loop_sync_close_and_track():
     """Leader + three chain followers (one-period link delay) on the toy MG, islanded at 49.92 Hz with
     the grid 180 deg ahead (the 4-DG situation of Fig. 4.8): the leader synchronises, asks to close, the

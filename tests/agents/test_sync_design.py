@@ -171,6 +171,7 @@ def test_time_domain_model_matches_the_linear_closed_loop():
         assert np.max(np.abs(r.p12 - y[:, 1])) < 0.005 * np.max(np.abs(y[:, 1]))  # measured 0.07 %
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "t_d, m_d, ts, peak_kw",
     [(0.03, 0.0, 12.9, 2.40), (0.03, M_D, 12.9, 0.88), (0.0032, 0.0, 13.0, 1.41), (0.0032, M_D, 13.0, 0.51)],
@@ -209,6 +210,7 @@ def test_four_dg_like_start_takes_about_ten_seconds():
     assert peak_abs(r.p12) == pytest.approx(530, rel=0.05)
 
 
+@pytest.mark.slow
 def test_fig_4_5_trends():
     """Fig. 4.5 (Section 4.4.1-4.4.2): the peak grows with the delay and with omega_0 (phi_m = 60 deg); a
     higher omega_0 synchronises faster; with m_D the delay's effect on the peak is much smaller."""
@@ -230,6 +232,7 @@ def test_fig_4_5_trends():
     assert spread(M_D) < 0.5 * spread(0.0)
 
 
+@pytest.mark.slow
 def test_clip_synchronises_more_slowly():
     """Fig. 4.8 (red): the saturated PI (4.28) also synchronises but later ("Close 2" after "Close 1")."""
     p = table_4_2(0.0032, M_D)

@@ -127,6 +127,7 @@ def test_levels_from_relevance():
     assert levels_from_relevance(groups, 1e-3, {"DG1": groups, "DG2": groups})["gfr"] == "ideal"
 
 
+@pytest.mark.slow
 def test_reduction_chosen_from_the_relevance_report_69_bus():
     """Every element type below RC 1e-3 made algebraic: the reduced model follows the full one's load
     step within a stated error, on the fast Kron-reduced solver (its speed is a benchmark, not a test)."""
@@ -187,6 +188,7 @@ def _relevance_69(scenario: str = "ieee69"):
     ).ranking()
 
 
+@pytest.mark.slow
 def test_69_bus_rc_informed_model_keeps_what_the_conventional_one_loses():
     """Section 3.6.2, Fig. 3.19 (scenario fig3_19_slow_vsc1: VSC1's voltage loop at 0.01 K, load 61
     disconnected at 0.5 s). The relevance report at 1e-3 keeps VSC1's VC, CC, C_f and L_f and makes

@@ -22,6 +22,7 @@ from gridswarm.bridge.recorder import read_messages
 from gridswarm.bridge.routes import Routes
 
 
+@pytest.mark.slow
 def test_the_first_segment_restores_in_the_reference(tmp_path):
     sc = fast(tmp_path)
     ref = run_reference(sc, sc.run.duration)

@@ -68,6 +68,7 @@ def test_a_reference_sync_run_prints_its_progress_and_the_resynchronisation(tmp_
     assert list(nulls(res["sync"])) == []  # the breaker closed: every number of the study is there
 
 
+@pytest.mark.slow
 def test_a_black_start_prints_its_stages_and_fills_every_stage(tmp_path):
     (tmp_path / "bs.toml").write_text(FAST.format(step1=6.0))
     p = cli(tmp_path, "run", "bs.toml", "--reference")
@@ -95,6 +96,7 @@ def test_a_black_start_prints_its_stages_and_fills_every_stage(tmp_path):
     assert set(nulls({k: v for k, v in b.items() if k != "stages"})) == {".t_complete_s"}  # the plan is not done
 
 
+@pytest.mark.slow
 def test_a_dispatch_run_prints_its_cost_against_the_optimum(tmp_path):
     p = cli(tmp_path, "run", "ed_69bus", "--reference", "--duration", "11", "--set", "dispatch.period_s=5")
     assert p.returncode == 0, p.stderr
@@ -110,6 +112,7 @@ def test_a_dispatch_run_prints_its_cost_against_the_optimum(tmp_path):
     assert set(nulls(d)) == {".demand_mw", ".e_bal_mw"} | {f".rounds[2].{k}" for k in running}
 
 
+@pytest.mark.slow
 def test_the_steady_state_is_in_hz_and_kw_beside_pu(tmp_path):
     p = cli(tmp_path, "run", "default", "--reference", "--duration", "0.5")
     assert p.returncode == 0, p.stderr

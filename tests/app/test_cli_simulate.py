@@ -8,6 +8,7 @@ import pytest
 from gridswarm.app.cli import main
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case, devices", [("ch3_case1", ["DG1", "DG2"]), ("appA_case3_exact", ["SG1", "INV1"])])
 def test_simulate_summary_npz_and_plot(tmp_path, capsys, case, devices):
     """Grid-forming converters and the Appendix A machine and interlinking converter alike: the

@@ -54,6 +54,7 @@ def test_routers_clients_and_grants(tmp_path):
     assert m["hub"] == "a" and [h["name"] for h in m["hosts"]] == ["a", "b", "c"]
 
 
+@pytest.mark.slow
 def test_the_hub_link_over_tls(tmp_path):
     """tls=True: the hub listens with a server certificate for its address and loopback, the
     spokes' routers and the hub's processes verify it against the deployment's CA, passwords stay

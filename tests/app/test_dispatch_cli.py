@@ -119,6 +119,7 @@ def test_a_single_unit_is_one_line(tmp_path, capsys):
     assert len(err) == 1 and err[0].startswith(f"gridswarm dispatch: error: {p}:2:") and "one unit" in err[0], err
 
 
+@pytest.mark.slow
 def test_ed_69bus_takes_its_demand_from_the_power_flow(tmp_path, capsys):
     """ed_69bus has no demand_mw and no p0_mw column (a plant run dispatches from the measured
     point): offline the start is the converters' P in the power flow, 7 x 0.5297 MW (before: a
@@ -171,6 +172,7 @@ duration = 0.1
 """
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("limits", ["carry", "clip"])
 def test_plant_run_summary_judges_the_balance(tmp_path, limits):
     """Chapter 3's two converters at 6.57 kW each with DG1's P_max at 5 kW: DG1 starts above its

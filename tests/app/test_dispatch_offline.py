@@ -78,6 +78,7 @@ def test_json_contract(bench):
     assert "Centralised" in text and "Triggered icost" in text and "994.4726" in text and "50 ms" in text
 
 
+@pytest.mark.slow
 def test_nontriggered_icost_drifts_with_the_delay(bench):
     """icost: consensus is reached, at a total below 202.9 MW that falls further as the delay grows,
     and the result is the optimum for its own total (Table 5.3's icost rows)."""
@@ -94,6 +95,7 @@ def test_nontriggered_icost_drifts_with_the_delay(bench):
     assert 0 < short[0] < short[1]
 
 
+@pytest.mark.slow
 def test_nontriggered_reference_diverges_above_its_threshold(bench):
     """ref.: converges for a delay of a few update periods, ends at a common limit beyond a threshold
     (between 5 and 10 ms with T_s = 1 ms in this model), like Table 5.3's Base rows (0/0, 1904/320)."""
@@ -189,6 +191,7 @@ def _kkt_and_balanced(costs, o, demand):
     )
 
 
+@pytest.mark.slow
 def test_ed_69bus_cost_draws_keep_the_balance(ed69):
     """The first cost draws of ed_69bus at 3.71 MW from 0.53 MW each: seven units on a path with
     marginal costs flat over 0-0.8 MW, so that most units saturate and clusters of saturated units
@@ -283,6 +286,7 @@ def test_saturated_tail_outlives_its_free_unit(seed):
     assert _kkt_and_balanced(s.costs, o, float(p0.sum())) and o.iterations < 500
 
 
+@pytest.mark.slow
 def test_sweep_with_binding_limits_short():
     """A few sweep instances, among them paths whose free units are cut off by saturated clusters."""
     done, _, bad = _sweep(range(20), every=4)

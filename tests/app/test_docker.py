@@ -82,6 +82,7 @@ def test_the_build_context_is_only_what_the_build_copies():
 
 
 @pytest.mark.slow
+@pytest.mark.extended
 def test_the_warm_up_compiles_every_numba_kernel_into_the_cache(tmp_path):
     """The warm-up's RUN, in a shell with the Dockerfile's ENV (the cache folder moved here)."""
     env = shim(tmp_path / "bin")
@@ -146,6 +147,7 @@ def test_the_router_healthcheck_passes_once_the_port_listens(services):
         assert subprocess.run(test, capture_output=True).returncode == 0
 
 
+@pytest.mark.slow
 def test_each_start_of_the_recorder_makes_a_new_folder(services, tmp_path):
     """The recorder's entrypoint, run twice by sh with a stand-in gridswarm that only creates its
     --out file: two folders runs/demo-<UTC time>/, the healthcheck's link at the newest."""

@@ -175,7 +175,7 @@ def test_the_issues_blow_up_is_unstable_with_exit_status_4(tmp_path):
     assert any(w.startswith("DG1: |S| above 4.5 pu") for w in reasons), reasons
     assert any(w.startswith("DG1: frequency outside") for w in reasons), reasons
     assert "status unstable" in r.stdout and "  health: unstable" in r.stdout and reasons[0] in r.stdout
-    assert r.stderr.startswith("gridswarm run: unstable: DG1: ")
+    assert r.stderr.splitlines()[-1].startswith("gridswarm run: unstable: DG1: ")  # after the progress lines
 
 
 @pytest.mark.slow

@@ -62,6 +62,7 @@ def _items(role: ViewerRole):
     yield put("other", "events/plant/plant", M.Event(0.2, "plant/plant", "load step", "warn"), PERIODS)
 
 
+@pytest.mark.slow
 def test_messages_become_the_replays_entities(default, tmp_path):
     """Each message through the viewer's handler lands on the replay's entity at its sim time, with
     the replay's blueprint; the scalar series carry every value."""

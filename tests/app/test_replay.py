@@ -180,6 +180,7 @@ def replayed(tmp_path_factory):
     return mcap, rrd
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "entity, topic, field",
     [
@@ -351,6 +352,7 @@ def test_upper_layer_panels(tmp_path):
     }.items() <= views.items()
 
 
+@pytest.mark.slow
 def test_truncated_mcap_replays(replayed, tmp_path, caplog):
     mcap, _ = replayed
     cut = tmp_path / "cut.mcap"

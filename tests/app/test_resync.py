@@ -138,6 +138,7 @@ def test_the_dso_judges_the_close_on_its_own_pcc_measurement(tmp_path):
     assert yes.ok and core.breaker_closed("grid") and len(calls) == 1
 
 
+@pytest.mark.slow
 def test_resync_closes_with_a_small_transient(tmp_path):
     """The 4-DG case of Fig. 4.8 in the reference: synchronised a few seconds after the start,
     closed once the conditions held, no refused close, a small step at the close."""
@@ -148,6 +149,7 @@ def test_resync_closes_with_a_small_transient(tmp_path):
     assert s["refused_closes"] == 0 and s["close_dp_pu"] < 0.1 and s["close_df_hz"] < 0.05
 
 
+@pytest.mark.slow
 def test_lossy_leader_links_still_close_safely(tmp_path):
     """20 % loss on every link of the leader (to the DSO and back, to its neighbours): requests and
     answers get lost, the leader retries, the breaker closes once and only with the conditions

@@ -136,6 +136,7 @@ def test_the_results_table(tmp_path):
     assert list(back["freq_error_pu"][[0, 2]]) == [1e-3, 2e-3] and list(back["odd"][[0, 2]]) == ["1", '"one"']
 
 
+@pytest.mark.slow
 def test_the_plot(tmp_path):
     """--plot METRIC: a PNG of METRIC against the first swept key (numbers or names), a failed run
     left out; a METRIC that is no number of the summaries is one line listing some that are."""

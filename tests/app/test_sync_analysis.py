@@ -111,6 +111,7 @@ def test_drive_setpoint_needs_a_pi():
 # ------------------------------------------------------------------------------ Figs. 4.5, 4.6 (reduced model)
 
 
+@pytest.mark.slow
 def test_derivative_droop_cuts_the_peak_and_keeps_the_time():
     """Section 4.4.2 with the Table 4.3 gains on Table 4.2: the peak is "halved" and the synchronisation
     time "almost unaffected". Ours: divided by 2.7, the time unchanged to 0.1 %."""
@@ -121,6 +122,7 @@ def test_derivative_droop_cuts_the_peak_and_keeps_the_time():
     assert 11.0 < t0 < 15.0  # our reduced model: 12.9 s (Table 4.3's gains, 30 ms)
 
 
+@pytest.mark.slow
 def test_fig_4_5e_f_peak_grows_with_the_delay_less_so_with_m_d():
     """Fig. 4.5e: the peak grows with T_d (phi_m = 60 deg); Fig. 4.5f: the derivative droop greatly
     reduces the delay's effect. Ours at omega_0 = 1 rad/s: 1.28 -> 4.30 kW over 0-100 ms without m_D,
@@ -135,6 +137,7 @@ def test_fig_4_5e_f_peak_grows_with_the_delay_less_so_with_m_d():
     assert all(r["feasible"] for r in rows)
 
 
+@pytest.mark.slow
 def test_fig_4_5a_c_omega_0_and_phase_margin_trends():
     """Fig. 4.5a, c (T_d = 30 ms, no m_D): a higher omega_0 synchronises faster with a larger peak (here
     between 1 and 1.5 rad/s; below 1 rad/s the PI does not stop Table 4.2's 0.5 Hz slip before theta_diff
@@ -152,6 +155,7 @@ def test_fig_4_5a_c_omega_0_and_phase_margin_trends():
     assert at[1.0, 50.0]["peak_w"] < at[1.0, 60.0]["peak_w"] < at[1.0, 80.0]["peak_w"]
 
 
+@pytest.mark.slow
 def test_fig_4_6_peak_falls_with_m_d_time_constant():
     """Fig. 4.6 (simplified model, Table 4.3 gains): the peak falls strongly as m_D rises, the
     synchronisation time stays almost constant."""
@@ -170,6 +174,7 @@ def test_design_pair_is_table_4_2_for_the_two_dg_scenario():
     assert (p.m_p1, p.m_d1, p.c_f, p.t_d) == pytest.approx((2e-4, M_D, 30.0, 0.03))
 
 
+@pytest.mark.slow
 def test_sync_sweeps_report_is_json():
     r = sync_sweeps(
         "ch4_two_dg_sync",
@@ -202,6 +207,7 @@ def _group(sweep, label):
     return g
 
 
+@pytest.mark.slow
 def test_stable_at_the_chosen_m_d_with_the_thesis_damping(lab_sweep):
     """Section 4.5.2: stable at m_D = 5.33e-5, <3> and <4> damped at about 0.5 there (ours 0.58 and
     0.47); the two dampings trade against each other (one rises, the other falls with m_D)."""
@@ -245,6 +251,7 @@ def test_lcl_resonance_is_lightly_damped(lab_sweep):
     assert lcl and min(m["damping"] for m in lcl) < 0.05 and all(m["re"] < 0 for m in lcl)
 
 
+@pytest.mark.slow
 def test_sync_mode_and_the_limit_do_not_depend_on_the_pcc_or_link_delays():
     """The synchronisation loop's own mode (0.6 rad/s, led by omega*_1) barely moves with a delay on
     the PCC measurement or the links, and the limit in m_D not at all: it is a fast converter mode."""
@@ -278,6 +285,7 @@ def test_the_sync_loop_removes_the_rotation_mode_of_the_fixed_frame():
     assert 0.3 < np.min(np.abs(slow)) < 1.0 and max_real(b.build(M_D)[0].A) < 0
 
 
+@pytest.mark.slow
 def test_md_sweep_report_is_json_and_plots(tmp_path):
     r = md_sweep("ch4_four_dg_sync", [0.0, M_D, 4e-4], plots=tmp_path)
     json.dumps(r, allow_nan=False)

@@ -100,7 +100,7 @@ def start_bridge(scenario, endpoint, run, session, mode="lockstep"):
         ]
     )
     key = Keys(run).alive("bridge", "bridge")
-    end = time.monotonic() + 15
+    end = time.monotonic() + 30
     while not any(r.ok for r in session.liveliness().get(key, timeout=0.5)):
         assert proc.poll() is None and time.monotonic() < end, "bridge did not come up"
         time.sleep(0.05)
@@ -122,6 +122,7 @@ def consensus(src, k):
     return M.Consensus(src, k, k * 0.01, 1.0, 1e-4 * k, 0.0, 1.0)
 
 
+@pytest.mark.slow
 @pytest.mark.zenoh
 def test_lockstep_protocol(scenario, endpoint, session):
     run = "lock"
@@ -300,7 +301,8 @@ def test_realtime_latency(scenario, endpoint, session):
             f"realtime one-way latency over a 10 ms link [ms]: n={len(lat)} min={lat[0]:.3f} median={med:.3f} "
             f"p90={lat[int(0.9 * len(lat))]:.3f} max={lat[-1]:.3f}"
         )
-        assert len(lat) == 200 and abs(med - 10.0) < 1.0 and lat[0] >= 10.0
+        # never early; late by the scheduler: 0.3-0.5 ms idle, 1.1-3 ms on a busy 2-core machine
+        assert len(lat) == 200 and abs(med - 10.0) < 2.0 and lat[0] >= 10.0
     finally:
         sub.undeclare()
         token.undeclare()

@@ -43,6 +43,7 @@ def meas(dg, k):
     return M.Meas(dg, k, k * 0.01, 1.0, 1.0, 0.5, 0.2, 1.0, 0.0, 1.0, 1.0, 0.03, 0.03)
 
 
+@pytest.mark.slow
 @pytest.mark.zenoh
 def test_sigterm_gives_finished_file(endpoint, session, tmp_path):
     run, out = "rec", tmp_path / "run.mcap"
@@ -132,6 +133,7 @@ def test_sigkill_leaves_readable_chunks(endpoint, session, tmp_path):
         repair(out)  # never overwritten
 
 
+@pytest.mark.slow
 @pytest.mark.zenoh
 def test_an_existing_recording_is_never_overwritten(endpoint, tmp_path):
     out = tmp_path / "run.mcap"
@@ -215,6 +217,7 @@ def test_a_plant_that_leaves_without_done_or_is_slow_ends_nothing():
     assert not end.over(4e6) and end.over(4e6 + STOP_GRACE)  # no role left: only the grace
 
 
+@pytest.mark.slow
 def test_a_role_that_does_not_leave_holds_the_end_back_at_most_end_wait():
     end = RunEnd()
     end.token("agent/DG1", True)

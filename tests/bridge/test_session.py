@@ -53,6 +53,7 @@ def _pools(threads: str) -> set[str]:
     return {t.rsplit("-", 1)[0] for t in threads.split() if t != "python"}
 
 
+@pytest.mark.slow
 @pytest.mark.zenoh
 def test_a_client_on_one_runtime_thread_unless_the_user_chose(endpoint):
     child, threads = _run(CLIENT, endpoint)
@@ -62,6 +63,7 @@ def test_a_client_on_one_runtime_thread_unless_the_user_chose(endpoint):
     assert child == mine and _pools(threads) >= {"app", "rx", "tx", "net"}, threads
 
 
+@pytest.mark.slow
 def test_a_router_keeps_its_receive_pool():
     (threads,) = _run(ROUTER, f"tcp/127.0.0.1:{free_port()}")
     assert _pools(threads) == {"app", "rx"}, threads

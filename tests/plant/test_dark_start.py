@@ -158,6 +158,7 @@ def test_the_converter_is_a_quiet_source_until_its_voltage_is_raised(bs):
     assert r.p_f[0] > 0.6  # DG1 carries the segment, ~2 MW (Section 5.5)
 
 
+@pytest.mark.slow
 def test_normal_close_is_refused_out_of_sync_and_accepted_in_sync(bs):
     core, w, e = _energise(bs)
     i = 1

@@ -43,6 +43,7 @@ def _step_run(model, h, t_end=0.3, solver="emt", events=(STEP,)):
     return simulate(model, t_end, h, solver, events, record_every=int(round(1e-3 / h)))
 
 
+@pytest.mark.slow
 def test_emt_accuracy_over_the_load_step(ieee69_model):
     """100 us against a 5 us run of the same solver (the trapezoidal reference of the issue)."""
     ref = _step_run(ieee69_model, 5e-6)
@@ -65,6 +66,7 @@ def test_emt_agrees_with_the_implicit_solver_on_the_model_equations(ieee69_model
     assert np.max(np.abs(emt.outputs["p"] - imp.outputs["p"])) < 1e-4
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("target", ["60-61", "DG4"])
 def test_breaker_open_and_close_keeps_a_consistent_state(ieee69_model, target):
     """Open at 50 ms, reclose at 150 ms: finite, KCL held, and second-order convergence afterwards."""
@@ -116,6 +118,7 @@ def test_setpoint_step_moves_the_frequency(ieee69_model):
     np.testing.assert_allclose(sol.measure()["freq"], 1.0 + 1e-4, atol=1e-8)
 
 
+@pytest.mark.slow
 def test_reduced_kernel_integrates_the_reduced_model(ieee69):
     """The compiled Kron/RK4 kernel against the generic implicit solver on the same reduced model."""
     from gridswarm.plant.levels import reduced

@@ -85,6 +85,7 @@ def _assert_close(J, Jf, rtol=1e-5):
     assert not bad.any(), f"{bad.sum()} entries differ, worst at {worst}"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", list(VARIANTS))
 def test_jacobian_matches_finite_differences(name):
     m = Model(VARIANTS[name])

@@ -72,6 +72,7 @@ def test_a_load_the_converters_cannot_supply_stops_with_the_states_that_diverged
     assert sol.t < 0.0055 and np.all(np.isfinite(sol.state()))  # it stays at the last grid point
 
 
+@pytest.mark.slow
 def test_adaptive_solver_names_the_states_where_its_step_size_vanishes(ed4):
     base, x0, h = ed4
     m = base.fresh()

@@ -44,6 +44,7 @@ def test_feeder_tie_is_the_trunk_to_the_second_converter():
     assert fd.tie_ohm(branches, gfr_bus) == (1.9224, 0.8206)  # lines 1-2 ... 10-11 of Table C.2
 
 
+@pytest.mark.slow
 def test_two_feeders_with_their_secondary_are_small_signal_stable(tmp_path):
     """The linearised plant of two feeders closed with every agent's secondary law and the Pade
     link delays: every mode decays (with a tie as short as line 1-2 the feeders' first converters

@@ -13,7 +13,6 @@ call the Python API (gridswarm/app/api.py).
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import warnings
 
@@ -32,10 +31,9 @@ from gridswarm.app.cli import (
     studies,
     sweep,
 )
-from gridswarm.app.cli.options import Parser
 from gridswarm.app.cli.run import RUN_DEFAULT
 from gridswarm.app.cli.studies import DISPATCH_DEFAULT
-from gridswarm.errors import GridswarmError
+from gridswarm.app.command import OneLineParser, exit_status
 
 __all__ = ["DISPATCH_DEFAULT", "RUN_DEFAULT", "main", "parser"]
 # The docstring above is `gridswarm --help`. Each module holds a group of verbs and adds their
@@ -44,9 +42,9 @@ GROUPS = (scenarios, offline, bench, analysis, run, sweep, deploy, links, studie
 
 
 def parser() -> argparse.ArgumentParser:
-    p = Parser(prog="gridswarm", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = OneLineParser(prog="gridswarm", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--version", action="version", version=f"gridswarm {__version__}")
-    sub = p.add_subparsers(dest="verb", required=True, metavar="VERB", parser_class=Parser)
+    sub = p.add_subparsers(dest="verb", required=True, metavar="VERB", parser_class=OneLineParser)
     for group in GROUPS:
         group.add(sub)
     return p
@@ -65,16 +63,4 @@ def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     warnings.showwarning = _show_warning
     progress.enable(not getattr(args, "json", False))
-    try:
-        status = args.func(args)
-        sys.stdout.flush()  # a reader that went away shows here, not as a traceback at the interpreter's exit
-        return status
-    except BrokenPipeError:  # stdout's reader went away (`gridswarm scenarios | head`): stop quietly, as `ls` does
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 141
-    except GridswarmError as exc:
-        print(f"gridswarm {args.verb}: error: {exc}", file=sys.stderr)
-        return 2 if isinstance(exc, ValueError) else 1
-    except KeyboardInterrupt:
-        print(f"gridswarm {args.verb}: interrupted", file=sys.stderr)
-        return 130
+    return exit_status(args.verb, lambda: args.func(args))

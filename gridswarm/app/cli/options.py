@@ -21,13 +21,6 @@ SET_HELP = (
 Job = Callable[[argparse.Namespace], int]  # what a verb does, given its arguments; its exit status
 
 
-class Parser(argparse.ArgumentParser):
-    """Bad options are one line (no usage block), exit status 2."""
-
-    def error(self, message: str):
-        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
-
-
 def verb(
     sub: argparse._SubParsersAction,
     name: str,

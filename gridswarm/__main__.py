@@ -5,6 +5,7 @@ or more on a small machine) ends with "interrupted" and status 130, not a traceb
 which only talks to a running swarm and must answer at once, runs without cli.py and its models
 (gridswarm/app/links.py)."""
 
+import os
 import sys
 
 
@@ -18,8 +19,8 @@ def main() -> int:
         else:
             from gridswarm.app.cli import main as verb
     except KeyboardInterrupt:
-        print("gridswarm: interrupted", file=sys.stderr)
-        return 130
+        print("gridswarm: interrupted", file=sys.stderr, flush=True)
+        os._exit(130)  # nothing is written yet; the half-imported modules' clean-up could be interrupted again
     return verb(argv)
 
 

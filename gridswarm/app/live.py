@@ -16,7 +16,10 @@ browser's): the periodic series (Meas, SetPoint, AgentOut, Clock) have one point
 of sim time (the replay has every period); the delivered count per link comes from the bridge's
 LinkStats (once a wall second) instead of every Delivery; the black start's message sequence chart
 and the dispatch's cost curves are left to the replay. Everything else (profiles, link changes,
-events, liveliness, the upper layers' status messages) is logged as it comes.
+events, liveliness, the upper layers' status messages) is logged as it comes. The converters are
+in Hz, kV, kW and kvar, rounded to 1 % of the replay's least panel span (``Units.rounded``: the
+live view cannot fix a y axis from data it has not seen, and round-off rounded away is a flat
+line); an event's markers sit at each converter's newest value shown.
 
 It must not slow the plant, so:
 
@@ -30,7 +33,8 @@ It must not slow the plant, so:
 * when a buffer was full since the last flush (the viewer is behind), the periodic series (Meas,
   SetPoint, Clock) are thinned before they are decoded: only every ``every``-th message of each key is logged,
   ``every`` doubling while it stays behind and halving back to 1 once it keeps up. What is thinned
-  out is counted (``skipped``). Both counters are in the viewer's stopped event;
+  out is counted (``skipped``). Both counters are in the viewer's stopped event, with ``lag_s``
+  (from the plant's put of each Clock shown, its ``wall``, to the flush that sends its values);
 * the viewer process and the viewer server run at a lower CPU priority (``NICE``).
 
 The viewer is not essential: if it dies the run goes on without it. After the run, a web viewer
@@ -58,13 +62,16 @@ from gridswarm.app.dashboard import (
     ENERGISED_PU,
     LEVELS,
     MEAS,
-    PHASE_COLOURS,
+    PANELS,
+    QUANTITY,
     SETPOINT,
     Dashboard,
     Layers,
     scenario_links,
 )
+from gridswarm.app.event_text import is_change, sentence
 from gridswarm.bridge import messages as M
+from gridswarm.bridge.lag import Lag
 from gridswarm.bridge.role import Item, Role, die_with_parent
 from gridswarm.errors import InputError
 
@@ -117,8 +124,11 @@ class LiveLog:
         self.p_served: dict[str, float] = {}  # black start: P_f of each converter with its PCC closed
         self.phases: dict[str, tuple] = {}
         self.switches: dict[str, bool] | None = None
+        self.shown: dict[str, float] = {}  # the newest value of each converter series, as shown
         self.t = 0.0  # newest sim time seen [s]
         self.bad = 0
+        self.clocks: list[float] = []  # the plant's wall time [s] of each Clock logged since the last flush
+        self.lag = Lag()  # [wall s] from the plant's Clock to its values going to the viewer
 
     def start(self, wall_ns: int | None = None) -> None:
         self.rec.send_blueprint(self.dash.blueprint(self.layers))
@@ -178,7 +188,9 @@ class LiveLog:
                 self.dash.link_table(self.rec, m.links)
             case ["events", role, ident]:  # the key names the source
                 m = M.decode(M.Event, data)
-                self._text("events", m.t, wall, f"{role}/{ident}: {m.text}", m.level)
+                self._text("events", m.t, wall, sentence(f"{role}/{ident}", m.text), m.level)
+                if is_change(f"{role}/{ident}", m.text):
+                    self._marker(m.t, wall)
             case ["alive", role, ident]:
                 self._text("events/alive", self.t, wall, f"{role}/{ident} {'up' if data else 'gone'}", "info")
             case ["agent", dg, "dispatch"]:
@@ -201,6 +213,7 @@ class LiveLog:
         due = self._due(["plant", "clock"], c.t)
         if due:
             self._values("plant", CLOCK, c, c.t, wall)
+            self.clocks.append(c.wall)
         if c.pcc is not None and due:
             self._scalar("sync/theta_diff_deg", c.t, wall, np.degrees(c.pcc.theta_diff), "θ_diff [deg]")
             self._scalar("sync/breaker_closed", c.t, wall, float(c.pcc.closed), "grid breaker closed", step=True)
@@ -221,17 +234,8 @@ class LiveLog:
         if self.phases.get(m.src) == (phase, m.following):
             return
         self.phases[m.src] = (phase, m.following)
-        nodes = sorted(self.phases)
         self._at(m.t, wall)
-        self.rec.log(
-            "blackstart/graph",
-            self.rr.GraphNodes(
-                nodes,
-                labels=[f"{dg} {self.phases[dg][0].name}" for dg in nodes],
-                colors=[PHASE_COLOURS[self.phases[dg][0]] for dg in nodes],
-            ),
-            self.rr.GraphEdges([(self.phases[dg][1], dg) for dg in nodes if self.phases[dg][1]], graph_type="directed"),
-        )
+        self.dash.used_graph(self.rec, self.phases)
 
     # -- buffers ---------------------------------------------------------------------------------
     def _due(self, parts: list[str], t: float) -> bool:
@@ -245,13 +249,24 @@ class LiveLog:
         return True
 
     def _values(self, prefix: str, table: dict, msg, t: float, wall: int) -> None:
-        """The series of ``table`` (entity -> (field, factor)) of ``msg``; their styles are the
-        dashboard's (``Dashboard.start``)."""
+        """The series of ``table`` (entity -> (field, factor)) of ``msg``, in the dashboard's units
+        at the live view's precision; their styles are the dashboard's (``Dashboard.start``)."""
         pub, wall_ns, values = self.cols[prefix, id(table)]
         pub.append(_ns(t))
         wall_ns.append(wall)
         for entity, (field, factor) in table.items():
-            values[f"{prefix}/{entity}"].append(getattr(msg, field) * factor)
+            v = self.dash.units.rounded(entity, getattr(msg, field) * factor)
+            values[f"{prefix}/{entity}"].append(v)
+            if entity in QUANTITY:
+                self.shown[f"{prefix}/{entity}"] = v
+
+    def _marker(self, t: float, wall: int) -> None:
+        """An event on the converters' curves, at their newest values."""
+        self._at(t, wall)
+        nan = float("nan")
+        self.dash.marker(
+            self.rec, {e: [self.shown.get(f"dg/{dg}/{e}", nan) for dg in self.dash.dgs] for e, _ in PANELS}
+        )
 
     def _scalar(self, entity: str, t: float, wall: int, value, name: str, step: bool = False, colour=None) -> None:
         """One value of a series styled here on its first value (``colour``: the DG ``name``'s)."""
@@ -274,6 +289,10 @@ class LiveLog:
     def flush(self) -> int:
         """Send every buffered series in columns; returns how many values went."""
         rr, n = self.rr, 0
+        now = time.time()
+        for w in self.clocks:
+            self.lag.add(now - w)
+        self.clocks.clear()
         for pub, wall, values in self.cols.values():
             if not pub:
                 continue
@@ -330,7 +349,7 @@ class ViewerRole(Role):
 
     def counters(self) -> dict:
         n = dict(logged=self.logged, skipped=self.skipped, lost=self.lost, undecodable=self.live.bad)
-        return n | {"malformed": self.malformed}
+        return n | {"lag_s": self.live.lag.report(), "malformed": self.malformed}
 
     def handle(self, item: Item) -> None:
         """One message into the dashboard, unless the viewer is behind and it is one to thin."""

@@ -1,6 +1,6 @@
 """Turn a run's MCAP (bridge/recorder.py) into a Rerun recording with a ready-made layout.
 
-``gridswarm replay RUN.mcap [--rrd OUT.rrd] [--spawn | --web [--web-port P]]``
+``gridswarm replay RUN.mcap [--rrd OUT.rrd] [--units si|pu] [--spawn | --web [--web-port P]]``
 
 The recording (application id "gridswarm", recording id = the run) has two timelines: ``sim_time``
 (duration: the message's ``t``; ``t_delivered`` for a Delivery; interpolated from the Clock
@@ -10,7 +10,11 @@ the put; older recordings: of receipt). The sim time comes from the message, not
 The per-message logging and the blueprint are gridswarm/app/dashboard.py's. Entities:
 
 * ``dg/<dg>/frequency``, ``voltage``, ``P``, ``Q`` (Meas), ``dg/<dg>/omega_star``, ``E_star`` (the
-  agent's SetPoint), ``dg/<dg>/applied/omega_star``, ``applied/E_star`` (set points in force, Meas);
+  agent's SetPoint), ``dg/<dg>/applied/omega_star``, ``applied/E_star`` (set points in force, Meas):
+  in Hz, kV, kW, kvar on the run's bases (``pu``: in pu; no scenario, no bases: pu); each panel's y
+  axis is the whole run's range of its curves, at least ``MIN_SPAN_PU`` wide;
+* ``markers/<entity>`` (one per converter panel): at each change of the grid or the network (an
+  Event that ``event_text.is_change``), each converter's value then, a black cross on its curve;
 * ``links/delivered/<src>-><dst>`` (cumulative Delivery count), ``links/dropped/<src>-><dst>``
   (LinkStats), coloured by the sender; ``messages/sent_per_agent/<dg>`` (cumulative AgentOut
   carrying a message);
@@ -20,7 +24,8 @@ The per-message logging and the blueprint are gridswarm/app/dashboard.py's. Enti
 * ``comm/...`` (the communication graph on the feeder's layout, gridswarm/app/dashboard.py): the
   links as started (the scenario's; else the first LinkStats), then at each LinkTable, the moment
   the bridge changed a link (runs recorded before LinkTable existed: at the LinkStats);
-* ``events`` (Event, TextLog) and ``events/alive`` (liveliness puts and deletes).
+* ``events`` (Event, TextLog: a sentence, gridswarm/app/event_text.py) and ``events/alive``
+  (liveliness puts and deletes).
 
 A black start (the run has BlackStartStatus messages or Clock.switches; Chapter 6, Figs. 6.4-6.6)
 adds, in a column "Black start" of the blueprint:
@@ -77,13 +82,14 @@ from gridswarm.app.dashboard import (
     ENERGISED_PU,
     LEVELS,
     MEAS,
-    PHASE_COLOURS,
+    PANELS,
     SETPOINT,
     Dashboard,
     Layers,
     natural,
     scenario_links,
 )
+from gridswarm.app.event_text import is_change, sentence
 from gridswarm.app.progress import Progress
 from gridswarm.bridge import messages as M
 from gridswarm.bridge.recorder import SCENARIO_ATTACHMENT, sim_time
@@ -168,9 +174,11 @@ class _Run:
                     self.rows["links",].append((pub, log, M.decode(M.LinkTable, data).links))
                 case ["events", role, ident]:  # the key names the source: only it may write there
                     m = M.decode(M.Event, data)
-                    self.rows["events",].append(
-                        (pub, log, f"{role}/{ident}: {m.text}", LEVELS.get(m.level.lower(), "INFO"))
-                    )
+                    source = f"{role}/{ident}"
+                    level = LEVELS.get(m.level.lower(), "INFO")
+                    self.rows["events",].append((pub, log, sentence(source, m.text), level))
+                    if is_change(source, m.text):
+                        self.rows["changes",].append((pub, log))
                 case ["alive"]:
                     a = msgspec.json.decode(data)
                     gone = str(a.get("kind", "")).lower() == "delete"
@@ -409,7 +417,6 @@ def _log_layers(w: _Writer, run: _Run) -> None:
 def _log_black_start(w: _Writer, run: _Run) -> None:
     """The black start (Figs. 6.4-6.6): the plan's switches, the energised buses and the P served,
     each DG's phase and the used graph as it grows, the protocol's notes, the sequence chart."""
-    rr = w.rr
     if rows := run.rows.get(("switches",)):
         pub, log, (states,) = _columns(rows)
         for name in dict.fromkeys(n for s in states for n in s):  # the plan's order
@@ -436,17 +443,8 @@ def _log_black_start(w: _Writer, run: _Run) -> None:
         if state == shown:
             continue
         shown = dict(state)
-        nodes = sorted(state)
         w.at(pub, group[-1][1])
-        w.rec.log(
-            "blackstart/graph",
-            rr.GraphNodes(
-                nodes,
-                labels=[f"{dg} {state[dg][0].name}" for dg in nodes],
-                colors=[PHASE_COLOURS[state[dg][0]] for dg in nodes],
-            ),
-            rr.GraphEdges([(state[dg][1], dg) for dg in nodes if state[dg][1]], graph_type="directed"),
-        )
+        w.dash.used_graph(w.rec, state)
     notes = [(p, lg, f"{s.src}: {note}", "INFO") for p, lg, s, _ in statuses for note in s.notes]
     notes += [
         (p, lg, f"dso ({s.state}): {note}", "WARN" if s.state == "BLOCKED" else "INFO")
@@ -517,19 +515,15 @@ def _log_sequence(w: _Writer, chart: list) -> None:
     )
 
 
-def _log_all(w: _Writer, run: _Run) -> None:  # noqa: C901
+def _log_all(w: _Writer, run: _Run, converters: dict) -> None:  # noqa: C901
     w.dash.start(w.rec)
     _log_layers(w, run)
     if run.layers().blackstart:
         _log_black_start(w, run)
-    for (dg,) in run.names("meas"):
-        pub, log, vals = _columns(run.rows["meas", dg])
-        for entity, v in zip(MEAS, vals):
-            w.columns(f"dg/{dg}/{entity}", pub, log, v)
-    for (dg,) in run.names("cmd"):
-        pub, log, vals = _columns(run.rows["cmd", dg])
-        for entity, v in zip(SETPOINT, vals):
-            w.columns(f"dg/{dg}/{entity}", pub, log, v)
+    for entity, by_dg in converters.items():
+        for dg, (pub, log, v) in by_dg.items():
+            w.columns(f"dg/{dg}/{entity}", pub, log, v * w.dash.units.scale(entity))
+    _log_markers(w, run, converters)
     for (dg,) in run.names("sent"):
         rows = sorted(run.rows["sent", dg], key=lambda r: r[0])
         counts = np.cumsum([sent for _, _, sent in rows])
@@ -561,6 +555,43 @@ def _log_all(w: _Writer, run: _Run) -> None:  # noqa: C901
     if alive := run.rows["alive",]:
         sim = run.sim_time_of([r[1] for r in alive])
         w.text("events/alive", [(int(t), *r[1:]) for t, r in zip(sim, alive)])
+
+
+def _converter_columns(run: _Run) -> dict[str, dict[str, tuple]]:
+    """The converters' series of Meas and SetPoint [pu]: entity -> {dg: (sim time, wall [ns], values)}."""
+    out: dict[str, dict] = defaultdict(dict)
+    for kind, table in (("meas", MEAS), ("cmd", SETPOINT)):
+        for (dg,) in run.names(kind):
+            pub, log, vals = _columns(run.rows[kind, dg])
+            for entity, v in zip(table, vals):
+                out[entity][dg] = (pub, log, np.asarray(v, np.float64))
+    return out
+
+
+def _y_ranges(converters: dict, units) -> dict[str, tuple[float, float]]:
+    """The y axis of each converter panel, as shown: the whole run's range of its curves, at least
+    the least span (so that round-off stays flat)."""
+    return {
+        entity: units.y_range(entity, np.concatenate([v for _, _, v in converters[entity].values()]))
+        for entity, _ in PANELS
+        if converters.get(entity)
+    }
+
+
+def _log_markers(w: _Writer, run: _Run, converters: dict) -> None:
+    """A marker on each converter's curve at every change of the grid or the network (a scenario
+    event, a breaker operated, a link changed), at its value then as drawn (linear in between)."""
+    changes = {pub: log for pub, log in sorted(run.rows.get(("changes",), []), reverse=True)}  # the first put
+    for pub, log in sorted(changes.items()):
+        w.at(pub, log)
+        shown = {}
+        for entity, _ in PANELS:
+            by_dg = converters.get(entity, {})
+            shown[entity] = [
+                np.interp(pub, by_dg[dg][0], by_dg[dg][2]) * w.dash.units.scale(entity) if dg in by_dg else np.nan
+                for dg in w.dash.dgs
+            ]
+        w.dash.marker(w.rec, shown)
 
 
 def _log_graph(w: _Writer, run: _Run) -> None:
@@ -638,12 +669,18 @@ def _stop(proc: subprocess.Popen) -> None:
 
 
 def replay(
-    mcap_path: str | Path, rrd_path: str | Path | None = None, spawn: bool = False, web: bool = False, web_port: int = 0
+    mcap_path: str | Path,
+    rrd_path: str | Path | None = None,
+    spawn: bool = False,
+    web: bool = False,
+    web_port: int = 0,
+    pu: bool = False,
 ) -> Path:
     """Write the Rerun recording of ``mcap_path`` to ``rrd_path`` (default: the MCAP's path with
     suffix .rrd) and return its path. ``spawn``: open it in the native viewer (needs a display;
     returns at once, the viewer keeps running). ``web``: serve it on 127.0.0.1 and block until
-    Ctrl-C, then stop the viewer."""
+    Ctrl-C, then stop the viewer. ``pu``: the converters in pu (default: Hz, kV, kW, kvar on the
+    run's bases)."""
     import rerun as rr
 
     mcap_path = Path(mcap_path)
@@ -671,10 +708,11 @@ def replay(
     rec = rr.RecordingStream(APP_ID, recording_id=run.run or mcap_path.stem)
     rec.save(rrd_path)
     sc = _scenario(run, mcap_path)
-    dash = Dashboard(run.dgs(sc), sc)
-    rec.send_blueprint(dash.blueprint(Layers.of(sc) | run.layers()))
+    dash = Dashboard(run.dgs(sc), sc, pu)
+    converters = _converter_columns(run)
+    rec.send_blueprint(dash.blueprint(Layers.of(sc) | run.layers(), _y_ranges(converters, dash.units)))
     with Progress(f"replay: writing {rrd_path.name}", None, "series") as bar:
-        _log_all(_Writer(rec, dash, bar), run)
+        _log_all(_Writer(rec, dash, bar), run, converters)
     rec.flush()
     rec.disconnect()
     if spawn:

@@ -20,7 +20,7 @@ from test_replay import _blueprint_names, _panel_pixels, _wait_for
 
 from gridswarm.app import live
 from gridswarm.app.cli import main, parser
-from gridswarm.app.dashboard import PALETTE, Dashboard, Layers
+from gridswarm.app.dashboard import MIN_SPAN_PU, PALETTE, SHOWN_DIGITS, Dashboard, Layers
 from gridswarm.app.launcher import free_port
 from gridswarm.app.live import ViewerRole
 from gridswarm.app.replay import read_rrd_scalars
@@ -29,6 +29,8 @@ from gridswarm.bridge.role import Item
 from gridswarm.scenario import load_scenario
 
 RUN, DGS, PERIODS, TS = "live", ("DG1", "DG2", "DG3", "DG4", "DG5", "DG6", "DG7"), 50, 0.01
+STEP_AT = 20  # the period of a scenario event
+F_B = 50.0  # [Hz] the default case's base frequency: the live view shows Hz
 WALL0 = 1_700_000_000_000_000_000
 
 
@@ -53,18 +55,22 @@ def _items(role: ViewerRole):
             out = [M.Consensus(dg, k, k * TS, 1.0, 0.0, 0.0, 1.0)] if k % 2 == 0 else []
             yield put("out", f"agent/{dg}/out", M.AgentOut(dg, k, k * TS, out), k)
         yield put("clock", "plant/clock", M.Clock(k, k * TS, WALL0 / 1e9, 1.0, k // 10, 0, 1e-3), k)
+        if k == STEP_AT:
+            yield put(
+                "other", "events/plant/plant", M.Event(k * TS, "plant/plant", "event breaker L1 {'closed': True}"), k
+            )
         if k % 10 == 0:
             yield put("other", "plant/profile", M.Profile(k * TS, [1, 2, 3], [1.0, 0.99, 0.97]), k)
     state = lambda src, dst, n, cut=False: M.LinkState(src, dst, 0.01, 0.0, 0.0, cut, n, n - 1, 1)
     links = [state(f"DG{i}", f"DG{i + 1}", PERIODS) for i in range(1, 7)]
     yield put("other", "bridge/stats", M.LinkStats(0.3, links), PERIODS)
     yield put("other", "bridge/links", M.LinkTable(0.4, "DG1->DG2: cut", [state("DG1", "DG2", 40, True)]), PERIODS)
-    yield put("other", "events/plant/plant", M.Event(0.2, "plant/plant", "load step", "warn"), PERIODS)
 
 
 def test_messages_become_the_replays_entities(default, tmp_path):
     """Each message through the viewer's handler lands on the replay's entity at its sim time, with
-    the replay's blueprint; the scalar series carry every value."""
+    the replay's blueprint; the scalar series carry every value shown, in Hz (rounded to 1 % of the
+    least panel span); the scenario event is a sentence and a marker on the curves."""
     import rerun as rr
 
     rec = rr.RecordingStream("gridswarm", recording_id=RUN)
@@ -81,9 +87,19 @@ def test_messages_become_the_replays_entities(default, tmp_path):
     shown = np.arange(0, PERIODS, round(live.EVERY_S / TS))  # the periods the live view shows
     t, v = read_rrd_scalars(rrd, "dg/DG3/frequency")
     np.testing.assert_allclose(t, shown * TS)
-    np.testing.assert_array_equal(v, [1.0 - 2e-4 * k for k in shown])
+    quantum = MIN_SPAN_PU["f"] / SHOWN_DIGITS * F_B
+    np.testing.assert_allclose(v, [F_B * (1.0 - 2e-4 * k) for k in shown], rtol=0, atol=quantum / 2)
     t, v = read_rrd_scalars(rrd, "dg/DG1/omega_star")
-    np.testing.assert_array_equal(v, [1.0 + 1e-5 * k for k in shown])
+    np.testing.assert_allclose(v, [F_B * (1.0 + 1e-5 * k) for k in shown], rtol=0, atol=quantum / 2)
+    (marker,) = [
+        c.to_record_batch()
+        for c in RrdReader(rrd).stream().filter(content="/markers/frequency", has_timeline="sim_time")
+    ]
+    assert marker["sim_time"].cast("int64").to_pylist() == [round(STEP_AT * TS * 1e9)]
+    on_curves = [F_B * (1.0 - 1e-4 * i * STEP_AT) for i in range(len(DGS))]  # the values shown then
+    np.testing.assert_allclose(marker["Scalars:scalars"][0].as_py(), on_curves, rtol=0, atol=quantum / 2)
+    (events,) = [c.to_record_batch() for c in RrdReader(rrd).stream().filter(content="/events")]
+    assert events["TextLog:text"].to_pylist() == [["plant: scenario event: breaker of L1 closed"]]
     _, v = read_rrd_scalars(rrd, "plant/deadline_misses")
     np.testing.assert_array_equal(v, shown // 10)
     t, v = read_rrd_scalars(rrd, "messages/sent_per_agent/DG2")
@@ -105,6 +121,7 @@ def test_messages_become_the_replays_entities(default, tmp_path):
         "/plant/late_max_ms",
     } <= entities
     assert not role.live.bad and not role.skipped
+    assert role.counters()["lag_s"]["n"] == len(shown)  # from each Clock shown to its flush
 
     other = tmp_path / "replay-blueprint.rrd"
     rec = rr.RecordingStream("gridswarm")

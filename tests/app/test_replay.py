@@ -14,8 +14,9 @@ import subprocess
 import sys
 import time
 import urllib.request
-from collections import Counter
+from collections import Counter, defaultdict
 
+import msgspec
 import numpy as np
 import psutil
 import pytest
@@ -28,15 +29,22 @@ from swarm_helpers import assert_messages_match_schemas, fast, launch
 
 from gridswarm.app.cli import main
 from gridswarm.app.dashboard import (
+    _NODE,
     AS_STARTED,
     CHANGED,
     CUT,
+    MIN_SPAN_PU,
     PALETTE,
     Dashboard,
     Layers,
+    Units,
+    _box,
+    _overlap,
     feeder_layout,
     node_positions,
+    scenario_links,
 )
+from gridswarm.app.event_text import is_change, sentence
 from gridswarm.app.launcher import Launcher
 from gridswarm.app.replay import _stop, _viewer_binary, read_rrd_scalars, replay, serve_web
 from gridswarm.bridge import messages as M
@@ -50,15 +58,16 @@ RUN, DGS, PERIODS, TS = "t1", ("DG1", "DG2", "DG3"), 400, 0.01
 LINKS = [("DG1", "DG2"), ("DG2", "DG1"), ("DG2", "DG3"), ("DG3", "DG2")]
 CUT_AT = 250  # DG2->DG3 and DG3->DG2 cut from this period on
 SLOW_AT = 150  # DG1->DG2 and DG2->DG1 at 50 ms, 20 % loss from this period on (in the link tables only)
+STEP_AT = 100  # a scenario event (the plant's Event only: the synthetic measurements do not change)
 WALL0 = 1_700_000_000_000_000_000
 
 
 def _write_mcap(path):  # noqa: C901
     """A 4 s run of three converters: Meas, SetPoint, AgentOut (DG1/DG2 periodic, DG3 event
     triggered), Delivery one period later, Tick, Clock, Profile, LinkStats, LinkTable at each link
-    change, Event, liveliness; in the layout of the recordings made before log_time and
-    publish_time both became the wall time of the put (publish_time = sim time, liveliness
-    without a schema), which the replay still reads."""
+    change, Event (a scenario event, the cut), liveliness; no scenario (so: pu); in the layout
+    of the recordings made before log_time and publish_time both became the wall time of the put
+    (publish_time = sim time, liveliness without a schema), which the replay still reads."""
     keys, rng = Keys(RUN), np.random.default_rng(1)
     with open(path, "wb") as f:
         w = Writer(f, chunk_size=16 * 1024, compression=CompressionType.ZSTD)
@@ -155,8 +164,18 @@ def _write_mcap(path):  # noqa: C901
                 put(keys.link_stats, M.LinkStats(t, table), wall + 8)
             if k in (SLOW_AT, CUT_AT):
                 put(keys.link_table, M.LinkTable(t, "a change", table), wall + 8)
+            if k == STEP_AT:
+                put(
+                    keys.events("plant", "plant"),
+                    M.Event(t, "plant/plant", "event breaker L1 {'closed': True}"),
+                    wall + 9,
+                )
             if k == CUT_AT:
-                put(keys.events("bridge", "bridge"), M.Event(t, "bridge", "cut DG2<->DG3", "warn"), wall + 9)
+                put(
+                    keys.events("bridge", "bridge"),
+                    M.Event(t, "bridge", "links DG2->DG3, DG3->DG2: cut", "warn"),
+                    wall + 9,
+                )
                 alive(keys.alive("agent", "DG3"), "delete", wall + 9)
         w.finish()
 
@@ -259,6 +278,193 @@ def _graph_states(rrd):
     return [(t / 1e9, sorted(labels[t]), [_rgb(c) for c in colours[t]]) for t in sorted(colours)]
 
 
+def test_events_read_as_sentences_and_mark_the_curves(replayed):
+    """The event log says what happened in words (no dict repr); each change of the grid or the
+    network (the scenario event, the cut) puts a marker on every converter's curve in each
+    converter panel, at its value then."""
+    mcap, rrd = replayed
+    (events,) = [c.to_record_batch() for c in RrdReader(rrd).stream().filter(content="/events")]
+    texts = [t for ts in events.column("TextLog:text").to_pylist() for t in ts]
+    assert "plant: scenario event: breaker of L1 closed" in texts
+    assert "bridge: links DG2->DG3, DG3->DG2: cut" in texts
+    assert not any("{" in t for t in texts)
+    for entity, topic, field in [("frequency", "plant/meas", "freq"), ("omega_star", "plant/cmd", "omega_star")]:
+        rows = sorted(
+            (t / 1e9, v)
+            for c in RrdReader(rrd).stream().filter(content=f"/markers/{entity}", has_timeline="sim_time")
+            for t, v in zip(
+                c.to_record_batch()["sim_time"].cast("int64").to_pylist(),
+                c.to_record_batch()["Scalars:scalars"].to_pylist(),
+            )
+        )
+        np.testing.assert_allclose([t for t, _ in rows], [STEP_AT * TS, CUT_AT * TS], atol=1e-9)
+        for ts, values in rows:
+            on_curves = [np.interp(ts, *_mcap_series(mcap, f"gs/{RUN}/{topic}/{dg}", field)) for dg in DGS]
+            np.testing.assert_allclose(values, on_curves, rtol=1e-12)
+    props = _view_properties(rrd)
+    assert props["Frequency [pu]"]["ViewContents:query"] == [f"dg/{dg}/frequency" for dg in DGS] + ["markers/frequency"]
+
+
+@pytest.mark.parametrize(
+    "source, text, said, change",
+    [
+        ("plant/plant", "event breaker L1 {'closed': True}", "plant: scenario event: breaker of L1 closed", True),
+        ("plant/plant", "event load_scale L3 {'factor': 1.5}", "plant: scenario event: load L3 scaled by 1.5", True),
+        (
+            "plant/plant",
+            "event setpoint DG1 {'e_star': 1.02}",
+            "plant: scenario event: set points of DG1: E* = 1.02 pu",
+            True,
+        ),
+        ("plant/plant", "event trip DG4 {}", "plant: scenario event: DG4 tripped", True),
+        ("plant/plant", "L1 opened at t = 2.0000 s", "plant: L1 opened at t = 2.0000 s", True),
+        ("bridge/bridge", "links DG4->DG5: cut", "bridge: links DG4->DG5: cut", True),
+        (
+            "agent/DG3",
+            "stopped: {'steps': 300, 'meas_age_s': {'n': 300, 'p50': 0.0044668}, 'implausible': {}}",
+            "agent DG3: stopped: steps 300, meas age [s] (n 300, p50 0.004467), implausible none",
+            False,
+        ),
+        (
+            "bridge/bridge",
+            "stopped: {'links': {'DG1->DG2': (300, 299, 1)}, 'ok': True}",
+            "bridge: stopped: links (DG1->DG2 (300, 299, 1)), ok yes",
+            False,
+        ),
+        ("viewer/viewer", "a {brace} that is no dict", "viewer: a {brace} that is no dict", False),
+    ],
+)
+def test_event_text(source, text, said, change):
+    assert sentence(source, text) == said and is_change(source, text) == change
+
+
+def test_converter_panels_span_their_data(replayed):
+    """A converter panel's y axis is the whole run's range of its curves, 5 % either side."""
+    mcap, rrd = replayed
+    f = np.concatenate([_mcap_series(mcap, f"gs/{RUN}/plant/meas/{dg}", "freq")[1] for dg in DGS])
+    ((lo, hi),) = _view_properties(rrd)["Frequency [pu]"]["ScalarAxis:range"]
+    assert (lo, hi) == pytest.approx((f.min() - 0.05 * np.ptp(f), f.max() + 0.05 * np.ptp(f)), rel=1e-12)
+
+
+def test_engineering_units_by_default_pu_on_request(tmp_path):
+    """A run of the default case (S_b = 3 MVA, V_b = 12.6 kV, f_b = 50 Hz) shows its converters in
+    Hz, kV, kW and kvar with the bases in the strip's title, in pu with ``pu``; round-off in the
+    frequency stays a flat line in the middle of a panel of the least span."""
+    mcap = tmp_path / "run.mcap"
+    _record(mcap, "default", load_scenario("default").to_toml())
+    for pu, scale, legend in [
+        (False, {"frequency": 50, "voltage": 12.6, "P": 3000, "Q": 3000}, "S_b = 3 MVA, V_b = 12.6 kV, f_b = 50 Hz"),
+        (True, {"frequency": 1, "voltage": 1, "P": 1, "Q": 1}, "pu of S_b = 3 MVA, V_b = 12.6 kV, f_b = 50 Hz"),
+    ]:
+        rrd = replay(mcap, tmp_path / f"pu-{pu}.rrd", pu=pu)
+        for entity, pu_value in [("frequency", 1.0), ("voltage", 1.0), ("P", 0.5), ("Q", 0.1)]:
+            _, v = read_rrd_scalars(rrd, f"dg/DG2/{entity}")
+            np.testing.assert_allclose(v, pu_value * scale[entity], rtol=1e-9)
+        views, props = _blueprint_names(rrd), _view_properties(rrd)
+        units = ["pu"] * 6 if pu else ["Hz", "kV", "kW", "kvar", "Hz", "kV"]
+        titles = ["Frequency", "Voltage |v|", "Active power P", "Reactive power Q", "Set point ω*", "Set point E*"]
+        assert all(f"{t} [{u}]" in views for t, u in zip(titles, units))
+        assert f"DG colours; {legend}" in views
+        ((lo, hi),) = props[f"Frequency [{units[0]}]"]["ScalarAxis:range"]
+        assert hi - lo == pytest.approx(1.1 * MIN_SPAN_PU["f"] * scale["frequency"], rel=1e-6)
+        assert (lo + hi) / 2 == pytest.approx(scale["frequency"], rel=1e-11)
+
+
+def test_units():
+    """The conversions, the live view's rounding and the least span."""
+    units = Units.of(load_scenario("default"))
+    assert (units.scale("frequency"), units.scale("E_star"), units.scale("Q"), units.scale("rtf")) == (
+        50.0,
+        12.6,
+        3000.0,
+        1.0,
+    )
+    assert units.rounded("frequency", 1.0 + 3e-12) == units.rounded("frequency", 1.0 - 3e-12) == 50.0
+    assert units.rounded("P", 0.123456789) == pytest.approx(370.37, abs=0.003)
+    assert units.y_range("P", [0.1, 0.2]) == pytest.approx((285.0, 615.0))
+    assert Units.of(None).unit("P") == Units.of(load_scenario("default"), pu=True).unit("P") == "pu"
+
+
+def _title_budget(node, width: float) -> list[tuple[str, float]]:
+    """(title, width [px]) of every view under a blueprint node ``width`` px wide."""
+    if not hasattr(node, "kind"):
+        return [(str(node.name), width)]
+    kind, parts = str(node.kind), node.contents
+    if kind == "Horizontal":
+        shares = node.column_shares or [1] * len(parts)
+        return [v for p, sh in zip(parts, shares) for v in _title_budget(p, width * sh / sum(shares))]
+    if kind == "Grid":
+        return [v for p in parts for v in _title_budget(p, width / (node.grid_columns or 1))]
+    return [v for p in parts for v in _title_budget(p, width)]
+
+
+@pytest.mark.parametrize("layers", [Layers(), Layers(dispatch=True), Layers(sync=True), Layers(blackstart=True)])
+def test_titles_fit(layers):
+    """Every panel's title fits its title bar in a 1600 px window (about 7.5 px a character, 90 px
+    for the icon and the buttons), with the upper layers that the shipped scenarios have."""
+    dash = Dashboard([f"DG{k}" for k in range(1, 8)], load_scenario("default"))
+    budget = _title_budget(dash.blueprint(layers).root_container, 1600.0)
+    assert len(budget) >= 17
+    cut = [(title, round(w)) for title, w in budget if 7.5 * len(title) + 90 > w]
+    assert not cut, f"titles cut: {cut}"
+
+
+def test_graph_labels_clear_the_nodes(tmp_path):
+    """On the default case's graph (a chain of one-way links), with a link changed and two cut, no
+    link label covers a node or a node's name (the boxes Rerun draws them in, as modelled), and
+    each name sits just below its node."""
+    import rerun as rr
+
+    sc = load_scenario("default")
+    links = [
+        msgspec.structs.replace(s, delay_s=0.05, loss=0.2) if (s.src, s.dst) == ("DG2", "DG3") else s
+        for s in scenario_links(sc)
+    ]
+    links = [msgspec.structs.replace(s, cut=True) if "DG5" in (s.src, s.dst) else s for s in links]
+    rec = rr.RecordingStream("gridswarm")
+    rec.save(tmp_path / "graph.rrd")
+    dash = Dashboard(sc.swarm.agents, sc)
+    dash.link_table(rec, links)
+    rec.flush()
+    rec.disconnect()
+
+    def points(entity):
+        (batch,) = [c.to_record_batch() for c in RrdReader(tmp_path / "graph.rrd").stream().filter(content=entity)]
+        return batch["Points2D:positions"][0].as_py(), batch["Points2D:labels"][0].as_py()
+
+    (nodes, _), (names, named), (at, labels) = points("/comm/nodes"), points("/comm/names"), points("/comm/labels")
+    assert "50 ms, 20 % loss" in labels and "cut" in labels
+    assert named == list(sc.swarm.agents) and np.allclose(np.subtract(names, nodes), (0, _NODE))
+    taken = [(x - _NODE, y - _NODE, x + _NODE, y + _NODE) for x, y in nodes] + [
+        _box(p, n) for p, n in zip(names, named)
+    ]
+    assert not [(t, p) for p, t in zip(at, labels) if any(_overlap(_box(p, t), b) for b in taken)]
+
+
+def test_used_graph_is_a_grid_of_labels(tmp_path):
+    """The black start's used graph: each DG in a cell of its own, wider than its label, in DG order."""
+    import rerun as rr
+
+    from gridswarm.agents.blackstart import Phase
+
+    rec = rr.RecordingStream("gridswarm")
+    rec.save(tmp_path / "used.rrd")
+    state = {f"DG{k}": (Phase.IDLE, None) for k in range(1, 8)} | {"DG2": (Phase.SYNCING, "DG1")}
+    Dashboard(list(state)).used_graph(rec, state)
+    rec.flush()
+    rec.disconnect()
+    (batch,) = [
+        c.to_record_batch() for c in RrdReader(tmp_path / "used.rrd").stream() if c.entity_path == "/blackstart/graph"
+    ]
+    xy = np.array(batch["GraphNodes:positions"][0].as_py())
+    labels = batch["GraphNodes:labels"][0].as_py()
+    assert labels[:2] == ["DG1 1 idle", "DG2 3 syncing"]
+    dx, dy = np.abs(xy[:, None] - xy[None]).transpose(2, 0, 1)
+    apart = (dx >= 8 * max(map(len, labels))) | (dy >= 30)  # a label is about 7 px a character, 20 px high
+    assert apart[~np.eye(len(xy), dtype=bool)].all()
+    assert batch["GraphEdges:edges"][0].as_py() == [{"first": "DG1", "second": "DG2"}]
+
+
 def test_link_changes_on_the_graph(replayed):
     """The graph changes at each LinkTable's sim time, not at the next LinkStats: the links as they
     started, DG1<->DG2 slowed (orange, one label for both directions), then DG2<->DG3 cut (red)."""
@@ -298,18 +504,19 @@ def test_layout_without_a_network_is_a_circle():
 
 
 def test_dashboard_panels(replayed):
-    """The panels of a run without upper layers, each with its origin; no time series carries a
-    legend over its curves."""
+    """The panels of a run without upper layers, each with its origin (a run without its scenario:
+    in pu, no bases); every time series shows the whole run and carries no legend over its curves;
+    the text logs leave out the entity path."""
     _, rrd = replayed
     views = _blueprint_names(rrd)
     assert {
-        "DG colours": ("2D", "legend"),
-        "Frequency ω [pu]": ("TimeSeries", "/"),
+        "DG colours; pu (no scenario, no bases)": ("2D", "legend"),
+        "Frequency [pu]": ("TimeSeries", "/"),
         "Set point E* [pu]": ("TimeSeries", "/"),
         "Communication graph on the feeder (link: delay, loss)": ("2D", "comm"),
-        "Feeder voltage profile |V| over bus number": ("2D", "feeder/profile"),
-        "Delivered per link": ("TimeSeries", "links/delivered"),
-        "Dropped per link": ("TimeSeries", "links/dropped"),
+        "Feeder voltage profile |V| [pu] over bus number": ("2D", "feeder/profile"),
+        "Delivered/link": ("TimeSeries", "links/delivered"),
+        "Dropped/link": ("TimeSeries", "links/dropped"),
         "Real-time factor": ("TimeSeries", "plant/rtf"),
         "Deadline misses": ("TimeSeries", "plant/deadline_misses"),
         "Refused set points": ("TimeSeries", "plant/refused_setpoints"),
@@ -317,14 +524,13 @@ def test_dashboard_panels(replayed):
         "Events": ("TextLog", "events"),
     }.items() <= views.items()
     assert "Upper layers" not in views
-    reader = RrdReader(rrd)
-    legends = [
-        row["PlotLegend:visible"]
-        for chunk in reader.stream(store=reader.blueprints()[0])
-        for row in chunk.to_record_batch().to_pylist()
-        if "PlotLegend:visible" in row
-    ]
-    assert len(legends) == sum(kind == "TimeSeries" for kind, _ in views.values()) and not any(v[0] for v in legends)
+    props = _view_properties(rrd)
+    series = [name for name, (kind, _) in views.items() if kind == "TimeSeries"]
+    assert all(props[name]["PlotLegend:visible"] == [False] for name in series)
+    whole_run = [{"start": None, "end": None}]  # both ends infinite: the recording's first to last time
+    assert all(props[name]["TimeAxis:view_range"] == whole_run for name in series)
+    columns = [{"visible": True, "kind": 2}, {"visible": True, "kind": 3}]  # level, body
+    assert props["Events"]["TextLogColumns:text_log_columns"] == columns
 
 
 def test_upper_layer_panels(tmp_path):
@@ -343,11 +549,11 @@ def test_upper_layer_panels(tmp_path):
     assert views["Upper layers"] == views["Black start"] == (None, None)
     assert {
         "Dispatch: λ_v per agent [$/MWh]": ("TimeSeries", "dispatch/lambda_v"),
-        "Cost (blue) against the optimal cost (orange) [$/h]": ("TimeSeries", "dispatch/cost"),
+        "Cost [$/h]: blue run, orange optimal": ("TimeSeries", "dispatch/cost"),
         "Re-synchronisation: θ_diff [deg]": ("TimeSeries", "sync/theta_diff_deg"),
         "Grid breaker closed": ("TimeSeries", "sync/breaker_closed"),
         "Energised buses (|V| > 0.5 pu)": ("TimeSeries", "blackstart/energised_buses"),
-        "Message sequence: types 1, 2, 3, 8 (x: t [s])": ("2D", "blackstart/sequence"),
+        "Messages 1, 2, 3, 8 over t [s]": ("2D", "blackstart/sequence"),
     }.items() <= views.items()
 
 
@@ -423,6 +629,21 @@ def test_replay_of_what_is_not_a_recording_is_refused(tmp_path, capsys, content)
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("gridswarm replay: error: ") and str(bad) in err[0]
     assert not bad.with_suffix(".rrd").exists()
+
+
+def _view_properties(rrd) -> dict[str, dict]:
+    """{view name: {component: value}} of the view properties in the .rrd's blueprint
+    ("TimeAxis:view_range", "ScalarAxis:range", ...)."""
+    reader = RrdReader(rrd)
+    names, props = {}, defaultdict(dict)
+    for chunk in reader.stream(store=reader.blueprints()[0]):
+        for row in chunk.to_record_batch().to_pylist():
+            if name := row.get("ViewBlueprint:display_name"):
+                names[chunk.entity_path] = name[0]
+            elif chunk.entity_path.startswith("/view/"):
+                view = chunk.entity_path.rsplit("/", 1)[0]
+                props[view] |= {k: v for k, v in row.items() if ":" in k and v is not None}
+    return {name: props[path] for path, name in names.items()}
 
 
 def _blueprint_names(rrd):
@@ -527,7 +748,7 @@ def test_black_start_panels(tmp_path):
     assert invite[4] <= answer[3] and answer[4] <= order[3]  # the invitation, its answer, then the order
     views = _blueprint_names(rrd)
     assert views["Black start"] == (None, None)
-    assert views["Message sequence: types 1, 2, 3, 8 (x: t [s])"] == ("2D", "blackstart/sequence")
+    assert views["Messages 1, 2, 3, 8 over t [s]"] == ("2D", "blackstart/sequence")
     assert views["Used communication graph (phase)"] == ("Graph", "blackstart/graph")
 
 
@@ -626,6 +847,25 @@ def _panel_pixels(image: np.ndarray, panel: str) -> np.ndarray:
     return image[int(y0 + 30) : int(y1 - dy), int(x0 + dx) : int(x1 - dx)]
 
 
+def _run_on_the_time_axis(image: np.ndarray) -> tuple[float, list[float]]:
+    """In the frequency panel of a screenshot: the share of the panel's width that the DG curves
+    span, and where the (black) event markers sit along them, 0 at the first sample, 1 at the last."""
+    top, bottom = 40, image.shape[0] - 40
+    x0, y0, x1, y1 = _PANELS["frequency"]
+    w = image.shape[1]
+    region = image[int(top + y0 * (bottom - top) + 30) : int(top + y1 * (bottom - top)), int(x0 * w) : int(x1 * w)]
+    near = [np.all(np.abs(region.astype(int) - c) <= 40, axis=-1) for c in PALETTE[:7]]
+    drawn = np.any(near, axis=0) & (np.ptp(region.astype(int), axis=-1) >= 40)  # not the grey of the text
+    cols, rows = np.flatnonzero(drawn.any(axis=0)), np.flatnonzero(drawn.any(axis=1))
+    a, b = cols.min(), cols.max()
+    black = (region.max(axis=-1) <= 100) & (np.ptp(region.astype(int), axis=-1) <= 30)  # dark grey to black
+    black[:, : a + 2] = black[:, b - 4 :] = False  # the axis labels left of the curves, the time cursor at their end
+    black[: max(rows.min() - 6, 0)] = black[rows.max() + 6 :] = False  # a marker is on a curve; the time axis' labels
+    marked = np.flatnonzero(black.any(axis=0))
+    groups = np.split(marked, np.flatnonzero(np.diff(marked) > 3) + 1) if marked.size else []
+    return (b - a) / region.shape[1], [float((g.mean() - a) / (b - a)) for g in groups]
+
+
 def _pixels_near(region: np.ndarray, colour, tol: int = 40) -> int:
     return int(np.all(np.abs(region.astype(int) - colour) <= tol, axis=-1).sum())
 
@@ -658,7 +898,10 @@ def _empty_panels(image: np.ndarray) -> list[str]:
 )
 def test_dashboard_in_a_real_browser(links_run, tmp_path):
     """The replay's web viewer, opened in headless Chromium over the DevTools protocol, shows every
-    panel with its data (not the loading screen). The screenshot is kept as dashboard.png."""
+    panel with its data (not the loading screen), and the first frame with data shows the whole
+    run: the frequency curves span the panel, and the markers of the load step (0.1 s), the link
+    set (0.2 s) and the cut (0.4 s) sit at those times of the 0.6 s run along them. The screenshot
+    is kept as dashboard.png."""
     from PIL import Image  # matplotlib's dependency
 
     server, url = serve_web(links_run)
@@ -680,10 +923,16 @@ def test_dashboard_in_a_real_browser(links_run, tmp_path):
     (tmp_path / "dashboard.png").write_bytes(png)
     print(f"\ndashboard loaded in {time.monotonic() - t0:.0f} s: {tmp_path / 'dashboard.png'}")
     assert not empty, f"empty panels: {empty}; see {tmp_path / 'dashboard.png'}"
+    share, marks = _run_on_the_time_axis(image)
+    t_last = read_rrd_scalars(links_run, "dg/DG1/frequency")[0][-1]
+    assert share > 0.7 and marks == pytest.approx([0.1 / t_last, 0.2 / t_last, 0.4 / t_last], abs=0.04), (
+        f"the curves span {share:.0%} of the panel, markers at {marks} of them; see {tmp_path / 'dashboard.png'}"
+    )
 
 
 def _record(path, scenario: str, toml: str, periods: int = 30):
-    """An MCAP as the recorder's writer makes it (bridge/recorder.py), the default case's Meas."""
+    """An MCAP as the recorder's writer makes it (bridge/recorder.py), the default case's Meas
+    (f, |v|, P, Q = 1, 1, 0.5, 0.1 pu; f with round-off)."""
     from gridswarm.bridge.recorder import _Writer
 
     keys = Keys("self-contained")
@@ -691,7 +940,8 @@ def _record(path, scenario: str, toml: str, periods: int = 30):
         w = _Writer(f, keys, scenario, toml)
         for k in range(periods):
             for dg in DGS:
-                m = M.Meas(dg, k, k * TS, 1.0, 1.0, 0.5, 0.1, 0.99, 0.0, 1.0, 1.0, 0.05, 0.1)
+                f = 1.0 + 1e-12 * (k % 3)  # round-off only
+                m = M.Meas(dg, k, k * TS, f, 1.0, 0.5, 0.1, 0.99, 0.0, 1.0, 1.0, 0.05, 0.1)
                 w.sample(keys.meas(dg), M.encode(m), WALL0 + k * 10**7)
         w.w.finish()
 

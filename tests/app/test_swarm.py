@@ -104,7 +104,7 @@ def test_replay_matches_the_mcap(lockstep_runs):
     from gridswarm.app.replay import read_rrd_scalars, replay
 
     _, _, _, tmp = lockstep_runs
-    rrd = replay(tmp / "a" / "run.mcap", tmp / "a" / "run.rrd")
+    rrd = replay(tmp / "a" / "run.mcap", tmp / "a" / "run.rrd", pu=True)  # as on the wire (default: Hz)
     rows = sorted(
         (d["t"], d["freq"])
         for topic, ds in messages(tmp / "a" / "run.mcap").items()

@@ -29,6 +29,12 @@ def add(sub: argparse._SubParsersAction) -> None:
     view.add_argument("--spawn", action="store_true", help="open the native viewer (needs a display)")
     view.add_argument("--web", action="store_true", help="serve the web viewer on 127.0.0.1 until Ctrl-C")
     rp.add_argument("--web-port", type=int, default=0, help="HTTP port of the web viewer (default: a free one)")
+    rp.add_argument(
+        "--units",
+        choices=("si", "pu"),
+        default="si",
+        help="the converters' panels in Hz, kV, kW and kvar on the run's bases (si) or in pu",
+    )
 
 
 def _replay(args) -> int:
@@ -40,6 +46,6 @@ def _replay(args) -> int:
 
         mcap, n = repair(args.mcap)
         print(f"wrote {mcap}: a finished copy of {args.mcap} ({n} messages)")
-    out = replay(mcap, args.rrd, spawn=args.spawn, web=args.web, web_port=args.web_port)
+    out = replay(mcap, args.rrd, spawn=args.spawn, web=args.web, web_port=args.web_port, pu=args.units == "pu")
     print(out)
     return 0

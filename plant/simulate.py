@@ -12,7 +12,7 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -120,13 +120,16 @@ def simulate(
     events: Iterable = (),
     record_every: int = 10,
     x0: np.ndarray | None = None,
+    progress: Callable[[float], None] | None = None,
 ) -> Trajectory:
     """Integrate ``model`` from ``x0`` (default: the power-flow initial state) for ``duration`` s.
 
     ``solver``: a name for ``make_solver`` or a solver object set up on a model of its own (its
     options chosen by the caller). ``events``: objects with t [s] and action (plant/events.py),
     such as gridswarm.scenario.Event; each is applied at the step nearest its time. ``meta['wall_s']`` is the
-    integration wall time (recording excluded).
+    integration wall time (recording excluded). ``progress(t)``, if given, hears the simulated time
+    [s] about a hundred times a run (the solver advances in chunks of whole recording intervals,
+    which records the same samples as one call).
     """
     x0 = model.initial_state() if x0 is None else x0
     if isinstance(solver, str):
@@ -145,16 +148,20 @@ def simulate(
     # event changes the network they are evaluated on.
     ts, xs, samples = [np.zeros(1)], [x0[None]], [model.measurements(0.0, x0)]
     wall, step = 0.0, 0
+    chunk = record_every * max(1, n_total // (100 * record_every)) if progress else n_total
     for ev in list(marks) + [None]:
         stop = n_total if ev is None else int(round(ev.t / h))
-        if stop > step:
+        while stop > step:
+            n = min(stop - step, chunk)
             tic = time.perf_counter()
-            rec = sol.advance(stop - step, record_every)
+            rec = sol.advance(n, record_every)
             wall += time.perf_counter() - tic
             ts.append(rec.t)
             xs.append(rec.x)
             samples += [model.measurements(tk, xk) for tk, xk in zip(rec.t, rec.x)]
-            step = stop
+            step += n
+            if progress is not None:
+                progress(step * h)
         if ev is not None:
             tic = time.perf_counter()
             sol.apply_event(ev.action)

@@ -24,6 +24,7 @@ from pathlib import Path
 import msgspec
 import numpy as np
 
+from gridswarm.app.progress import Progress
 from gridswarm.errors import InputError, RunError
 from gridswarm.scenario import Scenario
 from gridswarm.scenario import load_scenario as _load
@@ -120,7 +121,10 @@ def simulate(
     # deviation from the power flow's steady state (a rigid rotation if it runs below 1 pu)
     f0 = float(np.max(np.abs(model.rhs(0.0, x0) - model.rest_derivative(x0))))
     events = [e for e in sc.events if e.t <= duration]
-    traj = integrate(model, duration, step, solver or sc.run.solver, events, record_every=sc.run.record_every, x0=x0)
+    with Progress(f"simulate {sc.name}", duration, "sim s", decimals=2) as bar:
+        traj = integrate(
+            model, duration, step, solver or sc.run.solver, events, sc.run.record_every, x0, progress=bar.set
+        )
     files = []
     try:
         if out:

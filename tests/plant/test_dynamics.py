@@ -106,6 +106,19 @@ def test_chunked_stepping_equals_one_shot(ieee69_model):
     np.testing.assert_array_equal(a.state(), b.state())
 
 
+def test_a_run_that_reports_its_progress_records_the_same_trajectory(ieee69_model):
+    """simulate(progress=...) advances in chunks of whole recording intervals and reports the sim
+    time after each: the same samples as one call, across an event and a tail shorter than a
+    chunk."""
+    events = [Event(0.0123, LoadScale(ieee69_model.load_names[0], 1.5), 0)]
+    seen = []
+    a = simulate(ieee69_model, 0.0307, 1e-4, "emt", events, record_every=7)
+    b = simulate(ieee69_model, 0.0307, 1e-4, "emt", events, record_every=7, progress=seen.append)
+    np.testing.assert_array_equal(a.t, b.t)
+    np.testing.assert_array_equal(a.x, b.x)
+    assert len(seen) > 10 and seen == sorted(seen) and seen[-1] == pytest.approx(0.0307)
+
+
 def test_setpoint_step_moves_the_frequency(ieee69_model):
     """Raising every omega* by 1e-4 pu raises the common frequency by 1e-4 pu (same load)."""
     m = ieee69_model

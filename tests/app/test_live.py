@@ -249,8 +249,9 @@ def test_a_curve_is_told_from_a_coloured_patch():
 )
 def test_live_view_in_a_real_browser(tmp_path):
     """`gridswarm run --view web` while the run goes on, opened in headless Chromium: the
-    frequency panel shows the DG curves, and two screenshots some seconds apart differ there (the
-    curves move). Lockstep, so that the browser's software rendering (SwiftShader) on a small
+    frequency panel shows the DG curves, and a later screenshot differs there (the curves move; the
+    software-rendered viewer's intake can lag the run by 40 s and more, so it is given the time).
+    Lockstep, so that the browser's software rendering (SwiftShader) on a small
     machine slows the run but cannot fail it. 1200 s simulated outlast the 240 s of screenshots up to
     5x real time (at 3x a 120 s run once ended before the viewer, slowed by the browser, drew its
     second frame); the run is stopped after the second screenshot.
@@ -280,6 +281,9 @@ def test_live_view_in_a_real_browser(tmp_path):
             (tmp_path / "last.png").write_bytes(png)
             px = _frequency_pixels(png)
             if _curve_drawn(px):
+                if shots and np.logical_xor(shots[0][2], px).sum() < 50:
+                    time.sleep(3)  # not moved yet: the viewer is behind
+                    continue
                 shots.append((time.monotonic() - t0, running, px))
                 (tmp_path / f"live-{len(shots)}.png").write_bytes(png)
                 if len(shots) == 2:
@@ -294,7 +298,8 @@ def test_live_view_in_a_real_browser(tmp_path):
             run.terminate()
         run.wait(60)
     print(f"\nlive view screenshots at {[round(s[0]) for s in shots]} s: {tmp_path}")
-    assert len(shots) == 2, f"the frequency panel never showed the curves; see {tmp_path}"
+    assert shots, f"the frequency panel never showed the curves; see {tmp_path}"
+    assert len(shots) == 2, f"the curves did not move in 240 s; see {tmp_path}"
     assert shots[1][1], "the run ended before the second screenshot"
     changed = np.logical_xor(shots[0][2], shots[1][2]).sum()
     assert changed >= 50, f"the curves did not move ({changed} pixels changed); see {tmp_path}"
